@@ -386,6 +386,51 @@ impl Batch {
     }
 }
 
+/// Windows of K consecutive real steps for multi-step model training (ALGORITHM.md, "Model
+/// training"). A window never crosses an episode end; it may end with one.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct WindowBatch {
+    /// Window length K.
+    pub k: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// s_t .. s_{t+K} of each window, `count * (K + 1) * obs_dim`.
+    pub obs: Vec<f32>,
+    /// a_t .. a_{t+K-1}, `count * K * act_dim`.
+    pub actions: Vec<f32>,
+    /// r_t .. r_{t+K-1}, `count * K`.
+    pub rewards: Vec<f32>,
+}
+
+impl WindowBatch {
+    pub fn count(&self) -> usize {
+        self.rewards.len().checked_div(self.k).unwrap_or(0)
+    }
+}
+
+/// Single transitions (s, a, r, s', terminated, log pi_behaviour(a|s)) for the off-policy value
+/// fit (ALGORITHM.md, "Value function").
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBatch {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub terminated: Vec<bool>,
+    /// log-probability of the action under the policy version that acted.
+    pub logp: Vec<f32>,
+    /// The policy version that acted.
+    pub policy_version: Vec<u64>,
+}
+
+impl TransitionBatch {
+    pub fn count(&self) -> usize {
+        self.rewards.len()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
