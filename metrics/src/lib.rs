@@ -1,0 +1,194 @@
+//! Per-iteration training metrics, written three ways: a CSV file (one row per iteration, the
+//! columns fixed by the first row), TensorBoard event files (scalars under namespaced tags such as
+//! `charts/episode_return`), and a PNG learning curve.
+//!
+//! # Layout
+//! - [`MetricsLog`]: the writer a trainer holds; `log(step, &[(name, value)])`.
+//! - [`tfevents`]: the TensorBoard event-file format (length-prefixed records, masked CRC32C).
+//! - [`plot`]: learning-curve PNGs from one or more series, with a band for the seeds' spread.
+
+pub mod plot;
+pub mod tfevents;
+
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsError {
+    #[error("io error on {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("csv error: {0}")]
+    Csv(#[from] csv::Error),
+    #[error("metric '{0}' was not in the first row; the csv columns are fixed by the first row")]
+    NewColumn(String),
+    #[error("plot error: {0}")]
+    Plot(String),
+}
+
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> MetricsError + '_ {
+    move |source| MetricsError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Writes `metrics.csv` and a TensorBoard event file into one run directory.
+pub struct MetricsLog {
+    dir: PathBuf,
+    csv: csv::Writer<File>,
+    columns: Option<Vec<String>>,
+    events: tfevents::EventWriter,
+}
+
+impl MetricsLog {
+    /// Creates `dir` and starts `dir/metrics.csv` (truncating it unless `append`) and a new
+    /// event file. With `append` (a resumed run) the csv continues after its existing rows.
+    pub fn create(dir: &Path, append: bool) -> Result<Self, MetricsError> {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let path = dir.join("metrics.csv");
+        let mut columns = None;
+        if append && path.exists() {
+            let mut r = csv::Reader::from_path(&path)?;
+            columns = Some(r.headers()?.iter().map(str::to_string).collect());
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .write(true)
+            .append(append)
+            .truncate(!append)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        let csv = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(file);
+        let events = tfevents::EventWriter::create(dir)?;
+        Ok(MetricsLog {
+            dir: dir.to_path_buf(),
+            csv,
+            columns,
+            events,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Logs one row. Names are namespaced (`charts/episode_return`, `losses/model`); the csv
+    /// column is the name as given. NaN is written as an empty csv cell and skipped in the
+    /// event file.
+    pub fn log(&mut self, step: u64, metrics: &[(&str, f64)]) -> Result<(), MetricsError> {
+        match &self.columns {
+            None => {
+                let mut header = vec!["step".to_string()];
+                header.extend(metrics.iter().map(|(k, _)| k.to_string()));
+                self.csv.write_record(&header)?;
+                self.columns = Some(header);
+            }
+            Some(cols) => {
+                if let Some((k, _)) = metrics.iter().find(|(k, _)| !cols.iter().any(|c| c == k)) {
+                    return Err(MetricsError::NewColumn(k.to_string()));
+                }
+            }
+        }
+        let cols = self.columns.as_ref().expect("set above");
+        let mut row = Vec::with_capacity(cols.len());
+        row.push(step.to_string());
+        for c in &cols[1..] {
+            let v = metrics.iter().find(|(k, _)| k == c).map(|(_, v)| *v);
+            row.push(match v {
+                Some(v) if v.is_finite() => format!("{v}"),
+                _ => String::new(),
+            });
+        }
+        self.csv.write_record(&row)?;
+        self.csv.flush().map_err(io_err(&self.dir))?;
+        self.events.scalars(step as i64, metrics)?;
+        Ok(())
+    }
+}
+
+/// Reads a metrics csv back as (column names, rows); empty cells are NaN.
+pub fn read_csv(path: &Path) -> Result<(Vec<String>, Vec<Vec<f64>>), MetricsError> {
+    let mut r = csv::Reader::from_path(path)?;
+    let header = r.headers()?.iter().map(str::to_string).collect();
+    let mut rows = Vec::new();
+    for rec in r.records() {
+        let rec = rec?;
+        rows.push(
+            rec.iter()
+                .map(|c| c.parse::<f64>().unwrap_or(f64::NAN))
+                .collect(),
+        );
+    }
+    Ok((header, rows))
+}
+
+/// Writes `contents` to `path` atomically: a temporary file in the same folder, fsync, rename.
+/// A reader (or a process killed mid-write) never sees a half-written file.
+pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), MetricsError> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
+        std::process::id()
+    ));
+    let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
+    f.write_all(contents).map_err(io_err(&tmp))?;
+    f.sync_all().map_err(io_err(&tmp))?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(io_err(path))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tempdir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("mscv-metrics-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn csv_rows_follow_the_first_rows_columns() {
+        let d = tempdir("csv");
+        let mut log = MetricsLog::create(&d, false).unwrap();
+        log.log(0, &[("a", 1.0), ("b", 2.0)]).unwrap();
+        log.log(1, &[("b", 3.0), ("a", f64::NAN)]).unwrap();
+        assert!(matches!(
+            log.log(2, &[("c", 1.0)]),
+            Err(MetricsError::NewColumn(_))
+        ));
+        drop(log);
+        let (h, rows) = read_csv(&d.join("metrics.csv")).unwrap();
+        assert_eq!(h, vec!["step", "a", "b"]);
+        assert_eq!(rows[0], vec![0.0, 1.0, 2.0]);
+        assert!(rows[1][1].is_nan());
+        assert_eq!(rows[1][2], 3.0);
+        // a resumed run appends under the same header
+        let mut log = MetricsLog::create(&d, true).unwrap();
+        log.log(2, &[("a", 5.0), ("b", 6.0)]).unwrap();
+        drop(log);
+        let (_, rows) = read_csv(&d.join("metrics.csv")).unwrap();
+        assert_eq!(rows.len(), 3);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn atomic_write_replaces_the_whole_file() {
+        let d = tempdir("atomic");
+        let p = d.join("x.bin");
+        write_atomic(&p, b"first").unwrap();
+        write_atomic(&p, b"second").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"second");
+        assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+}
