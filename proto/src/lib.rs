@@ -1,1 +1,3 @@
-//! (being written)
+pub mod v1 {
+    tonic::include_proto!("mscv.v1");
+}
