@@ -1,0 +1,145 @@
+//! The client side: connecting, and attaching the bearer token to every call.
+//!
+//! ```no_run
+//! # async fn example() -> Result<(), Box<dyn std::error::Error>> {
+//! use mscv_proto::client::{self, BearerToken};
+//! use mscv_proto::v1::GetPolicyRequest;
+//!
+//! let channel = client::connect("127.0.0.1:50051").await?;
+//! let mut policy = client::policy_client(channel, BearerToken::new(Some("s3cret"))?);
+//! let snapshot = policy.get_policy(GetPolicyRequest { version: None }).await?.into_inner();
+//! # let _ = snapshot;
+//! # Ok(())
+//! # }
+//! ```
+
+use std::fmt;
+
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Request, Status};
+
+use crate::MAX_MESSAGE_BYTES;
+use crate::error::Error;
+use crate::server::validate_token;
+use crate::v1::model_service_client::ModelServiceClient;
+use crate::v1::policy_service_client::PolicyServiceClient;
+use crate::v1::replay_service_client::ReplayServiceClient;
+
+/// Attaches `authorization: Bearer <token>` to every call, or nothing when there is no token.
+///
+/// Attaching it to read-only calls too is harmless (servers ignore it there) and keeps one
+/// client per service.
+#[derive(Clone, Default)]
+pub struct BearerToken {
+    header: Option<MetadataValue<Ascii>>,
+}
+
+impl fmt::Debug for BearerToken {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        // Never print the token.
+        f.debug_struct("BearerToken")
+            .field("header", &self.header.as_ref().map(|_| "<redacted>"))
+            .finish()
+    }
+}
+
+impl BearerToken {
+    /// The token to send, or `None` to send none. Refuses a token a server would refuse to
+    /// configure (empty, or not printable ASCII without spaces).
+    pub fn new(token: Option<&str>) -> Result<Self, Error> {
+        let header = match token {
+            None => None,
+            Some(t) => {
+                let t = validate_token(t)?;
+                let mut value = MetadataValue::try_from(format!("Bearer {t}"))
+                    .map_err(|_| Error::BadToken("not a header value"))?;
+                // Keep it out of HPACK's dynamic table and of header dumps.
+                value.set_sensitive(true);
+                Some(value)
+            }
+        };
+        Ok(BearerToken { header })
+    }
+
+    /// Attaches the token to one request.
+    pub fn attach<T>(&self, request: &mut Request<T>) {
+        if let Some(value) = &self.header {
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
+        }
+    }
+}
+
+impl Interceptor for BearerToken {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        self.attach(&mut request);
+        Ok(request)
+    }
+}
+
+/// Connects to `addr`, given as `host:port` (plain HTTP/2) or as a full `http://` URI.
+pub async fn connect(addr: &str) -> Result<Channel, Error> {
+    let uri = if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    let endpoint = Endpoint::from_shared(uri).map_err(|e| Error::BadAddress {
+        addr: addr.to_string(),
+        reason: e.to_string(),
+    })?;
+    Ok(endpoint.tcp_nodelay(true).connect().await?)
+}
+
+/// A `PolicyService` client that attaches the token.
+pub type PolicyClient = PolicyServiceClient<InterceptedService<Channel, BearerToken>>;
+/// A `ReplayService` client that attaches the token.
+pub type ReplayClient = ReplayServiceClient<InterceptedService<Channel, BearerToken>>;
+/// A `ModelService` client that attaches the token.
+pub type ModelClient = ModelServiceClient<InterceptedService<Channel, BearerToken>>;
+
+/// A `PolicyService` client on `channel` with the token and this crate's message size limits.
+pub fn policy_client(channel: Channel, token: BearerToken) -> PolicyClient {
+    PolicyServiceClient::with_interceptor(channel, token)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// A `ReplayService` client on `channel` with the token and this crate's message size limits.
+pub fn replay_client(channel: Channel, token: BearerToken) -> ReplayClient {
+    ReplayServiceClient::with_interceptor(channel, token)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// A `ModelService` client on `channel` with the token and this crate's message size limits.
+pub fn model_client(channel: Channel, token: BearerToken) -> ModelClient {
+    ModelServiceClient::with_interceptor(channel, token)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bearer_token_sets_the_authorization_header() {
+        let token = BearerToken::new(Some("s3cret")).unwrap();
+        let mut req = Request::new(());
+        token.attach(&mut req);
+        assert_eq!(
+            req.metadata().get("authorization").unwrap(),
+            "Bearer s3cret"
+        );
+        let mut req = Request::new(());
+        BearerToken::new(None).unwrap().attach(&mut req);
+        assert!(req.metadata().get("authorization").is_none());
+        assert!(BearerToken::new(Some("")).is_err());
+        assert!(!format!("{token:?}").contains("s3cret"));
+    }
+}

@@ -1,0 +1,449 @@
+//! A small `PolicyService` served through `serve` on 127.0.0.1:0: health, reflection, the token
+//! check on state-changing rpcs, and shutdown.
+
+use std::pin::Pin;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use mscv_proto::client::{self, BearerToken};
+use mscv_proto::server::{self, Auth, Services};
+use mscv_proto::v1::policy_service_server::PolicyService;
+use mscv_proto::v1::{
+    ActRequest, ActResponse, GetPolicyRequest, LearnerStatus, PolicySnapshot, PublishPolicyRequest,
+    PublishPolicyResponse, StatusRequest, WatchPolicyRequest,
+};
+use mscv_proto::{Bytes, Error, to_status};
+use mscv_types::DataError;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+use tokio_stream::{Stream, StreamExt};
+use tonic::transport::Channel;
+use tonic::{Code, Request, Response, Status};
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+const OBS_DIM: usize = 3;
+const ACT_DIM: usize = 2;
+const TOKEN: &str = "s3cret-token";
+
+/// Enough of a learner for the wire: holds the newest snapshot, acts with zeros.
+struct TestPolicy {
+    current: Mutex<PolicySnapshot>,
+}
+
+impl TestPolicy {
+    fn new() -> Self {
+        TestPolicy {
+            current: Mutex::new(snapshot(0)),
+        }
+    }
+}
+
+fn snapshot(version: u64) -> PolicySnapshot {
+    PolicySnapshot {
+        version,
+        weights: Bytes::from_static(b"not really safetensors"),
+        obs_dim: OBS_DIM as u32,
+        act_dim: ACT_DIM as u32,
+        env_id: "Hopper-v5".into(),
+        created_unix_ms: 1,
+    }
+}
+
+type SnapshotStream = Pin<Box<dyn Stream<Item = Result<PolicySnapshot, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for TestPolicy {
+    type WatchPolicyStream = SnapshotStream;
+
+    /// The current snapshot, then nothing: a stream that stays open, as a real one does between
+    /// versions.
+    async fn watch_policy(
+        &self,
+        _: Request<WatchPolicyRequest>,
+    ) -> Result<Response<SnapshotStream>, Status> {
+        let first = self.current.lock().unwrap().clone();
+        let stream = tokio_stream::once(Ok(first)).chain(tokio_stream::pending());
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_policy(
+        &self,
+        request: Request<GetPolicyRequest>,
+    ) -> Result<Response<PolicySnapshot>, Status> {
+        let current = self.current.lock().unwrap().clone();
+        match request.into_inner().version {
+            Some(v) if v != current.version => Err(to_status(&Error::UnknownVersion {
+                what: "policy",
+                version: v,
+            })),
+            _ => Ok(Response::new(current)),
+        }
+    }
+
+    /// Does no token check itself: `serve` guards it.
+    async fn publish_policy(
+        &self,
+        request: Request<PublishPolicyRequest>,
+    ) -> Result<Response<PublishPolicyResponse>, Status> {
+        let snapshot = request
+            .into_inner()
+            .snapshot
+            .ok_or(Error::MissingField("snapshot"))?;
+        let mut current = self.current.lock().unwrap();
+        if snapshot.version <= current.version {
+            return Err(Error::VersionExists {
+                what: "policy",
+                version: snapshot.version,
+            }
+            .into());
+        }
+        *current = snapshot;
+        Ok(Response::new(PublishPolicyResponse {
+            version: current.version,
+        }))
+    }
+
+    /// Zero actions of the right shape.
+    async fn act(&self, request: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
+        let req = request.into_inner();
+        let n = req.batch_size as usize;
+        if req.obs.len() != n * OBS_DIM {
+            return Err(Error::from(DataError::BadShape {
+                field: "obs",
+                got: req.obs.len(),
+                expected: n * OBS_DIM,
+            })
+            .into());
+        }
+        let version = self.current.lock().unwrap().version;
+        Ok(Response::new(ActResponse {
+            actions: vec![0.0; n * ACT_DIM],
+            act_dim: ACT_DIM as u32,
+            version,
+            noise: vec![0.0; n * ACT_DIM],
+            logp: vec![0.0; n],
+        }))
+    }
+
+    async fn status(&self, _: Request<StatusRequest>) -> Result<Response<LearnerStatus>, Status> {
+        let version = self.current.lock().unwrap().version;
+        Ok(Response::new(LearnerStatus {
+            iteration: version,
+            policy_version: version,
+            env_id: "Hopper-v5".into(),
+            algo: "mscv".into(),
+            ..Default::default()
+        }))
+    }
+}
+
+struct Running {
+    addr: String,
+    stop: Option<oneshot::Sender<()>>,
+    server: JoinHandle<Result<(), Error>>,
+}
+
+impl Running {
+    async fn channel(&self) -> Channel {
+        client::connect(&self.addr).await.unwrap()
+    }
+
+    /// Triggers shutdown and waits for `serve` to return, failing after `limit`.
+    async fn shut_down_within(mut self, limit: Duration) -> Duration {
+        let start = Instant::now();
+        let _ = self.stop.take().unwrap().send(());
+        tokio::time::timeout(limit, self.server)
+            .await
+            .expect("serve did not return after shutdown")
+            .unwrap()
+            .unwrap();
+        start.elapsed()
+    }
+}
+
+async fn start(auth: Auth, grace: Duration) -> Running {
+    let listener = server::bind(None, 0).await.unwrap();
+    let local = listener.local_addr().unwrap();
+    assert!(local.ip().is_loopback());
+    let (stop, stopped) = oneshot::channel::<()>();
+    let services = Services::new()
+        .auth(auth)
+        .grace(grace)
+        .add_service(server::policy_service(TestPolicy::new()));
+    let server = tokio::spawn(server::serve(services, listener, async {
+        let _ = stopped.await;
+    }));
+    Running {
+        addr: local.to_string(),
+        stop: Some(stop),
+        server,
+    }
+}
+
+fn act_request(batch_size: u32) -> ActRequest {
+    ActRequest {
+        obs: vec![0.5; batch_size as usize * OBS_DIM],
+        batch_size,
+        deterministic: true,
+        version: None,
+        seed: None,
+    }
+}
+
+fn publish(version: u64) -> PublishPolicyRequest {
+    PublishPolicyRequest {
+        snapshot: Some(snapshot(version)),
+    }
+}
+
+#[tokio::test]
+async fn health_reports_the_server_and_each_service_serving() {
+    let running = start(Auth::open(), Duration::from_secs(5)).await;
+    let mut health = HealthClient::new(running.channel().await);
+    for service in ["", "mscv.v1.PolicyService"] {
+        let reply = health
+            .check(HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(reply.status(), ServingStatus::Serving, "{service:?}");
+    }
+    let err = health
+        .check(HealthCheckRequest {
+            service: "mscv.v1.ReplayService".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound, "a service this server lacks");
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[tokio::test]
+async fn reflection_v1_and_v1alpha_list_the_served_services() {
+    use tonic_reflection::pb::{v1, v1alpha};
+
+    let running = start(Auth::open(), Duration::from_secs(5)).await;
+    let expected = [
+        "grpc.health.v1.Health",
+        "grpc.reflection.v1.ServerReflection",
+        "grpc.reflection.v1alpha.ServerReflection",
+        "mscv.v1.PolicyService",
+    ];
+
+    let mut client =
+        v1::server_reflection_client::ServerReflectionClient::new(running.channel().await);
+    let request = v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(v1::server_reflection_request::MessageRequest::ListServices(
+            String::new(),
+        )),
+    };
+    let mut replies = client
+        .server_reflection_info(tokio_stream::once(request))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(v1::server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        reply.message_response
+    else {
+        panic!("not a service list: {reply:?}");
+    };
+    let mut names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    names.sort();
+    assert_eq!(names, expected);
+
+    // The schema itself is there too: a client can describe the service without the protos.
+    let request = v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            v1::server_reflection_request::MessageRequest::FileContainingSymbol(
+                "mscv.v1.PolicyService".into(),
+            ),
+        ),
+    };
+    let mut replies = client
+        .server_reflection_info(tokio_stream::once(request))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    assert!(
+        matches!(
+            reply.message_response,
+            Some(v1::server_reflection_response::MessageResponse::FileDescriptorResponse(ref f))
+                if !f.file_descriptor_proto.is_empty()
+        ),
+        "{reply:?}"
+    );
+
+    let mut client =
+        v1alpha::server_reflection_client::ServerReflectionClient::new(running.channel().await);
+    let request = v1alpha::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            v1alpha::server_reflection_request::MessageRequest::ListServices(String::new()),
+        ),
+    };
+    let mut replies = client
+        .server_reflection_info(tokio_stream::once(request))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(v1alpha::server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        reply.message_response
+    else {
+        panic!("not a service list: {reply:?}");
+    };
+    let mut names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    names.sort();
+    assert_eq!(names, expected);
+
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[tokio::test]
+async fn publishing_needs_the_token_and_reading_does_not() {
+    let running = start(Auth::with_token(TOKEN).unwrap(), Duration::from_secs(5)).await;
+    let channel = running.channel().await;
+
+    let mut anonymous = client::policy_client(channel.clone(), BearerToken::new(None).unwrap());
+    let err = anonymous.publish_policy(publish(1)).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    assert_eq!(err.message(), "missing or wrong bearer token");
+
+    let mut wrong = client::policy_client(
+        channel.clone(),
+        BearerToken::new(Some("s3cret-tokem")).unwrap(),
+    );
+    let err = wrong.publish_policy(publish(1)).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+
+    // Nothing was published by the refused calls.
+    let current = anonymous
+        .get_policy(GetPolicyRequest { version: None })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(current.version, 0);
+
+    let mut trusted =
+        client::policy_client(channel.clone(), BearerToken::new(Some(TOKEN)).unwrap());
+    let reply = trusted
+        .publish_policy(publish(1))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.version, 1);
+
+    // Read-only rpcs stay open.
+    let acted = anonymous.act(act_request(4)).await.unwrap().into_inner();
+    assert_eq!(
+        (acted.actions.len(), acted.act_dim, acted.version),
+        (8, 2, 1)
+    );
+    let status = anonymous
+        .status(StatusRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(status.policy_version, 1);
+    let mut watch = anonymous
+        .watch_policy(WatchPolicyRequest { have_version: None })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(watch.message().await.unwrap().unwrap().version, 1);
+    let err = anonymous
+        .get_policy(GetPolicyRequest { version: Some(7) })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    assert_eq!(err.message(), "unknown policy version 7");
+
+    // Errors from the service come back with the crate's codes and messages.
+    let mut bad = act_request(2);
+    bad.obs.pop();
+    let err = anonymous.act(bad).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert_eq!(err.message(), "bad shape: obs has 5 values, expected 6");
+    let err = trusted.publish_policy(publish(1)).await.unwrap_err();
+    assert_eq!(err.code(), Code::AlreadyExists);
+
+    drop(watch);
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[tokio::test]
+async fn without_a_configured_token_publishing_is_open() {
+    let running = start(Auth::open(), Duration::from_secs(5)).await;
+    let mut client = client::policy_client(running.channel().await, BearerToken::default());
+    let reply = client
+        .publish_policy(publish(3))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.version, 3);
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[tokio::test]
+async fn shutdown_ends_serve_promptly_when_no_call_is_open() {
+    // A long grace: returning quickly proves the server drained, not that the grace ran out.
+    let running = start(Auth::open(), Duration::from_secs(60)).await;
+    let channel = running.channel().await;
+    let mut client = client::policy_client(channel.clone(), BearerToken::default());
+    client.act(act_request(1)).await.unwrap();
+    let took = running.shut_down_within(Duration::from_secs(10)).await;
+    assert!(took < Duration::from_secs(5), "took {took:?}");
+    // The listener is gone with the server.
+    assert!(client.act(act_request(1)).await.is_err());
+}
+
+#[tokio::test]
+async fn shutdown_reports_not_serving_and_ends_serve_despite_open_streams() {
+    let grace = Duration::from_millis(300);
+    let running = start(Auth::open(), grace).await;
+    let channel = running.channel().await;
+
+    let mut policy = client::policy_client(channel.clone(), BearerToken::default());
+    let mut snapshots = policy
+        .watch_policy(WatchPolicyRequest { have_version: None })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(snapshots.message().await.unwrap().unwrap().version, 0);
+
+    let mut health = HealthClient::new(channel);
+    let mut statuses = health
+        .watch(HealthCheckRequest {
+            service: "mscv.v1.PolicyService".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let first = statuses.message().await.unwrap().unwrap();
+    assert_eq!(first.status(), ServingStatus::Serving);
+
+    let stop = running.stop;
+    let server = running.server;
+    let _ = stop.unwrap().send(());
+    let next = tokio::time::timeout(Duration::from_secs(5), statuses.message())
+        .await
+        .expect("no health update on shutdown")
+        .unwrap()
+        .unwrap();
+    assert_eq!(next.status(), ServingStatus::NotServing);
+
+    // Both streams are still open; serve returns once the grace period is over.
+    tokio::time::timeout(grace + Duration::from_secs(5), server)
+        .await
+        .expect("serve did not return after the grace period")
+        .unwrap()
+        .unwrap();
+}
