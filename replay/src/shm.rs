@@ -1,0 +1,721 @@
+//! The shared-memory segment channel: actors publish [`Segment`]s, replay subscribes.
+//!
+//! One iceoryx2 publish-subscribe service per run, named `mscv/<run>/segments`
+//! ([`ChannelConfig::service_name`]), so two runs on one machine never mix. Each sample is one
+//! segment: a [`WireHeader`] user header (the [`SegmentHeader`] fields plus [`SEGMENT_MAGIC`] and
+//! [`LAYOUT_VERSION`]) and an `[f32]` payload in the order of [`Segment::to_payload`].
+//!
+//! # Delivery
+//!
+//! Lossless: safe overflow is off and publishers use `RetryUntilDelivered`, so a full subscriber
+//! buffer makes the publisher wait instead of dropping. The wait is bounded by
+//! [`ChannelConfig::send_timeout_ms`]: a subscriber that stopped draining (stuck, or its process
+//! died) turns into [`ReplayError::DeliveryTimeout`] rather than a publisher blocked forever. A
+//! publisher with no subscriber at all returns [`ReplayError::NoSubscriber`]; in both cases the
+//! segment was not delivered and the caller decides whether to send it again. Publishers start
+//! with room for [`ChannelConfig::initial_payload_len`] values and grow by powers of two.
+//!
+//! Samples of one publisher arrive in the order sent; samples of different publishers interleave.
+//!
+//! # Mismatched builds
+//!
+//! A peer whose header type has another size or alignment cannot open the service at all
+//! ([`ReplayError::IncompatibleService`]): iceoryx2 compares the type name (fixed to
+//! `MscvSegmentHeader`), size and alignment. A header of the same size but another meaning is
+//! caught per sample by the magic number and layout version ([`ReplayError::HeaderMismatch`]).
+//! Bump [`LAYOUT_VERSION`] whenever [`WireHeader`] or the payload order changes.
+//!
+//! # Dead nodes
+//!
+//! iceoryx2 keeps its state in `/dev/shm` and `/tmp/iceoryx2`; a process killed with `SIGKILL`
+//! leaves its node behind. The nodes this module creates do not clean up after others by
+//! themselves: [`SegmentSubscriber::new`] lists the dead nodes, removes their stale resources and
+//! logs each one, and the replay service can repeat that with
+//! [`SegmentSubscriber::cleanup_dead_nodes`]. The one exception is a publisher that finds the
+//! service full of dead peers: it cleans them and tries once more.
+//!
+//! Nodes never install signal handlers: the process owns `SIGINT` and `SIGTERM`.
+
+use std::mem::MaybeUninit;
+use std::time::{Duration, Instant};
+
+use iceoryx2::config::Config as IoxConfig;
+use iceoryx2::node::NodeView;
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use mscv_types::{Segment, SegmentHeader};
+use serde::{Deserialize, Serialize};
+use tracing::{debug, info, warn};
+
+use crate::ReplayError;
+
+/// Thread-safe ports, so that an actor may hand its publisher to a stepping thread.
+type Ipc = ipc_threadsafe::Service;
+type Factory = PubSubFactory<Ipc, [f32], WireHeader>;
+
+/// First field of every [`WireHeader`]: "MSCV" in ASCII.
+pub const SEGMENT_MAGIC: u32 = u32::from_be_bytes(*b"MSCV");
+
+/// Version of [`WireHeader`] and of the payload order; bump it on any change of either.
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// The user header of a segment sample: the fields of [`SegmentHeader`] (same names, same
+/// meaning) behind a magic number and a layout version. `#[repr(C)]` with no padding: 72 bytes.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("MscvSegmentHeader")]
+pub struct WireHeader {
+    /// [`SEGMENT_MAGIC`].
+    pub magic: u32,
+    /// [`LAYOUT_VERSION`].
+    pub layout_version: u32,
+    pub actor_id: u32,
+    pub env_index: u32,
+    pub episode: u64,
+    pub seq: u64,
+    pub policy_version: u64,
+    pub start_step: u32,
+    pub len: u32,
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    pub flags: u32,
+    pub episode_len: u32,
+    pub episode_return: f64,
+}
+
+const _: () = assert!(std::mem::size_of::<WireHeader>() == 72);
+
+impl WireHeader {
+    /// The header of this build for `h`.
+    pub fn new(h: &SegmentHeader) -> Self {
+        WireHeader {
+            magic: SEGMENT_MAGIC,
+            layout_version: LAYOUT_VERSION,
+            actor_id: h.actor_id,
+            env_index: h.env_index,
+            episode: h.episode,
+            seq: h.seq,
+            policy_version: h.policy_version,
+            start_step: h.start_step,
+            len: h.len,
+            obs_dim: h.obs_dim,
+            act_dim: h.act_dim,
+            flags: h.flags,
+            episode_len: h.episode_len,
+            episode_return: h.episode_return,
+        }
+    }
+
+    /// The segment header, if the magic number and layout version are this build's.
+    pub fn to_segment_header(&self) -> Result<SegmentHeader, ReplayError> {
+        if self.magic != SEGMENT_MAGIC || self.layout_version != LAYOUT_VERSION {
+            return Err(ReplayError::HeaderMismatch {
+                magic: self.magic,
+                layout: self.layout_version,
+                expected_magic: SEGMENT_MAGIC,
+                expected_layout: LAYOUT_VERSION,
+            });
+        }
+        Ok(SegmentHeader {
+            actor_id: self.actor_id,
+            env_index: self.env_index,
+            episode: self.episode,
+            seq: self.seq,
+            policy_version: self.policy_version,
+            start_step: self.start_step,
+            len: self.len,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            flags: self.flags,
+            episode_len: self.episode_len,
+            episode_return: self.episode_return,
+        })
+    }
+}
+
+/// Settings of the segment channel. Publishers and the subscriber of a run must use the same
+/// values: the first to arrive creates the service with them, the others check them.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelConfig {
+    /// Run name: 1 to 64 of `[A-Za-z0-9_.-]`. The service is `mscv/<run>/segments`.
+    pub run: String,
+    /// Most publishers (actor processes) at once, dead ones not yet cleaned included.
+    #[serde(default = "default_max_publishers")]
+    pub max_publishers: usize,
+    /// Most subscribers at once: the replay service, plus room for a restart or a monitor.
+    #[serde(default = "default_max_subscribers")]
+    pub max_subscribers: usize,
+    /// Segments a subscriber buffers per publisher before that publisher waits. Each buffered
+    /// segment holds a chunk of shared memory in the publisher's pool.
+    #[serde(default = "default_subscriber_buffer")]
+    pub subscriber_buffer: usize,
+    /// Payload values (`f32`) a publisher has room for at first; it grows by powers of two.
+    #[serde(default = "default_initial_payload_len")]
+    pub initial_payload_len: usize,
+    /// How long a send may wait for room in a subscriber's buffer.
+    #[serde(default = "default_send_timeout_ms")]
+    pub send_timeout_ms: u64,
+    /// Prefix of every file iceoryx2 creates (`/dev/shm/<prefix>*`, `/tmp/iceoryx2/...`);
+    /// `None` keeps iceoryx2's own (`iox2_`). Nodes under another prefix are invisible, also to
+    /// dead-node cleanup, so a separate prefix isolates a run completely (tests use it).
+    #[serde(default)]
+    pub resource_prefix: Option<String>,
+}
+
+fn default_max_publishers() -> usize {
+    64
+}
+fn default_max_subscribers() -> usize {
+    2
+}
+fn default_subscriber_buffer() -> usize {
+    64
+}
+fn default_initial_payload_len() -> usize {
+    // a 1000-step Hopper segment is 19,011 values
+    1 << 15
+}
+fn default_send_timeout_ms() -> u64 {
+    10_000
+}
+
+fn is_name_char(c: char) -> bool {
+    c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.')
+}
+
+impl ChannelConfig {
+    /// The defaults for run `run`.
+    pub fn new(run: impl Into<String>) -> Self {
+        ChannelConfig {
+            run: run.into(),
+            max_publishers: default_max_publishers(),
+            max_subscribers: default_max_subscribers(),
+            subscriber_buffer: default_subscriber_buffer(),
+            initial_payload_len: default_initial_payload_len(),
+            send_timeout_ms: default_send_timeout_ms(),
+            resource_prefix: None,
+        }
+    }
+
+    /// Checks every field; the publisher and subscriber constructors call it.
+    pub fn validate(&self) -> Result<(), ReplayError> {
+        let bad_run = |why| ReplayError::BadRunName {
+            name: self.run.clone(),
+            why,
+        };
+        if self.run.is_empty() || self.run.len() > 64 {
+            return Err(bad_run("must have 1 to 64 characters"));
+        }
+        if !self.run.chars().all(is_name_char) {
+            return Err(bad_run(
+                "only letters, digits, '_', '-' and '.' are allowed",
+            ));
+        }
+        for (field, value) in [
+            ("max_publishers", self.max_publishers),
+            ("max_subscribers", self.max_subscribers),
+            ("subscriber_buffer", self.subscriber_buffer),
+            ("initial_payload_len", self.initial_payload_len),
+        ] {
+            if value == 0 {
+                return Err(ReplayError::config(field, "must be positive"));
+            }
+        }
+        if self.send_timeout_ms == 0 {
+            return Err(ReplayError::config("send_timeout_ms", "must be positive"));
+        }
+        if let Some(prefix) = &self.resource_prefix
+            && (prefix.is_empty() || prefix.len() > 32 || !prefix.chars().all(is_name_char))
+        {
+            return Err(ReplayError::config(
+                "resource_prefix",
+                format!("must be 1 to 32 of [A-Za-z0-9_.-], got {prefix:?}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `mscv/<run>/segments`.
+    pub fn service_name(&self) -> String {
+        format!("mscv/{}/segments", self.run)
+    }
+
+    pub fn send_timeout(&self) -> Duration {
+        Duration::from_millis(self.send_timeout_ms)
+    }
+
+    /// The iceoryx2 configuration every node of this channel uses: the global one (file or
+    /// defaults) with [`ChannelConfig::resource_prefix`] applied and automatic dead-node cleanup
+    /// off, so that cleanup happens where it is logged (see the module documentation).
+    pub fn iceoryx_config(&self) -> Result<IoxConfig, ReplayError> {
+        self.validate()?;
+        let mut config = IoxConfig::global_config().clone();
+        if let Some(prefix) = &self.resource_prefix {
+            config.global.prefix = FileName::new(prefix.as_bytes())
+                .map_err(|e| ReplayError::config("resource_prefix", format!("{e:?}")))?;
+        }
+        config.global.node.cleanup_dead_nodes_on_creation = false;
+        config.global.node.cleanup_dead_nodes_on_destruction = false;
+        config.global.service.cleanup_dead_nodes_on_open = false;
+        Ok(config)
+    }
+}
+
+fn transport(op: &'static str, e: impl std::fmt::Debug) -> ReplayError {
+    ReplayError::Transport {
+        op,
+        detail: format!("{e:?}"),
+    }
+}
+
+fn create_node(config: &IoxConfig, name: &str) -> Result<Node<Ipc>, ReplayError> {
+    let name = NodeName::new(name).map_err(|e| transport("node name", e))?;
+    NodeBuilder::new()
+        .name(&name)
+        .config(config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| transport("node creation", e))
+}
+
+/// Why opening failed, kept apart so that a publisher can tell "full of dead peers" from the rest.
+enum OpenFailure {
+    Full(ReplayError),
+    Other(ReplayError),
+}
+
+fn open_service(node: &Node<Ipc>, config: &ChannelConfig) -> Result<Factory, OpenFailure> {
+    let service = config.service_name();
+    let name =
+        ServiceName::new(&service).map_err(|e| OpenFailure::Other(transport("service name", e)))?;
+    node.service_builder(&name)
+        .publish_subscribe::<[f32]>()
+        .user_header::<WireHeader>()
+        .enable_safe_overflow(false)
+        .history_size(0)
+        .subscriber_max_buffer_size(config.subscriber_buffer)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(config.max_publishers)
+        .max_subscribers(config.max_subscribers)
+        .max_nodes(config.max_publishers + config.max_subscribers)
+        .open_or_create()
+        .map_err(|e| {
+            use PublishSubscribeOpenError as O;
+            let incompatible = |detail: String| ReplayError::IncompatibleService {
+                service: service.clone(),
+                detail,
+            };
+            match e {
+                PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                    O::IncompatibleTypes,
+                ) => OpenFailure::Other(incompatible(
+                    "header or payload type differs: peer built from another version".into(),
+                )),
+                PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                    o @ (O::IncompatibleOverflowBehavior
+                    | O::DoesNotSupportRequestedMinBufferSize
+                    | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples
+                    | O::DoesNotSupportRequestedAmountOfPublishers
+                    | O::DoesNotSupportRequestedAmountOfSubscribers
+                    | O::DoesNotSupportRequestedAmountOfNodes
+                    | O::IncompatibleMessagingPattern
+                    | O::VersionMismatch),
+                ) => OpenFailure::Other(incompatible(format!(
+                    "{o:?}: peers must share one channel config and iceoryx2 version"
+                ))),
+                PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                    O::ExceedsMaxNumberOfNodes,
+                ) => OpenFailure::Full(transport("service open", e)),
+                e => OpenFailure::Other(transport("service open", e)),
+            }
+        })
+}
+
+/// A node that [`SegmentSubscriber::new`] or [`SegmentSubscriber::cleanup_dead_nodes`] found dead.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct DeadNode {
+    /// iceoryx2's node id.
+    pub id: u128,
+    /// The process that owned it, when its details were readable.
+    pub pid: Option<i64>,
+    pub executable: Option<String>,
+    pub name: Option<String>,
+}
+
+/// What a dead-node cleanup did.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct CleanupReport {
+    /// Dead nodes whose stale resources were removed.
+    pub cleaned: Vec<DeadNode>,
+    /// Dead nodes that could not be cleaned, with the reason (permissions, another cleaner).
+    pub failed: Vec<(DeadNode, String)>,
+}
+
+/// Lists the dead nodes under `config` and removes their stale resources, logging each.
+fn cleanup_dead_nodes(config: &IoxConfig) -> CleanupReport {
+    let mut report = CleanupReport::default();
+    let listed = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            let details = view.details().as_ref();
+            let node = DeadNode {
+                id: view.id().value(),
+                pid: details.map(|d| i64::from(d.process_id().value())),
+                executable: details.map(|d| d.executable().to_string()),
+                name: details.map(|d| d.name().to_string()),
+            };
+            let id = format!("{:x}", node.id);
+            match view.try_remove_stale_resources() {
+                Ok(()) => {
+                    info!(node = %id, pid = ?node.pid, executable = ?node.executable, "removed stale resources of dead node");
+                    report.cleaned.push(node);
+                }
+                Err(iceoryx2::node::NodeCleanupFailure::ResourcesAlreadyCleanedUp) => {}
+                Err(e) => {
+                    warn!(node = %id, pid = ?node.pid, error = ?e, "cannot remove stale resources of dead node");
+                    report.failed.push((node, format!("{e:?}")));
+                }
+            }
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        warn!(error = ?e, "cannot list nodes");
+    }
+    report
+}
+
+/// The actor's end of the channel. Send + Sync; one per actor process.
+///
+/// Fields drop in declaration order: the port before the service before the node.
+#[derive(Debug)]
+pub struct SegmentPublisher {
+    publisher: Publisher<Ipc, [f32], WireHeader>,
+    service: Factory,
+    node: Node<Ipc>,
+    service_name: String,
+    send_timeout: Duration,
+}
+
+impl SegmentPublisher {
+    /// Opens (or creates) the run's segment service and a publisher on it. If the service is full
+    /// of dead peers, cleans them and tries once more.
+    pub fn new(config: &ChannelConfig) -> Result<Self, ReplayError> {
+        let iox = config.iceoryx_config()?;
+        let node = create_node(&iox, "mscv-segment-publisher")?;
+        let send_timeout = config.send_timeout();
+        let mut retried = false;
+        loop {
+            let full = match Self::create_port(&node, config, send_timeout) {
+                Ok((service, publisher)) => {
+                    debug!(service = %config.service_name(), "segment publisher ready");
+                    return Ok(SegmentPublisher {
+                        publisher,
+                        service,
+                        node,
+                        service_name: config.service_name(),
+                        send_timeout,
+                    });
+                }
+                Err(OpenFailure::Other(e)) => return Err(e),
+                Err(OpenFailure::Full(e)) => e,
+            };
+            if retried {
+                return Err(full);
+            }
+            retried = true;
+            let state = node.try_cleanup_dead_nodes();
+            warn!(
+                cleaned = state.cleanups,
+                failed = state.failed_cleanups,
+                "segment service full, cleaned dead nodes"
+            );
+        }
+    }
+
+    fn create_port(
+        node: &Node<Ipc>,
+        config: &ChannelConfig,
+        send_timeout: Duration,
+    ) -> Result<(Factory, Publisher<Ipc, [f32], WireHeader>), OpenFailure> {
+        let service = open_service(node, config)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(config.initial_payload_len)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            // RetryUntilDelivered with a deadline: a subscriber that never drains (stuck or
+            // killed) must not hold the actor forever
+            .set_backpressure_handler(move |info| {
+                if info.elapsed_time < send_timeout {
+                    BackpressureAction::Retry
+                } else {
+                    BackpressureAction::DiscardDataAndFail
+                }
+            })
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| match e {
+                PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                    OpenFailure::Full(transport("publisher creation", e))
+                }
+                e => OpenFailure::Other(transport("publisher creation", e)),
+            })?;
+        Ok((service, publisher))
+    }
+
+    /// Writes `segment` into shared memory and delivers it to every subscriber, waiting up to the
+    /// send timeout for room in a full buffer. The segment is validated first, so a broken one
+    /// fails here, at its source.
+    ///
+    /// Errors: [`ReplayError::NoSubscriber`] (nobody received it),
+    /// [`ReplayError::DeliveryTimeout`] (a subscriber did not drain; others may have received it,
+    /// and replay drops a resent duplicate), [`ReplayError::Data`], [`ReplayError::Transport`].
+    pub fn send(&self, segment: &Segment) -> Result<(), ReplayError> {
+        segment.validate()?;
+        let len = segment.header.payload_len();
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| transport("loan", e))?;
+        *sample.user_header_mut() = WireHeader::new(&segment.header);
+        let payload = sample.payload_mut();
+        let mut at = 0;
+        for part in [
+            &segment.obs,
+            &segment.noise,
+            &segment.actions,
+            &segment.logp,
+            &segment.rewards,
+            &segment.next_obs,
+        ] {
+            write(&mut payload[at..at + part.len()], part);
+            at += part.len();
+        }
+        if at != len {
+            // unreachable after validate(); refuse rather than send uninitialized memory
+            return Err(ReplayError::Data(mscv_types::DataError::BadShape {
+                field: "payload",
+                got: at,
+                expected: len,
+            }));
+        }
+        // SAFETY: the loop above wrote all `len` values: validate() matched every part's size to
+        // the header, payload_len() is the sum of those sizes, and `at == len` was just checked.
+        let sample = unsafe { sample.assume_init() };
+        match sample.send() {
+            Ok(0) => Err(ReplayError::NoSubscriber {
+                service: self.service_name.clone(),
+            }),
+            Ok(_) => Ok(()),
+            Err(iceoryx2::port::SendError::UnableToDeliver) => {
+                Err(ReplayError::DeliveryTimeout(self.send_timeout))
+            }
+            Err(e) => Err(transport("send", e)),
+        }
+    }
+
+    /// Subscribers registered on the service (a dead one counts until it is cleaned).
+    pub fn subscriber_count(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// Waits until a subscriber is registered, for instance while the replay service starts.
+    pub fn wait_for_subscriber(&self, timeout: Duration) -> Result<(), ReplayError> {
+        let start = Instant::now();
+        while self.subscriber_count() == 0 {
+            if start.elapsed() >= timeout {
+                return Err(ReplayError::NoSubscriber {
+                    service: self.service_name.clone(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Ok(())
+    }
+
+    pub fn service_name(&self) -> &str {
+        &self.service_name
+    }
+
+    /// iceoryx2's id of this publisher's node (what cleanup reports name).
+    pub fn node_id(&self) -> u128 {
+        self.node.id().value()
+    }
+}
+
+fn write(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        d.write(s);
+    }
+}
+
+/// The replay service's end of the channel.
+#[derive(Debug)]
+pub struct SegmentSubscriber {
+    subscriber: Subscriber<Ipc, [f32], WireHeader>,
+    service: Factory,
+    node: Node<Ipc>,
+    iox: IoxConfig,
+    startup_cleanup: CleanupReport,
+}
+
+impl SegmentSubscriber {
+    /// Cleans the stale resources of dead nodes (logging each), then opens (or creates) the run's
+    /// segment service and subscribes. The cleanup is in [`SegmentSubscriber::startup_cleanup`].
+    pub fn new(config: &ChannelConfig) -> Result<Self, ReplayError> {
+        let iox = config.iceoryx_config()?;
+        let startup_cleanup = cleanup_dead_nodes(&iox);
+        let node = create_node(&iox, "mscv-segment-subscriber")?;
+        let service = open_service(&node, config).map_err(|e| match e {
+            OpenFailure::Full(e) | OpenFailure::Other(e) => e,
+        })?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(config.subscriber_buffer)
+            .create()
+            .map_err(|e| transport("subscriber creation", e))?;
+        info!(
+            service = %config.service_name(),
+            cleaned = startup_cleanup.cleaned.len(),
+            "segment subscriber ready"
+        );
+        Ok(SegmentSubscriber {
+            subscriber,
+            service,
+            node,
+            iox,
+            startup_cleanup,
+        })
+    }
+
+    /// The dead-node cleanup done by [`SegmentSubscriber::new`].
+    pub fn startup_cleanup(&self) -> &CleanupReport {
+        &self.startup_cleanup
+    }
+
+    /// Cleans the stale resources of nodes that died since, logging each. Cheap enough to call
+    /// every few seconds; it frees the publisher slots of crashed actors.
+    pub fn cleanup_dead_nodes(&self) -> CleanupReport {
+        cleanup_dead_nodes(&self.iox)
+    }
+
+    /// The next segment, if one is waiting. Errors about one sample
+    /// ([`ReplayError::is_sample_error`]: a header of another layout, an invalid payload) consume
+    /// that sample only and the next call goes on; count them with
+    /// [`crate::Replay::count_undecodable`]. A [`ReplayError::Transport`] error means the channel
+    /// is broken.
+    pub fn receive(&self) -> Result<Option<Segment>, ReplayError> {
+        let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| transport("receive", e))?
+        else {
+            return Ok(None);
+        };
+        let header = sample.user_header().to_segment_header()?;
+        Ok(Some(Segment::from_payload(header, sample.payload())?))
+    }
+
+    /// Like [`SegmentSubscriber::receive`], waiting up to `timeout` for a segment: it spins
+    /// briefly, then yields, then sleeps 100 us between polls, so an idle subscriber costs little
+    /// CPU and a busy one little latency.
+    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<Segment>, ReplayError> {
+        let start = Instant::now();
+        let mut idle = 0u32;
+        loop {
+            if let Some(segment) = self.receive()? {
+                return Ok(Some(segment));
+            }
+            if start.elapsed() >= timeout {
+                return Ok(None);
+            }
+            match idle {
+                0..64 => std::hint::spin_loop(),
+                64..128 => std::thread::yield_now(),
+                _ => std::thread::sleep(Duration::from_micros(100)),
+            }
+            idle = idle.saturating_add(1);
+        }
+    }
+
+    /// Publishers registered on the service (dead ones count until cleaned).
+    pub fn publisher_count(&self) -> usize {
+        self.service.dynamic_config().number_of_publishers()
+    }
+
+    /// iceoryx2's id of this subscriber's node.
+    pub fn node_id(&self) -> u128 {
+        self.node.id().value()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wire_header_round_trips_a_segment_header() {
+        let h = SegmentHeader {
+            actor_id: 1,
+            env_index: 2,
+            episode: 3,
+            seq: 4,
+            policy_version: 5,
+            start_step: 6,
+            len: 7,
+            obs_dim: 8,
+            act_dim: 9,
+            flags: 10,
+            episode_len: 11,
+            episode_return: 12.5,
+        };
+        assert_eq!(WireHeader::new(&h).to_segment_header(), Ok(h));
+    }
+
+    #[test]
+    fn wire_header_of_another_layout_is_refused() {
+        let mut w = WireHeader::new(&SegmentHeader::default());
+        w.layout_version = LAYOUT_VERSION + 1;
+        assert!(matches!(
+            w.to_segment_header(),
+            Err(ReplayError::HeaderMismatch { layout, .. }) if layout == LAYOUT_VERSION + 1
+        ));
+        // a zeroed header (iceoryx2's default before the publisher writes one) is refused too
+        assert!(WireHeader::default().to_segment_header().is_err());
+    }
+
+    #[test]
+    fn run_names_are_validated() {
+        assert_eq!(ChannelConfig::new("hopper-seed.1_a").validate(), Ok(()));
+        assert_eq!(
+            ChannelConfig::new("a").service_name(),
+            "mscv/a/segments".to_string()
+        );
+        for bad in ["", "a/b", "a b", &"x".repeat(65)] {
+            assert!(matches!(
+                ChannelConfig::new(bad).validate(),
+                Err(ReplayError::BadRunName { .. })
+            ));
+        }
+        let mut c = ChannelConfig::new("a");
+        c.subscriber_buffer = 0;
+        assert!(c.validate().is_err());
+        let mut c = ChannelConfig::new("a");
+        c.resource_prefix = Some("bad/prefix".into());
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn ports_can_move_between_threads() {
+        fn send_sync<T: Send + Sync>() {}
+        send_sync::<SegmentPublisher>();
+        send_sync::<SegmentSubscriber>();
+    }
+}
