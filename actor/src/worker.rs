@@ -18,7 +18,7 @@ pub trait ActingPolicy {
     /// For each row of `obs` (raw observations, `rows * obs_dim`), samples eps ~ N(0, I) from
     /// `rng` and writes a = mu(s) + exp(log_std) eps, eps and log pi(a|s).
     fn act(
-        &self,
+        &mut self,
         obs: &[f32],
         rng: &mut ChaCha8Rng,
         actions: &mut [f32],
@@ -101,7 +101,7 @@ impl RolloutWorker {
     /// Steps every environment once with `policy`; closed segments go to `sink`.
     pub fn step(
         &mut self,
-        policy: &dyn ActingPolicy,
+        policy: &mut dyn ActingPolicy,
         sink: &mut dyn FnMut(Segment),
     ) -> Result<(), ActorError> {
         let spec = self.envs.spec();
@@ -179,7 +179,7 @@ mod tests {
             self.0
         }
         fn act(
-            &self,
+            &mut self,
             _: &[f32],
             rng: &mut ChaCha8Rng,
             a: &mut [f32],
@@ -199,8 +199,8 @@ mod tests {
         let mut w = RolloutWorker::new(&b, envs, 2, 7, 0, 64).unwrap();
         let mut out = Vec::new();
         for i in 0..steps {
-            let p = Noise((i / 50) as u64);
-            w.step(&p, &mut |s| out.push(s)).unwrap();
+            let mut p = Noise((i / 50) as u64);
+            w.step(&mut p, &mut |s| out.push(s)).unwrap();
         }
         w.flush(&mut |s| out.push(s));
         out
