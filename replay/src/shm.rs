@@ -17,6 +17,16 @@
 //!
 //! Samples of one publisher arrive in the order sent; samples of different publishers interleave.
 //!
+//! A subscriber connects to a new publisher on its next receive. Up to that moment the
+//! publisher's segments wait in the subscriber's buffer; once that is full, [`SegmentPublisher::send`]
+//! waits for the connection (within the same timeout). A publisher dropped *before* the subscriber
+//! connected takes its undelivered segments with it, and so does one dropped before the
+//! subscriber received a first sample out of its newest memory segment (iceoryx2 maps a
+//! publisher's memory lazily, on the first sample that lives in it). So a publisher that sent
+//! something lingers on drop until [`ChannelConfig::linger_ms`] have passed since its last send:
+//! a subscriber that polls more often than that has mapped everything by then, and the segments
+//! stay readable after the publisher is gone.
+//!
 //! # Mismatched builds
 //!
 //! A peer whose header type has another size or alignment cannot open the service at all
@@ -37,6 +47,7 @@
 //! Nodes never install signal handlers: the process owns `SIGINT` and `SIGTERM`.
 
 use std::mem::MaybeUninit;
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use iceoryx2::config::Config as IoxConfig;
@@ -44,6 +55,7 @@ use iceoryx2::node::NodeView;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::{
     PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
@@ -162,6 +174,10 @@ pub struct ChannelConfig {
     /// How long a send may wait for room in a subscriber's buffer.
     #[serde(default = "default_send_timeout_ms")]
     pub send_timeout_ms: u64,
+    /// How long after its last send a dropped publisher waits before it goes (see the module
+    /// documentation); 0 does not wait.
+    #[serde(default = "default_linger_ms")]
+    pub linger_ms: u64,
     /// Prefix of every file iceoryx2 creates (`/dev/shm/<prefix>*`, `/tmp/iceoryx2/...`);
     /// `None` keeps iceoryx2's own (`iox2_`). Nodes under another prefix are invisible, also to
     /// dead-node cleanup, so a separate prefix isolates a run completely (tests use it).
@@ -186,6 +202,10 @@ fn default_send_timeout_ms() -> u64 {
     10_000
 }
 
+fn default_linger_ms() -> u64 {
+    200
+}
+
 fn is_name_char(c: char) -> bool {
     c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.')
 }
@@ -200,6 +220,7 @@ impl ChannelConfig {
             subscriber_buffer: default_subscriber_buffer(),
             initial_payload_len: default_initial_payload_len(),
             send_timeout_ms: default_send_timeout_ms(),
+            linger_ms: default_linger_ms(),
             resource_prefix: None,
         }
     }
@@ -391,7 +412,8 @@ fn cleanup_dead_nodes(config: &IoxConfig) -> CleanupReport {
     report
 }
 
-/// The actor's end of the channel. Send + Sync; one per actor process.
+/// The actor's end of the channel. Send + Sync; one per actor process. Dropping it may wait up to
+/// [`ChannelConfig::linger_ms`] (see the module documentation).
 ///
 /// Fields drop in declaration order: the port before the service before the node.
 #[derive(Debug)]
@@ -401,6 +423,21 @@ pub struct SegmentPublisher {
     node: Node<Ipc>,
     service_name: String,
     send_timeout: Duration,
+    linger: Duration,
+    last_send: Mutex<Option<Instant>>,
+}
+
+impl Drop for SegmentPublisher {
+    fn drop(&mut self) {
+        let last = *self
+            .last_send
+            .get_mut()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(wait) = last.and_then(|t| self.linger.checked_sub(t.elapsed())) {
+            debug!(wait_ms = wait.as_millis() as u64, "publisher lingering");
+            std::thread::sleep(wait);
+        }
+    }
 }
 
 impl SegmentPublisher {
@@ -421,6 +458,8 @@ impl SegmentPublisher {
                         node,
                         service_name: config.service_name(),
                         send_timeout,
+                        linger: Duration::from_millis(config.linger_ms),
+                        last_send: Mutex::new(None),
                     });
                 }
                 Err(OpenFailure::Other(e)) => return Err(e),
@@ -479,6 +518,35 @@ impl SegmentPublisher {
     /// and replay drops a resent duplicate), [`ReplayError::Data`], [`ReplayError::Transport`].
     pub fn send(&self, segment: &Segment) -> Result<(), ReplayError> {
         segment.validate()?;
+        let deadline = Instant::now() + self.send_timeout;
+        let mut idle = 0;
+        loop {
+            match self.send_once(segment)? {
+                0 if self.subscriber_count() > 0 => {
+                    // a subscriber registered but not connected yet (it connects on its next
+                    // receive) whose buffer is full: iceoryx2 does not wait for it, so we do
+                    if Instant::now() >= deadline {
+                        return Err(ReplayError::DeliveryTimeout(self.send_timeout));
+                    }
+                    backoff(&mut idle);
+                }
+                0 => {
+                    return Err(ReplayError::NoSubscriber {
+                        service: self.service_name.clone(),
+                    });
+                }
+                _ => {
+                    if let Ok(mut last) = self.last_send.lock() {
+                        *last = Some(Instant::now());
+                    }
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    /// One loan, copy and send of a validated segment; the number of subscribers reached.
+    fn send_once(&self, segment: &Segment) -> Result<usize, ReplayError> {
         let len = segment.header.payload_len();
         let mut sample = self
             .publisher
@@ -510,10 +578,7 @@ impl SegmentPublisher {
         // the header, payload_len() is the sum of those sizes, and `at == len` was just checked.
         let sample = unsafe { sample.assume_init() };
         match sample.send() {
-            Ok(0) => Err(ReplayError::NoSubscriber {
-                service: self.service_name.clone(),
-            }),
-            Ok(_) => Ok(()),
+            Ok(n) => Ok(n),
             Err(iceoryx2::port::SendError::UnableToDeliver) => {
                 Err(ReplayError::DeliveryTimeout(self.send_timeout))
             }
@@ -548,6 +613,16 @@ impl SegmentPublisher {
     pub fn node_id(&self) -> u128 {
         self.node.id().value()
     }
+}
+
+/// Waits a little longer each time: spins, then yields, then sleeps 100 us.
+fn backoff(idle: &mut u32) {
+    match *idle {
+        0..64 => std::hint::spin_loop(),
+        64..128 => std::thread::yield_now(),
+        _ => std::thread::sleep(Duration::from_micros(100)),
+    }
+    *idle = idle.saturating_add(1);
 }
 
 fn write(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
@@ -636,13 +711,17 @@ impl SegmentSubscriber {
             if start.elapsed() >= timeout {
                 return Ok(None);
             }
-            match idle {
-                0..64 => std::hint::spin_loop(),
-                64..128 => std::thread::yield_now(),
-                _ => std::thread::sleep(Duration::from_micros(100)),
-            }
-            idle = idle.saturating_add(1);
+            backoff(&mut idle);
         }
+    }
+
+    /// Connects to publishers that appeared since the last call; [`SegmentSubscriber::receive`]
+    /// does this itself. Segments that a publisher sent and then dropped before this subscriber
+    /// connected to it are lost with it (see the module documentation).
+    pub fn connect(&self) -> Result<(), ReplayError> {
+        self.subscriber
+            .update_connections()
+            .map_err(|e| transport("connect", e))
     }
 
     /// Publishers registered on the service (dead ones count until cleaned).
