@@ -18,6 +18,41 @@ pub fn env_rng(base_seed: u64, index: usize) -> ChaCha8Rng {
     rng
 }
 
+/// One environment's slot and output rows, as the step loop zips them.
+type Row<'a> = (
+    (((&'a mut Slot, &'a mut [f64]), &'a mut [f64]), &'a [f64]),
+    (&'a mut f64, (&'a mut bool, &'a mut bool)),
+);
+
+/// Steps one environment and writes its row; an ended episode is reset from the slot's stream.
+fn step_slot(
+    slot: &mut Slot,
+    obs: &mut [f64],
+    final_obs: &mut [f64],
+    action: &[f64],
+    reward: &mut f64,
+    terminated: &mut bool,
+    truncated: &mut bool,
+) {
+    let outcome = match slot.env.step(action) {
+        Ok(outcome) => outcome,
+        // The batch was checked and every env is running (ended ones were reset), so this
+        // cannot happen.
+        Err(err) => unreachable!("checked step failed: {err}"),
+    };
+    *reward = outcome.reward;
+    *terminated = outcome.terminated;
+    *truncated = outcome.truncated;
+    slot.episode_return += outcome.reward;
+    slot.episode_length += 1;
+    if outcome.done() {
+        final_obs.copy_from_slice(slot.env.obs());
+        obs.copy_from_slice(slot.env.reset_with_rng(&mut slot.rng));
+    } else {
+        obs.copy_from_slice(slot.env.obs());
+    }
+}
+
 /// One environment and its reset stream.
 struct Slot {
     env: Env,
@@ -27,7 +62,8 @@ struct Slot {
 }
 
 /// `num_envs` environments of one task, sharing one `Arc<MjModel>`, each with its own
-/// simulation state, stepped in parallel on a dedicated pool of `threads` threads.
+/// simulation state, stepped in parallel on a dedicated rayon pool of `threads` threads (with
+/// one thread, on the calling thread: a pool would only add a hand-off to every step).
 ///
 /// Results land in preallocated buffers, one row per environment; stepping allocates nothing.
 /// An environment whose episode ends (terminated or truncated) is reset at once from its own
@@ -37,7 +73,9 @@ struct Slot {
 pub struct VecEnv {
     spec: EnvSpec,
     slots: Vec<Slot>,
-    pool: rayon::ThreadPool,
+    /// The workers; none for one thread, which steps on the caller.
+    pool: Option<rayon::ThreadPool>,
+    threads: usize,
     obs: Vec<f64>,
     final_obs: Vec<f64>,
     rewards: Vec<f64>,
@@ -74,17 +112,23 @@ impl VecEnv {
                 })
             })
             .collect::<Result<Vec<_>, EnvError>>()?;
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("vec-env-{i}"))
-            .build()
-            .map_err(|err| EnvError::ThreadPool(err.to_string()))?;
+        let pool = if threads > 1 {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("vec-env-{i}"))
+                .build()
+                .map_err(|err| EnvError::ThreadPool(err.to_string()))?;
+            Some(pool)
+        } else {
+            None
+        };
         let spec = slots[0].env.spec().clone();
         let (d, n) = (spec.obs_dim, num_envs);
         let mut vec_env = VecEnv {
             spec,
             slots,
             pool,
+            threads,
             obs: vec![0.0; n * d],
             final_obs: vec![0.0; n * d],
             rewards: vec![0.0; n],
@@ -151,36 +195,36 @@ impl VecEnv {
             truncated,
             ..
         } = self;
-        pool.install(|| {
-            slots
-                .par_iter_mut()
-                .zip(obs.par_chunks_mut(d))
-                .zip(final_obs.par_chunks_mut(d))
-                .zip(actions.par_chunks(a))
-                .zip(rewards.par_iter_mut())
-                .zip(terminated.par_iter_mut().zip(truncated.par_iter_mut()))
-                .for_each(
-                    |(((((slot, obs), final_obs), action), reward), (term, trunc))| {
-                        let outcome = match slot.env.step(action) {
-                            Ok(outcome) => outcome,
-                            // The batch was checked and every env is running (ended ones are
-                            // reset below), so this cannot happen.
-                            Err(err) => unreachable!("checked step failed: {err}"),
-                        };
-                        *reward = outcome.reward;
-                        *term = outcome.terminated;
-                        *trunc = outcome.truncated;
-                        slot.episode_return += outcome.reward;
-                        slot.episode_length += 1;
-                        if outcome.done() {
-                            final_obs.copy_from_slice(slot.env.obs());
-                            obs.copy_from_slice(slot.env.reset_with_rng(&mut slot.rng));
-                        } else {
-                            obs.copy_from_slice(slot.env.obs());
-                        }
-                    },
-                );
-        });
+        let rows = |((((slot, obs), final_obs), action), (reward, (term, trunc))): Row<'_>| {
+            step_slot(slot, obs, final_obs, action, reward, term, trunc)
+        };
+        match pool {
+            Some(pool) => pool.install(|| {
+                slots
+                    .par_iter_mut()
+                    .zip(obs.par_chunks_mut(d))
+                    .zip(final_obs.par_chunks_mut(d))
+                    .zip(actions.par_chunks(a))
+                    .zip(
+                        rewards
+                            .par_iter_mut()
+                            .zip(terminated.par_iter_mut().zip(truncated.par_iter_mut())),
+                    )
+                    .for_each(rows)
+            }),
+            // One thread: step on the caller; a pool would only add a hand-off per step.
+            None => slots
+                .iter_mut()
+                .zip(obs.chunks_mut(d))
+                .zip(final_obs.chunks_mut(d))
+                .zip(actions.chunks(a))
+                .zip(
+                    rewards
+                        .iter_mut()
+                        .zip(terminated.iter_mut().zip(truncated.iter_mut())),
+                )
+                .for_each(rows),
+        }
         self.copy_counters();
         Ok(())
     }
@@ -209,9 +253,9 @@ impl VecEnv {
         self.slots.len()
     }
 
-    /// Number of worker threads.
+    /// Number of threads stepping the environments.
     pub fn threads(&self) -> usize {
-        self.pool.current_num_threads()
+        self.threads
     }
 
     /// Environment `index`, read-only (its state, spec and current observation).
