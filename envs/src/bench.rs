@@ -63,7 +63,7 @@ pub struct TaskRates {
     pub mj_steps: f64,
     /// `mj_steps / frame_skip`: the physics bound for one core.
     pub bound: f64,
-    /// Our [`Env`](crate::Env) on one core.
+    /// Our [`Env`] on one core.
     pub env: f64,
     /// Gymnasium's Python env on one core, or why it was not measured.
     pub gymnasium: Result<f64, String>,

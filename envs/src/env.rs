@@ -2,7 +2,7 @@
 //!
 //! The parts every task shares mirror `gymnasium/envs/mujoco/mujoco_env.py` (`MujocoEnv`) and
 //! the wrappers `gymnasium.make` adds (`TimeLimit`, and `OrderEnforcing`'s refusal to step before
-//! a reset); the task-specific parts are in [`crate::tasks`].
+//! a reset); the task-specific parts are in `tasks/`.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -17,14 +17,14 @@
 //! # Layout
 //!
 //! - [`spec`]: the registry: [`EnvId`] (parses `"Hopper-v5"`), its constants, and [`EnvSpec`].
-//! - [`env`]: [`Env`], made by [`make`], [`make_with_assets`] or [`EnvBuilder`]; what every
+//! - [`env`](mod@env): [`Env`], made by [`make`], [`make_with_assets`] or [`EnvBuilder`]; what every
 //!   task shares, mirroring Gymnasium's `MujocoEnv` and `TimeLimit`.
 //! - `tasks`: one file per task mirroring its `*_v5.py` (observation, reward, health, reset
 //!   noise).
 //! - [`numpy`]: numpy's summation and norm, whose order of operations the rewards depend on.
 //! - [`outcome`]: [`StepOutcome`] and [`NamedValues`] (the reward terms and `info`).
 //! - [`vec_env`]: [`VecEnv`], N environments on a thread pool with auto-reset.
-//! - [`bench`]: the measurements behind `env-bench` (`docs/bench-envs.md`).
+//! - [`bench`](mod@bench): the measurements behind `env-bench` (`docs/bench-envs.md`).
 //! - [`error`]: [`EnvError`], the crate's one error type.
 //!
 //! Model files are read from [`default_assets_dir`] (`$MSCV_ASSETS_DIR`, else the checkout's

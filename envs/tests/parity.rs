@@ -18,6 +18,7 @@ use serde::Deserialize;
 struct Trace {
     format: u32,
     env_id: String,
+    versions: BTreeMap<String, String>,
     max_episode_steps: usize,
     episodes: Vec<Episode>,
 }

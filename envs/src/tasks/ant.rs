@@ -26,8 +26,8 @@ pub(super) fn positions(data: &Data) -> [f64; 2] {
 
 /// `_get_obs`: `qpos[2:]`, `qvel`, then `contact_forces[1:]` flattened: `cfrc_ext` of every body
 /// but the world, clipped to the contact force range. `cfrc_ext` is filled by
-/// `mj_rnePostConstraint`, which the env calls after stepping Ant (and after a reset it is what
-/// `mj_resetData` left, as in Gymnasium).
+/// `mj_rnePostConstraint`, which the env calls after stepping Ant; after a reset it is zero, as in
+/// Gymnasium (`mj_resetData` clears it and `mj_forward` does not compute it).
 pub(super) fn observe(data: &Data, obs: &mut [f64]) {
     let (qpos, qvel) = (data.qpos(), data.qvel());
     let (position, rest) = obs.split_at_mut(qpos.len() - 2);
