@@ -1,0 +1,434 @@
+//! Every hyperparameter of the algorithm, one documented field each.
+//!
+//! `Default` is the paper's setting (section 6) where the paper gives one, and ALGORITHM.md's
+//! where it does not; fields the paper is silent on say where their default comes from.
+//! Every struct rejects unknown fields so that a misspelt key in a TOML file is an error, not a
+//! silently ignored setting. [`AlgoConfig::validate`] checks ranges once, at start.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{AlgoError, Result};
+use crate::nets::Activation;
+
+/// The whole algorithm's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlgoConfig {
+    /// Discount factor gamma (paper, section 6: 0.995).
+    pub gamma: f64,
+    /// GAE lambda. The paper is silent; 0.97 is what the sb3-contrib reference in ALGORITHM.md
+    /// used with the paper's other settings.
+    pub gae_lambda: f64,
+    pub policy: PolicyConfig,
+    pub value: ValueConfig,
+    pub model: ModelConfig,
+    pub mscv: MscvConfig,
+    pub trpo: TrpoConfig,
+}
+
+impl Default for AlgoConfig {
+    fn default() -> Self {
+        AlgoConfig {
+            gamma: 0.995,
+            gae_lambda: 0.97,
+            policy: PolicyConfig::default(),
+            value: ValueConfig::default(),
+            model: ModelConfig::default(),
+            mscv: MscvConfig::default(),
+            trpo: TrpoConfig::default(),
+        }
+    }
+}
+
+/// The Gaussian policy pi_theta: a = mu_theta(s) + exp(log_std) * eps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Hidden layer widths of mu (paper: [64, 64]). Empty gives a linear policy.
+    pub hidden: Vec<usize>,
+    /// Hidden activation of mu.
+    pub activation: Activation,
+    /// Initial value of every entry of the state-independent log_std.
+    pub log_std_init: f64,
+    /// Gain of the orthogonal initialisation of mu's output layer. 0.01 makes the initial mean
+    /// nearly zero, as in the OpenAI baselines / sb3 TRPO policies.
+    pub output_gain: f64,
+    /// Running observation normalization (ALGORITHM.md, "obs normalizer").
+    pub normalize_obs: bool,
+    /// Normalized observations are clipped to +-`obs_clip`.
+    pub obs_clip: f64,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig {
+            hidden: vec![64, 64],
+            activation: Activation::Tanh,
+            log_std_init: 0.0,
+            output_gain: 0.01,
+            normalize_obs: true,
+            obs_clip: 10.0,
+        }
+    }
+}
+
+/// Adam's constants.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Clip the gradient to this global L2 norm before the step; `None` = no clipping.
+    pub max_grad_norm: Option<f64>,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            max_grad_norm: None,
+        }
+    }
+}
+
+/// The value function V_psi and both ways of fitting it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValueConfig {
+    /// Hidden layer widths (paper: [64, 64]).
+    pub hidden: Vec<usize>,
+    pub activation: Activation,
+    /// The value net keeps its own running observation statistics (see `normalizer`).
+    pub normalize_obs: bool,
+    pub obs_clip: f64,
+    /// Adam for both fits. lr 1e-3 as sb3's TRPO critic.
+    pub adam: AdamConfig,
+    /// Off-policy fit (Algorithm 2): importance weights are truncated at `w_max`.
+    pub w_max: f64,
+    /// Polyak factor sigma of the target net: psi' <- sigma psi' + (1 - sigma) psi.
+    pub polyak: f64,
+    /// Transitions per off-policy step. Used by whoever samples replay; the trainer takes
+    /// whatever batch it is given.
+    pub minibatch: usize,
+    /// On-policy fit of the TRPO baseline: epochs over the batch's GAE returns (sb3-contrib
+    /// TRPO: `n_critic_updates` = 10).
+    pub onpolicy_epochs: usize,
+    /// On-policy fit minibatch size (sb3-contrib TRPO: `batch_size` = 128).
+    pub onpolicy_minibatch: usize,
+}
+
+impl Default for ValueConfig {
+    fn default() -> Self {
+        ValueConfig {
+            hidden: vec![64, 64],
+            activation: Activation::Tanh,
+            normalize_obs: true,
+            obs_clip: 10.0,
+            adam: AdamConfig::default(),
+            w_max: 5.0,
+            polyak: 0.995,
+            minibatch: 256,
+            onpolicy_epochs: 10,
+            onpolicy_minibatch: 128,
+        }
+    }
+}
+
+/// The residual multi-step dynamics model and its reward head.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Hidden widths of both the delta net D and the reward head R (ALGORITHM.md: 2x200).
+    pub hidden: Vec<usize>,
+    /// ReLU (default: the paper follows Nagabandi et al., who use ReLU) or tanh.
+    pub activation: Activation,
+    /// The model keeps its own running statistics of observations and deltas.
+    pub normalize: bool,
+    pub obs_clip: f64,
+    /// Weight alpha of the reward loss (paper: 10).
+    pub alpha: f64,
+    /// Window length K of the multi-step loss (ALGORITHM.md: 4). The trainer accepts any K
+    /// it is given; samplers use this.
+    pub window: usize,
+    /// Windows per training step.
+    pub minibatch: usize,
+    /// Adam for the model; gradients through a K-step unroll are clipped at norm 10.
+    pub adam: AdamConfig,
+    /// Steps of pretraining on the initial policy's data (Algorithm 1).
+    pub pretrain_steps: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            hidden: vec![200, 200],
+            activation: Activation::Relu,
+            normalize: true,
+            obs_clip: 10.0,
+            alpha: 10.0,
+            window: 4,
+            minibatch: 256,
+            adam: AdamConfig {
+                max_grad_norm: Some(10.0),
+                ..AdamConfig::default()
+            },
+            pretrain_steps: 2000,
+        }
+    }
+}
+
+/// Which real-trajectory learning signal A^ drives the update (ALGORITHM.md step 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Signal {
+    /// GAE(gamma, lambda) with V_psi.
+    Gae,
+    /// Q^_k - V (section 4), with the same k as the model rollout it is paired with.
+    Kstep,
+    /// Monte Carlo return - V (bootstrapped only at truncation): the unbiased variant.
+    Full,
+}
+
+/// Where the noise of the imagined steps after t comes from (ALGORITHM.md step 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RolloutNoise {
+    /// The real trajectory's recorded eps: with an exact model the embedding reproduces it.
+    Recorded,
+    /// The mean over `draws` fresh standard normal draws for the steps after t
+    /// (Algorithm 1's "multiple random model roll-outs"). Step t keeps its recorded eps_t,
+    /// so a'_t = a_t and the control variate is evaluated at the real action.
+    Fresh,
+}
+
+/// The MSCV estimator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MscvConfig {
+    /// Largest model rollout tried by the dynamic rollout (paper: k = 2 was best).
+    pub k_max: usize,
+    /// Use exactly this k with eta = 1 instead of the covariance test; `None` = dynamic.
+    pub fixed_k: Option<usize>,
+    pub signal: Signal,
+    pub noise: RolloutNoise,
+    /// M, the number of fresh draws when `noise = "fresh"`.
+    pub draws: usize,
+    /// Subtract the batch mean of A^ - eta A-bar (a constant baseline: no bias).
+    pub center_advantages: bool,
+}
+
+impl Default for MscvConfig {
+    fn default() -> Self {
+        MscvConfig {
+            k_max: 2,
+            fixed_k: None,
+            signal: Signal::Gae,
+            noise: RolloutNoise::Recorded,
+            draws: 1,
+            center_advantages: true,
+        }
+    }
+}
+
+/// The TRPO step (ALGORITHM.md step 6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrpoConfig {
+    /// Trust region delta: mean KL(pi_old || pi_theta) <= delta.
+    pub max_kl: f64,
+    /// Conjugate gradient iterations.
+    pub cg_iters: usize,
+    /// Damping lambda: CG solves (F + lambda I) x = g, and the step size uses the same
+    /// damped product, as OpenAI baselines and sb3-contrib do.
+    pub cg_damping: f64,
+    /// CG stops early when the squared residual falls below this.
+    pub cg_residual_tol: f64,
+    /// Fraction of the batch the Fisher is evaluated on, evenly spaced (OpenAI baselines
+    /// uses every 5th sample, i.e. 0.2). 1.0 = the whole batch.
+    pub fisher_fraction: f64,
+    /// Backtracking line search: at most this many trials.
+    pub line_search_steps: usize,
+    /// Trial j uses 0.5^j (this factor to the j) of the full step.
+    pub backtrack: f64,
+}
+
+impl Default for TrpoConfig {
+    fn default() -> Self {
+        TrpoConfig {
+            max_kl: 0.01,
+            cg_iters: 10,
+            cg_damping: 0.1,
+            cg_residual_tol: 1e-10,
+            fisher_fraction: 0.2,
+            line_search_steps: 10,
+            backtrack: 0.5,
+        }
+    }
+}
+
+fn check(ok: bool, field: &'static str, reason: &str) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        Err(AlgoError::InvalidConfig {
+            field,
+            reason: reason.to_string(),
+        })
+    }
+}
+
+fn check_adam(a: &AdamConfig, field: &'static str) -> Result<()> {
+    check(a.lr > 0.0 && a.lr.is_finite(), field, "lr must be positive")?;
+    check(
+        (0.0..1.0).contains(&a.beta1) && (0.0..1.0).contains(&a.beta2),
+        field,
+        "betas must be in [0, 1)",
+    )?;
+    check(a.eps > 0.0, field, "eps must be positive")?;
+    check(
+        a.max_grad_norm.is_none_or(|g| g > 0.0),
+        field,
+        "max_grad_norm must be positive",
+    )
+}
+
+fn check_hidden(h: &[usize], field: &'static str) -> Result<()> {
+    check(
+        h.iter().all(|&w| w > 0),
+        field,
+        "hidden widths must be positive",
+    )
+}
+
+impl AlgoConfig {
+    /// Checks every range once; the first violation is named.
+    pub fn validate(&self) -> Result<()> {
+        check(
+            self.gamma > 0.0 && self.gamma <= 1.0,
+            "gamma",
+            "must be in (0, 1]",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.gae_lambda),
+            "gae_lambda",
+            "must be in [0, 1]",
+        )?;
+        let p = &self.policy;
+        check_hidden(&p.hidden, "policy.hidden")?;
+        check(
+            p.log_std_init.is_finite(),
+            "policy.log_std_init",
+            "must be finite",
+        )?;
+        check(
+            p.output_gain > 0.0,
+            "policy.output_gain",
+            "must be positive",
+        )?;
+        check(p.obs_clip > 0.0, "policy.obs_clip", "must be positive")?;
+        let v = &self.value;
+        check_hidden(&v.hidden, "value.hidden")?;
+        check(v.obs_clip > 0.0, "value.obs_clip", "must be positive")?;
+        check_adam(&v.adam, "value.adam")?;
+        check(v.w_max >= 1.0, "value.w_max", "must be at least 1")?;
+        check(
+            (0.0..1.0).contains(&v.polyak),
+            "value.polyak",
+            "must be in [0, 1)",
+        )?;
+        check(v.minibatch > 0, "value.minibatch", "must be positive")?;
+        check(
+            v.onpolicy_minibatch > 0,
+            "value.onpolicy_minibatch",
+            "must be positive",
+        )?;
+        let m = &self.model;
+        check_hidden(&m.hidden, "model.hidden")?;
+        check(m.obs_clip > 0.0, "model.obs_clip", "must be positive")?;
+        check(m.alpha >= 0.0, "model.alpha", "must be non-negative")?;
+        check(m.window > 0, "model.window", "must be positive")?;
+        check(m.minibatch > 0, "model.minibatch", "must be positive")?;
+        check_adam(&m.adam, "model.adam")?;
+        let s = &self.mscv;
+        check(s.k_max >= 1, "mscv.k_max", "must be at least 1")?;
+        check(
+            s.fixed_k.is_none_or(|k| k >= 1 && k <= s.k_max),
+            "mscv.fixed_k",
+            "must be in 1..=k_max",
+        )?;
+        check(s.draws >= 1, "mscv.draws", "must be at least 1")?;
+        let t = &self.trpo;
+        check(t.max_kl > 0.0, "trpo.max_kl", "must be positive")?;
+        check(t.cg_iters >= 1, "trpo.cg_iters", "must be at least 1")?;
+        check(
+            t.cg_damping >= 0.0,
+            "trpo.cg_damping",
+            "must be non-negative",
+        )?;
+        check(
+            t.fisher_fraction > 0.0 && t.fisher_fraction <= 1.0,
+            "trpo.fisher_fraction",
+            "must be in (0, 1]",
+        )?;
+        check(
+            t.line_search_steps >= 1,
+            "trpo.line_search_steps",
+            "must be at least 1",
+        )?;
+        check(
+            t.backtrack > 0.0 && t.backtrack < 1.0,
+            "trpo.backtrack",
+            "must be in (0, 1)",
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_and_valid() {
+        let c = AlgoConfig::default();
+        c.validate().unwrap();
+        assert_eq!(c.gamma, 0.995);
+        assert_eq!(c.mscv.k_max, 2);
+        assert_eq!(c.model.alpha, 10.0);
+        assert_eq!(c.trpo.max_kl, 0.01);
+        assert_eq!(c.policy.hidden, vec![64, 64]);
+    }
+
+    #[test]
+    fn validation_names_the_bad_field() {
+        let mut c = AlgoConfig::default();
+        c.trpo.backtrack = 1.5;
+        match c.validate() {
+            Err(AlgoError::InvalidConfig { field, .. }) => assert_eq!(field, "trpo.backtrack"),
+            other => panic!("{other:?}"),
+        }
+        let mut c = AlgoConfig::default();
+        c.mscv.fixed_k = Some(3);
+        assert!(matches!(
+            c.validate(),
+            Err(AlgoError::InvalidConfig {
+                field: "mscv.fixed_k",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn unknown_fields_are_rejected_and_missing_ones_default() {
+        let c: AlgoConfig =
+            serde_json::from_str(r#"{"gamma": 0.99, "mscv": {"signal": "full"}}"#).unwrap();
+        assert_eq!(c.gamma, 0.99);
+        assert_eq!(c.mscv.signal, Signal::Full);
+        assert_eq!(c.mscv.k_max, 2);
+        assert!(serde_json::from_str::<AlgoConfig>(r#"{"trpo": {"maxkl": 0.1}}"#).is_err());
+    }
+}

@@ -1,0 +1,254 @@
+//! Running observation normalization (ALGORITHM.md, "obs normalizer").
+//!
+//! `norm(s) = clip((s - mean) / sqrt(var + 1e-8), -clip, clip)` with the mean and variance of
+//! every observation folded in so far (Chan et al.'s parallel update, in f64). Stats start at
+//! mean 0, variance 1 with a pseudo-count of 1e-4 (as gym's `RunningMeanStd`), so a fresh
+//! normalizer is the identity up to the clip.
+//!
+//! Who owns which statistics:
+//! - the **policy** owns one; it is frozen within an iteration (the learner folds in the
+//!   batch's observations only after the update) and ships inside every policy snapshot, so
+//!   an actor normalizes exactly as the learner did;
+//! - the **value net** and the **dynamics model** each own theirs, updated by their trainer
+//!   from the data they train on. They are trained continuously by another process and must
+//!   not change meaning whenever the learner's statistics move; their snapshots carry them.
+
+use candle_core::{DType, Tensor};
+
+use crate::error::{AlgoError, Result};
+use crate::nets::DEVICE;
+
+const VAR_EPS: f64 = 1e-8;
+const INITIAL_COUNT: f64 = 1e-4;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunningNorm {
+    /// When false the normalizer is the identity and ignores updates.
+    pub enabled: bool,
+    pub clip: f64,
+    count: f64,
+    mean: Vec<f64>,
+    var: Vec<f64>,
+}
+
+impl RunningNorm {
+    pub fn new(dim: usize, enabled: bool, clip: f64) -> Self {
+        RunningNorm {
+            enabled,
+            clip,
+            count: INITIAL_COUNT,
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+        }
+    }
+
+    /// Rebuilds a normalizer from stored statistics.
+    pub fn from_parts(
+        enabled: bool,
+        clip: f64,
+        count: f64,
+        mean: Vec<f64>,
+        var: Vec<f64>,
+    ) -> Result<Self> {
+        let ok = mean.len() == var.len()
+            && count.is_finite()
+            && count > 0.0
+            && clip > 0.0
+            && mean.iter().chain(&var).all(|x| x.is_finite())
+            && var.iter().all(|&v| v >= 0.0);
+        if !ok {
+            return Err(AlgoError::SnapshotMismatch(
+                "bad normalizer statistics".into(),
+            ));
+        }
+        Ok(RunningNorm {
+            enabled,
+            clip,
+            count,
+            mean,
+            var,
+        })
+    }
+
+    pub fn dim(&self) -> usize {
+        self.mean.len()
+    }
+    pub fn count(&self) -> f64 {
+        self.count
+    }
+    pub fn mean(&self) -> &[f64] {
+        &self.mean
+    }
+    pub fn var(&self) -> &[f64] {
+        &self.var
+    }
+
+    pub fn std(&self) -> Vec<f64> {
+        self.var.iter().map(|v| (v + VAR_EPS).sqrt()).collect()
+    }
+
+    /// Folds in `rows` (row-major, `dim` per row). A no-op when disabled.
+    pub fn update(&mut self, rows: &[f32]) -> Result<()> {
+        let d = self.dim();
+        if rows.len() % d != 0 {
+            return Err(AlgoError::BadShape {
+                what: "normalizer rows",
+                got: rows.len(),
+                expected: rows.len() / d * d,
+            });
+        }
+        if !self.enabled || rows.is_empty() {
+            return Ok(());
+        }
+        if rows.iter().any(|x| !x.is_finite()) {
+            return Err(AlgoError::NonFinite {
+                what: "normalizer input",
+            });
+        }
+        let n = (rows.len() / d) as f64;
+        let mut bmean = vec![0.0; d];
+        for r in rows.chunks_exact(d) {
+            bmean.iter_mut().zip(r).for_each(|(m, &x)| *m += x as f64);
+        }
+        bmean.iter_mut().for_each(|m| *m /= n);
+        let mut bvar = vec![0.0; d];
+        for r in rows.chunks_exact(d) {
+            for ((v, &x), m) in bvar.iter_mut().zip(r).zip(&bmean) {
+                *v += (x as f64 - m).powi(2);
+            }
+        }
+        bvar.iter_mut().for_each(|v| *v /= n);
+        let total = self.count + n;
+        for i in 0..d {
+            let delta = bmean[i] - self.mean[i];
+            self.mean[i] += delta * n / total;
+            let m2 =
+                self.var[i] * self.count + bvar[i] * n + delta * delta * self.count * n / total;
+            self.var[i] = m2 / total;
+        }
+        self.count = total;
+        Ok(())
+    }
+
+    /// The statistics as constant tensors, for use inside graphs.
+    pub fn frozen(&self, dtype: DType) -> Result<FrozenNorm> {
+        let d = self.dim();
+        let std = self.std();
+        let t = |v: Vec<f64>| -> Result<Tensor> {
+            Ok(Tensor::from_vec(v, (1, d), &DEVICE)?.to_dtype(dtype)?)
+        };
+        Ok(FrozenNorm {
+            enabled: self.enabled,
+            clip: self.clip,
+            mean: t(self.mean.clone())?,
+            std: t(std.clone())?,
+            inv_std: t(std.iter().map(|s| 1.0 / s).collect())?,
+        })
+    }
+
+    /// `norm(x)` of one row in plain f32 arithmetic.
+    pub fn normalize_row(&self, x: &[f32], out: &mut [f32]) {
+        if !self.enabled {
+            out.copy_from_slice(x);
+            return;
+        }
+        let clip = self.clip as f32;
+        for (((o, &xi), m), v) in out.iter_mut().zip(x).zip(&self.mean).zip(&self.var) {
+            let z = ((xi as f64 - m) / (v + VAR_EPS).sqrt()) as f32;
+            *o = z.clamp(-clip, clip);
+        }
+    }
+}
+
+/// A normalizer's statistics as tensors `[1, dim]`.
+#[derive(Debug, Clone)]
+pub struct FrozenNorm {
+    pub enabled: bool,
+    pub clip: f64,
+    pub mean: Tensor,
+    pub std: Tensor,
+    pub inv_std: Tensor,
+}
+
+impl FrozenNorm {
+    /// `clip((x - mean) / std)`; differentiable in `x` (zero gradient where clipped).
+    pub fn normalize(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if !self.enabled {
+            return Ok(x.clone());
+        }
+        x.broadcast_sub(&self.mean)?
+            .broadcast_mul(&self.inv_std)?
+            .clamp(-self.clip, self.clip)
+    }
+
+    /// `(x - mean) / std` without the clip.
+    pub fn scale(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if !self.enabled {
+            return Ok(x.clone());
+        }
+        x.broadcast_sub(&self.mean)?.broadcast_mul(&self.inv_std)
+    }
+
+    /// `y * std + mean`, the inverse of [`FrozenNorm::scale`].
+    pub fn denormalize(&self, y: &Tensor) -> candle_core::Result<Tensor> {
+        if !self.enabled {
+            return Ok(y.clone());
+        }
+        y.broadcast_mul(&self.std)?.broadcast_add(&self.mean)
+    }
+
+    /// `x / std`: differences of normalized values, without the mean or the clip.
+    pub fn scale_difference(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if !self.enabled {
+            return Ok(x.clone());
+        }
+        x.broadcast_mul(&self.inv_std)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn running_stats_match_the_whole_data_at_once() {
+        let data: Vec<f32> = (0..300)
+            .map(|i| ((i * 7919) % 101) as f32 * 0.1 - 3.0)
+            .collect();
+        let mut a = RunningNorm::new(3, true, 10.0);
+        for chunk in data.chunks(3 * 13) {
+            a.update(chunk).unwrap();
+        }
+        let mut b = RunningNorm::new(3, true, 10.0);
+        b.update(&data).unwrap();
+        for i in 0..3 {
+            let col: Vec<f64> = data.iter().skip(i).step_by(3).map(|&x| x as f64).collect();
+            let m = col.iter().sum::<f64>() / col.len() as f64;
+            let v = col.iter().map(|x| (x - m).powi(2)).sum::<f64>() / col.len() as f64;
+            assert!((a.mean()[i] - m).abs() < 1e-4 && (b.mean()[i] - m).abs() < 1e-4);
+            assert!((a.var()[i] - v).abs() < 1e-3 && (b.var()[i] - v).abs() < 1e-3);
+        }
+    }
+
+    #[test]
+    fn normalization_clips_and_matches_the_tensor_path() {
+        let mut n = RunningNorm::new(2, true, 1.5);
+        n.update(&[0.0, 0.0, 2.0, 4.0]).unwrap();
+        let x = [1.0f32, 100.0];
+        let mut out = [0f32; 2];
+        n.normalize_row(&x, &mut out);
+        assert!(out[0].abs() < 1e-3 && out[1] == 1.5);
+        let t = Tensor::from_slice(&x, (1, 2), &DEVICE).unwrap();
+        let got: Vec<Vec<f32>> = n
+            .frozen(DType::F32)
+            .unwrap()
+            .normalize(&t)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        assert!((got[0][0] - out[0]).abs() < 1e-6 && got[0][1] == 1.5);
+        let fresh = RunningNorm::new(2, true, 10.0);
+        fresh.normalize_row(&[0.5, -2.0], &mut out);
+        assert!((out[0] - 0.5).abs() < 1e-6 && (out[1] + 2.0).abs() < 1e-6);
+    }
+}
