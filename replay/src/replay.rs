@@ -682,9 +682,9 @@ mod tests {
     const N: usize = 2;
     const M: usize = 1;
 
-    /// A segment whose observation rows are `(tag * 1000 + t, -1)`, whose actions are `tag * 1000
-    /// + t`, rewards `t`, and whose `next_obs` is `(tag * 1000 + len, -2)`, so that every drawn row
-    /// names its segment and step.
+    /// A segment whose observation rows are `(tag * 1000 + t, -1)`, whose actions are
+    /// `tag * 1000 + t`, rewards `t`, and whose `next_obs` is `(tag * 1000 + len, -2)`, so that
+    /// every drawn row names its segment and step.
     fn seg(actor: u32, seq: u64, version: u64, len: usize, fl: u32, tag: u32) -> Segment {
         let base = tag as f32 * 1000.0;
         Segment {

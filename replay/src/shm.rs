@@ -70,6 +70,7 @@ use crate::ReplayError;
 /// Thread-safe ports, so that an actor may hand its publisher to a stepping thread.
 type Ipc = ipc_threadsafe::Service;
 type Factory = PubSubFactory<Ipc, [f32], WireHeader>;
+type Port = Publisher<Ipc, [f32], WireHeader>;
 
 /// First field of every [`WireHeader`]: "MSCV" in ASCII.
 pub const SEGMENT_MAGIC: u32 = u32::from_be_bytes(*b"MSCV");
@@ -418,7 +419,7 @@ fn cleanup_dead_nodes(config: &IoxConfig) -> CleanupReport {
 /// Fields drop in declaration order: the port before the service before the node.
 #[derive(Debug)]
 pub struct SegmentPublisher {
-    publisher: Publisher<Ipc, [f32], WireHeader>,
+    publisher: Port,
     service: Factory,
     node: Node<Ipc>,
     service_name: String,
@@ -482,7 +483,7 @@ impl SegmentPublisher {
         node: &Node<Ipc>,
         config: &ChannelConfig,
         send_timeout: Duration,
-    ) -> Result<(Factory, Publisher<Ipc, [f32], WireHeader>), OpenFailure> {
+    ) -> Result<(Factory, Port), OpenFailure> {
         let service = open_service(node, config)?;
         let publisher = service
             .publisher_builder()
@@ -696,6 +697,25 @@ impl SegmentSubscriber {
         };
         let header = sample.user_header().to_segment_header()?;
         Ok(Some(Segment::from_payload(header, sample.payload())?))
+    }
+
+    /// Zero-copy access to the next segment, if one is waiting: calls `f` with its header and its
+    /// payload in place in shared memory (in the order of [`Segment::to_payload`], not validated)
+    /// and releases the sample when `f` returns. For consumers that copy into storage of their
+    /// own; [`SegmentSubscriber::receive`] is the validated, owning path.
+    pub fn receive_with<R>(
+        &self,
+        f: impl FnOnce(&SegmentHeader, &[f32]) -> R,
+    ) -> Result<Option<R>, ReplayError> {
+        let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| transport("receive", e))?
+        else {
+            return Ok(None);
+        };
+        let header = sample.user_header().to_segment_header()?;
+        Ok(Some(f(&header, sample.payload())))
     }
 
     /// Like [`SegmentSubscriber::receive`], waiting up to `timeout` for a segment: it spins

@@ -359,3 +359,27 @@ fn a_dropped_publisher_leaves_its_sent_segments_readable() {
     drop(subscriber);
     assert_clean(&config);
 }
+
+#[test]
+fn reads_a_segment_in_place_as_its_payload() {
+    let config = unique_config("inplace");
+    let subscriber = SegmentSubscriber::new(&config).unwrap();
+    let publisher = SegmentPublisher::new(&config).unwrap();
+    let sent = segment(3, 0, 40, 11, 3);
+    publisher.send(&sent).unwrap();
+    let start = Instant::now();
+    let view = loop {
+        if let Some(v) = subscriber
+            .receive_with(|header, payload| (*header, payload.to_vec()))
+            .unwrap()
+        {
+            break v;
+        }
+        assert!(start.elapsed() < Duration::from_secs(5), "nothing arrived");
+    };
+    let mut payload = Vec::new();
+    sent.to_payload(&mut payload);
+    assert_eq!(view, (sent.header, payload));
+    drop((publisher, subscriber));
+    assert_clean(&config);
+}
