@@ -352,6 +352,19 @@ pub fn markdown(
         options.rounds,
         options.round.as_secs_f64(),
     ));
+    let busy = |load: &str| {
+        load.split_whitespace()
+            .next()
+            .and_then(|l| l.parse::<f64>().ok())
+            .is_some_and(|l| l > 0.5)
+    };
+    if busy(&machine.load) || busy(load_after) {
+        out.push_str(
+            "**The machine was busy during the run** (1-minute load above 0.5): other processes \
+             took CPU time, so the rates, and most of all the two-thread scaling, are lower than on \
+             a quiet machine.\n\n",
+        );
+    }
     let n = options.vec_envs;
     out.push_str(&format!(
         "| Task | mj_step/s | bound (env steps/s) | ours, 1 core | ours / bound | Gymnasium, 1 core | ours / Gymnasium | VecEnv {n} envs, 1 thread | 2 threads | 2 / 1 threads |\n"
@@ -381,6 +394,25 @@ pub fn markdown(
             out.push_str(&format!("\n{}: Gymnasium not measured: {why}\n", r.id));
         }
     }
+    out.push_str(&format!(
+        "\n## Reading the table\n\n\
+         - **bound**: `mj_step` alone, replaying the states and controls of our env's own timed run \
+         (same reset states, same random controls, `frame_skip` calls per action; the time of the \
+         resets excluded), divided by `frame_skip`. Free-running `mj_step` would not bound the env: \
+         a fallen Hopper or Walker2d lies in contact with the floor and steps slower than the \
+         upright states that resets keep bringing back.\n\
+         - **ours**: `Env::step` with those actions and `Env::reset` at every episode end, all \
+         included. Ant also pays one `mj_rnePostConstraint` per step (its observation and contact \
+         cost read `cfrc_ext`), which the bound does not contain.\n\
+         - **Gymnasium**: `gymnasium.make(id)` (with its `TimeLimit`, `OrderEnforcing` and \
+         `PassiveEnvChecker` wrappers) stepped from a Python loop with float64 actions, resets \
+         included.\n\
+         - **VecEnv**: steps per second summed over {n} environments, one `VecEnv::step` per \
+         batch, auto-reset included. With one thread it steps on the caller; with two, on a rayon \
+         pool of two. On a {cpus}-CPU machine two threads can at best double the rate, and less \
+         when anything else runs.\n",
+        cpus = machine.cpus,
+    ));
     out
 }
 

@@ -123,6 +123,13 @@ fn replay(case: &str) -> Coverage {
         trace.format, FORMAT,
         "trace format changed: rerun scripts/setup.sh"
     );
+    for (package, version) in [("gymnasium", "1.4.0"), ("mujoco", "3.17.0")] {
+        assert_eq!(
+            trace.versions.get(package).map(String::as_str),
+            Some(version),
+            "{case}.json was recorded with another {package}: rerun scripts/setup.sh"
+        );
+    }
     let id: EnvId = trace.env_id.parse().expect("trace of a known task");
     let mut env = EnvBuilder::new(id)
         .max_episode_steps(trace.max_episode_steps)
