@@ -1,9 +1,10 @@
-//! A publisher process killed with SIGKILL in the middle of a stream: its stale shared-memory
-//! resources are found and removed by the next subscriber, and a new publisher/subscriber pair on
-//! the same run works as if nothing happened.
+//! Processes killed with SIGKILL in the middle of a stream. A dead publisher's stale
+//! shared-memory resources are found and removed by the next subscriber, and a new pair on the
+//! same run works as if nothing happened. A dead subscriber makes its publisher's sends time out
+//! instead of blocking, and a new subscriber takes over.
 //!
-//! The publisher is this test binary itself, started again with `--exact` on this test and an
-//! environment variable that turns the test into the child's main loop.
+//! The child process is this test binary itself, started again with `--exact` on the test at
+//! hand and environment variables that turn that test into the child's main loop.
 
 mod common;
 
@@ -13,16 +14,48 @@ use std::time::{Duration, Instant};
 
 use common::{assert_clean, leftovers, segment, unique_config};
 use iceoryx2::prelude::*;
+use mscv_replay::ReplayError;
 use mscv_replay::shm::{ChannelConfig, SegmentPublisher, SegmentSubscriber};
 
 const CHILD_RUN: &str = "MSCV_REPLAY_TEST_CHILD_RUN";
 const CHILD_PREFIX: &str = "MSCV_REPLAY_TEST_CHILD_PREFIX";
-const TEST_NAME: &str = "a_publisher_killed_mid_stream_is_cleaned_up_and_breaks_nothing";
+const CHILD_BUFFER: &str = "MSCV_REPLAY_TEST_CHILD_BUFFER";
+const CHILD_TIMEOUT: &str = "MSCV_REPLAY_TEST_CHILD_TIMEOUT_MS";
 
-/// The child: publishes segments until killed (or, should the parent die first, for 60 s).
-fn child_main(run: String, prefix: String) {
+/// The config the parent handed to this process, if this process is a child.
+fn child_config() -> Option<ChannelConfig> {
+    let (run, prefix) = (
+        std::env::var(CHILD_RUN).ok()?,
+        std::env::var(CHILD_PREFIX).ok()?,
+    );
     let mut config = ChannelConfig::new(run);
     config.resource_prefix = Some(prefix);
+    config.subscriber_buffer = std::env::var(CHILD_BUFFER).ok()?.parse().ok()?;
+    config.send_timeout_ms = std::env::var(CHILD_TIMEOUT).ok()?.parse().ok()?;
+    Some(config)
+}
+
+/// Starts this binary again, running only `test` as the child for `config`.
+fn spawn_child(test: &str, config: &ChannelConfig) -> (KillOnDrop, impl Iterator<Item = String>) {
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args([test, "--exact", "--nocapture", "--test-threads=1"])
+        .env(CHILD_RUN, &config.run)
+        .env(CHILD_PREFIX, config.resource_prefix.as_deref().unwrap())
+        .env(CHILD_BUFFER, config.subscriber_buffer.to_string())
+        .env(CHILD_TIMEOUT, config.send_timeout_ms.to_string())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    (
+        KillOnDrop(child),
+        BufReader::new(stdout).lines().map_while(Result::ok),
+    )
+}
+
+/// The publishing child: publishes segments until killed (or, should the parent die first, for
+/// 60 s).
+fn publisher_child(config: ChannelConfig) {
     let publisher = SegmentPublisher::new(&config).unwrap();
     println!("node {:x} pid {}", publisher.node_id(), std::process::id());
     let start = Instant::now();
@@ -70,25 +103,18 @@ fn node_is_listed(config: &ChannelConfig, id: u128) -> Option<&'static str> {
 
 #[test]
 fn a_publisher_killed_mid_stream_is_cleaned_up_and_breaks_nothing() {
-    if let (Ok(run), Ok(prefix)) = (std::env::var(CHILD_RUN), std::env::var(CHILD_PREFIX)) {
-        child_main(run, prefix);
+    if let Some(config) = child_config() {
+        publisher_child(config);
         return;
     }
     let config = unique_config("killed");
     let old_subscriber = SegmentSubscriber::new(&config).unwrap();
 
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args([TEST_NAME, "--exact", "--nocapture", "--test-threads=1"])
-        .env(CHILD_RUN, &config.run)
-        .env(CHILD_PREFIX, config.resource_prefix.as_deref().unwrap())
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let mut child = KillOnDrop(child);
-    let (node_id, pid) = BufReader::new(stdout)
-        .lines()
-        .map_while(Result::ok)
+    let (mut child, mut lines) = spawn_child(
+        "a_publisher_killed_mid_stream_is_cleaned_up_and_breaks_nothing",
+        &config,
+    );
+    let (node_id, pid) = lines
         .find_map(|line| {
             // the harness prints "test <name> ... " on the same line first
             let rest = &line[line.find("node ")? + "node ".len()..];
@@ -158,6 +184,82 @@ fn a_publisher_killed_mid_stream_is_cleaned_up_and_breaks_nothing() {
         assert_eq!(s, segment(8, seq, 1000, 11, 3));
     }
     assert!(subscriber.cleanup_dead_nodes().cleaned.is_empty());
+    drop((publisher, subscriber));
+    assert_clean(&config);
+}
+
+/// The subscribing child: receives five segments, says so, and then stops receiving, until
+/// killed (or for 60 s).
+fn subscriber_child(config: ChannelConfig) {
+    let subscriber = SegmentSubscriber::new(&config).unwrap();
+    println!("subscribed");
+    let mut got = 0;
+    let start = Instant::now();
+    while got < 5 && start.elapsed() < Duration::from_secs(60) {
+        if let Some(s) = subscriber
+            .receive_timeout(Duration::from_millis(100))
+            .unwrap()
+        {
+            assert_eq!(s.header.seq, got);
+            got += 1;
+        }
+    }
+    println!("received {got}");
+    std::thread::sleep(Duration::from_secs(60).saturating_sub(start.elapsed()));
+}
+
+#[test]
+fn a_killed_subscriber_makes_sends_time_out_and_a_new_one_takes_over() {
+    if let Some(config) = child_config() {
+        subscriber_child(config);
+        return;
+    }
+    let mut config = unique_config("deadsub");
+    config.subscriber_buffer = 4;
+    config.send_timeout_ms = 300;
+    let publisher = SegmentPublisher::new(&config).unwrap();
+    let (mut child, mut lines) = spawn_child(
+        "a_killed_subscriber_makes_sends_time_out_and_a_new_one_takes_over",
+        &config,
+    );
+    assert!(lines.any(|l| l.contains("subscribed")));
+    publisher
+        .wait_for_subscriber(Duration::from_secs(10))
+        .unwrap();
+    for seq in 0..5 {
+        publisher.send(&segment(1, seq, 100, 11, 3)).unwrap();
+    }
+    assert!(lines.any(|l| l.contains("received 5")));
+    child.0.kill().unwrap();
+    child.0.wait().unwrap();
+
+    // the dead subscriber still counts, its buffer fills, and then sends fail in bounded time
+    let mut seq = 5;
+    let start = Instant::now();
+    let e = loop {
+        match publisher.send(&segment(1, seq, 100, 11, 3)) {
+            Ok(()) => seq += 1,
+            Err(e) => break e,
+        }
+        assert!(seq < 100, "the dead subscriber's buffer never filled");
+    };
+    assert!(matches!(e, ReplayError::DeliveryTimeout(_)), "{e}");
+    assert!(
+        start.elapsed() < Duration::from_secs(5),
+        "{:?}",
+        start.elapsed()
+    );
+
+    // a new subscriber removes the dead one, and the same publisher delivers to it
+    let subscriber = SegmentSubscriber::new(&config).unwrap();
+    assert_eq!(subscriber.startup_cleanup().cleaned.len(), 1);
+    publisher.send(&segment(1, seq, 100, 11, 3)).unwrap();
+    let s = subscriber
+        .receive_timeout(Duration::from_secs(5))
+        .unwrap()
+        .unwrap();
+    assert_eq!(s, segment(1, seq, 100, 11, 3));
+    assert_eq!(publisher.subscriber_count(), 1);
     drop((publisher, subscriber));
     assert_clean(&config);
 }
