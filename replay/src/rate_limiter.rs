@@ -27,8 +27,8 @@ pub enum RateLimiterConfig {
     /// Samples wait until `min_size` items are stored; after that nothing waits.
     MinSize { min_size: u64 },
     /// Keeps samples per insert near `samples_per_insert` once `min_size_to_sample` items are
-    /// stored, allowing `error_buffer` samples of slack either way. Below the minimum size
-    /// inserts never wait and samples always do.
+    /// stored, allowing `error_buffer` samples of slack either way. While fewer than the minimum
+    /// are stored, inserts never wait and samples always do.
     SampleToInsertRatio {
         samples_per_insert: f64,
         min_size_to_sample: u64,
@@ -138,8 +138,11 @@ impl RateLimiter {
 
     /// Whether `n` items may be inserted now.
     pub fn can_insert(&self, n: u64) -> bool {
-        // below the minimum size inserts are free: sampling cannot start without them
-        if self.size + n < self.min_size_to_sample {
+        // below the minimum size inserts are free: sampling cannot start without them. Reverb
+        // frees only inserts that stay below it (`size + n < min`), which is the same for its
+        // single-item inserts; with inserts of a whole segment, an insert that crosses the
+        // minimum could then wait for samples that cannot start
+        if self.size < self.min_size_to_sample {
             return true;
         }
         self.diff() + n as f64 * self.samples_per_insert <= self.max_diff
@@ -317,6 +320,17 @@ mod tests {
             assert!(!limiter.can_sample(1));
             limiter.record_insert(1);
         }
+    }
+
+    #[test]
+    fn a_large_insert_may_cross_the_minimum_size() {
+        // 1000-step segments against an error buffer of 130 windows
+        let mut limiter = ratio(0.25, 5000, 130.0);
+        limiter.record_insert(4500);
+        assert!(limiter.can_insert(1000));
+        limiter.record_insert(1000);
+        assert!(limiter.can_sample(10));
+        assert!(!limiter.can_insert(1000));
     }
 
     #[test]
