@@ -39,10 +39,17 @@
 //! **A window stays within one segment**: a segment of `L` steps holds `L - K + 1` windows of `K`
 //! steps, the last one ending at the segment's last step with `next_obs` as its final state. A
 //! segment never spans an episode end except after its last step, so no window crosses one.
-//! Windows spanning two consecutive segments of one episode are not drawn; with segments of
+//! Windows spanning two consecutive segments of one episode are not drawn: with segments of
 //! hundreds of steps and K = 4 that leaves out under 2 % of the windows (the ones straddling a
-//! policy change), a bias the model loss does not notice, in exchange for indexes that never
-//! change once a segment is stored.
+//! segment cut), so the last K - 1 steps before a cut are slightly under-represented as window
+//! steps. In exchange a segment's window count never changes once it is stored, which keeps the
+//! prefix sums append-only. Linking segments would need a successor lookup per stream and
+//! window counts that change when the successor arrives or the predecessor is evicted.
+//!
+//! # On-policy batches
+//!
+//! [`Replay::take_batch`] hands out each stored step of a version at most once, segments in
+//! arrival order, the last one cut to the batch size. Steps handed out stay stored for sampling.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 

@@ -454,6 +454,8 @@ fn main() -> Result<(), Error> {
     }
     remove_prefix_counter(&args.prefix);
     write_report(&args.out, &report(&args, &machine, &t, &l))?;
-    println!("wrote {}", args.out);
+    let out =
+        std::fs::canonicalize(&args.out).map_or(args.out.clone(), |p| p.display().to_string());
+    println!("wrote {out}");
     Ok(())
 }
