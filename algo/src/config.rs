@@ -182,6 +182,25 @@ impl Default for ModelConfig {
     }
 }
 
+/// Which policy update to run (ALGORITHM.md step 7: `--algo mscv | trpo`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    /// TRPO on G1 + G2 with the model-based control variate.
+    Mscv,
+    /// The baseline: the same update with eta forced to 0.
+    Trpo,
+}
+
+impl Algo {
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Mscv => "mscv",
+            Algo::Trpo => "trpo",
+        }
+    }
+}
+
 /// Which real-trajectory learning signal A^ drives the update (ALGORITHM.md step 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

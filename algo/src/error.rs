@@ -21,6 +21,12 @@ pub enum AlgoError {
     /// The input data failed its own validation (shape, finiteness).
     #[error("bad data: {0}")]
     Data(#[from] DataError),
+    /// Networks that must share a dtype do not.
+    #[error("dtype mismatch: {0}")]
+    DType(String),
+    /// An on-policy batch acted by another policy version than the one being updated.
+    #[error("stale batch: acted by policy version {got}, learner is at {expected}")]
+    StaleBatch { got: u64, expected: u64 },
     /// A loss, gradient or step came out NaN or infinite; the update was refused.
     #[error("non-finite {what}: update refused")]
     NonFinite { what: &'static str },

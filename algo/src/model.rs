@@ -144,12 +144,12 @@ impl DynamicsModel {
             d: if live {
                 self.delta.params()
             } else {
-                self.delta.detached()
+                self.delta.detached()?
             },
             r: if live {
                 self.reward.params()
             } else {
-                self.reward.detached()
+                self.reward.detached()?
             },
         })
     }

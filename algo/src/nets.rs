@@ -10,7 +10,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{AlgoError, Result};
-use crate::ops;
+use crate::ops::{self, fused};
 
 /// Every tensor of this crate lives on the CPU: the learner is small enough that candle's CPU
 /// backend (gemm with its own threads) beats moving data to an accelerator.
@@ -61,19 +61,10 @@ impl Activation {
             Activation::Square => z * z,
         }
     }
-
-    /// The derivative at pre-activation `z` with output `h = act(z)`, elementwise.
-    pub(crate) fn derivative(self, z: &Tensor, h: &Tensor) -> candle_core::Result<Tensor> {
-        match self {
-            Activation::Tanh => h.sqr()?.affine(-1.0, 1.0),
-            Activation::Relu => z.gt(0.0)?.to_dtype(z.dtype()),
-            Activation::Square => z.affine(2.0, 0.0),
-        }
-    }
 }
 
 /// An MLP's parameters as tensors: either the live `Var`s (gradients flow into them) or
-/// detached copies (constants to autodiff, still differentiable in the input).
+/// frozen copies (constants to autodiff, still differentiable in the input).
 #[derive(Clone, Debug)]
 pub struct MlpParams {
     pub activation: Activation,
@@ -81,13 +72,14 @@ pub struct MlpParams {
     pub layers: Vec<(Tensor, Tensor)>,
 }
 
-/// What a forward pass leaves behind for hand-written tangent and adjoint passes.
-pub(crate) struct Trace {
+/// What a forward pass leaves behind for the hand-written tangent and adjoint passes.
+#[derive(Debug, Clone)]
+pub(crate) struct Cache {
     /// The input of each layer: x, h_1, ..., h_{L-1}.
     pub inputs: Vec<Tensor>,
-    /// act'(z_l) of each hidden layer.
-    pub derivs: Vec<Tensor>,
-    pub output: Tensor,
+    /// What `act_grad` needs per hidden layer: the output h (tanh, relu) or the
+    /// pre-activation z (square).
+    pub saved: Vec<Tensor>,
 }
 
 impl MlpParams {
@@ -105,27 +97,104 @@ impl MlpParams {
         Ok(h)
     }
 
-    pub(crate) fn forward_trace(&self, x: &Tensor) -> candle_core::Result<Trace> {
+    /// The forward pass of frozen parameters with fused bias + activation kernels, keeping
+    /// what the hand-written adjoint and tangent passes need. No autodiff graph is built.
+    pub(crate) fn forward_cached(&self, x: &Tensor) -> candle_core::Result<(Tensor, Cache)> {
         let last = self.layers.len() - 1;
         let mut inputs = Vec::with_capacity(self.layers.len());
-        let mut derivs = Vec::with_capacity(last);
+        let mut saved = Vec::with_capacity(last);
         let mut h = x.clone();
         for (l, (w, b)) in self.layers.iter().enumerate() {
             inputs.push(h.clone());
-            let z = h.matmul(w)?.broadcast_add(b)?;
+            let z = h.matmul(w)?;
             h = if l < last {
-                let a = self.activation.apply(&z)?;
-                derivs.push(self.activation.derivative(&z, &a)?);
-                a
+                let s = fused::bias_act(&z, b, self.activation)?;
+                let out = if self.activation == Activation::Square {
+                    s.sqr()?
+                } else {
+                    s.clone()
+                };
+                saved.push(s);
+                out
             } else {
-                z
+                z.broadcast_add(b)?
             };
         }
-        Ok(Trace {
-            inputs,
-            derivs,
-            output: h,
-        })
+        Ok((h, Cache { inputs, saved }))
+    }
+
+    /// The forward pass of frozen parameters, nothing kept.
+    pub(crate) fn forward_frozen(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let last = self.layers.len() - 1;
+        let mut h = x.clone();
+        for (l, (w, b)) in self.layers.iter().enumerate() {
+            let z = h.matmul(w)?;
+            h = if l < last {
+                let s = fused::bias_act(&z, b, self.activation)?;
+                if self.activation == Activation::Square {
+                    s.sqr()?
+                } else {
+                    s
+                }
+            } else {
+                z.broadcast_add(b)?
+            };
+        }
+        Ok(h)
+    }
+
+    /// Adjoint pass for the input: `g_out` (`[N, out]`) to `g_x` (`[N, in]`); no parameter
+    /// gradients are computed.
+    pub(crate) fn backward_input(&self, c: &Cache, g_out: &Tensor) -> candle_core::Result<Tensor> {
+        let mut g = g_out.clone();
+        for l in (0..self.layers.len()).rev() {
+            g = g.matmul(&self.layers[l].0.t()?)?;
+            if l > 0 {
+                g = fused::act_grad(&g, &c.saved[l - 1], self.activation)?;
+            }
+        }
+        Ok(g)
+    }
+
+    /// Adjoint pass for the parameters: the gradient of `sum(g_out * out)` with respect to
+    /// W_0, b_0, W_1, b_1, ..., flat in f64.
+    pub(crate) fn backward_params(
+        &self,
+        c: &Cache,
+        g_out: &Tensor,
+    ) -> candle_core::Result<Vec<f64>> {
+        let layers = self.layers.len();
+        let mut parts: Vec<Vec<f64>> = vec![Vec::new(); 2 * layers];
+        let mut g = g_out.clone();
+        for l in (0..layers).rev() {
+            parts[2 * l] = c.inputs[l]
+                .t()?
+                .matmul(&g)?
+                .to_dtype(DType::F64)?
+                .flatten_all()?
+                .to_vec1()?;
+            parts[2 * l + 1] = g.sum(0)?.to_dtype(DType::F64)?.to_vec1()?;
+            if l > 0 {
+                let gh = g.matmul(&self.layers[l].0.t()?)?;
+                g = fused::act_grad(&gh, &c.saved[l - 1], self.activation)?;
+            }
+        }
+        Ok(parts.concat())
+    }
+
+    /// Forward-mode pass: the output's tangent for a parameter tangent `d` (`(dW, db)` per
+    /// layer) at a fixed input: dz_l = h_{l-1} dW_l + db_l + (act'(z_{l-1}) dz_{l-1}) W_l.
+    pub(crate) fn tangent(&self, c: &Cache, d: &[(Tensor, Tensor)]) -> candle_core::Result<Tensor> {
+        let mut dz: Option<Tensor> = None;
+        for (l, (dw, db)) in d.iter().enumerate() {
+            let mut z = c.inputs[l].matmul(dw)?.broadcast_add(db)?;
+            if let Some(prev) = &dz {
+                let dh = fused::act_grad(prev, &c.saved[l - 1], self.activation)?;
+                z = z.add(&dh.matmul(&self.layers[l].0)?)?;
+            }
+            dz = Some(z);
+        }
+        Ok(dz.expect("at least one layer"))
     }
 }
 
@@ -249,17 +318,20 @@ impl Mlp {
         }
     }
 
-    /// Detached parameters: constants to autodiff.
-    pub fn detached(&self) -> MlpParams {
-        MlpParams {
+    /// Frozen parameters: copies of the current values, constants to autodiff. A copy, not
+    /// `Tensor::detach`: a detached tensor shares the `Var`'s storage and would follow later
+    /// `Var::set` calls (the line search moves theta while theta_old must stay put).
+    pub fn detached(&self) -> Result<MlpParams> {
+        let frozen = |v: &Var| -> Result<Tensor> { Ok(v.as_tensor().copy()?.detach()) };
+        Ok(MlpParams {
             activation: self.activation,
             layers: self
                 .weights
                 .iter()
                 .zip(&self.biases)
-                .map(|(w, b)| (w.as_tensor().detach(), b.as_tensor().detach()))
-                .collect(),
-        }
+                .map(|(w, b)| Ok((frozen(w)?, frozen(b)?)))
+                .collect::<Result<_>>()?,
+        })
     }
 
     /// Forward pass with live parameters.

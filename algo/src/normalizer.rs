@@ -181,6 +181,19 @@ impl FrozenNorm {
             .clamp(-self.clip, self.clip)
     }
 
+    /// `norm(x)` and its elementwise derivative `[|z| < clip] / std` (`None`: the identity).
+    pub fn normalize_with_grad(&self, x: &Tensor) -> candle_core::Result<(Tensor, Option<Tensor>)> {
+        if !self.enabled {
+            return Ok((x.clone(), None));
+        }
+        let z = x.broadcast_sub(&self.mean)?.broadcast_mul(&self.inv_std)?;
+        let inside = z.abs()?.lt(self.clip)?.to_dtype(z.dtype())?;
+        Ok((
+            z.clamp(-self.clip, self.clip)?,
+            Some(inside.broadcast_mul(&self.inv_std)?),
+        ))
+    }
+
     /// `(x - mean) / std` without the clip.
     pub fn scale(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         if !self.enabled {

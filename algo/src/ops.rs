@@ -98,3 +98,157 @@ mod tests {
         }
     }
 }
+
+/// Elementwise kernels of the hand-written forward and backward passes (no autograd):
+/// `bias_act` fuses `act(z + b)` into one pass over `z`, `act_grad` fuses `g * act'(.)` with
+/// the derivative taken from the saved output (tanh, relu) or pre-activation (square).
+pub(crate) mod fused {
+    use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+
+    use crate::nets::Activation;
+
+    fn slices<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
+        let (s, e) = l
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("fused op needs contiguous inputs".into()))?;
+        Ok(&v[s..e])
+    }
+
+    trait Float: Copy + Into<f64> {
+        fn from_f64(x: f64) -> Self;
+        fn tanh_fast(self) -> Self;
+    }
+    impl Float for f32 {
+        fn from_f64(x: f64) -> Self {
+            x as f32
+        }
+        fn tanh_fast(self) -> Self {
+            super::tanh_f32(self)
+        }
+    }
+    impl Float for f64 {
+        fn from_f64(x: f64) -> Self {
+            x
+        }
+        fn tanh_fast(self) -> Self {
+            self.tanh()
+        }
+    }
+
+    fn bias_act_kernel<T: Float + std::ops::Add<Output = T> + PartialOrd>(
+        z: &[T],
+        b: &[T],
+        act: Activation,
+    ) -> Vec<T> {
+        let o = b.len();
+        let zero = T::from_f64(0.0);
+        let mut out = Vec::with_capacity(z.len());
+        for row in z.chunks_exact(o) {
+            match act {
+                Activation::Tanh => {
+                    out.extend(row.iter().zip(b).map(|(&z, &b)| (z + b).tanh_fast()))
+                }
+                Activation::Relu => out.extend(row.iter().zip(b).map(|(&z, &b)| {
+                    let v = z + b;
+                    if v > zero { v } else { zero }
+                })),
+                // square keeps the pre-activation: the caller squares it
+                Activation::Square => out.extend(row.iter().zip(b).map(|(&z, &b)| z + b)),
+            }
+        }
+        out
+    }
+
+    fn act_grad_kernel<T>(g: &[T], saved: &[T], act: Activation) -> Vec<T>
+    where
+        T: Float + std::ops::Mul<Output = T> + std::ops::Sub<Output = T> + PartialOrd,
+    {
+        let (zero, one, two) = (T::from_f64(0.0), T::from_f64(1.0), T::from_f64(2.0));
+        match act {
+            Activation::Tanh => g
+                .iter()
+                .zip(saved)
+                .map(|(&g, &h)| g * (one - h * h))
+                .collect(),
+            Activation::Relu => g
+                .iter()
+                .zip(saved)
+                .map(|(&g, &h)| if h > zero { g } else { zero })
+                .collect(),
+            Activation::Square => g.iter().zip(saved).map(|(&g, &z)| g * two * z).collect(),
+        }
+    }
+
+    struct BiasAct(Activation);
+
+    impl CustomOp2 for BiasAct {
+        fn name(&self) -> &'static str {
+            "bias-act"
+        }
+        fn cpu_fwd(
+            &self,
+            s1: &CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+        ) -> candle_core::Result<(CpuStorage, Shape)> {
+            let out = match (s1, s2) {
+                (CpuStorage::F32(z), CpuStorage::F32(b)) => {
+                    CpuStorage::F32(bias_act_kernel(slices(z, l1)?, slices(b, l2)?, self.0))
+                }
+                (CpuStorage::F64(z), CpuStorage::F64(b)) => {
+                    CpuStorage::F64(bias_act_kernel(slices(z, l1)?, slices(b, l2)?, self.0))
+                }
+                _ => {
+                    return Err(candle_core::Error::Msg(
+                        "bias-act: f32 or f64, same dtype".into(),
+                    ));
+                }
+            };
+            Ok((out, l1.shape().clone()))
+        }
+    }
+
+    struct ActGrad(Activation);
+
+    impl CustomOp2 for ActGrad {
+        fn name(&self) -> &'static str {
+            "act-grad"
+        }
+        fn cpu_fwd(
+            &self,
+            s1: &CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+        ) -> candle_core::Result<(CpuStorage, Shape)> {
+            let out = match (s1, s2) {
+                (CpuStorage::F32(g), CpuStorage::F32(h)) => {
+                    CpuStorage::F32(act_grad_kernel(slices(g, l1)?, slices(h, l2)?, self.0))
+                }
+                (CpuStorage::F64(g), CpuStorage::F64(h)) => {
+                    CpuStorage::F64(act_grad_kernel(slices(g, l1)?, slices(h, l2)?, self.0))
+                }
+                _ => {
+                    return Err(candle_core::Error::Msg(
+                        "act-grad: f32 or f64, same dtype".into(),
+                    ));
+                }
+            };
+            Ok((out, l1.shape().clone()))
+        }
+    }
+
+    /// `act(z + b)` for `z` `[N, out]` and `b` `[out]`; for square, returns `z + b` (the value
+    /// the backward pass needs; square it for the output).
+    pub fn bias_act(z: &Tensor, b: &Tensor, act: Activation) -> candle_core::Result<Tensor> {
+        z.contiguous()?
+            .apply_op2_no_bwd(&b.contiguous()?, &BiasAct(act))
+    }
+
+    /// `g * act'`, with `saved` what [`bias_act`] returned.
+    pub fn act_grad(g: &Tensor, saved: &Tensor, act: Activation) -> candle_core::Result<Tensor> {
+        g.contiguous()?
+            .apply_op2_no_bwd(&saved.contiguous()?, &ActGrad(act))
+    }
+}

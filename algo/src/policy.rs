@@ -52,7 +52,7 @@ pub fn mean_kl(
         .affine(1.0, -0.5 * m)
 }
 
-/// Policy parameters as tensors: live or detached (see [`MlpParams`]).
+/// Policy parameters as tensors: live or frozen (see [`MlpParams`]).
 #[derive(Clone, Debug)]
 pub struct PolicyParams {
     pub mu: MlpParams,
@@ -137,12 +137,13 @@ impl GaussianPolicy {
         }
     }
 
-    /// Detached parameters: constants to autodiff, still differentiable in the input.
-    pub fn detached(&self) -> PolicyParams {
-        PolicyParams {
-            mu: self.mu.detached(),
-            log_std: self.log_std.as_tensor().detach(),
-        }
+    /// Frozen copies of the parameters: constants to autodiff, still differentiable in the
+    /// input, and unaffected by later changes to theta.
+    pub fn detached(&self) -> Result<PolicyParams> {
+        Ok(PolicyParams {
+            mu: self.mu.detached()?,
+            log_std: self.log_std.as_tensor().copy()?.detach(),
+        })
     }
 
     /// theta as one flat f64 vector, in [`GaussianPolicy::vars`] order.

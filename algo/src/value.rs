@@ -79,7 +79,7 @@ impl ValueFunction {
     pub fn frozen(&self) -> Result<FrozenValue> {
         Ok(FrozenValue {
             norm: self.obs_norm.frozen(self.dtype())?,
-            params: self.net.detached(),
+            params: self.net.detached()?,
         })
     }
 
@@ -87,7 +87,7 @@ impl ValueFunction {
     pub fn frozen_target(&self) -> Result<FrozenValue> {
         Ok(FrozenValue {
             norm: self.obs_norm.frozen(self.dtype())?,
-            params: self.target.detached(),
+            params: self.target.detached()?,
         })
     }
 
@@ -265,7 +265,7 @@ impl ValueTrainer {
         let pobs = obs.to_dtype(policy.dtype())?;
         let actions =
             Tensor::from_slice(&batch.actions, (b, m), &DEVICE)?.to_dtype(policy.dtype())?;
-        let pd = policy.detached();
+        let pd = policy.detached()?;
         let logp: Vec<f64> = log_prob(&pd.mean(&pn.normalize(&pobs)?)?, &pd.log_std, &actions)?
             .to_dtype(DType::F64)?
             .to_vec1()?;

@@ -1,0 +1,300 @@
+//! Times one MSCV and one TRPO learner iteration on a synthetic 5000-step batch with
+//! Hopper's shapes (obs 11, act 3), phase by phase, and writes a markdown table.
+//!
+//! `cargo run --release -p mscv-algo --bin learner-bench -- [--reps N] [--out PATH]`
+//! (default out: docs/bench-learner.md of the workspace).
+
+use std::time::Instant;
+
+use candle_core::{DType, Tensor};
+use mscv_algo::data::{synthetic_batch, transitions_from_batch, windows_from_batch};
+use mscv_algo::fisher::Fisher;
+use mscv_algo::mscv::{self, ControlVariate};
+use mscv_algo::nets::DEVICE;
+use mscv_algo::{
+    Algo, AlgoConfig, IterationStats, Learner, ModelTrainer, PolicyInference, ValueTrainer,
+};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+const OBS: usize = 11;
+const ACT: usize = 3;
+const STEPS: usize = 5000;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn time_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    median(
+        (0..reps)
+            .map(|_| {
+                let s = Instant::now();
+                f();
+                s.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let mut reps = 7;
+    let mut out = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/bench-learner.md").to_string();
+    let mut i = 1;
+    while i < args.len() {
+        match args[i].as_str() {
+            "--reps" => reps = args[i + 1].parse()?,
+            "--out" => out = args[i + 1].clone(),
+            other => return Err(format!("unknown argument {other}").into()),
+        }
+        i += 2;
+    }
+
+    let cfg = AlgoConfig::default();
+    let mut learner = Learner::new(cfg.clone(), OBS, ACT, 0)?;
+    let mut batch = synthetic_batch(learner.policy(), 0, STEPS, 7)?;
+    let mut models = ModelTrainer::new(&cfg, OBS, ACT, DType::F32, 1)?;
+    let mut values = ValueTrainer::new(&cfg, OBS, DType::F32, 2)?;
+    // a model and value that have seen the data, so the covariance test is not degenerate
+    let windows = windows_from_batch(&batch, cfg.model.window);
+    models.pretrain(&windows, 200, cfg.model.minibatch)?;
+    values.fit_on_policy(&batch)?;
+
+    let mut stats = |algo: Algo,
+                     learner: &mut Learner|
+     -> Result<Vec<IterationStats>, Box<dyn std::error::Error>> {
+        let mut all = Vec::new();
+        for _ in 0..reps + 1 {
+            batch.policy_version = learner.version();
+            all.push(learner.update(&batch, models.model(), values.value(), algo)?);
+        }
+        all.remove(0); // warm-up
+        Ok(all)
+    };
+    let mscv_stats = stats(Algo::Mscv, &mut learner)?;
+    let trpo_stats = stats(Algo::Trpo, &mut learner)?;
+    batch.policy_version = learner.version();
+
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (est, objective) = mscv::estimate(
+        &cfg,
+        learner.policy(),
+        &batch,
+        ControlVariate::Model(models.model()),
+        values.value(),
+        &mut rng,
+        false,
+    )?;
+
+    // one Fisher-vector product, on the default subsample and on the whole batch
+    let obs_n = objective.prepared().obs_n.clone();
+    let count = (STEPS as f64 * cfg.trpo.fisher_fraction).ceil() as usize;
+    let idx: Vec<u32> = (0..count).map(|i| (i * STEPS / count) as u32).collect();
+    let sub = obs_n.index_select(&Tensor::from_vec(idx, count, &DEVICE)?, 0)?;
+    let v: Vec<f64> = (0..learner.policy().num_params())
+        .map(|i| ((i * 7) % 13) as f64 * 0.01)
+        .collect();
+    let f_sub = Fisher::new(learner.policy(), &sub)?;
+    let fvp_sub = time_ms(reps * 5, || {
+        f_sub.product(&v).unwrap();
+    });
+    let f_all = Fisher::new(learner.policy(), &obs_n)?;
+    let fvp_all = time_ms(reps * 5, || {
+        f_all.product(&v).unwrap();
+    });
+    let params = learner.policy().detached()?;
+    let trial = time_ms(reps, || {
+        objective.surrogate(&params).unwrap();
+        objective.kl(&params).unwrap();
+    });
+
+    // the actors' inference path
+    let mut inf = PolicyInference::new(&learner.snapshot()?)?;
+    let mut a = [0f32; ACT];
+    let mut eps = [0f32; ACT];
+    let mut prng = ChaCha8Rng::seed_from_u64(5);
+    let obs = &batch.obs[..OBS];
+    let n_act = 20_000;
+    let act_us = time_ms(3, || {
+        for _ in 0..n_act {
+            std::hint::black_box(inf.sample(obs, &mut prng, &mut a, &mut eps));
+        }
+    }) * 1e3
+        / n_act as f64;
+
+    // the other trainers
+    let mut wb = windows.clone();
+    let keep = cfg.model.minibatch;
+    wb.obs.truncate(keep * (wb.k + 1) * OBS);
+    wb.actions.truncate(keep * wb.k * ACT);
+    wb.rewards.truncate(keep * wb.k);
+    let model_step = time_ms(reps, || {
+        models.train_step(&wb).unwrap();
+    });
+    let mut tb = transitions_from_batch(&batch);
+    let keep = cfg.value.minibatch;
+    tb.obs.truncate(keep * OBS);
+    tb.next_obs.truncate(keep * OBS);
+    tb.actions.truncate(keep * ACT);
+    tb.rewards.truncate(keep);
+    tb.logp.truncate(keep);
+    tb.terminated.truncate(keep);
+    tb.policy_version.truncate(keep);
+    let value_step = time_ms(reps, || {
+        values.train_step(&tb, learner.policy()).unwrap();
+    });
+    let value_fit = time_ms(reps.min(3), || {
+        values.fit_on_policy(&batch).unwrap();
+    });
+
+    let med = |f: &dyn Fn(&IterationStats) -> f64, s: &[IterationStats]| {
+        median(s.iter().map(f).collect()) * 1e3
+    };
+    let m = &mscv_stats;
+    let t = &trpo_stats;
+    let mut rows: Vec<(String, String, String)> = Vec::new();
+    let mut row = |name: &str, mscv: f64, trpo: Option<f64>| {
+        rows.push((
+            name.to_string(),
+            format!("{mscv:.1}"),
+            trpo.map(|x| format!("{x:.1}"))
+                .unwrap_or_else(|| "-".into()),
+        ));
+    };
+    row(
+        "advantages (V over batch, GAE)",
+        med(&|s| s.timings.advantages, m),
+        Some(med(&|s| s.timings.advantages, t)),
+    );
+    row(
+        "policy forward + log-density",
+        med(&|s| s.timings.policy_forward, m),
+        Some(med(&|s| s.timings.policy_forward, t)),
+    );
+    for j in 0..cfg.mscv.k_max {
+        row(
+            &format!(
+                "embedding step {} (model + reward + V + next action)",
+                j + 1
+            ),
+            med(&|s| s.timings.embedding_steps[j], m),
+            None,
+        );
+    }
+    row(
+        "Q-bar^(k), A-bar^(k) for every k, covariance test",
+        med(&|s| s.timings.selection, m),
+        None,
+    );
+    row(
+        "G1 + G2: one backward pass, total",
+        med(&|s| s.timings.gradient, m),
+        Some(med(&|s| s.timings.gradient, t)),
+    );
+    row(
+        "  of which G2's BPTT through the embedding to a'_t",
+        med(&|s| s.timings.bptt, m),
+        None,
+    );
+    row(
+        "  of which G1's signal term and the policy adjoint to theta",
+        med(&|s| s.timings.gradient - s.timings.bptt, m),
+        Some(med(&|s| s.timings.gradient - s.timings.bptt, t)),
+    );
+    row(
+        &format!(
+            "Fisher setup + CG ({} iterations) + curvature",
+            cfg.trpo.cg_iters
+        ),
+        med(&|s| s.timings.fisher_cg, m),
+        Some(med(&|s| s.timings.fisher_cg, t)),
+    );
+    row(
+        "line search (all trials)",
+        med(&|s| s.timings.line_search, m),
+        Some(med(&|s| s.timings.line_search, t)),
+    );
+    row(
+        "**total iteration**",
+        med(&|s| s.timings.total, m),
+        Some(med(&|s| s.timings.total, t)),
+    );
+
+    let trials =
+        |s: &[IterationStats]| median(s.iter().map(|x| x.line_search_steps as f64).collect());
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|c| {
+            c.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    let mut md = String::new();
+    md.push_str("# Learner benchmark\n\n");
+    md.push_str(
+        "One policy update on a synthetic 5000-step batch with Hopper's shapes (obs 11, act 3), ",
+    );
+    md.push_str("default config: policy and value 64-64 tanh, model 2x200 ReLU, k_max = 2, ");
+    md.push_str(&format!(
+        "Fisher on {:.0}% of the batch, CG {} iterations. Median of {reps} runs after one warm-up, milliseconds.\n\n",
+        cfg.trpo.fisher_fraction * 100.0,
+        cfg.trpo.cg_iters
+    ));
+    md.push_str("```\ncargo run --release -p mscv-algo --bin learner-bench\n```\n\n");
+    md.push_str(&format!(
+        "Machine: {cpu}, {} candle CPU threads, {} cores visible.\n\n",
+        candle_core::utils::get_num_threads(),
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(0)
+    ));
+    md.push_str("| phase | MSCV (ms) | TRPO (ms) |\n|---|---:|---:|\n");
+    for (a, b, c) in &rows {
+        md.push_str(&format!("| {a} | {b} | {c} |\n"));
+    }
+    md.push_str(&format!(
+        "\nLine-search trials per iteration (median): MSCV {}, TRPO {}; each MSCV trial \
+         (surrogate with the imagined rollout + KL) costs {trial:.1} ms.\n\n",
+        trials(m),
+        trials(t)
+    ));
+    md.push_str("| component | time |\n|---|---:|\n");
+    md.push_str(&format!(
+        "| one Fisher-vector product, {count} rows (the subsample) | {fvp_sub:.2} ms |\n"
+    ));
+    md.push_str(&format!(
+        "| one Fisher-vector product, {STEPS} rows (whole batch) | {fvp_all:.2} ms |\n"
+    ));
+    md.push_str(&format!(
+        "| `PolicyInference::sample`, one observation (actors) | {act_us:.2} us |\n"
+    ));
+    md.push_str(&format!(
+        "| model train step, {} windows of K = {} | {model_step:.1} ms |\n",
+        cfg.model.minibatch, cfg.model.window
+    ));
+    md.push_str(&format!(
+        "| value off-policy step, {} transitions | {value_step:.1} ms |\n",
+        cfg.value.minibatch
+    ));
+    md.push_str(&format!(
+        "| value on-policy fit (TRPO baseline), {STEPS} steps, {} epochs of minibatch {} | {value_fit:.0} ms |\n",
+        cfg.value.onpolicy_epochs, cfg.value.onpolicy_minibatch
+    ));
+    md.push_str(&format!(
+        "\nLast MSCV iteration: k = {}, eta = {}, corr(A^, A-bar^(k)) = {:?}, Var(A^ - eta A-bar)/Var(A^) = {:.3}; \
+         |g| = {:.3e}.\n",
+        est.selection.k,
+        est.selection.eta,
+        est.selection.corr.iter().map(|c| (c * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
+        est.var_ratio,
+        est.g.iter().map(|x| x * x).sum::<f64>().sqrt()
+    ));
+    std::fs::write(&out, &md)?;
+    print!("{md}");
+    eprintln!("wrote {out}");
+    Ok(())
+}

@@ -1,0 +1,832 @@
+//! The MSCV gradient estimator (ALGORITHM.md "The policy update, one iteration", steps 1-5).
+//!
+//! For every step t of the batch, all at once as rows of one tensor:
+//!
+//! 1. the learning signal A^_t from the real trajectory ([`Signal`]);
+//! 2. the embedding: s'_t = s_t, a'_t = a_t, s'_{i+1} = s'_i + D(s'_i, a'_i),
+//!    a'_{i+1} = mu_theta(s'_{i+1}) + exp(log_std) eps_{i+1} with the recorded eps, and
+//!    Q-bar^(k)_t = sum_{j<k'} gamma^j r'_{t+j} + gamma^k' (1 - term) V(s'_{t+k'}),
+//!    k' = min(k, steps left in the trajectory), no bootstrap where it terminated;
+//! 3. the dynamic rollout: the largest k <= k_max with Cov(A^, A-bar^(k)) > 0, eta = 1; none:
+//!    eta = 0;
+//! 4. G1 = (1/N) sum_t grad log pi(a_t|s_t) (A^_t - eta A-bar_t);
+//! 5. G2 = (eta/N) sum_t grad^t Q-bar_t.
+//!
+//! The per-step stop-gradient of G2 is structural: theta enters row t's rollout only through
+//! its first action a'_t = mu_theta(s_t) + exp(log_std) eps_t (numerically a_t); every later
+//! action uses a frozen copy of theta_old, a function of its input s'_i only. The backward
+//! pass is hand-written: BPTT carries the adjoint from Q-bar back through the reward head,
+//! value net, model and later policy evaluations *in their inputs* to a'_t (model and value
+//! parameters are constants), and then one adjoint pass through the policy network turns the
+//! adjoint of mu_theta(s_t) from G1 and G2 together into g. One backward pass over the whole
+//! batch, no per-step loop over t, no autodiff graph.
+
+use std::time::Instant;
+
+use candle_core::{DType, Tensor};
+use mscv_types::{Batch, StepEnd};
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use crate::config::{AlgoConfig, RolloutNoise, Signal};
+use crate::error::{AlgoError, Result, ensure_all_finite};
+use crate::gae::{self, StepValues};
+use crate::model::{DynamicsModel, ModelGraph};
+use crate::nets::{Cache, DEVICE};
+use crate::normalizer::FrozenNorm;
+use crate::policy::{GaussianPolicy, PolicyParams, mean_kl};
+use crate::value::{FrozenValue, ValueFunction};
+
+fn tensor(v: Vec<f64>, dtype: DType) -> Result<Tensor> {
+    let n = v.len();
+    Ok(Tensor::from_vec(v, n, &DEVICE)?.to_dtype(dtype)?)
+}
+
+fn to_host(t: &Tensor) -> Result<Vec<f64>> {
+    Ok(t.to_dtype(DType::F64)?.to_vec1()?)
+}
+
+/// A batch as tensors plus the per-step bookkeeping every phase needs; built once per
+/// iteration with the policy's frozen normalizer.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    pub len: usize,
+    pub dtype: DType,
+    /// s_t, raw `[N, n]`.
+    pub obs: Tensor,
+    /// norm_pi(s_t) `[N, n]`.
+    pub obs_n: Tensor,
+    /// a_t `[N, m]`.
+    pub actions: Tensor,
+    /// eps_t `[N, m]`.
+    pub noise: Tensor,
+    /// log pi_old(a_t|s_t) as recorded `[N]`.
+    pub logp_old: Tensor,
+    pub rewards: Vec<f32>,
+    pub ends: Vec<StepEnd>,
+    /// Steps of t's trajectory from t on (1 at a boundary).
+    pub steps_left: Vec<usize>,
+    /// The trajectory through t ends in a termination (no bootstrap there).
+    pub ends_in_termination: Vec<bool>,
+    /// V(s_t) and V(s_{t+1}) (0 after termination).
+    pub values: StepValues,
+    pub policy_norm: FrozenNorm,
+    noise_host: Vec<f32>,
+    act_dim: usize,
+}
+
+impl Prepared {
+    pub fn new(batch: &Batch, policy: &GaussianPolicy, value: &ValueFunction) -> Result<Self> {
+        let (n, m) = (policy.obs_dim(), policy.act_dim());
+        gae::check_batch(batch, n, m)?;
+        if value.obs_dim() != n {
+            return Err(AlgoError::BadShape {
+                what: "value net input",
+                got: value.obs_dim(),
+                expected: n,
+            });
+        }
+        let dtype = policy.dtype();
+        let len = batch.len();
+        let t = |v: &[f32], cols: usize| -> Result<Tensor> {
+            Ok(Tensor::from_slice(v, (len, cols), &DEVICE)?.to_dtype(dtype)?)
+        };
+        let obs = t(&batch.obs, n)?;
+        let policy_norm = policy.obs_norm.frozen(dtype)?;
+        let obs_n = policy_norm.normalize(&obs)?;
+        let steps_left = batch.steps_left();
+        let ends_in_termination = (0..len)
+            .map(|i| batch.ends[i + steps_left[i] - 1].terminated)
+            .collect();
+        Ok(Prepared {
+            len,
+            dtype,
+            obs_n,
+            obs,
+            actions: t(&batch.actions, m)?,
+            noise: t(&batch.noise, m)?,
+            logp_old: Tensor::from_slice(&batch.logp, len, &DEVICE)?.to_dtype(dtype)?,
+            rewards: batch.rewards.clone(),
+            ends: batch.ends.clone(),
+            steps_left,
+            ends_in_termination,
+            values: gae::step_values(batch, value)?,
+            policy_norm,
+            noise_host: batch.noise.clone(),
+            act_dim: m,
+        })
+    }
+
+    /// A^_t for `signal`; `k` is the rollout length a `kstep` signal pairs with.
+    pub fn signal(&self, signal: Signal, gamma: f64, lambda: f64, k: usize) -> Vec<f64> {
+        let v = &self.values;
+        match signal {
+            Signal::Gae => gae::gae(&self.rewards, &self.ends, v, gamma, lambda),
+            Signal::Full => sub(
+                &gae::discounted_returns(&self.rewards, &self.ends, v, gamma),
+                &v.v,
+            ),
+            Signal::Kstep => sub(
+                &gae::kstep_returns(&self.rewards, &self.steps_left, v, gamma, k),
+                &v.v,
+            ),
+        }
+    }
+
+    /// eps_{t+j} for every t, zero where t+j is past the end of t's trajectory (never used
+    /// there: the coefficients of those steps are zero).
+    fn noise_ahead(&self, j: usize) -> Result<Tensor> {
+        let m = self.act_dim;
+        let mut v = vec![0f32; self.len * m];
+        for t in 0..self.len {
+            if j < self.steps_left[t] {
+                v[t * m..(t + 1) * m]
+                    .copy_from_slice(&self.noise_host[(t + j) * m..(t + j + 1) * m]);
+            }
+        }
+        Ok(Tensor::from_vec(v, (self.len, m), &DEVICE)?.to_dtype(self.dtype)?)
+    }
+
+    /// Coefficients of Q-bar^(k): Q-bar^(k)_t = sum_j cr_j[t] r'_{t+j} + cv_j[t] V(s'_{t+j+1}),
+    /// with cr_j = gamma^j for j < k' and cv_j = gamma^k' at j = k' - 1 unless t's trajectory
+    /// terminated there.
+    fn qbar_coefficients(&self, k: usize, gamma: f64) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+        let mut cr = vec![vec![0.0; self.len]; k];
+        let mut cv = vec![vec![0.0; self.len]; k];
+        for t in 0..self.len {
+            let kk = k.min(self.steps_left[t]);
+            for (j, c) in cr.iter_mut().enumerate().take(kk) {
+                c[t] = gamma.powi(j as i32);
+            }
+            let terminated = kk == self.steps_left[t] && self.ends_in_termination[t];
+            if !terminated {
+                cv[kk - 1][t] = gamma.powi(kk as i32);
+            }
+        }
+        (cr, cv)
+    }
+}
+
+fn sub(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x - y).collect()
+}
+
+fn mean(x: &[f64]) -> f64 {
+    x.iter().sum::<f64>() / x.len().max(1) as f64
+}
+
+/// Population covariance.
+pub fn covariance(x: &[f64], y: &[f64]) -> f64 {
+    let (mx, my) = (mean(x), mean(y));
+    x.iter()
+        .zip(y)
+        .map(|(a, b)| (a - mx) * (b - my))
+        .sum::<f64>()
+        / x.len().max(1) as f64
+}
+
+/// Population variance.
+pub fn variance(x: &[f64]) -> f64 {
+    covariance(x, x)
+}
+
+/// Multiplies by an optional elementwise derivative (`None` = identity).
+fn scale_by(g: &Tensor, d: &Option<Tensor>) -> candle_core::Result<Tensor> {
+    match d {
+        Some(d) => g.mul(d),
+        None => Ok(g.clone()),
+    }
+}
+
+/// What the adjoint pass needs from imagined step j.
+struct StepCache {
+    /// D and R on `[norm(s'_j), a'_j]` and `[norm(s'_j), a'_j, norm(s'_{j+1})]`.
+    d: Cache,
+    r: Cache,
+    /// V on norm_v(s'_{j+1}) and norm_v's derivative there.
+    v: Cache,
+    v_norm: Option<Tensor>,
+    /// The later policy on norm_pi(s'_{j+1}) (when there is an action a'_{j+1}).
+    p: Option<(Cache, Option<Tensor>)>,
+}
+
+/// An imagined rollout's outputs, and (when kept) what its adjoint pass needs.
+pub(crate) struct Rollout {
+    /// r'_{t+j}, `[R]` each.
+    rewards: Vec<Tensor>,
+    /// V(s'_{t+j+1}), `[R]` each.
+    values: Vec<Tensor>,
+    steps: Vec<StepCache>,
+    /// norm_m's derivative at s'_{t+j}, j = 0..=k.
+    model_norm: Vec<Option<Tensor>>,
+}
+
+/// Everything frozen that an imagined rollout needs, built once per iteration so that the
+/// gradient and every line-search trial see the same model, value, noise and later policy.
+///
+/// The rollout runs on frozen parameters with hand-written adjoints instead of an autodiff
+/// graph: candle's backward computes gradients for constant weights too and allocates a zero
+/// gradient per node, which made the BPTT several times the cost of the forward pass.
+#[derive(Debug, Clone)]
+pub struct Imagination {
+    obs: Tensor,
+    policy_norm: FrozenNorm,
+    /// theta_old, frozen: the policy at steps after t.
+    later: PolicyParams,
+    later_std: Tensor,
+    model: ModelGraph,
+    value: FrozenValue,
+    /// eps for steps t+1 .. t+k_max-1, one `[N * draws, m]` tensor each.
+    eps_ahead: Vec<Tensor>,
+    /// (cr_j, cv_j) of Q-bar^(k) for k = 1..=k_max, each `[N * draws]`.
+    coefficients: Vec<Vec<(Tensor, Tensor)>>,
+    draws: usize,
+    len: usize,
+    obs_dim: usize,
+    act_dim: usize,
+}
+
+impl Imagination {
+    pub fn new(
+        p: &Prepared,
+        policy: &GaussianPolicy,
+        model: &DynamicsModel,
+        value: &ValueFunction,
+        cfg: &AlgoConfig,
+        rng: &mut impl Rng,
+    ) -> Result<Self> {
+        if model.obs_dim() != policy.obs_dim() || model.act_dim() != policy.act_dim() {
+            return Err(AlgoError::BadShape {
+                what: "model obs_dim/act_dim",
+                got: model.obs_dim() * 1000 + model.act_dim(),
+                expected: policy.obs_dim() * 1000 + policy.act_dim(),
+            });
+        }
+        if model.dtype() != p.dtype || value.dtype() != p.dtype {
+            return Err(AlgoError::DType(format!(
+                "policy {:?}, model {:?}, value {:?}",
+                p.dtype,
+                model.dtype(),
+                value.dtype()
+            )));
+        }
+        let k_max = cfg.mscv.k_max;
+        let draws = match cfg.mscv.noise {
+            RolloutNoise::Recorded => 1,
+            RolloutNoise::Fresh => cfg.mscv.draws,
+        };
+        let rows = p.len * draws;
+        let m = policy.act_dim();
+        let mut eps_ahead = Vec::with_capacity(k_max.saturating_sub(1));
+        for j in 1..k_max {
+            eps_ahead.push(match cfg.mscv.noise {
+                RolloutNoise::Recorded => p.noise_ahead(j)?,
+                RolloutNoise::Fresh => {
+                    let v: Vec<f64> = (0..rows * m).map(|_| rng.sample(StandardNormal)).collect();
+                    Tensor::from_vec(v, (rows, m), &DEVICE)?.to_dtype(p.dtype)?
+                }
+            });
+        }
+        let mut coefficients = Vec::with_capacity(k_max);
+        for k in 1..=k_max {
+            let (cr, cv) = p.qbar_coefficients(k, cfg.gamma);
+            let rep = |v: &Vec<f64>| tensor(v.repeat(draws), p.dtype);
+            coefficients.push(
+                cr.iter()
+                    .zip(&cv)
+                    .map(|(r, v)| Ok((rep(r)?, rep(v)?)))
+                    .collect::<Result<Vec<_>>>()?,
+            );
+        }
+        let obs = if draws == 1 {
+            p.obs.clone()
+        } else {
+            Tensor::cat(&vec![&p.obs; draws], 0)?
+        };
+        let later = policy.detached()?;
+        Ok(Imagination {
+            obs,
+            policy_norm: p.policy_norm.clone(),
+            later_std: later.log_std.exp()?,
+            later,
+            model: model.frozen()?,
+            value: value.frozen()?,
+            eps_ahead,
+            coefficients,
+            draws,
+            len: p.len,
+            obs_dim: policy.obs_dim(),
+            act_dim: m,
+        })
+    }
+
+    /// The embedding for k steps from s'_t = s_t and a'_t = `a0` (`[N, m]`): each step is
+    /// s'_{j+1} = s'_j + D(s'_j, a'_j), r'_j = R(s'_j, a'_j, s'_{j+1}), V(s'_{j+1}) and
+    /// a'_{j+1} = mu_old(s'_{j+1}) + exp(log_std_old) eps_{t+j+1}. `keep` keeps what the
+    /// adjoint pass needs. The wall time of each step is pushed onto `step_secs`.
+    fn rollout(
+        &self,
+        a0: &Tensor,
+        k: usize,
+        keep: bool,
+        step_secs: &mut Vec<f64>,
+    ) -> Result<Rollout> {
+        let mut s = self.obs.clone();
+        let mut a = if self.draws == 1 {
+            a0.clone()
+        } else {
+            Tensor::cat(&vec![a0; self.draws], 0)?
+        };
+        let g = &self.model;
+        let (mut sn, mut sn_d) = g.obs.normalize_with_grad(&s)?;
+        let mut out = Rollout {
+            rewards: Vec::with_capacity(k),
+            values: Vec::with_capacity(k),
+            steps: Vec::with_capacity(k),
+            model_norm: vec![sn_d.clone()],
+        };
+        for j in 0..k {
+            let start = Instant::now();
+            let x = Tensor::cat(&[&sn, &a], 1)?;
+            let (d, dc) = if keep {
+                let (d, c) = g.d.forward_cached(&x)?;
+                (d, Some(c))
+            } else {
+                (g.d.forward_frozen(&x)?, None)
+            };
+            let s_next = s.add(&g.delta.denormalize(&d)?)?;
+            let (sn_next, sn_next_d) = g.obs.normalize_with_grad(&s_next)?;
+            let y = Tensor::cat(&[&sn, &a, &sn_next], 1)?;
+            let (vn, vn_d) = self.value.norm.normalize_with_grad(&s_next)?;
+            let (r, v, rc, vc) = if keep {
+                let (r, rc) = g.r.forward_cached(&y)?;
+                let (v, vc) = self.value.params.forward_cached(&vn)?;
+                (r, v, Some(rc), Some(vc))
+            } else {
+                (
+                    g.r.forward_frozen(&y)?,
+                    self.value.params.forward_frozen(&vn)?,
+                    None,
+                    None,
+                )
+            };
+            out.rewards.push(r.squeeze(1)?);
+            out.values.push(v.squeeze(1)?);
+            let mut pc = None;
+            if j + 1 < k {
+                // a'_{t+j+1} = mu_old(s') + exp(log_std_old) eps_{t+j+1}: constant in theta,
+                // a function of s'
+                let (pn, pn_d) = self.policy_norm.normalize_with_grad(&s_next)?;
+                let mu = if keep {
+                    let (mu, c) = self.later.mu.forward_cached(&pn)?;
+                    pc = Some((c, pn_d));
+                    mu
+                } else {
+                    self.later.mu.forward_frozen(&pn)?
+                };
+                a = mu.add(&self.eps_ahead[j].broadcast_mul(&self.later_std)?)?;
+            }
+            if let (Some(d), Some(r), Some(v)) = (dc, rc, vc) {
+                out.steps.push(StepCache {
+                    d,
+                    r,
+                    v,
+                    v_norm: vn_d,
+                    p: pc,
+                });
+                out.model_norm.push(sn_next_d.clone());
+            }
+            s = s_next;
+            sn = sn_next;
+            sn_d = sn_next_d;
+            step_secs.push(start.elapsed().as_secs_f64());
+        }
+        let _ = sn_d;
+        Ok(out)
+    }
+
+    /// Q-bar^(kk) for kk = 1..=k from a rollout: sum_j cr_j r'_j + cv_j V(s'_{j+1}), the mean
+    /// over draws, `[N]` each.
+    fn qbar_of(&self, ro: &Rollout, k: usize) -> Result<Vec<Tensor>> {
+        let mut out = Vec::with_capacity(k);
+        for kk in 1..=k {
+            let mut q: Option<Tensor> = None;
+            for (j, (cr, cv)) in self.coefficients[kk - 1].iter().enumerate() {
+                let term = ro.rewards[j].mul(cr)?.add(&ro.values[j].mul(cv)?)?;
+                q = Some(match q {
+                    None => term,
+                    Some(q) => q.add(&term)?,
+                });
+            }
+            let q = q.expect("k >= 1");
+            out.push(if self.draws == 1 {
+                q
+            } else {
+                q.reshape((self.draws, self.len))?.mean(0)?
+            });
+        }
+        Ok(out)
+    }
+
+    /// Q-bar^(kk)_t for kk = 1..=k (each `[N]`) from the embedding that starts at a'_t = `a0`,
+    /// forward only.
+    pub fn qbar(&self, a0: &Tensor, k: usize) -> Result<Vec<Tensor>> {
+        let ro = self.rollout(a0, k, false, &mut Vec::new())?;
+        self.qbar_of(&ro, k)
+    }
+
+    /// The adjoint of a'_t (`[N, m]`) for the objective `weight * sum_t Q-bar^(k)_t`: BPTT
+    /// from step k-1 back to step 0 through reward head, value net, model and the later
+    /// policy evaluations, all in their inputs only.
+    fn adjoint_a0(&self, ro: &Rollout, k: usize, weight: f64) -> Result<Tensor> {
+        let (n, m) = (self.obs_dim, self.act_dim);
+        let g = &self.model;
+        let coef = &self.coefficients[k - 1];
+        // contributions to the adjoint of s'_{j+1} from step j+1 (its D, R and policy)
+        let mut carry: Option<Tensor> = None;
+        for j in (0..k).rev() {
+            let st = &ro.steps[j];
+            let (cr, cv) = &coef[j];
+            // V(s'_{j+1}) with weight cv_j
+            let g_v = cv.affine(weight, 0.0)?.unsqueeze(1)?;
+            let g_vn = scale_by(&self.value.params.backward_input(&st.v, &g_v)?, &st.v_norm)?;
+            // r'_j = R(norm s'_j, a'_j, norm s'_{j+1}) with weight cr_j
+            let g_r = cr.affine(weight, 0.0)?.unsqueeze(1)?;
+            let g_y = g.r.backward_input(&st.r, &g_r)?;
+            let g_sn_r = g_y.narrow(1, 0, n)?;
+            let g_a_r = g_y.narrow(1, n, m)?;
+            let g_snn = g_y.narrow(1, n + m, n)?;
+            let mut g_s1 = g_vn.add(&scale_by(&g_snn, &ro.model_norm[j + 1])?)?;
+            if let Some(c) = carry.take() {
+                g_s1 = g_s1.add(&c)?;
+            }
+            // s'_{j+1} = s'_j + denorm(D(norm s'_j, a'_j))
+            let g_d = if g.delta.enabled {
+                g_s1.broadcast_mul(&g.delta.std)?
+            } else {
+                g_s1.clone()
+            };
+            let g_x = g.d.backward_input(&st.d, &g_d)?;
+            let g_a = g_a_r.add(&g_x.narrow(1, n, m)?)?;
+            if j == 0 {
+                return Ok(g_a);
+            }
+            let g_sn = g_sn_r.add(&g_x.narrow(1, 0, n)?)?;
+            let mut g_s = g_s1.add(&scale_by(&g_sn, &ro.model_norm[j])?)?;
+            // a'_j = mu_old(norm_pi s'_j) + sigma_old eps: the policy is constant in theta
+            // here, only its input carries the gradient
+            let (pc, pn_d) = ro.steps[j - 1].p.as_ref().expect("an action after step 0");
+            let g_pn = scale_by(&self.later.mu.backward_input(pc, &g_a.contiguous()?)?, pn_d)?;
+            g_s = g_s.add(&g_pn)?;
+            carry = Some(g_s);
+        }
+        unreachable!("k >= 1")
+    }
+}
+
+/// The outcome of the dynamic rollout (ALGORITHM.md step 3).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KSelection {
+    /// The chosen k (k_max when eta = 0, for reporting).
+    pub k: usize,
+    pub eta: f64,
+    /// Cov(A^, A-bar^(k)) for k = 1..=k_max.
+    pub cov: Vec<f64>,
+    /// corr(A^, A-bar^(k)) for k = 1..=k_max.
+    pub corr: Vec<f64>,
+}
+
+/// The largest k with Cov(A^(k), A-bar^(k)) > 0 and eta = 1; none: eta = 0. `a_hat[k-1]` and
+/// `a_bar[k-1]` belong to rollout length k. `fixed` skips the test: that k, eta = 1.
+pub fn select_k(a_hat: &[&[f64]], a_bar: &[Vec<f64>], fixed: Option<usize>) -> KSelection {
+    let cov: Vec<f64> = a_hat
+        .iter()
+        .zip(a_bar)
+        .map(|(h, b)| covariance(h, b))
+        .collect();
+    let corr: Vec<f64> = a_hat
+        .iter()
+        .zip(a_bar)
+        .zip(&cov)
+        .map(|((h, b), c)| c / (variance(h) * variance(b)).sqrt().max(1e-300))
+        .collect();
+    let k_max = a_bar.len();
+    let (k, eta) = match fixed {
+        Some(k) => (k, 1.0),
+        None => match (1..=k_max).rev().find(|&k| cov[k - 1] > 0.0) {
+            Some(k) => (k, 1.0),
+            None => (k_max, 0.0),
+        },
+    };
+    KSelection { k, eta, cov, corr }
+}
+
+/// Wall time of the estimator's phases, seconds.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct EstimatorTimings {
+    /// V over the batch and the learning signal.
+    pub advantages: f64,
+    /// Policy forward pass and log-density over the batch.
+    pub policy_forward: f64,
+    /// Each imagined step j = 0..k_max-1 of the embedding (model, reward, value, next action).
+    pub embedding_steps: Vec<f64>,
+    /// Q-bar^(k), A-bar^(k), the covariance test.
+    pub selection: f64,
+    /// The one backward pass giving G1 + G2: BPTT to a'_t, then the policy's adjoint.
+    pub gradient: f64,
+    /// With `split`: the BPTT part alone (G2's adjoint of a'_t).
+    pub bptt: f64,
+}
+
+/// The log-density of the recorded actions under frozen parameters, with the standardized
+/// residual z = (a - mu) / sigma its gradient needs.
+fn log_density(
+    params: &PolicyParams,
+    obs_n: &Tensor,
+    actions: &Tensor,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let m = params.log_std.dim(0)? as f64;
+    let mu = params.mu.forward_frozen(obs_n)?;
+    let std = params.log_std.exp()?;
+    let z = actions.sub(&mu)?.broadcast_div(&std)?;
+    let logp = z
+        .sqr()?
+        .sum(1)?
+        .affine(-0.5, -0.5 * m * (2.0 * std::f64::consts::PI).ln())?
+        .broadcast_sub(&params.log_std.sum_all()?)?;
+    Ok((mu, z, logp))
+}
+
+/// The surrogate L and the KL, to be evaluated at any theta during the line search.
+#[derive(Debug, Clone)]
+pub struct Objective {
+    prepared: Prepared,
+    imagination: Option<Imagination>,
+    /// A^_t - eta A-bar_t (centered if configured), `[N]`.
+    c: Tensor,
+    eta: f64,
+    k: usize,
+    mu_old: Tensor,
+    log_std_old: Tensor,
+}
+
+impl Objective {
+    /// L(theta) = mean_t[rho_t (A^_t - eta A-bar_t)] + eta mean_t[Q-bar_t(theta at step t only)]
+    /// with rho_t = pi_theta(a_t|s_t) / pi_old(a_t|s_t); its gradient at theta_old is g.
+    /// `params` should be frozen (`GaussianPolicy::detached`).
+    pub fn surrogate(&self, params: &PolicyParams) -> Result<f64> {
+        let p = &self.prepared;
+        let (mu, _, logp) = log_density(params, &p.obs_n, &p.actions)?;
+        let rho = logp.sub(&p.logp_old)?.exp()?;
+        let mut l = rho
+            .mul(&self.c)?
+            .mean_all()?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?;
+        if self.eta != 0.0
+            && let Some(im) = &self.imagination
+        {
+            // a'_t with theta; every later step keeps theta_old
+            let a0 = params.action(&mu, &p.noise)?;
+            let q = im.qbar(&a0, self.k)?.pop().expect("k >= 1");
+            l += self.eta * q.mean_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+        Ok(l)
+    }
+
+    /// Mean over the batch of KL(pi_old || pi_theta).
+    pub fn kl(&self, params: &PolicyParams) -> Result<f64> {
+        let mu = params.mu.forward_frozen(&self.prepared.obs_n)?;
+        Ok(
+            mean_kl(&self.mu_old, &self.log_std_old, &mu, &params.log_std)?
+                .to_dtype(DType::F64)?
+                .to_scalar()?,
+        )
+    }
+
+    pub fn prepared(&self) -> &Prepared {
+        &self.prepared
+    }
+}
+
+/// One iteration's gradient, with what the update must log.
+#[derive(Debug, Clone)]
+pub struct GradientEstimate {
+    /// g = G1 + G2, flat in `GaussianPolicy::vars` order.
+    pub g: Vec<f64>,
+    /// G1 and G2 separately, when asked for.
+    pub g1: Option<Vec<f64>>,
+    pub g2: Option<Vec<f64>>,
+    pub selection: KSelection,
+    /// A^ for the chosen k.
+    pub a_hat: Vec<f64>,
+    /// A-bar^(k) for the chosen k (empty for TRPO).
+    pub a_bar: Vec<f64>,
+    /// Var(A^ - eta A-bar) / Var(A^).
+    pub var_ratio: f64,
+    /// L(theta_old).
+    pub surrogate_old: f64,
+    pub timings: EstimatorTimings,
+}
+
+/// Whether the estimate uses the model (MSCV) or forces eta = 0 (TRPO).
+#[derive(Debug, Clone, Copy)]
+pub enum ControlVariate<'a> {
+    Model(&'a DynamicsModel),
+    None,
+}
+
+/// Steps 1-5: the gradient g = G1 + G2 at the policy's current theta, and the objective the
+/// line search evaluates. `split` also returns G1 and G2 separately (tests, benchmarks).
+pub fn estimate(
+    cfg: &AlgoConfig,
+    policy: &GaussianPolicy,
+    batch: &Batch,
+    cv: ControlVariate<'_>,
+    value: &ValueFunction,
+    rng: &mut impl Rng,
+    split: bool,
+) -> Result<(GradientEstimate, Objective)> {
+    let mut tm = EstimatorTimings::default();
+    let start = Instant::now();
+    let p = Prepared::new(batch, policy, value)?;
+    let (gamma, lambda) = (cfg.gamma, cfg.gae_lambda);
+    let k_max = cfg.mscv.k_max;
+    let kstep = cfg.mscv.signal == Signal::Kstep;
+    // A^ for every k a kstep signal pairs with, else one signal for all k
+    let signals: Vec<Vec<f64>> = if kstep {
+        (1..=k_max)
+            .map(|k| p.signal(Signal::Kstep, gamma, lambda, k))
+            .collect()
+    } else {
+        vec![p.signal(cfg.mscv.signal, gamma, lambda, k_max)]
+    };
+    signals
+        .iter()
+        .try_for_each(|s| ensure_all_finite("learning signal", s))?;
+    tm.advantages = start.elapsed().as_secs_f64();
+
+    // the policy at theta_old, frozen: every gradient below is a hand-written adjoint
+    let start = Instant::now();
+    let old = policy.detached()?;
+    let (mu, pcache) = old.mu.forward_cached(&p.obs_n)?;
+    let std = old.log_std.exp()?;
+    let z = p.actions.sub(&mu)?.broadcast_div(&std)?;
+    let m = policy.act_dim() as f64;
+    let logp = z
+        .sqr()?
+        .sum(1)?
+        .affine(-0.5, -0.5 * m * (2.0 * std::f64::consts::PI).ln())?
+        .broadcast_sub(&old.log_std.sum_all()?)?;
+    tm.policy_forward = start.elapsed().as_secs_f64();
+
+    // steps 2-3: embedding, Q-bar^(k), dynamic k
+    let mut rollout = None;
+    let (imagination, selection, a_bar) = match cv {
+        ControlVariate::Model(model) => {
+            let im = Imagination::new(&p, policy, model, value, cfg, rng)?;
+            // a'_t = mu_theta(s_t) + exp(log_std) eps_t, numerically a_t
+            let a0 = mu.add(&p.noise.broadcast_mul(&std)?)?;
+            let ro = im.rollout(&a0, k_max, true, &mut tm.embedding_steps)?;
+            let start = Instant::now();
+            let qbar = im.qbar_of(&ro, k_max)?;
+            let a_bar: Vec<Vec<f64>> = qbar
+                .iter()
+                .map(|q| Ok(sub(&to_host(q)?, &p.values.v)))
+                .collect::<Result<_>>()?;
+            a_bar
+                .iter()
+                .try_for_each(|a| ensure_all_finite("imagined advantage", a))?;
+            let hats: Vec<&[f64]> = (0..k_max)
+                .map(|k| signals[if kstep { k } else { 0 }].as_slice())
+                .collect();
+            let sel = select_k(&hats, &a_bar, cfg.mscv.fixed_k);
+            tm.selection = start.elapsed().as_secs_f64();
+            rollout = Some(ro);
+            (Some(im), sel, a_bar)
+        }
+        ControlVariate::None => (
+            None,
+            KSelection {
+                k: k_max,
+                eta: 0.0,
+                cov: Vec::new(),
+                corr: Vec::new(),
+            },
+            Vec::new(),
+        ),
+    };
+    let (k, eta) = (selection.k, selection.eta);
+    let a_hat = signals[if kstep { k - 1 } else { 0 }].clone();
+    let a_bar_k = if a_bar.is_empty() {
+        Vec::new()
+    } else {
+        a_bar[k - 1].clone()
+    };
+    let mut c: Vec<f64> = if eta != 0.0 {
+        a_hat
+            .iter()
+            .zip(&a_bar_k)
+            .map(|(h, b)| h - eta * b)
+            .collect()
+    } else {
+        a_hat.clone()
+    };
+    let var_ratio = variance(&c) / variance(&a_hat).max(1e-300);
+    if cfg.mscv.center_advantages {
+        let mc = mean(&c);
+        c.iter_mut().for_each(|x| *x -= mc);
+    }
+    let qbar_old = if eta != 0.0 {
+        mean(&a_bar_k) + mean(&p.values.v)
+    } else {
+        0.0
+    };
+    let c_t = tensor(c, p.dtype)?;
+
+    // steps 4-5: g = G1 + G2
+    let start = Instant::now();
+    let n = p.len as f64;
+    let c_col = c_t.unsqueeze(1)?;
+    // G1 = (1/N) sum_t c_t grad log pi(a_t|s_t):
+    // d log pi / d mu = z / sigma, d log pi / d log_std = z^2 - 1
+    let g_mu1 = z
+        .broadcast_div(&std)?
+        .broadcast_mul(&c_col)?
+        .affine(1.0 / n, 0.0)?;
+    let g_ls1 = z
+        .sqr()?
+        .affine(1.0, -1.0)?
+        .broadcast_mul(&c_col)?
+        .sum(0)?
+        .affine(1.0 / n, 0.0)?;
+    // G2 = (eta/N) sum_t grad^t Q-bar_t: BPTT to a'_t = mu + sigma eps_t, the only place theta
+    // enters; d a'_t / d mu = I, d a'_t / d log_std = sigma eps_t
+    let g2_parts = match (&imagination, &rollout) {
+        (Some(im), Some(ro)) if eta != 0.0 => {
+            let t0 = Instant::now();
+            let mut g_a0 = im.adjoint_a0(ro, k, eta / (n * im.draws as f64))?;
+            if im.draws > 1 {
+                g_a0 = g_a0.reshape((im.draws, p.len, policy.act_dim()))?.sum(0)?;
+            }
+            let g_ls2 = g_a0.mul(&p.noise)?.broadcast_mul(&std)?.sum(0)?;
+            tm.bptt = t0.elapsed().as_secs_f64();
+            Some((g_a0, g_ls2))
+        }
+        _ => None,
+    };
+    let flat = |g_mu: &Tensor, g_ls: &Tensor| -> Result<Vec<f64>> {
+        let mut g = old.mu.backward_params(&pcache, g_mu)?;
+        g.extend(to_host(g_ls)?);
+        Ok(g)
+    };
+    let (g, g1, g2) = if split {
+        let g1 = flat(&g_mu1, &g_ls1)?;
+        let g2 = match &g2_parts {
+            Some((g_mu2, g_ls2)) => flat(g_mu2, g_ls2)?,
+            None => vec![0.0; g1.len()],
+        };
+        let g = g1.iter().zip(&g2).map(|(a, b)| a + b).collect();
+        (g, Some(g1), Some(g2))
+    } else {
+        let g = match &g2_parts {
+            Some((g_mu2, g_ls2)) => flat(&g_mu1.add(g_mu2)?, &g_ls1.add(g_ls2)?)?,
+            None => flat(&g_mu1, &g_ls1)?,
+        };
+        (g, None, None)
+    };
+    ensure_all_finite("policy gradient", &g)?;
+    tm.gradient = start.elapsed().as_secs_f64();
+
+    // L(theta_old): rho = 1 up to the rounding of the recorded log-density
+    let rho = logp.sub(&p.logp_old)?.exp()?;
+    let surrogate_old = rho
+        .mul(&c_t)?
+        .mean_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?
+        + eta * qbar_old;
+    let objective = Objective {
+        mu_old: mu,
+        log_std_old: old.log_std.clone(),
+        prepared: p,
+        imagination,
+        c: c_t,
+        eta,
+        k,
+    };
+    Ok((
+        GradientEstimate {
+            g,
+            g1,
+            g2,
+            selection,
+            a_hat,
+            a_bar: a_bar_k,
+            var_ratio,
+            surrogate_old,
+            timings: tm,
+        },
+        objective,
+    ))
+}

@@ -1,0 +1,226 @@
+//! G1, G2 and the surrogate's gradient against finite differences of plain f64
+//! re-implementations (tests/common), on tiny nets with every kind of trajectory end.
+
+mod common;
+
+use candle_core::DType;
+use common::*;
+use mscv_algo::config::{AlgoConfig, Signal};
+use mscv_algo::model::DynamicsModel;
+use mscv_algo::mscv::{self, ControlVariate};
+use mscv_algo::nets::{Activation, Mlp};
+use mscv_algo::normalizer::RunningNorm;
+use mscv_algo::policy::GaussianPolicy;
+use mscv_algo::value::ValueFunction;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+struct Setup {
+    cfg: AlgoConfig,
+    policy: GaussianPolicy,
+    model: DynamicsModel,
+    value: ValueFunction,
+    batch: mscv_types::Batch,
+}
+
+fn setup(k: usize) -> Setup {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut cfg = AlgoConfig::default();
+    cfg.gamma = 0.9;
+    cfg.policy.hidden = vec![5];
+    cfg.policy.output_gain = 1.0;
+    cfg.policy.log_std_init = -0.4;
+    cfg.mscv.k_max = k;
+    cfg.mscv.fixed_k = Some(k);
+    cfg.mscv.signal = Signal::Full;
+    cfg.mscv.center_advantages = false;
+    let (n, m) = (3, 2);
+    let mut policy = GaussianPolicy::new(&cfg.policy, n, m, DType::F64, &mut rng).unwrap();
+    let stats: Vec<f32> = (0..n * 40)
+        .map(|i| ((i * 37) % 23) as f32 * 0.1 - 1.0)
+        .collect();
+    policy.obs_norm.update(&stats).unwrap();
+    let dm = Mlp::new(&[n + m, 6, n], Activation::Tanh, 0.5, DType::F64, &mut rng).unwrap();
+    let rm = Mlp::new(
+        &[2 * n + m, 6, 1],
+        Activation::Tanh,
+        1.0,
+        DType::F64,
+        &mut rng,
+    )
+    .unwrap();
+    let mut on = RunningNorm::new(n, true, 10.0);
+    on.update(&stats).unwrap();
+    let mut dn = RunningNorm::new(n, true, f64::MAX);
+    dn.update(&stats.iter().map(|x| 0.2 * x + 0.05).collect::<Vec<_>>())
+        .unwrap();
+    let model = DynamicsModel::from_parts(dm, rm, on, dn).unwrap();
+    cfg.value.hidden = vec![4];
+    let mut value = ValueFunction::new(&cfg.value, n, DType::F64, &mut rng).unwrap();
+    value.obs_norm.update(&stats).unwrap();
+    // a termination, a truncation, a cut, and a one-step trajectory
+    let batch = mixed_batch(&policy, &[(4, true), (3, false), (1, true), (2, false)], 5);
+    Setup {
+        cfg,
+        policy,
+        model,
+        value,
+        batch,
+    }
+}
+
+fn estimate(s: &Setup) -> mscv::GradientEstimate {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    mscv::estimate(
+        &s.cfg,
+        &s.policy,
+        &s.batch,
+        ControlVariate::Model(&s.model),
+        &s.value,
+        &mut rng,
+        true,
+    )
+    .unwrap()
+    .0
+}
+
+#[test]
+fn g2_matches_finite_differences_with_the_policy_perturbed_at_step_t_only() {
+    for k in [1, 2, 3] {
+        let s = setup(k);
+        let est = estimate(&s);
+        let theta = s.policy.flat().unwrap();
+        let old = PlainPolicy::new(&s.policy, &theta);
+        let model = PlainModel::new(&s.model);
+        let value = PlainValue::new(&s.value);
+        let nb = s.batch.len();
+        let gamma = s.cfg.gamma;
+        // (1/N) sum_t Q-bar_t with theta at step t only, later steps at theta_old
+        let mut at_t = |th: &[f64]| {
+            let first = PlainPolicy::new(&s.policy, th);
+            (0..nb)
+                .map(|t| qbar_reference(&s.batch, t, k, gamma, &first, &old, &model, &value))
+                .sum::<f64>()
+                / nb as f64
+        };
+        let fd = gradient_fd(&mut at_t, &theta, 1e-6);
+        let g2 = est.g2.clone().unwrap();
+        let err = max_rel_err(&g2, &fd);
+        println!("k = {k}: G2 vs finite differences at step t only: max rel err {err:.2e}");
+        assert!(err < 1e-6, "k = {k}: G2 off by {err}");
+
+        // the same quantity with theta live at every step (no stop-gradient) is different
+        // whenever the rollout has a later policy evaluation, so the check above can fail
+        let mut everywhere = |th: &[f64]| {
+            let p = PlainPolicy::new(&s.policy, th);
+            (0..nb)
+                .map(|t| qbar_reference(&s.batch, t, k, gamma, &p, &p, &model, &value))
+                .sum::<f64>()
+                / nb as f64
+        };
+        let full = gradient_fd(&mut everywhere, &theta, 1e-6);
+        let diff = max_rel_err(&g2, &full);
+        println!("k = {k}: G2 vs the full-BPTT gradient: max rel diff {diff:.2e}");
+        if k > 1 {
+            assert!(
+                diff > 1e-3,
+                "k = {k}: stop-gradient indistinguishable ({diff})"
+            );
+        }
+
+        // the embedding's values: A-bar = Q-bar - V(s_t), per step
+        for t in 0..nb {
+            let q = qbar_reference(&s.batch, t, k, gamma, &old, &old, &model, &value);
+            let abar = q - value.v(&row(&s.batch.obs, t, 3));
+            assert!(
+                (est.a_bar[t] - abar).abs() < 1e-6,
+                "t = {t}: {} vs {abar}",
+                est.a_bar[t]
+            );
+        }
+    }
+}
+
+#[test]
+fn g1_matches_finite_differences_of_the_log_density_weighted_by_the_corrected_signal() {
+    let s = setup(2);
+    let est = estimate(&s);
+    let theta = s.policy.flat().unwrap();
+    let (n, m) = (3, 2);
+    let value = PlainValue::new(&s.value);
+    let nb = s.batch.len();
+    // A^ = Monte Carlo return - V (full signal), from the definition
+    let left = s.batch.steps_left();
+    let bi = s.batch.boundary_indices();
+    let c: Vec<f64> = (0..nb)
+        .map(|t| {
+            let mut g = 0.0;
+            for j in (0..left[t]).rev() {
+                g = s.batch.rewards[t + j] as f64 + s.cfg.gamma * g;
+                if j == left[t] - 1 {
+                    let e = s.batch.ends[t + j];
+                    let boot = if e.terminated {
+                        0.0
+                    } else {
+                        value.v(&row(&s.batch.bootstrap_obs, bi[t], n))
+                    };
+                    g = s.batch.rewards[t + j] as f64 + s.cfg.gamma * boot;
+                }
+            }
+            let a_hat = g - value.v(&row(&s.batch.obs, t, n));
+            assert!(
+                (a_hat - est.a_hat[t]).abs() < 1e-5,
+                "A^ at {t}: {a_hat} vs {}",
+                est.a_hat[t]
+            );
+            a_hat - est.a_bar[t]
+        })
+        .collect();
+    let mut f = |th: &[f64]| {
+        let p = PlainPolicy::new(&s.policy, th);
+        (0..nb)
+            .map(|t| p.log_prob(&row(&s.batch.obs, t, n), &row(&s.batch.actions, t, m)) * c[t])
+            .sum::<f64>()
+            / nb as f64
+    };
+    let fd = gradient_fd(&mut f, &theta, 1e-6);
+    let err = max_rel_err(est.g1.as_ref().unwrap(), &fd);
+    println!("G1 vs finite differences: max rel err {err:.2e}");
+    assert!(err < 1e-5, "G1 off by {err}");
+}
+
+#[test]
+fn the_surrogate_gradient_at_theta_old_is_g() {
+    for (k, eta_on) in [(2, true), (1, true), (2, false)] {
+        let mut s = setup(k);
+        if !eta_on {
+            s.cfg.mscv.fixed_k = None;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let cv = if eta_on {
+            ControlVariate::Model(&s.model)
+        } else {
+            ControlVariate::None
+        };
+        let (est, obj) =
+            mscv::estimate(&s.cfg, &s.policy, &s.batch, cv, &s.value, &mut rng, false).unwrap();
+        let theta = s.policy.flat().unwrap();
+        // moving the policy itself, as the line search does: the objective's theta_old
+        // (later steps, KL reference) must not move with it
+        let mut l = |th: &[f64]| {
+            s.policy.set_flat(th).unwrap();
+            obj.surrogate(&s.policy.detached().unwrap()).unwrap()
+        };
+        let fd = gradient_fd(&mut l, &theta, 1e-6);
+        s.policy.set_flat(&theta).unwrap();
+        let err = max_rel_err(&est.g, &fd);
+        println!(
+            "k = {k}, eta = {}: grad L(theta_old) vs g: max rel err {err:.2e}",
+            est.selection.eta
+        );
+        assert!(err < 1e-5, "grad L differs from g by {err}");
+        let p = s.policy.detached().unwrap();
+        assert!((obj.surrogate(&p).unwrap() - est.surrogate_old).abs() < 1e-9);
+        assert!(obj.kl(&p).unwrap().abs() < 1e-12);
+    }
+}
