@@ -57,7 +57,14 @@ impl Activation {
     pub fn apply_f32(self, z: f32) -> f32 {
         match self {
             Activation::Tanh => ops::tanh_f32(z),
-            Activation::Relu => z.max(0.0),
+            // not f32::max, which would turn NaN into 0
+            Activation::Relu => {
+                if z < 0.0 {
+                    0.0
+                } else {
+                    z
+                }
+            }
             Activation::Square => z * z,
         }
     }

@@ -148,9 +148,10 @@ pub(crate) mod fused {
                 Activation::Tanh => {
                     out.extend(row.iter().zip(b).map(|(&z, &b)| (z + b).tanh_fast()))
                 }
+                // written so that NaN propagates (f32::max would turn it into 0)
                 Activation::Relu => out.extend(row.iter().zip(b).map(|(&z, &b)| {
                     let v = z + b;
-                    if v > zero { v } else { zero }
+                    if v < zero { zero } else { v }
                 })),
                 // square keeps the pre-activation: the caller squares it
                 Activation::Square => out.extend(row.iter().zip(b).map(|(&z, &b)| z + b)),

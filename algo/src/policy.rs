@@ -29,13 +29,18 @@ pub fn entropy(log_std: &[f64]) -> f64 {
     log_std.iter().sum::<f64>() + 0.5 * log_std.len() as f64 * (1.0 + (2.0 * PI).ln())
 }
 
-/// Mean over rows of KL(N(mu_old, s_old) || N(mu_new, s_new)), diagonal Gaussians.
+/// Mean over rows of KL(N(mu_old, s_old) || N(mu_new, s_new)), diagonal Gaussians, computed
+/// in f64 whatever the inputs' dtype: the trust-region test compares a small difference of
+/// O(1) terms with delta, where f32 cancellation would be visible.
 pub fn mean_kl(
     mu_old: &Tensor,
     log_std_old: &Tensor,
     mu_new: &Tensor,
     log_std_new: &Tensor,
 ) -> candle_core::Result<Tensor> {
+    let f = |t: &Tensor| t.to_dtype(DType::F64);
+    let (mu_old, log_std_old, mu_new, log_std_new) =
+        (&f(mu_old)?, &f(log_std_old)?, &f(mu_new)?, &f(log_std_new)?);
     // sum_i [ls_new - ls_old + (s_old^2 + (mu_old - mu_new)^2) / (2 s_new^2) - 1/2]
     let var_old = log_std_old.affine(2.0, 0.0)?.exp()?;
     let inv_var_new = log_std_new.affine(-2.0, 0.0)?.exp()?;

@@ -1,0 +1,479 @@
+//! The estimator on a linear-quadratic problem whose policy gradient is known exactly.
+//!
+//! Linear dynamics s' = A s + B a + w, quadratic reward r = -(s'Ps + a'Ra), a linear-Gaussian
+//! policy a = K s + b + sigma eps (hidden = []), episodes of H steps from s_0 ~ N(m0, S0),
+//! gamma = 1 and the `full` signal. The expected return J(theta) = sum_t E[r_t] is computed
+//! exactly by propagating the state's mean and covariance; its gradient by central
+//! differences of that exact expectation. Since the estimator averages over the N = E * H steps
+//! of a batch, E[g] = grad J / H. The same problem checks that the learner actually learns.
+
+mod common;
+
+use candle_core::DType;
+use mscv_algo::config::{AlgoConfig, RolloutNoise, Signal};
+use mscv_algo::model::DynamicsModel;
+use mscv_algo::mscv::{self, ControlVariate};
+use mscv_algo::nets::{Activation, Mlp, MlpWeights};
+use mscv_algo::normalizer::RunningNorm;
+use mscv_algo::policy::GaussianPolicy;
+use mscv_algo::value::ValueFunction;
+use mscv_types::{Batch, StepEnd};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+const N: usize = 2;
+const M: usize = 2;
+const H: usize = 5;
+
+/// Constants rounded through f32, so that networks holding them (f32 snapshots) are exact.
+fn r(x: f64) -> f64 {
+    x as f32 as f64
+}
+
+#[derive(Clone)]
+struct Lq {
+    a: [[f64; N]; N],
+    b: [[f64; M]; N],
+    p: [f64; N],
+    q: [f64; M],
+    m0: [f64; N],
+    s0_std: f64,
+    w_std: f64,
+}
+
+fn problem(w_std: f64) -> Lq {
+    Lq {
+        a: [[r(0.9), r(0.2)], [r(-0.1), r(0.8)]],
+        b: [[r(0.5), 0.0], [r(0.1), r(0.4)]],
+        p: [r(1.0), r(0.5)],
+        q: [r(0.1), r(0.2)],
+        m0: [1.0, -0.5],
+        s0_std: 0.3,
+        w_std,
+    }
+}
+
+/// theta = [W (in x out, row-major), b, log_std]; a = W^T s + b + sigma eps.
+fn theta0() -> Vec<f64> {
+    // K = [[-0.4, 0.1], [0.05, -0.3]] as W = K^T
+    vec![-0.4, 0.05, 0.1, -0.3, 0.1, -0.05, -0.6, -0.9]
+}
+
+fn policy_parts(theta: &[f64]) -> ([[f64; N]; M], [f64; M], [f64; M]) {
+    let mut k = [[0.0; N]; M];
+    for i in 0..N {
+        for j in 0..M {
+            k[j][i] = theta[i * M + j];
+        }
+    }
+    let b = [theta[4], theta[5]];
+    let sd = [theta[6].exp(), theta[7].exp()];
+    (k, b, sd)
+}
+
+/// J(theta) = sum_{t<H} E[r_t], exactly.
+fn exact_return(lq: &Lq, theta: &[f64]) -> f64 {
+    let (k, b, sd) = policy_parts(theta);
+    let mut m = lq.m0;
+    let mut s = [[0.0; N]; N];
+    for (i, row) in s.iter_mut().enumerate() {
+        row[i] = lq.s0_std * lq.s0_std;
+    }
+    let mut total = 0.0;
+    for _ in 0..H {
+        // a = K s + b + sd eps: mean, covariance
+        let mut ma = [0.0; M];
+        let mut sa = [[0.0; M]; M];
+        for j in 0..M {
+            ma[j] = b[j] + (0..N).map(|i| k[j][i] * m[i]).sum::<f64>();
+            for l in 0..M {
+                sa[j][l] = (0..N)
+                    .map(|i| (0..N).map(|i2| k[j][i] * s[i][i2] * k[l][i2]).sum::<f64>())
+                    .sum();
+            }
+            sa[j][j] += sd[j] * sd[j];
+        }
+        let es: f64 = (0..N).map(|i| lq.p[i] * (s[i][i] + m[i] * m[i])).sum();
+        let ea: f64 = (0..M).map(|j| lq.q[j] * (sa[j][j] + ma[j] * ma[j])).sum();
+        total -= es + ea;
+        // s' = (A + B K) s + B b + B sd eps + w
+        let mut f = [[0.0; N]; N];
+        for i in 0..N {
+            for i2 in 0..N {
+                f[i][i2] = lq.a[i][i2] + (0..M).map(|j| lq.b[i][j] * k[j][i2]).sum::<f64>();
+            }
+        }
+        let mut m2 = [0.0; N];
+        let mut s2 = [[0.0; N]; N];
+        for i in 0..N {
+            m2[i] = (0..N).map(|i2| f[i][i2] * m[i2]).sum::<f64>()
+                + (0..M).map(|j| lq.b[i][j] * b[j]).sum::<f64>();
+            for l in 0..N {
+                let fsf: f64 = (0..N)
+                    .map(|x| (0..N).map(|y| f[i][x] * s[x][y] * f[l][y]).sum::<f64>())
+                    .sum();
+                let bsb: f64 = (0..M)
+                    .map(|j| lq.b[i][j] * sd[j] * sd[j] * lq.b[l][j])
+                    .sum();
+                s2[i][l] = fsf + bsb + if i == l { lq.w_std * lq.w_std } else { 0.0 };
+            }
+        }
+        m = m2;
+        s = s2;
+    }
+    total
+}
+
+/// E[g] for this batch layout: grad J / H, by central differences of the exact J.
+fn true_gradient(lq: &Lq) -> Vec<f64> {
+    let th = theta0();
+    common::gradient_fd(&mut |t| exact_return(lq, t), &th, 1e-5)
+        .iter()
+        .map(|g| g / H as f64)
+        .collect()
+}
+
+/// `episodes` episodes of H steps, all terminated at H.
+fn simulate(lq: &Lq, episodes: usize, rng: &mut ChaCha8Rng) -> Batch {
+    simulate_with(lq, &theta0(), episodes, rng)
+}
+
+fn simulate_with(lq: &Lq, th: &[f64], episodes: usize, rng: &mut ChaCha8Rng) -> Batch {
+    let (k, b, sd) = policy_parts(th);
+    let mut batch = Batch::new(0, N, M);
+    for _ in 0..episodes {
+        let mut s: [f64; N] =
+            std::array::from_fn(|i| lq.m0[i] + lq.s0_std * rng.sample::<f64, _>(StandardNormal));
+        for t in 0..H {
+            let eps: [f64; M] = std::array::from_fn(|_| rng.sample(StandardNormal));
+            let a: [f64; M] = std::array::from_fn(|j| {
+                b[j] + (0..N).map(|i| k[j][i] * s[i]).sum::<f64>() + sd[j] * eps[j]
+            });
+            let rew = -(0..N).map(|i| lq.p[i] * s[i] * s[i]).sum::<f64>()
+                - (0..M).map(|j| lq.q[j] * a[j] * a[j]).sum::<f64>();
+            let logp: f64 = (0..M)
+                .map(|j| {
+                    -0.5 * eps[j] * eps[j] - th[6 + j] - 0.5 * (2.0 * std::f64::consts::PI).ln()
+                })
+                .sum();
+            batch.obs.extend(s.iter().map(|&x| x as f32));
+            batch.noise.extend(eps.iter().map(|&x| x as f32));
+            batch.actions.extend(a.iter().map(|&x| x as f32));
+            batch.logp.push(logp as f32);
+            batch.rewards.push(rew as f32);
+            s = std::array::from_fn(|i| {
+                (0..N).map(|i2| lq.a[i][i2] * s[i2]).sum::<f64>()
+                    + (0..M).map(|j| lq.b[i][j] * a[j]).sum::<f64>()
+                    + lq.w_std * rng.sample::<f64, _>(StandardNormal)
+            });
+            let last = t + 1 == H;
+            batch.ends.push(StepEnd {
+                boundary: last,
+                terminated: last,
+            });
+            if last {
+                batch.bootstrap_obs.extend(s.iter().map(|&x| x as f32));
+            }
+        }
+    }
+    batch
+}
+
+/// A linear model s' = s + (A - I) s + B a with a square-activation reward head computing
+/// -(p . s^2 + q . a^2) + bias: exact for (a, b, p, q) of the problem, wrong otherwise.
+fn linear_model(
+    a: [[f64; N]; N],
+    b: [[f64; M]; N],
+    p: [f64; N],
+    q: [f64; M],
+    bias: f64,
+) -> DynamicsModel {
+    let mut dw = vec![0f32; (N + M) * N];
+    for j in 0..N {
+        for i in 0..N {
+            dw[i * N + j] = (a[j][i] - if i == j { 1.0 } else { 0.0 }) as f32;
+        }
+        for i in 0..M {
+            dw[(N + i) * N + j] = b[j][i] as f32;
+        }
+    }
+    let delta = MlpWeights {
+        sizes: vec![N + M, N],
+        activation: Activation::Tanh,
+        weights: vec![dw],
+        biases: vec![vec![0.0; N]],
+    };
+    // hidden unit u selects s_0, s_1, a_0, a_1 of the input [s, a, s']; square; weigh
+    let hidden = N + M;
+    let mut w0 = vec![0f32; (2 * N + M) * hidden];
+    for u in 0..hidden {
+        w0[u * hidden + u] = 1.0;
+    }
+    let w1: Vec<f32> = p.iter().chain(&q).map(|&c| -c as f32).collect();
+    let reward = MlpWeights {
+        sizes: vec![2 * N + M, hidden, 1],
+        activation: Activation::Square,
+        weights: vec![w0, w1],
+        biases: vec![vec![0.0; hidden], vec![bias as f32]],
+    };
+    DynamicsModel::from_parts(
+        Mlp::from_weights(&delta, DType::F64).unwrap(),
+        Mlp::from_weights(&reward, DType::F64).unwrap(),
+        RunningNorm::new(N, false, 10.0),
+        RunningNorm::new(N, false, 10.0),
+    )
+    .unwrap()
+}
+
+fn config(k: usize) -> AlgoConfig {
+    let mut cfg = AlgoConfig::default();
+    cfg.gamma = 1.0;
+    cfg.policy.hidden = vec![];
+    cfg.policy.normalize_obs = false;
+    cfg.value.hidden = vec![8];
+    cfg.value.normalize_obs = false;
+    cfg.mscv.signal = Signal::Full;
+    cfg.mscv.k_max = k;
+    cfg.mscv.fixed_k = Some(k);
+    // centering with the batch's own mean is a (tiny) bias; keep the estimator exact
+    cfg.mscv.center_advantages = false;
+    cfg
+}
+
+fn setup(cfg: &AlgoConfig) -> (GaussianPolicy, ValueFunction) {
+    let mut rng = ChaCha8Rng::seed_from_u64(42);
+    let policy = GaussianPolicy::new(&cfg.policy, N, M, DType::F64, &mut rng).unwrap();
+    policy.set_flat(&theta0()).unwrap();
+    // an arbitrary value function: any V leaves the estimator unbiased
+    let value = ValueFunction::new(&cfg.value, N, DType::F64, &mut rng).unwrap();
+    (policy, value)
+}
+
+struct Moments {
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+    n: usize,
+}
+
+impl Moments {
+    fn new(d: usize) -> Self {
+        Moments {
+            sum: vec![0.0; d],
+            sq: vec![0.0; d],
+            n: 0,
+        }
+    }
+    fn push(&mut self, g: &[f64]) {
+        for i in 0..g.len() {
+            self.sum[i] += g[i];
+            self.sq[i] += g[i] * g[i];
+        }
+        self.n += 1;
+    }
+    fn mean(&self) -> Vec<f64> {
+        self.sum.iter().map(|s| s / self.n as f64).collect()
+    }
+    fn var(&self) -> Vec<f64> {
+        let m = self.mean();
+        self.sq
+            .iter()
+            .zip(&m)
+            .map(|(s, m)| (s / self.n as f64 - m * m) * self.n as f64 / (self.n - 1) as f64)
+            .collect()
+    }
+    fn z(&self, truth: &[f64]) -> Vec<f64> {
+        let (m, v) = (self.mean(), self.var());
+        (0..m.len())
+            .map(|i| (m[i] - truth[i]) / (v[i] / self.n as f64).sqrt())
+            .collect()
+    }
+}
+
+fn fmt(v: &[f64]) -> String {
+    v.iter()
+        .map(|x| format!("{x:+.2}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+#[test]
+fn g1_plus_g2_is_unbiased_even_with_a_deliberately_wrong_model() {
+    let lq = problem(0.05);
+    let truth = true_gradient(&lq);
+    // wrong dynamics, wrong reward weights, a reward offset
+    let wrong = linear_model(
+        [
+            [lq.a[0][0] + 0.15, lq.a[0][1] - 0.1],
+            [lq.a[1][0] + 0.1, lq.a[1][1] + 0.05],
+        ],
+        [
+            [lq.b[0][0] * 1.3, 0.2],
+            [lq.b[1][0] - 0.1, lq.b[1][1] * 0.7],
+        ],
+        [lq.p[0] * 1.5, lq.p[1] * 0.6],
+        [lq.q[0] * 0.5, lq.q[1] * 2.0],
+        0.3,
+    );
+    let exact = linear_model(lq.a, lq.b, lq.p, lq.q, 0.0);
+    let batches = 2500;
+    let episodes = 8;
+    let mut cases = vec![("wrong model, k = 2, recorded eps", config(2), &wrong, 0.0)];
+    let mut fresh = config(2);
+    fresh.mscv.noise = RolloutNoise::Fresh;
+    fresh.mscv.draws = 4;
+    cases.push(("wrong model, k = 2, 4 fresh draws", fresh, &wrong, 0.0));
+    cases.push((
+        "exact mean model, k = 3, recorded eps",
+        config(3),
+        &exact,
+        0.0,
+    ));
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for (name, cfg, model, _) in cases {
+        let (policy, value) = setup(&cfg);
+        let (mut g, mut g2, mut lr) = (Moments::new(8), Moments::new(8), Moments::new(8));
+        for _ in 0..batches {
+            let batch = simulate(&lq, episodes, &mut rng);
+            let (e, _) = mscv::estimate(
+                &cfg,
+                &policy,
+                &batch,
+                ControlVariate::Model(model),
+                &value,
+                &mut rng,
+                true,
+            )
+            .unwrap();
+            g.push(&e.g);
+            g2.push(e.g2.as_ref().unwrap());
+            let (e, _) = mscv::estimate(
+                &cfg,
+                &policy,
+                &batch,
+                ControlVariate::None,
+                &value,
+                &mut rng,
+                false,
+            )
+            .unwrap();
+            lr.push(&e.g);
+        }
+        let (z, z2, zlr) = (g.z(&truth), g2.z(&truth), lr.z(&truth));
+        println!("{name}: {batches} batches of {} steps", episodes * H);
+        println!("  true gradient      {}", fmt(&truth));
+        println!("  mean G1 + G2       {}", fmt(&g.mean()));
+        println!("  z of G1 + G2       {}", fmt(&z));
+        println!("  z of likelihood ratio alone {}", fmt(&zlr));
+        println!(
+            "  z of G2 alone (the model's gradient, biased) {}",
+            fmt(&z2)
+        );
+        assert!(
+            z.iter().all(|z| z.abs() < 3.0),
+            "{name}: G1 + G2 biased: z = {z:?}"
+        );
+        assert!(
+            zlr.iter().all(|z| z.abs() < 3.0),
+            "{name}: likelihood ratio biased: z = {zlr:?}"
+        );
+        // the test has the power to see a bias of the size the correction removes
+        assert!(
+            z2.iter().any(|z| z.abs() > 6.0),
+            "{name}: G2 alone indistinguishable from the truth"
+        );
+    }
+}
+
+#[test]
+fn with_an_exact_model_the_variance_is_far_below_the_likelihood_ratio_estimators() {
+    // deterministic dynamics: the exact model reproduces every real trajectory
+    let lq = problem(0.0);
+    let exact = linear_model(lq.a, lq.b, lq.p, lq.q, 0.0);
+    let batches = 1500;
+    let episodes = 8;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut ratios = Vec::new();
+    for k in [2, H] {
+        let cfg = config(k);
+        let (policy, value) = setup(&cfg);
+        let (mut g, mut lr) = (Moments::new(8), Moments::new(8));
+        for _ in 0..batches {
+            let batch = simulate(&lq, episodes, &mut rng);
+            let (e, _) = mscv::estimate(
+                &cfg,
+                &policy,
+                &batch,
+                ControlVariate::Model(&exact),
+                &value,
+                &mut rng,
+                false,
+            )
+            .unwrap();
+            g.push(&e.g);
+            let (e, _) = mscv::estimate(
+                &cfg,
+                &policy,
+                &batch,
+                ControlVariate::None,
+                &value,
+                &mut rng,
+                false,
+            )
+            .unwrap();
+            lr.push(&e.g);
+        }
+        let (v, vlr) = (g.var(), lr.var());
+        let ratio = v.iter().sum::<f64>() / vlr.iter().sum::<f64>();
+        let per: Vec<f64> = v.iter().zip(&vlr).map(|(a, b)| a / b).collect();
+        println!(
+            "exact model, k = {k}: total variance ratio MSCV / likelihood ratio = {ratio:.4} \
+             (per parameter {})",
+            per.iter()
+                .map(|x| format!("{x:.3}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+        ratios.push(ratio);
+    }
+    assert!(ratios[0] < 0.5, "k = 2: variance ratio {}", ratios[0]);
+    assert!(ratios[1] < 0.05, "k = H: variance ratio {}", ratios[1]);
+}
+
+#[test]
+fn the_learner_improves_the_expected_return_with_either_algorithm() {
+    use mscv_algo::{Algo, Learner, ValueTrainer};
+    let lq = problem(0.05);
+    let exact = linear_model(lq.a, lq.b, lq.p, lq.q, 0.0);
+    for algo in [Algo::Trpo, Algo::Mscv] {
+        let mut cfg = AlgoConfig::default();
+        cfg.policy.hidden = vec![];
+        cfg.policy.normalize_obs = false;
+        cfg.value.hidden = vec![16];
+        let mut learner = Learner::with_dtype(cfg.clone(), N, M, DType::F64, 3).unwrap();
+        learner.policy().set_flat(&theta0()).unwrap();
+        let mut values = ValueTrainer::new(&cfg, N, DType::F64, 4).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let start = exact_return(&lq, &theta0());
+        let mut accepted = 0;
+        for _ in 0..12 {
+            let theta = learner.policy().flat().unwrap();
+            let mut batch = simulate_with(&lq, &theta, 40, &mut rng);
+            batch.policy_version = learner.version();
+            let stats = learner
+                .update(&batch, &exact, values.value(), algo)
+                .unwrap();
+            assert!(stats.kl <= cfg.trpo.max_kl);
+            accepted += stats.accepted as usize;
+            values.fit_on_policy(&batch).unwrap();
+        }
+        let end = exact_return(&lq, &learner.policy().flat().unwrap());
+        println!(
+            "{algo:?}: exact expected return {start:.3} -> {end:.3}, {accepted}/12 steps accepted"
+        );
+        assert!(
+            end > start + 0.1 * start.abs(),
+            "{algo:?}: {start} -> {end}"
+        );
+    }
+}
