@@ -4,7 +4,8 @@
 //! the file alone.
 //!
 //! ```text
-//! cargo run --release -p mscv-replay --bin transport-bench -- [--segments N] [--latency-segments N] [--rate HZ] [--out PATH]
+//! cargo run --release -p mscv-replay --bin transport-bench -- [--segments N]
+//!     [--latency-segments N] [--rate HZ] [--subscriber-buffer N] [--out PATH]
 //! ```
 
 use std::fmt::Write as _;
@@ -35,6 +36,7 @@ struct Args {
     segments: usize,
     latency_segments: usize,
     rate: f64,
+    buffer: usize,
     out: String,
 }
 
@@ -47,6 +49,7 @@ fn parse_args() -> Result<Args, Error> {
         segments: 20_000,
         latency_segments: 2_000,
         rate: 500.0,
+        buffer: ChannelConfig::new("x").subscriber_buffer,
         out: concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/bench-transport.md").into(),
     };
     let mut it = std::env::args().skip(1);
@@ -60,10 +63,12 @@ fn parse_args() -> Result<Args, Error> {
             "--segments" => args.segments = value()?.parse()?,
             "--latency-segments" => args.latency_segments = value()?.parse()?,
             "--rate" => args.rate = value()?.parse()?,
+            "--subscriber-buffer" => args.buffer = value()?.parse()?,
             "--out" => args.out = value()?,
             "--help" | "-h" => {
                 println!(
-                    "transport-bench [--segments N] [--latency-segments N] [--rate HZ] [--out PATH]"
+                    "transport-bench [--segments N] [--latency-segments N] [--rate HZ] \
+                     [--subscriber-buffer N] [--out PATH]"
                 );
                 std::process::exit(0);
             }
@@ -77,6 +82,7 @@ fn channel(args: &Args) -> ChannelConfig {
     let mut config = ChannelConfig::new(args.run.clone());
     // a prefix of its own: the benchmark neither sees nor cleans anybody else's nodes
     config.resource_prefix = Some(args.prefix.clone());
+    config.subscriber_buffer = args.buffer;
     config
 }
 
@@ -187,6 +193,8 @@ fn spawn_publisher(
             &segments.to_string(),
             "--rate",
             &args.rate.to_string(),
+            "--subscriber-buffer",
+            &args.buffer.to_string(),
         ])
         .stdout(Stdio::piped())
         .spawn()?)
@@ -315,6 +323,38 @@ fn read_first(path: &str, key: &str) -> Option<String> {
         .map(|(_, v)| v.trim().to_string())
 }
 
+/// (busy, steal, total) jiffies over all CPUs, from the first line of /proc/stat.
+fn cpu_jiffies() -> Option<(u64, u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let v: Vec<u64> = stat
+        .lines()
+        .next()?
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    // user nice system idle iowait irq softirq steal ...
+    let total: u64 = v.iter().take(8).sum();
+    let idle = v.get(3)? + v.get(4)?;
+    let steal = *v.get(7)?;
+    Some((total - idle - steal, steal, total))
+}
+
+/// How busy the machine was while the benchmark ran, all processes together.
+fn cpu_during(before: Option<(u64, u64, u64)>) -> String {
+    match (before, cpu_jiffies()) {
+        (Some((b0, s0, t0)), Some((b1, s1, t1))) if t1 > t0 => {
+            let total = (t1 - t0) as f64;
+            format!(
+                "CPU during the run (all processes): {:.0} % busy, {:.0} % stolen by the hypervisor",
+                100.0 * (b1 - b0) as f64 / total,
+                100.0 * (s1 - s0) as f64 / total
+            )
+        }
+        _ => "CPU during the run: unknown".into(),
+    }
+}
+
 fn machine() -> String {
     let cpu = read_first("/proc/cpuinfo", "model name").unwrap_or_else(|| "unknown cpu".into());
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
@@ -332,25 +372,33 @@ fn machine() -> String {
     format!("{cpu}, {cores} cores, {mem} RAM, Linux {kernel}; load average before the run {load}")
 }
 
-fn report(args: &Args, machine: &str, t: &[(&str, Throughput)], l: &[(&str, Latency)]) -> String {
+fn report(
+    args: &Args,
+    machine: &str,
+    cpu: &str,
+    t: &[(&str, Throughput)],
+    l: &[(&str, Latency)],
+) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "{BEGIN}");
     let _ = writeln!(
         s,
         "## Shared memory (iceoryx2 0.10.0)\n\n\
          Written by the benchmark itself; edit outside the markers.\n\n\
-         - command: `cargo run --release -p mscv-replay --bin transport-bench -- --segments {} --latency-segments {} --rate {}`\n\
+         - command: `cargo run --release -p mscv-replay --bin transport-bench -- --segments {} --latency-segments {} --rate {} --subscriber-buffer {}`\n\
          - machine: {machine}\n\
+         - {cpu}\n\
          - segment: {STEPS} steps, obs {OBS}, act {ACT}: {} bytes (72-byte header + {} `f32`)\n\
          - two processes: the publisher (actor side) is this binary started again and copies a \
          `Segment` into shared memory per `send`; the subscriber (replay side) reads each sample \
          in place, or decodes it into an owned `Segment` (`from_payload`, which validates it), \
          or also inserts it into a `Replay`\n\
-         - the load average shows how busy the machine was: on a loaded 2-core machine the \
+         - the load average and CPU use show how busy the machine was: on a loaded machine the \
          tails measure the scheduler more than the transport\n",
         args.segments,
         args.latency_segments,
         args.rate,
+        args.buffer,
         segment_bytes(),
         Segment::payload_len_for(STEPS, OBS, ACT),
     );
@@ -427,6 +475,7 @@ fn main() -> Result<(), Error> {
     }
     let machine = machine();
     println!("machine: {machine}");
+    let before = cpu_jiffies();
     let mut t = Vec::new();
     for (name, sink) in [
         ("read in place (`receive_with`)", Sink::ReadInPlace),
@@ -453,7 +502,9 @@ fn main() -> Result<(), Error> {
         l.push((name, r));
     }
     remove_prefix_counter(&args.prefix);
-    write_report(&args.out, &report(&args, &machine, &t, &l))?;
+    let cpu = cpu_during(before);
+    println!("{cpu}");
+    write_report(&args.out, &report(&args, &machine, &cpu, &t, &l))?;
     let out =
         std::fs::canonicalize(&args.out).map_or(args.out.clone(), |p| p.display().to_string());
     println!("wrote {out}");
