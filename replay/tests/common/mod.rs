@@ -1,4 +1,4 @@
-//! Helpers shared by the shared-memory tests: unique names, deterministic segments, leftovers.
+//! What the shared-memory tests share: unique names, deterministic segments, leftover checks.
 
 #![allow(dead_code)]
 
