@@ -106,6 +106,11 @@ pub struct ValueConfig {
     /// The value net keeps its own running observation statistics (see `normalizer`).
     pub normalize_obs: bool,
     pub obs_clip: f64,
+    /// Fit the net on targets normalized by their running mean and std, V = std * net +
+    /// mean, rescaling the last layer whenever the statistics move so that V is unchanged
+    /// (PopArt, van Hasselt et al. 2016). The paper is silent; without it Adam at lr 1e-3
+    /// needs thousands of steps to reach returns in the hundreds (Hopper, gamma 0.995).
+    pub normalize_returns: bool,
     /// Adam for both fits. lr 1e-3 as sb3's TRPO critic.
     pub adam: AdamConfig,
     /// Off-policy fit (Algorithm 2): importance weights are truncated at `w_max`.
@@ -129,6 +134,7 @@ impl Default for ValueConfig {
             activation: Activation::Tanh,
             normalize_obs: true,
             obs_clip: 10.0,
+            normalize_returns: true,
             adam: AdamConfig::default(),
             w_max: 5.0,
             polyak: 0.995,

@@ -21,8 +21,8 @@ pub fn windows_from_batch(batch: &Batch, k: usize) -> WindowBatch {
         act_dim: m,
         ..WindowBatch::default()
     };
-    for t in 0..batch.len() {
-        if left[t] < k {
+    for (t, &l) in left.iter().enumerate() {
+        if l < k {
             continue;
         }
         for j in 0..k {

@@ -346,7 +346,7 @@ impl Learner {
     /// Resumes from [`Learner::checkpoint_bytes`] with the hyperparameters of `cfg`.
     pub fn from_checkpoint(cfg: AlgoConfig, bytes: &[u8], dtype: DType) -> Result<Self> {
         cfg.validate()?;
-        let (snap, rng) = snapshot::decode_learner(bytes)?;
+        let (snap, rng) = snapshot::decode_learner(bytes, &cfg)?;
         Ok(Learner {
             cfg,
             policy: GaussianPolicy::from_snapshot(&snap, dtype)?,

@@ -371,7 +371,8 @@ impl Imagination {
                 )
             };
             out.rewards.push(r.squeeze(1)?);
-            out.values.push(v.squeeze(1)?);
+            out.values
+                .push(v.squeeze(1)?.affine(self.value.scale, self.value.shift)?);
             let mut pc = None;
             if j + 1 < k {
                 // a'_{t+j+1} = mu_old(s') + exp(log_std_old) eps_{t+j+1}: constant in theta,
@@ -447,8 +448,8 @@ impl Imagination {
         for j in (0..k).rev() {
             let st = &ro.steps[j];
             let (cr, cv) = &coef[j];
-            // V(s'_{j+1}) with weight cv_j
-            let g_v = cv.affine(weight, 0.0)?.unsqueeze(1)?;
+            // V(s'_{j+1}) = scale * net + shift with weight cv_j
+            let g_v = cv.affine(weight * self.value.scale, 0.0)?.unsqueeze(1)?;
             let g_vn = scale_by(&self.value.params.backward_input(&st.v, &g_v)?, &st.v_norm)?;
             // r'_j = R(norm s'_j, a'_j, norm s'_{j+1}) with weight cr_j
             let g_r = cr.affine(weight, 0.0)?.unsqueeze(1)?;

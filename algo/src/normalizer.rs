@@ -90,7 +90,7 @@ impl RunningNorm {
     /// Folds in `rows` (row-major, `dim` per row). A no-op when disabled.
     pub fn update(&mut self, rows: &[f32]) -> Result<()> {
         let d = self.dim();
-        if rows.len() % d != 0 {
+        if !rows.len().is_multiple_of(d) {
             return Err(AlgoError::BadShape {
                 what: "normalizer rows",
                 got: rows.len(),

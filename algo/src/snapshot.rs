@@ -314,6 +314,24 @@ impl Archive {
     }
 }
 
+/// A restored network must have the shape the configuration asks for.
+fn check_hidden(
+    w: &MlpWeights,
+    hidden: &[usize],
+    activation: Activation,
+    what: &str,
+) -> Result<()> {
+    let got = &w.sizes[1..w.sizes.len() - 1];
+    if got != hidden || (w.sizes.len() > 2 && w.activation != activation) {
+        return Err(mismatch(format!(
+            "{what} has hidden {got:?} {}, the config asks for {hidden:?} {}",
+            w.activation.name(),
+            activation.name()
+        )));
+    }
+    Ok(())
+}
+
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
     // write then rename, so a reader never sees half a file
     let tmp = path.with_extension("tmp");
@@ -366,6 +384,7 @@ fn value_into(a: &mut Archive, s: &ValueSnapshot) {
     a.put_mlp("net", &s.net);
     a.put_mlp("target", &s.target);
     a.put_norm("obs_norm", &s.obs_norm);
+    a.put_norm("ret_norm", &s.ret_norm);
 }
 
 fn value_from(a: &Archive) -> Result<ValueSnapshot> {
@@ -374,6 +393,7 @@ fn value_from(a: &Archive) -> Result<ValueSnapshot> {
         version: a.parse("version")?,
         target: a.mlp("target")?,
         obs_norm: a.norm("obs_norm", net.input_dim())?,
+        ret_norm: a.norm("ret_norm", 1)?,
         net,
     };
     s.check()?;
@@ -456,6 +476,12 @@ impl ValueTrainer {
     pub fn from_checkpoint(cfg: &AlgoConfig, bytes: &[u8], dtype: DType) -> Result<Self> {
         let a = Archive::decode(bytes, "value-trainer")?;
         let snap = value_from(&a)?;
+        check_hidden(
+            &snap.net,
+            &cfg.value.hidden,
+            cfg.value.activation,
+            "value net",
+        )?;
         let mut t = ValueTrainer::from_value(cfg, ValueFunction::from_snapshot(&snap, dtype)?, 0)?;
         t.updates = snap.version;
         let (_, adam, rng) = t.parts_mut();
@@ -487,6 +513,18 @@ impl ModelTrainer {
     pub fn from_checkpoint(cfg: &AlgoConfig, bytes: &[u8], dtype: DType) -> Result<Self> {
         let a = Archive::decode(bytes, "model-trainer")?;
         let snap = model_from(&a)?;
+        check_hidden(
+            &snap.delta,
+            &cfg.model.hidden,
+            cfg.model.activation,
+            "model delta net",
+        )?;
+        check_hidden(
+            &snap.reward,
+            &cfg.model.hidden,
+            cfg.model.activation,
+            "model reward head",
+        )?;
         let mut t = ModelTrainer::from_model(cfg, DynamicsModel::from_snapshot(&snap, dtype)?, 0)?;
         t.updates = snap.version;
         let (_, adam, rng) = t.parts_mut();
@@ -512,9 +550,19 @@ pub(crate) fn encode_learner(policy: &PolicySnapshot, rng: &ChaCha8Rng) -> Vec<u
     a.encode()
 }
 
-pub(crate) fn decode_learner(bytes: &[u8]) -> Result<(PolicySnapshot, ChaCha8Rng)> {
+pub(crate) fn decode_learner(
+    bytes: &[u8],
+    cfg: &AlgoConfig,
+) -> Result<(PolicySnapshot, ChaCha8Rng)> {
     let a = Archive::decode(bytes, "learner")?;
-    Ok((policy_from(&a)?, a.rng()?))
+    let snap = policy_from(&a)?;
+    check_hidden(
+        &snap.mu,
+        &cfg.policy.hidden,
+        cfg.policy.activation,
+        "policy",
+    )?;
+    Ok((snap, a.rng()?))
 }
 
 pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::adam::Adam;
 use crate::config::{AlgoConfig, ValueConfig};
-use crate::error::{AlgoError, Result, ensure_finite};
+use crate::error::{AlgoError, Result, ensure_all_finite, ensure_finite};
 use crate::gae;
 use crate::nets::{DEVICE, Mlp, MlpParams, MlpWeights};
 use crate::normalizer::{FrozenNorm, RunningNorm};
@@ -27,6 +27,8 @@ pub struct ValueFunction {
     target: Mlp,
     /// The value net's own observation statistics (see `normalizer`).
     pub obs_norm: RunningNorm,
+    /// Running statistics of the fit's targets: V = std * net + mean (`normalize_returns`).
+    pub ret_norm: RunningNorm,
 }
 
 /// A value net frozen for use inside a graph: constant psi, differentiable in s.
@@ -34,12 +36,18 @@ pub struct ValueFunction {
 pub struct FrozenValue {
     pub norm: FrozenNorm,
     pub params: MlpParams,
+    /// V = scale * net + shift (the target statistics).
+    pub scale: f64,
+    pub shift: f64,
 }
 
 impl FrozenValue {
     /// V(s) for raw states `[N, n]`, shape `[N]`.
     pub fn forward(&self, s: &Tensor) -> candle_core::Result<Tensor> {
-        self.params.forward(&self.norm.normalize(s)?)?.squeeze(1)
+        self.params
+            .forward(&self.norm.normalize(s)?)?
+            .squeeze(1)?
+            .affine(self.scale, self.shift)
     }
 }
 
@@ -59,7 +67,37 @@ impl ValueFunction {
             net,
             target,
             obs_norm: RunningNorm::new(obs_dim, cfg.normalize_obs, cfg.obs_clip),
+            ret_norm: RunningNorm::new(1, cfg.normalize_returns, f64::MAX),
         })
+    }
+
+    /// (scale, shift) of the output: V = scale * net + shift.
+    pub fn output_affine(&self) -> (f64, f64) {
+        if self.ret_norm.enabled {
+            (self.ret_norm.std()[0], self.ret_norm.mean()[0])
+        } else {
+            (1.0, 0.0)
+        }
+    }
+
+    /// Folds targets into the return statistics and rescales the last layer of net and target
+    /// so that V(s) is unchanged (PopArt, van Hasselt et al. 2016, "preserving outputs"):
+    /// W' = W s / s', b' = (s b + m - m') / s'.
+    fn observe_targets(&mut self, y: &[f64]) -> Result<()> {
+        if !self.ret_norm.enabled {
+            return Ok(());
+        }
+        let (s0, m0) = self.output_affine();
+        let ys: Vec<f32> = y.iter().map(|&v| v as f32).collect();
+        self.ret_norm.update(&ys)?;
+        let (s1, m1) = self.output_affine();
+        for net in [&self.net, &self.target] {
+            let vars = net.vars();
+            let (w, b) = (&vars[vars.len() - 2], &vars[vars.len() - 1]);
+            w.set(&w.as_tensor().affine(s0 / s1, 0.0)?)?;
+            b.set(&b.as_tensor().affine(s0 / s1, (m0 - m1) / s1)?)?;
+        }
+        Ok(())
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -77,24 +115,30 @@ impl ValueFunction {
 
     /// psi frozen (constants), with the current statistics.
     pub fn frozen(&self) -> Result<FrozenValue> {
+        let (scale, shift) = self.output_affine();
         Ok(FrozenValue {
             norm: self.obs_norm.frozen(self.dtype())?,
             params: self.net.detached()?,
+            scale,
+            shift,
         })
     }
 
     /// psi' frozen.
     pub fn frozen_target(&self) -> Result<FrozenValue> {
+        let (scale, shift) = self.output_affine();
         Ok(FrozenValue {
             norm: self.obs_norm.frozen(self.dtype())?,
             params: self.target.detached()?,
+            scale,
+            shift,
         })
     }
 
     /// V_psi of raw observations (`rows * obs_dim` values), on the host.
     pub fn predict(&self, obs: &[f32]) -> Result<Vec<f32>> {
         let n = self.obs_dim();
-        if obs.len() % n != 0 {
+        if !obs.len().is_multiple_of(n) {
             return Err(AlgoError::BadShape {
                 what: "value observations",
                 got: obs.len(),
@@ -128,6 +172,7 @@ impl ValueFunction {
             net: self.net.to_weights()?,
             target: self.target.to_weights()?,
             obs_norm: self.obs_norm.clone(),
+            ret_norm: self.ret_norm.clone(),
         })
     }
 
@@ -137,6 +182,7 @@ impl ValueFunction {
             net: Mlp::from_weights(&s.net, dtype)?,
             target: Mlp::from_weights(&s.target, dtype)?,
             obs_norm: s.obs_norm.clone(),
+            ret_norm: s.ret_norm.clone(),
         })
     }
 }
@@ -149,6 +195,7 @@ pub struct ValueSnapshot {
     pub net: MlpWeights,
     pub target: MlpWeights,
     pub obs_norm: RunningNorm,
+    pub ret_norm: RunningNorm,
 }
 
 impl ValueSnapshot {
@@ -158,6 +205,7 @@ impl ValueSnapshot {
         if self.net.sizes != self.target.sizes
             || self.net.output_dim() != 1
             || self.obs_norm.dim() != self.net.input_dim()
+            || self.ret_norm.dim() != 1
         {
             return Err(AlgoError::SnapshotMismatch(
                 "value net, target and normalizer disagree".into(),
@@ -170,7 +218,8 @@ impl ValueSnapshot {
 /// What one value fit did.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ValueStats {
-    /// The (weighted) loss before the step, mean over steps for a multi-step fit.
+    /// The (weighted) loss before the step in the targets' units, mean over steps for a
+    /// multi-step fit.
     pub loss: f64,
     /// Adam steps taken.
     pub steps: usize,
@@ -241,10 +290,18 @@ impl ValueTrainer {
         policy: &GaussianPolicy,
     ) -> Result<ValueStats> {
         check_transitions(batch, self.value.obs_dim(), policy)?;
-        let saved = self.value.obs_norm.clone();
+        let saved = (
+            self.value.obs_norm.clone(),
+            self.value.ret_norm.clone(),
+            self.value.net.deep_clone()?,
+            self.value.target.deep_clone()?,
+        );
         let out = self.off_policy_step(batch, policy);
         if out.is_err() {
-            self.value.obs_norm = saved;
+            self.value.obs_norm = saved.0;
+            self.value.ret_norm = saved.1;
+            self.value.net.assign(&saved.2)?;
+            self.value.target.assign(&saved.3)?;
         }
         out
     }
@@ -293,6 +350,11 @@ impl ValueTrainer {
                 batch.rewards[i] as f64 + self.gamma * cont * v_next[i]
             })
             .collect();
+        ensure_all_finite("value targets", &y)?;
+        // the net is fitted in the units of the target statistics
+        self.value.observe_targets(&y)?;
+        let (scale, shift) = self.value.output_affine();
+        let y: Vec<f64> = y.iter().map(|v| (v - shift) / scale).collect();
         let y = Tensor::from_vec(y, b, &DEVICE)?.to_dtype(dtype)?;
         let w = Tensor::from_vec(w, b, &DEVICE)?.to_dtype(dtype)?;
 
@@ -325,22 +387,30 @@ impl ValueTrainer {
     pub fn fit_on_policy(&mut self, batch: &Batch) -> Result<ValueStats> {
         let saved = (
             self.value.net.deep_clone()?,
+            self.value.target.deep_clone()?,
             self.value.obs_norm.clone(),
+            self.value.ret_norm.clone(),
             self.adam.clone(),
         );
         let out = self.on_policy_fit(batch);
         if out.is_err() {
             self.value.net.assign(&saved.0)?;
-            self.value.obs_norm = saved.1;
-            self.adam = saved.2;
+            self.value.target.assign(&saved.1)?;
+            self.value.obs_norm = saved.2;
+            self.value.ret_norm = saved.3;
+            self.adam = saved.4;
         }
         out
     }
 
     fn on_policy_fit(&mut self, batch: &Batch) -> Result<ValueStats> {
         let returns = gae::lambda_returns(batch, &self.value, self.gamma, self.gae_lambda)?;
+        ensure_all_finite("value targets", &returns)?;
         let (nb, n) = (batch.len(), batch.obs_dim);
         self.value.obs_norm.update(&batch.obs)?;
+        self.value.observe_targets(&returns)?;
+        let (scale, shift) = self.value.output_affine();
+        let returns: Vec<f64> = returns.iter().map(|v| (v - shift) / scale).collect();
         let dtype = self.value.dtype();
         let norm = self.value.obs_norm.frozen(dtype)?;
         let obs =
@@ -367,7 +437,7 @@ impl ValueTrainer {
         self.value.target.assign(&self.value.net)?;
         self.updates += 1;
         Ok(ValueStats {
-            loss: total / steps.max(1) as f64,
+            loss: scale * scale * total / steps.max(1) as f64,
             steps,
             ..ValueStats::default()
         })

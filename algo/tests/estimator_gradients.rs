@@ -1,6 +1,11 @@
 //! G1, G2 and the surrogate's gradient against finite differences of plain f64
 //! re-implementations (tests/common), on tiny nets with every kind of trajectory end.
 
+// tests tweak a few fields of the default config, which reads better than struct updates
+#![allow(clippy::field_reassign_with_default)]
+// matrix algebra written with indices, as in the formulas
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use candle_core::DType;
@@ -58,6 +63,8 @@ fn setup(k: usize) -> Setup {
     cfg.value.hidden = vec![4];
     let mut value = ValueFunction::new(&cfg.value, n, DType::F64, &mut rng).unwrap();
     value.obs_norm.update(&stats).unwrap();
+    // a non-trivial output scale
+    value.ret_norm.update(&[3.0, -1.0, 7.5]).unwrap();
     // a termination, a truncation, a cut, and a one-step trajectory
     let batch = mixed_batch(&policy, &[(4, true), (3, false), (1, true), (2, false)], 5);
     Setup {

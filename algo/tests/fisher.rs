@@ -1,5 +1,10 @@
 //! The analytic Fisher-vector product against a finite-difference Hessian of the mean KL.
 
+// tests tweak a few fields of the default config, which reads better than struct updates
+#![allow(clippy::field_reassign_with_default)]
+// matrix algebra written with indices, as in the formulas
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use candle_core::{DType, Tensor};

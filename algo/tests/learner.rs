@@ -1,5 +1,8 @@
 //! The TRPO step's guarantees and the learner's refusals.
 
+// tests tweak a few fields of the default config, which reads better than struct updates
+#![allow(clippy::field_reassign_with_default)]
+
 use candle_core::DType;
 use mscv_algo::data::synthetic_batch;
 use mscv_algo::{

@@ -7,6 +7,11 @@
 //! differences of that exact expectation. Since the estimator averages over the N = E * H steps
 //! of a batch, E[g] = grad J / H. The same problem checks that the learner actually learns.
 
+// tests tweak a few fields of the default config, which reads better than struct updates
+#![allow(clippy::field_reassign_with_default)]
+// matrix algebra written with indices, as in the formulas
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use candle_core::DType;

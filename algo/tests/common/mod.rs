@@ -1,6 +1,6 @@
 //! Plain f64 re-implementations of the networks, written from ALGORITHM.md and independent
 //! of the candle graphs they check, plus small builders shared by the tests.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::needless_range_loop)]
 
 use candle_core::DType;
 use mscv_algo::model::DynamicsModel;
@@ -200,17 +200,22 @@ impl PlainModel {
 pub struct PlainValue {
     pub net: PlainMlp,
     pub norm: PlainNorm,
+    pub scale: f64,
+    pub shift: f64,
 }
 
 impl PlainValue {
     pub fn new(v: &ValueFunction) -> Self {
+        let (scale, shift) = v.output_affine();
         PlainValue {
             net: PlainMlp::from_mlp(v.net()),
             norm: PlainNorm::new(&v.obs_norm),
+            scale,
+            shift,
         }
     }
     pub fn v(&self, s: &[f64]) -> f64 {
-        self.net.forward(&self.norm.apply(s))[0]
+        self.net.forward(&self.norm.apply(s))[0] * self.scale + self.shift
     }
 }
 
@@ -220,6 +225,7 @@ pub fn row(v: &[f32], t: usize, d: usize) -> Vec<f64> {
 
 /// Q-bar^(k)_t straight from ALGORITHM.md step 2: the first action from `first`, every
 /// later one from `later`, with the batch's recorded eps.
+#[allow(clippy::too_many_arguments)]
 pub fn qbar_reference(
     b: &Batch,
     t: usize,
