@@ -1,0 +1,398 @@
+//! The model trainer's configuration: one struct, defaults in code, loadable from a TOML file,
+//! overridable by flags ([`Args`]), validated once at start and logged resolved.
+//!
+//! The top-level `env` and `seed` keys and the `[algorithm]` table have the learner's names and
+//! shape, so the same `[algorithm]` table (and the same `env`) configures both processes.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use mscv_algo::{AlgoConfig, AlgoError};
+use serde::{Deserialize, Serialize};
+
+use crate::error::Error;
+
+/// Where the model trainer serves `ModelService` by default (the learner is on 50051, replay on
+/// 50052).
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:50053";
+
+/// Everything the model trainer process is told.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Where `ModelService` listens. `main` binds it; [`crate::run`] takes the bound listener.
+    pub listen: SocketAddr,
+    /// The learner's `PolicyService`, `host:port` or an `http://` URI.
+    pub learner: String,
+    /// The replay's `ReplayService`.
+    pub replay: String,
+    /// Bearer token. When set, `PublishModel` requires it, and it is sent on every call to the
+    /// learner and replay. Never logged; prefer the `MSCV_TOKEN` environment variable to a file.
+    #[serde(skip_serializing)]
+    pub token: Option<String>,
+    /// Gymnasium id of the task, e.g. "Hopper-v5": gives the dimensions unless `obs_dim` and
+    /// `act_dim` are set, and must match the `env_id` of the learner's policies.
+    pub env: String,
+    /// Observation size, overriding the one `env` implies (set both or neither).
+    pub obs_dim: Option<usize>,
+    /// Action size, overriding the one `env` implies.
+    pub act_dim: Option<usize>,
+    /// Seeds network initialisation and every sampling request.
+    pub seed: u64,
+    /// Fit the off-policy value function (ALGORITHM.md, "Value function"). MSCV needs it; with
+    /// `false` only the model is trained and snapshots carry empty `value` bytes.
+    pub train_value: bool,
+    /// The update gate: updates needed after policy version v arrives before a snapshot counts
+    /// as trained for batch v. A snapshot is published the moment the gate opens.
+    pub min_updates_per_batch: u64,
+    /// Publish a snapshot at least every this many updates (once pretraining is done).
+    pub publish_every: u64,
+    /// Steps replay must hold before training starts.
+    pub min_replay_steps: u64,
+    /// Sampled batches kept ready per kind (windows, transitions), so the training thread
+    /// rarely waits on the network.
+    pub prefetch: usize,
+    /// Published snapshots kept for `GetModel` by version.
+    pub retain_snapshots: usize,
+    /// Where checkpoints go, and are resumed from when present. `None`: no checkpoints.
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Checkpoint every this many updates (and always at shutdown); 0: only at shutdown.
+    pub checkpoint_every: u64,
+    /// Seconds between progress logs.
+    pub log_every_secs: f64,
+    /// The algorithm's hyperparameters, the learner's `[algorithm]` table. Read here: `gamma`,
+    /// `model` (networks, K = `window`, `minibatch`, Adam, `pretrain_steps`) and `value`
+    /// (network, `minibatch`, Adam, `w_max`, `polyak`).
+    pub algorithm: AlgoConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            listen: DEFAULT_LISTEN.parse().expect("the default address parses"),
+            learner: "127.0.0.1:50051".into(),
+            replay: "127.0.0.1:50052".into(),
+            token: None,
+            env: "Hopper-v5".into(),
+            obs_dim: None,
+            act_dim: None,
+            seed: 0,
+            train_value: true,
+            min_updates_per_batch: 100,
+            publish_every: 100,
+            // one on-policy batch of the paper (section 6): pretraining sees a full batch of
+            // the initial policy
+            min_replay_steps: 5000,
+            prefetch: 4,
+            retain_snapshots: 8,
+            checkpoint_dir: None,
+            checkpoint_every: 1000,
+            log_every_secs: 10.0,
+            algorithm: AlgoConfig::default(),
+        }
+    }
+}
+
+/// Observation and action sizes of the v5 tasks with their default options. The same table as
+/// `mscv_envs::EnvId::{obs_dim, act_dim}` (a test checks), kept here so that the model trainer
+/// does not link MuJoCo.
+const ENV_DIMS: &[(&str, usize, usize)] = &[
+    ("Hopper-v5", 11, 3),
+    ("Walker2d-v5", 17, 6),
+    ("Swimmer-v5", 8, 2),
+    ("Reacher-v5", 10, 2),
+    ("HalfCheetah-v5", 17, 6),
+    ("Ant-v5", 105, 8),
+];
+
+/// `(obs_dim, act_dim)` of a known task.
+pub fn env_dims(env: &str) -> Option<(usize, usize)> {
+    ENV_DIMS
+        .iter()
+        .find(|(id, _, _)| *id == env)
+        .map(|&(_, n, m)| (n, m))
+}
+
+fn algo_field(e: AlgoError) -> Error {
+    match e {
+        AlgoError::InvalidConfig { field, reason } => {
+            Error::config(format!("algorithm.{field}"), reason)
+        }
+        other => Error::config("algorithm", other.to_string()),
+    }
+}
+
+impl Config {
+    /// Reads a TOML file; a missing key takes its default, an unknown or mistyped key is an
+    /// error that names it.
+    pub fn from_toml_file(path: &Path) -> Result<Self, Error> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::ReadConfig {
+            path: path.into(),
+            source,
+        })?;
+        toml::from_str(&text).map_err(|e| Error::ParseConfig {
+            path: path.into(),
+            message: e.to_string(),
+        })
+    }
+
+    /// `(obs_dim, act_dim)`: the explicit pair, or the one `env` implies.
+    pub fn dims(&self) -> Result<(usize, usize), Error> {
+        match (self.obs_dim, self.act_dim) {
+            (Some(n), Some(m)) => Ok((n, m)),
+            (None, None) => env_dims(&self.env).ok_or_else(|| {
+                let known: Vec<&str> = ENV_DIMS.iter().map(|e| e.0).collect();
+                Error::config(
+                    "env",
+                    format!(
+                        "unknown task {:?} (known: {}); set obs_dim and act_dim for others",
+                        self.env,
+                        known.join(", ")
+                    ),
+                )
+            }),
+            _ => Err(Error::config(
+                if self.obs_dim.is_none() {
+                    "obs_dim"
+                } else {
+                    "act_dim"
+                },
+                "set both obs_dim and act_dim, or neither",
+            )),
+        }
+    }
+
+    /// Checks every field once, naming the first bad one.
+    pub fn validate(&self) -> Result<(), Error> {
+        let (n, m) = self.dims()?;
+        if n == 0 || m == 0 {
+            return Err(Error::config("obs_dim", "dimensions must be positive"));
+        }
+        for (field, addr) in [("learner", &self.learner), ("replay", &self.replay)] {
+            if addr.trim().is_empty() {
+                return Err(Error::config(field, "must be an address"));
+            }
+        }
+        if let Some(t) = &self.token {
+            mscv_proto::BearerToken::new(Some(t))
+                .map_err(|e| Error::config("token", e.to_string()))?;
+        }
+        let positive = [
+            ("publish_every", self.publish_every),
+            ("prefetch", self.prefetch as u64),
+            ("retain_snapshots", self.retain_snapshots as u64),
+        ];
+        for (field, value) in positive {
+            if value == 0 {
+                return Err(Error::config(field, "must be positive"));
+            }
+        }
+        if !(self.log_every_secs.is_finite() && self.log_every_secs > 0.0) {
+            return Err(Error::config("log_every_secs", "must be positive"));
+        }
+        let model = &self.algorithm.model;
+        let value = &self.algorithm.value;
+        // sizes travel as u32 in the sampling requests
+        for (field, v) in [
+            ("algorithm.model.window", model.window),
+            ("algorithm.model.minibatch", model.minibatch),
+            ("algorithm.value.minibatch", value.minibatch),
+        ] {
+            if v > u32::MAX as usize {
+                return Err(Error::config(field, "too large"));
+            }
+        }
+        self.algorithm.validate().map_err(algo_field)
+    }
+
+    /// The config as logged: everything but the token, which shows only as set or not.
+    pub fn to_log_string(&self) -> String {
+        serde_json::to_string(self).unwrap_or_else(|e| format!("unprintable config: {e}"))
+    }
+}
+
+/// The command line. Every flag overrides the matching key of the `--config` file.
+#[derive(Debug, Default, Clone, clap::Parser)]
+#[command(
+    name = "model-trainer",
+    about = "Fits the dynamics model and the off-policy value function from replay and serves their snapshots."
+)]
+pub struct Args {
+    /// TOML file with any of the config keys (see `Config`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Address to serve ModelService on.
+    #[arg(long)]
+    pub listen: Option<SocketAddr>,
+    /// The learner's PolicyService address.
+    #[arg(long)]
+    pub learner: Option<String>,
+    /// The replay's ReplayService address.
+    #[arg(long)]
+    pub replay: Option<String>,
+    /// Bearer token for PublishModel and for calls to learner and replay.
+    #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Gymnasium id of the task, e.g. Hopper-v5.
+    #[arg(long)]
+    pub env: Option<String>,
+    #[arg(long)]
+    pub obs_dim: Option<usize>,
+    #[arg(long)]
+    pub act_dim: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Fit the off-policy value function: true or false.
+    #[arg(long, action = clap::ArgAction::Set, value_name = "BOOL")]
+    pub train_value: Option<bool>,
+    #[arg(long)]
+    pub min_updates_per_batch: Option<u64>,
+    #[arg(long)]
+    pub publish_every: Option<u64>,
+    #[arg(long)]
+    pub min_replay_steps: Option<u64>,
+    /// Model pretraining steps (algorithm.model.pretrain_steps).
+    #[arg(long)]
+    pub pretrain_steps: Option<usize>,
+    #[arg(long)]
+    pub checkpoint_dir: Option<PathBuf>,
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    #[arg(long)]
+    pub log_every_secs: Option<f64>,
+}
+
+impl Args {
+    /// The file's config (or the defaults) with every given flag applied, validated.
+    pub fn resolve(&self) -> Result<Config, Error> {
+        let mut c = match &self.config {
+            Some(path) => Config::from_toml_file(path)?,
+            None => Config::default(),
+        };
+        macro_rules! set {
+            ($($flag:ident => $field:expr),* $(,)?) => {
+                $(if let Some(v) = &self.$flag { $field = v.clone(); })*
+            };
+        }
+        set! {
+            listen => c.listen,
+            learner => c.learner,
+            replay => c.replay,
+            seed => c.seed,
+            env => c.env,
+            train_value => c.train_value,
+            min_updates_per_batch => c.min_updates_per_batch,
+            publish_every => c.publish_every,
+            min_replay_steps => c.min_replay_steps,
+            pretrain_steps => c.algorithm.model.pretrain_steps,
+            checkpoint_every => c.checkpoint_every,
+            log_every_secs => c.log_every_secs,
+        }
+        if self.token.is_some() {
+            c.token = self.token.clone();
+        }
+        if self.obs_dim.is_some() {
+            c.obs_dim = self.obs_dim;
+        }
+        if self.act_dim.is_some() {
+            c.act_dim = self.act_dim;
+        }
+        if self.checkpoint_dir.is_some() {
+            c.checkpoint_dir = self.checkpoint_dir.clone();
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_use_the_loopback_topology() {
+        let c = Config::default();
+        c.validate().unwrap();
+        assert_eq!(c.listen.to_string(), "127.0.0.1:50053");
+        assert_eq!(c.dims().unwrap(), (11, 3));
+    }
+
+    #[test]
+    fn unknown_and_mistyped_keys_name_the_key() {
+        let e = toml::from_str::<Config>("publish_evry = 3")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("publish_evry"), "{e}");
+        let e = toml::from_str::<Config>("[algorithm.model]\nwindoww = 3")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("windoww"), "{e}");
+        let e = toml::from_str::<Config>("min_updates_per_batch = \"many\"")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("min_updates_per_batch"), "{e}");
+    }
+
+    #[test]
+    fn the_learners_algorithm_table_parses() {
+        let c: Config = toml::from_str(
+            "env = \"Walker2d-v5\"\nseed = 3\n[algorithm]\ngamma = 0.99\n[algorithm.model]\nwindow = 2\n",
+        )
+        .unwrap();
+        assert_eq!(c.algorithm.gamma, 0.99);
+        assert_eq!(c.algorithm.model.window, 2);
+        assert_eq!(c.dims().unwrap(), (17, 6));
+    }
+
+    #[test]
+    fn invalid_values_name_the_field() {
+        let field = |c: Config| match c.validate() {
+            Err(Error::Config { field, .. }) => field,
+            other => panic!("{other:?}"),
+        };
+        let mut c = Config::default();
+        c.algorithm.model.window = 0;
+        assert_eq!(field(c), "algorithm.model.window");
+        let c = Config {
+            env: "Hopper-v9".into(),
+            ..Config::default()
+        };
+        assert_eq!(field(c), "env");
+        let c = Config {
+            obs_dim: Some(4),
+            ..Config::default()
+        };
+        assert_eq!(field(c), "act_dim");
+        let c = Config {
+            publish_every: 0,
+            ..Config::default()
+        };
+        assert_eq!(field(c), "publish_every");
+        let c = Config {
+            token: Some("a b".into()),
+            ..Config::default()
+        };
+        assert_eq!(field(c), "token");
+    }
+
+    #[test]
+    fn explicit_dims_override_the_env_table() {
+        let c = Config {
+            env: "MyTask-v0".into(),
+            obs_dim: Some(4),
+            act_dim: Some(1),
+            ..Config::default()
+        };
+        c.validate().unwrap();
+        assert_eq!(c.dims().unwrap(), (4, 1));
+    }
+
+    #[test]
+    fn the_token_is_never_logged() {
+        let c = Config {
+            token: Some("s3cret".into()),
+            ..Config::default()
+        };
+        assert!(!c.to_log_string().contains("s3cret"));
+    }
+}

@@ -1,0 +1,18 @@
+//! `model-trainer`: parses flags, sets up logging, binds the listener and calls
+//! [`mscv_model_trainer::run`] until SIGINT or SIGTERM.
+
+use clap::Parser;
+use mscv_model_trainer::{Args, run, shutdown_signal};
+use tracing_subscriber::EnvFilter;
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
+    let config = args.resolve()?;
+    let listener = mscv_proto::bind(Some(config.listen.ip()), config.listen.port()).await?;
+    run(config, listener, shutdown_signal()).await?;
+    Ok(())
+}

@@ -1,0 +1,311 @@
+//! `ModelService`: the published snapshots, and the rpcs that read and add them.
+//!
+//! [`SnapshotStore`] holds the newest snapshot in a `watch` channel (every watcher reads the
+//! newest; a slow one skips versions) and the last few in a ring for `GetModel` by version.
+//! Versions are assigned under one lock, so they only grow, whoever publishes.
+
+use std::collections::VecDeque;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use mscv_algo::model::ModelSnapshot as ModelWeights;
+use mscv_algo::value::ValueSnapshot as ValueWeights;
+use mscv_proto::Error as WireError;
+use mscv_proto::v1::model_service_server::ModelService;
+use mscv_proto::v1::{
+    GetModelRequest, ModelSnapshot, PublishModelRequest, PublishModelResponse, WatchModelRequest,
+};
+use tokio::sync::{mpsc, watch};
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+use tracing::{debug, info};
+
+/// The published snapshots.
+#[derive(Debug)]
+pub struct SnapshotStore {
+    obs_dim: usize,
+    act_dim: usize,
+    retain: usize,
+    inner: Mutex<Inner>,
+    newest: watch::Sender<Option<ModelSnapshot>>,
+}
+
+#[derive(Debug)]
+struct Inner {
+    /// Oldest first, at most `retain`.
+    retained: VecDeque<ModelSnapshot>,
+    /// The newest version published, by this process or (restored from the checkpoint state)
+    /// by an earlier run; the next one is greater.
+    newest_version: u64,
+}
+
+impl SnapshotStore {
+    /// An empty store whose first publication gets version `floor + 1`.
+    pub fn new(obs_dim: usize, act_dim: usize, retain: usize, floor: u64) -> Self {
+        SnapshotStore {
+            obs_dim,
+            act_dim,
+            retain: retain.max(1),
+            inner: Mutex::new(Inner {
+                retained: VecDeque::new(),
+                newest_version: floor,
+            }),
+            newest: watch::channel(None).0,
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Inner> {
+        // a panic while holding the lock leaves consistent data: every update is one push
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn push(&self, inner: &mut Inner, snapshot: ModelSnapshot) {
+        inner.newest_version = snapshot.version;
+        if inner.retained.len() == self.retain {
+            inner.retained.pop_front();
+        }
+        inner.retained.push_back(snapshot.clone());
+        // sent under the lock, so watchers see versions in publication order
+        self.newest.send_replace(Some(snapshot));
+    }
+
+    /// Publishes the trainer's own snapshot under the next version; returns it.
+    pub fn publish_next(&self, mut snapshot: ModelSnapshot) -> u64 {
+        let mut inner = self.lock();
+        snapshot.version = inner.newest_version + 1;
+        let v = snapshot.version;
+        self.push(&mut inner, snapshot);
+        v
+    }
+
+    /// Publishes a snapshot under its own version, which must be newer than every published one.
+    pub fn publish(&self, snapshot: ModelSnapshot) -> Result<u64, WireError> {
+        let mut inner = self.lock();
+        let (v, newest) = (snapshot.version, inner.newest_version);
+        if v <= newest {
+            if v == newest || inner.retained.iter().any(|s| s.version == v) {
+                return Err(WireError::VersionExists {
+                    what: "model",
+                    version: v,
+                });
+            }
+            return Err(WireError::Stale {
+                what: "model",
+                version: v,
+                newest,
+            });
+        }
+        self.push(&mut inner, snapshot);
+        Ok(v)
+    }
+
+    /// The newest snapshot, or `version` while retained.
+    pub fn get(&self, version: Option<u64>) -> Result<ModelSnapshot, WireError> {
+        let inner = self.lock();
+        let Some(newest) = inner.retained.back() else {
+            return Err(WireError::NotReady("no model published yet".into()));
+        };
+        match version {
+            None => Ok(newest.clone()),
+            Some(v) => inner
+                .retained
+                .iter()
+                .find(|s| s.version == v)
+                .cloned()
+                .ok_or(WireError::UnknownVersion {
+                    what: "model",
+                    version: v,
+                }),
+        }
+    }
+
+    /// The newest version published (or restored as published), 0 if none.
+    pub fn newest_version(&self) -> u64 {
+        self.lock().newest_version
+    }
+
+    /// The newest snapshot as it changes.
+    pub fn subscribe(&self) -> watch::Receiver<Option<ModelSnapshot>> {
+        self.newest.subscribe()
+    }
+
+    /// Checks that a snapshot from outside fits this trainer: dimensions, and model and value
+    /// bytes that decode to networks of those dimensions. Decoding is CPU work; call it off the
+    /// async threads.
+    pub fn check_external(&self, s: &ModelSnapshot) -> Result<(), WireError> {
+        let (n, m) = (self.obs_dim, self.act_dim);
+        if (s.obs_dim as usize, s.act_dim as usize) != (n, m) {
+            return Err(WireError::Invalid {
+                field: "obs_dim",
+                reason: format!(
+                    "snapshot has obs_dim {}, act_dim {}; this trainer has {n}, {m}",
+                    s.obs_dim, s.act_dim
+                ),
+            });
+        }
+        let model = ModelWeights::from_bytes(&s.model).map_err(|e| WireError::Invalid {
+            field: "model",
+            reason: e.to_string(),
+        })?;
+        if model.delta.output_dim() != n || model.delta.input_dim() != n + m {
+            return Err(WireError::Invalid {
+                field: "model",
+                reason: "network sizes do not match obs_dim and act_dim".into(),
+            });
+        }
+        if !s.value.is_empty() {
+            let value = ValueWeights::from_bytes(&s.value).map_err(|e| WireError::Invalid {
+                field: "value",
+                reason: e.to_string(),
+            })?;
+            if value.net.input_dim() != n {
+                return Err(WireError::Invalid {
+                    field: "value",
+                    reason: "network input size does not match obs_dim".into(),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The `ModelService` implementation over a [`SnapshotStore`].
+#[derive(Debug, Clone)]
+pub struct ModelServer {
+    store: Arc<SnapshotStore>,
+    /// Turns true at shutdown: watch streams end then, so that the server can drain.
+    stop: watch::Receiver<bool>,
+}
+
+impl ModelServer {
+    pub fn new(store: Arc<SnapshotStore>, stop: watch::Receiver<bool>) -> Self {
+        ModelServer { store, stop }
+    }
+}
+
+type SnapshotStream = Pin<Box<dyn Stream<Item = Result<ModelSnapshot, Status>> + Send>>;
+
+/// Sends the newest snapshot whenever it is newer than what the client holds, until the client
+/// goes away or the server stops. A slow client is at most one message behind: while a send
+/// waits, newer versions replace each other in the watch channel.
+async fn forward(
+    mut newest: watch::Receiver<Option<ModelSnapshot>>,
+    mut have: Option<u64>,
+    tx: mpsc::Sender<Result<ModelSnapshot, Status>>,
+    mut stop: watch::Receiver<bool>,
+) {
+    loop {
+        let current = newest.borrow_and_update().clone();
+        if let Some(s) = current
+            && have.is_none_or(|h| s.version > h)
+        {
+            let v = s.version;
+            tokio::select! {
+                sent = tx.send(Ok(s)) => if sent.is_err() { return },
+                _ = stop.wait_for(|s| *s) => return,
+            }
+            have = Some(v);
+            continue;
+        }
+        tokio::select! {
+            changed = newest.changed() => if changed.is_err() { return },
+            _ = stop.wait_for(|s| *s) => return,
+            () = tx.closed() => return,
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl ModelService for ModelServer {
+    type WatchModelStream = SnapshotStream;
+
+    async fn watch_model(
+        &self,
+        request: Request<WatchModelRequest>,
+    ) -> Result<Response<SnapshotStream>, Status> {
+        let have = request.into_inner().have_version;
+        debug!(?have, "watcher connected");
+        let (tx, rx) = mpsc::channel(1);
+        tokio::spawn(forward(self.store.subscribe(), have, tx, self.stop.clone()));
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn get_model(
+        &self,
+        request: Request<GetModelRequest>,
+    ) -> Result<Response<ModelSnapshot>, Status> {
+        Ok(Response::new(self.store.get(request.into_inner().version)?))
+    }
+
+    /// The token check is `serve`'s (PublishModel is a state-changing rpc).
+    async fn publish_model(
+        &self,
+        request: Request<PublishModelRequest>,
+    ) -> Result<Response<PublishModelResponse>, Status> {
+        let snapshot = request
+            .into_inner()
+            .snapshot
+            .ok_or(WireError::MissingField("snapshot"))?;
+        let store = self.store.clone();
+        let version = tokio::task::spawn_blocking(move || {
+            store.check_external(&snapshot)?;
+            store.publish(snapshot)
+        })
+        .await
+        .map_err(|_| Status::internal("snapshot check panicked"))??;
+        info!(version, "model published from outside");
+        Ok(Response::new(PublishModelResponse { version }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn snap(version: u64) -> ModelSnapshot {
+        ModelSnapshot {
+            version,
+            obs_dim: 2,
+            act_dim: 1,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn own_versions_count_from_the_floor_and_retention_is_bounded() {
+        let store = SnapshotStore::new(2, 1, 2, 5);
+        assert!(matches!(store.get(None), Err(WireError::NotReady(_))));
+        assert_eq!(store.publish_next(snap(0)), 6);
+        assert_eq!(store.publish_next(snap(0)), 7);
+        assert_eq!(store.publish_next(snap(0)), 8);
+        assert_eq!(store.get(None).unwrap().version, 8);
+        assert_eq!(store.get(Some(7)).unwrap().version, 7);
+        assert!(matches!(
+            store.get(Some(6)),
+            Err(WireError::UnknownVersion { version: 6, .. })
+        ));
+    }
+
+    #[test]
+    fn publishing_an_existing_or_older_version_is_refused() {
+        let store = SnapshotStore::new(2, 1, 2, 0);
+        for _ in 0..3 {
+            store.publish_next(snap(0));
+        }
+        assert!(matches!(
+            store.publish(snap(3)),
+            Err(WireError::VersionExists { .. })
+        ));
+        assert!(matches!(
+            store.publish(snap(2)),
+            Err(WireError::VersionExists { .. })
+        ));
+        assert!(matches!(
+            store.publish(snap(1)),
+            Err(WireError::Stale { .. })
+        ));
+        assert_eq!(store.publish(snap(10)).unwrap(), 10);
+        assert_eq!(store.publish_next(snap(0)), 11);
+    }
+}

@@ -1,0 +1,403 @@
+//! The async side: what comes in over the network, moved to the training thread.
+//!
+//! - [`watch_policies`]: the learner's policy stream, reconnected with backoff, decoded, checked
+//!   and handed on through a `watch` channel (the trainer only ever wants the newest).
+//! - [`wait_for_replay`]: polls replay's `Stats` until it holds `min_replay_steps`.
+//! - [`prefetch`]: one task per kind of batch keeps a bounded channel of sampled batches full,
+//!   so that the training thread rarely waits on a round trip. UNAVAILABLE (replay has no
+//!   window or transition yet) and transport errors back off and retry.
+//!
+//! Every loop ends, with `Ok`, when the stop flag turns true. Errors returned are the ones that
+//! retrying cannot fix (wrong dimensions or task).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use mscv_algo::policy::PolicySnapshot;
+use mscv_proto::BearerToken;
+use mscv_proto::client::{self, PolicyClient, ReplayClient};
+use mscv_proto::v1::{
+    ReplayStatsRequest, SampleTransitionsRequest, SampleWindowsRequest, WatchPolicyRequest,
+};
+use mscv_types::{TransitionBatch, WindowBatch};
+use tokio::sync::{mpsc, watch};
+use tonic::Code;
+use tonic::transport::Channel;
+use tracing::{debug, info, warn};
+
+use crate::error::Error;
+
+/// Doubling waits between retries, from `MIN` to `MAX`.
+#[derive(Debug)]
+pub(crate) struct Backoff {
+    next: Duration,
+    /// Failures since the last success; the first of a run is logged louder.
+    pub failures: u32,
+}
+
+impl Backoff {
+    const MIN: Duration = Duration::from_millis(50);
+    const MAX: Duration = Duration::from_secs(2);
+
+    pub fn new() -> Self {
+        Backoff {
+            next: Self::MIN,
+            failures: 0,
+        }
+    }
+
+    pub fn reset(&mut self) {
+        self.next = Self::MIN;
+        self.failures = 0;
+    }
+
+    /// Sleeps the current wait and doubles it; false if stopped meanwhile.
+    pub async fn wait(&mut self, stop: &mut watch::Receiver<bool>) -> bool {
+        let d = self.next;
+        self.next = (self.next * 2).min(Self::MAX);
+        self.failures += 1;
+        tokio::select! {
+            () = tokio::time::sleep(d) => true,
+            _ = stop.wait_for(|s| *s) => false,
+        }
+    }
+}
+
+/// Whether the stop flag is set.
+pub(crate) fn stopped(stop: &watch::Receiver<bool>) -> bool {
+    *stop.borrow()
+}
+
+/// Connects to `addr`, retrying with backoff; `None` if stopped first. Once connected, the
+/// channel reconnects by itself.
+async fn connect(
+    what: &'static str,
+    addr: &str,
+    stop: &mut watch::Receiver<bool>,
+) -> Option<Channel> {
+    let mut backoff = Backoff::new();
+    loop {
+        match client::connect(addr).await {
+            Ok(ch) => {
+                info!(what, addr, "connected");
+                return Some(ch);
+            }
+            Err(e) => {
+                if backoff.failures == 0 {
+                    warn!(what, addr, error = %e, "cannot connect, retrying");
+                } else {
+                    debug!(what, addr, error = %e, "cannot connect, retrying");
+                }
+            }
+        }
+        if !backoff.wait(stop).await {
+            return None;
+        }
+    }
+}
+
+pub(crate) async fn policy_client(
+    addr: &str,
+    token: &BearerToken,
+    stop: &mut watch::Receiver<bool>,
+) -> Option<PolicyClient> {
+    let ch = connect("learner", addr, stop).await?;
+    Some(client::policy_client(ch, token.clone()))
+}
+
+pub(crate) async fn replay_client(
+    addr: &str,
+    token: &BearerToken,
+    stop: &mut watch::Receiver<bool>,
+) -> Option<ReplayClient> {
+    let ch = connect("replay", addr, stop).await?;
+    Some(client::replay_client(ch, token.clone()))
+}
+
+/// What a policy must match to be used.
+#[derive(Debug, Clone)]
+pub(crate) struct Expected {
+    pub env: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+}
+
+impl Expected {
+    fn dims(&self, what: &'static str, n: usize, m: usize) -> Result<(), Error> {
+        if (n, m) == (self.obs_dim, self.act_dim) {
+            Ok(())
+        } else {
+            Err(Error::DimMismatch {
+                what,
+                got_obs: n,
+                got_act: m,
+                obs_dim: self.obs_dim,
+                act_dim: self.act_dim,
+            })
+        }
+    }
+}
+
+/// Follows the learner's policy stream; publishes each newer policy on `out`.
+pub(crate) async fn watch_policies(
+    addr: String,
+    token: BearerToken,
+    expected: Expected,
+    out: watch::Sender<Option<Arc<PolicySnapshot>>>,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), Error> {
+    let Some(mut client) = policy_client(&addr, &token, &mut stop).await else {
+        return Ok(());
+    };
+    let mut have: Option<u64> = None;
+    let mut backoff = Backoff::new();
+    while !stopped(&stop) {
+        let call = client.watch_policy(WatchPolicyRequest { have_version: have });
+        let response = tokio::select! {
+            r = call => r,
+            _ = stop.wait_for(|s| *s) => return Ok(()),
+        };
+        match response {
+            Ok(stream) => {
+                let mut stream = stream.into_inner();
+                loop {
+                    let msg = tokio::select! {
+                        m = stream.message() => m,
+                        _ = stop.wait_for(|s| *s) => return Ok(()),
+                    };
+                    match msg {
+                        Ok(Some(p)) => {
+                            backoff.reset();
+                            expected.dims("policy", p.obs_dim as usize, p.act_dim as usize)?;
+                            if !p.env_id.is_empty() && p.env_id != expected.env {
+                                return Err(Error::EnvMismatch {
+                                    got: p.env_id,
+                                    expected: expected.env.clone(),
+                                });
+                            }
+                            if have.is_some_and(|h| p.version <= h) {
+                                warn!(version = p.version, ?have, "ignoring older policy");
+                                continue;
+                            }
+                            let mut snapshot = match PolicySnapshot::from_bytes(&p.weights) {
+                                Ok(s) => s,
+                                Err(e) => {
+                                    warn!(version = p.version, error = %e, "undecodable policy, skipped");
+                                    continue;
+                                }
+                            };
+                            expected.dims(
+                                "policy weights",
+                                snapshot.obs_dim(),
+                                snapshot.act_dim(),
+                            )?;
+                            // the message's version names it on the wire
+                            snapshot.version = p.version;
+                            have = Some(p.version);
+                            debug!(version = p.version, "policy received");
+                            out.send_replace(Some(Arc::new(snapshot)));
+                        }
+                        Ok(None) => {
+                            info!("policy stream ended, reconnecting");
+                            break;
+                        }
+                        Err(status) => {
+                            warn!(code = ?status.code(), message = status.message(), "policy stream failed, reconnecting");
+                            break;
+                        }
+                    }
+                }
+            }
+            Err(status) => {
+                if backoff.failures == 0 {
+                    warn!(code = ?status.code(), message = status.message(), "cannot watch policies, retrying");
+                }
+            }
+        }
+        if !backoff.wait(&mut stop).await {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// Returns once replay holds at least `min_steps` steps: `true`, or `false` if stopped first.
+pub(crate) async fn wait_for_replay(
+    client: &mut ReplayClient,
+    min_steps: u64,
+    stop: &mut watch::Receiver<bool>,
+) -> bool {
+    let mut backoff = Backoff::new();
+    let mut logged = false;
+    loop {
+        let call = client.stats(ReplayStatsRequest {});
+        let r = tokio::select! {
+            r = call => r,
+            _ = stop.wait_for(|s| *s) => return false,
+        };
+        match r {
+            Ok(s) => {
+                let steps = s.into_inner().steps;
+                if steps >= min_steps {
+                    info!(steps, min_steps, "replay ready");
+                    return true;
+                }
+                if !logged {
+                    info!(steps, min_steps, "waiting for replay");
+                    logged = true;
+                }
+                // replay answers and data arrives steadily: poll at a fixed pace
+                backoff.reset();
+                tokio::select! {
+                    () = tokio::time::sleep(Duration::from_millis(200)) => continue,
+                    _ = stop.wait_for(|s| *s) => return false,
+                }
+            }
+            Err(status) => {
+                if backoff.failures == 0 {
+                    warn!(code = ?status.code(), message = status.message(), "replay stats failed, retrying");
+                }
+            }
+        }
+        if !backoff.wait(stop).await {
+            return false;
+        }
+    }
+}
+
+/// A stream of distinct sampling seeds derived from the configured seed (splitmix64), so that
+/// equal seeds and equal replay contents give equal batches.
+#[derive(Debug, Clone)]
+pub(crate) struct Seeds(u64);
+
+impl Seeds {
+    pub fn new(seed: u64, stream: u64) -> Self {
+        Seeds(seed ^ stream.wrapping_mul(0xa076_1d64_78bd_642f))
+    }
+
+    pub fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+}
+
+/// Which batches a prefetch task samples.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Kind {
+    /// `count` windows of `k` steps, for the model.
+    Windows { count: u32, k: u32 },
+    /// `count` transitions, for the value function.
+    Transitions { count: u32 },
+}
+
+/// A sampled batch of either kind.
+#[derive(Debug)]
+pub(crate) enum Sampled {
+    Windows(WindowBatch),
+    Transitions(TransitionBatch),
+}
+
+/// Keeps `out` full of freshly sampled batches of `kind`. Ends when stopped or when the
+/// receiver is gone; fails on data of the wrong dimensions.
+pub(crate) async fn prefetch(
+    mut client: ReplayClient,
+    kind: Kind,
+    mut seeds: Seeds,
+    expected: Expected,
+    out: mpsc::Sender<Sampled>,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), Error> {
+    let mut backoff = Backoff::new();
+    let what = match kind {
+        Kind::Windows { .. } => "windows",
+        Kind::Transitions { .. } => "transitions",
+    };
+    while !stopped(&stop) {
+        let seed = Some(seeds.next());
+        let call = async {
+            match kind {
+                Kind::Windows { count, k } => {
+                    let req = SampleWindowsRequest {
+                        count,
+                        k,
+                        seed,
+                        min_policy_version: None,
+                    };
+                    client
+                        .sample_windows(req)
+                        .await
+                        .map(|r| WindowBatch::try_from(r.into_inner()).map(Sampled::Windows))
+                }
+                Kind::Transitions { count } => {
+                    let req = SampleTransitionsRequest {
+                        count,
+                        seed,
+                        min_policy_version: None,
+                    };
+                    client.sample_transitions(req).await.map(|r| {
+                        TransitionBatch::try_from(r.into_inner()).map(Sampled::Transitions)
+                    })
+                }
+            }
+        };
+        let r = tokio::select! {
+            r = call => r,
+            _ = stop.wait_for(|s| *s) => break,
+        };
+        match r {
+            Ok(Ok(batch)) => {
+                let (n, m) = match &batch {
+                    Sampled::Windows(w) => (w.obs_dim, w.act_dim),
+                    Sampled::Transitions(t) => (t.obs_dim, t.act_dim),
+                };
+                expected.dims("replay data", n, m)?;
+                if backoff.failures > 0 {
+                    info!(what, "replay sampling resumed");
+                }
+                backoff.reset();
+                tokio::select! {
+                    sent = out.send(batch) => if sent.is_err() { break },
+                    _ = stop.wait_for(|s| *s) => break,
+                }
+                continue;
+            }
+            Ok(Err(e)) => warn!(what, error = %e, "replay sent a malformed batch, skipped"),
+            Err(status) if status.code() == Code::Unavailable => {
+                if backoff.failures == 0 {
+                    info!(
+                        what,
+                        message = status.message(),
+                        "replay not ready, backing off"
+                    );
+                }
+            }
+            Err(status) => {
+                if backoff.failures == 0 {
+                    warn!(what, code = ?status.code(), message = status.message(), "sampling failed, backing off");
+                }
+            }
+        }
+        if !backoff.wait(&mut stop).await {
+            break;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_differ_between_streams_and_steps() {
+        let mut a = Seeds::new(1, 0);
+        let mut b = Seeds::new(1, 1);
+        let (a1, a2, b1) = (a.next(), a.next(), b.next());
+        assert_ne!(a1, a2);
+        assert_ne!(a1, b1);
+        assert_eq!(Seeds::new(1, 0).next(), a1);
+    }
+}

@@ -1,0 +1,501 @@
+//! The training thread: the model and value fits of ALGORITHM.md ("Model training", "Value
+//! function"), the update gate, publication and checkpoints. Runs on its own OS thread, never on
+//! the async runtime; its only waits are for the next prefetched batch, a policy, or stop.
+//!
+//! One *update* is one Adam step of the model on a window batch, followed (when the value is
+//! trained) by one step of the value on a transition batch with importance weights of the newest
+//! policy. Updates are counted by the model trainer's `updates`, which checkpoints carry, so a
+//! resumed trainer continues the count.
+//!
+//! Pretraining (Algorithm 1: "initialize f to pretrained model") is the first
+//! `algorithm.model.pretrain_steps` updates: training starts once replay holds
+//! `min_replay_steps`, while the learner still waits for its first usable snapshot, so those
+//! minibatches come from the initial policy's data. Nothing is published before it is done.
+//! (Each minibatch is folded into the model's statistics as it is trained on, as in the rest of
+//! the run, rather than setting them once from a fixed pretraining set as
+//! `ModelTrainer::pretrain` does: the data is a stream here, and stop stays responsive.)
+
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use candle_core::DType;
+use mscv_algo::AlgoError;
+use mscv_algo::model::ModelTrainer;
+use mscv_algo::policy::{GaussianPolicy, PolicyInference, PolicySnapshot};
+use mscv_algo::value::ValueTrainer;
+use mscv_proto::v1;
+use mscv_replay::{UpdateGate, UpdateGateConfig};
+use mscv_types::{TransitionBatch, WindowBatch};
+use tokio::sync::{mpsc, watch};
+use tracing::{debug, error, info, warn};
+
+use crate::checkpoint::{CheckpointDir, State};
+use crate::config::Config;
+use crate::error::Error;
+use crate::service::SnapshotStore;
+use crate::sources::Sampled;
+
+/// Networks train in f32: the precision snapshots ship in, and twice the speed of f64.
+pub(crate) const DTYPE: DType = DType::F32;
+
+/// Keeps the value net's initialisation independent of the model's under the same seed.
+const VALUE_SEED: u64 = 0x5eed_0f_7a1_0e;
+
+/// What the training thread reads.
+pub(crate) struct Inputs {
+    /// The runtime the channels belong to; the thread blocks on it, never runs on it.
+    pub handle: tokio::runtime::Handle,
+    pub windows: mpsc::Receiver<Sampled>,
+    /// `None` when the value is not trained.
+    pub transitions: Option<mpsc::Receiver<Sampled>>,
+    pub policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
+    pub stop: watch::Receiver<bool>,
+}
+
+/// The newest policy: trainable form for the importance weights of the value fit, plain form
+/// for the logged mean weight.
+struct ActivePolicy {
+    version: u64,
+    policy: GaussianPolicy,
+    inference: PolicyInference,
+}
+
+/// Sums over one logging interval.
+#[derive(Debug)]
+struct Interval {
+    start: Instant,
+    updates: u64,
+    model_loss: f64,
+    value_steps: u64,
+    value_loss: f64,
+    mean_weight: f64,
+    ess_fraction: f64,
+    truncated: f64,
+    refused: u64,
+    waited: Duration,
+}
+
+impl Interval {
+    fn new() -> Self {
+        Interval {
+            start: Instant::now(),
+            updates: 0,
+            model_loss: 0.0,
+            value_steps: 0,
+            value_loss: 0.0,
+            mean_weight: 0.0,
+            ess_fraction: 0.0,
+            truncated: 0.0,
+            refused: 0,
+            waited: Duration::ZERO,
+        }
+    }
+}
+
+pub(crate) struct Trainer {
+    obs_dim: usize,
+    act_dim: usize,
+    w_max: f64,
+    pretrain_steps: u64,
+    publish_every: u64,
+    checkpoint_every: u64,
+    log_every: Duration,
+    model: ModelTrainer,
+    value: Option<ValueTrainer>,
+    gate: UpdateGate,
+    policy: Option<ActivePolicy>,
+    store: Arc<SnapshotStore>,
+    checkpoints: Option<CheckpointDir>,
+    /// Model updates at this process's last publication.
+    published_at: Option<u64>,
+    /// The policy version a gate-open snapshot was published for.
+    ready_published_for: Option<u64>,
+    checkpointed_at: u64,
+    interval: Interval,
+}
+
+/// The trainers as configured, or as the checkpoint directory left them.
+pub(crate) struct Built {
+    pub model: ModelTrainer,
+    pub value: Option<ValueTrainer>,
+    pub checkpoints: Option<CheckpointDir>,
+    /// The newest snapshot version an earlier run published.
+    pub published_version: u64,
+}
+
+/// Builds the trainers, resuming from the checkpoint directory when it holds a checkpoint.
+/// Reads files and initialises networks: call it off the async threads.
+pub(crate) fn build(config: &Config) -> Result<Built, Error> {
+    let (n, m) = config.dims()?;
+    let algo = &config.algorithm;
+    let checkpoints = config
+        .checkpoint_dir
+        .as_deref()
+        .map(CheckpointDir::open)
+        .transpose()?;
+    let resumed = match &checkpoints {
+        Some(dir) => dir.load(algo, DTYPE)?,
+        None => Default::default(),
+    };
+    let dim_check = |what, got_obs, got_act| {
+        if (got_obs, got_act) == (n, m) {
+            Ok(())
+        } else {
+            Err(Error::DimMismatch {
+                what,
+                got_obs,
+                got_act,
+                obs_dim: n,
+                act_dim: m,
+            })
+        }
+    };
+    let model = match resumed.model {
+        Some(t) => {
+            dim_check("model checkpoint", t.model().obs_dim(), t.model().act_dim())?;
+            let mut expected = vec![n + m];
+            expected.extend(&algo.model.hidden);
+            expected.push(n);
+            if t.model().delta_net().sizes() != expected.as_slice() {
+                warn!(
+                    checkpoint = ?t.model().delta_net().sizes(),
+                    config = ?expected,
+                    "model checkpoint has other layer sizes than configured, keeping the checkpoint's"
+                );
+            }
+            info!(updates = t.updates, "model resumed from checkpoint");
+            t
+        }
+        None => ModelTrainer::new(algo, n, m, DTYPE, config.seed)?,
+    };
+    let value = if config.train_value {
+        Some(match resumed.value {
+            Some(t) => {
+                dim_check("value checkpoint", t.value().obs_dim(), m)?;
+                info!(updates = t.updates, "value resumed from checkpoint");
+                t
+            }
+            None => ValueTrainer::new(algo, n, DTYPE, config.seed ^ VALUE_SEED)?,
+        })
+    } else {
+        None
+    };
+    Ok(Built {
+        model,
+        value,
+        checkpoints,
+        published_version: resumed.state.snapshot_version,
+    })
+}
+
+fn now_unix_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+/// Mean of min(pi(a|s) / pi_behaviour(a|s), w_max) over the batch, before self-normalization:
+/// how far the newest policy has moved from the data (1 on its own data in expectation).
+fn mean_weight(p: &mut PolicyInference, t: &TransitionBatch, w_max: f64) -> f64 {
+    let (n, m) = (t.obs_dim, t.act_dim);
+    let count = t.count();
+    if count == 0 {
+        return 0.0;
+    }
+    let sum: f64 = (0..count)
+        .map(|i| {
+            let lp = p.log_prob(&t.obs[i * n..(i + 1) * n], &t.actions[i * m..(i + 1) * m]);
+            ((lp - t.logp[i]) as f64).exp().min(w_max)
+        })
+        .sum();
+    sum / count as f64
+}
+
+/// The next batch, or `None` once stopped (or the prefetcher is gone, which happens only then).
+fn next_batch(
+    handle: &tokio::runtime::Handle,
+    rx: &mut mpsc::Receiver<Sampled>,
+    stop: &mut watch::Receiver<bool>,
+) -> Option<Sampled> {
+    handle.block_on(async {
+        tokio::select! {
+            biased;
+            _ = stop.wait_for(|s| *s) => None,
+            b = rx.recv() => b,
+        }
+    })
+}
+
+impl Trainer {
+    pub fn new(config: &Config, built: Built, store: Arc<SnapshotStore>) -> Result<Self, Error> {
+        let (obs_dim, act_dim) = config.dims()?;
+        let pretrain_steps = config.algorithm.model.pretrain_steps as u64;
+        let mut gate = UpdateGate::new(UpdateGateConfig {
+            min_updates_per_batch: config.min_updates_per_batch,
+            min_pretrain_updates: pretrain_steps,
+        })
+        .map_err(|e| Error::config("min_updates_per_batch", e.to_string()))?;
+        // a resumed trainer has done these already; pretraining is not repeated
+        gate.record_updates(built.model.updates);
+        Ok(Trainer {
+            obs_dim,
+            act_dim,
+            w_max: config.algorithm.value.w_max,
+            pretrain_steps,
+            publish_every: config.publish_every,
+            checkpoint_every: config.checkpoint_every,
+            log_every: Duration::from_secs_f64(config.log_every_secs),
+            checkpointed_at: built.model.updates,
+            model: built.model,
+            value: built.value,
+            gate,
+            policy: None,
+            store,
+            checkpoints: built.checkpoints,
+            published_at: None,
+            ready_published_for: None,
+            interval: Interval::new(),
+        })
+    }
+
+    /// Trains until stopped or a fatal error, then writes a final checkpoint.
+    pub fn run(mut self, mut inputs: Inputs) -> Result<(), Error> {
+        let result = self.train(&mut inputs);
+        if let Err(e) = &result {
+            error!(error = %e, "training stopped");
+        }
+        let saved = self.checkpoint("shutdown");
+        result.and(saved)
+    }
+
+    fn pretrained(&self) -> bool {
+        self.model.updates >= self.pretrain_steps
+    }
+
+    fn train(&mut self, inputs: &mut Inputs) -> Result<(), Error> {
+        // the value fit needs a policy, and every snapshot names one: wait for the first
+        let first = inputs.handle.block_on(async {
+            tokio::select! {
+                biased;
+                _ = inputs.stop.wait_for(|s| *s) => None,
+                p = inputs.policies.wait_for(|p| p.is_some()) => p.ok().and_then(|p| p.clone()),
+            }
+        });
+        let Some(first) = first else {
+            return Ok(());
+        };
+        inputs.policies.mark_unchanged();
+        self.set_policy(&first)?;
+        if self.pretrained() {
+            info!(
+                updates = self.model.updates,
+                "training (pretraining already done)"
+            );
+        } else {
+            info!(steps = self.pretrain_steps, "pretraining");
+        }
+        self.interval = Interval::new();
+        loop {
+            if inputs.policies.has_changed().unwrap_or(false) {
+                let p = inputs.policies.borrow_and_update().clone();
+                if let Some(p) = p {
+                    self.set_policy(&p)?;
+                }
+            }
+            let waiting = Instant::now();
+            let Some(Sampled::Windows(windows)) =
+                next_batch(&inputs.handle, &mut inputs.windows, &mut inputs.stop)
+            else {
+                return Ok(());
+            };
+            let transitions = match &mut inputs.transitions {
+                Some(rx) => match next_batch(&inputs.handle, rx, &mut inputs.stop) {
+                    Some(Sampled::Transitions(t)) => Some(t),
+                    _ => return Ok(()),
+                },
+                None => None,
+            };
+            self.interval.waited += waiting.elapsed();
+            self.update(&windows, transitions.as_ref())?;
+            self.after_update()?;
+        }
+    }
+
+    fn set_policy(&mut self, snapshot: &PolicySnapshot) -> Result<(), Error> {
+        let v = snapshot.version;
+        if self.policy.as_ref().is_some_and(|p| p.version >= v) {
+            return Ok(());
+        }
+        self.policy = Some(ActivePolicy {
+            version: v,
+            policy: GaussianPolicy::from_snapshot(snapshot, DTYPE)?,
+            inference: PolicyInference::new(snapshot)?,
+        });
+        // batch v's counter starts at zero now
+        self.gate.record_batch(v);
+        info!(
+            version = v,
+            updates = self.model.updates,
+            "new policy, gate reset"
+        );
+        self.maybe_publish()
+    }
+
+    /// One update. A step refused for a non-finite loss or gradient leaves its net unchanged
+    /// and is skipped; any other failure is fatal.
+    fn update(
+        &mut self,
+        windows: &WindowBatch,
+        transitions: Option<&TransitionBatch>,
+    ) -> Result<(), Error> {
+        match self.model.train_step(windows) {
+            Ok(s) => {
+                self.gate.record_update();
+                self.interval.updates += 1;
+                self.interval.model_loss += s.loss;
+            }
+            Err(AlgoError::NonFinite { what }) => {
+                warn!(what, "model update refused");
+                self.interval.refused += 1;
+            }
+            Err(e) => return Err(e.into()),
+        }
+        if let (Some(vt), Some(t), Some(p)) = (&mut self.value, transitions, &mut self.policy) {
+            let w = mean_weight(&mut p.inference, t, self.w_max);
+            match vt.train_step(t, &p.policy) {
+                Ok(s) => {
+                    let i = &mut self.interval;
+                    i.value_steps += 1;
+                    i.value_loss += s.loss;
+                    i.mean_weight += w;
+                    i.ess_fraction += s.effective_sample_size / t.count().max(1) as f64;
+                    i.truncated += s.truncated_fraction;
+                }
+                Err(AlgoError::NonFinite { what }) => {
+                    warn!(what, "value update refused");
+                    self.interval.refused += 1;
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(())
+    }
+
+    fn after_update(&mut self) -> Result<(), Error> {
+        let updates = self.model.updates;
+        if updates == self.pretrain_steps
+            && self.interval.updates > 0
+            && self.published_at.is_none()
+        {
+            info!(updates, "pretraining done");
+        }
+        self.maybe_publish()?;
+        if self.checkpoint_every > 0 && updates >= self.checkpointed_at + self.checkpoint_every {
+            // a failed periodic checkpoint does not stop training; the final one reports
+            if let Err(e) = self.checkpoint("periodic") {
+                error!(error = %e, "checkpoint failed");
+            }
+        }
+        if self.interval.start.elapsed() >= self.log_every {
+            self.log_progress();
+        }
+        Ok(())
+    }
+
+    /// Publishes after pretraining: the first time, when the gate opens for the newest policy,
+    /// and every `publish_every` updates.
+    fn maybe_publish(&mut self) -> Result<(), Error> {
+        if !self.pretrained() {
+            return Ok(());
+        }
+        let Some(v) = self.policy.as_ref().map(|p| p.version) else {
+            return Ok(());
+        };
+        let updates = self.model.updates;
+        let ready = self.gate.snapshot_ready(v);
+        let reason = match self.published_at {
+            None => "first",
+            Some(_) if ready && self.ready_published_for != Some(v) => "gate",
+            Some(at) if updates >= at + self.publish_every => "periodic",
+            Some(_) => return Ok(()),
+        };
+        self.publish(v, ready, reason)
+    }
+
+    fn publish(
+        &mut self,
+        policy_version: u64,
+        ready: bool,
+        reason: &'static str,
+    ) -> Result<(), Error> {
+        let model = self.model.model().snapshot(self.model.updates)?.to_bytes();
+        let value = match &self.value {
+            Some(vt) => vt.value().snapshot(vt.updates)?.to_bytes(),
+            None => Vec::new(),
+        };
+        let since = self.gate.updates_since(policy_version).unwrap_or(0);
+        let version = self.store.publish_next(v1::ModelSnapshot {
+            version: 0,
+            policy_version_trained_against: policy_version,
+            updates_since_batch: since,
+            model: model.into(),
+            value: value.into(),
+            obs_dim: self.obs_dim as u32,
+            act_dim: self.act_dim as u32,
+            created_unix_ms: now_unix_ms(),
+        });
+        self.published_at = Some(self.model.updates);
+        if ready {
+            self.ready_published_for = Some(policy_version);
+        }
+        if reason == "periodic" {
+            debug!(version, policy_version, since, reason, "published");
+        } else {
+            info!(version, policy_version, since, reason, "published");
+        }
+        if let Some(dir) = &self.checkpoints
+            && let Err(e) = dir.save_state(State {
+                snapshot_version: version,
+            })
+        {
+            error!(error = %e, "cannot record the published version");
+        }
+        Ok(())
+    }
+
+    fn checkpoint(&mut self, reason: &'static str) -> Result<(), Error> {
+        let Some(dir) = &self.checkpoints else {
+            return Ok(());
+        };
+        let state = State {
+            snapshot_version: self.store.newest_version(),
+        };
+        dir.save(&self.model, self.value.as_ref(), state)?;
+        self.checkpointed_at = self.model.updates;
+        info!(updates = self.model.updates, reason, dir = %dir.path().display(), "checkpoint written");
+        Ok(())
+    }
+
+    fn log_progress(&mut self) {
+        let i = std::mem::replace(&mut self.interval, Interval::new());
+        let secs = i.start.elapsed().as_secs_f64().max(1e-9);
+        let per = |sum: f64, n: u64| if n > 0 { sum / n as f64 } else { f64::NAN };
+        let policy = self.policy.as_ref().map(|p| p.version);
+        info!(
+            updates = self.model.updates,
+            updates_per_s = format!("{:.1}", i.updates as f64 / secs),
+            model_loss = format!("{:.5}", per(i.model_loss, i.updates)),
+            value_loss = format!("{:.5}", per(i.value_loss, i.value_steps)),
+            mean_weight = format!("{:.3}", per(i.mean_weight, i.value_steps)),
+            ess_fraction = format!("{:.3}", per(i.ess_fraction, i.value_steps)),
+            truncated = format!("{:.3}", per(i.truncated, i.value_steps)),
+            refused = i.refused,
+            waiting = format!("{:.2}", i.waited.as_secs_f64() / secs),
+            snapshot = self.store.newest_version(),
+            policy,
+            since_batch = policy.and_then(|v| self.gate.updates_since(v)),
+            "training"
+        );
+    }
+}

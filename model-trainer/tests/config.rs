@@ -1,0 +1,97 @@
+//! The config as a process reads it: a TOML file, flags over it, errors that name the field.
+
+mod common;
+
+use std::path::PathBuf;
+
+use clap::Parser;
+use mscv_model_trainer::config::env_dims;
+use mscv_model_trainer::{Args, Error};
+
+fn write(tag: &str, text: &str) -> PathBuf {
+    let path = common::temp_dir(tag).join("model-trainer.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn args(extra: &[&str]) -> Args {
+    Args::try_parse_from(std::iter::once("model-trainer").chain(extra.iter().copied())).unwrap()
+}
+
+#[test]
+fn a_bad_config_file_is_an_error_naming_the_field() {
+    let cases = [
+        ("unknown", "publish_evry = 10\n", "publish_evry"),
+        ("nested", "[algorithm.value]\nw_maxx = 2.0\n", "w_maxx"),
+        ("typed", "min_replay_steps = \"lots\"\n", "min_replay_steps"),
+        (
+            "range",
+            "[algorithm.model]\nwindow = 0\n",
+            "algorithm.model.window",
+        ),
+        ("env", "env = \"Hopper-v9\"\n", "env"),
+    ];
+    for (tag, text, field) in cases {
+        let path = write(tag, text);
+        let a = args(&["--config", path.to_str().unwrap()]);
+        let err = a.resolve().unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains(field), "{tag}: {msg}");
+        assert!(
+            matches!(err, Error::ParseConfig { .. } | Error::Config { .. }),
+            "{tag}: {err:?}"
+        );
+    }
+    let missing = args(&["--config", "/nonexistent/model-trainer.toml"]);
+    assert!(matches!(missing.resolve(), Err(Error::ReadConfig { .. })));
+}
+
+#[test]
+fn flags_override_the_file_and_the_file_overrides_defaults() {
+    let path = write(
+        "override",
+        "seed = 3\npublish_every = 7\nlearner = \"10.0.0.1:50051\"\n[algorithm.model]\npretrain_steps = 11\n",
+    );
+    let c = args(&[
+        "--config",
+        path.to_str().unwrap(),
+        "--seed",
+        "9",
+        "--train-value",
+        "false",
+    ])
+    .resolve()
+    .unwrap();
+    assert_eq!(c.seed, 9);
+    assert_eq!(c.publish_every, 7);
+    assert_eq!(c.learner, "10.0.0.1:50051");
+    assert_eq!(c.algorithm.model.pretrain_steps, 11);
+    assert!(!c.train_value);
+    assert_eq!(c.replay, "127.0.0.1:50052");
+    let c = args(&[
+        "--pretrain-steps",
+        "5",
+        "--obs-dim",
+        "4",
+        "--act-dim",
+        "2",
+        "--env",
+        "Mine-v0",
+    ])
+    .resolve()
+    .unwrap();
+    assert_eq!(c.algorithm.model.pretrain_steps, 5);
+    assert_eq!(c.dims().unwrap(), (4, 2));
+}
+
+#[test]
+fn the_dimension_table_matches_the_environments() {
+    for id in mscv_envs::EnvId::ALL {
+        assert_eq!(
+            env_dims(id.name()),
+            Some((id.obs_dim(), id.act_dim())),
+            "{}",
+            id.name()
+        );
+    }
+}

@@ -1,0 +1,396 @@
+//! The model trainer over real gRPC on 127.0.0.1:0, against a small learner and a replay filled
+//! with real Hopper rollouts (see `common`).
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use candle_core::DType;
+use common::*;
+use mscv_algo::model::{DynamicsModel, ModelSnapshot as ModelWeights, ModelTrainer};
+use mscv_algo::value::ValueSnapshot as ValueWeights;
+use mscv_model_trainer::Error;
+use mscv_proto::Bytes;
+use mscv_proto::v1::{GetModelRequest, ModelSnapshot, PublishModelRequest, WatchModelRequest};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tonic::Code;
+
+/// The multi-step loss (ALGORITHM.md, "Model training") of a published model on `windows`.
+fn loss_of(s: &ModelSnapshot, windows: &mscv_types::WindowBatch) -> f64 {
+    let weights = ModelWeights::from_bytes(&s.model).unwrap();
+    let model = DynamicsModel::from_snapshot(&weights, DType::F32).unwrap();
+    ModelTrainer::from_model(&tiny_algo(), model, 0)
+        .unwrap()
+        .loss(windows)
+        .unwrap()
+        .loss
+}
+
+fn model_updates(s: &ModelSnapshot) -> u64 {
+    ModelWeights::from_bytes(&s.model).unwrap().version
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapshots() {
+    let learner = TestLearner::new();
+    let p0 = policy(0, 1);
+    learner.publish(wire_policy(&p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    let (l, r) = (
+        serve_learner(learner.clone()).await,
+        serve_replay(replay.clone()).await,
+    );
+    let trainer = start_trainer(tiny_config(&l.addr, &r.addr)).await;
+    let mut client = trainer.client(None).await;
+
+    // nothing before replay has data
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let err = client
+        .get_model(GetModelRequest { version: None })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable, "{err:?}");
+    // it polls Stats while replay is short of min_replay_steps, and samples nothing
+    assert_eq!(
+        replay
+            .window_calls
+            .load(std::sync::atomic::Ordering::Relaxed),
+        0
+    );
+
+    let data = rollouts(&p0, 3000, 7, 0);
+    replay.insert(0, data.clone());
+    // held-out windows from other rollouts of the same policy, to measure the loss on
+    let mut held_out = mscv_replay::Replay::new(mscv_replay::ReplayConfig::new(OBS, ACT)).unwrap();
+    for s in rollouts(&p0, 1000, 99, 5) {
+        held_out.insert(s).unwrap();
+    }
+    let windows = held_out
+        .sample_windows(4, 512, &mut ChaCha8Rng::seed_from_u64(3))
+        .unwrap();
+
+    let got = watch_until(&mut client, Duration::from_secs(40), |got| {
+        got.last().is_some_and(|s| model_updates(s) >= 800)
+    })
+    .await;
+    let first = &got[0];
+    assert_eq!(first.version, 1, "versions count from 1");
+    assert!(
+        model_updates(first) >= 40,
+        "the first snapshot comes after pretraining, got {} updates",
+        model_updates(first)
+    );
+    for pair in got.windows(2) {
+        assert!(pair[1].version > pair[0].version);
+        assert!(model_updates(&pair[1]) >= model_updates(&pair[0]));
+    }
+    for s in &got {
+        assert_eq!((s.obs_dim, s.act_dim), (OBS as u32, ACT as u32));
+        assert_eq!(s.policy_version_trained_against, 0);
+        assert!(s.created_unix_ms > 0);
+        let v = ValueWeights::from_bytes(&s.value).unwrap();
+        assert_eq!(v.net.input_dim(), OBS);
+    }
+    let last = got.last().unwrap();
+    // the gate counts every update since policy 0 arrived, pretraining included
+    assert_eq!(last.updates_since_batch, model_updates(last));
+
+    let untrained = {
+        let fresh = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 0).unwrap();
+        let mut s = first.clone();
+        s.model = Bytes::from(fresh.model().snapshot(0).unwrap().to_bytes());
+        loss_of(&s, &windows)
+    };
+    let (l_first, l_last) = (loss_of(first, &windows), loss_of(last, &windows));
+    eprintln!(
+        "held-out model loss: untrained {untrained:.4}, first snapshot {l_first:.4}, after {} updates {l_last:.4}",
+        model_updates(last)
+    );
+    assert!(l_first < untrained, "pretraining lowers the loss");
+    assert!(l_last < 0.7 * l_first, "training lowers the loss further");
+
+    // GetModel: the newest, a retained version, and an unknown one
+    let newest = client
+        .get_model(GetModelRequest { version: None })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(newest.version >= last.version);
+    let one = client
+        .get_model(GetModelRequest { version: Some(1) })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(one, *first);
+    let err = client
+        .get_model(GetModelRequest {
+            version: Some(1_000_000),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+
+    let took = Instant::now();
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+    eprintln!("shutdown took {:?}", took.elapsed());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_new_policy_resets_updates_since_batch_and_reopens_the_gate() {
+    let learner = TestLearner::new();
+    let p0 = policy(0, 2);
+    learner.publish(wire_policy(&p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    replay.insert(0, rollouts(&p0, 2000, 11, 0));
+    let (l, r) = (
+        serve_learner(learner.clone()).await,
+        serve_replay(replay.clone()).await,
+    );
+    let mut config = tiny_config(&l.addr, &r.addr);
+    config.min_updates_per_batch = 60;
+    config.publish_every = 1000;
+    let min = config.min_updates_per_batch;
+    let trainer = start_trainer(config).await;
+    let mut client = trainer.client(None).await;
+
+    let before = watch_until(&mut client, Duration::from_secs(30), |got| {
+        got.iter().any(|s| s.updates_since_batch >= 200)
+    })
+    .await;
+    assert!(before.iter().all(|s| s.policy_version_trained_against == 0));
+
+    let p1 = policy(1, 2);
+    replay.insert(1, rollouts(&p1, 500, 12, 1));
+    learner.publish(wire_policy(&p1, "Hopper-v5"));
+    let after = watch_until(&mut client, Duration::from_secs(30), |got| {
+        got.iter()
+            .any(|s| s.policy_version_trained_against == 1 && s.updates_since_batch >= min)
+    })
+    .await;
+    let v1: Vec<&ModelSnapshot> = after
+        .iter()
+        .filter(|s| s.policy_version_trained_against == 1)
+        .collect();
+    // with publish_every far away, the first snapshot for policy 1 is the one published when
+    // its gate opened: exactly `min` updates after the policy arrived
+    assert_eq!(
+        v1[0].updates_since_batch,
+        min,
+        "{:?}",
+        v1.iter().map(|s| s.updates_since_batch).collect::<Vec<_>>()
+    );
+    assert!(v1[0].version > before.last().unwrap().version);
+    let prev = after
+        .iter()
+        .filter(|s| s.policy_version_trained_against == 0)
+        .map(|s| s.updates_since_batch)
+        .max()
+        .unwrap_or(0)
+        .max(before.last().unwrap().updates_since_batch);
+    assert!(
+        v1[0].updates_since_batch < prev,
+        "the counter restarted at the new policy"
+    );
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+}
+
+fn valid_snapshot(version: u64) -> ModelSnapshot {
+    let t = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 5).unwrap();
+    ModelSnapshot {
+        version,
+        policy_version_trained_against: 0,
+        updates_since_batch: 0,
+        model: Bytes::from(t.model().snapshot(0).unwrap().to_bytes()),
+        value: Bytes::new(),
+        obs_dim: OBS as u32,
+        act_dim: ACT as u32,
+        created_unix_ms: 1,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn publish_model_needs_the_token_and_reading_does_not() {
+    // learner and replay unreachable: the trainer keeps retrying and still serves
+    let (l, r) = (dead_addr().await, dead_addr().await);
+    let mut config = tiny_config(&l, &r);
+    config.token = Some("s3cret".into());
+    let trainer = start_trainer(config).await;
+    let mut open = trainer.client(None).await;
+    let mut wrong = trainer.client(Some("guess")).await;
+    let mut authed = trainer.client(Some("s3cret")).await;
+
+    let err = open
+        .get_model(GetModelRequest { version: None })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable);
+    let publish = |v| PublishModelRequest {
+        snapshot: Some(valid_snapshot(v)),
+    };
+    let err = open.publish_model(publish(7)).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    let err = wrong.publish_model(publish(7)).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+
+    let mut garbage = valid_snapshot(7);
+    garbage.model = Bytes::from_static(b"not safetensors");
+    let err = authed
+        .publish_model(PublishModelRequest {
+            snapshot: Some(garbage),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    let mut other_dims = valid_snapshot(7);
+    other_dims.obs_dim = 17;
+    let err = authed
+        .publish_model(PublishModelRequest {
+            snapshot: Some(other_dims),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+
+    let mut stream = open
+        .watch_model(WatchModelRequest { have_version: None })
+        .await
+        .unwrap()
+        .into_inner();
+    let v = authed
+        .publish_model(publish(7))
+        .await
+        .unwrap()
+        .into_inner()
+        .version;
+    assert_eq!(v, 7);
+    let first = tokio::time::timeout(Duration::from_secs(5), stream.message())
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(first.version, 7);
+    assert_eq!(
+        open.get_model(GetModelRequest { version: None })
+            .await
+            .unwrap()
+            .into_inner()
+            .version,
+        7
+    );
+    let err = authed.publish_model(publish(7)).await.unwrap_err();
+    assert_eq!(err.code(), Code::AlreadyExists);
+    let err = authed.publish_model(publish(3)).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_of_other_dimensions_stops_it_with_an_error() {
+    let learner = TestLearner::new();
+    let mut walker = wire_policy(&policy(0, 3), "Walker2d-v5");
+    walker.obs_dim = 17;
+    walker.act_dim = 6;
+    learner.publish(walker);
+    let l = serve_learner(learner).await;
+    let r = dead_addr().await;
+    let trainer = start_trainer(tiny_config(&l.addr, &r)).await;
+    let out = tokio::time::timeout(Duration::from_secs(10), trainer.handle)
+        .await
+        .expect("run returns")
+        .unwrap();
+    assert!(
+        matches!(out, Err(Error::DimMismatch { what: "policy", .. })),
+        "{out:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restarting_resumes_from_its_checkpoint() {
+    let learner = TestLearner::new();
+    let p0 = policy(0, 4);
+    learner.publish(wire_policy(&p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    replay.insert(0, rollouts(&p0, 2000, 21, 0));
+    let (l, r) = (
+        serve_learner(learner.clone()).await,
+        serve_replay(replay.clone()).await,
+    );
+    let dir = temp_dir("resume");
+    let mut config = tiny_config(&l.addr, &r.addr);
+    config.checkpoint_dir = Some(dir.clone());
+    config.checkpoint_every = 50;
+    // long enough that a restart which pretrained again would be seen
+    config.algorithm.model.pretrain_steps = 200;
+
+    // first run: stopped cleanly, which writes a final checkpoint
+    let trainer = start_trainer(config.clone()).await;
+    let mut client = trainer.client(None).await;
+    let run1 = watch_until(&mut client, Duration::from_secs(30), |got| {
+        got.last().is_some_and(|s| model_updates(s) >= 300)
+    })
+    .await;
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+    for f in [
+        "model-trainer.safetensors",
+        "value-trainer.safetensors",
+        "state.json",
+    ] {
+        assert!(dir.join(f).exists(), "{f} written");
+    }
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("state.json")).unwrap()).unwrap();
+    let last1 = run1.last().unwrap();
+    assert!(state["snapshot_version"].as_u64().unwrap() >= last1.version);
+
+    // second run: resumes, publishes the resumed model at once (a fresh start would first
+    // pretrain 200 updates and publish at exactly 200), versions continue
+    let trainer = start_trainer(config.clone()).await;
+    let mut client = trainer.client(None).await;
+    let started = Instant::now();
+    let run2 = watch_until(&mut client, Duration::from_secs(30), |got| got.len() >= 3).await;
+    let first2 = &run2[0];
+    assert!(
+        first2.version > last1.version,
+        "{} after {}",
+        first2.version,
+        last1.version
+    );
+    assert!(
+        model_updates(first2) >= model_updates(last1),
+        "resumed at {} updates, the first run reached {}",
+        model_updates(first2),
+        model_updates(last1)
+    );
+    eprintln!("first snapshot after restart in {:?}", started.elapsed());
+
+    // third run after the second is dropped mid-training, as a killed process would be
+    let last2 = run2.last().unwrap().clone();
+    trainer.handle.abort();
+    drop(client);
+    // the dropped run's training thread stops by itself; let it finish writing
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let trainer = start_trainer(config).await;
+    let mut client = trainer.client(None).await;
+    let run3 = watch_until(&mut client, Duration::from_secs(30), |got| !got.is_empty()).await;
+    assert!(run3[0].version > last2.version);
+    assert!(model_updates(&run3[0]) >= 200, "still pretrained");
+    assert!(model_updates(&run3[0]) >= model_updates(&run2[0]));
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
