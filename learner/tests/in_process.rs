@@ -1,0 +1,112 @@
+//! The in-process trainer, run for real with a tiny budget.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use mscv_learner::{AlgoKind, TrainConfig, local};
+
+fn tiny(algo: AlgoKind, dir: &Path) -> TrainConfig {
+    let mut c = TrainConfig {
+        env: "Hopper-v5".into(),
+        algo,
+        seed: 11,
+        iterations: 3,
+        batch_steps: 600,
+        run_dir: Some(dir.to_path_buf()),
+        checkpoint_every: 1,
+        eval_every: 3,
+        eval_episodes: 1,
+        ..TrainConfig::default()
+    };
+    c.collect.num_envs = 3;
+    c.collect.threads = 2;
+    c.collect.segment_len = 64;
+    c.model_trainer.model_updates_per_batch = 5;
+    c.model_trainer.value_updates_per_batch = 5;
+    c.model_trainer.replay_capacity = 10_000;
+    c.algorithm.model.hidden = vec![32, 32];
+    c.algorithm.model.pretrain_steps = 10;
+    c.algorithm.model.minibatch = 64;
+    c.algorithm.value.minibatch = 64;
+    c
+}
+
+fn tempdir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("mscv-inproc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Every column but the wall-clock timings.
+fn curve(dir: &Path) -> Vec<Vec<String>> {
+    let mut r = csv::Reader::from_path(dir.join("metrics.csv")).unwrap();
+    let header: Vec<String> = r.headers().unwrap().iter().map(str::to_string).collect();
+    r.records()
+        .map(|rec| {
+            rec.unwrap()
+                .iter()
+                .zip(&header)
+                .filter(|(_, h)| !h.starts_with("time/"))
+                .map(|(v, _)| v.to_string())
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn the_same_seed_gives_the_same_learning_curve() {
+    let stop = AtomicBool::new(false);
+    let (a, b) = (tempdir("det-a"), tempdir("det-b"));
+    local::run(&tiny(AlgoKind::Mscv, &a), false, &stop, false).unwrap();
+    local::run(&tiny(AlgoKind::Mscv, &b), false, &stop, false).unwrap();
+    let (ca, cb) = (curve(&a), curve(&b));
+    assert_eq!(ca.len(), 3);
+    assert_eq!(ca, cb);
+    for f in [
+        "summary.json",
+        "learning_curve.png",
+        "config.toml",
+        "checkpoints/LATEST",
+    ] {
+        assert!(a.join(f).exists(), "{f} missing");
+    }
+    let mut other = tiny(AlgoKind::Mscv, &tempdir("det-c"));
+    other.seed = 12;
+    local::run(&other, false, &stop, false).unwrap();
+    assert_ne!(
+        curve(other.run_dir.as_ref().unwrap()),
+        ca,
+        "another seed, another curve"
+    );
+    for d in [a, b, other.run_dir.unwrap()] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
+
+#[test]
+fn a_resumed_run_continues_from_the_checkpoints_iteration() {
+    let stop = AtomicBool::new(false);
+    let d = tempdir("resume");
+    let mut c = tiny(AlgoKind::Trpo, &d);
+    c.iterations = 2;
+    local::run(&c, false, &stop, false).unwrap();
+    c.iterations = 3;
+    let report = local::run(&c, true, &stop, false).unwrap();
+    assert_eq!(report.iterations, 3);
+    let steps: Vec<String> = curve(&d).iter().map(|r| r[0].clone()).collect();
+    assert_eq!(
+        steps,
+        vec!["1", "2", "3"],
+        "the csv continues after a resume"
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_bad_config_is_refused_with_the_field_named() {
+    let stop = AtomicBool::new(false);
+    let mut c = tiny(AlgoKind::Mscv, &tempdir("bad"));
+    c.batch_steps = 0;
+    let e = local::run(&c, false, &stop, false).unwrap_err().to_string();
+    assert!(e.contains("batch_steps"), "{e}");
+}
