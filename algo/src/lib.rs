@@ -23,13 +23,56 @@
 //! - [`data`]: windows and transitions cut from a batch; a synthetic batch.
 //!
 //! # Wiring one iteration
-//! ```text
-//! actors:  PolicyInference::new(&PolicySnapshot::from_bytes(bytes)?)  -> Batch, replay
-//! trainer: ModelTrainer::train_step(&WindowBatch), ValueTrainer::train_step(&TransitionBatch, policy)
-//! learner: Learner::update(&batch, trainer.model(), values.value(), Algo::Mscv) -> IterationStats
-//!          Learner::snapshot()?.to_bytes()  -> actors
-//! trpo:    Learner::update(.., Algo::Trpo), then ValueTrainer::fit_on_policy(&batch)
+//! ```no_run
+//! use mscv_algo::{Algo, AlgoConfig, Learner, ModelTrainer, PolicyInference, ValueTrainer};
+//! use mscv_algo::data::{synthetic_batch, windows_from_batch};
+//! # fn main() -> mscv_algo::Result<()> {
+//! let cfg = AlgoConfig::default();
+//! cfg.validate()?;
+//! let mut learner = Learner::new(cfg.clone(), 11, 3, 0)?;
+//! let mut models = ModelTrainer::new(&cfg, 11, 3, candle_core::DType::F32, 1)?;
+//! let mut values = ValueTrainer::new(&cfg, 11, candle_core::DType::F32, 2)?;
+//! // actors act with the snapshot's plain-Rust copy; here a synthetic batch stands in
+//! let bytes = learner.snapshot()?.to_bytes();
+//! let _actor = PolicyInference::new(&mscv_algo::PolicySnapshot::from_bytes(&bytes)?)?;
+//! let batch = synthetic_batch(learner.policy(), learner.version(), 5000, 7)?;
+//! // before the first update: pretrain the model on the initial policy's data
+//! models.pretrain(&windows_from_batch(&batch, cfg.model.window), cfg.model.pretrain_steps, cfg.model.minibatch)?;
+//! // (continuously, in the model trainer: models.train_step(&windows),
+//! //  values.train_step(&transitions, &current_policy))
+//! let stats = learner.update(&batch, models.model(), values.value(), Algo::Mscv)?;
+//! println!("k = {}, eta = {}, kl = {}", stats.k, stats.eta, stats.kl);
+//! // the TRPO baseline instead: learner.update(&batch, models.model(), values.value(),
+//! // Algo::Trpo) and then values.fit_on_policy(&batch)
+//! # Ok(()) }
 //! ```
+//!
+//! # Choices where ALGORITHM.md is silent
+//! - **Normalizers.** The policy's statistics are frozen within an iteration and folded in
+//!   after it (the recorded log pi_old stays consistent); the value net and the model own
+//!   theirs, updated by their trainers, so a snapshot of each is self-contained and does not
+//!   change meaning when the learner's statistics move (see [`normalizer`]).
+//! - **Value targets** are normalized PopArt-style with the last layer rescaled to preserve
+//!   outputs (`value.normalize_returns`): Adam at lr 1e-3 then fits returns in the hundreds as
+//!   fast as returns of one.
+//! - **TRPO baseline value fit**: sb3-contrib's (10 epochs of minibatch-128 Adam, lr 1e-3, on
+//!   the GAE lambda-returns computed before the fit) plus observation and return normalization.
+//! - **Fisher subsample**: evenly spaced rows, 20% of the batch (OpenAI baselines: every 5th).
+//!   **Step size** uses the damped curvature x^T (F + 0.1 I) x, as baselines and sb3-contrib.
+//! - **Fresh noise draws** (`mscv.noise = "fresh"`) replace eps only after step t: a'_t stays
+//!   the real action, so the control variate is evaluated where the score function is.
+//! - **k' and termination**: k' = min(k, steps left in the batch's trajectory); a trajectory
+//!   cut by the batch or a policy change is bootstrapped at the cut like a truncation.
+//! - **Advantages** are centered (a constant baseline), not scaled.
+//! - **Initialisation**: orthogonal, gain sqrt(2) on hidden layers, 0.01 on the policy output
+//!   (baselines / sb3), 1 elsewhere; log_std starts at 0.
+//! - **Model**: ReLU, actions enter raw, the state loss uses (s^ - s) / std unclipped.
+//!
+//! # Speed
+//! The learner's hot path runs on frozen parameters with hand-written adjoint and tangent
+//! passes (fused bias + activation kernels, a rational f32 tanh) instead of candle's autodiff:
+//! every op is batched over the whole batch, none loops over t. `learner-bench` measures it
+//! (docs/bench-learner.md). Model training keeps candle's autodiff.
 
 pub mod adam;
 pub mod config;

@@ -358,16 +358,8 @@ impl ValueTrainer {
         let y = Tensor::from_vec(y, b, &DEVICE)?.to_dtype(dtype)?;
         let w = Tensor::from_vec(w, b, &DEVICE)?.to_dtype(dtype)?;
 
-        let v = self
-            .value
-            .net
-            .params()
-            .forward(&self.value.obs_norm.frozen(dtype)?.normalize(&obs)?)?
-            .squeeze(1)?;
-        let loss = y.sub(&v)?.sqr()?.mul(&w)?.sum_all()?.affine(0.5, 0.0)?;
-        let loss_value =
-            ensure_finite("value loss", loss.to_dtype(DType::F64)?.to_scalar::<f64>()?)?;
-        self.adam.step(&self.value.net.vars(), &loss.backward()?)?;
+        let x = self.value.obs_norm.frozen(dtype)?.normalize(&obs)?;
+        let loss_value = weighted_step(&self.value.net, &mut self.adam, &x, &y, &w)?;
         self.value.polyak(self.cfg.polyak)?;
         self.updates += 1;
         Ok(ValueStats {
@@ -418,7 +410,6 @@ impl ValueTrainer {
         let targets = Tensor::from_vec(returns, nb, &DEVICE)?.to_dtype(dtype)?;
         let mut order: Vec<u32> = (0..nb as u32).collect();
         let mb = self.cfg.onpolicy_minibatch.min(nb);
-        let vars = self.value.net.vars();
         let (mut total, mut steps) = (0.0, 0);
         for _ in 0..self.cfg.onpolicy_epochs {
             order.shuffle(&mut self.rng);
@@ -426,11 +417,9 @@ impl ValueTrainer {
                 let idx = Tensor::from_slice(chunk, chunk.len(), &DEVICE)?;
                 let x = obs.index_select(&idx, 0)?;
                 let y = targets.index_select(&idx, 0)?;
-                let v = self.value.net.params().forward(&x)?.squeeze(1)?;
-                let loss = y.sub(&v)?.sqr()?.mean_all()?.affine(0.5, 0.0)?;
-                total +=
-                    ensure_finite("value loss", loss.to_dtype(DType::F64)?.to_scalar::<f64>()?)?;
-                self.adam.step(&vars, &loss.backward()?)?;
+                let w = Tensor::full(1.0 / chunk.len() as f64, chunk.len(), &DEVICE)?
+                    .to_dtype(dtype)?;
+                total += weighted_step(&self.value.net, &mut self.adam, &x, &y, &w)?;
                 steps += 1;
             }
         }
@@ -442,6 +431,34 @@ impl ValueTrainer {
             ..ValueStats::default()
         })
     }
+}
+
+/// One Adam step on sum_i w_i / 2 (y_i - net(x_i))^2, returning the loss before the step.
+/// The gradient comes from the hand-written adjoint pass rather than candle's autodiff: the
+/// step runs hundreds of times per batch on small minibatches, where graph bookkeeping would
+/// dominate. A non-finite loss or gradient is refused before anything is written.
+fn weighted_step(net: &Mlp, adam: &mut Adam, x: &Tensor, y: &Tensor, w: &Tensor) -> Result<f64> {
+    let params = net.params();
+    let (out, cache) = params.forward_cached(x)?;
+    let err = out.squeeze(1)?.sub(y)?;
+    let loss = err
+        .sqr()?
+        .mul(w)?
+        .sum_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?
+        * 0.5;
+    ensure_finite("value loss", loss)?;
+    let flat = params.backward_params(&cache, &err.mul(w)?.unsqueeze(1)?)?;
+    let vars = net.vars();
+    let mut grads = Vec::with_capacity(vars.len());
+    let mut off = 0;
+    for v in &vars {
+        grads.push(flat[off..off + v.elem_count()].to_vec());
+        off += v.elem_count();
+    }
+    adam.step_host(&vars, grads)?;
+    Ok(loss)
 }
 
 fn check_transitions(b: &TransitionBatch, obs_dim: usize, policy: &GaussianPolicy) -> Result<()> {
