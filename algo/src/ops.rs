@@ -135,49 +135,82 @@ pub(crate) mod fused {
         }
     }
 
-    fn bias_act_kernel<T: Float + std::ops::Add<Output = T> + PartialOrd>(
-        z: &[T],
-        b: &[T],
-        act: Activation,
+    /// Fills a new vector of `len` values by `f(offset, chunk)` over row-aligned chunks, in
+    /// parallel on candle's thread pool when it is large enough to be worth it.
+    fn par_fill<T: Copy + Send + Sync>(
+        len: usize,
+        row: usize,
+        f: impl Fn(usize, &mut [std::mem::MaybeUninit<T>]) + Send + Sync,
     ) -> Vec<T> {
+        use rayon::prelude::*;
+        const PARALLEL_FROM: usize = 1 << 16;
+        let mut out: Vec<T> = Vec::with_capacity(len);
+        let spare = &mut out.spare_capacity_mut()[..len];
+        let threads = candle_core::utils::get_num_threads().max(1);
+        if threads == 1 || len < PARALLEL_FROM {
+            f(0, spare);
+        } else {
+            let per = (len / row).div_ceil(threads).max(1) * row;
+            spare
+                .par_chunks_mut(per)
+                .enumerate()
+                .for_each(|(i, chunk)| f(i * per, chunk));
+        }
+        // SAFETY: `f` wrote every element of `spare` (each call fills its whole chunk)
+        unsafe { out.set_len(len) };
+        out
+    }
+
+    fn bias_act_kernel<T>(z: &[T], b: &[T], act: Activation) -> Vec<T>
+    where
+        T: Float + std::ops::Add<Output = T> + PartialOrd + Send + Sync,
+    {
         let o = b.len();
         let zero = T::from_f64(0.0);
-        let mut out = Vec::with_capacity(z.len());
-        for row in z.chunks_exact(o) {
-            match act {
-                Activation::Tanh => {
-                    out.extend(row.iter().zip(b).map(|(&z, &b)| (z + b).tanh_fast()))
-                }
-                // written so that NaN propagates (f32::max would turn it into 0)
-                Activation::Relu => out.extend(row.iter().zip(b).map(|(&z, &b)| {
+        par_fill(z.len(), o, |off, out| {
+            for (r, row) in out.chunks_mut(o).enumerate() {
+                let zr = &z[off + r * o..off + (r + 1) * o];
+                for ((y, &z), &b) in row.iter_mut().zip(zr).zip(b) {
                     let v = z + b;
-                    if v < zero { zero } else { v }
-                })),
-                // square keeps the pre-activation: the caller squares it
-                Activation::Square => out.extend(row.iter().zip(b).map(|(&z, &b)| z + b)),
+                    y.write(match act {
+                        Activation::Tanh => v.tanh_fast(),
+                        // written so that NaN propagates (f32::max would turn it into 0)
+                        Activation::Relu => {
+                            if v < zero {
+                                zero
+                            } else {
+                                v
+                            }
+                        }
+                        // square keeps the pre-activation: the caller squares it
+                        Activation::Square => v,
+                    });
+                }
             }
-        }
-        out
+        })
     }
 
     fn act_grad_kernel<T>(g: &[T], saved: &[T], act: Activation) -> Vec<T>
     where
-        T: Float + std::ops::Mul<Output = T> + std::ops::Sub<Output = T> + PartialOrd,
+        T: Float + std::ops::Mul<Output = T> + std::ops::Sub<Output = T> + PartialOrd + Send + Sync,
     {
         let (zero, one, two) = (T::from_f64(0.0), T::from_f64(1.0), T::from_f64(2.0));
-        match act {
-            Activation::Tanh => g
-                .iter()
-                .zip(saved)
-                .map(|(&g, &h)| g * (one - h * h))
-                .collect(),
-            Activation::Relu => g
-                .iter()
-                .zip(saved)
-                .map(|(&g, &h)| if h > zero { g } else { zero })
-                .collect(),
-            Activation::Square => g.iter().zip(saved).map(|(&g, &z)| g * two * z).collect(),
-        }
+        par_fill(g.len(), 1, |off, out| {
+            let (gs, hs) = (&g[off..off + out.len()], &saved[off..off + out.len()]);
+            for ((y, &g), &h) in out.iter_mut().zip(gs).zip(hs) {
+                y.write(match act {
+                    Activation::Tanh => g * (one - h * h),
+                    Activation::Relu => {
+                        if h <= zero {
+                            zero
+                        } else {
+                            g
+                        }
+                    }
+                    Activation::Square => g * two * h,
+                });
+            }
+        })
     }
 
     struct BiasAct(Activation);

@@ -21,6 +21,11 @@ const OBS: usize = 11;
 const ACT: usize = 3;
 const STEPS: usize = 5000;
 
+/// The fastest run: on a shared machine every other number measures the neighbours too.
+fn fastest(v: Vec<f64>) -> f64 {
+    v.into_iter().fold(f64::INFINITY, f64::min)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
@@ -28,7 +33,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn time_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
-    median(
+    fastest(
         (0..reps)
             .map(|_| {
                 let s = Instant::now();
@@ -41,7 +46,7 @@ fn time_ms(reps: usize, mut f: impl FnMut()) -> f64 {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    let mut reps = 7;
+    let mut reps = 15;
     let mut out = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/bench-learner.md").to_string();
     let mut i = 1;
     while i < args.len() {
@@ -53,6 +58,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         i += 2;
     }
 
+    let load_at_start = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let cfg = AlgoConfig::default();
     let mut learner = Learner::new(cfg.clone(), OBS, ACT, 0)?;
     let mut batch = synthetic_batch(learner.policy(), 0, STEPS, 7)?;
@@ -150,8 +156,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         values.fit_on_policy(&batch).unwrap();
     });
 
-    let med = |f: &dyn Fn(&IterationStats) -> f64, s: &[IterationStats]| {
-        median(s.iter().map(f).collect()) * 1e3
+    let best = |f: &dyn Fn(&IterationStats) -> f64, s: &[IterationStats]| {
+        fastest(s.iter().map(f).collect()) * 1e3
     };
     let m = &mscv_stats;
     let t = &trpo_stats;
@@ -166,13 +172,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     row(
         "advantages (V over batch, GAE)",
-        med(&|s| s.timings.advantages, m),
-        Some(med(&|s| s.timings.advantages, t)),
+        best(&|s| s.timings.advantages, m),
+        Some(best(&|s| s.timings.advantages, t)),
     );
     row(
         "policy forward + log-density",
-        med(&|s| s.timings.policy_forward, m),
-        Some(med(&|s| s.timings.policy_forward, t)),
+        best(&|s| s.timings.policy_forward, m),
+        Some(best(&|s| s.timings.policy_forward, t)),
     );
     for j in 0..cfg.mscv.k_max {
         row(
@@ -180,47 +186,47 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 "embedding step {} (model + reward + V + next action)",
                 j + 1
             ),
-            med(&|s| s.timings.embedding_steps[j], m),
+            best(&|s| s.timings.embedding_steps[j], m),
             None,
         );
     }
     row(
         "Q-bar^(k), A-bar^(k) for every k, covariance test",
-        med(&|s| s.timings.selection, m),
+        best(&|s| s.timings.selection, m),
         None,
     );
     row(
         "G1 + G2: one backward pass, total",
-        med(&|s| s.timings.gradient, m),
-        Some(med(&|s| s.timings.gradient, t)),
+        best(&|s| s.timings.gradient, m),
+        Some(best(&|s| s.timings.gradient, t)),
     );
     row(
         "  of which G2's BPTT through the embedding to a'_t",
-        med(&|s| s.timings.bptt, m),
+        best(&|s| s.timings.bptt, m),
         None,
     );
     row(
         "  of which G1's signal term and the policy adjoint to theta",
-        med(&|s| s.timings.gradient - s.timings.bptt, m),
-        Some(med(&|s| s.timings.gradient - s.timings.bptt, t)),
+        best(&|s| s.timings.gradient - s.timings.bptt, m),
+        Some(best(&|s| s.timings.gradient - s.timings.bptt, t)),
     );
     row(
         &format!(
             "Fisher setup + CG ({} iterations) + curvature",
             cfg.trpo.cg_iters
         ),
-        med(&|s| s.timings.fisher_cg, m),
-        Some(med(&|s| s.timings.fisher_cg, t)),
+        best(&|s| s.timings.fisher_cg, m),
+        Some(best(&|s| s.timings.fisher_cg, t)),
     );
     row(
         "line search (all trials)",
-        med(&|s| s.timings.line_search, m),
-        Some(med(&|s| s.timings.line_search, t)),
+        best(&|s| s.timings.line_search, m),
+        Some(best(&|s| s.timings.line_search, t)),
     );
     row(
         "**total iteration**",
-        med(&|s| s.timings.total, m),
-        Some(med(&|s| s.timings.total, t)),
+        best(&|s| s.timings.total, m),
+        Some(best(&|s| s.timings.total, t)),
     );
 
     let trials =
@@ -240,17 +246,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     md.push_str("default config: policy and value 64-64 tanh, model 2x200 ReLU, k_max = 2, ");
     md.push_str(&format!(
-        "Fisher on {:.0}% of the batch, CG {} iterations. Median of {reps} runs after one warm-up, milliseconds.\n\n",
+        "Fisher on {:.0}% of the batch, CG {} iterations. Each number is the fastest of {reps} runs after one warm-up (the machine is shared: slower runs measure the neighbours), milliseconds.\n\n",
         cfg.trpo.fisher_fraction * 100.0,
         cfg.trpo.cg_iters
     ));
     md.push_str("```\ncargo run --release -p mscv-algo --bin learner-bench\n```\n\n");
     md.push_str(&format!(
-        "Machine: {cpu}, {} candle CPU threads, {} cores visible.\n\n",
+        "Machine: {cpu}, {} candle CPU threads, {} cores visible; load average {} when the \
+         run started (other builds share the machine).\n\n",
         candle_core::utils::get_num_threads(),
         std::thread::available_parallelism()
             .map(|n| n.get())
-            .unwrap_or(0)
+            .unwrap_or(0),
+        load_at_start.split_whitespace().next().unwrap_or("?")
     ));
     md.push_str("| phase | MSCV (ms) | TRPO (ms) |\n|---|---:|---:|\n");
     for (a, b, c) in &rows {
