@@ -6,11 +6,13 @@ fn main() {
     let lib = std::path::Path::new(&dir).join("libmujoco.so");
     println!("cargo::rerun-if-changed={}", lib.display());
     if dir.is_empty() || !lib.exists() {
-        panic!(
+        // a plain message and exit code, not a panic: its backtrace would bury the instruction
+        eprintln!(
             "\n\nMuJoCo 3.17.0 was not found at '{}'.\n\
              Run `scripts/setup.sh` from the repository root first: it fetches MuJoCo and the\n\
              Gymnasium model files into .deps/ (once; offline afterwards).\n\n",
             lib.display()
         );
+        std::process::exit(1);
     }
 }
