@@ -63,31 +63,80 @@ pub struct TaskRates {
     pub mj_steps: f64,
     /// `mj_steps / frame_skip`: the physics bound for one core.
     pub bound: f64,
-    /// Our [`Env`] on one core.
+    /// Our [`Env`] on one core, measured alternating with the bound.
+    pub env_interleaved: f64,
+    /// Our fraction of the bound: the median over chunks of physics time over env time.
+    pub fraction_of_bound: f64,
+    /// Our [`Env`] on one core, best of rounds as the Gymnasium env is measured.
     pub env: f64,
     /// Gymnasium's Python env on one core, or why it was not measured.
     pub gymnasium: Result<f64, String>,
-    /// [`VecEnv`] with one thread.
+    /// [`VecEnv`] with one thread, per second of wall time.
     pub vec_1: f64,
-    /// [`VecEnv`] with two threads.
+    /// [`VecEnv`] with two threads, per second of wall time.
     pub vec_2: f64,
+    /// [`VecEnv`] with one thread, per second of the process's CPU time.
+    pub vec_1_cpu: f64,
+    /// [`VecEnv`] with two threads, per second of the process's CPU time (of both threads):
+    /// `vec_2_cpu / vec_1_cpu` is how much of the second thread's time does useful work, the
+    /// speed-up a quiet machine would give over two.
+    pub vec_2_cpu: f64,
 }
 
-/// Runs `f` (which does some work and returns how many steps it took) repeatedly for `round`,
-/// `rounds` times after a short warm-up, and returns the best rate.
+/// CPU time the calling thread has used. Single-thread rates are steps per CPU-second: a busy
+/// machine deschedules the thread but does not bill it for the wait, so they hold up under load
+/// (cache pollution by other processes remains).
+pub fn thread_cpu_time() -> Duration {
+    cpu_clock(CLOCK_THREAD_CPUTIME_ID)
+}
+
+/// CPU time all threads of this process have used.
+pub fn process_cpu_time() -> Duration {
+    cpu_clock(CLOCK_PROCESS_CPUTIME_ID)
+}
+
+const CLOCK_PROCESS_CPUTIME_ID: i32 = 2;
+const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+
+#[cfg(target_os = "linux")]
+fn cpu_clock(clock: i32) -> Duration {
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    unsafe extern "C" {
+        fn clock_gettime(clock: i32, tp: *mut Timespec) -> i32;
+    }
+    let mut ts = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec (two 64-bit fields on 64-bit Linux) into `ts`.
+    let rc = unsafe { clock_gettime(clock, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime({clock}) failed");
+    Duration::new(ts.sec as u64, ts.nsec as u32)
+}
+
+/// Wall time since the first call, where no CPU clock is wired up.
+#[cfg(not(target_os = "linux"))]
+fn cpu_clock(_clock: i32) -> Duration {
+    static START: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    START.get_or_init(Instant::now).elapsed()
+}
+
+/// Runs `f` (which does some work and returns how many steps it took) repeatedly for `round` of
+/// thread CPU time, `rounds` times after a short warm-up, and returns the best rate.
 fn best_rate(round: Duration, rounds: usize, mut f: impl FnMut() -> usize) -> f64 {
-    let warm_up = Instant::now();
-    while warm_up.elapsed() < round / 4 {
+    let warm_up = thread_cpu_time();
+    while thread_cpu_time() - warm_up < round / 4 {
         f();
     }
     (0..rounds.max(1))
         .map(|_| {
-            let start = Instant::now();
+            let start = thread_cpu_time();
             let mut steps = 0;
-            while start.elapsed() < round {
+            while thread_cpu_time() - start < round {
                 steps += f();
             }
-            steps as f64 / start.elapsed().as_secs_f64()
+            steps as f64 / (thread_cpu_time() - start).as_secs_f64()
         })
         .fold(0.0, f64::max)
 }
@@ -104,65 +153,122 @@ fn random_actions(low: &[f64], high: &[f64], count: usize, seed: u64) -> Vec<f64
 
 const ACTION_BUFFER: usize = 4096;
 
-/// The episodes of one timed run of an [`Env`]: each one's reset state and length, in order.
-struct Run {
-    episodes: Vec<(Vec<f64>, Vec<f64>, usize)>,
-}
+/// Steps per alternation of [`env_and_bound`]: long enough to time, short enough that both
+/// halves see the same disturbance from other work on the machine.
+const CHUNK: usize = 64;
 
-/// Steps `env` through `steps` random actions from a seeded reset, resetting whenever an episode
-/// ends, and returns the time taken with the episodes it went through.
-fn timed_env_run(env: &mut Env, actions: &[f64], steps: usize) -> (Duration, Run) {
-    let a = env.spec().act_dim;
-    let mut episodes = Vec::with_capacity(steps / 8 + 1);
-    env.reset(Some(0));
-    episodes.push((env.qpos().to_vec(), env.qvel().to_vec(), 0));
-    let start = Instant::now();
-    for i in 0..steps {
-        let k = i % ACTION_BUFFER;
-        let outcome = env
-            .step(&actions[k * a..(k + 1) * a])
-            .expect("valid action");
-        if let Some(current) = episodes.last_mut() {
-            current.2 += 1;
-        }
-        if outcome.done() {
-            env.reset(None);
-            episodes.push((env.qpos().to_vec(), env.qvel().to_vec(), 0));
-        }
-    }
-    (start.elapsed(), Run { episodes })
-}
-
-/// Replays `run`'s trajectory with MuJoCo alone (same reset states, same controls, `frame_skip`
-/// `mj_step` calls per action) and returns the time spent in `mj_step`, resets excluded.
-fn timed_physics_replay(
+/// Our env's rate and the raw `mj_step` rate on the very same trajectory, in thread CPU time,
+/// measured in alternating chunks so that other work on the machine disturbs both alike.
+///
+/// A shadow `MjData` replays each chunk right after the env ran it: the same controls, the same
+/// reset states at the same steps, `frame_skip` `mj_step` calls per action, with only the
+/// `mj_step` calls timed. Free-running `mj_step` would not bound the env: it would visit other
+/// states (a fallen Hopper lies in contact with the floor and steps slower than the upright
+/// states resets bring back). The shadow must end each chunk in the env's exact state, which is
+/// checked. Returns our rate, the `mj_step` rate, and the median over chunks of our fraction of
+/// the bound (each chunk's physics time over its env time), which resists bursts of
+/// disturbance better than the ratio of the totals.
+fn env_and_bound(
+    env: &mut Env,
     model: &Arc<MjModel>,
-    run: &Run,
     actions: &[f64],
-    frame_skip: usize,
-) -> Duration {
-    let mut data = MjData::new(model.clone());
-    let a = model.ffi().nu as usize;
-    let mut elapsed = Duration::ZERO;
-    let mut i = 0;
-    for (qpos, qvel, len) in &run.episodes {
+    total: Duration,
+) -> (f64, f64, f64) {
+    let (a, frame_skip) = (env.spec().act_dim, env.spec().frame_skip);
+    let (nq, nv) = (env.qpos().len(), env.qvel().len());
+    let sync = |data: &mut MjData<Arc<MjModel>>, qpos: &[f64], qvel: &[f64]| {
         data.reset();
         data.qpos_mut().copy_from_slice(qpos);
         data.qvel_mut().copy_from_slice(qvel);
         data.forward();
-        let start = Instant::now();
-        for _ in 0..*len {
-            let k = i % ACTION_BUFFER;
-            data.ctrl_mut()
-                .copy_from_slice(&actions[k * a..(k + 1) * a]);
-            for _ in 0..frame_skip {
-                data.step();
+    };
+    let mut shadow = MjData::new(model.clone());
+    env.reset(Some(0));
+    sync(&mut shadow, env.qpos(), env.qvel());
+    let (mut resets, mut states) = (Vec::new(), Vec::new());
+    let (mut env_time, mut physics_time, mut steps) = (Duration::ZERO, Duration::ZERO, 0);
+    let mut ratios = Vec::new();
+    while env_time < total {
+        let (env_before, physics_before) = (env_time, physics_time);
+        resets.clear();
+        states.clear();
+        let start = thread_cpu_time();
+        for k in 0..CHUNK {
+            let j = (steps + k) % ACTION_BUFFER * a;
+            if env.step(&actions[j..j + a]).expect("valid action").done() {
+                env.reset(None);
+                resets.push(k);
+                states.extend_from_slice(env.qpos());
+                states.extend_from_slice(env.qvel());
             }
-            i += 1;
         }
-        elapsed += start.elapsed();
+        env_time += thread_cpu_time() - start;
+
+        let mut next_reset = resets.iter().zip(states.chunks(nq + nv)).peekable();
+        let mut start = thread_cpu_time();
+        for k in 0..CHUNK {
+            let j = (steps + k) % ACTION_BUFFER * a;
+            shadow.ctrl_mut().copy_from_slice(&actions[j..j + a]);
+            for _ in 0..frame_skip {
+                shadow.step();
+            }
+            if let Some((_, state)) = next_reset.next_if(|(r, _)| **r == k) {
+                physics_time += thread_cpu_time() - start;
+                sync(&mut shadow, &state[..nq], &state[nq..]);
+                start = thread_cpu_time();
+            }
+        }
+        physics_time += thread_cpu_time() - start;
+        assert!(
+            shadow.qpos() == env.qpos() && shadow.qvel() == env.qvel(),
+            "the physics replay left the env's trajectory"
+        );
+        steps += CHUNK;
+        ratios.push(
+            (physics_time - physics_before).as_secs_f64() / (env_time - env_before).as_secs_f64(),
+        );
     }
-    elapsed
+    ratios.sort_by(f64::total_cmp);
+    (
+        steps as f64 / env_time.as_secs_f64(),
+        (steps * frame_skip) as f64 / physics_time.as_secs_f64(),
+        ratios[ratios.len() / 2],
+    )
+}
+
+/// Steps per second of `vec_env` with random action batches, one round.
+fn vec_env_round(vec_env: &mut VecEnv, batches: &[f64], round: Duration) -> VecTotals {
+    let width = vec_env.num_envs() * vec_env.spec().act_dim;
+    let count = batches.len() / width;
+    let (cpu, start, mut steps, mut b) = (process_cpu_time(), Instant::now(), 0, 0);
+    while start.elapsed() < round {
+        vec_env
+            .step(&batches[b * width..(b + 1) * width])
+            .expect("valid batch");
+        b = (b + 1) % count;
+        steps += vec_env.num_envs();
+    }
+    VecTotals {
+        steps,
+        wall: start.elapsed(),
+        cpu: process_cpu_time() - cpu,
+    }
+}
+
+/// Steps, wall time and process CPU time of [`VecEnv`] rounds.
+#[derive(Clone, Copy, Debug, Default)]
+struct VecTotals {
+    steps: usize,
+    wall: Duration,
+    cpu: Duration,
+}
+
+impl std::ops::AddAssign for VecTotals {
+    fn add_assign(&mut self, other: Self) {
+        self.steps += other.steps;
+        self.wall += other.wall;
+        self.cpu += other.cpu;
+    }
 }
 
 /// Measures one task.
@@ -174,55 +280,58 @@ pub fn measure_task(id: EnvId, options: &BenchOptions) -> Result<TaskRates, EnvE
         env.spec().action_low.clone(),
         env.spec().action_high.clone(),
     );
-    let a = low.len();
     let actions = random_actions(&low, &high, ACTION_BUFFER, 1);
     let (round, rounds) = (options.round, options.rounds.max(1));
 
-    // Our env and the physics bound on the very same trajectory: a run of the env (random
-    // actions, resets at episode ends) and a replay of its states and controls through mj_step
-    // alone. Free-running mj_step would visit other states (a fallen Hopper lies in contact with
-    // the floor and steps slower), so it would not bound the env's work.
-    let probe = timed_env_run(&mut env, &actions, 2000).0;
-    let steps = ((round.as_secs_f64() / probe.as_secs_f64() * 2000.0) as usize).max(2000);
-    let (mut env_time, mut physics_time) = (Duration::MAX, Duration::MAX);
-    let frame_skip = id.frame_skip();
-    for _ in 0..rounds {
-        let (elapsed, run) = timed_env_run(&mut env, &actions, steps);
-        env_time = env_time.min(elapsed);
-        physics_time = physics_time.min(timed_physics_replay(&model, &run, &actions, frame_skip));
-    }
-    let mj_steps = (steps * frame_skip) as f64 / physics_time.as_secs_f64();
-    let env_rate = steps as f64 / env_time.as_secs_f64();
-
+    let (env_interleaved, mj_steps, fraction_of_bound) =
+        env_and_bound(&mut env, &model, &actions, round * rounds as u32);
+    // Our env alone, measured as the Gymnasium env is (best of rounds), for that comparison.
+    let a = low.len();
+    env.reset(Some(0));
+    let mut i = 0;
+    let env_best = best_rate(round, rounds, || {
+        for _ in 0..CHUNK {
+            let outcome = env
+                .step(&actions[i * a..(i + 1) * a])
+                .expect("valid action");
+            if outcome.done() {
+                env.reset(None);
+            }
+            i = (i + 1) % ACTION_BUFFER;
+        }
+        CHUNK
+    });
     let gymnasium = match &options.python {
         Some(python) => gymnasium_rate(python, id, options),
         None => Err("no Python venv (run scripts/setup.sh)".into()),
     };
 
-    let vec_rate = |threads: usize| -> Result<f64, EnvError> {
-        let n = options.vec_envs;
-        let mut vec_env = VecEnv::new(&builder, n, threads, 0)?;
-        let batches = random_actions(&low, &high, n * 64, 2);
-        let mut b = 0;
-        Ok(best_rate(round, rounds, || {
-            for _ in 0..4 {
-                vec_env
-                    .step(&batches[b * n * a..(b + 1) * n * a])
-                    .expect("valid batch");
-                b = (b + 1) % 64;
-            }
-            4 * n
-        }))
-    };
+    // One and two threads in alternating rounds, for the same reason as `env_and_bound`.
+    let n = options.vec_envs;
+    let batches = random_actions(&low, &high, n * 64, 2);
+    let mut one = VecEnv::new(&builder, n, 1, 0)?;
+    let mut two = VecEnv::new(&builder, n, 2, 0)?;
+    vec_env_round(&mut one, &batches, round / 4);
+    vec_env_round(&mut two, &batches, round / 4);
+    let (mut totals_1, mut totals_2) = (VecTotals::default(), VecTotals::default());
+    for _ in 0..rounds {
+        totals_1 += vec_env_round(&mut one, &batches, round);
+        totals_2 += vec_env_round(&mut two, &batches, round);
+    }
+    let per = |steps: usize, time: Duration| steps as f64 / time.as_secs_f64();
 
     Ok(TaskRates {
         id,
         mj_steps,
-        bound: mj_steps / frame_skip as f64,
-        env: env_rate,
+        bound: mj_steps / id.frame_skip() as f64,
+        env_interleaved,
+        fraction_of_bound,
+        env: env_best,
         gymnasium,
-        vec_1: vec_rate(1)?,
-        vec_2: vec_rate(2)?,
+        vec_1: per(totals_1.steps, totals_1.wall),
+        vec_2: per(totals_2.steps, totals_2.wall),
+        vec_1_cpu: per(totals_1.steps, totals_1.cpu),
+        vec_2_cpu: per(totals_2.steps, totals_2.cpu),
     })
 }
 
@@ -242,15 +351,16 @@ env.reset(seed=0)
 i = 0
 def run(duration):
     global i
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < duration:
+    # thread CPU time, as the Rust side measures
+    steps, start = 0, time.thread_time()
+    while time.thread_time() - start < duration:
         for _ in range(64):
             _, _, terminated, truncated, _ = env.step(actions[i])
             if terminated or truncated:
                 env.reset()
             i = (i + 1) % 4096
         steps += 64
-    return steps / (time.perf_counter() - start)
+    return steps / (time.thread_time() - start)
 run(seconds / 4)
 print(max(run(seconds) for _ in range(rounds)))
 "#;
@@ -344,8 +454,7 @@ pub fn markdown(
     out.push_str(&format!(
         "- Machine: {} logical CPUs (`nproc`), {}.\n- Load average (1, 5, 15 min) before the run: \
          {}; after: {load_after}.\n- MuJoCo 3.17.0; Gymnasium 1.4.0 from `.deps/venv`; release build.\n\
-         - Each rate is the best of {} rounds of {:.1} s after a warm-up; random actions uniform \
-         in the action range, a reset whenever an episode ends.\n\n",
+         - {} rounds of {:.1} s per measurement after a warm-up; see the notes below the table.\n\n",
         machine.cpus,
         machine.cpu_model,
         machine.load,
@@ -365,28 +474,46 @@ pub fn markdown(
              a quiet machine.\n\n",
         );
     }
-    let n = options.vec_envs;
-    out.push_str(&format!(
-        "| Task | mj_step/s | bound (env steps/s) | ours, 1 core | ours / bound | Gymnasium, 1 core | ours / Gymnasium | VecEnv {n} envs, 1 thread | 2 threads | 2 / 1 threads |\n"
-    ));
-    out.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    out.push_str(
+        "## One core\n\n\
+         | Task | mj_step/s | bound | ours, alternating with the bound | ours / bound \
+         | ours, best round | Gymnasium, best round | ours / Gymnasium |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
     for r in rates {
         let (gym, ratio) = match &r.gymnasium {
             Ok(g) => (thousands(*g), format!("{:.2}x", r.env / g)),
             Err(_) => ("n/a".into(), "n/a".into()),
         };
         out.push_str(&format!(
-            "| {} | {} | {} | {} | {:.3} | {} | {} | {} | {} | {:.2}x |\n",
+            "| {} | {} | {} | {} | **{:.3}** | {} | {} | **{}** |\n",
             r.id,
             thousands(r.mj_steps),
             thousands(r.bound),
+            thousands(r.env_interleaved),
+            r.fraction_of_bound,
             thousands(r.env),
-            r.env / r.bound,
             gym,
             ratio,
+        ));
+    }
+    let n = options.vec_envs;
+    out.push_str(&format!(
+        "\n## VecEnv, {n} environments\n\n\
+         | Task | 1 thread | 2 threads | speed-up (wall) | 1 thread, per CPU-s | 2 threads, per CPU-s \
+         | useful share of 2 threads' CPU |\n\
+         |---|---:|---:|---:|---:|---:|---:|\n"
+    ));
+    for r in rates {
+        out.push_str(&format!(
+            "| {} | {} | {} | **{:.2}x** | {} | {} | **{:.2}** |\n",
+            r.id,
             thousands(r.vec_1),
             thousands(r.vec_2),
             r.vec_2 / r.vec_1,
+            thousands(r.vec_1_cpu),
+            thousands(r.vec_2_cpu),
+            r.vec_2_cpu / r.vec_1_cpu,
         ));
     }
     for r in rates {
@@ -396,22 +523,38 @@ pub fn markdown(
     }
     out.push_str(&format!(
         "\n## Reading the table\n\n\
-         - **bound**: `mj_step` alone, replaying the states and controls of our env's own timed run \
-         (same reset states, same random controls, `frame_skip` calls per action; the time of the \
-         resets excluded), divided by `frame_skip`. Free-running `mj_step` would not bound the env: \
-         a fallen Hopper or Walker2d lies in contact with the floor and steps slower than the \
-         upright states that resets keep bringing back.\n\
-         - **ours**: `Env::step` with those actions and `Env::reset` at every episode end, all \
-         included. Ant also pays one `mj_rnePostConstraint` per step (its observation and contact \
-         cost read `cfrc_ext`), which the bound does not contain.\n\
+         Rates are environment steps per second (k = thousand) unless named otherwise. On one \
+         core they are per second of the stepping thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`, \
+         Python's `time.thread_time()`), so time the thread spends descheduled on a busy machine \
+         does not count. The VecEnv rates are per second of wall time, or where named per second \
+         of the process's CPU time.\n\n\
+         - **bound**: `mj_step` alone on the very trajectory our env runs: a shadow `MjData` replays \
+         each chunk of {CHUNK} env steps right after the env ran it, with the same controls and the \
+         same reset states at the same steps, `frame_skip` calls per action, only the `mj_step` \
+         calls timed; divided by `frame_skip`. The two alternate every chunk, so other work on the \
+         machine disturbs both alike; **ours / bound** is the median over chunks of the chunk's \
+         physics time over its env time. \
+         (Free-running `mj_step` would not bound the env: a fallen Hopper or Walker2d lies in \
+         contact with the floor and steps slower than the upright states resets bring back.)\n\
+         - **ours**: `Env::step` with random actions uniform in the action range and `Env::reset` \
+         at every episode end, everything included. Ant also pays one `mj_rnePostConstraint` per \
+         step (its observation and contact cost read `cfrc_ext`), which the bound does not \
+         contain.\n\
          - **Gymnasium**: `gymnasium.make(id)` (with its `TimeLimit`, `OrderEnforcing` and \
          `PassiveEnvChecker` wrappers) stepped from a Python loop with float64 actions, resets \
-         included.\n\
+         included, in a child process; compared with ours measured the same way (best of \
+         {rounds} rounds of {secs:.1} s).\n\
          - **VecEnv**: steps per second summed over {n} environments, one `VecEnv::step` per \
-         batch, auto-reset included. With one thread it steps on the caller; with two, on a rayon \
-         pool of two. On a {cpus}-CPU machine two threads can at best double the rate, and less \
-         when anything else runs.\n",
+         batch, auto-reset included, one and two threads in alternating rounds. With one thread \
+         it steps on the caller; with two, on a rayon pool of two. On a {cpus}-CPU machine two \
+         threads can at best double the wall-clock rate, and less when anything else runs. The \
+         per-CPU-second rates divide by the CPU time of the whole process instead: their ratio, \
+         the useful share, is what the second thread adds when it has a core to itself (1.00 \
+         would be a speed-up of exactly 2), and holds up on a busy machine; a thread sleeping for want \
+         of work does not show in it.\n",
         cpus = machine.cpus,
+        rounds = options.rounds,
+        secs = options.round.as_secs_f64(),
     ));
     out
 }
@@ -423,11 +566,12 @@ mod tests {
     #[test]
     fn best_rate_counts_steps_per_second() {
         let rate = best_rate(Duration::from_millis(20), 2, || {
-            std::thread::sleep(Duration::from_millis(1));
+            let start = thread_cpu_time();
+            while thread_cpu_time() - start < Duration::from_micros(100) {}
             10
         });
-        // about 10 steps per millisecond, at most
-        assert!(rate > 1000.0 && rate < 10_500.0, "{rate}");
+        // 10 steps per 100 us of CPU time, a little less with the clock reads
+        assert!(rate > 50_000.0 && rate < 100_001.0, "{rate}");
     }
 
     #[test]

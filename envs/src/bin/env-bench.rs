@@ -60,10 +60,11 @@ fn main() -> ExitCode {
         match measure_task(id, &options) {
             Ok(r) => {
                 eprintln!(
-                    "env-bench: {id}: bound {:.0}/s, ours {:.0}/s ({:.3}), gymnasium {:?}, vec {:.0}/s -> {:.0}/s",
+                    "env-bench: {id}: bound {:.0}/s, ours {:.0}/s ({:.3}), best {:.0}/s, gymnasium {:?}, vec {:.0}/s -> {:.0}/s",
                     r.bound,
+                    r.env_interleaved,
+                    r.fraction_of_bound,
                     r.env,
-                    r.env / r.bound,
                     r.gymnasium,
                     r.vec_1,
                     r.vec_2
