@@ -39,7 +39,7 @@ use crate::sources::Sampled;
 pub(crate) const DTYPE: DType = DType::F32;
 
 /// Keeps the value net's initialisation independent of the model's under the same seed.
-const VALUE_SEED: u64 = 0x5eed_0f_7a1_0e;
+const VALUE_SEED: u64 = 0x7a1e_5eed;
 
 /// What the training thread reads.
 pub(crate) struct Inputs {

@@ -201,6 +201,39 @@ async fn a_new_policy_resets_updates_since_batch_and_reopens_the_gate() {
         .unwrap();
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn follows_the_learner_across_a_learner_restart() {
+    let p0 = policy(0, 8);
+    let first = TestLearner::new();
+    first.publish(wire_policy(&p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    replay.insert(0, rollouts(&p0, 1000, 41, 0));
+    let l = serve_learner(first.clone()).await;
+    let r = serve_replay(replay.clone()).await;
+    let trainer = start_trainer(tiny_config(&l.addr, &r.addr)).await;
+    let mut client = trainer.client(None).await;
+    watch_until(&mut client, Duration::from_secs(30), |g| !g.is_empty()).await;
+
+    // the learner goes away; a new learner process comes up on the same address with policy 1
+    let port: u16 = l.addr.rsplit(':').next().unwrap().parse().unwrap();
+    first.close_streams();
+    drop(l);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let p1 = policy(1, 8);
+    let second = TestLearner::new();
+    second.publish(wire_policy(&p1, "Hopper-v5"));
+    let _l = serve_learner_on(second, port).await;
+    let got = watch_until(&mut client, Duration::from_secs(30), |g| {
+        g.iter().any(|s| s.policy_version_trained_against == 1)
+    })
+    .await;
+    assert!(got.iter().any(|s| s.policy_version_trained_against == 1));
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+}
+
 fn valid_snapshot(version: u64) -> ModelSnapshot {
     let t = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 5).unwrap();
     ModelSnapshot {
@@ -393,4 +426,46 @@ async fn restarting_resumes_from_its_checkpoint() {
         .await
         .unwrap();
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Updates per second with the paper's network sizes (model 2x200, value 64x64, minibatches of
+/// 256, K = 4), from the model update counts and times of two snapshots 10 s apart. A
+/// measurement, not a check: `cargo test -p mscv-model-trainer -- --ignored --nocapture`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore]
+async fn throughput_with_the_papers_networks() {
+    let learner = TestLearner::new();
+    let p0 = policy(0, 6);
+    learner.publish(wire_policy(&p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    replay.insert(0, rollouts(&p0, 10_000, 31, 0));
+    let (l, r) = (
+        serve_learner(learner.clone()).await,
+        serve_replay(replay.clone()).await,
+    );
+    for train_value in [true, false] {
+        let mut config = tiny_config(&l.addr, &r.addr);
+        config.algorithm = mscv_algo::AlgoConfig::default();
+        config.algorithm.model.pretrain_steps = 50;
+        config.publish_every = 50;
+        config.log_every_secs = 5.0;
+        config.train_value = train_value;
+        let trainer = start_trainer(config).await;
+        let mut client = trainer.client(None).await;
+        let warm = watch_until(&mut client, Duration::from_secs(60), |g| !g.is_empty()).await;
+        let a = warm.last().unwrap().clone();
+        tokio::time::sleep(Duration::from_secs(10)).await;
+        let b = client
+            .get_model(GetModelRequest { version: None })
+            .await
+            .unwrap()
+            .into_inner();
+        let secs = (b.created_unix_ms - a.created_unix_ms) as f64 / 1000.0;
+        let ups = (model_updates(&b) - model_updates(&a)) as f64 / secs;
+        eprintln!("train_value {train_value}: {ups:.1} updates/s over {secs:.1} s");
+        trainer
+            .shut_down_within(Duration::from_secs(10))
+            .await
+            .unwrap();
+    }
 }

@@ -238,17 +238,24 @@ impl ReplayService for TestReplay {
 #[derive(Clone)]
 pub struct TestLearner {
     newest: Arc<watch::Sender<Option<v1::PolicySnapshot>>>,
+    closing: Arc<watch::Sender<bool>>,
 }
 
 impl TestLearner {
     pub fn new() -> Self {
         TestLearner {
             newest: Arc::new(watch::channel(None).0),
+            closing: Arc::new(watch::channel(false).0),
         }
     }
 
     pub fn publish(&self, p: v1::PolicySnapshot) {
         self.newest.send_replace(Some(p));
+    }
+
+    /// Ends every watch stream, as a learner does when it shuts down.
+    pub fn close_streams(&self) {
+        self.closing.send_replace(true);
     }
 }
 
@@ -264,6 +271,7 @@ impl PolicyService for TestLearner {
     ) -> Result<Response<PolicyStream>, Status> {
         let mut have = request.into_inner().have_version;
         let mut rx = self.newest.subscribe();
+        let mut closing = self.closing.subscribe();
         let (tx, out) = mpsc::channel(1);
         tokio::spawn(async move {
             loop {
@@ -277,8 +285,9 @@ impl PolicyService for TestLearner {
                     }
                     continue;
                 }
-                if rx.changed().await.is_err() {
-                    return;
+                tokio::select! {
+                    changed = rx.changed() => if changed.is_err() { return },
+                    _ = closing.wait_for(|c| *c) => return,
                 }
             }
         });
@@ -325,12 +334,25 @@ pub async fn serve_learner(learner: TestLearner) -> Served {
     serve(Services::new().add_service(server::policy_service(learner))).await
 }
 
+/// The learner on a given port, as a restarted learner process would be.
+pub async fn serve_learner_on(learner: TestLearner, port: u16) -> Served {
+    serve_on(
+        Services::new().add_service(server::policy_service(learner)),
+        port,
+    )
+    .await
+}
+
 pub async fn serve_replay(replay: TestReplay) -> Served {
     serve(Services::new().add_service(server::replay_service(replay))).await
 }
 
 async fn serve(services: Services) -> Served {
-    let listener = server::bind(None, 0).await.unwrap();
+    serve_on(services, 0).await
+}
+
+async fn serve_on(services: Services, port: u16) -> Served {
+    let listener = server::bind(None, port).await.unwrap();
     let addr = listener.local_addr().unwrap().to_string();
     let (stop, stopped) = oneshot::channel::<()>();
     tokio::spawn(server::serve(
@@ -358,7 +380,18 @@ pub struct Trainer {
     pub handle: JoinHandle<Result<(), Error>>,
 }
 
+/// Logs go to the test's captured output (shown when it fails); `RUST_LOG` filters them.
+pub fn init_logs() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| "info,h2=warn,tower=warn".into());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_test_writer()
+        .try_init();
+}
+
 pub async fn start_trainer(config: Config) -> Trainer {
+    init_logs();
     let listener = server::bind(None, 0).await.unwrap();
     let addr = listener.local_addr().unwrap().to_string();
     let (stop, stopped) = oneshot::channel::<()>();
