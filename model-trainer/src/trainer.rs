@@ -480,18 +480,23 @@ impl Trainer {
     fn log_progress(&mut self) {
         let i = std::mem::replace(&mut self.interval, Interval::new());
         let secs = i.start.elapsed().as_secs_f64().max(1e-9);
-        let per = |sum: f64, n: u64| if n > 0 { sum / n as f64 } else { f64::NAN };
+        // means over the interval, rounded to what a reader compares; absent without steps
+        let per = |sum: f64, n: u64, digits: i32| {
+            let scale = 10f64.powi(digits);
+            (n > 0).then(|| (sum / n as f64 * scale).round() / scale)
+        };
         let policy = self.policy.as_ref().map(|p| p.version);
         info!(
             updates = self.model.updates,
-            updates_per_s = format!("{:.1}", i.updates as f64 / secs),
-            model_loss = format!("{:.5}", per(i.model_loss, i.updates)),
-            value_loss = format!("{:.5}", per(i.value_loss, i.value_steps)),
-            mean_weight = format!("{:.3}", per(i.mean_weight, i.value_steps)),
-            ess_fraction = format!("{:.3}", per(i.ess_fraction, i.value_steps)),
-            truncated = format!("{:.3}", per(i.truncated, i.value_steps)),
+            updates_per_s = per(i.updates as f64 / secs, 1, 1),
+            model_loss = per(i.model_loss, i.updates, 5),
+            value_loss = per(i.value_loss, i.value_steps, 5),
+            mean_weight = per(i.mean_weight, i.value_steps, 3),
+            ess_fraction = per(i.ess_fraction, i.value_steps, 3),
+            truncated = per(i.truncated, i.value_steps, 3),
             refused = i.refused,
-            waiting = format!("{:.2}", i.waited.as_secs_f64() / secs),
+            // fraction of the interval spent waiting for sampled batches
+            waiting = per(i.waited.as_secs_f64() / secs, 1, 2),
             snapshot = self.store.newest_version(),
             policy,
             since_batch = policy.and_then(|v| self.gate.updates_since(v)),

@@ -50,7 +50,7 @@ fn a_bad_config_file_is_an_error_naming_the_field() {
 fn flags_override_the_file_and_the_file_overrides_defaults() {
     let path = write(
         "override",
-        "seed = 3\npublish_every = 7\nlearner = \"10.0.0.1:50051\"\n[algorithm.model]\npretrain_steps = 11\n",
+        "seed = 3\npublish_every = 7\nlearner = \"10.0.0.1:50051\"\nlisten = \"0.0.0.0:6000\"\n[algorithm.model]\npretrain_steps = 11\n",
     );
     let c = args(&[
         "--config",
@@ -68,6 +68,7 @@ fn flags_override_the_file_and_the_file_overrides_defaults() {
     assert_eq!(c.algorithm.model.pretrain_steps, 11);
     assert!(!c.train_value);
     assert_eq!(c.replay, "127.0.0.1:50052");
+    assert_eq!(c.listen.to_string(), "0.0.0.0:6000");
     let c = args(&[
         "--pretrain-steps",
         "5",
