@@ -1,0 +1,328 @@
+//! The actor process's configuration: one struct with defaults in code, loadable from TOML,
+//! overridable by flags ([`ActorArgs`]), validated once by [`ActorConfig::validate`].
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use mscv_envs::EnvId;
+use mscv_replay::shm::ChannelConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::ActorError;
+use crate::backoff::BackoffConfig;
+
+/// How closed segments reach replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// iceoryx2 shared memory to the replay service on this machine (run `run`).
+    Shm,
+    /// gRPC `Insert` to the replay service at `replay_addr`.
+    Grpc,
+}
+
+/// Everything the actor process is told. Defaults are the distributed topology's: Hopper-v5,
+/// the learner on 127.0.0.1:50051, shared memory of run `mscv`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Written into every segment; actors of one run need distinct ids, or replay takes their
+    /// segments for one stream.
+    pub actor_id: u32,
+    pub env: EnvId,
+    /// Environments stepped in lockstep.
+    pub num_envs: usize,
+    /// Threads stepping them.
+    pub threads: usize,
+    /// Seeds the environments' resets and the policy noise (mixed with `actor_id`).
+    pub seed: u64,
+    /// Longest segment; shorter at episode ends and policy changes.
+    pub segment_len: usize,
+    /// The learner's `PolicyService`.
+    pub learner_addr: String,
+    pub transport: Transport,
+    /// Run name (shm): the segment service is `mscv/<run>/segments`.
+    pub run: String,
+    /// Prefix of iceoryx2's files (shm); must match the replay service's.
+    pub shm_prefix: Option<String>,
+    /// The replay service (grpc).
+    pub replay_addr: String,
+    /// Bearer token for `Insert` (and sent to the learner too). `MSCV_TOKEN` on the command line.
+    pub token: Option<String>,
+    /// Stop after this many environment steps, all environments together (rounded up to a
+    /// multiple of `num_envs`); 0 runs until shutdown.
+    pub max_steps: u64,
+    /// Segments waiting for gRPC delivery; when full, stepping waits.
+    pub insert_buffer: usize,
+    /// Most segments per `Insert` call.
+    pub insert_batch: usize,
+    /// On shutdown, how long to keep trying to deliver the last segments to a replay that does
+    /// not take them; what is left after it is reported as lost.
+    pub drain_timeout_ms: u64,
+    /// Seconds between progress lines.
+    pub log_interval_secs: u64,
+    /// Reconnecting to the learner and retrying deliveries to replay.
+    pub reconnect: BackoffConfig,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        ActorConfig {
+            actor_id: 0,
+            env: EnvId::Hopper,
+            num_envs: 8,
+            threads: 2,
+            seed: 0,
+            segment_len: 500,
+            learner_addr: "127.0.0.1:50051".into(),
+            transport: Transport::Shm,
+            run: "mscv".into(),
+            shm_prefix: None,
+            replay_addr: "127.0.0.1:50052".into(),
+            token: None,
+            max_steps: 0,
+            insert_buffer: 256,
+            insert_batch: 32,
+            drain_timeout_ms: 10_000,
+            log_interval_secs: 10,
+            reconnect: BackoffConfig::default(),
+        }
+    }
+}
+
+impl ActorConfig {
+    /// The segment channel's config: the run and prefix, every other setting at the default
+    /// that the replay service uses too (peers must agree on them).
+    pub fn channel_config(&self) -> ChannelConfig {
+        let mut c = ChannelConfig::new(self.run.clone());
+        c.resource_prefix = self.shm_prefix.clone();
+        c
+    }
+
+    pub fn drain_timeout(&self) -> Duration {
+        Duration::from_millis(self.drain_timeout_ms)
+    }
+
+    /// Checks every field once, at start.
+    pub fn validate(&self) -> Result<(), ActorError> {
+        for (field, v) in [
+            ("num_envs", self.num_envs),
+            ("threads", self.threads),
+            ("segment_len", self.segment_len),
+            ("insert_buffer", self.insert_buffer),
+            ("insert_batch", self.insert_batch),
+        ] {
+            if v == 0 {
+                return Err(ActorError::config(field, "must be positive"));
+            }
+        }
+        if self.segment_len > u32::MAX as usize {
+            return Err(ActorError::config("segment_len", "must fit in u32"));
+        }
+        if self.log_interval_secs == 0 {
+            return Err(ActorError::config("log_interval_secs", "must be positive"));
+        }
+        check_addr("learner_addr", &self.learner_addr)?;
+        match self.transport {
+            Transport::Shm => self.channel_config().validate()?,
+            Transport::Grpc => check_addr("replay_addr", &self.replay_addr)?,
+        }
+        mscv_proto::BearerToken::new(self.token.as_deref())?;
+        self.reconnect
+            .validate()
+            .map_err(|why| ActorError::config("reconnect", why))?;
+        Ok(())
+    }
+
+    /// A copy fit for the log: the token replaced.
+    pub fn redacted(&self) -> Self {
+        let mut c = self.clone();
+        if c.token.is_some() {
+            c.token = Some("<redacted>".into());
+        }
+        c
+    }
+}
+
+/// `host:port` or an `http://` URI, as `mscv_proto::client::connect` takes it.
+fn check_addr(field: &'static str, addr: &str) -> Result<(), ActorError> {
+    let uri = if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    match uri.parse::<tonic::transport::Uri>() {
+        Ok(u) if u.host().is_some() => Ok(()),
+        _ => Err(ActorError::config(
+            field,
+            format!("not an address: {addr:?}"),
+        )),
+    }
+}
+
+/// The command line. Every flag overrides the file's value.
+#[derive(Debug, Clone, Default, clap::Parser)]
+#[command(
+    name = "actor",
+    about = "MSCV actor: steps environments with the learner's policy",
+    version
+)]
+pub struct ActorArgs {
+    /// TOML file with `ActorConfig` fields; flags override it.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub actor_id: Option<u32>,
+    /// Task id, e.g. Hopper-v5.
+    #[arg(long)]
+    pub env: Option<EnvId>,
+    #[arg(long)]
+    pub num_envs: Option<usize>,
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub segment_len: Option<usize>,
+    /// The learner's PolicyService, host:port.
+    #[arg(long)]
+    pub learner_addr: Option<String>,
+    /// shm (this machine's replay, by run name) or grpc (replay at --replay-addr).
+    #[arg(long, value_enum)]
+    pub transport: Option<Transport>,
+    #[arg(long)]
+    pub run: Option<String>,
+    #[arg(long)]
+    pub shm_prefix: Option<String>,
+    #[arg(long)]
+    pub replay_addr: Option<String>,
+    /// Bearer token for Insert.
+    #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Environment steps before exiting; 0 runs until SIGINT/SIGTERM.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    #[arg(long)]
+    pub drain_timeout_ms: Option<u64>,
+    #[arg(long)]
+    pub log_interval_secs: Option<u64>,
+    /// Log format.
+    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    #[default]
+    Text,
+    Json,
+}
+
+impl ActorArgs {
+    /// The file (or the defaults), then the flags, validated.
+    pub fn resolve(&self) -> Result<ActorConfig, ActorError> {
+        let mut c = match &self.config {
+            Some(path) => {
+                let text =
+                    std::fs::read_to_string(path).map_err(|source| ActorError::ReadConfig {
+                        path: path.clone(),
+                        source,
+                    })?;
+                toml::from_str(&text).map_err(|e| ActorError::ParseConfig {
+                    path: path.clone(),
+                    why: e.to_string(),
+                })?
+            }
+            None => ActorConfig::default(),
+        };
+        let a = self.clone();
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = a.$f { c.$f = v; } )* };
+        }
+        set!(
+            actor_id,
+            env,
+            num_envs,
+            threads,
+            seed,
+            segment_len,
+            learner_addr,
+            transport,
+            run,
+            replay_addr,
+            max_steps,
+            drain_timeout_ms,
+            log_interval_secs
+        );
+        if a.shm_prefix.is_some() {
+            c.shm_prefix = a.shm_prefix;
+        }
+        if a.token.is_some() {
+            c.token = a.token;
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[test]
+    fn defaults_validate_and_follow_the_topology() {
+        let c = ActorConfig::default();
+        c.validate().unwrap();
+        assert_eq!(c.learner_addr, "127.0.0.1:50051");
+        assert_eq!(c.env, EnvId::Hopper);
+        assert_eq!(c.channel_config().service_name(), "mscv/mscv/segments");
+    }
+
+    #[test]
+    fn toml_with_an_unknown_key_is_refused() {
+        assert!(toml::from_str::<ActorConfig>("envs = 3\n").is_err());
+        let c: ActorConfig =
+            toml::from_str("transport = \"grpc\"\nnum_envs = 3\n[reconnect]\nmax_ms = 200\n")
+                .unwrap();
+        assert_eq!((c.transport, c.num_envs), (Transport::Grpc, 3));
+        assert_eq!(c.reconnect.max_ms, 200);
+    }
+
+    #[test]
+    fn flags_override_and_bad_values_are_refused() {
+        let c = ActorArgs::parse_from([
+            "actor",
+            "--transport",
+            "grpc",
+            "--replay-addr",
+            "10.0.0.2:50052",
+            "--num-envs",
+            "2",
+        ])
+        .resolve()
+        .unwrap();
+        assert_eq!(c.transport, Transport::Grpc);
+        assert_eq!((c.replay_addr.as_str(), c.num_envs), ("10.0.0.2:50052", 2));
+        for bad in [
+            vec!["actor", "--num-envs", "0"],
+            vec!["actor", "--run", "a/b"],
+            vec!["actor", "--learner-addr", "no such:address"],
+            vec!["actor", "--token", ""],
+        ] {
+            assert!(
+                ActorArgs::parse_from(bad.clone()).resolve().is_err(),
+                "{bad:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_logged_config_hides_the_token() {
+        let c = ActorConfig {
+            token: Some("s3cret".into()),
+            ..Default::default()
+        };
+        assert!(!format!("{:?}", c.redacted()).contains("s3cret"));
+    }
+}

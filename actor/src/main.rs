@@ -1,0 +1,43 @@
+//! `actor`: the actor process. Flags, tracing, then [`mscv_actor::run`].
+
+use clap::Parser;
+use mscv_actor::{ActorArgs, LogFormat};
+use tracing_subscriber::EnvFilter;
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() -> anyhow::Result<()> {
+    let args = ActorArgs::parse();
+    init_tracing(args.log_format);
+    let config = args.resolve()?;
+    mscv_actor::run(config, shutdown_signal()).await?;
+    Ok(())
+}
+
+/// `RUST_LOG` filters (default `info`); `--log-format json` writes one JSON object per line.
+fn init_tracing(format: LogFormat) {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+/// SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for sigterm");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        () = term => {}
+    }
+}

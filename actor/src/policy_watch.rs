@@ -1,0 +1,179 @@
+//! Following the learner's policy: `WatchPolicy`, each snapshot checked against the environment
+//! and turned into a [`PolicyInference`] for the stepping thread.
+//!
+//! The watcher reconnects with backoff for as long as the actor runs, so the actor may start
+//! before the learner and outlive a learner restart; meanwhile the stepping thread keeps acting
+//! with the policy it has. A snapshot that does not fit the environment is refused with an error
+//! and the current policy stays.
+
+use mscv_algo::policy::{PolicyInference, PolicySnapshot};
+use mscv_envs::EnvId;
+use mscv_proto::client::{self, BearerToken};
+use mscv_proto::v1::{self, WatchPolicyRequest};
+use tokio::sync::watch;
+use tracing::{error, info, warn};
+
+use crate::ActorError;
+use crate::backoff::{Backoff, BackoffConfig};
+
+/// Checks a snapshot message against the environment and decodes it.
+pub fn accept(m: &v1::PolicySnapshot, env: EnvId) -> Result<PolicyInference, ActorError> {
+    let bad = |why: String| ActorError::BadSnapshot {
+        version: m.version,
+        why,
+    };
+    if !m.env_id.is_empty() && m.env_id != env.name() {
+        return Err(bad(format!(
+            "policy is for {}, this actor runs {env}",
+            m.env_id
+        )));
+    }
+    let want = (env.obs_dim(), env.act_dim());
+    if (m.obs_dim as usize, m.act_dim as usize) != want {
+        return Err(bad(format!(
+            "policy has obs {}/act {}, {env} has {}/{}",
+            m.obs_dim, m.act_dim, want.0, want.1
+        )));
+    }
+    let s = PolicySnapshot::from_bytes(&m.weights).map_err(|e| bad(e.to_string()))?;
+    if (s.obs_dim(), s.act_dim()) != want {
+        return Err(bad(format!(
+            "weights have obs {}/act {}, {env} has {}/{}",
+            s.obs_dim(),
+            s.act_dim(),
+            want.0,
+            want.1
+        )));
+    }
+    if s.version != m.version {
+        return Err(bad(format!("weights carry version {}", s.version)));
+    }
+    let mut p = PolicyInference::new(&s).map_err(|e| bad(e.to_string()))?;
+    // a NaN or infinite weight reaches the mean of any input; acting with it would end the actor
+    let mut mean = vec![0.0; want.1];
+    p.mean(&vec![0.0; want.0], &mut mean);
+    if !mean.iter().chain(p.log_std()).all(|x| x.is_finite()) {
+        return Err(bad("non-finite weights".into()));
+    }
+    Ok(p)
+}
+
+/// Runs until aborted, sending every accepted policy to `tx`.
+pub(crate) async fn watch(
+    addr: String,
+    token: BearerToken,
+    reconnect: BackoffConfig,
+    env: EnvId,
+    tx: watch::Sender<Option<PolicyInference>>,
+) {
+    let mut backoff = Backoff::new(reconnect);
+    let mut have: Option<u64> = None;
+    loop {
+        let why = match client::connect(&addr).await {
+            Err(e) => e.to_string(),
+            Ok(channel) => {
+                let mut policy = client::policy_client(channel, token.clone());
+                match policy
+                    .watch_policy(WatchPolicyRequest { have_version: have })
+                    .await
+                {
+                    Err(status) => status.message().to_string(),
+                    Ok(response) => {
+                        info!(learner = %addr, have_version = ?have, "watching policy");
+                        backoff.reset();
+                        let mut stream = response.into_inner();
+                        loop {
+                            match stream.message().await {
+                                Ok(Some(m)) => {
+                                    // decoding checksums and copies the weights: off the runtime
+                                    let version = m.version;
+                                    let decoded =
+                                        tokio::task::spawn_blocking(move || accept(&m, env)).await;
+                                    // a refused version is not asked for again on reconnect
+                                    have = Some(version);
+                                    match decoded {
+                                        Ok(Ok(p)) => {
+                                            info!(version, "policy received");
+                                            tx.send_replace(Some(p));
+                                        }
+                                        Ok(Err(e)) => {
+                                            error!(version, error = %e, "refusing policy, keeping the current one");
+                                        }
+                                        Err(e) => {
+                                            error!(version, error = %e, "policy decoding panicked");
+                                        }
+                                    }
+                                }
+                                Ok(None) => break "stream ended".to_string(),
+                                Err(status) => break status.message().to_string(),
+                            }
+                        }
+                    }
+                }
+            }
+        };
+        let delay = backoff.next_delay();
+        warn!(
+            learner = %addr,
+            attempt = backoff.attempt(),
+            retry_in_ms = delay.as_millis() as u64,
+            error = %why,
+            "learner not reachable, retrying"
+        );
+        tokio::time::sleep(delay).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::DType;
+    use mscv_algo::config::PolicyConfig;
+    use mscv_algo::policy::GaussianPolicy;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn message(obs: usize, act: usize, version: u64) -> v1::PolicySnapshot {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let p =
+            GaussianPolicy::new(&PolicyConfig::default(), obs, act, DType::F32, &mut rng).unwrap();
+        v1::PolicySnapshot {
+            version,
+            weights: p.snapshot(version).unwrap().to_bytes().into(),
+            obs_dim: obs as u32,
+            act_dim: act as u32,
+            env_id: "Hopper-v5".into(),
+            created_unix_ms: 0,
+        }
+    }
+
+    #[test]
+    fn a_snapshot_that_fits_the_environment_is_accepted() {
+        let p = accept(&message(11, 3, 4), EnvId::Hopper).unwrap();
+        assert_eq!((p.version(), p.obs_dim(), p.act_dim()), (4, 11, 3));
+    }
+
+    #[test]
+    fn snapshots_that_do_not_fit_are_refused_with_a_reason() {
+        let refused = |m: &v1::PolicySnapshot| match accept(m, EnvId::Hopper) {
+            Err(ActorError::BadSnapshot { why, .. }) => why,
+            other => panic!("accepted: {:?}", other.map(|p| p.version())),
+        };
+        // Walker2d's sizes, declared honestly
+        let mut m = message(17, 6, 1);
+        m.env_id = "Walker2d-v5".into();
+        assert!(refused(&m).contains("Walker2d-v5"));
+        m.env_id.clear();
+        assert!(refused(&m).contains("obs 17/act 6"));
+        // declared sizes that lie about the weights
+        let mut m = message(17, 6, 1);
+        (m.obs_dim, m.act_dim) = (11, 3);
+        assert!(refused(&m).contains("weights have obs 17/act 6"));
+        let mut m = message(11, 3, 1);
+        m.version = 2;
+        assert!(refused(&m).contains("version 1"));
+        let mut m = message(11, 3, 1);
+        m.weights = b"not safetensors".to_vec().into();
+        refused(&m);
+    }
+}

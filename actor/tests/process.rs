@@ -1,0 +1,442 @@
+//! `actor::run` in-process against a tiny in-test learner (`PolicyService` serving snapshots of a
+//! freshly initialised policy) and the real replay service, over real iceoryx2 shared memory,
+//! real gRPC on 127.0.0.1 and real MuJoCo. Every test uses its own run name and resource prefix.
+
+use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use candle_core::DType;
+use mscv_actor::backoff::BackoffConfig;
+use mscv_actor::{ActorConfig, ActorError, Transport};
+use mscv_algo::config::PolicyConfig;
+use mscv_algo::policy::GaussianPolicy;
+use mscv_proto::client::{self, BearerToken, ReplayClient};
+use mscv_proto::server::{self, Services};
+use mscv_proto::v1::policy_service_server::PolicyService;
+use mscv_proto::v1::{self, PolicySnapshot};
+use mscv_replay_service::ServiceConfig;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tokio::net::TcpListener;
+use tokio::sync::{oneshot, watch};
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::WatchStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+const TOKEN: &str = "actor-test-token";
+
+static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+/// A snapshot of a freshly initialised Hopper policy (`obs`/`act` may lie, for refusal tests).
+fn snapshot(version: u64, obs: usize, act: usize) -> PolicySnapshot {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let p = GaussianPolicy::new(&PolicyConfig::default(), obs, act, DType::F32, &mut rng).unwrap();
+    PolicySnapshot {
+        version,
+        weights: p.snapshot(version).unwrap().to_bytes().into(),
+        obs_dim: obs as u32,
+        act_dim: act as u32,
+        env_id: if obs == 11 {
+            "Hopper-v5"
+        } else {
+            "Walker2d-v5"
+        }
+        .into(),
+        created_unix_ms: 0,
+    }
+}
+
+/// Enough of a learner: streams the newest snapshot to every watcher.
+struct Learner {
+    current: watch::Sender<PolicySnapshot>,
+}
+
+type SnapshotStream = Pin<Box<dyn Stream<Item = Result<PolicySnapshot, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for Learner {
+    type WatchPolicyStream = SnapshotStream;
+
+    async fn watch_policy(
+        &self,
+        request: Request<v1::WatchPolicyRequest>,
+    ) -> Result<Response<SnapshotStream>, Status> {
+        let have = request.into_inner().have_version;
+        let stream = WatchStream::new(self.current.subscribe())
+            .filter(move |s| have.is_none_or(|h| s.version > h))
+            .map(Ok);
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_policy(
+        &self,
+        _: Request<v1::GetPolicyRequest>,
+    ) -> Result<Response<PolicySnapshot>, Status> {
+        Ok(Response::new(self.current.borrow().clone()))
+    }
+
+    async fn publish_policy(
+        &self,
+        _: Request<v1::PublishPolicyRequest>,
+    ) -> Result<Response<v1::PublishPolicyResponse>, Status> {
+        Err(Status::unimplemented("publish_policy"))
+    }
+
+    async fn act(&self, _: Request<v1::ActRequest>) -> Result<Response<v1::ActResponse>, Status> {
+        Err(Status::unimplemented("act"))
+    }
+
+    async fn status(
+        &self,
+        _: Request<v1::StatusRequest>,
+    ) -> Result<Response<v1::LearnerStatus>, Status> {
+        Err(Status::unimplemented("status"))
+    }
+}
+
+struct RunningLearner {
+    current: watch::Sender<PolicySnapshot>,
+    stop: oneshot::Sender<()>,
+    task: JoinHandle<Result<(), mscv_proto::Error>>,
+}
+
+impl RunningLearner {
+    /// Serves version 0 on `listener`.
+    fn start(listener: TcpListener) -> RunningLearner {
+        let (current, _) = watch::channel(snapshot(0, 11, 3));
+        let (stop, stopped) = oneshot::channel::<()>();
+        let svc = Learner {
+            current: current.clone(),
+        };
+        let task = tokio::spawn(server::serve(
+            Services::new().add_service(server::policy_service(svc)),
+            listener,
+            async {
+                let _ = stopped.await;
+            },
+        ));
+        RunningLearner {
+            current,
+            stop,
+            task,
+        }
+    }
+
+    fn publish(&self, s: PolicySnapshot) {
+        self.current.send_replace(s);
+    }
+
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        let _ = tokio::time::timeout(Duration::from_secs(6), self.task).await;
+    }
+}
+
+struct RunningReplay {
+    addr: String,
+    stop: oneshot::Sender<()>,
+    task: JoinHandle<Result<(), mscv_replay_service::ServiceError>>,
+}
+
+impl RunningReplay {
+    async fn start(config: ServiceConfig) -> RunningReplay {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap().to_string();
+        let (stop, stopped) = oneshot::channel::<()>();
+        let task = tokio::spawn(mscv_replay_service::run(config, listener, async {
+            let _ = stopped.await;
+        }));
+        RunningReplay { addr, stop, task }
+    }
+
+    async fn client(&self) -> ReplayClient {
+        let channel = client::connect(&self.addr).await.unwrap();
+        client::replay_client(channel, BearerToken::default())
+    }
+
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        tokio::time::timeout(Duration::from_secs(6), self.task)
+            .await
+            .expect("replay stops")
+            .unwrap()
+            .unwrap();
+    }
+}
+
+/// Matching replay and actor configs of one run no other test uses.
+fn configs(tag: &str, learner_addr: &str) -> (ServiceConfig, ActorConfig) {
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let pid = std::process::id();
+    let (run, prefix) = (
+        format!("test-{tag}-{pid}-{n}"),
+        Some(format!("iox2_ac{pid}x{n}_")),
+    );
+    let reconnect = BackoffConfig {
+        initial_ms: 50,
+        max_ms: 400,
+    };
+    let replay = ServiceConfig {
+        run: run.clone(),
+        shm_prefix: prefix.clone(),
+        learner_addr: learner_addr.into(),
+        stats_interval_secs: 1,
+        reconnect: mscv_replay_service::backoff::BackoffConfig {
+            initial_ms: 50,
+            max_ms: 400,
+        },
+        ..Default::default()
+    };
+    let actor = ActorConfig {
+        actor_id: 3,
+        num_envs: 2,
+        threads: 1,
+        seed: 11,
+        segment_len: 1000,
+        learner_addr: learner_addr.into(),
+        run,
+        shm_prefix: prefix,
+        log_interval_secs: 1,
+        drain_timeout_ms: 3000,
+        reconnect,
+        ..Default::default()
+    };
+    (replay, actor)
+}
+
+async fn bind() -> (TcpListener, String) {
+    let l = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = l.local_addr().unwrap().to_string();
+    (l, addr)
+}
+
+fn spawn_actor(config: ActorConfig) -> (oneshot::Sender<()>, JoinHandle<Result<(), ActorError>>) {
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(mscv_actor::run(config, async {
+        let _ = stopped.await;
+    }));
+    (stop, task)
+}
+
+async fn stats(c: &mut ReplayClient) -> v1::ReplayStats {
+    c.stats(v1::ReplayStatsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+fn steps_of(s: &v1::ReplayStats, version: u64) -> u64 {
+    s.versions
+        .iter()
+        .find(|v| v.policy_version == version)
+        .map_or(0, |v| v.steps)
+}
+
+/// Polls replay's stats until `done` holds, for at most 15 s.
+async fn wait_until(
+    c: &mut ReplayClient,
+    what: &str,
+    done: impl Fn(&v1::ReplayStats) -> bool,
+) -> v1::ReplayStats {
+    let start = Instant::now();
+    loop {
+        let s = stats(c).await;
+        if done(&s) {
+            return s;
+        }
+        assert!(start.elapsed() < Duration::from_secs(15), "{what}: {s:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// No refusal, no gap, no duplicate: every segment the actor closed arrived, in order.
+fn assert_gapless(s: &v1::ReplayStats) {
+    assert_eq!(s.rejected_segments, 0, "{:?}", s.rejected_by_reason);
+    assert_eq!(s.lost_segments, 0);
+}
+
+async fn whole_batch(c: &mut ReplayClient, version: u64, steps: u64) -> mscv_types::Batch {
+    let b = c
+        .get_batch(v1::GetBatchRequest {
+            policy_version: version,
+            steps: steps as u32,
+            timeout_ms: Some(2000),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    // the conversion checks every size and value
+    mscv_types::Batch::try_from(b).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn delivers_gapless_valid_segments_of_the_policy_version_to_replay() {
+    let (listener, learner_addr) = bind().await;
+    let learner = RunningLearner::start(listener);
+    let (replay_config, mut actor) = configs("gapless", &learner_addr);
+    let replay = RunningReplay::start(replay_config).await;
+    actor.max_steps = 400;
+    let (_stop, task) = spawn_actor(actor);
+    tokio::time::timeout(Duration::from_secs(15), task)
+        .await
+        .expect("the actor stops after max_steps")
+        .unwrap()
+        .unwrap();
+
+    let mut c = replay.client().await;
+    // every step, the open segments flushed at the end included
+    let s = wait_until(&mut c, "400 steps", |s| s.steps >= 400).await;
+    assert_eq!(s.steps, 400);
+    assert_gapless(&s);
+    assert_eq!(s.versions.len(), 1);
+    assert_eq!(steps_of(&s, 0), 400);
+    let b = whole_batch(&mut c, 0, 400).await;
+    assert_eq!((b.len(), b.policy_version), (400, 0));
+    assert!(!b.episode_returns.is_empty(), "random Hopper falls");
+    // with 1000-step segments, only the flush at the end cuts an episode short
+    let cuts = b
+        .ends
+        .iter()
+        .filter(|e| e.boundary && !e.terminated)
+        .count();
+    assert!((1..=2).contains(&cuts), "{cuts} cuts");
+    replay.stop().await;
+    learner.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
+    let (listener, learner_addr) = bind().await;
+    let learner = RunningLearner::start(listener);
+    let (replay_config, mut actor) = configs("switch", &learner_addr);
+    let replay = RunningReplay::start(replay_config).await;
+    actor.segment_len = 32;
+    let (stop, task) = spawn_actor(actor);
+    let mut c = replay.client().await;
+    wait_until(&mut c, "version 0 steps", |s| steps_of(s, 0) >= 300).await;
+
+    learner.publish(snapshot(1, 11, 3));
+    wait_until(&mut c, "version 1 steps", |s| steps_of(s, 1) >= 300).await;
+    // the switch cuts every open segment of version 0 in the same step; after that, none
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let v0 = steps_of(&stats(&mut c).await, 0);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    let _ = stop.send(());
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("the actor stops at shutdown")
+        .unwrap()
+        .unwrap();
+    let s = stats(&mut c).await;
+    assert_gapless(&s);
+    assert_eq!(steps_of(&s, 0), v0, "no version 0 steps after the switch");
+    let v1 = steps_of(&s, 1);
+    assert!(v1 >= 300);
+    let b = whole_batch(&mut c, 1, v1).await;
+    assert_eq!(b.len() as u64, v1);
+    replay.stop().await;
+    learner.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_snapshot_that_does_not_fit_the_environment_is_refused_and_the_old_policy_acts_on() {
+    let (listener, learner_addr) = bind().await;
+    let learner = RunningLearner::start(listener);
+    let (replay_config, mut actor) = configs("refuse", &learner_addr);
+    let replay = RunningReplay::start(replay_config).await;
+    actor.segment_len = 32;
+    let (stop, task) = spawn_actor(actor);
+    let mut c = replay.client().await;
+    wait_until(&mut c, "version 0 steps", |s| steps_of(s, 0) >= 200).await;
+
+    // Walker2d's sizes: refused, the actor keeps acting with version 0
+    learner.publish(snapshot(1, 17, 6));
+    let before = steps_of(&stats(&mut c).await, 0);
+    wait_until(&mut c, "more version 0 steps", |s| {
+        steps_of(s, 0) >= before + 300
+    })
+    .await;
+    assert_eq!(steps_of(&stats(&mut c).await, 1), 0);
+    assert!(!task.is_finished());
+
+    learner.publish(snapshot(2, 11, 3));
+    wait_until(&mut c, "version 2 steps", |s| steps_of(s, 2) >= 100).await;
+    let _ = stop.send(());
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("the actor stops at shutdown")
+        .unwrap()
+        .unwrap();
+    let s = stats(&mut c).await;
+    assert_gapless(&s);
+    assert_eq!(steps_of(&s, 1), 0);
+    replay.stop().await;
+    learner.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_actor_started_before_the_learner_waits_and_then_connects() {
+    // a free port, for the learner to bind later
+    let learner_addr = bind().await.1;
+    let (replay_config, mut actor) = configs("late", &learner_addr);
+    let replay = RunningReplay::start(replay_config).await;
+    actor.max_steps = 100;
+    let (_stop, task) = spawn_actor(actor);
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert!(!task.is_finished(), "the actor waits for the learner");
+    let mut c = replay.client().await;
+    assert_eq!(stats(&mut c).await.steps, 0);
+
+    let learner = RunningLearner::start(TcpListener::bind(&learner_addr).await.unwrap());
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("the actor connects and finishes")
+        .unwrap()
+        .unwrap();
+    let s = wait_until(&mut c, "100 steps", |s| s.steps >= 100).await;
+    assert_eq!(s.steps, 100);
+    assert_gapless(&s);
+    replay.stop().await;
+    learner.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn over_grpc_with_a_token_every_segment_arrives() {
+    let (listener, learner_addr) = bind().await;
+    let learner = RunningLearner::start(listener);
+    let (mut replay_config, mut actor) = configs("grpc", &learner_addr);
+    replay_config.token = Some(TOKEN.into());
+    let replay = RunningReplay::start(replay_config).await;
+    actor.transport = Transport::Grpc;
+    actor.replay_addr = replay.addr.clone();
+    actor.token = Some(TOKEN.into());
+    actor.segment_len = 16;
+    actor.insert_batch = 4;
+    actor.insert_buffer = 4;
+    actor.max_steps = 600;
+    let (_stop, task) = spawn_actor(actor.clone());
+    tokio::time::timeout(Duration::from_secs(15), task)
+        .await
+        .expect("the actor stops after max_steps")
+        .unwrap()
+        .unwrap();
+    let mut c = replay.client().await;
+    let s = stats(&mut c).await;
+    assert_eq!(s.steps, 600, "the actor returns after replay answered");
+    assert_gapless(&s);
+
+    // a wrong token is an error of the run, not a retry loop
+    actor.token = Some("wrong".into());
+    actor.actor_id = 4;
+    let (_stop, task) = spawn_actor(actor);
+    let r = tokio::time::timeout(Duration::from_secs(15), task)
+        .await
+        .expect("the actor gives up")
+        .unwrap();
+    assert!(matches!(r, Err(ActorError::Unauthenticated(_))), "{r:?}");
+    replay.stop().await;
+    learner.stop().await;
+}

@@ -1,0 +1,309 @@
+//! The replay process's configuration: one struct with defaults in code, loadable from TOML,
+//! overridable by flags ([`ServiceArgs`]), validated once by [`ServiceConfig::validate`].
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use mscv_envs::EnvId;
+use mscv_replay::shm::ChannelConfig;
+use mscv_replay::{RateLimiter, RateLimiterConfig, ReplayConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::backoff::BackoffConfig;
+use crate::error::ServiceError;
+
+/// Everything the replay process is told. Field defaults are the distributed topology's
+/// defaults: loopback addresses, run `mscv`, Hopper-v5.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServiceConfig {
+    /// Where `ReplayService` listens. Loopback by default: inserting needs no token unless one
+    /// is set, so listening beyond the machine is an explicit choice.
+    pub listen: SocketAddr,
+    /// Run name; the shared-memory segment service is `mscv/<run>/segments`. Actors of the run
+    /// must use the same name.
+    pub run: String,
+    /// Prefix of iceoryx2's files; absent keeps iceoryx2's own. Runs under different prefixes
+    /// cannot see each other at all, dead-node cleanup included.
+    pub shm_prefix: Option<String>,
+    /// The task; it fixes the observation and action sizes every segment must have.
+    pub env: EnvId,
+    /// Most steps held; the oldest segments go first.
+    pub capacity_steps: usize,
+    /// Segments acted by a policy more than this many versions behind the learner's newest are
+    /// refused, and so are batch requests for such a version.
+    pub max_staleness: u64,
+    /// Bearer token required by `Insert`; absent leaves it open. `MSCV_TOKEN` on the command line.
+    pub token: Option<String>,
+    /// The learner's `PolicyService`, watched for new policy versions. Empty: watch nothing, and
+    /// only version 0 is ever announced.
+    pub learner_addr: String,
+    /// When `SampleWindows` and `SampleTransitions` may draw (Reverb's rate limiters; inserts
+    /// and sizes count steps, samples count windows or transitions). Only the sampling side is
+    /// enforced: inserts are never held back, so the on-policy learner never waits on the model
+    /// trainer.
+    pub rate_limiter: RateLimiterConfig,
+    /// How long a segment of a version the learner has not announced yet waits for the
+    /// announcement before it is refused. Actors and replay learn of a version through separate
+    /// streams, so an actor may act with it a moment before replay hears of it.
+    pub future_hold_ms: u64,
+    /// Seconds between two stats lines in the log.
+    pub stats_interval_secs: u64,
+    /// Reconnecting to the learner.
+    pub reconnect: BackoffConfig,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], 50052)),
+            run: "mscv".into(),
+            shm_prefix: None,
+            env: EnvId::Hopper,
+            capacity_steps: ReplayConfig::new(1, 1).capacity_steps,
+            max_staleness: ReplayConfig::new(1, 1).max_staleness,
+            token: None,
+            learner_addr: "127.0.0.1:50051".into(),
+            rate_limiter: RateLimiterConfig::MinSize { min_size: 1000 },
+            future_hold_ms: 2000,
+            stats_interval_secs: 10,
+            reconnect: BackoffConfig::default(),
+        }
+    }
+}
+
+impl ServiceConfig {
+    /// The replay table's config: sizes from the task.
+    pub fn replay_config(&self) -> ReplayConfig {
+        ReplayConfig {
+            obs_dim: self.env.obs_dim(),
+            act_dim: self.env.act_dim(),
+            capacity_steps: self.capacity_steps,
+            max_staleness: self.max_staleness,
+        }
+    }
+
+    /// The segment channel's config: the run and prefix, every other setting at the default
+    /// that actors use too (peers must agree on them).
+    pub fn channel_config(&self) -> ChannelConfig {
+        let mut c = ChannelConfig::new(self.run.clone());
+        c.resource_prefix = self.shm_prefix.clone();
+        c
+    }
+
+    pub fn future_hold(&self) -> Duration {
+        Duration::from_millis(self.future_hold_ms)
+    }
+
+    /// Checks every field once, at start, through the constructors that will use them.
+    pub fn validate(&self) -> Result<(), ServiceError> {
+        self.replay_config().validate()?;
+        self.channel_config().validate()?;
+        RateLimiter::new(self.rate_limiter)?;
+        mscv_proto::Auth::new(self.token.clone())?;
+        if !self.learner_addr.is_empty() {
+            check_addr("learner_addr", &self.learner_addr)?;
+        }
+        if self.stats_interval_secs == 0 {
+            return Err(ServiceError::config(
+                "stats_interval_secs",
+                "must be positive",
+            ));
+        }
+        self.reconnect
+            .validate()
+            .map_err(|why| ServiceError::config("reconnect", why))?;
+        Ok(())
+    }
+
+    /// A copy fit for the log: the token replaced.
+    pub fn redacted(&self) -> Self {
+        let mut c = self.clone();
+        if c.token.is_some() {
+            c.token = Some("<redacted>".into());
+        }
+        c
+    }
+}
+
+/// `host:port` or an `http://` URI, as `mscv_proto::client::connect` takes it.
+fn check_addr(field: &'static str, addr: &str) -> Result<(), ServiceError> {
+    let uri = if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    match uri.parse::<tonic::transport::Uri>() {
+        Ok(u) if u.host().is_some() => Ok(()),
+        _ => Err(ServiceError::config(
+            field,
+            format!("not an address: {addr:?}"),
+        )),
+    }
+}
+
+/// The command line. Every flag overrides the file's value.
+#[derive(Debug, Clone, Default, clap::Parser)]
+#[command(name = "replay", about = "MSCV replay service", version)]
+pub struct ServiceArgs {
+    /// TOML file with `ServiceConfig` fields; flags override it.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Listen address, e.g. 127.0.0.1:50052.
+    #[arg(long)]
+    pub listen: Option<SocketAddr>,
+    /// Run name (the shared-memory service is mscv/<run>/segments).
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Prefix of iceoryx2's files.
+    #[arg(long)]
+    pub shm_prefix: Option<String>,
+    /// Task id, e.g. Hopper-v5; fixes the observation and action sizes.
+    #[arg(long)]
+    pub env: Option<EnvId>,
+    #[arg(long)]
+    pub capacity_steps: Option<usize>,
+    #[arg(long)]
+    pub max_staleness: Option<u64>,
+    /// Bearer token required by Insert.
+    #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// The learner's PolicyService address; "" watches nothing.
+    #[arg(long)]
+    pub learner_addr: Option<String>,
+    /// Steps replay must hold before windows or transitions are sampled (a min-size rate
+    /// limiter; a ratio limiter is set in the file).
+    #[arg(long)]
+    pub sample_min_size: Option<u64>,
+    #[arg(long)]
+    pub future_hold_ms: Option<u64>,
+    #[arg(long)]
+    pub stats_interval_secs: Option<u64>,
+    /// Log format.
+    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    #[default]
+    Text,
+    Json,
+}
+
+impl ServiceArgs {
+    /// The file (or the defaults), then the flags, validated.
+    pub fn resolve(&self) -> Result<ServiceConfig, ServiceError> {
+        let mut c = match &self.config {
+            Some(path) => {
+                let text =
+                    std::fs::read_to_string(path).map_err(|source| ServiceError::ReadConfig {
+                        path: path.clone(),
+                        source,
+                    })?;
+                toml::from_str(&text).map_err(|e| ServiceError::ParseConfig {
+                    path: path.clone(),
+                    why: e.to_string(),
+                })?
+            }
+            None => ServiceConfig::default(),
+        };
+        let a = self.clone();
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = a.$f { c.$f = v; } )* };
+        }
+        set!(
+            listen,
+            run,
+            env,
+            capacity_steps,
+            max_staleness,
+            learner_addr,
+            future_hold_ms,
+            stats_interval_secs
+        );
+        if a.shm_prefix.is_some() {
+            c.shm_prefix = a.shm_prefix;
+        }
+        if a.token.is_some() {
+            c.token = a.token;
+        }
+        if let Some(min_size) = a.sample_min_size {
+            c.rate_limiter = RateLimiterConfig::MinSize { min_size };
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[test]
+    fn defaults_validate_and_follow_the_topology() {
+        let c = ServiceConfig::default();
+        c.validate().unwrap();
+        assert_eq!(c.listen.to_string(), "127.0.0.1:50052");
+        assert_eq!(c.learner_addr, "127.0.0.1:50051");
+        assert_eq!(
+            (c.replay_config().obs_dim, c.replay_config().act_dim),
+            (11, 3)
+        );
+    }
+
+    #[test]
+    fn toml_with_an_unknown_key_is_refused() {
+        let bad: Result<ServiceConfig, _> = toml::from_str("capacity = 10\n");
+        assert!(bad.is_err());
+        let good: ServiceConfig = toml::from_str(
+            "env = \"Walker2d-v5\"\ncapacity_steps = 10\n\
+             [rate_limiter.min_size]\nmin_size = 5\n",
+        )
+        .unwrap();
+        assert_eq!(good.replay_config().obs_dim, 17);
+        assert_eq!(
+            good.rate_limiter,
+            RateLimiterConfig::MinSize { min_size: 5 }
+        );
+    }
+
+    #[test]
+    fn flags_override_the_defaults_and_bad_values_are_refused() {
+        let args = ServiceArgs::parse_from([
+            "replay",
+            "--run",
+            "r1",
+            "--sample-min-size",
+            "7",
+            "--learner-addr",
+            "",
+        ]);
+        let c = args.resolve().unwrap();
+        assert_eq!(c.run, "r1");
+        assert_eq!(c.rate_limiter, RateLimiterConfig::MinSize { min_size: 7 });
+        assert!(c.learner_addr.is_empty());
+        for bad in [
+            vec!["replay", "--run", "a/b"],
+            vec!["replay", "--capacity-steps", "0"],
+            vec!["replay", "--sample-min-size", "0"],
+            vec!["replay", "--token", "has space"],
+        ] {
+            assert!(
+                ServiceArgs::parse_from(bad.clone()).resolve().is_err(),
+                "{bad:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_logged_config_hides_the_token() {
+        let c = ServiceConfig {
+            token: Some("s3cret".into()),
+            ..Default::default()
+        };
+        assert!(!format!("{:?}", c.redacted()).contains("s3cret"));
+    }
+}

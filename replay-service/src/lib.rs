@@ -1,0 +1,173 @@
+//! The replay process: takes the run's segments in over shared memory (actors on this machine)
+//! and gRPC `Insert` (remote actors), keeps them in a [`mscv_replay::Replay`], and serves
+//! on-policy batches to the learner and windows and transitions to the model trainer.
+//!
+//! # Layout
+//! - [`run`]: the whole process on a listener until a shutdown future resolves; `main.rs` only
+//!   parses flags ([`ServiceArgs`]) and sets up tracing.
+//! - [`config`]: [`ServiceConfig`], defaults, TOML, flags, validation.
+//! - `state` (private): the table (replay + rate limiter) behind one mutex, and the signals
+//!   waiting handlers sleep on.
+//! - `ingest` (private): the shared-memory subscriber thread; holds back segments of a version
+//!   not announced yet.
+//! - `learner` (private): follows the learner's `WatchPolicy` stream for its versions.
+//! - `service` (private): the `ReplayService` handlers.
+//! - [`backoff`]: exponential backoff with jitter.
+//! - [`ServiceError`]: the crate's one error type, and its one mapping to `tonic::Status`.
+
+pub mod backoff;
+pub mod config;
+mod error;
+mod ingest;
+mod learner;
+mod service;
+mod state;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use mscv_proto::client::BearerToken;
+use mscv_proto::server::{self, Auth, Services};
+use mscv_replay::shm::SegmentSubscriber;
+use mscv_replay::{RateLimiter, Replay};
+use tokio::net::TcpListener;
+use tracing::{info, warn};
+
+pub use config::{LogFormat, ServiceArgs, ServiceConfig};
+pub use error::ServiceError;
+
+use crate::service::ReplayServer;
+use crate::state::{Shared, Table};
+
+/// Runs the replay service on `listener` until `shutdown` resolves.
+///
+/// At start it removes the shared-memory leftovers of dead nodes (logging each) and subscribes to
+/// the run's segment channel, then serves `ReplayService` (with health and reflection) while a
+/// thread inserts the segments actors publish and a task follows the learner's versions.
+/// Returns after the server and the ingest thread have stopped.
+pub async fn run(
+    config: ServiceConfig,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ServiceError> {
+    config.validate()?;
+    info!(config = ?config.redacted(), addr = ?listener.local_addr().ok(), "replay starting");
+    let table = Table {
+        replay: Replay::new(config.replay_config())?,
+        limiter: RateLimiter::new(config.rate_limiter)?,
+    };
+    let shared = Arc::new(Shared::new(
+        table,
+        config.max_staleness,
+        config.future_hold(),
+    ));
+    let auth = Auth::new(config.token.clone())?;
+
+    let channel = config.channel_config();
+    let subscriber = {
+        let channel = channel.clone();
+        tokio::task::spawn_blocking(move || SegmentSubscriber::new(&channel))
+            .await
+            .map_err(|e| ServiceError::Ingest(e.to_string()))??
+    };
+    let cleanup = subscriber.startup_cleanup();
+    info!(
+        cleaned = cleanup.cleaned.len(),
+        failed = cleanup.failed.len(),
+        service = %channel.service_name(),
+        "shared memory of dead nodes cleaned"
+    );
+    let ingest = {
+        let shared = shared.clone();
+        std::thread::Builder::new()
+            .name("replay-ingest".into())
+            .spawn(move || ingest::run(subscriber, channel, shared))
+            .map_err(|e| ServiceError::Ingest(e.to_string()))?
+    };
+
+    let watcher = (!config.learner_addr.is_empty()).then(|| {
+        // the token is harmless on WatchPolicy and lets a learner guard it later
+        let token = BearerToken::new(config.token.as_deref()).unwrap_or_default();
+        tokio::spawn(learner::watch(
+            config.learner_addr.clone(),
+            token,
+            config.reconnect,
+            shared.clone(),
+        ))
+    });
+    let stats = tokio::spawn(log_stats(
+        shared.clone(),
+        Duration::from_secs(config.stats_interval_secs),
+    ));
+
+    let services = Services::new()
+        .auth(auth)
+        .add_service(server::replay_service(ReplayServer::new(shared.clone())));
+    let closing = shared.clone();
+    let served = server::serve(services, listener, async move {
+        shutdown.await;
+        // waiting GetBatch calls answer now instead of holding the server for its grace period
+        closing.begin_close();
+    })
+    .await;
+
+    shared.begin_close();
+    if let Some(w) = watcher {
+        w.abort();
+    }
+    stats.abort();
+    match tokio::task::spawn_blocking(move || ingest.join()).await {
+        Ok(Ok(())) => {}
+        _ => warn!("segment ingest thread panicked"),
+    }
+    let s = shared.table().replay.stats();
+    info!(
+        steps = s.steps,
+        segments = s.segments,
+        inserted = s.inserts,
+        rejected = s.total_rejects(),
+        lost = s.lost_segments,
+        "replay stopped"
+    );
+    served.map_err(ServiceError::from)
+}
+
+/// One line per interval: what replay holds and what it received, a warning when segments were
+/// refused or lost since the last line.
+async fn log_stats(shared: Arc<Shared>, every: Duration) {
+    let mut ticks = tokio::time::interval(every);
+    ticks.tick().await;
+    let (mut rejected, mut lost) = (0, 0);
+    loop {
+        ticks.tick().await;
+        let s = shared.table().replay.stats();
+        info!(
+            steps = s.steps,
+            segments = s.segments,
+            inserted = s.inserts,
+            rejected = s.total_rejects(),
+            lost = s.lost_segments,
+            batches = s.batches,
+            latest_version = s.latest_version,
+            versions = s.versions.len(),
+            "replay stats"
+        );
+        if s.total_rejects() > rejected || s.lost_segments > lost {
+            let by_reason: Vec<String> = s
+                .rejects
+                .iter()
+                .filter(|(_, n)| **n > 0)
+                .map(|(r, n)| format!("{r}={n}"))
+                .collect();
+            warn!(
+                new_rejects = s.total_rejects() - rejected,
+                new_lost = s.lost_segments - lost,
+                by_reason = %by_reason.join(","),
+                "segments refused or lost"
+            );
+        }
+        rejected = s.total_rejects();
+        lost = s.lost_segments;
+    }
+}

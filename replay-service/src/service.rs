@@ -1,0 +1,370 @@
+//! `ReplayService` over the shared table.
+
+use std::pin::pin;
+use std::sync::Arc;
+use std::time::Duration;
+
+use mscv_proto::v1::replay_service_server::ReplayService;
+use mscv_proto::v1::{self, InsertResponse, Rejection};
+use mscv_proto::{Error as WireError, MAX_MESSAGE_BYTES};
+use mscv_types::{DataError, Segment};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tokio::time::Instant;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::debug;
+
+use crate::error::ServiceError;
+use crate::state::Shared;
+
+/// The handlers; cheap to clone, all state is in [`Shared`].
+#[derive(Debug, Clone)]
+pub(crate) struct ReplayServer {
+    shared: Arc<Shared>,
+}
+
+impl ReplayServer {
+    pub fn new(shared: Arc<Shared>) -> Self {
+        ReplayServer { shared }
+    }
+
+    /// Waits (asleep) while `segment` is of a version not announced yet, up to the hold time,
+    /// for the same reason as the shared-memory path (see `ingest`).
+    async fn wait_for_version(&self, version: u64) {
+        let mut rx = self.shared.version.subscribe();
+        let _ = tokio::time::timeout(self.shared.future_hold, rx.wait_for(|&v| v >= version)).await;
+    }
+}
+
+/// A message turned into a segment without validating it, so that the table validates it and
+/// counts a refusal under its reason. `Err` for what the table cannot even look at.
+fn decode(m: v1::Segment) -> Result<Segment, WireError> {
+    let header: mscv_types::SegmentHeader =
+        m.header.ok_or(WireError::MissingField("header"))?.into();
+    // the one field `Segment::validate` does not check
+    if !header.episode_return.is_finite() {
+        return Err(DataError::NonFinite {
+            field: "episode_return",
+            index: 0,
+        }
+        .into());
+    }
+    Ok(Segment {
+        header,
+        obs: m.obs,
+        noise: m.noise,
+        actions: m.actions,
+        logp: m.logp,
+        rewards: m.rewards,
+        next_obs: m.next_obs,
+    })
+}
+
+/// The deadline a client set with `grpc-timeout` (`<digits><unit>`, gRPC over HTTP/2 spec).
+fn grpc_timeout<T>(request: &Request<T>) -> Option<Duration> {
+    let v = request.metadata().get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+/// How much earlier than the client's deadline we answer: tonic cancels the call at the deadline
+/// itself, and a client should rather see UNAVAILABLE with the ready count. A tenth of the
+/// timeout, within [20 ms, 500 ms], leaves room for a loaded machine's scheduling delays.
+fn deadline_margin(timeout: Duration) -> Duration {
+    (timeout / 10).clamp(Duration::from_millis(20), Duration::from_millis(500))
+}
+
+fn seeded(seed: Option<u64>) -> ChaCha8Rng {
+    match seed {
+        Some(s) => ChaCha8Rng::seed_from_u64(s),
+        None => ChaCha8Rng::from_rng(&mut rand::rng()),
+    }
+}
+
+/// Refuses a filter the table cannot apply. Version 0 is every version, so it is accepted.
+fn check_min_version(min_policy_version: Option<u64>) -> Result<(), ServiceError> {
+    match min_policy_version {
+        Some(v) if v > 0 => Err(ServiceError::Unsupported("min_policy_version")),
+        _ => Ok(()),
+    }
+}
+
+/// Refuses a sample whose answer could not be sent.
+fn check_size(values: u64) -> Result<(), ServiceError> {
+    if values.saturating_mul(4) > MAX_MESSAGE_BYTES as u64 {
+        return Err(WireError::Invalid {
+            field: "count",
+            reason: format!("the answer would exceed {MAX_MESSAGE_BYTES} bytes"),
+        }
+        .into());
+    }
+    Ok(())
+}
+
+#[tonic::async_trait]
+impl ReplayService for ReplayServer {
+    async fn insert(
+        &self,
+        request: Request<Streaming<v1::Segment>>,
+    ) -> Result<Response<InsertResponse>, Status> {
+        let mut stream = request.into_inner();
+        let mut response = InsertResponse::default();
+        let mut index = 0u32;
+        while let Some(message) = stream.message().await? {
+            let (actor_id, env_index, seq) = message
+                .header
+                .as_ref()
+                .map_or((0, 0, 0), |h| (h.actor_id, h.env_index, h.seq));
+            let rejection = |reason: String| Rejection {
+                index,
+                actor_id,
+                env_index,
+                seq,
+                reason,
+            };
+            match decode(message) {
+                Err(e) => {
+                    self.shared.table().replay.count_undecodable();
+                    response.rejections.push(rejection(e.to_string()));
+                }
+                Ok(segment) => {
+                    let version = segment.header.policy_version;
+                    if version > *self.shared.version.borrow() {
+                        self.wait_for_version(version).await;
+                    }
+                    match self.shared.insert(segment) {
+                        Ok(()) => response.accepted += 1,
+                        Err(r) => {
+                            debug!(reason = r.reason.as_str(), detail = %r.detail, "segment rejected");
+                            response
+                                .rejections
+                                .push(rejection(format!("{}: {}", r.reason, r.detail)));
+                        }
+                    }
+                }
+            }
+            index = index.saturating_add(1);
+        }
+        response.rejected = response.rejections.len() as u32;
+        Ok(Response::new(response))
+    }
+
+    async fn get_batch(
+        &self,
+        request: Request<v1::GetBatchRequest>,
+    ) -> Result<Response<v1::Batch>, Status> {
+        let header_timeout = grpc_timeout(&request).map(|t| t.saturating_sub(deadline_margin(t)));
+        let r = request.into_inner();
+        if r.steps == 0 {
+            return Err(ServiceError::from(WireError::Invalid {
+                field: "steps",
+                reason: "must be at least 1".into(),
+            })
+            .into());
+        }
+        let wait = match (
+            r.timeout_ms.map(|ms| Duration::from_millis(ms.into())),
+            header_timeout,
+        ) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        let deadline = wait.map(|w| Instant::now() + w);
+        let (version, steps) = (r.policy_version, r.steps as usize);
+        let mut closing = self.shared.closing.subscribe();
+        let mut announced = self.shared.version.subscribe();
+        loop {
+            // registered before looking, so an insert between the look and the wait still wakes us
+            let mut inserted = pin!(self.shared.inserted.notified());
+            inserted.as_mut().enable();
+            let ready = {
+                let mut table = self.shared.table();
+                let newest = table.replay.latest_version();
+                if version.saturating_add(self.shared.max_staleness) < newest {
+                    return Err(ServiceError::from(WireError::Stale {
+                        what: "policy",
+                        version,
+                        newest,
+                    })
+                    .into());
+                }
+                if let Some(batch) = table.replay.take_batch(version, steps) {
+                    drop(table);
+                    return Ok(Response::new(batch.into()));
+                }
+                table.replay.unused_steps(version)
+            };
+            if *closing.borrow_and_update() {
+                return Err(ServiceError::from(WireError::ShuttingDown).into());
+            }
+            let not_ready = || -> Status {
+                ServiceError::from(WireError::NotReady(format!(
+                    "{ready} of {steps} steps of policy version {version} ready"
+                )))
+                .into()
+            };
+            let expired = async {
+                match deadline {
+                    Some(d) => tokio::time::sleep_until(d).await,
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                () = inserted => {}
+                _ = announced.changed() => {}
+                _ = closing.changed() => {}
+                () = expired => return Err(not_ready()),
+            }
+        }
+    }
+
+    async fn sample_windows(
+        &self,
+        request: Request<v1::SampleWindowsRequest>,
+    ) -> Result<Response<v1::WindowBatch>, Status> {
+        let r = request.into_inner();
+        check_min_version(r.min_policy_version)?;
+        if r.k == 0 || r.count == 0 {
+            return Err(ServiceError::from(WireError::Invalid {
+                field: if r.k == 0 { "k" } else { "count" },
+                reason: "must be at least 1".into(),
+            })
+            .into());
+        }
+        let (k, count) = (r.k as usize, r.count as u64);
+        let obs_dim = self.shared.table().replay.config().obs_dim as u64;
+        check_size(count * (k as u64 + 1) * (obs_dim + 8))?;
+        let mut rng = seeded(r.seed);
+        let windows = {
+            let mut table = self.shared.table();
+            if let Some(why) = table.sample_refusal(count) {
+                return Err(ServiceError::from(WireError::NotReady(why)).into());
+            }
+            let w = table.replay.sample_windows(k, count as usize, &mut rng);
+            if w.is_some() {
+                table.limiter.record_sample(count);
+            }
+            w
+        };
+        match windows {
+            Some(w) => Ok(Response::new(w.into())),
+            None => Err(ServiceError::from(WireError::NotReady(format!(
+                "no window of {k} steps stored yet"
+            )))
+            .into()),
+        }
+    }
+
+    async fn sample_transitions(
+        &self,
+        request: Request<v1::SampleTransitionsRequest>,
+    ) -> Result<Response<v1::TransitionBatch>, Status> {
+        let r = request.into_inner();
+        check_min_version(r.min_policy_version)?;
+        if r.count == 0 {
+            return Err(ServiceError::from(WireError::Invalid {
+                field: "count",
+                reason: "must be at least 1".into(),
+            })
+            .into());
+        }
+        let count = r.count as u64;
+        let obs_dim = self.shared.table().replay.config().obs_dim as u64;
+        check_size(count * (2 * obs_dim + 16))?;
+        let mut rng = seeded(r.seed);
+        let transitions = {
+            let mut table = self.shared.table();
+            if let Some(why) = table.sample_refusal(count) {
+                return Err(ServiceError::from(WireError::NotReady(why)).into());
+            }
+            let t = table.replay.sample_transitions(count as usize, &mut rng);
+            if t.is_some() {
+                table.limiter.record_sample(count);
+            }
+            t
+        };
+        match transitions {
+            Some(t) => Ok(Response::new(t.into())),
+            None => Err(
+                ServiceError::from(WireError::NotReady("replay holds no step yet".into())).into(),
+            ),
+        }
+    }
+
+    async fn stats(
+        &self,
+        _: Request<v1::ReplayStatsRequest>,
+    ) -> Result<Response<v1::ReplayStats>, Status> {
+        let s = self.shared.table().replay.stats();
+        Ok(Response::new(v1::ReplayStats {
+            segments: s.segments as u64,
+            steps: s.steps as u64,
+            accepted_segments: s.inserts,
+            rejected_segments: s.total_rejects(),
+            rejected_by_reason: s
+                .rejects
+                .iter()
+                .map(|(r, &n)| (r.as_str().to_string(), n))
+                .collect(),
+            lost_segments: s.lost_segments,
+            // the table does not count the episode ends it retains
+            episodes: 0,
+            versions: s
+                .versions
+                .iter()
+                .map(|(&policy_version, v)| v1::VersionSteps {
+                    policy_version,
+                    segments: v.segments as u64,
+                    steps: v.steps as u64,
+                })
+                .collect(),
+            uptime_ms: self.shared.started.elapsed().as_millis() as u64,
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeouts_parse_in_every_unit() {
+        let with = |v: &'static str| {
+            let mut r = Request::new(());
+            r.metadata_mut().insert("grpc-timeout", v.parse().unwrap());
+            grpc_timeout(&r)
+        };
+        assert_eq!(with("5S"), Some(Duration::from_secs(5)));
+        assert_eq!(with("250m"), Some(Duration::from_millis(250)));
+        assert_eq!(with("2M"), Some(Duration::from_secs(120)));
+        assert_eq!(with("7u"), Some(Duration::from_micros(7)));
+        assert_eq!(with("x"), None);
+        assert_eq!(with("10q"), None);
+        assert_eq!(grpc_timeout(&Request::new(())), None);
+    }
+
+    #[test]
+    fn a_segment_without_header_or_with_a_nan_return_is_undecodable() {
+        assert!(matches!(
+            decode(v1::Segment::default()),
+            Err(WireError::MissingField("header"))
+        ));
+        let m = v1::Segment {
+            header: Some(v1::SegmentHeader {
+                episode_return: f64::NAN,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        assert!(matches!(decode(m), Err(WireError::Data(_))));
+    }
+}

@@ -1,0 +1,529 @@
+//! The replay service in-process on 127.0.0.1:0, fed over real iceoryx2 shared memory and real
+//! gRPC. Every test uses its own run name and resource prefix.
+
+use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use mscv_proto::client::{self, BearerToken, ReplayClient};
+use mscv_proto::server::{self, Services};
+use mscv_proto::v1::policy_service_server::PolicyService;
+use mscv_proto::v1::{self, PolicySnapshot};
+use mscv_replay::shm::{ChannelConfig, SegmentPublisher};
+use mscv_replay_service::ServiceConfig;
+use mscv_types::{Segment, SegmentHeader, flags};
+use tokio::sync::{oneshot, watch};
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::WatchStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Code, Request, Response, Status};
+
+const OBS: usize = 11;
+const ACT: usize = 3;
+const TOKEN: &str = "s3cret-token";
+
+static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+/// A config of its own: run name and iceoryx2 prefix no other test (or test process) uses; no
+/// learner; a small sampling minimum.
+fn test_config(tag: &str) -> ServiceConfig {
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let pid = std::process::id();
+    ServiceConfig {
+        run: format!("test-{tag}-{pid}-{n}"),
+        shm_prefix: Some(format!("iox2_rs{pid}x{n}_")),
+        learner_addr: String::new(),
+        rate_limiter: mscv_replay::RateLimiterConfig::MinSize { min_size: 100 },
+        stats_interval_secs: 1,
+        ..Default::default()
+    }
+}
+
+fn channel_of(config: &ServiceConfig) -> ChannelConfig {
+    config.channel_config()
+}
+
+struct Running {
+    addr: String,
+    stop: Option<oneshot::Sender<()>>,
+    task: JoinHandle<Result<(), mscv_replay_service::ServiceError>>,
+}
+
+impl Running {
+    async fn start(config: ServiceConfig) -> Running {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap().to_string();
+        let (tx, rx) = oneshot::channel();
+        let task = tokio::spawn(mscv_replay_service::run(config, listener, async {
+            let _ = rx.await;
+        }));
+        Running {
+            addr,
+            stop: Some(tx),
+            task,
+        }
+    }
+
+    async fn client(&self, token: Option<&str>) -> ReplayClient {
+        let channel = client::connect(&self.addr).await.unwrap();
+        client::replay_client(channel, BearerToken::new(token).unwrap())
+    }
+
+    /// Shuts down and checks that it stops promptly and cleanly.
+    async fn stop(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        let r = tokio::time::timeout(Duration::from_secs(5), self.task)
+            .await
+            .expect("stops within 5 s");
+        r.unwrap().unwrap();
+    }
+}
+
+/// A valid Hopper segment whose values encode (env, seq, step) so that batches can be checked.
+fn segment(env: u32, seq: u64, len: usize, version: u64) -> Segment {
+    let v = |k: usize, salt: f32| -> Vec<f32> {
+        (0..k)
+            .map(|i| env as f32 * 1000.0 + seq as f32 + salt + i as f32 * 0.001)
+            .collect()
+    };
+    let last = seq % 3 == 2;
+    Segment {
+        header: SegmentHeader {
+            actor_id: 1,
+            env_index: env,
+            episode: seq / 3,
+            seq,
+            policy_version: version,
+            start_step: 0,
+            len: len as u32,
+            obs_dim: OBS as u32,
+            act_dim: ACT as u32,
+            flags: if seq.is_multiple_of(3) {
+                flags::EPISODE_START
+            } else {
+                0
+            } | if last { flags::TERMINATED } else { 0 },
+            episode_len: if last { 3 * len as u32 } else { 0 },
+            episode_return: if last { 42.0 } else { 0.0 },
+        },
+        obs: v(len * OBS, 0.1),
+        noise: v(len * ACT, 0.2),
+        actions: v(len * ACT, 0.3),
+        logp: v(len, 0.4),
+        rewards: v(len, 0.5),
+        next_obs: v(OBS, 0.6),
+    }
+}
+
+async fn stats(c: &mut ReplayClient) -> v1::ReplayStats {
+    c.stats(v1::ReplayStatsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+async fn wait_for_steps(c: &mut ReplayClient, steps: u64) -> v1::ReplayStats {
+    let start = Instant::now();
+    loop {
+        let s = stats(c).await;
+        if s.steps >= steps {
+            return s;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "only {} of {steps} steps arrived",
+            s.steps
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn get_batch(version: u64, steps: u32, timeout_ms: Option<u32>) -> v1::GetBatchRequest {
+    v1::GetBatchRequest {
+        policy_version: version,
+        steps,
+        timeout_ms,
+    }
+}
+
+async fn insert(
+    c: &mut ReplayClient,
+    messages: Vec<v1::Segment>,
+) -> Result<v1::InsertResponse, Status> {
+    c.insert(tokio_stream::iter(messages))
+        .await
+        .map(|r| r.into_inner())
+}
+
+#[tokio::test]
+async fn segments_published_over_shared_memory_arrive_and_batches_have_exactly_the_steps_asked_for()
+{
+    let config = test_config("shm");
+    let channel = channel_of(&config);
+    let service = Running::start(config).await;
+    let publisher = tokio::task::spawn_blocking(move || {
+        let p = SegmentPublisher::new(&channel).unwrap();
+        p.wait_for_subscriber(Duration::from_secs(10)).unwrap();
+        p
+    })
+    .await
+    .unwrap();
+    let sent: Vec<Segment> = (0..5)
+        .map(|seq| segment(0, seq, 40, 0))
+        .chain((0..3).map(|seq| segment(1, seq, 40, 0)))
+        .collect();
+    for s in &sent {
+        publisher.send(s).unwrap();
+    }
+    let mut c = service.client(None).await;
+    let s = wait_for_steps(&mut c, 320).await;
+    assert_eq!((s.segments, s.accepted_segments), (8, 8));
+    assert_eq!((s.rejected_segments, s.lost_segments), (0, 0));
+    assert_eq!(s.versions.len(), 1);
+    assert_eq!(
+        (s.versions[0].policy_version, s.versions[0].steps),
+        (0, 320)
+    );
+
+    // 100 steps: two and a half segments, in arrival order, the last one cut
+    let b = c
+        .get_batch(get_batch(0, 100, Some(1000)))
+        .await
+        .unwrap()
+        .into_inner();
+    let b = mscv_types::Batch::try_from(b).unwrap();
+    assert_eq!((b.len(), b.policy_version), (100, 0));
+    assert_eq!(b.rewards[..40], sent[0].rewards[..]);
+    assert_eq!(b.rewards[80..], sent[2].rewards[..20]);
+    assert!(b.ends[99].boundary && !b.ends[99].terminated);
+    assert!(b.ends[39].boundary && b.ends[79].boundary && !b.ends[79].terminated);
+    // the rest, then nothing: every step goes into one batch only
+    let b = c
+        .get_batch(get_batch(0, 220, Some(1000)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(b.rewards.len(), 220);
+    assert_eq!(b.rewards[..20], sent[2].rewards[20..]);
+    assert!(b.terminated[19], "seq 2 terminated");
+    let e = c.get_batch(get_batch(0, 1, Some(100))).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable);
+    drop(publisher);
+    service.stop().await;
+}
+
+#[tokio::test]
+async fn bad_segments_sent_over_insert_are_rejected_with_their_reason_and_serving_goes_on() {
+    let service = Running::start(test_config("bad")).await;
+    let mut c = service.client(None).await;
+    let mut nan = segment(1, 0, 10, 0);
+    nan.rewards[3] = f32::NAN;
+    let mut short = segment(2, 0, 10, 0);
+    short.obs.pop();
+    let mut narrow: v1::Segment = segment(3, 0, 10, 0).into();
+    let h = narrow.header.as_mut().unwrap();
+    h.obs_dim = 10;
+    narrow.obs.truncate(10 * 10);
+    narrow.next_obs.truncate(10);
+    let headless = v1::Segment {
+        header: None,
+        ..segment(4, 0, 10, 0).into()
+    };
+    let r = insert(
+        &mut c,
+        vec![
+            segment(0, 0, 10, 0).into(),
+            nan.into(),
+            short.into(),
+            narrow,
+            headless,
+            segment(0, 1, 10, 0).into(),
+        ],
+    )
+    .await
+    .unwrap();
+    assert_eq!((r.accepted, r.rejected), (2, 4));
+    let reasons: Vec<(u32, u32, &str)> = r
+        .rejections
+        .iter()
+        .map(|j| (j.index, j.env_index, j.reason.as_str()))
+        .collect();
+    assert_eq!(reasons.len(), 4);
+    assert_eq!((reasons[0].0, reasons[0].1), (1, 1));
+    assert!(reasons[0].2.starts_with("malformed"), "{}", reasons[0].2);
+    assert!(
+        reasons[0]
+            .2
+            .contains("non-finite value in rewards at index 3")
+    );
+    assert_eq!(reasons[1].0, 2);
+    assert!(
+        reasons[1]
+            .2
+            .contains("bad shape: obs has 109 values, expected 110"),
+        "{}",
+        reasons[1].2
+    );
+    assert_eq!(reasons[2].0, 3);
+    assert!(reasons[2].2.starts_with("dim_mismatch"), "{}", reasons[2].2);
+    assert_eq!(reasons[3].0, 4);
+    assert!(reasons[3].2.contains("missing field header"));
+
+    let s = stats(&mut c).await;
+    assert_eq!(
+        (s.steps, s.accepted_segments, s.rejected_segments),
+        (20, 2, 4)
+    );
+    assert_eq!(s.rejected_by_reason["malformed"], 2);
+    assert_eq!(s.rejected_by_reason["dim_mismatch"], 1);
+    assert_eq!(s.rejected_by_reason["undecodable"], 1);
+    // still serving, and the good segments are usable
+    let b = c
+        .get_batch(get_batch(0, 20, Some(1000)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(b.rewards.len(), 20);
+    let r = insert(&mut c, vec![segment(0, 2, 10, 0).into()])
+        .await
+        .unwrap();
+    assert_eq!((r.accepted, r.rejected), (1, 0));
+    service.stop().await;
+}
+
+#[tokio::test]
+async fn insert_needs_the_token_when_one_is_configured() {
+    let config = ServiceConfig {
+        token: Some(TOKEN.into()),
+        ..test_config("token")
+    };
+    let service = Running::start(config).await;
+    for token in [None, Some("wrong")] {
+        let mut c = service.client(token).await;
+        let e = insert(&mut c, vec![segment(0, 0, 10, 0).into()])
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::Unauthenticated, "{token:?}");
+        // reading stays open
+        assert_eq!(stats(&mut c).await.accepted_segments, 0);
+    }
+    let mut c = service.client(Some(TOKEN)).await;
+    let r = insert(&mut c, vec![segment(0, 0, 10, 0).into()])
+        .await
+        .unwrap();
+    assert_eq!(r.accepted, 1);
+    service.stop().await;
+}
+
+#[tokio::test]
+async fn get_batch_answers_unavailable_at_its_timeout_or_deadline() {
+    let service = Running::start(test_config("timeout")).await;
+    let mut c = service.client(None).await;
+    insert(&mut c, vec![segment(0, 0, 30, 0).into()])
+        .await
+        .unwrap();
+    let start = Instant::now();
+    let e = c.get_batch(get_batch(0, 100, Some(300))).await.unwrap_err();
+    let waited = start.elapsed();
+    assert_eq!(e.code(), Code::Unavailable);
+    assert!(e.message().contains("30 of 100 steps"), "{}", e.message());
+    assert!(
+        waited >= Duration::from_millis(300) && waited < Duration::from_secs(2),
+        "{waited:?}"
+    );
+    // the same with only the call's deadline (grpc-timeout)
+    let mut r = Request::new(get_batch(0, 100, None));
+    r.set_timeout(Duration::from_millis(1000));
+    let start = Instant::now();
+    let e = c.get_batch(r).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable, "{e:?}");
+    assert!(
+        start.elapsed() >= Duration::from_millis(800) && start.elapsed() < Duration::from_secs(3)
+    );
+    assert_eq!(
+        c.get_batch(get_batch(0, 0, None)).await.unwrap_err().code(),
+        Code::InvalidArgument
+    );
+    service.stop().await;
+}
+
+#[tokio::test]
+async fn get_batch_waits_for_steps_that_arrive_during_the_call() {
+    let service = Running::start(test_config("wait")).await;
+    let mut waiting = service.client(None).await;
+    let call = tokio::spawn(async move { waiting.get_batch(get_batch(0, 50, Some(5000))).await });
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert!(!call.is_finished());
+    let mut c = service.client(None).await;
+    insert(&mut c, vec![segment(0, 0, 30, 0).into()])
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert!(!call.is_finished(), "30 of 50 steps are not enough");
+    let start = Instant::now();
+    insert(&mut c, vec![segment(0, 1, 30, 0).into()])
+        .await
+        .unwrap();
+    let b = call.await.unwrap().unwrap().into_inner();
+    assert_eq!(b.rewards.len(), 50);
+    assert!(start.elapsed() < Duration::from_secs(1));
+    service.stop().await;
+}
+
+#[tokio::test]
+async fn sampling_is_unavailable_until_replay_holds_the_minimum() {
+    let service = Running::start(test_config("sample")).await;
+    let mut c = service.client(None).await;
+    let transitions = |count| v1::SampleTransitionsRequest {
+        count,
+        seed: Some(1),
+        min_policy_version: None,
+    };
+    let windows = |count, k| v1::SampleWindowsRequest {
+        count,
+        k,
+        seed: Some(1),
+        min_policy_version: None,
+    };
+    let e = c.sample_transitions(transitions(10)).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable);
+    assert!(
+        e.message()
+            .contains("replay holds 0 steps, sampling starts at 100"),
+        "{}",
+        e.message()
+    );
+    let e = c.sample_windows(windows(5, 4)).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable);
+    insert(
+        &mut c,
+        (0..3).map(|seq| segment(0, seq, 40, 0).into()).collect(),
+    )
+    .await
+    .unwrap();
+    let t = c
+        .sample_transitions(transitions(10))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((t.rewards.len(), t.obs.len()), (10, 10 * OBS));
+    let w = c.sample_windows(windows(5, 4)).await.unwrap().into_inner();
+    assert_eq!((w.rewards.len(), w.obs.len()), (20, 5 * 5 * OBS));
+    let e = c.sample_windows(windows(5, 41)).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable, "no segment is 41 steps long");
+    let e = c
+        .sample_transitions(v1::SampleTransitionsRequest {
+            min_policy_version: Some(3),
+            ..transitions(1)
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unimplemented);
+    service.stop().await;
+}
+
+/// Enough of a learner for replay: streams the newest snapshot version.
+struct Learner {
+    current: watch::Sender<PolicySnapshot>,
+}
+
+type SnapshotStream = Pin<Box<dyn Stream<Item = Result<PolicySnapshot, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for Learner {
+    type WatchPolicyStream = SnapshotStream;
+
+    async fn watch_policy(
+        &self,
+        request: Request<v1::WatchPolicyRequest>,
+    ) -> Result<Response<SnapshotStream>, Status> {
+        let have = request.into_inner().have_version;
+        let stream = WatchStream::new(self.current.subscribe())
+            .filter(move |s| have.is_none_or(|h| s.version > h))
+            .map(Ok);
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_policy(
+        &self,
+        _: Request<v1::GetPolicyRequest>,
+    ) -> Result<Response<PolicySnapshot>, Status> {
+        Ok(Response::new(self.current.borrow().clone()))
+    }
+
+    async fn publish_policy(
+        &self,
+        request: Request<v1::PublishPolicyRequest>,
+    ) -> Result<Response<v1::PublishPolicyResponse>, Status> {
+        let s = request
+            .into_inner()
+            .snapshot
+            .ok_or_else(|| Status::invalid_argument("no snapshot"))?;
+        let version = s.version;
+        self.current.send_replace(s);
+        Ok(Response::new(v1::PublishPolicyResponse { version }))
+    }
+
+    async fn act(&self, _: Request<v1::ActRequest>) -> Result<Response<v1::ActResponse>, Status> {
+        Err(Status::unimplemented("act"))
+    }
+
+    async fn status(
+        &self,
+        _: Request<v1::StatusRequest>,
+    ) -> Result<Response<v1::LearnerStatus>, Status> {
+        Err(Status::unimplemented("status"))
+    }
+}
+
+#[tokio::test]
+async fn a_batch_of_a_version_the_learner_left_behind_is_failed_precondition() {
+    let (current, _) = watch::channel(PolicySnapshot {
+        version: 20,
+        weights: mscv_proto::Bytes::from_static(b"unused by replay"),
+        obs_dim: OBS as u32,
+        act_dim: ACT as u32,
+        env_id: "Hopper-v5".into(),
+        created_unix_ms: 0,
+    });
+    let listener = server::bind(None, 0).await.unwrap();
+    let learner_addr = listener.local_addr().unwrap().to_string();
+    let (stop_learner, stopped) = oneshot::channel::<()>();
+    let learner = tokio::spawn(server::serve(
+        Services::new().add_service(server::policy_service(Learner { current })),
+        listener,
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    let config = ServiceConfig {
+        learner_addr,
+        max_staleness: 10,
+        ..test_config("stale")
+    };
+    let service = Running::start(config).await;
+    let mut c = service.client(None).await;
+    let start = Instant::now();
+    let code = loop {
+        let code = c
+            .get_batch(get_batch(0, 1, Some(20)))
+            .await
+            .unwrap_err()
+            .code();
+        if code != Code::Unavailable || start.elapsed() > Duration::from_secs(10) {
+            break code;
+        }
+    };
+    assert_eq!(code, Code::FailedPrecondition);
+    // within the bound it waits as usual
+    let e = c.get_batch(get_batch(10, 1, Some(20))).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable);
+    // and segments of version 20 are taken now
+    let r = insert(&mut c, vec![segment(0, 0, 10, 20).into()])
+        .await
+        .unwrap();
+    assert_eq!(r.accepted, 1);
+    service.stop().await;
+    let _ = stop_learner.send(());
+    learner.await.unwrap().unwrap();
+}
