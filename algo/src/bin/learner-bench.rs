@@ -251,6 +251,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         cfg.trpo.cg_iters
     ));
     md.push_str("```\ncargo run --release -p mscv-algo --bin learner-bench\n```\n\n");
+    md.push_str(
+        "The goal: one learner iteration in no more time than collecting the 5000 Hopper steps it \
+         consumes (~0.3 s on one core). `RAYON_NUM_THREADS=1` runs it on one core. The learner's \
+         hot path has no autodiff graph: the embedding runs on frozen networks, G2's BPTT and \
+         the policy adjoint are hand-written passes, the Fisher uses exact tangents.\n\n",
+    );
     md.push_str(&format!(
         "Machine: {cpu}, {} candle CPU threads, {} cores visible; load average {} when the \
          run started (other builds share the machine).\n\n",
