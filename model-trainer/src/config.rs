@@ -236,28 +236,37 @@ pub struct Args {
     /// Gymnasium id of the task, e.g. Hopper-v5.
     #[arg(long)]
     pub env: Option<String>,
+    /// Observation size, overriding the one --env implies (with --act-dim).
     #[arg(long)]
     pub obs_dim: Option<usize>,
+    /// Action size, overriding the one --env implies (with --obs-dim).
     #[arg(long)]
     pub act_dim: Option<usize>,
+    /// Seeds network initialisation and sampling.
     #[arg(long)]
     pub seed: Option<u64>,
     /// Fit the off-policy value function: true or false.
     #[arg(long, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub train_value: Option<bool>,
+    /// Updates after a new policy before a snapshot counts as trained for its batch.
     #[arg(long)]
     pub min_updates_per_batch: Option<u64>,
+    /// Publish a snapshot at least every this many updates.
     #[arg(long)]
     pub publish_every: Option<u64>,
+    /// Steps replay must hold before training starts.
     #[arg(long)]
     pub min_replay_steps: Option<u64>,
     /// Model pretraining steps (algorithm.model.pretrain_steps).
     #[arg(long)]
     pub pretrain_steps: Option<usize>,
+    /// Directory to checkpoint into and resume from.
     #[arg(long)]
     pub checkpoint_dir: Option<PathBuf>,
+    /// Checkpoint every this many updates; 0: only at shutdown.
     #[arg(long)]
     pub checkpoint_every: Option<u64>,
+    /// Seconds between progress logs.
     #[arg(long)]
     pub log_every_secs: Option<f64>,
 }

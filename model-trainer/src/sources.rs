@@ -63,6 +63,24 @@ impl Backoff {
     }
 }
 
+/// An error with its sources, for logs: transport errors say little at the top level.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut last = s.clone();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        let piece = c.to_string();
+        // wrappers often repeat their source's message
+        if piece != last && !last.ends_with(&piece) {
+            s.push_str(": ");
+            s.push_str(&piece);
+        }
+        last = piece;
+        cur = c.source();
+    }
+    s
+}
+
 /// Whether the stop flag is set.
 pub(crate) fn stopped(stop: &watch::Receiver<bool>) -> bool {
     *stop.borrow()
@@ -83,10 +101,11 @@ async fn connect(
                 return Some(ch);
             }
             Err(e) => {
+                let error = chain(&e);
                 if backoff.failures == 0 {
-                    warn!(what, addr, error = %e, "cannot connect, retrying");
+                    warn!(what, addr, error, "cannot connect, retrying");
                 } else {
-                    debug!(what, addr, error = %e, "cannot connect, retrying");
+                    debug!(what, addr, error, "cannot connect, retrying");
                 }
             }
         }

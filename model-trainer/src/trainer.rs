@@ -468,6 +468,10 @@ impl Trainer {
         let Some(dir) = &self.checkpoints else {
             return Ok(());
         };
+        if reason == "shutdown" && self.model.updates == self.checkpointed_at {
+            // nothing new since the last checkpoint (or since start)
+            return Ok(());
+        }
         let state = State {
             snapshot_version: self.store.newest_version(),
         };
