@@ -1,5 +1,5 @@
 //! Exponential backoff with jitter, for reconnecting to a peer that is not up (yet) and for
-//! retrying deliveries.
+//! retrying deliveries; how to say why an attempt failed.
 
 use std::time::Duration;
 
@@ -70,6 +70,30 @@ impl Backoff {
     /// The peer answered: the next failure starts the schedule over.
     pub fn reset(&mut self) {
         self.attempt = 0;
+    }
+}
+
+/// An error and its sources, `a: b: c`. tonic's transport errors say what went wrong (refused,
+/// reset, timed out) only in their sources.
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        let text = s.to_string();
+        if !out.ends_with(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        source = s.source();
+    }
+    out
+}
+
+/// A status's message and the sources behind it.
+pub fn status_chain(status: &tonic::Status) -> String {
+    match std::error::Error::source(status) {
+        Some(s) => format!("{}: {}", status.message(), error_chain(s)),
+        None => status.message().to_string(),
     }
 }
 

@@ -20,7 +20,7 @@ use tonic::{Code, Status};
 use tracing::{debug, error, info, warn};
 
 use crate::ActorError;
-use crate::backoff::{Backoff, BackoffConfig};
+use crate::backoff::{Backoff, BackoffConfig, error_chain, status_chain};
 
 /// Shutdown as the stepping thread and the delivery side see it.
 #[derive(Debug)]
@@ -114,6 +114,11 @@ impl ShmSink {
 
     fn deliver(&mut self, segment: &Segment, stop: &Stop) -> Result<Delivery, ActorError> {
         loop {
+            // a send to a subscriber that stopped draining waits the whole send timeout: once the
+            // drain time is over, do not start another
+            if stop.drain_over() {
+                return Ok(Delivery::Lost);
+            }
             let e = match self.publisher.send(segment) {
                 Ok(()) => {
                     if self.backoff.attempt() > 0 {
@@ -135,9 +140,6 @@ impl ShmSink {
                 }
                 // a segment we built is invalid, or the peer is another build: retrying cannot help
                 _ => return Err(e.into()),
-            }
-            if stop.drain_over() {
-                return Ok(Delivery::Lost);
             }
             let delay = stop.clamp(self.backoff.next_delay());
             warn!(
@@ -231,7 +233,7 @@ pub(crate) async fn insert_loop(
             attempt = backoff.attempt(),
             retry_in_ms = delay.as_millis() as u64,
             segments = pending.len(),
-            error = %status.message(),
+            error = %status_chain(&status),
             "insert failed, retrying"
         );
         // short naps, so that the drain time at shutdown is kept to
@@ -256,7 +258,7 @@ async fn insert(
         None => {
             let channel = client::connect(&settings.addr)
                 .await
-                .map_err(|e| Status::unavailable(e.to_string()))?;
+                .map_err(|e| Status::unavailable(error_chain(&e)))?;
             client.insert(client::replay_client(channel, settings.token.clone()))
         }
     };

@@ -14,7 +14,7 @@ use tokio::sync::watch;
 use tracing::{error, info, warn};
 
 use crate::ActorError;
-use crate::backoff::{Backoff, BackoffConfig};
+use crate::backoff::{Backoff, BackoffConfig, error_chain, status_chain};
 
 /// Checks a snapshot message against the environment and decodes it.
 pub fn accept(m: &v1::PolicySnapshot, env: EnvId) -> Result<PolicyInference, ActorError> {
@@ -70,14 +70,14 @@ pub(crate) async fn watch(
     let mut have: Option<u64> = None;
     loop {
         let why = match client::connect(&addr).await {
-            Err(e) => e.to_string(),
+            Err(e) => error_chain(&e),
             Ok(channel) => {
                 let mut policy = client::policy_client(channel, token.clone());
                 match policy
                     .watch_policy(WatchPolicyRequest { have_version: have })
                     .await
                 {
-                    Err(status) => status.message().to_string(),
+                    Err(status) => status_chain(&status),
                     Ok(response) => {
                         info!(learner = %addr, have_version = ?have, "watching policy");
                         backoff.reset();
@@ -105,7 +105,7 @@ pub(crate) async fn watch(
                                     }
                                 }
                                 Ok(None) => break "stream ended".to_string(),
-                                Err(status) => break status.message().to_string(),
+                                Err(status) => break status_chain(&status),
                             }
                         }
                     }

@@ -29,6 +29,16 @@ const TOKEN: &str = "actor-test-token";
 
 static COUNTER: AtomicUsize = AtomicUsize::new(0);
 
+/// Log lines of the code under test, shown for failing tests (`RUST_LOG` filters, default info).
+fn logs() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_test_writer()
+        .try_init();
+}
+
 /// A snapshot of a freshly initialised Hopper policy (`obs`/`act` may lie, for refusal tests).
 fn snapshot(version: u64, obs: usize, act: usize) -> PolicySnapshot {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -273,6 +283,7 @@ async fn whole_batch(c: &mut ReplayClient, version: u64, steps: u64) -> mscv_typ
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn delivers_gapless_valid_segments_of_the_policy_version_to_replay() {
+    logs();
     let (listener, learner_addr) = bind().await;
     let learner = RunningLearner::start(listener);
     let (replay_config, mut actor) = configs("gapless", &learner_addr);
@@ -308,6 +319,7 @@ async fn delivers_gapless_valid_segments_of_the_policy_version_to_replay() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
+    logs();
     let (listener, learner_addr) = bind().await;
     let learner = RunningLearner::start(listener);
     let (replay_config, mut actor) = configs("switch", &learner_addr);
@@ -343,6 +355,7 @@ async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_snapshot_that_does_not_fit_the_environment_is_refused_and_the_old_policy_acts_on() {
+    logs();
     let (listener, learner_addr) = bind().await;
     let learner = RunningLearner::start(listener);
     let (replay_config, mut actor) = configs("refuse", &learner_addr);
@@ -379,6 +392,7 @@ async fn a_snapshot_that_does_not_fit_the_environment_is_refused_and_the_old_pol
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_actor_started_before_the_learner_waits_and_then_connects() {
+    logs();
     // a free port, for the learner to bind later
     let learner_addr = bind().await.1;
     let (replay_config, mut actor) = configs("late", &learner_addr);
@@ -405,6 +419,7 @@ async fn an_actor_started_before_the_learner_waits_and_then_connects() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn over_grpc_with_a_token_every_segment_arrives() {
+    logs();
     let (listener, learner_addr) = bind().await;
     let learner = RunningLearner::start(listener);
     let (mut replay_config, mut actor) = configs("grpc", &learner_addr);

@@ -4,8 +4,9 @@
 //! Segments of a policy version the learner has not announced to replay yet are held back, in
 //! arrival order, for up to [`Shared::future_hold`]: the actors and replay hear of a new version
 //! through separate streams, and inserting such a segment early would refuse it for good (replay
-//! advances the stream's sequence number on every intact segment). Everything received after a
-//! held segment queues behind it, so each actor's segments still go in in order.
+//! advances the stream's sequence number on every intact segment). Later segments of the same
+//! (actor, environment) stream queue behind a held one, so every stream still goes in in order;
+//! other streams go on.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -84,8 +85,9 @@ pub(crate) fn run(mut subscriber: SegmentSubscriber, channel: ChannelConfig, sha
     debug!("segment ingest stopped");
 }
 
-/// Moves `received` behind `held`, then inserts from the front whatever is no longer waiting
-/// for its version, all under one lock; logs the refusals after unlocking.
+/// Moves `received` behind `held`, then inserts, in arrival order, every held segment that is
+/// no longer waiting for its version and has no waiting segment of its own stream before it; all
+/// under one lock, the refusals logged after unlocking.
 fn insert(
     shared: &Shared,
     held: &mut VecDeque<(Instant, Segment)>,
@@ -102,13 +104,21 @@ fn insert(
             table.replay.count_undecodable();
         }
         let latest = table.replay.latest_version();
-        while let Some((at, s)) = held.front() {
-            if s.header.policy_version > latest && at.elapsed() < shared.future_hold {
-                break;
-            }
-            let Some((_, s)) = held.pop_front() else {
+        // streams with a segment still waiting: their later segments wait behind it
+        let mut blocked: Vec<(u32, u32)> = Vec::new();
+        for _ in 0..held.len() {
+            let Some((at, s)) = held.pop_front() else {
                 break;
             };
+            let stream = (s.header.actor_id, s.header.env_index);
+            let waits = s.header.policy_version > latest && at.elapsed() < shared.future_hold;
+            if waits || blocked.contains(&stream) {
+                if !blocked.contains(&stream) {
+                    blocked.push(stream);
+                }
+                held.push_back((at, s));
+                continue;
+            }
             match table.insert(s) {
                 Ok(()) => accepted += 1,
                 Err(r) => rejected.push((r.reason, r.detail)),

@@ -8,7 +8,7 @@ use mscv_proto::client::{self, BearerToken};
 use mscv_proto::v1::WatchPolicyRequest;
 use tracing::{info, warn};
 
-use crate::backoff::{Backoff, BackoffConfig};
+use crate::backoff::{Backoff, BackoffConfig, error_chain, status_chain};
 use crate::state::Shared;
 
 pub(crate) async fn watch(
@@ -21,14 +21,14 @@ pub(crate) async fn watch(
     let mut have: Option<u64> = None;
     loop {
         let why = match client::connect(&addr).await {
-            Err(e) => e.to_string(),
+            Err(e) => error_chain(&e),
             Ok(channel) => {
                 let mut policy = client::policy_client(channel, token.clone());
                 match policy
                     .watch_policy(WatchPolicyRequest { have_version: have })
                     .await
                 {
-                    Err(status) => status.message().to_string(),
+                    Err(status) => status_chain(&status),
                     Ok(response) => {
                         info!(learner = %addr, have_version = ?have, "watching policy versions");
                         backoff.reset();
@@ -40,7 +40,7 @@ pub(crate) async fn watch(
                                     shared.announce(snapshot.version);
                                 }
                                 Ok(None) => break "stream ended".to_string(),
-                                Err(status) => break status.message().to_string(),
+                                Err(status) => break status_chain(&status),
                             }
                         }
                     }

@@ -1,5 +1,7 @@
 //! `replay`: the replay service process. Flags, tracing, then [`mscv_replay_service::run`].
 
+use std::io::IsTerminal;
+
 use anyhow::Context;
 use clap::Parser;
 use mscv_replay_service::{LogFormat, ServiceArgs};
@@ -17,10 +19,14 @@ async fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `RUST_LOG` filters (default `info`); `--log-format json` writes one JSON object per line.
+/// Logs go to stderr, colored only on a terminal; `RUST_LOG` filters (default `info`);
+/// `--log-format json` writes one JSON object per line.
 fn init_tracing(format: LogFormat) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal());
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),

@@ -28,11 +28,14 @@ impl ReplayServer {
         ReplayServer { shared }
     }
 
-    /// Waits (asleep) while `segment` is of a version not announced yet, up to the hold time,
-    /// for the same reason as the shared-memory path (see `ingest`).
-    async fn wait_for_version(&self, version: u64) {
+    /// Waits (asleep) until `version` is announced, up to the hold time, for the same reason as
+    /// the shared-memory path holds segments (see `ingest`); whether it was announced in time.
+    async fn wait_for_version(&self, version: u64) -> bool {
         let mut rx = self.shared.version.subscribe();
-        let _ = tokio::time::timeout(self.shared.future_hold, rx.wait_for(|&v| v >= version)).await;
+        matches!(
+            tokio::time::timeout(self.shared.future_hold, rx.wait_for(|&v| v >= version)).await,
+            Ok(Ok(_))
+        )
     }
 }
 
@@ -119,6 +122,7 @@ impl ReplayService for ReplayServer {
         let mut stream = request.into_inner();
         let mut response = InsertResponse::default();
         let mut index = 0u32;
+        let mut gave_up: Option<u64> = None;
         while let Some(message) = stream.message().await? {
             let (actor_id, env_index, seq) = message
                 .header
@@ -138,8 +142,14 @@ impl ReplayService for ReplayServer {
                 }
                 Ok(segment) => {
                     let version = segment.header.policy_version;
-                    if version > *self.shared.version.borrow() {
-                        self.wait_for_version(version).await;
+                    // one wait per call and version: a client acting with a version the learner
+                    // never announces must not hold every segment of the call for the full time
+                    let announced = *self.shared.version.borrow();
+                    if version > announced
+                        && gave_up.is_none_or(|v| version < v)
+                        && !self.wait_for_version(version).await
+                    {
+                        gave_up = Some(version);
                     }
                     match self.shared.insert(segment) {
                         Ok(()) => response.accepted += 1,

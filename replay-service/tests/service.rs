@@ -24,6 +24,16 @@ const TOKEN: &str = "s3cret-token";
 
 static COUNTER: AtomicUsize = AtomicUsize::new(0);
 
+/// Log lines of the code under test, shown for failing tests (`RUST_LOG` filters, default info).
+fn logs() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_test_writer()
+        .try_init();
+}
+
 /// A config of its own: run name and iceoryx2 prefix no other test (or test process) uses; no
 /// learner; a small sampling minimum.
 fn test_config(tag: &str) -> ServiceConfig {
@@ -156,8 +166,8 @@ async fn insert(
 }
 
 #[tokio::test]
-async fn segments_published_over_shared_memory_arrive_and_batches_have_exactly_the_steps_asked_for()
-{
+async fn shm_segments_arrive_and_batches_hold_exactly_the_steps_asked_for() {
+    logs();
     let config = test_config("shm");
     let channel = channel_of(&config);
     let service = Running::start(config).await;
@@ -214,6 +224,7 @@ async fn segments_published_over_shared_memory_arrive_and_batches_have_exactly_t
 
 #[tokio::test]
 async fn bad_segments_sent_over_insert_are_rejected_with_their_reason_and_serving_goes_on() {
+    logs();
     let service = Running::start(test_config("bad")).await;
     let mut c = service.client(None).await;
     let mut nan = segment(1, 0, 10, 0);
@@ -293,6 +304,7 @@ async fn bad_segments_sent_over_insert_are_rejected_with_their_reason_and_servin
 
 #[tokio::test]
 async fn insert_needs_the_token_when_one_is_configured() {
+    logs();
     let config = ServiceConfig {
         token: Some(TOKEN.into()),
         ..test_config("token")
@@ -317,6 +329,7 @@ async fn insert_needs_the_token_when_one_is_configured() {
 
 #[tokio::test]
 async fn get_batch_answers_unavailable_at_its_timeout_or_deadline() {
+    logs();
     let service = Running::start(test_config("timeout")).await;
     let mut c = service.client(None).await;
     insert(&mut c, vec![segment(0, 0, 30, 0).into()])
@@ -349,6 +362,7 @@ async fn get_batch_answers_unavailable_at_its_timeout_or_deadline() {
 
 #[tokio::test]
 async fn get_batch_waits_for_steps_that_arrive_during_the_call() {
+    logs();
     let service = Running::start(test_config("wait")).await;
     let mut waiting = service.client(None).await;
     let call = tokio::spawn(async move { waiting.get_batch(get_batch(0, 50, Some(5000))).await });
@@ -372,6 +386,7 @@ async fn get_batch_waits_for_steps_that_arrive_during_the_call() {
 
 #[tokio::test]
 async fn sampling_is_unavailable_until_replay_holds_the_minimum() {
+    logs();
     let service = Running::start(test_config("sample")).await;
     let mut c = service.client(None).await;
     let transitions = |count| v1::SampleTransitionsRequest {
@@ -476,28 +491,60 @@ impl PolicyService for Learner {
     }
 }
 
-#[tokio::test]
-async fn a_batch_of_a_version_the_learner_left_behind_is_failed_precondition() {
-    let (current, _) = watch::channel(PolicySnapshot {
-        version: 20,
+struct RunningLearner {
+    addr: String,
+    current: watch::Sender<PolicySnapshot>,
+    stop: oneshot::Sender<()>,
+    task: JoinHandle<Result<(), mscv_proto::Error>>,
+}
+
+fn snapshot(version: u64) -> PolicySnapshot {
+    PolicySnapshot {
+        version,
         weights: mscv_proto::Bytes::from_static(b"unused by replay"),
         obs_dim: OBS as u32,
         act_dim: ACT as u32,
         env_id: "Hopper-v5".into(),
         created_unix_ms: 0,
-    });
-    let listener = server::bind(None, 0).await.unwrap();
-    let learner_addr = listener.local_addr().unwrap().to_string();
-    let (stop_learner, stopped) = oneshot::channel::<()>();
-    let learner = tokio::spawn(server::serve(
-        Services::new().add_service(server::policy_service(Learner { current })),
-        listener,
-        async {
-            let _ = stopped.await;
-        },
-    ));
+    }
+}
+
+impl RunningLearner {
+    async fn start(version: u64) -> RunningLearner {
+        let (current, _) = watch::channel(snapshot(version));
+        let listener = server::bind(None, 0).await.unwrap();
+        let addr = listener.local_addr().unwrap().to_string();
+        let (stop, stopped) = oneshot::channel::<()>();
+        let svc = Learner {
+            current: current.clone(),
+        };
+        let task = tokio::spawn(server::serve(
+            Services::new().add_service(server::policy_service(svc)),
+            listener,
+            async {
+                let _ = stopped.await;
+            },
+        ));
+        RunningLearner {
+            addr,
+            current,
+            stop,
+            task,
+        }
+    }
+
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        let _ = tokio::time::timeout(Duration::from_secs(6), self.task).await;
+    }
+}
+
+#[tokio::test]
+async fn a_batch_of_a_version_the_learner_left_behind_is_failed_precondition() {
+    logs();
+    let learner = RunningLearner::start(20).await;
     let config = ServiceConfig {
-        learner_addr,
+        learner_addr: learner.addr.clone(),
         max_staleness: 10,
         ..test_config("stale")
     };
@@ -524,6 +571,50 @@ async fn a_batch_of_a_version_the_learner_left_behind_is_failed_precondition() {
         .unwrap();
     assert_eq!(r.accepted, 1);
     service.stop().await;
-    let _ = stop_learner.send(());
-    learner.await.unwrap().unwrap();
+    learner.stop().await;
+}
+
+#[tokio::test]
+async fn shm_segments_of_a_version_not_announced_yet_wait_for_it_and_other_streams_go_on() {
+    logs();
+    let learner = RunningLearner::start(0).await;
+    let config = ServiceConfig {
+        learner_addr: learner.addr.clone(),
+        future_hold_ms: 10_000,
+        ..test_config("hold")
+    };
+    let channel = channel_of(&config);
+    let service = Running::start(config).await;
+    let mut c = service.client(None).await;
+    let publisher = tokio::task::spawn_blocking(move || {
+        let p = SegmentPublisher::new(&channel).unwrap();
+        p.wait_for_subscriber(Duration::from_secs(10)).unwrap();
+        p
+    })
+    .await
+    .unwrap();
+    // env 0 acts with version 1 a moment before replay hears of it; env 1 is still on 0
+    publisher.send(&segment(0, 0, 10, 1)).unwrap();
+    publisher.send(&segment(0, 1, 10, 1)).unwrap();
+    publisher.send(&segment(1, 0, 20, 0)).unwrap();
+    let s = wait_for_steps(&mut c, 20).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let s2 = stats(&mut c).await;
+    assert_eq!(
+        (s.steps, s2.steps),
+        (20, 20),
+        "version 1 waits, version 0 goes in"
+    );
+    learner.current.send_replace(snapshot(1));
+    let s = wait_for_steps(&mut c, 40).await;
+    assert_eq!((s.rejected_segments, s.lost_segments), (0, 0));
+    let b = c
+        .get_batch(get_batch(1, 20, Some(1000)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(b.rewards.len(), 20);
+    drop(publisher);
+    service.stop().await;
+    learner.stop().await;
 }
