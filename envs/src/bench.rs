@@ -77,10 +77,14 @@ pub struct TaskRates {
     pub vec_2: f64,
     /// [`VecEnv`] with one thread, per second of the process's CPU time.
     pub vec_1_cpu: f64,
-    /// [`VecEnv`] with two threads, per second of the process's CPU time (of both threads):
-    /// `vec_2_cpu / vec_1_cpu` is how much of the second thread's time does useful work, the
-    /// speed-up a quiet machine would give over two.
+    /// [`VecEnv`] with two threads, per second of the process's CPU time (of both threads).
     pub vec_2_cpu: f64,
+    /// Wall-clock speed-up of two threads over one: the median over alternating slices.
+    pub vec_speed_up: f64,
+    /// The per-CPU-second rate of two threads over that of one, median over the slices: how
+    /// much of the second thread's CPU time does useful work, half the speed-up a quiet machine
+    /// would give.
+    pub vec_cpu_share: f64,
 }
 
 /// CPU time the calling thread has used. Single-thread rates are steps per CPU-second: a busy
@@ -228,11 +232,10 @@ fn env_and_bound(
             (physics_time - physics_before).as_secs_f64() / (env_time - env_before).as_secs_f64(),
         );
     }
-    ratios.sort_by(f64::total_cmp);
     (
         steps as f64 / env_time.as_secs_f64(),
         (steps * frame_skip) as f64 / physics_time.as_secs_f64(),
-        ratios[ratios.len() / 2],
+        median(&mut ratios),
     )
 }
 
@@ -253,6 +256,15 @@ fn vec_env_round(vec_env: &mut VecEnv, batches: &[f64], round: Duration) -> VecT
         wall: start.elapsed(),
         cpu: process_cpu_time() - cpu,
     }
+}
+
+/// Slices per round in the alternating [`VecEnv`] measurement.
+const VEC_SLICES: usize = 10;
+
+/// The median; sorts `values`.
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
 }
 
 /// Steps, wall time and process CPU time of [`VecEnv`] rounds.
@@ -303,22 +315,28 @@ pub fn measure_task(id: EnvId, options: &BenchOptions) -> Result<TaskRates, EnvE
     });
     let gymnasium = match &options.python {
         Some(python) => gymnasium_rate(python, id, options),
-        None => Err("no Python venv (run scripts/setup.sh)".into()),
+        None => Err("no Python (--no-python, or no .deps/venv: run scripts/setup.sh)".into()),
     };
 
-    // One and two threads in alternating rounds, for the same reason as `env_and_bound`.
+    // One and two threads in short alternating slices, for the same reason as
+    // `env_and_bound`; the ratios are medians over the pairs of slices.
     let n = options.vec_envs;
     let batches = random_actions(&low, &high, n * 64, 2);
     let mut one = VecEnv::new(&builder, n, 1, 0)?;
     let mut two = VecEnv::new(&builder, n, 2, 0)?;
     vec_env_round(&mut one, &batches, round / 4);
     vec_env_round(&mut two, &batches, round / 4);
-    let (mut totals_1, mut totals_2) = (VecTotals::default(), VecTotals::default());
-    for _ in 0..rounds {
-        totals_1 += vec_env_round(&mut one, &batches, round);
-        totals_2 += vec_env_round(&mut two, &batches, round);
-    }
     let per = |steps: usize, time: Duration| steps as f64 / time.as_secs_f64();
+    let (mut totals_1, mut totals_2) = (VecTotals::default(), VecTotals::default());
+    let (mut speed_ups, mut shares) = (Vec::new(), Vec::new());
+    for _ in 0..rounds * VEC_SLICES {
+        let a = vec_env_round(&mut one, &batches, round / VEC_SLICES as u32);
+        let b = vec_env_round(&mut two, &batches, round / VEC_SLICES as u32);
+        speed_ups.push(per(b.steps, b.wall) / per(a.steps, a.wall));
+        shares.push(per(b.steps, b.cpu) / per(a.steps, a.cpu));
+        totals_1 += a;
+        totals_2 += b;
+    }
 
     Ok(TaskRates {
         id,
@@ -332,6 +350,8 @@ pub fn measure_task(id: EnvId, options: &BenchOptions) -> Result<TaskRates, EnvE
         vec_2: per(totals_2.steps, totals_2.wall),
         vec_1_cpu: per(totals_1.steps, totals_1.cpu),
         vec_2_cpu: per(totals_2.steps, totals_2.cpu),
+        vec_speed_up: median(&mut speed_ups),
+        vec_cpu_share: median(&mut shares),
     })
 }
 
@@ -510,10 +530,10 @@ pub fn markdown(
             r.id,
             thousands(r.vec_1),
             thousands(r.vec_2),
-            r.vec_2 / r.vec_1,
+            r.vec_speed_up,
             thousands(r.vec_1_cpu),
             thousands(r.vec_2_cpu),
-            r.vec_2_cpu / r.vec_1_cpu,
+            r.vec_cpu_share,
         ));
     }
     for r in rates {
@@ -545,7 +565,8 @@ pub fn markdown(
          included, in a child process; compared with ours measured the same way (best of \
          {rounds} rounds of {secs:.1} s).\n\
          - **VecEnv**: steps per second summed over {n} environments, one `VecEnv::step` per \
-         batch, auto-reset included, one and two threads in alternating rounds. With one thread \
+         batch, auto-reset included, one and two threads alternating in slices of {slice:.1} s \
+         (the ratios are medians over the pairs of slices). With one thread \
          it steps on the caller; with two, on a rayon pool of two. On a {cpus}-CPU machine two \
          threads can at best double the wall-clock rate, and less when anything else runs. The \
          per-CPU-second rates divide by the CPU time of the whole process instead: their ratio, \
@@ -553,6 +574,7 @@ pub fn markdown(
          would be a speed-up of exactly 2), and holds up on a busy machine; a thread sleeping for want \
          of work does not show in it.\n",
         cpus = machine.cpus,
+        slice = options.round.as_secs_f64() / VEC_SLICES as f64,
         rounds = options.rounds,
         secs = options.round.as_secs_f64(),
     ));
