@@ -221,7 +221,7 @@ pub(crate) async fn watch_policies(
                             break;
                         }
                         Err(status) => {
-                            warn!(code = ?status.code(), message = status.message(), "policy stream failed, reconnecting");
+                            warn!(code = ?status.code(), reason = status.message(), "policy stream failed, reconnecting");
                             break;
                         }
                     }
@@ -229,7 +229,7 @@ pub(crate) async fn watch_policies(
             }
             Err(status) => {
                 if backoff.failures == 0 {
-                    warn!(code = ?status.code(), message = status.message(), "cannot watch policies, retrying");
+                    warn!(code = ?status.code(), reason = status.message(), "cannot watch policies, retrying");
                 }
             }
         }
@@ -274,7 +274,7 @@ pub(crate) async fn wait_for_replay(
             }
             Err(status) => {
                 if backoff.failures == 0 {
-                    warn!(code = ?status.code(), message = status.message(), "replay stats failed, retrying");
+                    warn!(code = ?status.code(), reason = status.message(), "replay stats failed, retrying");
                 }
             }
         }
@@ -388,14 +388,14 @@ pub(crate) async fn prefetch(
                 if backoff.failures == 0 {
                     info!(
                         what,
-                        message = status.message(),
+                        reason = status.message(),
                         "replay not ready, backing off"
                     );
                 }
             }
             Err(status) => {
                 if backoff.failures == 0 {
-                    warn!(what, code = ?status.code(), message = status.message(), "sampling failed, backing off");
+                    warn!(what, code = ?status.code(), reason = status.message(), "sampling failed, backing off");
                 }
             }
         }
