@@ -1,6 +1,7 @@
 //! The training run's configuration: one struct, defaults in code (the paper's settings), loadable
 //! from a TOML file, overridable by flags, validated once at start and logged resolved.
 
+use std::net::{IpAddr, Ipv4Addr};
 use std::path::{Path, PathBuf};
 
 use mscv_algo::AlgoConfig;
@@ -80,6 +81,162 @@ impl Default for ModelTrainerConfig {
     }
 }
 
+/// The distributed wiring: where the processes listen, how the learner reaches them, and how
+/// `learner --actors N` supervises them. The in-process trainer ignores this section.
+///
+/// Ports are the defaults of the binaries (learner 50051, replay 50052, model trainer 50053);
+/// port 0 picks a free one (what tests use, so that several runs fit on one machine).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClusterConfig {
+    /// Host every service of the run listens on. Loopback by default: reads are open to anyone
+    /// who can connect, so listening beyond the machine (e.g. `0.0.0.0`) is an explicit choice,
+    /// best made together with `token`.
+    pub host: IpAddr,
+    /// The learner's `PolicyService`.
+    pub learner_port: u16,
+    /// The replay service (started by the supervisor, or reached at `replay_addr`).
+    pub replay_port: u16,
+    /// The model trainer's `ModelService` (MSCV only).
+    pub model_port: u16,
+    /// Where the learner reaches replay; default `host:replay_port` (loopback when `host` is
+    /// unspecified). Set it when replay runs on another machine.
+    pub replay_addr: Option<String>,
+    /// Where the learner reaches the model trainer; default `host:model_port`.
+    pub model_addr: Option<String>,
+    /// Bearer token required by the state-changing rpcs of every service (PublishPolicy,
+    /// Insert, PublishModel) and sent by every client; absent leaves them open. Prefer the
+    /// `MSCV_TOKEN` environment variable to a file. Never written to disk or logs: children get
+    /// it through their environment.
+    #[serde(skip_serializing)]
+    pub token: Option<String>,
+    /// Actor processes `learner` starts and supervises; 0 starts none (the learner then only
+    /// serves its policy and trains from an already running replay and model trainer).
+    pub actors: usize,
+    /// The iceoryx2 run name shared by the actors and replay (letters, digits, `_-.`, at most 64);
+    /// default: derived from the run directory and the learner's pid, unique per run.
+    pub run_name: Option<String>,
+    /// Model-trainer updates required after it saw policy version v before the learner uses
+    /// its snapshot for batch v (Algorithm 1's n). Default: `model_trainer.model_updates_per_batch`.
+    pub min_model_updates: Option<u64>,
+    /// Longest a single `GetBatch` call waits in replay before it answers "not ready" and the
+    /// learner asks again, in milliseconds.
+    pub batch_poll_ms: u64,
+    /// Give up when a batch or a model snapshot takes longer than this, in seconds; 0 waits
+    /// as long as it takes (progress is logged every 10 s either way).
+    pub stall_timeout_secs: u64,
+    /// Policy versions kept for `GetPolicy` and for `Act` calls pinned to a version.
+    pub retain_versions: usize,
+    /// First delay before restarting a crashed child, in milliseconds; doubles per consecutive
+    /// crash up to 10 s.
+    pub restart_backoff_ms: u64,
+    /// A child that ran this long before exiting was stable: its crash count starts over.
+    pub stable_after_secs: u64,
+    /// Consecutive fast crashes (each within `stable_after_secs` of its start) after which the
+    /// supervisor gives up and the run ends with an error.
+    pub max_fast_crashes: u32,
+    /// After SIGTERM, how long children get to exit before SIGKILL, in seconds.
+    pub stop_grace_secs: u64,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        ClusterConfig {
+            host: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            learner_port: 50051,
+            replay_port: 50052,
+            model_port: 50053,
+            replay_addr: None,
+            model_addr: None,
+            token: None,
+            actors: 0,
+            run_name: None,
+            min_model_updates: None,
+            batch_poll_ms: 2000,
+            stall_timeout_secs: 0,
+            retain_versions: 8,
+            restart_backoff_ms: 500,
+            stable_after_secs: 30,
+            max_fast_crashes: 5,
+            stop_grace_secs: 10,
+        }
+    }
+}
+
+impl ClusterConfig {
+    /// The host clients dial for a service listening on `host`: loopback for an unspecified
+    /// (`0.0.0.0`, `::`) listen host.
+    pub fn connect_host(&self) -> IpAddr {
+        if self.host.is_unspecified() {
+            IpAddr::V4(Ipv4Addr::LOCALHOST)
+        } else {
+            self.host
+        }
+    }
+
+    /// `host:port` for dialing a service of this run on `port`.
+    pub fn local_addr(&self, port: u16) -> String {
+        std::net::SocketAddr::new(self.connect_host(), port).to_string()
+    }
+
+    /// Where the learner reaches replay.
+    pub fn replay_addr(&self) -> String {
+        self.replay_addr
+            .clone()
+            .unwrap_or_else(|| self.local_addr(self.replay_port))
+    }
+
+    /// Where the learner reaches the model trainer.
+    pub fn model_addr(&self) -> String {
+        self.model_addr
+            .clone()
+            .unwrap_or_else(|| self.local_addr(self.model_port))
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        mscv_proto::Auth::new(self.token.clone())
+            .map_err(|e| invalid("cluster.token", e.to_string()))?;
+        if let Some(name) = &self.run_name {
+            mscv_replay::shm::ChannelConfig::new(name.clone())
+                .validate()
+                .map_err(|e| invalid("cluster.run_name", e.to_string()))?;
+        }
+        let ports = [self.learner_port, self.replay_port, self.model_port];
+        for (i, p) in ports.iter().enumerate() {
+            if *p != 0 && ports[..i].contains(p) {
+                return Err(invalid(
+                    "cluster",
+                    format!("port {p} is given to two services"),
+                ));
+            }
+        }
+        for (field, addr) in [
+            ("cluster.replay_addr", &self.replay_addr),
+            ("cluster.model_addr", &self.model_addr),
+        ] {
+            if let Some(a) = addr
+                && a.trim().is_empty()
+            {
+                return Err(invalid(field, "must be an address (or absent)"));
+            }
+        }
+        for (field, v) in [
+            ("cluster.batch_poll_ms", self.batch_poll_ms),
+            ("cluster.retain_versions", self.retain_versions as u64),
+            ("cluster.restart_backoff_ms", self.restart_backoff_ms),
+            ("cluster.max_fast_crashes", u64::from(self.max_fast_crashes)),
+        ] {
+            if v == 0 {
+                return Err(invalid(field, "must be positive"));
+            }
+        }
+        if self.batch_poll_ms > u64::from(u32::MAX) {
+            return Err(invalid("cluster.batch_poll_ms", "too large"));
+        }
+        Ok(())
+    }
+}
+
 /// A training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -106,6 +263,8 @@ pub struct TrainConfig {
     pub model_trainer: ModelTrainerConfig,
     /// Every hyperparameter of the algorithm (networks, MSCV, TRPO, model, value).
     pub algorithm: AlgoConfig,
+    /// The distributed wiring (ignored in process).
+    pub cluster: ClusterConfig,
 }
 
 impl Default for TrainConfig {
@@ -124,6 +283,7 @@ impl Default for TrainConfig {
             collect: CollectConfig::default(),
             model_trainer: ModelTrainerConfig::default(),
             algorithm: AlgoConfig::default(),
+            cluster: ClusterConfig::default(),
         }
     }
 }
@@ -194,7 +354,15 @@ impl TrainConfig {
         self.algorithm
             .validate()
             .map_err(|e| invalid("algorithm", e.to_string()))?;
+        self.cluster.validate()?;
         Ok(())
+    }
+
+    /// Model-trainer updates per batch the distributed learner waits for.
+    pub fn min_model_updates(&self) -> u64 {
+        self.cluster
+            .min_model_updates
+            .unwrap_or(self.model_trainer.model_updates_per_batch as u64)
     }
 
     pub fn run_dir(&self) -> PathBuf {
@@ -224,6 +392,34 @@ mod tests {
         assert!(err.to_string().contains("batch_stepz"), "{err}");
         let err = toml::from_str::<TrainConfig>("[algorithm.trpo]\nmax_kll = 0.1").unwrap_err();
         assert!(err.to_string().contains("max_kll"), "{err}");
+    }
+
+    #[test]
+    fn the_cluster_section_parses_validates_and_never_serializes_the_token() {
+        let c: TrainConfig = toml::from_str(
+            "[cluster]\nhost = \"0.0.0.0\"\nactors = 2\ntoken = \"s3cret\"\nreplay_port = 0\n",
+        )
+        .unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.cluster.actors, 2);
+        assert_eq!(c.cluster.replay_addr(), "127.0.0.1:0");
+        assert_eq!(c.cluster.model_addr(), "127.0.0.1:50053");
+        let text = toml::to_string(&c).unwrap();
+        assert!(!text.contains("s3cret"), "{text}");
+        assert!(!serde_json::to_string(&c).unwrap().contains("s3cret"));
+        assert_eq!(c.min_model_updates(), 100);
+
+        for (bad, field) in [
+            ("[cluster]\ntoken = \"a b\"", "cluster.token"),
+            ("[cluster]\nrun_name = \"a/b\"", "cluster.run_name"),
+            ("[cluster]\nreplay_port = 50051", "cluster"),
+            ("[cluster]\nbatch_poll_ms = 0", "cluster.batch_poll_ms"),
+        ] {
+            let c: TrainConfig = toml::from_str(bad).unwrap();
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{bad}: {e}");
+        }
+        assert!(toml::from_str::<TrainConfig>("[cluster]\nactor = 2").is_err());
     }
 
     #[test]

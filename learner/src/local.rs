@@ -34,7 +34,7 @@ use tracing::info;
 use crate::checkpoint::{Checkpoints, RunState, restore_rng, rng_state};
 use crate::config::TrainConfig;
 use crate::eval::evaluate;
-use crate::report::RunReport;
+use crate::report::{IterationRow, RunReport};
 
 /// [`PolicyInference`] as the rollout worker's policy.
 pub struct InferencePolicy(pub PolicyInference);
@@ -398,62 +398,37 @@ pub fn run(
         state.iteration += 1;
         state.episodes += batch.episode_returns.len() as u64;
 
-        let eval = (cfg.eval_every > 0 && state.iteration as usize % cfg.eval_every == 0)
-            .then(|| {
-                evaluate(
-                    &builder,
-                    &learner.snapshot()?,
-                    cfg.eval_episodes,
-                    seed ^ state.iteration,
-                )
-            })
-            .transpose()?;
+        let eval = (cfg.eval_every > 0
+            && (state.iteration as usize).is_multiple_of(cfg.eval_every))
+        .then(|| {
+            evaluate(
+                &builder,
+                &learner.snapshot()?,
+                cfg.eval_episodes,
+                seed ^ state.iteration,
+            )
+        })
+        .transpose()?;
         let mean_return = batch.mean_episode_return();
-        let mut row: Vec<(String, f64)> = vec![
-            (
-                "charts/episode_return".into(),
-                mean_return.unwrap_or(f64::NAN),
-            ),
-            ("charts/episodes".into(), batch.episode_returns.len() as f64),
-            ("charts/env_steps".into(), state.env_steps as f64),
-            ("charts/eval_return".into(), eval.unwrap_or(f64::NAN)),
-            (
-                "losses/model".into(),
-                last_trained.as_ref().map_or(f64::NAN, |t| t.model_loss),
-            ),
-            ("losses/value".into(), value_loss),
-            (
-                "losses/value_ess".into(),
-                last_trained.as_ref().map_or(f64::NAN, |t| t.ess),
-            ),
-            ("time/collect_s".into(), collected.secs),
-            ("time/model_value_s".into(), trained_secs),
-            ("time/update_s".into(), stats.timings.total),
-            (
-                "time/iteration_s".into(),
-                iter_start.elapsed().as_secs_f64(),
-            ),
-        ];
-        row.extend(stats.metrics());
-        // a fixed set of columns: k_max entries of cov/corr exist for MSCV, none for TRPO
-        for k in 1..=a.mscv.k_max {
-            for name in [format!("mscv/cov_k{k}"), format!("mscv/corr_k{k}")] {
-                if !row.iter().any(|(n, _)| *n == name) {
-                    row.push((name, f64::NAN));
-                }
-            }
-        }
+        let row = IterationRow {
+            batch: &batch,
+            stats: &stats,
+            env_steps: state.env_steps,
+            eval,
+            model_loss: last_trained.as_ref().map_or(f64::NAN, |t| t.model_loss),
+            value_loss,
+            value_ess: last_trained.as_ref().map_or(f64::NAN, |t| t.ess),
+            collect_s: collected.secs,
+            model_value_s: trained_secs,
+            iteration_s: iter_start.elapsed().as_secs_f64(),
+            k_max: a.mscv.k_max,
+        };
+        let msg = row.message();
+        let row = row.metrics();
         let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
         metrics.log(state.iteration, &refs)?;
         report.record(state.iteration, mean_return, eval, state.env_steps);
 
-        let msg = format!(
-            "return {} k={} eta={} kl={:.4}",
-            mean_return.map_or("-".into(), |r| format!("{r:.1}")),
-            stats.k,
-            stats.eta,
-            stats.kl
-        );
         match &bar {
             Some(b) => {
                 b.set_position(state.iteration);
@@ -465,7 +440,8 @@ pub fn run(
         let reached = matches!((cfg.target_return, mean_return), (Some(t), Some(r)) if r >= t);
         let last = state.iteration as usize >= cfg.iterations || reached;
         if last
-            || (cfg.checkpoint_every > 0 && state.iteration as usize % cfg.checkpoint_every == 0)
+            || (cfg.checkpoint_every > 0
+                && (state.iteration as usize).is_multiple_of(cfg.checkpoint_every))
         {
             let mut files = vec![("learner.safetensors", learner.checkpoint_bytes()?)];
             if let Some(t) = &last_trained {

@@ -1,21 +1,30 @@
 //! `learner`: trains a policy with MSCV or TRPO. See `learner --help`.
 
+use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use mscv_learner::{AlgoKind, TrainConfig, local};
+use mscv_learner::distributed::{self, Launch};
+use mscv_learner::{AlgoKind, TrainConfig, local, supervisor};
 use tracing_subscriber::EnvFilter;
 
 /// Trains a policy on a Gymnasium MuJoCo v5 task with MSCV (TRPO with a multi-step model-based
 /// control variate) or plain TRPO.
 ///
+/// Three wirings: `--in-process` runs every component on threads of this process
+/// (deterministic); `--actors N` starts the whole local cluster (replay, the model trainer for
+/// MSCV, N actors) as child processes next to this one and supervises them; with neither, this
+/// process is only the learner of a distributed run, serving its policy and reaching replay and
+/// the model trainer at the `[cluster]` addresses.
+///
 /// Settings come from the defaults in code (the paper's), then a TOML file (--config), then the
 /// flags below. Every field of the file is documented in the learner crate's `config` module and
 /// printed, resolved, at start. Outputs go to the run directory: metrics.csv, TensorBoard event
-/// files, learning_curve.png, summary.json, config.toml and checkpoints/.
+/// files, learning_curve.png, summary.json, config.toml and checkpoints/ (and, with --actors,
+/// cluster/ with each child's config and logs/ with each child's log).
 #[derive(Debug, Parser)]
 #[command(name = "learner", version)]
 struct Cli {
@@ -24,8 +33,19 @@ struct Cli {
     config: Option<PathBuf>,
     /// Run every component in this process (threads and channels, in-memory replay):
     /// deterministic for a given seed.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "actors")]
     in_process: bool,
+    /// Start the local cluster with this many actor processes (at least 1) and supervise it.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    actors: Option<u64>,
+    /// Where the policy service listens, HOST or HOST:PORT (default 127.0.0.1:50051); with
+    /// --actors every child listens on the same host. Port 0 picks free ports.
+    #[arg(long, value_name = "HOST[:PORT]", value_parser = parse_listen)]
+    listen: Option<(IpAddr, Option<u16>)>,
+    /// Bearer token for the state-changing rpcs of every service (PublishPolicy, Insert,
+    /// PublishModel).
+    #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
+    token: Option<String>,
     /// Task, e.g. Hopper-v5, Walker2d-v5, Swimmer-v5, Reacher-v5, HalfCheetah-v5, Ant-v5.
     #[arg(long)]
     env: Option<String>,
@@ -112,8 +132,30 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
     if let Some(t) = cli.threads {
         cfg.collect.threads = t;
     }
+    if let Some(n) = cli.actors {
+        cfg.cluster.actors = usize::try_from(n)?;
+    }
+    if let Some((host, port)) = cli.listen {
+        cfg.cluster.host = host;
+        if let Some(p) = port {
+            cfg.cluster.learner_port = p;
+        }
+    }
+    if cli.token.is_some() {
+        cfg.cluster.token = cli.token.clone();
+    }
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// `HOST` or `HOST:PORT` (`[::1]:50051` for IPv6 with a port).
+fn parse_listen(s: &str) -> Result<(IpAddr, Option<u16>), String> {
+    if let Ok(addr) = s.parse::<SocketAddr>() {
+        return Ok((addr.ip(), Some(addr.port())));
+    }
+    s.parse::<IpAddr>()
+        .map(|ip| (ip, None))
+        .map_err(|_| format!("{s:?} is neither HOST nor HOST:PORT (e.g. 0.0.0.0:50051)"))
 }
 
 fn main() -> Result<()> {
@@ -121,18 +163,63 @@ fn main() -> Result<()> {
     init_tracing(&cli.log_format);
     let cfg = resolve(&cli)?;
     tracing::info!(config = %serde_json::to_string(&cfg)?, "resolved config");
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        ctrlc_handler(move || stop.store(true, Ordering::SeqCst))?;
-    }
-    if !cli.in_process {
-        anyhow::bail!("only --in-process is available in this build; pass --in-process");
-    }
-    let report = local::run(&cfg, cli.resume, &stop, !cli.no_progress)
-        .with_context(|| format!("training {} with {}", cfg.env, cfg.algo.name()))?;
+    let what = format!("training {} with {}", cfg.env, cfg.algo.name());
+    let report = if cli.in_process {
+        let stop = Arc::new(AtomicBool::new(false));
+        {
+            let stop = stop.clone();
+            ctrlc_handler(move || stop.store(true, Ordering::SeqCst))?;
+        }
+        local::run(&cfg, cli.resume, &stop, !cli.no_progress).context(what)?
+    } else {
+        let launch = Launch {
+            resume: cli.resume,
+            progress: !cli.no_progress,
+            cluster: None,
+        };
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()?;
+        runtime
+            .block_on(async move {
+                if cfg.cluster.actors > 0 {
+                    supervisor::run(cfg, launch, shutdown_signal()).await
+                } else {
+                    let listener =
+                        mscv_proto::bind(Some(cfg.cluster.host), cfg.cluster.learner_port).await?;
+                    distributed::run(cfg, launch, listener, shutdown_signal()).await
+                }
+            })
+            .context(what)?
+    };
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
+}
+
+/// The first SIGINT or SIGTERM resolves it (the run stops at the next iteration boundary,
+/// with a final checkpoint); a second SIGINT aborts.
+async fn shutdown_signal() {
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for sigterm");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        () = term => {}
+    }
+    tracing::warn!("stopping after this iteration; press ctrl-c again to abort");
+    tokio::spawn(async {
+        let _ = tokio::signal::ctrl_c().await;
+        std::process::exit(130);
+    });
 }
 
 /// Ctrl-C ends the run at the next iteration boundary, with a final checkpoint; a second one

@@ -6,7 +6,9 @@ use std::time::Instant;
 
 use anyhow::Result;
 use indicatif::{ProgressBar, ProgressStyle};
+use mscv_algo::IterationStats;
 use mscv_metrics::plot::{Figure, Series, draw_png};
+use mscv_types::Batch;
 use serde::Serialize;
 
 use crate::config::TrainConfig;
@@ -19,6 +21,72 @@ pub fn paper_threshold(env: &str) -> Option<f64> {
         "Walker2d-v5" => Some(2500.0),
         "Hopper-v5" => Some(2000.0),
         _ => None,
+    }
+}
+
+/// What one iteration's metrics row is made of, in either wiring.
+pub struct IterationRow<'a> {
+    pub batch: &'a Batch,
+    pub stats: &'a IterationStats,
+    pub env_steps: u64,
+    pub eval: Option<f64>,
+    /// The model trainer's last model loss; NaN when not known (distributed, TRPO).
+    pub model_loss: f64,
+    pub value_loss: f64,
+    pub value_ess: f64,
+    /// Collecting (in process) or waiting for the batch (distributed).
+    pub collect_s: f64,
+    /// Training (in process) or waiting for the model snapshot (distributed).
+    pub model_value_s: f64,
+    pub iteration_s: f64,
+    pub k_max: usize,
+}
+
+impl IterationRow<'_> {
+    /// The metrics row, the same columns in both wirings and both algorithms (k_max cov/corr
+    /// columns exist for MSCV; TRPO fills them with NaN), so csv files compare.
+    pub fn metrics(&self) -> Vec<(String, f64)> {
+        let mut row: Vec<(String, f64)> = vec![
+            (
+                "charts/episode_return".into(),
+                self.batch.mean_episode_return().unwrap_or(f64::NAN),
+            ),
+            (
+                "charts/episodes".into(),
+                self.batch.episode_returns.len() as f64,
+            ),
+            ("charts/env_steps".into(), self.env_steps as f64),
+            ("charts/eval_return".into(), self.eval.unwrap_or(f64::NAN)),
+            ("losses/model".into(), self.model_loss),
+            ("losses/value".into(), self.value_loss),
+            ("losses/value_ess".into(), self.value_ess),
+            ("time/collect_s".into(), self.collect_s),
+            ("time/model_value_s".into(), self.model_value_s),
+            ("time/update_s".into(), self.stats.timings.total),
+            ("time/iteration_s".into(), self.iteration_s),
+        ];
+        row.extend(self.stats.metrics());
+        for k in 1..=self.k_max {
+            for name in [format!("mscv/cov_k{k}"), format!("mscv/corr_k{k}")] {
+                if !row.iter().any(|(n, _)| *n == name) {
+                    row.push((name, f64::NAN));
+                }
+            }
+        }
+        row
+    }
+
+    /// The progress bar's message (or the log line without a bar).
+    pub fn message(&self) -> String {
+        format!(
+            "return {} k={} eta={} kl={:.4}",
+            self.batch
+                .mean_episode_return()
+                .map_or("-".into(), |r| format!("{r:.1}")),
+            self.stats.k,
+            self.stats.eta,
+            self.stats.kl
+        )
     }
 }
 

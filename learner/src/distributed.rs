@@ -1,0 +1,865 @@
+//! The distributed learner: the same iteration as [`crate::local`], with the actors, replay and
+//! the model trainer in other processes.
+//!
+//! One iteration v (Algorithm 1, one pass of the outer loop):
+//! 1. policy v is published on this process's `PolicyService`; actors switch to it and their
+//!    segments of version v flow into replay;
+//! 2. `GetBatch(v, batch_steps)` from replay: it blocks until replay holds that many unused steps
+//!    of version v (or answers UNAVAILABLE after `cluster.batch_poll_ms`, and the learner asks
+//!    again, with backoff when replay is not reachable);
+//! 3. MSCV only: the newest model snapshot is awaited until one has
+//!    `policy_version_trained_against == v` and `updates_since_batch >= min_model_updates`, i.e.
+//!    the model trainer has done n model and value updates since policy v reached it (Algorithm
+//!    1's "for n iterations" after adding the batch). TRPO needs no model trainer: it fits its
+//!    value function on the batch, on-policy, after the update, exactly as the in-process trainer;
+//! 4. `Learner::update` on a blocking thread, never on the async runtime;
+//! 5. policy v + 1 is published; then evaluation, the metrics row (the same columns as in
+//!    process), the checkpoint, and the progress bar.
+//!
+//! On `--resume` the learner continues from the checkpoint's iteration and version. Versions
+//! only grow, so processes that saw a newer version from the killed learner (an actor still
+//! acting with it) must be restarted too; `learner --actors N` restarts the whole cluster.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use candle_core::DType;
+use indicatif::ProgressBar;
+use mscv_algo::{
+    Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, PolicySnapshot, ValueFunction,
+    ValueSnapshot, ValueTrainer,
+};
+use mscv_envs::{EnvBuilder, EnvId};
+use mscv_metrics::MetricsLog;
+use mscv_proto::client::{self, BearerToken, ModelClient, ReplayClient};
+use mscv_proto::v1;
+use mscv_types::Batch;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Code, Request};
+use tracing::{debug, error, info, warn};
+
+use crate::checkpoint::{CheckpointError, Checkpoints, RunState};
+use crate::config::TrainConfig;
+use crate::error::Error;
+use crate::eval::evaluate;
+use crate::report::{IterationRow, RunReport};
+use crate::service::{self, PolicyState, Progress};
+
+/// How often a wait logs that it is still waiting.
+const WAIT_LOG_EVERY: Duration = Duration::from_secs(10);
+/// Reconnect backoff towards replay and the model trainer.
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(2);
+
+/// How a run starts.
+#[derive(Debug, Clone, Default)]
+pub struct Launch {
+    /// Continue from the run directory's latest checkpoint (a fresh start when there is none).
+    pub resume: bool,
+    /// Show a progress bar (else a log line per iteration).
+    pub progress: bool,
+    /// The supervisor's view of its children, for the progress bar.
+    pub cluster: Option<Arc<ClusterHealth>>,
+}
+
+/// What the supervisor tells the progress bar.
+#[derive(Debug, Default)]
+pub struct ClusterHealth {
+    pub actors: usize,
+    pub actors_alive: AtomicUsize,
+    pub restarts: AtomicU64,
+}
+
+impl ClusterHealth {
+    fn describe(&self) -> String {
+        let restarts = self.restarts.load(Ordering::Relaxed);
+        let mut s = format!(
+            "actors {}/{}",
+            self.actors_alive.load(Ordering::Relaxed),
+            self.actors
+        );
+        if restarts > 0 {
+            s.push_str(&format!(" restarts {restarts}"));
+        }
+        s
+    }
+}
+
+async fn blocking<T: Send + 'static>(
+    what: &'static str,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, Error> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| Error::Internal(format!("{what}: {e}")))
+}
+
+/// A channel that connects on first use and reconnects after a failure, so that the learner
+/// may start before the services it calls.
+fn lazy_channel(addr: &str) -> Result<Channel, Error> {
+    let uri = if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    let endpoint = Endpoint::from_shared(uri).map_err(|e| mscv_proto::Error::BadAddress {
+        addr: addr.to_string(),
+        reason: e.to_string(),
+    })?;
+    Ok(endpoint
+        .tcp_nodelay(true)
+        .connect_timeout(Duration::from_secs(5))
+        .connect_lazy())
+}
+
+/// Codes after which asking again may succeed: replay not ready, not reachable, restarting.
+fn retryable(code: Code) -> bool {
+    matches!(
+        code,
+        Code::Unavailable
+            | Code::DeadlineExceeded
+            | Code::Cancelled
+            | Code::Aborted
+            | Code::Unknown
+            | Code::ResourceExhausted
+    )
+}
+
+/// Sleeps `d` unless `stop` turns true first; whether to go on.
+async fn sleep_or_stop(d: Duration, stop: &mut watch::Receiver<bool>) -> bool {
+    tokio::select! {
+        () = tokio::time::sleep(d) => !*stop.borrow(),
+        _ = stop.changed() => false,
+    }
+}
+
+fn lost() -> Error {
+    Error::Internal("the run state was lost to a panicked blocking task".into())
+}
+
+/// Runs `f` on the run's [`Core`] on a blocking thread, moving it there and back.
+async fn with_core<T: Send + 'static>(
+    slot: &mut Option<Core>,
+    what: &'static str,
+    f: impl FnOnce(&mut Core) -> T + Send + 'static,
+) -> Result<T, Error> {
+    let mut core = slot.take().ok_or_else(lost)?;
+    let (core, out) = blocking(what, move || {
+        let out = f(&mut core);
+        (core, out)
+    })
+    .await?;
+    *slot = Some(core);
+    Ok(out)
+}
+
+/// Everything of the run that blocks: networks, files, evaluation. It moves to a blocking
+/// thread for each piece of work and back.
+struct Core {
+    cfg: TrainConfig,
+    algo: Algo,
+    env: EnvId,
+    builder: EnvBuilder,
+    learner: Learner,
+    /// TRPO's on-policy value function.
+    onpolicy_value: Option<ValueTrainer>,
+    /// The update takes a model even when TRPO ignores it.
+    unused_model: Option<DynamicsModel>,
+    state: RunState,
+    checkpoints: Checkpoints,
+    metrics: MetricsLog,
+    report: RunReport,
+    /// Iteration of the newest checkpoint written by this process.
+    saved: Option<u64>,
+}
+
+/// The result of one update, before its bookkeeping.
+struct Updated {
+    stats: IterationStats,
+    value_loss: f64,
+    snapshot: PolicySnapshot,
+}
+
+/// What the async side needs from one finished iteration.
+struct Recorded {
+    iteration: u64,
+    env_steps: u64,
+    message: String,
+    mean_return: Option<f64>,
+    episodes: usize,
+    reached: bool,
+}
+
+/// The model trainer's networks as the update reads them.
+struct ModelInputs {
+    model: DynamicsModel,
+    value: ValueFunction,
+}
+
+fn decode_model(m: &v1::ModelSnapshot, n: usize, k: usize) -> Result<ModelInputs, Error> {
+    let unusable = |reason: String| Error::Unusable {
+        service: "model trainer",
+        what: "model snapshot",
+        reason: format!("version {}: {reason}", m.version),
+    };
+    if (m.obs_dim as usize, m.act_dim as usize) != (n, k) {
+        return Err(unusable(format!(
+            "obs {}/act {}, this run has {n}/{k}",
+            m.obs_dim, m.act_dim
+        )));
+    }
+    if m.value.is_empty() {
+        return Err(unusable(
+            "no value function (the model trainer runs with train_value = false)".into(),
+        ));
+    }
+    let model = ModelSnapshot::from_bytes(&m.model).map_err(|e| unusable(e.to_string()))?;
+    let value = ValueSnapshot::from_bytes(&m.value).map_err(|e| unusable(e.to_string()))?;
+    if model.delta.input_dim() != n + k || model.delta.output_dim() != n {
+        return Err(unusable("model network does not fit the task".into()));
+    }
+    if value.net.input_dim() != n {
+        return Err(unusable("value network does not fit the task".into()));
+    }
+    Ok(ModelInputs {
+        model: DynamicsModel::from_snapshot(&model, DType::F32)?,
+        value: ValueFunction::from_snapshot(&value, DType::F32)?,
+    })
+}
+
+/// Removes the csv rows of iterations after `iteration`: a process killed between its metrics
+/// row and its checkpoint left rows that the resumed run writes again.
+fn drop_rows_after(path: &std::path::Path, iteration: u64) -> Result<(), Error> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let mut lines = text.lines();
+    let mut kept: Vec<&str> = lines.next().into_iter().collect();
+    let before = text.lines().count();
+    kept.extend(lines.filter(|l| {
+        l.split(',')
+            .next()
+            .and_then(|s| s.parse::<u64>().ok())
+            .is_some_and(|step| step <= iteration)
+    }));
+    if kept.len() < before {
+        warn!(
+            dropped = before - kept.len(),
+            iteration, "metrics rows after the checkpoint dropped"
+        );
+        let mut out = kept.join("\n");
+        out.push('\n');
+        mscv_metrics::write_atomic(path, out.as_bytes())?;
+    }
+    Ok(())
+}
+
+impl Core {
+    fn open(cfg: TrainConfig, resume: bool) -> Result<Core, Error> {
+        cfg.validate()?;
+        let env: EnvId = cfg.env.parse()?;
+        let builder = EnvBuilder::new(env);
+        let (n, m) = (env.obs_dim(), env.act_dim());
+        let algo: Algo = cfg.algo.into();
+        let a = &cfg.algorithm;
+        let run_dir = cfg.run_dir();
+        std::fs::create_dir_all(&run_dir).map_err(Error::io(&run_dir))?;
+        let config_toml =
+            toml::to_string_pretty(&cfg).map_err(|e| Error::Internal(e.to_string()))?;
+        let config_path = run_dir.join("config.toml");
+        std::fs::write(&config_path, &config_toml).map_err(Error::io(&config_path))?;
+        let checkpoints = Checkpoints::new(&run_dir);
+        let seed = cfg.seed;
+        // the same seeds as in process: a fresh run starts from the same networks
+        let mut learner = Learner::new(a.clone(), n, m, seed)?;
+        let mut onpolicy_value = (algo == Algo::Trpo)
+            .then(|| ValueTrainer::new(a, n, DType::F32, seed.wrapping_add(1)))
+            .transpose()?;
+        let mut state = RunState {
+            iteration: 0,
+            env_steps: 0,
+            episodes: 0,
+            seed,
+            env: cfg.env.clone(),
+            algo: algo.name().into(),
+            rngs: vec![],
+            config_toml,
+        };
+        if resume {
+            match checkpoints.latest() {
+                Ok((saved, dir)) => {
+                    if saved.env != cfg.env || saved.algo != algo.name() {
+                        return Err(Error::ResumeMismatch {
+                            dir,
+                            saved: format!("{} {}", saved.env, saved.algo),
+                            wanted: format!("{} {}", cfg.env, algo.name()),
+                        });
+                    }
+                    learner = Learner::from_checkpoint(
+                        a.clone(),
+                        &Checkpoints::read(&dir, "learner.safetensors")?,
+                        DType::F32,
+                    )?;
+                    if onpolicy_value.is_some() {
+                        onpolicy_value = Some(ValueTrainer::from_checkpoint(
+                            a,
+                            &Checkpoints::read(&dir, "value.safetensors")?,
+                            DType::F32,
+                        )?);
+                    }
+                    info!(
+                        iteration = saved.iteration,
+                        version = learner.version(),
+                        dir = %dir.display(),
+                        "resumed from checkpoint"
+                    );
+                    state = RunState {
+                        config_toml: state.config_toml,
+                        ..saved
+                    };
+                }
+                Err(CheckpointError::None(_)) => {
+                    info!("no checkpoint to resume from; starting fresh")
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        let append = resume && state.iteration > 0;
+        if append {
+            drop_rows_after(&run_dir.join("metrics.csv"), state.iteration)?;
+        }
+        let metrics = MetricsLog::create(&run_dir, append)?;
+        let unused_model = (algo == Algo::Trpo)
+            .then(|| {
+                DynamicsModel::new(
+                    &a.model,
+                    n,
+                    m,
+                    DType::F32,
+                    &mut ChaCha8Rng::seed_from_u64(seed),
+                )
+            })
+            .transpose()?;
+        let report = RunReport::new(&cfg, &run_dir);
+        Ok(Core {
+            algo,
+            env,
+            builder,
+            learner,
+            onpolicy_value,
+            unused_model,
+            state,
+            checkpoints,
+            metrics,
+            report,
+            saved: None,
+            cfg,
+        })
+    }
+
+    fn done(&self) -> bool {
+        self.state.iteration as usize >= self.cfg.iterations
+    }
+
+    fn update(
+        &mut self,
+        batch: &Batch,
+        model: Option<&v1::ModelSnapshot>,
+    ) -> Result<Updated, Error> {
+        let (n, m) = (self.env.obs_dim(), self.env.act_dim());
+        let decoded = model.map(|s| decode_model(s, n, m)).transpose()?;
+        let (model, value) = match (&decoded, &self.onpolicy_value, &self.unused_model) {
+            (Some(d), _, _) => (&d.model, &d.value),
+            (None, Some(v), Some(model)) => (model, v.value()),
+            _ => {
+                return Err(Error::Internal(
+                    "no model snapshot for an mscv update".into(),
+                ));
+            }
+        };
+        let stats = self.learner.update(batch, model, value, self.algo)?;
+        let value_loss = match &mut self.onpolicy_value {
+            Some(t) => t.fit_on_policy(batch)?.loss,
+            None => f64::NAN,
+        };
+        Ok(Updated {
+            stats,
+            value_loss,
+            snapshot: self.learner.snapshot()?,
+        })
+    }
+
+    /// Evaluation, metrics, report and checkpoint of the iteration just done.
+    fn record(
+        &mut self,
+        batch: &Batch,
+        u: &Updated,
+        collect_s: f64,
+        model_s: f64,
+        started: Instant,
+    ) -> Result<Recorded, Error> {
+        let state = &mut self.state;
+        state.iteration += 1;
+        state.env_steps += batch.len() as u64;
+        state.episodes += batch.episode_returns.len() as u64;
+        let iteration = state.iteration;
+        let eval = (self.cfg.eval_every > 0
+            && (iteration as usize).is_multiple_of(self.cfg.eval_every))
+        .then(|| {
+            evaluate(
+                &self.builder,
+                &u.snapshot,
+                self.cfg.eval_episodes,
+                self.cfg.seed ^ iteration,
+            )
+        })
+        .transpose()
+        .map_err(|e| Error::Internal(format!("evaluation: {e:#}")))?;
+        let mean_return = batch.mean_episode_return();
+        let row = IterationRow {
+            batch,
+            stats: &u.stats,
+            env_steps: state.env_steps,
+            eval,
+            model_loss: f64::NAN,
+            value_loss: u.value_loss,
+            value_ess: f64::NAN,
+            collect_s,
+            model_value_s: model_s,
+            iteration_s: started.elapsed().as_secs_f64(),
+            k_max: self.cfg.algorithm.mscv.k_max,
+        };
+        let message = row.message();
+        let row = row.metrics();
+        let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        self.metrics.log(iteration, &refs)?;
+        self.report
+            .record(iteration, mean_return, eval, state.env_steps);
+        let reached = matches!((self.cfg.target_return, mean_return), (Some(t), Some(r)) if r >= t);
+        let every = self.cfg.checkpoint_every;
+        if self.done() || reached || (every > 0 && (iteration as usize).is_multiple_of(every)) {
+            self.save()?;
+        }
+        Ok(Recorded {
+            iteration,
+            env_steps: self.state.env_steps,
+            message,
+            mean_return,
+            episodes: batch.episode_returns.len(),
+            reached,
+        })
+    }
+
+    fn save(&mut self) -> Result<(), Error> {
+        let mut files = vec![("learner.safetensors", self.learner.checkpoint_bytes()?)];
+        if let Some(t) = &self.onpolicy_value {
+            files.push(("value.safetensors", t.checkpoint_bytes()?));
+        }
+        let dir = self.checkpoints.save(&self.state, &files)?;
+        self.saved = Some(self.state.iteration);
+        debug!(iteration = self.state.iteration, dir = %dir.display(), "checkpoint written");
+        Ok(())
+    }
+
+    /// The final checkpoint (unless this iteration's is written) and the report files.
+    fn finish(&mut self) -> Result<RunReport, Error> {
+        if self.saved != Some(self.state.iteration) && self.state.iteration > 0 {
+            self.save()?;
+        }
+        self.report
+            .finish(&self.metrics)
+            .map_err(|e| Error::Report(format!("{e:#}")))?;
+        Ok(self.report.clone())
+    }
+}
+
+/// The progress bar, or a log line per iteration.
+struct Display {
+    bar: Option<ProgressBar>,
+    health: Option<Arc<ClusterHealth>>,
+    message: String,
+}
+
+impl Display {
+    fn show(&mut self, iteration: u64, message: String) {
+        let cluster = self.health.as_ref().map(|h| h.describe());
+        match &self.bar {
+            Some(b) => {
+                b.set_position(iteration);
+                self.message = message;
+                self.refresh();
+            }
+            None => info!(iteration, cluster = cluster.as_deref(), "{message}"),
+        }
+    }
+
+    fn refresh(&self) {
+        if let Some(b) = &self.bar {
+            match &self.health {
+                Some(h) => b.set_message(format!("{} | {}", self.message, h.describe())),
+                None => b.set_message(self.message.clone()),
+            }
+        }
+    }
+}
+
+/// Asks replay for the batch of version `v` until it has one; `None` when stopped.
+async fn next_batch(
+    replay: &mut ReplayClient,
+    cfg: &TrainConfig,
+    v: u64,
+    stop: &mut watch::Receiver<bool>,
+) -> Result<Option<Batch>, Error> {
+    let poll = cfg.cluster.batch_poll_ms;
+    let stall = cfg.cluster.stall_timeout_secs;
+    let start = Instant::now();
+    let mut logged = Instant::now();
+    let mut backoff = BACKOFF_MIN;
+    loop {
+        if *stop.borrow() {
+            return Ok(None);
+        }
+        let mut request = Request::new(v1::GetBatchRequest {
+            policy_version: v,
+            steps: cfg.batch_steps as u32,
+            timeout_ms: Some(poll as u32),
+        });
+        // the deadline only bounds a replay that does not answer at all
+        request.set_timeout(Duration::from_millis(poll) + Duration::from_secs(10));
+        let asked = Instant::now();
+        let result = tokio::select! {
+            r = replay.get_batch(request) => r,
+            _ = stop.changed() => return Ok(None),
+        };
+        let status = match result {
+            Ok(response) => {
+                let batch =
+                    Batch::try_from(response.into_inner()).map_err(|e| Error::Unusable {
+                        service: "replay",
+                        what: "batch",
+                        reason: e.to_string(),
+                    })?;
+                if batch.policy_version != v || batch.len() != cfg.batch_steps {
+                    return Err(Error::Unusable {
+                        service: "replay",
+                        what: "batch",
+                        reason: format!(
+                            "{} steps of version {}, asked for {} of version {v}",
+                            batch.len(),
+                            batch.policy_version,
+                            cfg.batch_steps
+                        ),
+                    });
+                }
+                return Ok(Some(batch));
+            }
+            Err(status) if retryable(status.code()) => status,
+            Err(status) => {
+                return Err(Error::Refused {
+                    service: "replay",
+                    call: "GetBatch",
+                    status,
+                });
+            }
+        };
+        if logged.elapsed() >= WAIT_LOG_EVERY {
+            info!(
+                version = v,
+                waited_s = start.elapsed().as_secs(),
+                replay = status.message(),
+                "waiting for batch"
+            );
+            logged = Instant::now();
+        }
+        if stall > 0 && start.elapsed() >= Duration::from_secs(stall) {
+            return Err(Error::Stalled {
+                what: "batch",
+                secs: stall,
+                detail: status.message().to_string(),
+            });
+        }
+        // a quick failure is an unreachable replay; a slow one was replay's own wait
+        if asked.elapsed() < Duration::from_millis(200) {
+            if !sleep_or_stop(backoff, stop).await {
+                return Ok(None);
+            }
+            backoff = (backoff * 2).min(BACKOFF_MAX);
+        } else {
+            backoff = BACKOFF_MIN;
+        }
+    }
+}
+
+type NewestModel = watch::Receiver<Option<Arc<v1::ModelSnapshot>>>;
+
+/// Follows the model trainer's `WatchModel` stream into `tx`, reconnecting for as long as the
+/// run lasts (the model trainer may start later, or restart).
+async fn watch_models(mut client: ModelClient, tx: watch::Sender<Option<Arc<v1::ModelSnapshot>>>) {
+    let mut have: Option<u64> = None;
+    let mut backoff = BACKOFF_MIN;
+    let mut logged: Option<Instant> = None;
+    loop {
+        let why = match client
+            .watch_model(v1::WatchModelRequest { have_version: have })
+            .await
+        {
+            Ok(response) => {
+                let mut stream = response.into_inner();
+                loop {
+                    match stream.message().await {
+                        Ok(Some(m)) => {
+                            backoff = BACKOFF_MIN;
+                            if have.is_some_and(|h| m.version <= h) {
+                                continue;
+                            }
+                            debug!(
+                                version = m.version,
+                                policy_version = m.policy_version_trained_against,
+                                updates_since_batch = m.updates_since_batch,
+                                "model snapshot"
+                            );
+                            have = Some(m.version);
+                            tx.send_replace(Some(Arc::new(m)));
+                        }
+                        Ok(None) => break "stream ended".to_string(),
+                        Err(status) => break status.message().to_string(),
+                    }
+                }
+            }
+            Err(status) => status.message().to_string(),
+        };
+        if logged.is_none_or(|t| t.elapsed() >= WAIT_LOG_EVERY) {
+            info!(error = %why, "model trainer not reachable, retrying");
+            logged = Some(Instant::now());
+        }
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(BACKOFF_MAX);
+    }
+}
+
+/// Waits for a model snapshot trained for batch `v`; `None` when stopped.
+async fn model_for(
+    models: &mut NewestModel,
+    cfg: &TrainConfig,
+    v: u64,
+    stop: &mut watch::Receiver<bool>,
+) -> Result<Option<Arc<v1::ModelSnapshot>>, Error> {
+    let min_updates = cfg.min_model_updates();
+    let stall = cfg.cluster.stall_timeout_secs;
+    let start = Instant::now();
+    loop {
+        if *stop.borrow() {
+            return Ok(None);
+        }
+        let newest = models.borrow_and_update().clone();
+        if let Some(m) = &newest
+            && m.policy_version_trained_against == v
+            && m.updates_since_batch >= min_updates
+        {
+            return Ok(Some(m.clone()));
+        }
+        let seen = match &newest {
+            None => "no snapshot yet (pretraining, or not reachable)".to_string(),
+            Some(m) => format!(
+                "newest is version {} for policy {} after {} updates",
+                m.version, m.policy_version_trained_against, m.updates_since_batch
+            ),
+        };
+        tokio::select! {
+            changed = models.changed() => {
+                if changed.is_err() {
+                    return Err(Error::Internal("model watcher ended".into()));
+                }
+            }
+            _ = stop.changed() => return Ok(None),
+            () = tokio::time::sleep(WAIT_LOG_EVERY) => {
+                if newest.as_ref().is_some_and(|m| m.policy_version_trained_against > v) {
+                    warn!(version = v, %seen, "the model trainer follows a newer policy than this learner's; restart it");
+                } else {
+                    info!(version = v, min_updates, waited_s = start.elapsed().as_secs(), %seen, "waiting for model");
+                }
+                if stall > 0 && start.elapsed() >= Duration::from_secs(stall) {
+                    return Err(Error::Stalled { what: "model snapshot", secs: stall, detail: seen });
+                }
+            }
+        }
+    }
+}
+
+/// Aborts a task when dropped.
+struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
+
+impl<T> Drop for AbortOnDrop<T> {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// Trains until `cfg.iterations`, the target return, `shutdown`, or an error, serving the
+/// policy on `listener` meanwhile. Ends with a final checkpoint, `summary.json` and
+/// `learning_curve.png` (also after an error, when the state is still consistent), then stops
+/// the service, which ends every watch stream.
+pub async fn run(
+    cfg: TrainConfig,
+    launch: Launch,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<RunReport, Error> {
+    let core = {
+        let cfg = cfg.clone();
+        blocking("opening the run", move || Core::open(cfg, launch.resume)).await??
+    };
+    let token = BearerToken::new(cfg.cluster.token.as_deref())?;
+    let auth = mscv_proto::Auth::new(cfg.cluster.token.clone())?;
+    let state = PolicyState::new(
+        &cfg.env,
+        core.algo.name(),
+        &core.learner.snapshot()?,
+        cfg.cluster.retain_versions,
+    )?;
+    state.set_progress(Progress {
+        iteration: core.state.iteration,
+        env_steps: core.state.env_steps,
+        ..Progress::default()
+    });
+    let addr = listener
+        .local_addr()
+        .map_err(Error::io("policy listener"))?;
+    let (server_stop, server_stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(service::serve(state.clone(), auth, listener, async move {
+        let _ = server_stopped.await;
+    }));
+    info!(
+        addr = %addr,
+        version = state.version(),
+        env = %cfg.env,
+        algo = core.algo.name(),
+        replay = %cfg.cluster.replay_addr(),
+        "policy service listening"
+    );
+
+    let (stop_tx, mut stop) = watch::channel(false);
+    let _signal = AbortOnDrop(tokio::spawn(async move {
+        shutdown.await;
+        info!("stopping at the next iteration boundary");
+        stop_tx.send_replace(true);
+        // keep the sender, so that `stop` never reads as closed
+        std::future::pending::<()>().await;
+    }));
+    let mut replay =
+        client::replay_client(lazy_channel(&cfg.cluster.replay_addr())?, token.clone());
+    let (models_tx, mut models) = watch::channel(None);
+    let _watcher = if core.algo == Algo::Mscv {
+        let model = client::model_client(lazy_channel(&cfg.cluster.model_addr())?, token);
+        Some(AbortOnDrop(tokio::spawn(watch_models(model, models_tx))))
+    } else {
+        None
+    };
+
+    let mut display = Display {
+        bar: launch
+            .progress
+            .then(|| crate::report::progress_bar(cfg.iterations as u64, core.state.iteration)),
+        health: launch.cluster.clone(),
+        message: "waiting for the first batch".into(),
+    };
+    display.refresh();
+
+    let algo = core.algo;
+    let mut slot = Some(core);
+    let outcome: Result<(), Error> = async {
+        loop {
+            let (done, v) = match &slot {
+                Some(c) => (c.done(), c.learner.version()),
+                None => return Err(lost()),
+            };
+            if done {
+                break;
+            }
+            let started = Instant::now();
+            let Some(batch) = next_batch(&mut replay, &cfg, v, &mut stop).await? else {
+                break;
+            };
+            let collect_s = started.elapsed().as_secs_f64();
+            let waited = Instant::now();
+            let model = match algo {
+                Algo::Mscv => match model_for(&mut models, &cfg, v, &mut stop).await? {
+                    Some(m) => Some(m),
+                    None => break,
+                },
+                Algo::Trpo => None,
+            };
+            let model_s = waited.elapsed().as_secs_f64();
+            if let Some(m) = &model {
+                debug!(
+                    version = v,
+                    model = m.version,
+                    updates = m.updates_since_batch,
+                    "updating"
+                );
+            }
+            let batch = Arc::new(batch);
+            let updated = {
+                let batch = batch.clone();
+                with_core(&mut slot, "policy update", move |c| {
+                    c.update(&batch, model.as_deref())
+                })
+                .await??
+            };
+            match state.publish(&updated.snapshot) {
+                Ok(_) => {}
+                Err(Error::Wire(
+                    mscv_proto::Error::VersionExists { version, .. }
+                    | mscv_proto::Error::Stale { version, .. },
+                )) => {
+                    return Err(Error::Superseded {
+                        version,
+                        ours: v + 1,
+                    });
+                }
+                Err(e) => return Err(e),
+            }
+            let r = with_core(&mut slot, "recording the iteration", move |c| {
+                c.record(&batch, &updated, collect_s, model_s, started)
+            })
+            .await??;
+            state.set_progress(Progress {
+                iteration: r.iteration,
+                env_steps: r.env_steps,
+                recent_return: r.mean_return,
+                recent_episodes: r.episodes as u32,
+            });
+            display.show(r.iteration, r.message);
+            if r.reached {
+                info!(iteration = r.iteration, "target return reached");
+                break;
+            }
+            if *stop.borrow() {
+                break;
+            }
+        }
+        Ok(())
+    }
+    .await;
+    if let Err(e) = &outcome {
+        error!(error = %e, "training stopped");
+    }
+    let finished = with_core(&mut slot, "finishing the run", |c| c.finish()).await;
+    if let Some(b) = &display.bar {
+        b.finish();
+    }
+    let _ = server_stop.send(());
+    match server.await {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => warn!(error = %e, "policy service ended with an error"),
+        Err(e) => warn!(error = %e, "policy service task failed"),
+    }
+    outcome?;
+    finished?
+}

@@ -1,0 +1,141 @@
+//! The error type of the learner's distributed side ([`crate::service`], [`crate::distributed`],
+//! [`crate::supervisor`]) and its one mapping to `tonic::Status`.
+
+use std::path::PathBuf;
+
+use tonic::Status;
+
+use crate::checkpoint::CheckpointError;
+use crate::config::ConfigError;
+
+/// Everything the distributed learner reports, named by what went wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("algorithm: {0}")]
+    Algo(#[from] mscv_algo::AlgoError),
+    #[error("environment: {0}")]
+    Env(#[from] mscv_envs::EnvError),
+    #[error("metrics: {0}")]
+    Metrics(#[from] mscv_metrics::MetricsError),
+    /// A wire-level condition: bad request, unknown version, bind failure, bad token.
+    #[error(transparent)]
+    Wire(#[from] mscv_proto::Error),
+    /// Another service answered a call with an error retrying cannot fix.
+    #[error("{service} refused {call}: {status}")]
+    Refused {
+        service: &'static str,
+        call: &'static str,
+        status: Status,
+    },
+    /// A batch or snapshot from another service that does not fit this run.
+    #[error("unusable {what} from {service}: {reason}")]
+    Unusable {
+        service: &'static str,
+        what: &'static str,
+        reason: String,
+    },
+    /// Nothing arrived for `cluster.stall_timeout_secs`.
+    #[error("no {what} after {secs} s: {detail}")]
+    Stalled {
+        what: &'static str,
+        secs: u64,
+        detail: String,
+    },
+    /// Someone else published the version this learner was about to publish.
+    #[error("policy version {version} was published by another trainer; this learner is at {ours}")]
+    Superseded { version: u64, ours: u64 },
+    /// `--resume` from a checkpoint of another task or algorithm.
+    #[error("checkpoint in {dir} is for {saved}, not {wanted}")]
+    ResumeMismatch {
+        dir: PathBuf,
+        saved: String,
+        wanted: String,
+    },
+    #[error("io on {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A sibling binary the supervisor needs is not installed next to the learner.
+    #[error(
+        "`{name}` not found at {}: build every binary of the workspace with `cargo build --release` (or `cargo build` for a debug learner)",
+        path.display()
+    )]
+    MissingBinary { name: &'static str, path: PathBuf },
+    #[error("cannot start {name}: {source}")]
+    Spawn {
+        name: String,
+        source: std::io::Error,
+    },
+    /// A supervised child kept crashing right after it started.
+    #[error("{name} crashed {crashes} times in a row, each within {within_secs} s of starting (last: {last}); see {}", log.display())]
+    GaveUp {
+        name: String,
+        crashes: u32,
+        within_secs: u64,
+        last: String,
+        log: PathBuf,
+    },
+    /// The report files (summary.json, the PNG).
+    #[error("report: {0}")]
+    Report(String),
+    /// A task or blocking thread panicked.
+    #[error("internal: {0}")]
+    Internal(String),
+}
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Error {
+        let path = path.into();
+        move |source| Error::Io { path, source }
+    }
+}
+
+/// The one mapping to `tonic::Status`: wire conditions keep the code `mscv-proto` gives them
+/// (INVALID_ARGUMENT, NOT_FOUND, ALREADY_EXISTS, ...); everything else is INTERNAL.
+pub fn to_status(err: &Error) -> Status {
+    match err {
+        Error::Wire(e) => mscv_proto::to_status(e),
+        other => Status::internal(other.to_string()),
+    }
+}
+
+impl From<Error> for Status {
+    fn from(err: Error) -> Self {
+        to_status(&err)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tonic::Code;
+
+    #[test]
+    fn wire_errors_keep_their_code_and_the_rest_are_internal() {
+        let e = Error::from(mscv_proto::Error::UnknownVersion {
+            what: "policy",
+            version: 3,
+        });
+        assert_eq!(to_status(&e).code(), Code::NotFound);
+        let e = Error::Internal("boom".into());
+        assert_eq!(Status::from(e).code(), Code::Internal);
+    }
+
+    #[test]
+    fn a_missing_binary_names_it_and_the_build_command() {
+        let e = Error::MissingBinary {
+            name: "replay",
+            path: "/x/replay".into(),
+        };
+        let s = e.to_string();
+        assert!(
+            s.contains("`replay`") && s.contains("cargo build --release"),
+            "{s}"
+        );
+    }
+}

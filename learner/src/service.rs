@@ -1,0 +1,517 @@
+//! The learner's `PolicyService` (`proto/mscv/v1/policy.proto`): its policy snapshots, actions
+//! computed with them, and its progress.
+//!
+//! [`PolicyState`] holds the newest snapshot in a `tokio::sync::watch` channel of
+//! `Arc<`[`Published`]`>`: the encoded weights are one `Bytes` shared by every watcher and
+//! every `GetPolicy` answer, never copied per client, and a slow watcher that missed several
+//! versions wakes up to the newest only. The last `retain` versions stay available to
+//! `GetPolicy` and to `Act` calls pinned to a version. [`serve`] runs the service until a
+//! shutdown future resolves and ends every watch stream when it does.
+
+use std::collections::VecDeque;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use mscv_algo::{PolicyInference, PolicySnapshot};
+use mscv_proto::server::{self, Auth, Services};
+use mscv_proto::v1::policy_service_server::PolicyService;
+use mscv_proto::{Bytes, v1};
+use mscv_types::DataError;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::WatchStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+use tracing::{debug, info};
+
+use crate::error::Error;
+
+/// Most observations one `Act` call may carry; larger batches are INVALID_ARGUMENT (split them).
+pub const MAX_ACT_BATCH: usize = 16_384;
+
+/// `Act` runs on the async runtime when `rows * policy parameters` is at most this, and on a
+/// blocking thread above it. The forward pass measured 0.29 ns per parameter per row (a Hopper
+/// 64x64 policy, 5123 parameters: 1.5 us per row, on a busy 2-core machine), so inline calls
+/// stay under ~300 us, within the ~500 us an async task may block, while small batches skip the
+/// blocking pool's hand-off. `cargo test -p mscv-learner --test policy_service -- --nocapture
+/// act_cost` prints the measurement.
+pub const INLINE_ACT_WORK: usize = 1_000_000;
+
+/// One published policy version: the message every reader shares, and the decoded policy
+/// that `Act` clones (the clone holds its own scratch buffers).
+#[derive(Debug)]
+pub struct Published {
+    message: v1::PolicySnapshot,
+    inference: PolicyInference,
+    params: usize,
+}
+
+impl Published {
+    pub fn version(&self) -> u64 {
+        self.message.version
+    }
+
+    /// The snapshot message, weights shared (cloning it copies no weights).
+    pub fn message(&self) -> &v1::PolicySnapshot {
+        &self.message
+    }
+}
+
+/// What `Status` reports besides the version; the training loop keeps it current.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Progress {
+    /// Policy updates completed.
+    pub iteration: u64,
+    /// Environment steps consumed by those updates.
+    pub env_steps: u64,
+    /// Mean return of the episodes that ended in the last batch.
+    pub recent_return: Option<f64>,
+    pub recent_episodes: u32,
+}
+
+/// The service's state: the newest snapshot and the retained ones, the progress, the clock.
+#[derive(Debug)]
+pub struct PolicyState {
+    env_id: String,
+    algo: String,
+    obs_dim: usize,
+    act_dim: usize,
+    started: Instant,
+    current: watch::Sender<Arc<Published>>,
+    /// Newest last. Its lock also orders publications.
+    retained: Mutex<VecDeque<Arc<Published>>>,
+    retain: usize,
+    progress: Mutex<Progress>,
+    closing: watch::Sender<bool>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // the data under these locks is replaced whole, never left half-updated
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn now_unix_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+fn invalid(field: &'static str, reason: impl Into<String>) -> mscv_proto::Error {
+    mscv_proto::Error::Invalid {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// Decodes and checks a snapshot: it must fit the task and act with finite numbers.
+fn decode(snapshot: &PolicySnapshot, message: v1::PolicySnapshot) -> Result<Published, Error> {
+    let inference = PolicyInference::new(snapshot)?;
+    let mut probe = inference.clone();
+    let mut mean = vec![0.0; probe.act_dim()];
+    probe.mean(&vec![0.0; probe.obs_dim()], &mut mean);
+    if !mean.iter().chain(probe.log_std()).all(|x| x.is_finite()) {
+        return Err(invalid("weights", "non-finite weights").into());
+    }
+    let params = snapshot
+        .mu
+        .sizes
+        .windows(2)
+        .map(|w| w[0] * w[1] + w[1])
+        .sum();
+    Ok(Published {
+        message,
+        inference,
+        params,
+    })
+}
+
+impl PolicyState {
+    /// A state serving `initial` for the task `env_id` (`obs_dim`/`act_dim` from the snapshot),
+    /// keeping the newest `retain` versions.
+    pub fn new(
+        env_id: &str,
+        algo: &str,
+        initial: &PolicySnapshot,
+        retain: usize,
+    ) -> Result<Arc<Self>, Error> {
+        let first = decode(initial, Self::message(env_id, initial))?;
+        let first = Arc::new(first);
+        let (current, _) = watch::channel(first.clone());
+        let (closing, _) = watch::channel(false);
+        Ok(Arc::new(PolicyState {
+            env_id: env_id.to_string(),
+            algo: algo.to_string(),
+            obs_dim: initial.obs_dim(),
+            act_dim: initial.act_dim(),
+            started: Instant::now(),
+            current,
+            retained: Mutex::new(VecDeque::from([first])),
+            retain: retain.max(1),
+            progress: Mutex::new(Progress::default()),
+            closing,
+        }))
+    }
+
+    fn message(env_id: &str, s: &PolicySnapshot) -> v1::PolicySnapshot {
+        v1::PolicySnapshot {
+            version: s.version,
+            weights: Bytes::from(s.to_bytes()),
+            obs_dim: s.obs_dim() as u32,
+            act_dim: s.act_dim() as u32,
+            env_id: env_id.to_string(),
+            created_unix_ms: now_unix_ms(),
+        }
+    }
+
+    /// The newest snapshot.
+    pub fn current(&self) -> Arc<Published> {
+        self.current.borrow().clone()
+    }
+
+    pub fn version(&self) -> u64 {
+        self.current.borrow().version()
+    }
+
+    /// The newest snapshot, or `version` while retained.
+    pub fn get(&self, version: Option<u64>) -> Result<Arc<Published>, Error> {
+        match version {
+            None => Ok(self.current()),
+            Some(v) => lock(&self.retained)
+                .iter()
+                .find(|p| p.version() == v)
+                .cloned()
+                .ok_or_else(|| {
+                    mscv_proto::Error::UnknownVersion {
+                        what: "policy",
+                        version: v,
+                    }
+                    .into()
+                }),
+        }
+    }
+
+    /// Publishes the learner's own new version.
+    pub fn publish(&self, snapshot: &PolicySnapshot) -> Result<u64, Error> {
+        let published = decode(snapshot, Self::message(&self.env_id, snapshot))?;
+        self.install(published)
+    }
+
+    /// Publishes a snapshot that arrived over `PublishPolicy`, after checking it fits.
+    fn publish_message(&self, m: v1::PolicySnapshot) -> Result<u64, Error> {
+        if m.env_id != self.env_id {
+            return Err(invalid(
+                "env_id",
+                format!("{:?}, this learner trains {}", m.env_id, self.env_id),
+            )
+            .into());
+        }
+        if (m.obs_dim as usize, m.act_dim as usize) != (self.obs_dim, self.act_dim) {
+            return Err(invalid(
+                "obs_dim",
+                format!(
+                    "obs {}/act {}, expected {}/{}",
+                    m.obs_dim, m.act_dim, self.obs_dim, self.act_dim
+                ),
+            )
+            .into());
+        }
+        let s = PolicySnapshot::from_bytes(&m.weights)
+            .map_err(|e| invalid("weights", e.to_string()))?;
+        if (s.obs_dim(), s.act_dim()) != (self.obs_dim, self.act_dim) {
+            return Err(invalid(
+                "weights",
+                format!(
+                    "network has obs {}/act {}, expected {}/{}",
+                    s.obs_dim(),
+                    s.act_dim(),
+                    self.obs_dim,
+                    self.act_dim
+                ),
+            )
+            .into());
+        }
+        if s.version != m.version {
+            return Err(invalid(
+                "weights",
+                format!("weights carry version {}, message {}", s.version, m.version),
+            )
+            .into());
+        }
+        let published = decode(&s, m).map_err(|e| match e {
+            Error::Algo(a) => invalid("weights", a.to_string()).into(),
+            other => other,
+        })?;
+        self.install(published)
+    }
+
+    fn install(&self, p: Published) -> Result<u64, Error> {
+        let v = p.version();
+        let mut retained = lock(&self.retained);
+        let newest = self.current.borrow().version();
+        if v == newest || retained.iter().any(|r| r.version() == v) {
+            return Err(mscv_proto::Error::VersionExists {
+                what: "policy",
+                version: v,
+            }
+            .into());
+        }
+        if v < newest {
+            return Err(mscv_proto::Error::Stale {
+                what: "policy",
+                version: v,
+                newest,
+            }
+            .into());
+        }
+        let p = Arc::new(p);
+        retained.push_back(p.clone());
+        while retained.len() > self.retain {
+            retained.pop_front();
+        }
+        // under the lock: watchers see versions in publication order
+        self.current.send_replace(p);
+        Ok(v)
+    }
+
+    pub fn set_progress(&self, p: Progress) {
+        *lock(&self.progress) = p;
+    }
+
+    /// Ends every watch stream and refuses new ones; called when the server shuts down.
+    pub fn close(&self) {
+        self.closing.send_replace(true);
+    }
+
+    fn status(&self) -> v1::LearnerStatus {
+        let p = lock(&self.progress).clone();
+        v1::LearnerStatus {
+            iteration: p.iteration,
+            policy_version: self.version(),
+            env_id: self.env_id.clone(),
+            algo: self.algo.clone(),
+            uptime_ms: self.started.elapsed().as_millis() as u64,
+            recent_return: p.recent_return,
+            recent_episodes: p.recent_episodes,
+            env_steps: p.env_steps,
+        }
+    }
+}
+
+/// Checks an `Act` request against the policy; the number of rows.
+fn check_act(r: &v1::ActRequest, obs_dim: usize) -> Result<usize, mscv_proto::Error> {
+    let rows = r.batch_size as usize;
+    if rows == 0 {
+        return Err(invalid("batch_size", "empty batch"));
+    }
+    if rows > MAX_ACT_BATCH {
+        return Err(invalid(
+            "batch_size",
+            format!("{rows} observations, at most {MAX_ACT_BATCH} per call"),
+        ));
+    }
+    let expected = rows * obs_dim;
+    if r.obs.len() != expected {
+        return Err(DataError::BadShape {
+            field: "obs",
+            got: r.obs.len(),
+            expected,
+        }
+        .into());
+    }
+    if let Some(index) = r.obs.iter().position(|x| !x.is_finite()) {
+        return Err(DataError::NonFinite {
+            field: "obs",
+            index,
+        }
+        .into());
+    }
+    Ok(rows)
+}
+
+/// The actions of a checked request. Sampling draws eps row by row from
+/// `ChaCha8Rng::seed_from_u64(seed)`, exactly as an actor's [`PolicyInference::sample`] would.
+fn act_with(p: &Published, r: &v1::ActRequest, rows: usize) -> v1::ActResponse {
+    let mut policy = p.inference.clone();
+    let (n, m) = (policy.obs_dim(), policy.act_dim());
+    let mut actions = vec![0.0; rows * m];
+    let mut noise = vec![0.0; rows * m];
+    let mut logp = vec![0.0; rows];
+    let rows_of = |i: usize| i * n..(i + 1) * n;
+    if r.deterministic {
+        for i in 0..rows {
+            policy.mean(&r.obs[rows_of(i)], &mut actions[i * m..(i + 1) * m]);
+        }
+        // the density at the mean is the same for every row
+        let at_mean = policy.log_prob(&r.obs[rows_of(0)], &actions[..m]);
+        logp.fill(at_mean);
+    } else {
+        let seed = r.seed.unwrap_or_else(|| rand::rng().random());
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for (i, lp) in logp.iter_mut().enumerate() {
+            *lp = policy.sample(
+                &r.obs[rows_of(i)],
+                &mut rng,
+                &mut actions[i * m..(i + 1) * m],
+                &mut noise[i * m..(i + 1) * m],
+            );
+        }
+    }
+    v1::ActResponse {
+        actions,
+        act_dim: m as u32,
+        version: p.version(),
+        noise,
+        logp,
+    }
+}
+
+/// The `PolicyService` implementation over a shared [`PolicyState`].
+#[derive(Debug, Clone)]
+pub struct PolicyServer {
+    state: Arc<PolicyState>,
+}
+
+impl PolicyServer {
+    pub fn new(state: Arc<PolicyState>) -> Self {
+        PolicyServer { state }
+    }
+}
+
+type SnapshotStream = Pin<Box<dyn Stream<Item = Result<v1::PolicySnapshot, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for PolicyServer {
+    type WatchPolicyStream = SnapshotStream;
+
+    async fn watch_policy(
+        &self,
+        request: Request<v1::WatchPolicyRequest>,
+    ) -> Result<Response<SnapshotStream>, Status> {
+        let closing = self.state.closing.subscribe();
+        if *closing.borrow() {
+            return Err(Error::from(mscv_proto::Error::ShuttingDown).into());
+        }
+        let mut last = request.into_inner().have_version;
+        debug!(have_version = ?last, "policy watcher joined");
+        // the current snapshot first, then the newest after each change; a `None` from the
+        // closing flag ends the stream
+        let snapshots = WatchStream::new(self.state.current.subscribe()).map(Some);
+        let closed = WatchStream::from_changes(closing).map(|_| None);
+        let stream = snapshots
+            .merge(closed)
+            .take_while(|p| p.is_some())
+            .filter_map(move |p| {
+                let p = p?;
+                if last.is_some_and(|l| p.version() <= l) {
+                    return None;
+                }
+                last = Some(p.version());
+                Some(Ok(p.message().clone()))
+            });
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_policy(
+        &self,
+        request: Request<v1::GetPolicyRequest>,
+    ) -> Result<Response<v1::PolicySnapshot>, Status> {
+        let p = self.state.get(request.into_inner().version)?;
+        Ok(Response::new(p.message().clone()))
+    }
+
+    async fn publish_policy(
+        &self,
+        request: Request<v1::PublishPolicyRequest>,
+    ) -> Result<Response<v1::PublishPolicyResponse>, Status> {
+        let snapshot = request
+            .into_inner()
+            .snapshot
+            .ok_or(Error::from(mscv_proto::Error::MissingField("snapshot")))?;
+        let state = self.state.clone();
+        // decoding and the probe forward pass are a few hundred microseconds on large policies
+        let version = tokio::task::spawn_blocking(move || state.publish_message(snapshot))
+            .await
+            .map_err(|e| Error::Internal(e.to_string()))??;
+        info!(version, "policy published by an external trainer");
+        Ok(Response::new(v1::PublishPolicyResponse { version }))
+    }
+
+    async fn act(
+        &self,
+        request: Request<v1::ActRequest>,
+    ) -> Result<Response<v1::ActResponse>, Status> {
+        let r = request.into_inner();
+        let p = self.state.get(r.version)?;
+        let rows = check_act(&r, self.state.obs_dim).map_err(Error::from)?;
+        let response = if rows.saturating_mul(p.params) <= INLINE_ACT_WORK {
+            act_with(&p, &r, rows)
+        } else {
+            tokio::task::spawn_blocking(move || act_with(&p, &r, rows))
+                .await
+                .map_err(|e| Error::Internal(e.to_string()))?
+        };
+        Ok(Response::new(response))
+    }
+
+    async fn status(
+        &self,
+        _request: Request<v1::StatusRequest>,
+    ) -> Result<Response<v1::LearnerStatus>, Status> {
+        Ok(Response::new(self.state.status()))
+    }
+}
+
+/// Serves the `PolicyService` of `state` (with health and reflection, `auth` in front of
+/// `PublishPolicy`) on `listener` until `shutdown` resolves; then ends the watch streams and
+/// returns once open calls have finished (or the grace period passed).
+pub async fn serve(
+    state: Arc<PolicyState>,
+    auth: Auth,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), Error> {
+    let closing = state.clone();
+    let services = Services::new()
+        .auth(auth)
+        .add_service(server::policy_service(PolicyServer::new(state)));
+    server::serve(services, listener, async move {
+        shutdown.await;
+        closing.close();
+    })
+    .await?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(obs: Vec<f32>, batch_size: u32) -> v1::ActRequest {
+        v1::ActRequest {
+            obs,
+            batch_size,
+            deterministic: true,
+            version: None,
+            seed: None,
+        }
+    }
+
+    #[test]
+    fn act_requests_are_checked_before_any_indexing() {
+        assert!(check_act(&request(vec![], 0), 3).is_err());
+        assert!(check_act(&request(vec![0.0; 5], 2), 3).is_err());
+        assert!(check_act(&request(vec![0.0; 6], 2), 3).is_ok());
+        let mut nan = vec![0.0; 6];
+        nan[4] = f32::NAN;
+        let e = check_act(&request(nan, 2), 3).unwrap_err();
+        assert_eq!(e.to_string(), "non-finite value in obs at index 4");
+        let big = MAX_ACT_BATCH + 1;
+        assert!(check_act(&request(vec![0.0; big], big as u32), 1).is_err());
+        // a batch size whose product with obs_dim overflows 32 bits is a plain size mismatch
+        assert!(check_act(&request(vec![0.0; 4], u32::MAX), 348).is_err());
+    }
+}

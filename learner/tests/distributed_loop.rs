@@ -1,0 +1,397 @@
+//! The distributed learner loop against stand-ins for replay and the model trainer, over real
+//! gRPC on 127.0.0.1:0: what it waits for, what it publishes, what it writes, and `--resume`.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use candle_core::DType;
+use mscv_algo::{AlgoConfig, GaussianPolicy, ModelTrainer, PolicySnapshot, ValueTrainer};
+use mscv_learner::distributed::{self, Launch};
+use mscv_learner::{AlgoKind, TrainConfig};
+use mscv_proto::client::{self, BearerToken};
+use mscv_proto::server::{self, Services};
+use mscv_proto::v1::{
+    self, model_service_server::ModelService, replay_service_server::ReplayService,
+};
+use tokio::sync::{oneshot, watch};
+use tokio_stream::wrappers::WatchStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+const OBS: usize = 11;
+const ACT: usize = 3;
+const STEPS: usize = 300;
+
+/// Replay stand-in: synthetic on-policy batches of the learner's current policy, each version
+/// answered "not ready" once first.
+#[derive(Clone)]
+struct FakeReplay {
+    learner: String,
+    asked: Arc<Mutex<Vec<u64>>>,
+}
+
+#[tonic::async_trait]
+impl ReplayService for FakeReplay {
+    async fn insert(
+        &self,
+        _: Request<tonic::Streaming<v1::Segment>>,
+    ) -> Result<Response<v1::InsertResponse>, Status> {
+        Err(Status::unimplemented("insert"))
+    }
+
+    async fn get_batch(
+        &self,
+        request: Request<v1::GetBatchRequest>,
+    ) -> Result<Response<v1::Batch>, Status> {
+        let r = request.into_inner();
+        let first = {
+            let mut asked = self.asked.lock().unwrap();
+            let first = !asked.contains(&r.policy_version);
+            asked.push(r.policy_version);
+            first
+        };
+        if first {
+            return Err(Status::unavailable("0 steps ready"));
+        }
+        let channel = client::connect(&self.learner).await.unwrap();
+        let mut policy = client::policy_client(channel, BearerToken::default());
+        let snapshot = policy
+            .get_policy(v1::GetPolicyRequest {
+                version: Some(r.policy_version),
+            })
+            .await?
+            .into_inner();
+        let s = PolicySnapshot::from_bytes(&snapshot.weights).unwrap();
+        let p = GaussianPolicy::from_snapshot(&s, DType::F32).unwrap();
+        let batch =
+            mscv_algo::data::synthetic_batch(&p, r.policy_version, r.steps as usize, 7).unwrap();
+        Ok(Response::new(batch.into()))
+    }
+
+    async fn sample_windows(
+        &self,
+        _: Request<v1::SampleWindowsRequest>,
+    ) -> Result<Response<v1::WindowBatch>, Status> {
+        Err(Status::unimplemented("sample_windows"))
+    }
+
+    async fn sample_transitions(
+        &self,
+        _: Request<v1::SampleTransitionsRequest>,
+    ) -> Result<Response<v1::TransitionBatch>, Status> {
+        Err(Status::unimplemented("sample_transitions"))
+    }
+
+    async fn stats(
+        &self,
+        _: Request<v1::ReplayStatsRequest>,
+    ) -> Result<Response<v1::ReplayStats>, Status> {
+        Err(Status::unimplemented("stats"))
+    }
+}
+
+/// Model-trainer stand-in: streams whatever the test publishes.
+#[derive(Clone)]
+struct FakeModels {
+    newest: watch::Receiver<Option<v1::ModelSnapshot>>,
+}
+
+type ModelStream = std::pin::Pin<Box<dyn Stream<Item = Result<v1::ModelSnapshot, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl ModelService for FakeModels {
+    type WatchModelStream = ModelStream;
+
+    async fn watch_model(
+        &self,
+        _: Request<v1::WatchModelRequest>,
+    ) -> Result<Response<ModelStream>, Status> {
+        let s = WatchStream::new(self.newest.clone()).filter_map(|m| m.map(Ok));
+        Ok(Response::new(Box::pin(s)))
+    }
+
+    async fn get_model(
+        &self,
+        _: Request<v1::GetModelRequest>,
+    ) -> Result<Response<v1::ModelSnapshot>, Status> {
+        Err(Status::unimplemented("get_model"))
+    }
+
+    async fn publish_model(
+        &self,
+        _: Request<v1::PublishModelRequest>,
+    ) -> Result<Response<v1::PublishModelResponse>, Status> {
+        Err(Status::unimplemented("publish_model"))
+    }
+}
+
+fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelSnapshot {
+    let a = AlgoConfig::default();
+    let model = ModelTrainer::new(&a, OBS, ACT, DType::F32, 3).unwrap();
+    let value = ValueTrainer::new(&a, OBS, DType::F32, 4).unwrap();
+    v1::ModelSnapshot {
+        version,
+        policy_version_trained_against: policy_version,
+        updates_since_batch: updates,
+        model: model.model().snapshot(version).unwrap().to_bytes().into(),
+        value: value.value().snapshot(version).unwrap().to_bytes().into(),
+        obs_dim: OBS as u32,
+        act_dim: ACT as u32,
+        created_unix_ms: 0,
+    }
+}
+
+struct Cluster {
+    learner: String,
+    listener: Option<tokio::net::TcpListener>,
+    replay: FakeReplay,
+    models: watch::Sender<Option<v1::ModelSnapshot>>,
+    stops: Vec<oneshot::Sender<()>>,
+}
+
+impl Cluster {
+    async fn start(cfg: &mut TrainConfig) -> Cluster {
+        let listener = mscv_proto::bind(None, 0).await.unwrap();
+        let learner = listener.local_addr().unwrap().to_string();
+        let replay = FakeReplay {
+            learner: learner.clone(),
+            asked: Arc::default(),
+        };
+        let (models, newest) = watch::channel(None);
+        let mut stops = vec![];
+        for services in [
+            Services::new().add_service(server::replay_service(replay.clone())),
+            Services::new().add_service(server::model_service(FakeModels { newest })),
+        ] {
+            let l = mscv_proto::bind(None, 0).await.unwrap();
+            let addr = l.local_addr().unwrap().to_string();
+            if cfg.cluster.replay_addr.is_none() {
+                cfg.cluster.replay_addr = Some(addr);
+            } else {
+                cfg.cluster.model_addr = Some(addr);
+            }
+            let (tx, rx) = oneshot::channel::<()>();
+            stops.push(tx);
+            tokio::spawn(server::serve(
+                services.grace(Duration::from_millis(100)),
+                l,
+                async {
+                    let _ = rx.await;
+                },
+            ));
+        }
+        Cluster {
+            learner,
+            listener: Some(listener),
+            replay,
+            models,
+            stops,
+        }
+    }
+
+    async fn status(&self) -> v1::LearnerStatus {
+        let channel = client::connect(&self.learner).await.unwrap();
+        client::policy_client(channel, BearerToken::default())
+            .status(v1::StatusRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+    }
+}
+
+fn config(dir: &Path, algo: AlgoKind, iterations: usize) -> TrainConfig {
+    let mut cfg = TrainConfig {
+        algo,
+        iterations,
+        batch_steps: STEPS,
+        run_dir: Some(dir.to_path_buf()),
+        checkpoint_every: 1,
+        eval_every: 0,
+        ..TrainConfig::default()
+    };
+    cfg.cluster.min_model_updates = Some(10);
+    cfg.cluster.batch_poll_ms = 200;
+    cfg
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mscv-loop-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn csv_rows(dir: &Path) -> (Vec<String>, usize) {
+    let (header, rows) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
+    (header, rows.len())
+}
+
+fn latest(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("checkpoints/LATEST")).unwrap()
+}
+
+async fn wait_for_version(c: &Cluster, v: u64) {
+    for _ in 0..600 {
+        if c.status().await.policy_version >= v {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("policy version {v} not reached");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_version() {
+    let dir = temp_dir("mscv");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 2);
+    let mut c = Cluster::start(&mut cfg).await;
+    let listener = c.listener.take().unwrap();
+    let run = tokio::spawn(distributed::run(
+        cfg.clone(),
+        Launch::default(),
+        listener,
+        std::future::pending(),
+    ));
+
+    // a snapshot for the right policy with too few updates, and one for another policy: not used
+    c.models.send_replace(Some(model_snapshot(1, 0, 9)));
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    c.models.send_replace(Some(model_snapshot(2, 5, 100)));
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let s = c.status().await;
+    assert_eq!((s.policy_version, s.iteration), (0, 0));
+    assert!(
+        c.replay
+            .asked
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|&&v| v == 0)
+            .count()
+            >= 2
+    );
+
+    c.models.send_replace(Some(model_snapshot(3, 0, 10)));
+    wait_for_version(&c, 1).await;
+    let s = c.status().await;
+    assert_eq!((s.iteration, s.env_steps), (1, STEPS as u64));
+    c.models.send_replace(Some(model_snapshot(4, 1, 12)));
+    let report = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!((report.iterations, report.env_steps), (2, 2 * STEPS as u64));
+    let asked = c.replay.asked.lock().unwrap().clone();
+    assert!(
+        asked.windows(2).all(|w| w[0] <= w[1]) && asked.contains(&1),
+        "{asked:?}"
+    );
+    let (header, rows) = csv_rows(&dir);
+    assert_eq!(rows, 2);
+    for col in [
+        "charts/episode_return",
+        "time/update_s",
+        "mscv/corr_k2",
+        "losses/value",
+    ] {
+        assert!(header.iter().any(|h| h == col), "{col} in {header:?}");
+    }
+    assert_eq!(latest(&dir), "iter-000002");
+    assert!(
+        dir.join("checkpoints/iter-000002/learner.safetensors")
+            .exists()
+    );
+    assert!(dir.join("summary.json").exists() && dir.join("learning_curve.png").exists());
+    for s in c.stops.drain(..) {
+        let _ = s.send(());
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trpo_needs_no_model_trainer_and_resume_continues_from_the_checkpoint() {
+    let dir = temp_dir("trpo");
+    let mut cfg = config(&dir, AlgoKind::Trpo, 2);
+    cfg.cluster.model_addr = Some("127.0.0.1:1".into());
+    let mut c = Cluster::start(&mut cfg).await;
+    let listener = c.listener.take().unwrap();
+    let report = tokio::time::timeout(
+        Duration::from_secs(60),
+        distributed::run(
+            cfg.clone(),
+            Launch::default(),
+            listener,
+            std::future::pending(),
+        ),
+    )
+    .await
+    .unwrap()
+    .unwrap();
+    assert_eq!(report.iterations, 2);
+    assert!(
+        dir.join("checkpoints/iter-000002/value.safetensors")
+            .exists()
+    );
+    let (_, rows) = csv_rows(&dir);
+    assert_eq!(rows, 2);
+
+    // a second run resumes at iteration and version 2 and appends to the csv
+    cfg.iterations = 3;
+    let listener = mscv_proto::bind(None, 0).await.unwrap();
+    c.replay.learner = listener.local_addr().unwrap().to_string();
+    let replay = c.replay.clone();
+    let l = mscv_proto::bind(None, 0).await.unwrap();
+    cfg.cluster.replay_addr = Some(l.local_addr().unwrap().to_string());
+    let (tx, rx) = oneshot::channel::<()>();
+    tokio::spawn(server::serve(
+        Services::new().add_service(server::replay_service(replay.clone())),
+        l,
+        async {
+            let _ = rx.await;
+        },
+    ));
+    let launch = Launch {
+        resume: true,
+        ..Launch::default()
+    };
+    let report = tokio::time::timeout(
+        Duration::from_secs(60),
+        distributed::run(cfg, launch, listener, std::future::pending()),
+    )
+    .await
+    .unwrap()
+    .unwrap();
+    assert_eq!(report.iterations, 3);
+    assert!(replay.asked.lock().unwrap().contains(&2));
+    assert_eq!(csv_rows(&dir).1, 3);
+    assert_eq!(latest(&dir), "iter-000003");
+    let _ = tx.send(());
+    for s in c.stops.drain(..) {
+        let _ = s.send(());
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_while_waiting_for_a_batch_ends_the_run_with_the_report() {
+    let dir = temp_dir("stop");
+    let mut cfg = config(&dir, AlgoKind::Trpo, 5);
+    // nothing listens there: the learner keeps retrying until told to stop
+    cfg.cluster.replay_addr = Some("127.0.0.1:1".into());
+    let listener = mscv_proto::bind(None, 0).await.unwrap();
+    let (tx, rx) = oneshot::channel::<()>();
+    let run = tokio::spawn(distributed::run(cfg, Launch::default(), listener, async {
+        let _ = rx.await;
+    }));
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    tx.send(()).unwrap();
+    let report = tokio::time::timeout(Duration::from_secs(20), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.iterations, 0);
+    assert!(dir.join("summary.json").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
