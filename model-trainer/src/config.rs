@@ -113,6 +113,46 @@ pub fn env_dims(env: &str) -> Option<(usize, usize)> {
         .map(|&(_, n, m)| (n, m))
 }
 
+/// The keys of the learner's config file that mean the same here.
+const SHARED_KEYS: &[&str] = &["env", "seed", "algorithm"];
+
+fn read_text(path: &Path) -> Result<String, Error> {
+    std::fs::read_to_string(path).map_err(|source| Error::ReadConfig {
+        path: path.into(),
+        source,
+    })
+}
+
+fn parse_table(path: &Path, text: &str) -> Result<toml::Table, Error> {
+    text.parse::<toml::Table>().map_err(|e| Error::ParseConfig {
+        path: path.into(),
+        message: e.to_string(),
+    })
+}
+
+fn read_table(path: &Path) -> Result<toml::Table, Error> {
+    parse_table(path, &read_text(path)?)
+}
+
+fn parse(path: &Path, table: toml::Table) -> Result<Config, Error> {
+    Config::deserialize(table).map_err(|e| Error::ParseConfig {
+        path: path.into(),
+        message: e.to_string(),
+    })
+}
+
+/// `over`'s keys replace `base`'s, except that two tables merge recursively.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 fn algo_field(e: AlgoError) -> Error {
     match e {
         AlgoError::InvalidConfig { field, reason } => {
@@ -126,14 +166,38 @@ impl Config {
     /// Reads a TOML file; a missing key takes its default, an unknown or mistyped key is an
     /// error that names it.
     pub fn from_toml_file(path: &Path) -> Result<Self, Error> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::ReadConfig {
-            path: path.into(),
-            source,
-        })?;
-        toml::from_str(&text).map_err(|e| Error::ParseConfig {
-            path: path.into(),
-            message: e.to_string(),
-        })
+        Self::from_files(None, Some(path))
+    }
+
+    /// The config from the keys the learner's file shares with this one (`env`, `seed`,
+    /// `[algorithm]`; the learner's other keys are ignored), then this process's own file over
+    /// them (tables merge key by key), then the defaults for whatever neither sets.
+    pub fn from_files(learner: Option<&Path>, own: Option<&Path>) -> Result<Self, Error> {
+        let mut merged = toml::Table::new();
+        if let Some(path) = learner {
+            let mut table = read_table(path)?;
+            let shared: toml::Table = SHARED_KEYS
+                .iter()
+                .filter_map(|&k| table.remove(k).map(|v| (k.to_string(), v)))
+                .collect();
+            // checked on their own first, so that an error names the file it is in
+            parse(path, shared.clone())?;
+            merged = shared;
+        }
+        if let Some(path) = own {
+            let text = read_text(path)?;
+            // parsed as a whole first: toml's errors then show the line and the key
+            let alone: Config = toml::from_str(&text).map_err(|e| Error::ParseConfig {
+                path: path.into(),
+                message: e.to_string(),
+            })?;
+            if learner.is_none() {
+                return Ok(alone);
+            }
+            merge(&mut merged, parse_table(path, &text)?);
+        }
+        let path = own.or(learner).unwrap_or(Path::new("defaults"));
+        parse(path, merged)
     }
 
     /// `(obs_dim, act_dim)`: the explicit pair, or the one `env` implies.
@@ -221,6 +285,10 @@ pub struct Args {
     /// TOML file with any of the config keys (see `Config`).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// The learner's TOML file: its `env`, `seed` and `[algorithm]` table are used, its other
+    /// keys ignored. `--config` and flags override it.
+    #[arg(long, value_name = "FILE")]
+    pub learner_config: Option<PathBuf>,
     /// Address to serve ModelService on.
     #[arg(long)]
     pub listen: Option<SocketAddr>,
@@ -274,9 +342,9 @@ pub struct Args {
 impl Args {
     /// The file's config (or the defaults) with every given flag applied, validated.
     pub fn resolve(&self) -> Result<Config, Error> {
-        let mut c = match &self.config {
-            Some(path) => Config::from_toml_file(path)?,
-            None => Config::default(),
+        let mut c = match (&self.learner_config, &self.config) {
+            (None, None) => Config::default(),
+            (learner, own) => Config::from_files(learner.as_deref(), own.as_deref())?,
         };
         macro_rules! set {
             ($($flag:ident => $field:expr),* $(,)?) => {

@@ -96,3 +96,45 @@ fn the_dimension_table_matches_the_environments() {
         );
     }
 }
+
+#[test]
+fn the_learners_file_configures_env_seed_and_algorithm() {
+    // a learner file: its own keys (batch_steps, [collect], ...) are not this process's
+    let learner = write(
+        "learner",
+        "env = \"Walker2d-v5\"\nseed = 4\nbatch_steps = 25000\n[collect]\nnum_envs = 8\n\
+         [algorithm]\ngamma = 0.99\n[algorithm.model]\nwindow = 3\nminibatch = 128\n",
+    );
+    let own = write(
+        "own",
+        "publish_every = 9\n[algorithm.model]\nminibatch = 64\n",
+    );
+    let c = args(&[
+        "--learner-config",
+        learner.to_str().unwrap(),
+        "--config",
+        own.to_str().unwrap(),
+    ])
+    .resolve()
+    .unwrap();
+    assert_eq!(c.env, "Walker2d-v5");
+    assert_eq!(c.seed, 4);
+    assert_eq!(c.algorithm.gamma, 0.99);
+    assert_eq!(c.algorithm.model.window, 3, "kept from the learner's file");
+    assert_eq!(c.algorithm.model.minibatch, 64, "this process's file wins");
+    assert_eq!(c.publish_every, 9);
+    assert_eq!(c.dims().unwrap(), (17, 6));
+
+    let bad = write(
+        "learner-bad",
+        "batch_steps = 5\n[algorithm.trpo]\nmax_kll = 0.1\n",
+    );
+    let err = args(&["--learner-config", bad.to_str().unwrap()])
+        .resolve()
+        .unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("max_kll") && msg.contains("learner-bad"),
+        "{msg}"
+    );
+}
