@@ -2,7 +2,9 @@
 //! overridable by flags ([`Args`]), validated once at start and logged resolved.
 //!
 //! The top-level `env` and `seed` keys and the `[algorithm]` table have the learner's names and
-//! shape, so the same `[algorithm]` table (and the same `env`) configures both processes.
+//! shape; `--learner-config FILE` reads exactly those from the learner's own file (ignoring its
+//! other keys), so one file configures both processes. Precedence: defaults, then the learner's
+//! file, then `--config`, then flags.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
