@@ -467,6 +467,20 @@ mod tests {
     }
 
     #[test]
+    fn a_written_config_reads_back_the_same_without_its_token() {
+        // the learner's supervisor writes this process's config file this way
+        let c = Config {
+            checkpoint_dir: Some("runs/x/model-trainer".into()),
+            token: Some("s3cret".into()),
+            ..Config::default()
+        };
+        let text = toml::to_string_pretty(&c).unwrap();
+        assert!(!text.contains("s3cret"));
+        let back: Config = toml::from_str(&text).unwrap();
+        assert_eq!(back, Config { token: None, ..c });
+    }
+
+    #[test]
     fn the_token_is_never_logged() {
         let c = Config {
             token: Some("s3cret".into()),
