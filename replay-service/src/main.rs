@@ -19,14 +19,14 @@ async fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Logs go to stderr, colored only on a terminal; `RUST_LOG` filters (default `info`);
-/// `--log-format json` writes one JSON object per line.
+/// Logs go to stderr, colored only on a terminal and without `NO_COLOR`; `RUST_LOG` filters
+/// (default `info`); `--log-format json` writes one JSON object per line.
 fn init_tracing(format: LogFormat) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal());
+        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none());
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
