@@ -2,6 +2,7 @@
 
 use std::io::IsTerminal;
 
+use anyhow::Context;
 use clap::Parser;
 use mscv_actor::{ActorArgs, LogFormat};
 use tracing_subscriber::EnvFilter;
@@ -9,9 +10,10 @@ use tracing_subscriber::EnvFilter;
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args = ActorArgs::parse();
+    let shutdown = shutdown_signal().context("cannot install signal handlers")?;
     init_tracing(args.log_format);
     let config = args.resolve()?;
-    mscv_actor::run(config, shutdown_signal()).await?;
+    mscv_actor::run(config, shutdown).await?;
     Ok(())
 }
 
@@ -29,21 +31,16 @@ fn init_tracing(format: LogFormat) {
     }
 }
 
-/// SIGINT or SIGTERM.
-async fn shutdown_signal() {
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "cannot listen for sigterm");
-                std::future::pending::<()>().await;
-            }
+/// Resolves on SIGINT or SIGTERM. The handlers are installed here, before anything else runs,
+/// so that a signal during start-up also shuts down cleanly instead of killing the process.
+fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()>> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate())?;
+    let mut int = signal(SignalKind::interrupt())?;
+    Ok(async move {
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = int.recv() => {}
         }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        () = term => {}
-    }
+    })
 }
