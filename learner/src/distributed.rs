@@ -58,7 +58,7 @@ const BACKOFF_MIN: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(2);
 
 /// How a run starts.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Default)]
 pub struct Launch {
     /// Continue from the run directory's latest checkpoint (a fresh start when there is none).
     pub resume: bool,
@@ -66,6 +66,19 @@ pub struct Launch {
     pub progress: bool,
     /// The supervisor's view of its children, for the progress bar.
     pub cluster: Option<Arc<ClusterHealth>>,
+    /// Keep serving the policy after training, until told to stop.
+    pub linger: Option<Linger>,
+}
+
+/// A handshake at the end of a run: training is over (final checkpoint and report written),
+/// but the policy service keeps answering until `release`, so that the processes that follow
+/// it can be stopped first instead of losing their learner.
+#[derive(Debug)]
+pub struct Linger {
+    /// Fired once training is over.
+    pub finished: tokio::sync::oneshot::Sender<()>,
+    /// Stops the service when fired or dropped.
+    pub release: tokio::sync::oneshot::Receiver<()>,
 }
 
 /// What the supervisor tells the progress bar.
@@ -739,7 +752,7 @@ pub async fn run(
         addr = %addr,
         version = state.version(),
         env = %cfg.env,
-        algo = core.algo.name(),
+        algo = %core.algo.name(),
         replay = %cfg.cluster.replay_addr(),
         "policy service listening"
     );
@@ -853,6 +866,10 @@ pub async fn run(
     let finished = with_core(&mut slot, "finishing the run", |c| c.finish()).await;
     if let Some(b) = &display.bar {
         b.finish();
+    }
+    if let Some(linger) = launch.linger {
+        let _ = linger.finished.send(());
+        let _ = linger.release.await;
     }
     let _ = server_stop.send(());
     match server.await {

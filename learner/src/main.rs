@@ -176,6 +176,7 @@ fn main() -> Result<()> {
             resume: cli.resume,
             progress: !cli.no_progress,
             cluster: None,
+            linger: None,
         };
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)

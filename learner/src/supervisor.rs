@@ -557,10 +557,20 @@ pub async fn run(
         train_stop_tx.send_replace(true);
         std::future::pending::<()>().await;
     });
-    let report = distributed::run(cfg, launch, listener, async move {
+    let (finished_tx, finished) = tokio::sync::oneshot::channel();
+    let (release, release_rx) = tokio::sync::oneshot::channel();
+    launch.linger = Some(distributed::Linger {
+        finished: finished_tx,
+        release: release_rx,
+    });
+    let mut training = tokio::spawn(distributed::run(cfg, launch, listener, async move {
         let _ = train_stop.wait_for(|s| *s).await;
-    })
-    .await;
+    }));
+    // the children stop while the policy service still answers them
+    let early = tokio::select! {
+        _ = finished => None,
+        r = &mut training => Some(r),
+    };
 
     info!("stopping the cluster");
     for role in [Role::Actor, Role::ModelTrainer, Role::Replay] {
@@ -575,6 +585,12 @@ pub async fn run(
             }
         }
     }
+    let _ = release.send(());
+    let report = match early {
+        Some(r) => r,
+        None => training.await,
+    }
+    .map_err(|e| Error::Internal(format!("training task: {e}")))?;
     watchdog.abort();
     if let Ok(e) = failure_rx.await {
         return Err(e);

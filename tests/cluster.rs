@@ -1,0 +1,118 @@
+//! `learner --actors N` with every real binary: the whole pipeline, a killed actor, a killed
+//! and resumed learner. Each run is tiny (Hopper, batches of 1000 steps) and takes well under
+//! two minutes on two cores.
+
+use std::time::Duration;
+
+use mscv_tests::*;
+
+const RUN_TIMEOUT: Duration = Duration::from_secs(240);
+
+#[test]
+fn the_whole_pipeline_trains_and_stops_its_children() {
+    let dir = run_dir("pipeline");
+    let mut learner = start_learner(
+        &dir,
+        &tiny_config("mscv", 3, free_port()),
+        &["--actors", "2"],
+    );
+    let pid = learner.id();
+    wait_until("four children", Duration::from_secs(60), || {
+        children_of(pid).len() == 4
+    });
+    let children = children_of(pid);
+    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    assert!(
+        status.success(),
+        "{status}: {}",
+        tail(&dir.join("learner.stderr"))
+    );
+    let s = summary(&dir);
+    assert_eq!(s["iterations"], 3, "{s}");
+    assert_eq!(metric_steps(&dir), vec![1, 2, 3]);
+    assert_eq!(latest_checkpoint(&dir), Some(3));
+    for name in ["replay", "model-trainer", "actor-0", "actor-1"] {
+        assert!(dir.join(format!("logs/{name}.log")).exists(), "{name}");
+        assert!(dir.join(format!("cluster/{name}.toml")).exists(), "{name}");
+    }
+    for (child, name) in children {
+        assert!(!alive(child), "{name} ({child}) outlived the learner");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_training_goes_on() {
+    let dir = run_dir("actor-kill");
+    let mut learner = start_learner(
+        &dir,
+        &tiny_config("trpo", 5, free_port()),
+        &["--actors", "2"],
+    );
+    let pid = learner.id();
+    wait_until("the first iteration", Duration::from_secs(90), || {
+        !metric_steps(&dir).is_empty()
+    });
+    let (actor, _) = children_of(pid)
+        .into_iter()
+        .find(|(_, comm)| comm == "actor")
+        .expect("an actor child");
+    kill9(actor);
+    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    assert!(
+        status.success(),
+        "{status}: {}",
+        tail(&dir.join("learner.stderr"))
+    );
+    assert_eq!(summary(&dir)["iterations"], 5);
+    let stderr = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
+    assert!(
+        stderr.contains("child exited") && stderr.contains("signal 9"),
+        "{stderr}"
+    );
+    let logs: String = ["actor-0", "actor-1"]
+        .iter()
+        .map(|n| std::fs::read_to_string(dir.join(format!("logs/{n}.log"))).unwrap_or_default())
+        .collect();
+    assert!(
+        logs.contains(" start 1 ---"),
+        "no restart in the actor logs"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_killed_learner_takes_its_children_down_and_resumes_from_its_checkpoint() {
+    let dir = run_dir("learner-kill");
+    let config = tiny_config("mscv", 5, free_port());
+    let mut learner = start_learner(&dir, &config, &["--actors", "1"]);
+    let pid = learner.id();
+    wait_until("checkpoint 2", Duration::from_secs(150), || {
+        latest_checkpoint(&dir).is_some_and(|i| i >= 2)
+    });
+    let children = children_of(pid);
+    assert_eq!(children.len(), 3, "{children:?}");
+    kill9(pid);
+    let _ = learner.wait();
+    let saved = latest_checkpoint(&dir).unwrap();
+    // the kernel's parent-death signal stops the children
+    wait_until("the children to exit", Duration::from_secs(30), || {
+        children.iter().all(|(c, _)| !alive(*c))
+    });
+
+    let mut resumed = start_learner(&dir, &config, &["--actors", "1", "--resume"]);
+    let status = wait_exit(&mut resumed, &dir, RUN_TIMEOUT);
+    assert!(
+        status.success(),
+        "{status}: {}",
+        tail(&dir.join("learner.stderr"))
+    );
+    let stderr = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
+    assert!(stderr.contains("resumed from checkpoint"), "{stderr}");
+    assert!(saved < 5, "the first run finished before it was killed");
+    assert_eq!(summary(&dir)["iterations"], 5);
+    // one row per iteration, none repeated across the kill
+    assert_eq!(metric_steps(&dir), vec![1, 2, 3, 4, 5]);
+    assert_eq!(latest_checkpoint(&dir), Some(5));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

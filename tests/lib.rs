@@ -1,0 +1,212 @@
+//! Helpers for the workspace tests: the built binaries, run directories, a tiny config, and
+//! waiting on what a run leaves on disk and in `/proc`.
+//!
+//! The tests run the binaries cargo built next to the test executable (`target/<profile>/`).
+//! `cargo test --workspace` builds them; with `-p mscv-tests` alone, run `cargo build --bins`
+//! of the same profile first.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// `target/<profile>/`, where cargo puts the workspace's binaries.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    // target/<profile>/deps/cluster-<hash>
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("test executable in target/<profile>/deps")
+        .to_path_buf()
+}
+
+/// A built binary, or a panic that says how to build it.
+pub fn binary(name: &str) -> PathBuf {
+    let p = bin_dir().join(name);
+    assert!(
+        p.is_file(),
+        "{} is missing: build the workspace's binaries first (cargo build --bins, same profile)",
+        p.display()
+    );
+    p
+}
+
+/// A fresh directory under the system temp dir.
+pub fn run_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mscv-it-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("run dir");
+    d
+}
+
+/// A port nobody listens on now.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("free port")
+        .port()
+}
+
+/// A run small enough for two cores: Hopper, batches of 1000 steps, small model.
+pub fn tiny_config(algo: &str, iterations: usize, learner_port: u16) -> String {
+    format!(
+        r#"env = "Hopper-v5"
+algo = "{algo}"
+seed = 3
+iterations = {iterations}
+batch_steps = 1000
+checkpoint_every = 1
+eval_every = 0
+
+[collect]
+num_envs = 4
+threads = 1
+segment_len = 100
+
+[model_trainer]
+model_updates_per_batch = 20
+replay_capacity = 20000
+
+[algorithm.model]
+hidden = [32, 32]
+pretrain_steps = 20
+minibatch = 64
+
+[algorithm.value]
+minibatch = 64
+
+[cluster]
+learner_port = {learner_port}
+replay_port = 0
+model_port = 0
+stop_grace_secs = 5
+restart_backoff_ms = 200
+"#
+    )
+}
+
+/// Starts `learner --config <dir>/config.in.toml --run-dir <dir> --no-progress ARGS`, its
+/// stderr in `<dir>/learner.stderr`.
+pub fn start_learner(dir: &Path, config: &str, args: &[&str]) -> Child {
+    let cfg = dir.join("config.in.toml");
+    std::fs::write(&cfg, config).expect("config");
+    let stderr = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("learner.stderr"))
+        .expect("stderr file");
+    Command::new(binary("learner"))
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--run-dir")
+        .arg(dir)
+        .arg("--no-progress")
+        .args(args)
+        .env("NO_COLOR", "1")
+        .env_remove("MSCV_TOKEN")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .expect("learner starts")
+}
+
+/// Polls `f` every 100 ms until it is true; panics with `what` after `timeout`.
+pub fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !f() {
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Waits for `child` to exit; kills it and panics after `timeout`.
+pub fn wait_exit(child: &mut Child, dir: &Path, timeout: Duration) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            return status;
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!(
+                "learner still running after {timeout:?}; stderr:\n{}",
+                tail(&dir.join("learner.stderr"))
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// The last 40 lines of a file, for failure messages.
+pub fn tail(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(40)..].join("\n")
+}
+
+/// The `step` column of `<dir>/metrics.csv`.
+pub fn metric_steps(dir: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap_or_default();
+    text.lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next()?.parse().ok())
+        .collect()
+}
+
+/// The iteration `<dir>/checkpoints/LATEST` names.
+pub fn latest_checkpoint(dir: &Path) -> Option<u64> {
+    let name = std::fs::read_to_string(dir.join("checkpoints/LATEST")).ok()?;
+    name.trim().strip_prefix("iter-")?.parse().ok()
+}
+
+/// `(pid, command name)` of the live children of `parent`, from `/proc`.
+pub fn children_of(parent: u32) -> Vec<(u32, String)> {
+    let mut out = vec![];
+    let Ok(rd) = std::fs::read_dir("/proc") else {
+        return out;
+    };
+    for e in rd.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else {
+            continue;
+        };
+        if let Some((comm, state, ppid)) = stat(pid)
+            && ppid == parent
+            && state != 'Z'
+        {
+            out.push((pid, comm));
+        }
+    }
+    out
+}
+
+/// Whether `pid` runs (exists and is no zombie).
+pub fn alive(pid: u32) -> bool {
+    stat(pid).is_some_and(|(_, state, _)| state != 'Z')
+}
+
+/// (comm, state, ppid) from `/proc/<pid>/stat`.
+fn stat(pid: u32) -> Option<(String, char, u32)> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let open = s.find('(')?;
+    let close = s.rfind(')')?;
+    let comm = s[open + 1..close].to_string();
+    let mut rest = s[close + 2..].split(' ');
+    let state = rest.next()?.chars().next()?;
+    let ppid = rest.next()?.parse().ok()?;
+    Some((comm, state, ppid))
+}
+
+/// SIGKILL.
+pub fn kill9(pid: u32) {
+    // SAFETY: kill(2) on a pid; no memory is involved.
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGKILL);
+    }
+}
+
+/// `summary.json` of a finished run.
+pub fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
+    serde_json::from_str(&text).expect("summary.json parses")
+}
