@@ -409,6 +409,9 @@ pub struct Machine {
     pub cpu_model: String,
     /// `/proc/loadavg`'s 1, 5 and 15 minute averages.
     pub load: String,
+    /// Whether the scheduler shares CPU time between sessions rather than threads
+    /// (`kernel.sched_autogroup_enabled`).
+    pub autogroup: bool,
 }
 
 impl Machine {
@@ -424,6 +427,8 @@ impl Machine {
             cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
             cpu_model,
             load: load_average(),
+            autogroup: std::fs::read_to_string("/proc/sys/kernel/sched_autogroup_enabled")
+                .is_ok_and(|v| v.trim() == "1"),
         }
     }
 }
@@ -491,8 +496,18 @@ pub fn markdown(
         out.push_str(
             "**The machine was busy during the run** (1-minute load above 0.5): other processes \
              took CPU time, so the rates, and most of all the two-thread scaling, are lower than on \
-             a quiet machine.\n\n",
+             a quiet machine.",
         );
+        if machine.autogroup {
+            out.push_str(
+                " The kernel's autogroup scheduling (`kernel.sched_autogroup_enabled = 1`) shares \
+                 the CPUs between sessions, not threads: while other sessions keep both CPUs busy, \
+                 a second thread of ours gets no more CPU time than the first had alone, so the \
+                 wall-clock speed-up cannot show what two threads do; the useful share of their \
+                 CPU time can.",
+            );
+        }
+        out.push_str("\n\n");
     }
     out.push_str(
         "## One core\n\n\
