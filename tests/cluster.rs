@@ -11,10 +11,11 @@ const RUN_TIMEOUT: Duration = Duration::from_secs(240);
 #[test]
 fn the_whole_pipeline_trains_and_stops_its_children() {
     let dir = run_dir("pipeline");
+    let token = "pipeline-s3cret";
     let mut learner = start_learner(
         &dir,
         &tiny_config("mscv", 3, free_port()),
-        &["--actors", "2"],
+        &["--actors", "2", "--token", token],
     );
     let pid = learner.id();
     wait_until("four children", Duration::from_secs(60), || {
@@ -37,6 +38,12 @@ fn the_whole_pipeline_trains_and_stops_its_children() {
     }
     for (child, name) in children {
         assert!(!alive(child), "{name} ({child}) outlived the learner");
+    }
+    // the token reaches the children through their environment, never through a file
+    for file in files_under(&dir) {
+        let bytes = std::fs::read(&file).unwrap();
+        let found = bytes.windows(token.len()).any(|w| w == token.as_bytes());
+        assert!(!found, "the token is in {}", file.display());
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

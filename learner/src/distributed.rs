@@ -202,10 +202,7 @@ struct Updated {
 /// What the async side needs from one finished iteration.
 struct Recorded {
     iteration: u64,
-    env_steps: u64,
     message: String,
-    mean_return: Option<f64>,
-    episodes: usize,
     reached: bool,
 }
 
@@ -461,10 +458,7 @@ impl Core {
         }
         Ok(Recorded {
             iteration,
-            env_steps: self.state.env_steps,
             message,
-            mean_return,
-            episodes: batch.episode_returns.len(),
             reached,
         })
     }
@@ -492,33 +486,54 @@ impl Core {
     }
 }
 
-/// The progress bar, or a log line per iteration.
+/// The progress bar (its cluster part refreshed every second), or a log line per iteration.
+#[derive(Clone)]
 struct Display {
     bar: Option<ProgressBar>,
     health: Option<Arc<ClusterHealth>>,
-    message: String,
+    message: Arc<std::sync::Mutex<String>>,
 }
 
 impl Display {
-    fn show(&mut self, iteration: u64, message: String) {
-        let cluster = self.health.as_ref().map(|h| h.describe());
+    fn show(&self, iteration: u64, message: String) {
         match &self.bar {
             Some(b) => {
                 b.set_position(iteration);
-                self.message = message;
+                *self.message.lock().unwrap_or_else(|e| e.into_inner()) = message;
                 self.refresh();
             }
-            None => info!(iteration, cluster = cluster.as_deref(), "{message}"),
+            None => {
+                let cluster = self.health.as_ref().map(|h| h.describe());
+                info!(iteration, cluster = cluster.as_deref(), "{message}");
+            }
         }
     }
 
     fn refresh(&self) {
         if let Some(b) = &self.bar {
+            let message = self
+                .message
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .clone();
             match &self.health {
-                Some(h) => b.set_message(format!("{} | {}", self.message, h.describe())),
-                None => b.set_message(self.message.clone()),
+                Some(h) => b.set_message(format!("{message} | {}", h.describe())),
+                None => b.set_message(message),
             }
         }
+    }
+
+    /// Keeps the bar's clock and the cluster's state current between iterations.
+    fn ticker(&self) -> Option<AbortOnDrop<()>> {
+        let bar = self.bar.as_ref()?;
+        bar.enable_steady_tick(Duration::from_secs(1));
+        let display = self.clone();
+        Some(AbortOnDrop(tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                display.refresh();
+            }
+        })))
     }
 }
 
@@ -775,16 +790,18 @@ pub async fn run(
         None
     };
 
-    let mut display = Display {
+    let display = Display {
         bar: launch
             .progress
             .then(|| crate::report::progress_bar(cfg.iterations as u64, core.state.iteration)),
         health: launch.cluster.clone(),
-        message: "waiting for the first batch".into(),
+        message: Arc::new(std::sync::Mutex::new("waiting for the first batch".into())),
     };
     display.refresh();
+    let ticker = display.ticker();
 
     let algo = core.algo;
+    let mut env_steps = core.state.env_steps;
     let mut slot = Some(core);
     let outcome: Result<(), Error> = async {
         loop {
@@ -838,16 +855,18 @@ pub async fn run(
                 }
                 Err(e) => return Err(e),
             }
+            // Status agrees with the version it reports
+            env_steps += batch.len() as u64;
+            state.set_progress(Progress {
+                iteration: v + 1,
+                env_steps,
+                recent_return: batch.mean_episode_return(),
+                recent_episodes: batch.episode_returns.len() as u32,
+            });
             let r = with_core(&mut slot, "recording the iteration", move |c| {
                 c.record(&batch, &updated, collect_s, model_s, started)
             })
             .await??;
-            state.set_progress(Progress {
-                iteration: r.iteration,
-                env_steps: r.env_steps,
-                recent_return: r.mean_return,
-                recent_episodes: r.episodes as u32,
-            });
             display.show(r.iteration, r.message);
             if r.reached {
                 info!(iteration = r.iteration, "target return reached");
@@ -864,6 +883,7 @@ pub async fn run(
         error!(error = %e, "training stopped");
     }
     let finished = with_core(&mut slot, "finishing the run", |c| c.finish()).await;
+    drop(ticker);
     if let Some(b) = &display.bar {
         b.finish();
     }

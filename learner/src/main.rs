@@ -38,8 +38,9 @@ struct Cli {
     /// Start the local cluster with this many actor processes (at least 1) and supervise it.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     actors: Option<u64>,
-    /// Where the policy service listens, HOST or HOST:PORT (default 127.0.0.1:50051); with
-    /// --actors every child listens on the same host. Port 0 picks free ports.
+    /// Where the policy service listens, HOST or HOST:PORT (default 127.0.0.1:50051; port 0
+    /// picks a free one). With --actors every child listens on the same host, on the
+    /// `[cluster]` ports.
     #[arg(long, value_name = "HOST[:PORT]", value_parser = parse_listen)]
     listen: Option<(IpAddr, Option<u16>)>,
     /// Bearer token for the state-changing rpcs of every service (PublishPolicy, Insert,

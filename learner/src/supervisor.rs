@@ -462,9 +462,18 @@ pub async fn run(
         .map_err(Error::io("policy listener"))?
         .port();
     cfg.cluster.learner_port = learner_port;
-    for port in [&mut cfg.cluster.replay_port, &mut cfg.cluster.model_port] {
+    let model_needed = cfg.algo == AlgoKind::Mscv;
+    for (port, needed) in [
+        (&mut cfg.cluster.replay_port, true),
+        (&mut cfg.cluster.model_port, model_needed),
+    ] {
         if *port == 0 {
             *port = free_port(host)?;
+        } else if needed {
+            // a busy port would only show as a child crashing at start, five times
+            let addr = SocketAddr::new(host, *port);
+            std::net::TcpListener::bind(addr)
+                .map_err(|source| Error::Wire(mscv_proto::Error::Bind { addr, source }))?;
         }
     }
     if cfg.cluster.replay_addr.is_some() || cfg.cluster.model_addr.is_some() {
@@ -620,6 +629,58 @@ mod tests {
         use std::os::unix::process::ExitStatusExt;
         assert_eq!(describe(ExitStatus::from_raw(3 << 8)), "exit code 3");
         assert_eq!(describe(ExitStatus::from_raw(9)), "signal 9");
+    }
+
+    // spawns /bin/false: the one unit test here that starts processes, as the restart policy
+    // is private to this module
+    #[tokio::test]
+    async fn a_child_that_keeps_crashing_at_start_is_given_up_on() {
+        let dir = std::env::temp_dir().join(format!("mscv-supervise-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let spec = ChildSpec {
+            name: "crasher".into(),
+            role: Role::Actor,
+            program: "/bin/false".into(),
+            config: dir.join("none.toml"),
+            log: dir.join("crasher.log"),
+            token: None,
+            seed: Some(1),
+        };
+        let policy = Policy {
+            first_delay: Duration::from_millis(10),
+            stable_after: Duration::from_secs(30),
+            max_fast_crashes: 3,
+            grace: Duration::from_secs(1),
+        };
+        let (_go, start_after) = watch::channel(true);
+        let (_stop, stop) = watch::channel(false);
+        let health = Arc::new(ClusterHealth::default());
+        let (failed, mut failures) = mpsc::unbounded_channel();
+        tokio::time::timeout(
+            Duration::from_secs(20),
+            supervise(
+                spec,
+                policy,
+                start_after,
+                stop,
+                health.clone(),
+                failed,
+                None,
+            ),
+        )
+        .await
+        .expect("gives up in time");
+        match failures.recv().await {
+            Some(Error::GaveUp { crashes, last, .. }) => {
+                assert_eq!((crashes, last.as_str()), (3, "exit code 1"));
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(health.restarts.load(Ordering::Relaxed), 3);
+        assert_eq!(health.actors_alive.load(Ordering::Relaxed), 0);
+        let log = std::fs::read_to_string(dir.join("crasher.log")).unwrap();
+        assert!(log.contains("--- crasher start 2 ---"), "{log}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
