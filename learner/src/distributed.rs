@@ -844,9 +844,13 @@ pub async fn run(
             };
             match state.publish(&updated.snapshot) {
                 Ok(_) => {}
+                // someone published over PublishPolicy meanwhile: this learner's versions
+                // would no longer name one policy each
                 Err(Error::Wire(
                     mscv_proto::Error::VersionExists { version, .. }
-                    | mscv_proto::Error::Stale { version, .. },
+                    | mscv_proto::Error::Stale {
+                        newest: version, ..
+                    },
                 )) => {
                     return Err(Error::Superseded {
                         version,
