@@ -18,7 +18,7 @@
 //! - [`backoff`]: exponential backoff with jitter.
 //! - [`ActorError`]: the crate's one error type.
 
-pub mod backoff;
+pub use mscv_proto::backoff;
 pub mod config;
 mod delivery;
 mod inference;

@@ -10,6 +10,8 @@
 //!   with health and reflection added; [`bind`] (loopback unless told otherwise); [`Auth`], the
 //!   bearer-token check in front of the state-changing rpcs.
 //! - [`client`]: [`connect`] and clients that attach the bearer token ([`BearerToken`]).
+//! - [`backoff`]: exponential backoff with jitter for reconnects and retried deliveries, shared by
+//!   every process that dials a peer, and the error-chain formatting of their log lines.
 //! - [`convert`]: messages ⇄ `mscv-types` ([`mscv_types::Segment`], [`mscv_types::Batch`],
 //!   [`mscv_types::WindowBatch`], [`mscv_types::TransitionBatch`]), validating what comes in.
 //! - [`error`]: [`Error`], the one error type of the crate, and [`to_status`], the one mapping
@@ -17,6 +19,7 @@
 //!
 //! No algorithm lives here: the learner, replay and model trainer implement the service traits.
 
+pub mod backoff;
 pub mod client;
 pub mod convert;
 pub mod error;

@@ -15,7 +15,7 @@
 //! - [`backoff`]: exponential backoff with jitter.
 //! - [`ServiceError`]: the crate's one error type, and its one mapping to `tonic::Status`.
 
-pub mod backoff;
+pub use mscv_proto::backoff;
 pub mod config;
 mod error;
 mod ingest;
