@@ -1,0 +1,236 @@
+//! `table1`: reproduces the paper's Table 1 with the project's own runs. See `table1 --help`.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use mscv_learner::table1::{self, RunKey, Task};
+use mscv_learner::{AlgoKind, TrainConfig};
+
+/// Runs MSCV and TRPO on Swimmer-v5, Reacher-v5, Hopper-v5 and Walker2d-v5 with the paper's
+/// settings, several seeds each, and writes `<out>/table1.md` (iterations to threshold on the
+/// batch mean return and on a deterministic-policy evaluation, median and range over seeds,
+/// the paper's numbers beside them) and a learning-curve PNG per task.
+///
+/// Each run is a `learner --in-process` child in `<out>/runs/<env>-<algo>-s<seed>/` (its log in
+/// `learner.log` there). Stop the harness at any time (Ctrl-C, or kill it); started again with
+/// the same arguments it skips the finished runs and resumes the others from their last
+/// checkpoint. The table is rewritten after every finished run, so a partial grid is reported
+/// as far as it got.
+#[derive(Debug, Parser)]
+#[command(name = "table1", version)]
+struct Cli {
+    /// Tasks, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "Swimmer-v5,Reacher-v5,Hopper-v5,Walker2d-v5")]
+    tasks: Vec<String>,
+    /// Algorithms, comma-separated.
+    #[arg(long, value_delimiter = ',', value_enum, default_values_t = [AlgoKind::Mscv, AlgoKind::Trpo])]
+    algos: Vec<AlgoKind>,
+    /// Seeds, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
+    seeds: Vec<u64>,
+    /// Where runs, the table and the curves go.
+    #[arg(long, default_value = "results/table1")]
+    out: PathBuf,
+    /// A learner config file applied to every run before the harness's own settings (task,
+    /// algorithm, seed, batch size, threshold, budget, evaluation), e.g. for ablations.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Runs at a time. Each run steps its environments on one thread; 1 suits two cores, since
+    /// a run's network updates use the other.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Deterministic-policy evaluation every N iterations (0: none, and no eval column).
+    #[arg(long, default_value_t = 1)]
+    eval_every: usize,
+    /// Episodes per evaluation.
+    #[arg(long, default_value_t = 3)]
+    eval_episodes: usize,
+    /// Override every task's iteration budget (e.g. for a quick look).
+    #[arg(long)]
+    budget: Option<usize>,
+    /// Only rewrite the table and the curves from the runs that exist.
+    #[arg(long)]
+    report_only: bool,
+}
+
+fn sibling_learner() -> Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let p = exe.with_file_name("learner");
+    if !p.is_file() {
+        bail!(
+            "{} is missing: build the learner binary too (cargo build --release --bins)",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+fn budget(cli: &Cli, task: &Task) -> usize {
+    cli.budget.unwrap_or(task.budget)
+}
+
+/// The run's own config file, from the base file and the harness's settings.
+fn write_run_config(cli: &Cli, key: &RunKey, dir: &Path) -> Result<PathBuf> {
+    let mut cfg = match &cli.config {
+        Some(p) => TrainConfig::from_toml_file(p)?,
+        None => TrainConfig::default(),
+    };
+    cfg.env = key.task.env.into();
+    cfg.algo = key.algo;
+    cfg.seed = key.seed;
+    cfg.batch_steps = key.task.batch_steps;
+    cfg.iterations = budget(cli, &key.task);
+    cfg.target_return = Some(key.task.threshold);
+    cfg.target_needs_eval = cli.eval_every > 0;
+    cfg.eval_every = cli.eval_every;
+    cfg.eval_episodes = cli.eval_episodes.max(1);
+    cfg.run_dir = Some(dir.to_path_buf());
+    cfg.collect.threads = 1;
+    let path = dir.join("table1.toml");
+    let text = toml::to_string_pretty(&cfg)?;
+    mscv_metrics::write_atomic(&path, text.as_bytes())?;
+    Ok(path)
+}
+
+fn start(cli: &Cli, learner: &Path, key: &RunKey) -> Result<Child> {
+    let dir = key.dir(&cli.out);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let config = write_run_config(cli, key, &dir)?;
+    let log_path = dir.join("learner.log");
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    Command::new(learner)
+        .arg("--in-process")
+        .arg("--config")
+        .arg(&config)
+        .arg("--resume")
+        .arg("--no-progress")
+        .env("NO_COLOR", "1")
+        .stdin(Stdio::null())
+        .stdout(Stdio::from(log.try_clone()?))
+        .stderr(Stdio::from(log))
+        .spawn()
+        .with_context(|| format!("starting {}", learner.display()))
+}
+
+fn command_line() -> String {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.is_empty() {
+        "table1".into()
+    } else {
+        format!("table1 {}", args.join(" "))
+    }
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    let mut tasks = Vec::new();
+    for name in &cli.tasks {
+        match table1::task(name) {
+            Some(t) => tasks.push(Task {
+                budget: budget(&cli, &t),
+                ..t
+            }),
+            None => {
+                let known: Vec<&str> = table1::TASKS.iter().map(|t| t.env).collect();
+                bail!("unknown task {name:?}: Table 1 has {}", known.join(", "));
+            }
+        }
+    }
+    if cli.seeds.is_empty() || cli.algos.is_empty() || cli.jobs == 0 {
+        bail!("--seeds, --algos and --jobs must be non-empty / positive");
+    }
+    if let Some(p) = &cli.config {
+        // refuse a bad base file before anything starts
+        TrainConfig::from_toml_file(p)?;
+    }
+    std::fs::create_dir_all(&cli.out)?;
+    let keys = table1::grid(&tasks, &cli.algos, &cli.seeds);
+    let needs_eval = cli.eval_every > 0;
+    let command = command_line();
+    if cli.report_only {
+        print!("{}", table1::report(&cli.out, &keys, needs_eval, &command)?);
+        return Ok(());
+    }
+    let learner = sibling_learner()?;
+
+    let done = |k: &RunKey| -> Result<bool> {
+        let o = table1::outcome(&k.dir(&cli.out).join("metrics.csv"), k.task.threshold)?;
+        Ok(o.complete(k.task.budget, needs_eval) && k.dir(&cli.out).join("summary.json").exists())
+    };
+    let mut todo = VecDeque::new();
+    for k in &keys {
+        if !done(k)? {
+            todo.push_back(k.clone());
+        }
+    }
+    let bar = indicatif::ProgressBar::new(keys.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} runs {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_position((keys.len() - todo.len()) as u64);
+    bar.println(format!(
+        "table1: {} runs, {} to do, {} at a time, in {}",
+        keys.len(),
+        todo.len(),
+        cli.jobs,
+        cli.out.display()
+    ));
+
+    let mut running: Vec<(RunKey, Child)> = Vec::new();
+    let mut failures = Vec::new();
+    loop {
+        while running.len() < cli.jobs {
+            let Some(k) = todo.pop_front() else { break };
+            let child = start(&cli, &learner, &k)?;
+            running.push((k, child));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(Duration::from_secs(2));
+        let mut i = 0;
+        while i < running.len() {
+            let status = running[i].1.try_wait()?;
+            let Some(status) = status else {
+                i += 1;
+                continue;
+            };
+            let (k, _) = running.remove(i);
+            if status.success() {
+                bar.inc(1);
+            } else {
+                bar.println(format!(
+                    "table1: {} failed ({status}); its log: {}",
+                    k.name(),
+                    k.dir(&cli.out).join("learner.log").display()
+                ));
+                failures.push(k.name());
+            }
+            table1::report(&cli.out, &keys, needs_eval, &command)?;
+        }
+        let mut msg = Vec::new();
+        for (k, _) in &running {
+            let o = table1::outcome(&k.dir(&cli.out).join("metrics.csv"), k.task.threshold)?;
+            let last = o.curve.last().map_or("-".into(), |p| format!("{:.1}", p.1));
+            msg.push(format!("{} it {} return {last}", k.name(), o.iterations));
+        }
+        bar.set_message(msg.join(" | "));
+    }
+    bar.finish_and_clear();
+    let table = table1::report(&cli.out, &keys, needs_eval, &command)?;
+    print!("{table}");
+    if !failures.is_empty() {
+        bail!("{} runs failed: {}", failures.len(), failures.join(", "));
+    }
+    Ok(())
+}

@@ -1,0 +1,507 @@
+//! The Table 1 harness: MSCV and TRPO on the paper's four tasks, several seeds each, every run a
+//! `learner --in-process` child of its own (so a run can be stopped, killed and resumed from its
+//! checkpoint), then the table of iterations to threshold and the learning curves.
+//!
+//! A run directory is `<out>/runs/<env>-<algo>-s<seed>/`. A run is complete when its
+//! `summary.json` exists and says it stopped for good: the thresholds reached, or the iteration
+//! budget spent. Anything else is (re)started with `--resume`. Iterations to threshold are read
+//! from the whole `metrics.csv`, so a resumed run counts the iterations before its resume.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use mscv_metrics::plot::{Figure, Series, draw_png};
+
+use crate::config::AlgoKind;
+
+/// A task of Table 1 with the paper's settings and numbers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Task {
+    pub env: &'static str,
+    pub threshold: f64,
+    pub batch_steps: usize,
+    /// Iterations a run may take before it counts as "not reached".
+    pub budget: usize,
+    /// The paper's Table 1 (Gym v1 tasks): iterations to threshold, MSCV and TRPO.
+    pub paper_mscv: u32,
+    pub paper_trpo: u32,
+    /// The sb3-contrib TRPO reference on v5 from ALGORITHM.md, seeds 0, 1, 2.
+    pub sb3_trpo: &'static str,
+}
+
+/// The budget is about three times the paper's TRPO count (twice for Walker, whose batches are
+/// five times larger), enough to tell "slower" from "does not learn".
+pub const TASKS: [Task; 4] = [
+    Task {
+        env: "Swimmer-v5",
+        threshold: 90.0,
+        batch_steps: 5000,
+        budget: 100,
+        paper_mscv: 21,
+        paper_trpo: 30,
+        sb3_trpo: "59, 61, 56",
+    },
+    Task {
+        env: "Reacher-v5",
+        threshold: -7.0,
+        batch_steps: 5000,
+        budget: 150,
+        paper_mscv: 34,
+        paper_trpo: 42,
+        sb3_trpo: "83, 88, 77",
+    },
+    Task {
+        env: "Hopper-v5",
+        threshold: 2000.0,
+        batch_steps: 5000,
+        budget: 150,
+        paper_mscv: 35,
+        paper_trpo: 57,
+        sb3_trpo: "37, 51, 51",
+    },
+    Task {
+        env: "Walker2d-v5",
+        threshold: 2500.0,
+        batch_steps: 25000,
+        budget: 500,
+        paper_mscv: 167,
+        paper_trpo: 279,
+        sb3_trpo: "80, not reached by 120 (best 2311)",
+    },
+];
+
+pub fn task(env: &str) -> Option<Task> {
+    TASKS.iter().copied().find(|t| t.env == env)
+}
+
+/// One run of the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunKey {
+    pub task: Task,
+    pub algo: AlgoKind,
+    pub seed: u64,
+}
+
+impl RunKey {
+    pub fn name(&self) -> String {
+        format!("{}-{}-s{}", self.task.env, self.algo.name(), self.seed)
+    }
+
+    pub fn dir(&self, out: &Path) -> PathBuf {
+        out.join("runs").join(self.name())
+    }
+}
+
+/// The grid in the order it runs: seed by seed, so that a stopped harness leaves every task and
+/// algorithm with about as many seeds done.
+pub fn grid(tasks: &[Task], algos: &[AlgoKind], seeds: &[u64]) -> Vec<RunKey> {
+    let mut keys = Vec::new();
+    for &seed in seeds {
+        for &task in tasks {
+            for &algo in algos {
+                keys.push(RunKey { task, algo, seed });
+            }
+        }
+    }
+    keys
+}
+
+/// What a run's `metrics.csv` shows.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Outcome {
+    /// Iterations completed.
+    pub iterations: u64,
+    /// First iteration whose batch mean return reached the threshold.
+    pub batch_reached: Option<u64>,
+    /// First iteration whose deterministic evaluation reached it.
+    pub eval_reached: Option<u64>,
+    pub best_return: Option<f64>,
+    pub best_eval: Option<f64>,
+    /// (iteration, batch mean return), for the curves.
+    pub curve: Vec<(f64, f64)>,
+    /// Wall-clock seconds to the first batch at the threshold (the sum of iteration times).
+    pub seconds_to_batch: Option<f64>,
+    /// The run's medians of the MSCV diagnostics: chosen k, corr(A^, A-bar), variance ratio.
+    pub median_k: Option<f64>,
+    pub median_corr: Option<f64>,
+    pub median_var_ratio: Option<f64>,
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    v.retain(|x| x.is_finite());
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
+}
+
+/// Reads a run's metrics (a missing file is a run not started: the default outcome).
+pub fn outcome(csv: &Path, threshold: f64) -> Result<Outcome> {
+    if !csv.exists() {
+        return Ok(Outcome::default());
+    }
+    let (header, rows) =
+        mscv_metrics::read_csv(csv).with_context(|| format!("reading {}", csv.display()))?;
+    let col = |name: &str| header.iter().position(|h| h == name);
+    let get = |row: &[f64], c: Option<usize>| c.map(|c| row[c]).filter(|v| v.is_finite());
+    let (step, ret, eval, secs) = (
+        col("step"),
+        col("charts/episode_return"),
+        col("charts/eval_return"),
+        col("time/iteration_s"),
+    );
+    let (k, var) = (col("mscv/k"), col("mscv/var_ratio"));
+    let mut o = Outcome::default();
+    let mut elapsed = 0.0;
+    let (mut ks, mut corrs, mut vars) = (vec![], vec![], vec![]);
+    for row in &rows {
+        let Some(it) = get(row, step) else { continue };
+        let it = it as u64;
+        o.iterations = o.iterations.max(it);
+        elapsed += get(row, secs).unwrap_or(0.0);
+        if let Some(r) = get(row, ret) {
+            o.curve.push((it as f64, r));
+            o.best_return = Some(o.best_return.map_or(r, |b: f64| b.max(r)));
+            if r >= threshold && o.batch_reached.is_none() {
+                o.batch_reached = Some(it);
+                o.seconds_to_batch = Some(elapsed);
+            }
+        }
+        if let Some(e) = get(row, eval) {
+            o.best_eval = Some(o.best_eval.map_or(e, |b: f64| b.max(e)));
+            if e >= threshold && o.eval_reached.is_none() {
+                o.eval_reached = Some(it);
+            }
+        }
+        if let Some(k) = get(row, k) {
+            ks.push(k);
+            // the correlation of the horizon the covariance test chose
+            if let Some(c) = get(row, col(&format!("mscv/corr_k{}", k as u64))) {
+                corrs.push(c);
+            }
+        }
+        if let Some(v) = get(row, var) {
+            vars.push(v);
+        }
+    }
+    o.median_k = median(ks);
+    o.median_corr = median(corrs);
+    o.median_var_ratio = median(vars);
+    Ok(o)
+}
+
+impl Outcome {
+    /// Done for good: both thresholds reached (the eval one only when evaluations run), or the
+    /// budget spent.
+    pub fn complete(&self, budget: usize, needs_eval: bool) -> bool {
+        self.iterations >= budget as u64
+            || (self.batch_reached.is_some() && (!needs_eval || self.eval_reached.is_some()))
+    }
+}
+
+/// "median [min-max]" of the runs that reached, with how many did; or "not reached".
+fn cell(reached: &[Option<u64>], best: &[Option<f64>], budget: usize) -> String {
+    let hit: Vec<f64> = reached.iter().flatten().map(|&i| i as f64).collect();
+    let n = reached.len();
+    let misses = n - hit.len();
+    let best_missed = reached
+        .iter()
+        .zip(best)
+        .filter(|(r, _)| r.is_none())
+        .filter_map(|(_, b)| *b)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let miss_note = if misses > 0 {
+        format!(
+            "; {misses} not in {budget} (best {})",
+            if best_missed.is_finite() {
+                format!("{best_missed:.0}")
+            } else {
+                "-".into()
+            }
+        )
+    } else {
+        String::new()
+    };
+    match median(hit.clone()) {
+        Some(m) => {
+            let lo = hit.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = hit.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            format!("{m:.0} [{lo:.0}-{hi:.0}] ({}/{n}{miss_note})", hit.len())
+        }
+        None if n == 0 => "-".into(),
+        None => format!("not reached ({misses}/{n} in {budget}, best {best_missed:.0})"),
+    }
+}
+
+fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".into(), |v| format!("{v:.digits$}"))
+}
+
+/// Writes `<out>/table1.md` and `<out>/<env>.png` from whatever runs exist; returns the table.
+pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> Result<String> {
+    let mut md = String::new();
+    writeln!(md, "# Table 1: iterations to threshold, MSCV against TRPO\n")?;
+    writeln!(
+        md,
+        "Made by `{command}`. Each run is `learner --in-process` with the paper's settings \
+         (ALGORITHM.md: batch 5000, Walker 25000; gamma 0.995; GAE lambda 0.97; k_max 2; \
+         alpha 10; [64, 64]). \"Batch\" = first iteration whose batch's finished episodes have a \
+         mean return at or above the threshold; \"eval\" = first iteration whose \
+         deterministic-policy evaluation reaches it. Cells: median [range] over the seeds that \
+         reached (reached/seeds), and the best return of those that did not.\n"
+    )?;
+    writeln!(
+        md,
+        "| task | threshold | algo | seeds | batch | eval | paper (v1) | sb3 TRPO (v5) | median s to batch threshold |"
+    )?;
+    writeln!(md, "|---|---|---|---|---|---|---|---|---|")?;
+    let mut diag = String::new();
+    writeln!(
+        diag,
+        "\n## Diagnostics per run\n\nMedians over a run's iterations of the chosen k, \
+         corr(A^, A-bar) at that k, and Var(A^ - eta A-bar)/Var(A^) (MSCV only; below 1 \
+         means the control variate reduced variance).\n"
+    )?;
+    writeln!(
+        diag,
+        "| run | iterations | batch | eval | best return | median k | median corr | median var ratio |"
+    )?;
+    writeln!(diag, "|---|---|---|---|---|---|---|---|")?;
+
+    let mut tasks: Vec<Task> = Vec::new();
+    for k in keys {
+        if !tasks.contains(&k.task) {
+            tasks.push(k.task);
+        }
+    }
+    for task in &tasks {
+        let mut fig = Figure {
+            title: format!("{}: batch mean return, median and range over seeds", task.env),
+            x_label: "iteration".into(),
+            y_label: "mean episode return".into(),
+            threshold: Some(task.threshold),
+            ..Default::default()
+        };
+        for algo in [AlgoKind::Mscv, AlgoKind::Trpo] {
+            let runs: Vec<&RunKey> = keys
+                .iter()
+                .filter(|k| k.task == *task && k.algo == algo)
+                .collect();
+            if runs.is_empty() {
+                continue;
+            }
+            let mut outcomes = Vec::new();
+            for k in &runs {
+                let o = outcome(&k.dir(out).join("metrics.csv"), task.threshold)?;
+                if o.iterations > 0 {
+                    outcomes.push((*k, o));
+                }
+            }
+            let batch: Vec<Option<u64>> = outcomes
+                .iter()
+                .filter(|(_, o)| o.complete(task.budget, needs_eval) || o.batch_reached.is_some())
+                .map(|(_, o)| o.batch_reached)
+                .collect();
+            let batch_best: Vec<Option<f64>> = outcomes
+                .iter()
+                .filter(|(_, o)| o.complete(task.budget, needs_eval) || o.batch_reached.is_some())
+                .map(|(_, o)| o.best_return)
+                .collect();
+            let evals: Vec<Option<u64>> = outcomes
+                .iter()
+                .filter(|(_, o)| o.complete(task.budget, needs_eval))
+                .map(|(_, o)| o.eval_reached)
+                .collect();
+            let eval_best: Vec<Option<f64>> = outcomes
+                .iter()
+                .filter(|(_, o)| o.complete(task.budget, needs_eval))
+                .map(|(_, o)| o.best_eval)
+                .collect();
+            let secs = median(
+                outcomes
+                    .iter()
+                    .filter_map(|(_, o)| o.seconds_to_batch)
+                    .collect(),
+            );
+            let running = outcomes
+                .iter()
+                .filter(|(_, o)| !o.complete(task.budget, needs_eval))
+                .count();
+            let paper = match algo {
+                AlgoKind::Mscv => task.paper_mscv,
+                AlgoKind::Trpo => task.paper_trpo,
+            };
+            let sb3 = if algo == AlgoKind::Trpo {
+                task.sb3_trpo
+            } else {
+                "-"
+            };
+            let seeds: Vec<String> = outcomes.iter().map(|(k, _)| k.seed.to_string()).collect();
+            writeln!(
+                md,
+                "| {} | {} | {} | {}{} | {} | {} | {paper} | {sb3} | {} |",
+                task.env,
+                task.threshold,
+                algo.name(),
+                if seeds.is_empty() {
+                    "none yet".to_string()
+                } else {
+                    seeds.join(", ")
+                },
+                if running > 0 {
+                    format!(" ({running} unfinished)")
+                } else {
+                    String::new()
+                },
+                cell(&batch, &batch_best, task.budget),
+                if needs_eval {
+                    cell(&evals, &eval_best, task.budget)
+                } else {
+                    "off".into()
+                },
+                fmt_opt(secs, 0),
+            )?;
+            for (k, o) in &outcomes {
+                writeln!(
+                    diag,
+                    "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                    k.name(),
+                    o.iterations,
+                    o.batch_reached.map_or("-".into(), |i| i.to_string()),
+                    o.eval_reached.map_or("-".into(), |i| i.to_string()),
+                    fmt_opt(o.best_return, 1),
+                    fmt_opt(o.median_k, 1),
+                    fmt_opt(o.median_corr, 2),
+                    fmt_opt(o.median_var_ratio, 2),
+                )?;
+            }
+            if let Some(s) = spread(outcomes.iter().map(|(_, o)| &o.curve)) {
+                fig.series.push(Series {
+                    name: format!("{} ({} seeds)", algo.name(), outcomes.len()),
+                    ..s
+                });
+            }
+        }
+        if !fig.series.is_empty() {
+            let png = out.join(format!("{}.png", task.env));
+            draw_png(&png, &fig).with_context(|| format!("drawing {}", png.display()))?;
+        }
+    }
+    md.push_str(&diag);
+    writeln!(md, "\nLearning curves: `<task>.png` beside this file.")?;
+    mscv_metrics::write_atomic(&out.join("table1.md"), md.as_bytes())?;
+    Ok(md)
+}
+
+/// The median curve over runs, with the min-max band, at the iterations every run has reached.
+fn spread<'a>(curves: impl Iterator<Item = &'a Vec<(f64, f64)>>) -> Option<Series> {
+    let curves: Vec<&Vec<(f64, f64)>> = curves.filter(|c| !c.is_empty()).collect();
+    if curves.is_empty() {
+        return None;
+    }
+    let last = curves
+        .iter()
+        .map(|c| c.last().map_or(0.0, |p| p.0))
+        .fold(f64::INFINITY, f64::min);
+    let mut points = Vec::new();
+    let mut band = Vec::new();
+    for &(x, _) in curves[0].iter().take_while(|p| p.0 <= last) {
+        let ys: Vec<f64> = curves
+            .iter()
+            .filter_map(|c| c.iter().find(|p| p.0 == x).map(|p| p.1))
+            .collect();
+        if ys.len() != curves.len() {
+            continue;
+        }
+        let lo = ys.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        points.push((x, median(ys).unwrap_or(f64::NAN)));
+        band.push((x, lo, hi));
+    }
+    Some(Series {
+        name: String::new(),
+        points,
+        band,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_csv(dir: &Path, rows: &[(u64, f64, f64)]) -> PathBuf {
+        std::fs::create_dir_all(dir).unwrap();
+        let p = dir.join("metrics.csv");
+        let mut s = String::from("step,charts/episode_return,charts/eval_return,time/iteration_s,mscv/k,mscv/corr_k1,mscv/corr_k2,mscv/var_ratio\n");
+        for (i, r, e) in rows {
+            let e = if e.is_nan() {
+                String::new()
+            } else {
+                e.to_string()
+            };
+            s.push_str(&format!("{i},{r},{e},2.0,2,0.1,0.5,0.8\n"));
+        }
+        std::fs::write(&p, s).unwrap();
+        p
+    }
+
+    #[test]
+    fn first_iterations_at_the_threshold_are_found_in_the_csv() {
+        let dir = std::env::temp_dir().join(format!("mscv-table1-{}", std::process::id()));
+        let p = write_csv(
+            &dir,
+            &[
+                (1, 10.0, f64::NAN),
+                (2, 95.0, 50.0),
+                (3, 80.0, 91.0),
+                (4, 99.0, 99.0),
+            ],
+        );
+        let o = outcome(&p, 90.0).unwrap();
+        assert_eq!(o.iterations, 4);
+        assert_eq!(o.batch_reached, Some(2));
+        assert_eq!(o.eval_reached, Some(3));
+        assert_eq!(o.seconds_to_batch, Some(4.0));
+        assert_eq!(o.best_return, Some(99.0));
+        assert_eq!(o.median_k, Some(2.0));
+        assert_eq!(o.median_corr, Some(0.5));
+        assert!(o.complete(100, true));
+        let not_yet = outcome(&p, 100.0).unwrap();
+        assert_eq!(not_yet.batch_reached, None);
+        assert!(!not_yet.complete(100, true));
+        assert!(not_yet.complete(4, true));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn cells_give_median_range_and_misses() {
+        assert_eq!(
+            cell(&[Some(30), Some(50), Some(40)], &[None, None, None], 100),
+            "40 [30-50] (3/3)"
+        );
+        assert_eq!(
+            cell(&[Some(30), None], &[Some(2100.0), Some(1500.0)], 100),
+            "30 [30-30] (1/2; 1 not in 100 (best 1500))"
+        );
+        assert_eq!(
+            cell(&[None], &[Some(12.0)], 100),
+            "not reached (1/1 in 100, best 12)"
+        );
+    }
+
+    #[test]
+    fn the_grid_goes_seed_by_seed() {
+        let g = grid(&TASKS[..2], &[AlgoKind::Mscv, AlgoKind::Trpo], &[0, 1]);
+        assert_eq!(g.len(), 8);
+        assert_eq!(g[0].name(), "Swimmer-v5-mscv-s0");
+        assert_eq!(g[3].name(), "Reacher-v5-trpo-s0");
+        assert_eq!(g[4].seed, 1);
+    }
+}
