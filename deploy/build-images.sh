@@ -14,6 +14,7 @@
 #   --base     base image; default mscv-base:bookworm, made here when missing. With access to
 #              the public registry, `--base debian:bookworm-slim` works the same way.
 #   --tag      the image's name (default mscv:latest)
+#   --no-env-file  do not write deploy/.env (the tests pass their own token)
 set -euo pipefail
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -21,13 +22,15 @@ profile=release
 base=mscv-base:bookworm
 tag=mscv:latest
 bin_dir=
+env_file_wanted=1
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --profile) profile="$2"; shift 2 ;;
         --base) base="$2"; shift 2 ;;
         --bin-dir) bin_dir="$2"; shift 2 ;;
+        --no-env-file) env_file_wanted=; shift ;;
         --tag) tag="$2"; shift 2 ;;
-        -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "build-images: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -93,6 +96,8 @@ ctx="$(mktemp -d)"
 trap 'rm -rf "$ctx"' EXIT
 mkdir -p "$ctx/bin" "$ctx/lib" "$ctx/assets"
 for b in "${bins[@]}"; do cp "$out/$b" "$ctx/bin/"; done
+# debug info is most of a binary's size and of no use in a container
+if command -v strip >/dev/null; then strip --strip-debug "$ctx"/bin/*; fi
 cp -P "$root"/.deps/mujoco/lib/libmujoco.so* "$ctx/lib/"
 cp -r "$root"/.deps/assets/. "$ctx/assets/"
 cp "$root/deploy/Dockerfile" "$ctx/"
@@ -103,7 +108,7 @@ say "image $tag built ($(docker image inspect -f '{{.Size}}' "$tag" | awk '{prin
 
 # 4. the token
 env_file="$root/deploy/.env"
-if [[ ! -e "$env_file" ]]; then
+if [[ -n "$env_file_wanted" && ! -e "$env_file" ]]; then
     token="$(head -c 24 /dev/urandom | od -An -tx1 | tr -d ' \n')"
     (umask 077 && printf 'MSCV_TOKEN=%s\n' "$token" >"$env_file")
     say "wrote $env_file with a new MSCV_TOKEN (docker compose reads it from deploy/)"

@@ -17,6 +17,8 @@ x-service: &service
     # required: build-images.sh writes one into deploy/.env
     MSCV_TOKEN: ${MSCV_TOKEN:?set MSCV_TOKEN, or run deploy/build-images.sh to write one into deploy/.env}
     RUST_LOG: ${RUST_LOG:-info}
+    # plain log lines: container logs are no terminal
+    NO_COLOR: "1"
 
 x-health: &health
   interval: 2s

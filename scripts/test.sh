@@ -15,3 +15,13 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 
 echo "test: cargo test"
 cargo test --workspace --locked
+
+# The compose cluster in real containers (tests/docker.rs). It needs a Docker engine; without
+# one it is skipped with a notice, unless MSCV_REQUIRE_DOCKER is set (CI sets it).
+if docker info >/dev/null 2>&1 || [[ -n "${MSCV_REQUIRE_DOCKER:-}" ]]; then
+    echo "test: docker compose cluster"
+    # --workspace: the same feature set as the run above, so nothing is rebuilt
+    cargo test --workspace --locked --test docker -- --ignored --nocapture
+else
+    echo "test: SKIPPED the docker compose test: no Docker engine answers 'docker info'"
+fi

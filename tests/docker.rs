@@ -23,10 +23,8 @@ fn repo_root() -> PathBuf {
 }
 
 fn run(cmd: &mut Command) -> Output {
-    let out = cmd
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
-    out
+    cmd.output()
+        .unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"))
 }
 
 fn text(out: &Output) -> String {
@@ -95,20 +93,23 @@ impl Cluster {
     }
 
     fn logs(&self) -> String {
-        text(&run(self.compose().args(["logs", "--no-color", "--tail", "150"])))
+        text(&run(self.compose().args([
+            "logs",
+            "--no-color",
+            "--tail",
+            "150",
+        ])))
     }
 }
 
 impl Drop for Cluster {
     fn drop(&mut self) {
         if std::thread::panicking() {
-            eprintln!(
-                "---- containers of {} ----\n{}",
-                self.project,
-                self.logs()
-            );
+            eprintln!("---- containers of {} ----\n{}", self.project, self.logs());
         }
-        let down = run(self.compose().args(["down", "--volumes", "--timeout", "10"]));
+        let down = run(self
+            .compose()
+            .args(["down", "--volumes", "--timeout", "10"]));
         if !down.status.success() {
             eprintln!("compose down failed: {}", text(&down));
         }
@@ -204,7 +205,9 @@ fn runtime() -> tokio::runtime::Runtime {
 }
 
 async fn connect(port: u16) -> Option<PolicyClient> {
-    let channel = mscv_proto::connect(&format!("127.0.0.1:{port}")).await.ok()?;
+    let channel = mscv_proto::connect(&format!("127.0.0.1:{port}"))
+        .await
+        .ok()?;
     Some(client::policy_client(
         channel,
         mscv_proto::BearerToken::new(None).unwrap(),
@@ -230,7 +233,9 @@ fn wait_for_iteration(rt: &tokio::runtime::Runtime, port: u16, at_least: u64, ti
         }
         std::thread::sleep(Duration::from_millis(500));
     }
-    panic!("the learner did not complete {at_least} iterations in {timeout:?} (last seen: {last:?})");
+    panic!(
+        "the learner did not complete {at_least} iterations in {timeout:?} (last seen: {last:?})"
+    );
 }
 
 fn container_running(id: &str) -> bool {
@@ -270,8 +275,13 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
         .arg("--bin-dir")
         .arg(bin_dir())
         .arg("--tag")
-        .arg(&cluster.image));
-    assert!(built.status.success(), "build-images.sh failed: {}", text(&built));
+        .arg(&cluster.image)
+        .arg("--no-env-file"));
+    assert!(
+        built.status.success(),
+        "build-images.sh failed: {}",
+        text(&built)
+    );
 
     cluster.compose_ok(&["up", "--detach"]);
     let actors = cluster.actor_containers();
@@ -283,7 +293,9 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     // Act from the host, through the port published on loopback
     rt.block_on(async {
         let mut c = connect(cluster.port).await.expect("learner reachable");
-        let obs: Vec<f32> = (0..2 * HOPPER_OBS).map(|i| (i as f32 * 0.37).sin()).collect();
+        let obs: Vec<f32> = (0..2 * HOPPER_OBS)
+            .map(|i| (i as f32 * 0.37).sin())
+            .collect();
         let r = c
             .act(ActRequest {
                 obs: obs.clone(),
@@ -328,12 +340,16 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     let started = run(Command::new("docker").args(["start", victim]));
     assert!(started.status.success(), "docker start: {}", text(&started));
     let after_start = iteration(&rt, cluster.port).expect("learner answers");
-    wait_until("the restarted actor to act again", Duration::from_secs(120), || {
-        container_logs(victim)
-            .matches("first policy received")
-            .count()
-            >= 2
-    });
+    wait_until(
+        "the restarted actor to act again",
+        Duration::from_secs(120),
+        || {
+            container_logs(victim)
+                .matches("first policy received")
+                .count()
+                >= 2
+        },
+    );
     wait_for_iteration(&rt, cluster.port, after_start + 2, Duration::from_secs(180));
     assert!(container_running(victim), "{}", container_logs(victim));
     let logs = container_logs(victim);

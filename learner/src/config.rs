@@ -252,6 +252,10 @@ pub struct TrainConfig {
     pub batch_steps: usize,
     /// Stop early once the batch's mean episode return reaches this.
     pub target_return: Option<f64>,
+    /// With `target_return` and evaluations on: stop only once a deterministic-policy
+    /// evaluation has reached `target_return` too (each at its own iteration), so that a run
+    /// records both iterations to threshold.
+    pub target_needs_eval: bool,
     /// Where metrics, plots and checkpoints go; default `runs/<env>-<algo>-s<seed>`.
     pub run_dir: Option<PathBuf>,
     /// Checkpoint every this many iterations (and at the end); 0 = only at the end.
@@ -267,6 +271,16 @@ pub struct TrainConfig {
     pub cluster: ClusterConfig,
 }
 
+impl TrainConfig {
+    /// Whether the run is done early: `batch_reached` and `eval_reached` say whether the
+    /// batch's mean return and the evaluation have reached `target_return` yet.
+    pub fn target_reached(&self, batch_reached: bool, eval_reached: bool) -> bool {
+        self.target_return.is_some()
+            && batch_reached
+            && (eval_reached || !self.target_needs_eval || self.eval_every == 0)
+    }
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
@@ -276,6 +290,7 @@ impl Default for TrainConfig {
             iterations: 100,
             batch_steps: 5000,
             target_return: None,
+            target_needs_eval: false,
             run_dir: None,
             checkpoint_every: 10,
             eval_every: 10,

@@ -451,7 +451,10 @@ impl Core {
         self.metrics.log(iteration, &refs)?;
         self.report
             .record(iteration, mean_return, eval, state.env_steps);
-        let reached = matches!((self.cfg.target_return, mean_return), (Some(t), Some(r)) if r >= t);
+        let reached = self.cfg.target_reached(
+            self.report.iterations_to_threshold.is_some(),
+            self.report.eval_iterations_to_threshold.is_some(),
+        );
         let every = self.cfg.checkpoint_every;
         if self.done() || reached || (every > 0 && (iteration as usize).is_multiple_of(every)) {
             self.save()?;

@@ -23,6 +23,7 @@ pub mod local;
 pub mod report;
 pub mod service;
 pub mod supervisor;
+pub mod table1;
 
 pub use config::{AlgoKind, ClusterConfig, TrainConfig};
 pub use error::Error;

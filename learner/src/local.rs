@@ -437,7 +437,10 @@ pub fn run(
             None => info!(iteration = state.iteration, "{msg}"),
         }
 
-        let reached = matches!((cfg.target_return, mean_return), (Some(t), Some(r)) if r >= t);
+        let reached = cfg.target_reached(
+            report.iterations_to_threshold.is_some(),
+            report.eval_iterations_to_threshold.is_some(),
+        );
         let last = state.iteration as usize >= cfg.iterations || reached;
         if last
             || (cfg.checkpoint_every > 0

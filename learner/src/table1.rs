@@ -236,7 +236,7 @@ fn cell(reached: &[Option<u64>], best: &[Option<f64>], budget: usize) -> String 
             format!("{m:.0} [{lo:.0}-{hi:.0}] ({}/{n}{miss_note})", hit.len())
         }
         None if n == 0 => "-".into(),
-        None => format!("not reached ({misses}/{n} in {budget}, best {best_missed:.0})"),
+        None => format!("not reached in {budget} (0/{n}; best {best_missed:.0})"),
     }
 }
 
@@ -247,7 +247,10 @@ fn fmt_opt(v: Option<f64>, digits: usize) -> String {
 /// Writes `<out>/table1.md` and `<out>/<env>.png` from whatever runs exist; returns the table.
 pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> Result<String> {
     let mut md = String::new();
-    writeln!(md, "# Table 1: iterations to threshold, MSCV against TRPO\n")?;
+    writeln!(
+        md,
+        "# Table 1: iterations to threshold, MSCV against TRPO\n"
+    )?;
     writeln!(
         md,
         "Made by `{command}`. Each run is `learner --in-process` with the paper's settings \
@@ -283,7 +286,10 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
     }
     for task in &tasks {
         let mut fig = Figure {
-            title: format!("{}: batch mean return, median and range over seeds", task.env),
+            title: format!(
+                "{}: batch mean return, median and range over seeds",
+                task.env
+            ),
             x_label: "iteration".into(),
             y_label: "mean episode return".into(),
             threshold: Some(task.threshold),
@@ -369,6 +375,14 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
                 fmt_opt(secs, 0),
             )?;
             for (k, o) in &outcomes {
+                // TRPO has no control variate: its k and variance ratio columns are constants
+                let mscv = |v: Option<f64>, d: usize| {
+                    if k.algo == AlgoKind::Mscv {
+                        fmt_opt(v, d)
+                    } else {
+                        "-".into()
+                    }
+                };
                 writeln!(
                     diag,
                     "| {} | {} | {} | {} | {} | {} | {} | {} |",
@@ -377,9 +391,9 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
                     o.batch_reached.map_or("-".into(), |i| i.to_string()),
                     o.eval_reached.map_or("-".into(), |i| i.to_string()),
                     fmt_opt(o.best_return, 1),
-                    fmt_opt(o.median_k, 1),
-                    fmt_opt(o.median_corr, 2),
-                    fmt_opt(o.median_var_ratio, 2),
+                    mscv(o.median_k, 1),
+                    mscv(o.median_corr, 2),
+                    mscv(o.median_var_ratio, 2),
                 )?;
             }
             if let Some(s) = spread(outcomes.iter().map(|(_, o)| &o.curve)) {
@@ -439,7 +453,9 @@ mod tests {
     fn write_csv(dir: &Path, rows: &[(u64, f64, f64)]) -> PathBuf {
         std::fs::create_dir_all(dir).unwrap();
         let p = dir.join("metrics.csv");
-        let mut s = String::from("step,charts/episode_return,charts/eval_return,time/iteration_s,mscv/k,mscv/corr_k1,mscv/corr_k2,mscv/var_ratio\n");
+        let mut s = String::from(
+            "step,charts/episode_return,charts/eval_return,time/iteration_s,mscv/k,mscv/corr_k1,mscv/corr_k2,mscv/var_ratio\n",
+        );
         for (i, r, e) in rows {
             let e = if e.is_nan() {
                 String::new()
@@ -492,7 +508,7 @@ mod tests {
         );
         assert_eq!(
             cell(&[None], &[Some(12.0)], 100),
-            "not reached (1/1 in 100, best 12)"
+            "not reached in 100 (0/1; best 12)"
         );
     }
 

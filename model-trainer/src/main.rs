@@ -3,13 +3,17 @@
 
 use clap::Parser;
 use mscv_model_trainer::{Args, run, shutdown_signal};
+use std::io::IsTerminal;
 use tracing_subscriber::EnvFilter;
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    // colored only on a terminal and without NO_COLOR, so that log files stay plain text
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none())
         .init();
     let config = args.resolve()?;
     let listener = mscv_proto::bind(Some(config.listen.ip()), config.listen.port()).await?;

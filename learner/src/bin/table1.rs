@@ -24,7 +24,11 @@ use mscv_learner::{AlgoKind, TrainConfig};
 #[command(name = "table1", version)]
 struct Cli {
     /// Tasks, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "Swimmer-v5,Reacher-v5,Hopper-v5,Walker2d-v5")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "Swimmer-v5,Reacher-v5,Hopper-v5,Walker2d-v5"
+    )]
     tasks: Vec<String>,
     /// Algorithms, comma-separated.
     #[arg(long, value_delimiter = ',', value_enum, default_values_t = [AlgoKind::Mscv, AlgoKind::Trpo])]
@@ -173,18 +177,22 @@ fn main() -> Result<()> {
     }
     let bar = indicatif::ProgressBar::new(keys.len() as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} runs {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} runs {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_position((keys.len() - todo.len()) as u64);
-    bar.println(format!(
-        "table1: {} runs, {} to do, {} at a time, in {}",
-        keys.len(),
-        todo.len(),
-        cli.jobs,
-        cli.out.display()
-    ));
+    bar.suspend(|| {
+        eprintln!(
+            "table1: {} runs, {} to do, {} at a time, in {}",
+            keys.len(),
+            todo.len(),
+            cli.jobs,
+            cli.out.display()
+        )
+    });
 
     let mut running: Vec<(RunKey, Child)> = Vec::new();
     let mut failures = Vec::new();
@@ -209,11 +217,13 @@ fn main() -> Result<()> {
             if status.success() {
                 bar.inc(1);
             } else {
-                bar.println(format!(
-                    "table1: {} failed ({status}); its log: {}",
-                    k.name(),
-                    k.dir(&cli.out).join("learner.log").display()
-                ));
+                bar.suspend(|| {
+                    eprintln!(
+                        "table1: {} failed ({status}); its log: {}",
+                        k.name(),
+                        k.dir(&cli.out).join("learner.log").display()
+                    )
+                });
                 failures.push(k.name());
             }
             table1::report(&cli.out, &keys, needs_eval, &command)?;
