@@ -24,9 +24,6 @@ pub enum ServiceError {
     /// A condition on the wire (not ready, stale, bad argument, shutting down), or the server.
     #[error(transparent)]
     Wire(#[from] mscv_proto::Error),
-    /// A request field this replay does not implement.
-    #[error("{0} is not supported by this replay")]
-    Unsupported(&'static str),
     /// The shared-memory ingest thread could not be started or ended abnormally.
     #[error("segment ingest thread: {0}")]
     Ingest(String),
@@ -45,7 +42,6 @@ impl ServiceError {
     pub fn to_status(&self) -> Status {
         match self {
             ServiceError::Wire(e) => mscv_proto::to_status(e),
-            ServiceError::Unsupported(_) => Status::unimplemented(self.to_string()),
             _ => Status::internal(self.to_string()),
         }
     }
@@ -72,11 +68,5 @@ mod tests {
             newest: 30,
         });
         assert_eq!(e.to_status().code(), Code::FailedPrecondition);
-        assert_eq!(
-            ServiceError::Unsupported("min_policy_version")
-                .to_status()
-                .code(),
-            Code::Unimplemented
-        );
     }
 }

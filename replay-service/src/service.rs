@@ -93,11 +93,12 @@ fn seeded(seed: Option<u64>) -> ChaCha8Rng {
     }
 }
 
-/// Refuses a filter the table cannot apply. Version 0 is every version, so it is accepted.
-fn check_min_version(min_policy_version: Option<u64>) -> Result<(), ServiceError> {
-    match min_policy_version {
-        Some(v) if v > 0 => Err(ServiceError::Unsupported("min_policy_version")),
-        _ => Ok(()),
+/// What a sample found nothing in: every step, or the steps of a version and newer.
+fn since(min_version: u64) -> String {
+    if min_version == 0 {
+        String::new()
+    } else {
+        format!(" of policy version {min_version} or newer")
     }
 }
 
@@ -242,7 +243,7 @@ impl ReplayService for ReplayServer {
         request: Request<v1::SampleWindowsRequest>,
     ) -> Result<Response<v1::WindowBatch>, Status> {
         let r = request.into_inner();
-        check_min_version(r.min_policy_version)?;
+        let min_version = r.min_policy_version.unwrap_or(0);
         if r.k == 0 || r.count == 0 {
             return Err(ServiceError::from(WireError::Invalid {
                 field: if r.k == 0 { "k" } else { "count" },
@@ -259,7 +260,9 @@ impl ReplayService for ReplayServer {
             if let Some(why) = table.sample_refusal(count) {
                 return Err(ServiceError::from(WireError::NotReady(why)).into());
             }
-            let w = table.replay.sample_windows(k, count as usize, &mut rng);
+            let w = table
+                .replay
+                .sample_windows_since(k, count as usize, min_version, &mut rng);
             if w.is_some() {
                 table.limiter.record_sample(count);
             }
@@ -268,7 +271,8 @@ impl ReplayService for ReplayServer {
         match windows {
             Some(w) => Ok(Response::new(w.into())),
             None => Err(ServiceError::from(WireError::NotReady(format!(
-                "no window of {k} steps stored yet"
+                "no window of {k} steps{} stored yet",
+                since(min_version)
             )))
             .into()),
         }
@@ -279,7 +283,7 @@ impl ReplayService for ReplayServer {
         request: Request<v1::SampleTransitionsRequest>,
     ) -> Result<Response<v1::TransitionBatch>, Status> {
         let r = request.into_inner();
-        check_min_version(r.min_policy_version)?;
+        let min_version = r.min_policy_version.unwrap_or(0);
         if r.count == 0 {
             return Err(ServiceError::from(WireError::Invalid {
                 field: "count",
@@ -296,7 +300,9 @@ impl ReplayService for ReplayServer {
             if let Some(why) = table.sample_refusal(count) {
                 return Err(ServiceError::from(WireError::NotReady(why)).into());
             }
-            let t = table.replay.sample_transitions(count as usize, &mut rng);
+            let t = table
+                .replay
+                .sample_transitions_since(count as usize, min_version, &mut rng);
             if t.is_some() {
                 table.limiter.record_sample(count);
             }
@@ -304,9 +310,11 @@ impl ReplayService for ReplayServer {
         };
         match transitions {
             Some(t) => Ok(Response::new(t.into())),
-            None => Err(
-                ServiceError::from(WireError::NotReady("replay holds no step yet".into())).into(),
-            ),
+            None => Err(ServiceError::from(WireError::NotReady(format!(
+                "replay holds no step{} yet",
+                since(min_version)
+            )))
+            .into()),
         }
     }
 

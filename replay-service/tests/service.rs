@@ -433,8 +433,68 @@ async fn sampling_is_unavailable_until_replay_holds_the_minimum() {
         })
         .await
         .unwrap_err();
-    assert_eq!(e.code(), Code::Unimplemented);
+    assert_eq!(e.code(), Code::Unavailable, "no step of version 3 or newer");
+    assert!(e.message().contains("of policy version 3 or newer"), "{}", e.message());
     service.stop().await;
+}
+
+#[tokio::test]
+async fn sampling_since_a_policy_version_leaves_older_steps_out() {
+    logs();
+    let learner = RunningLearner::start(2).await;
+    let config = ServiceConfig {
+        learner_addr: learner.addr.clone(),
+        ..test_config("since")
+    };
+    let service = Running::start(config).await;
+    let mut c = service.client(None).await;
+    // versions 1, 2, 1, 2 on four streams, 40 steps each; `segment` puts env * 1000 into obs
+    let segments: Vec<v1::Segment> = (0..4)
+        .map(|env| segment(env, 0, 40, 1 + u64::from(env % 2)).into())
+        .collect();
+    let r = insert(&mut c, segments).await.unwrap();
+    assert_eq!(r.accepted, 4, "{:?}", r.rejections);
+    wait_for_steps(&mut c, 160).await;
+    let t = c
+        .sample_transitions(v1::SampleTransitionsRequest {
+            count: 400,
+            seed: Some(3),
+            min_policy_version: Some(2),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(t.policy_version.len(), 400);
+    assert!(t.policy_version.iter().all(|&v| v == 2));
+    let w = c
+        .sample_windows(v1::SampleWindowsRequest {
+            count: 400,
+            k: 4,
+            seed: Some(3),
+            min_policy_version: Some(2),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let envs: std::collections::BTreeSet<u32> = w
+        .obs
+        .chunks(5 * OBS)
+        .map(|window| (window[0] / 1000.0) as u32)
+        .collect();
+    assert_eq!(envs, [1, 3].into(), "windows of the version-2 streams only");
+    // without the filter both versions are drawn
+    let t = c
+        .sample_transitions(v1::SampleTransitionsRequest {
+            count: 400,
+            seed: Some(3),
+            min_policy_version: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(t.policy_version.contains(&1) && t.policy_version.contains(&2));
+    service.stop().await;
+    learner.stop().await;
 }
 
 /// Enough of a learner for replay: streams the newest snapshot version.

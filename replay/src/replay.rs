@@ -529,11 +529,29 @@ impl Replay {
         count: usize,
         rng: &mut R,
     ) -> Option<WindowBatch> {
+        self.sample_windows_since(k, count, 0, rng)
+    }
+
+    /// As [`Replay::sample_windows`], from the segments acted by policy `min_version` or newer
+    /// only; `None` when none of them has `k` steps.
+    ///
+    /// While an older version is still stored, each call builds a filtered index over the
+    /// stored segments (O(segments), microseconds for a million steps in 1000-step segments):
+    /// arrival order is only roughly version order, so no prefix of the FIFO can stand in for
+    /// the filter.
+    pub fn sample_windows_since<R: Rng + ?Sized>(
+        &mut self,
+        k: usize,
+        count: usize,
+        min_version: u64,
+        rng: &mut R,
+    ) -> Option<WindowBatch> {
         if k == 0 {
             return None;
         }
         let w = self.window_index(k);
-        let index = &self.windows[w].index;
+        let filtered = self.filtered_index(min_version, |len| window_count(len, k));
+        let index = filtered.as_ref().unwrap_or(&self.windows[w].index);
         let total = index.total();
         if total == 0 {
             return None;
@@ -573,7 +591,20 @@ impl Replay {
         count: usize,
         rng: &mut R,
     ) -> Option<TransitionBatch> {
-        let total = self.steps.total();
+        self.sample_transitions_since(count, 0, rng)
+    }
+
+    /// As [`Replay::sample_transitions`], from the steps acted by policy `min_version` or newer
+    /// only (cost as in [`Replay::sample_windows_since`]); `None` when there are none.
+    pub fn sample_transitions_since<R: Rng + ?Sized>(
+        &self,
+        count: usize,
+        min_version: u64,
+        rng: &mut R,
+    ) -> Option<TransitionBatch> {
+        let filtered = self.filtered_index(min_version, |len| len as u64);
+        let index = filtered.as_ref().unwrap_or(&self.steps);
+        let total = index.total();
         if total == 0 {
             return None;
         }
@@ -590,7 +621,7 @@ impl Replay {
             policy_version: Vec::with_capacity(count),
         };
         for _ in 0..count {
-            let (i, t) = self.steps.locate(rng.random_range(0..total))?;
+            let (i, t) = index.locate(rng.random_range(0..total))?;
             let s = &self.segments[i].segment;
             let t = t as usize;
             let last = t + 1 == s.len();
@@ -609,6 +640,27 @@ impl Replay {
             out.policy_version.push(s.header.policy_version);
         }
         Some(out)
+    }
+
+    /// The index of the stored segments weighted by `weight(len)`, with the segments older than
+    /// `min_version` weighted zero; `None` when no stored segment is older, so the maintained
+    /// index serves as it is.
+    fn filtered_index(
+        &self,
+        min_version: u64,
+        weight: impl Fn(usize) -> u64,
+    ) -> Option<PrefixIndex> {
+        let oldest = self.versions.keys().next().copied().unwrap_or(0);
+        if min_version <= oldest {
+            return None;
+        }
+        Some(PrefixIndex::from_weights(self.segments.iter().map(|s| {
+            if s.segment.header.policy_version >= min_version {
+                weight(s.segment.len())
+            } else {
+                0
+            }
+        })))
     }
 
     fn window_index(&mut self, k: usize) -> usize {
@@ -1129,6 +1181,43 @@ mod tests {
         seen.dedup();
         // segment 0 was evicted; segments 1 and 2 hold 4 windows each
         assert_eq!(seen, vec![1000, 1001, 1002, 1003, 2000, 2001, 2002, 2003]);
+    }
+
+    #[test]
+    fn samples_since_a_version_draw_only_from_that_version_or_newer() {
+        let mut r = replay(1000);
+        r.set_latest_version(2);
+        // arrival order is not version order: an actor still on version 1 comes after one on 2
+        r.insert(seg(0, 0, 2, 3, 0, 0)).unwrap();
+        r.insert(seg(1, 0, 1, 5, 0, 1)).unwrap();
+        r.insert(seg(2, 0, 2, 3, 0, 2)).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let tags = |actions: &[f32]| -> BTreeMap<u32, usize> {
+            let mut hits = BTreeMap::new();
+            for &a in actions {
+                *hits.entry(a as u32 / 1000).or_default() += 1;
+            }
+            hits
+        };
+        let t = r.sample_transitions_since(2000, 2, &mut rng).unwrap();
+        assert!(t.policy_version.iter().all(|&v| v == 2));
+        let hits = tags(&t.actions);
+        assert_eq!(hits.keys().copied().collect::<Vec<_>>(), vec![0, 2]);
+        // 3 and 3 steps: uniform over the 6 eligible steps
+        assert!((hits[&0] as f64 / 2000.0 - 0.5).abs() < 0.05, "{hits:?}");
+        let w = r.sample_windows_since(3, 500, 2, &mut rng).unwrap();
+        let hits = tags(&w.actions);
+        assert_eq!(hits.keys().copied().collect::<Vec<_>>(), vec![0, 2]);
+        // version 1 is the oldest stored, so "1 or newer" is everything, through the kept index
+        let t = r.sample_transitions_since(2000, 1, &mut rng).unwrap();
+        assert_eq!(tags(&t.actions).len(), 3);
+        let t = r.sample_transitions_since(2000, 0, &mut rng).unwrap();
+        assert_eq!(tags(&t.actions).len(), 3);
+        assert!(r.sample_transitions_since(1, 3, &mut rng).is_none());
+        assert!(r.sample_windows_since(3, 1, 3, &mut rng).is_none());
+        // only the version-1 segment is long enough for a 4-step window
+        assert!(r.sample_windows_since(4, 1, 0, &mut rng).is_some());
+        assert!(r.sample_windows_since(4, 1, 2, &mut rng).is_none());
     }
 
     #[test]
