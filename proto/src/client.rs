@@ -14,6 +14,7 @@
 //! ```
 
 use std::fmt;
+use std::time::Duration;
 
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
@@ -81,8 +82,62 @@ impl Interceptor for BearerToken {
     }
 }
 
-/// Connects to `addr`, given as `host:port` (plain HTTP/2) or as a full `http://` URI.
+/// HTTP/2 keepalive of a client connection: a PING every `interval`, also while no call is
+/// open, and the connection counts as dead when the answer takes longer than `timeout`.
+///
+/// Without it a peer that vanished without closing the TCP connection (its machine lost power,
+/// a network partition) leaves a `WatchPolicy` or `WatchModel` stream waiting forever: the
+/// client sees neither an error nor a message, so it never reconnects. With it the call fails
+/// within `interval + timeout` and the caller's reconnect loop takes over; the pings also keep
+/// idle connections open through NATs and firewalls that drop silent ones.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Keepalive {
+    pub interval: Duration,
+    pub timeout: Duration,
+}
+
+/// Environment variable that sets the keepalive interval of [`connect`] in every process,
+/// whole seconds; `0` turns keepalive off. Unset: [`Keepalive::DEFAULT`].
+pub const KEEPALIVE_ENV: &str = "MSCV_GRPC_KEEPALIVE_SECS";
+
+impl Keepalive {
+    /// 20 s between pings, 10 s for the answer: a dead peer is noticed within 30 s, at a cost
+    /// of one 17-byte frame each way per 20 s per connection.
+    pub const DEFAULT: Keepalive = Keepalive {
+        interval: Duration::from_secs(20),
+        timeout: Duration::from_secs(10),
+    };
+
+    /// The keepalive [`connect`] uses: [`KEEPALIVE_ENV`] when set (its interval, the default
+    /// timeout), else [`Keepalive::DEFAULT`]; `None` when the variable is `0`. A value that is
+    /// not a whole number is an error, so that a typo does not silently keep the default.
+    pub fn from_env() -> Result<Option<Keepalive>, Error> {
+        match std::env::var(KEEPALIVE_ENV) {
+            Err(_) => Ok(Some(Keepalive::DEFAULT)),
+            Ok(v) => Keepalive::parse_secs(&v),
+        }
+    }
+
+    fn parse_secs(v: &str) -> Result<Option<Keepalive>, Error> {
+        let secs: u64 = v.trim().parse().map_err(|_| Error::BadSetting {
+            name: KEEPALIVE_ENV,
+            reason: format!("{v:?} is not a whole number of seconds"),
+        })?;
+        Ok((secs > 0).then(|| Keepalive {
+            interval: Duration::from_secs(secs),
+            ..Keepalive::DEFAULT
+        }))
+    }
+}
+
+/// Connects to `addr`, given as `host:port` (plain HTTP/2) or as a full `http://` URI, with
+/// the keepalive of [`Keepalive::from_env`].
 pub async fn connect(addr: &str) -> Result<Channel, Error> {
+    connect_with(addr, Keepalive::from_env()?).await
+}
+
+/// As [`connect`], with the given keepalive (`None`: no pings).
+pub async fn connect_with(addr: &str, keepalive: Option<Keepalive>) -> Result<Channel, Error> {
     let uri = if addr.contains("://") {
         addr.to_string()
     } else {
@@ -92,7 +147,15 @@ pub async fn connect(addr: &str) -> Result<Channel, Error> {
         addr: addr.to_string(),
         reason: e.to_string(),
     })?;
-    Ok(endpoint.tcp_nodelay(true).connect().await?)
+    let endpoint = endpoint.tcp_nodelay(true);
+    let endpoint = match keepalive {
+        Some(k) => endpoint
+            .http2_keep_alive_interval(k.interval)
+            .keep_alive_timeout(k.timeout)
+            .keep_alive_while_idle(true),
+        None => endpoint,
+    };
+    Ok(endpoint.connect().await?)
 }
 
 /// A `PolicyService` client that attaches the token.
@@ -141,5 +204,19 @@ mod tests {
         assert!(req.metadata().get("authorization").is_none());
         assert!(BearerToken::new(Some("")).is_err());
         assert!(!format!("{token:?}").contains("s3cret"));
+    }
+
+    #[test]
+    fn keepalive_seconds_parse_and_zero_turns_it_off() {
+        assert_eq!(
+            Keepalive::parse_secs("5").unwrap(),
+            Some(Keepalive {
+                interval: Duration::from_secs(5),
+                timeout: Keepalive::DEFAULT.timeout
+            })
+        );
+        assert_eq!(Keepalive::parse_secs(" 0 ").unwrap(), None);
+        assert!(Keepalive::parse_secs("1.5").is_err());
+        assert!(Keepalive::parse_secs("").is_err());
     }
 }

@@ -45,6 +45,9 @@ pub enum Error {
     /// A configured token cannot travel in a header.
     #[error("bad token: {0}")]
     BadToken(&'static str),
+    /// A client or server setting (e.g. from the environment) that does not parse.
+    #[error("bad setting {name}: {reason}")]
+    BadSetting { name: &'static str, reason: String },
     /// An address that does not parse.
     #[error("bad address {addr:?}: {reason}")]
     BadAddress { addr: String, reason: String },
@@ -76,6 +79,7 @@ impl Error {
             Error::VersionExists { .. } => Code::AlreadyExists,
             Error::Unauthenticated => Code::Unauthenticated,
             Error::BadToken(_)
+            | Error::BadSetting { .. }
             | Error::BadAddress { .. }
             | Error::Bind { .. }
             | Error::Reflection(_) => Code::Internal,

@@ -9,7 +9,8 @@
 //! - [`server`]: [`serve`] a set of [`Services`] on a listener until a shutdown future resolves,
 //!   with health and reflection added; [`bind`] (loopback unless told otherwise); [`Auth`], the
 //!   bearer-token check in front of the state-changing rpcs.
-//! - [`client`]: [`connect`] and clients that attach the bearer token ([`BearerToken`]).
+//! - [`client`]: [`connect`] (HTTP/2 keepalive: [`Keepalive`]) and clients that attach the
+//!   bearer token ([`BearerToken`]).
 //! - [`backoff`]: exponential backoff with jitter for reconnects and retried deliveries, shared by
 //!   every process that dials a peer, and the error-chain formatting of their log lines.
 //! - [`convert`]: messages ⇄ `mscv-types` ([`mscv_types::Segment`], [`mscv_types::Batch`],
@@ -25,7 +26,7 @@ pub mod convert;
 pub mod error;
 pub mod server;
 
-pub use client::{BearerToken, connect};
+pub use client::{BearerToken, Keepalive, connect, connect_with};
 pub use error::{Error, to_status};
 pub use prost::bytes::Bytes;
 pub use server::{Auth, Services, bind, serve};
