@@ -195,6 +195,8 @@ struct Core {
 /// The result of one update, before its bookkeeping.
 struct Updated {
     stats: IterationStats,
+    /// The model trainer's, from the snapshot the update used; NaN without one (TRPO).
+    model_loss: f64,
     value_loss: f64,
     snapshot: PolicySnapshot,
 }
@@ -383,6 +385,10 @@ impl Core {
         model: Option<&v1::ModelSnapshot>,
     ) -> Result<Updated, Error> {
         let (n, m) = (self.env.obs_dim(), self.env.act_dim());
+        let (model_loss, snapshot_value_loss) = (
+            model.and_then(|s| s.model_loss).unwrap_or(f64::NAN),
+            model.and_then(|s| s.value_loss).unwrap_or(f64::NAN),
+        );
         let decoded = model.map(|s| decode_model(s, n, m)).transpose()?;
         let (model, value) = match (&decoded, &self.onpolicy_value, &self.unused_model) {
             (Some(d), _, _) => (&d.model, &d.value),
@@ -396,10 +402,12 @@ impl Core {
         let stats = self.learner.update(batch, model, value, self.algo)?;
         let value_loss = match &mut self.onpolicy_value {
             Some(t) => t.fit_on_policy(batch)?.loss,
-            None => f64::NAN,
+            // MSCV's value function is the model trainer's off-policy fit
+            None => snapshot_value_loss,
         };
         Ok(Updated {
             stats,
+            model_loss,
             value_loss,
             snapshot: self.learner.snapshot()?,
         })
@@ -437,7 +445,7 @@ impl Core {
             stats: &u.stats,
             env_steps: state.env_steps,
             eval,
-            model_loss: f64::NAN,
+            model_loss: u.model_loss,
             value_loss: u.value_loss,
             value_ess: f64::NAN,
             collect_s,

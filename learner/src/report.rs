@@ -30,7 +30,8 @@ pub struct IterationRow<'a> {
     pub stats: &'a IterationStats,
     pub env_steps: u64,
     pub eval: Option<f64>,
-    /// The model trainer's last model loss; NaN when not known (distributed, TRPO).
+    /// In process, the last model update's loss; distributed, the mean loss the model trainer
+    /// reported with the snapshot the update used; NaN for TRPO.
     pub model_loss: f64,
     pub value_loss: f64,
     pub value_ess: f64,

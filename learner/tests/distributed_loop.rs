@@ -139,7 +139,14 @@ fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelS
         obs_dim: OBS as u32,
         act_dim: ACT as u32,
         created_unix_ms: 0,
+        model_loss: Some(snapshot_loss(version, 0)),
+        value_loss: Some(snapshot_loss(version, 1)),
     }
+}
+
+/// Losses a test snapshot reports, distinct per version and per net.
+fn snapshot_loss(version: u64, net: u64) -> f64 {
+    0.5 + version as f64 + 0.25 * net as f64
 }
 
 struct Cluster {
@@ -297,6 +304,20 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     ] {
         assert!(header.iter().any(|h| h == col), "{col} in {header:?}");
     }
+    // the losses of the snapshots each update used: versions 3 and 4
+    let (header, values) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
+    let column = |name: &str| {
+        let i = header.iter().position(|h| h == name).unwrap();
+        values.iter().map(|r| r[i]).collect::<Vec<f64>>()
+    };
+    assert_eq!(
+        column("losses/model"),
+        vec![snapshot_loss(3, 0), snapshot_loss(4, 0)]
+    );
+    assert_eq!(
+        column("losses/value"),
+        vec![snapshot_loss(3, 1), snapshot_loss(4, 1)]
+    );
     assert_eq!(latest(&dir), "iter-000002");
     assert!(
         dir.join("checkpoints/iter-000002/learner.safetensors")

@@ -92,6 +92,33 @@ impl Interval {
     }
 }
 
+/// A running mean that restarts at each publication.
+#[derive(Debug, Default)]
+struct MeanSince {
+    sum: f64,
+    n: u64,
+}
+
+impl MeanSince {
+    fn add(&mut self, x: f64) {
+        self.sum += x;
+        self.n += 1;
+    }
+
+    /// The mean so far (`None` without values), and a fresh start.
+    fn take(&mut self) -> Option<f64> {
+        let m = std::mem::take(self);
+        (m.n > 0).then(|| m.sum / m.n as f64)
+    }
+}
+
+/// The losses a snapshot reports: those of the updates between two publications.
+#[derive(Debug, Default)]
+struct LossesSincePublish {
+    model: MeanSince,
+    value: MeanSince,
+}
+
 pub(crate) struct Trainer {
     obs_dim: usize,
     act_dim: usize,
@@ -112,6 +139,7 @@ pub(crate) struct Trainer {
     ready_published_for: Option<u64>,
     checkpointed_at: u64,
     interval: Interval,
+    since_publish: LossesSincePublish,
 }
 
 /// The trainers as configured, or as the checkpoint directory left them.
@@ -256,6 +284,7 @@ impl Trainer {
             published_at: None,
             ready_published_for: None,
             interval: Interval::new(),
+            since_publish: LossesSincePublish::default(),
         })
     }
 
@@ -354,6 +383,7 @@ impl Trainer {
                 self.gate.record_update();
                 self.interval.updates += 1;
                 self.interval.model_loss += s.loss;
+                self.since_publish.model.add(s.loss);
             }
             Err(AlgoError::NonFinite { what }) => {
                 warn!(what, "model update refused");
@@ -368,6 +398,7 @@ impl Trainer {
                     let i = &mut self.interval;
                     i.value_steps += 1;
                     i.value_loss += s.loss;
+                    self.since_publish.value.add(s.loss);
                     i.mean_weight += w;
                     i.ess_fraction += s.effective_sample_size / t.count().max(1) as f64;
                     i.truncated += s.truncated_fraction;
@@ -444,6 +475,8 @@ impl Trainer {
             obs_dim: self.obs_dim as u32,
             act_dim: self.act_dim as u32,
             created_unix_ms: now_unix_ms(),
+            model_loss: self.since_publish.model.take(),
+            value_loss: self.since_publish.value.take(),
         });
         self.published_at = Some(self.model.updates);
         if ready {

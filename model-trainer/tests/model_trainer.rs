@@ -89,6 +89,14 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
         assert_eq!((s.obs_dim, s.act_dim), (OBS as u32, ACT as u32));
         assert_eq!(s.policy_version_trained_against, 0);
         assert!(s.created_unix_ms > 0);
+        // every publication follows model updates: pretraining, then periodic or gated ones
+        assert!(
+            s.model_loss.is_some_and(|l| l.is_finite() && l > 0.0),
+            "version {}: model loss {:?}",
+            s.version,
+            s.model_loss
+        );
+        assert!(s.value_loss.is_none_or(f64::is_finite));
         let v = ValueWeights::from_bytes(&s.value).unwrap();
         assert_eq!(v.net.input_dim(), OBS);
     }
@@ -245,6 +253,8 @@ fn valid_snapshot(version: u64) -> ModelSnapshot {
         obs_dim: OBS as u32,
         act_dim: ACT as u32,
         created_unix_ms: 1,
+        model_loss: None,
+        value_loss: None,
     }
 }
 
