@@ -14,6 +14,8 @@
 //! - `service` (private): the `ReplayService` handlers.
 //! - [`backoff`]: exponential backoff with jitter.
 //! - [`ServiceError`]: the crate's one error type, and its one mapping to `tonic::Status`.
+//! - `src/bin/transport-bench.rs`: segments over iceoryx2 against gRPC `Insert` into this
+//!   service, in one run, written to `docs/bench-transport.md`.
 
 pub use mscv_proto::backoff;
 pub mod config;

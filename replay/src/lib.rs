@@ -15,8 +15,9 @@
 //!   over iceoryx2 publish-subscribe: lossless, versioned header, dead-node cleanup.
 //! - `index` (private): prefix sums over a FIFO, which make every uniform draw O(log n).
 //! - [`ReplayError`]: the crate's one error type.
-//! - `src/bin/transport-bench.rs`: segment throughput and latency over shared memory, written to
-//!   `docs/bench-transport.md`.
+//!
+//! The transport benchmark (`transport-bench`, shared memory against gRPC `Insert`) lives in
+//! `mscv-replay-service`, which has both transports.
 
 pub mod config;
 mod error;
