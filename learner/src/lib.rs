@@ -13,6 +13,8 @@
 //! - [`report`]: the metrics row, `summary.json`, the learning-curve PNG, the progress bar.
 //! - [`error`]: [`Error`], the distributed side's error type, and its one mapping to
 //!   `tonic::Status`.
+//! - `src/bin/act-bench.rs`: `Act` throughput and latency against [`service`] in a second
+//!   process, written to `docs/bench-act.md`.
 
 pub mod checkpoint;
 pub mod config;
