@@ -113,7 +113,13 @@ async fn pings_while_idle(keepalive: Option<Keepalive>, idle: Duration) -> usize
 fn the_ping_counter_reads_frames_split_anywhere() {
     let mut wire = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n".to_vec();
     // SETTINGS (empty), PING, PING ACK, DATA of 3 bytes, PING
-    for (kind, flags, len) in [(0x4, 0, 0), (PING, 0, 8), (PING, ACK, 8), (0x0, 0, 3), (PING, 0, 8)] {
+    for (kind, flags, len) in [
+        (0x4, 0, 0),
+        (PING, 0, 8),
+        (PING, ACK, 8),
+        (0x0, 0, 3),
+        (PING, 0, 8),
+    ] {
         wire.extend_from_slice(&[0, 0, len as u8, kind, flags, 0, 0, 0, 0]);
         wire.extend(std::iter::repeat_n(0xAB, len));
     }

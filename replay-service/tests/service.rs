@@ -434,7 +434,11 @@ async fn sampling_is_unavailable_until_replay_holds_the_minimum() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::Unavailable, "no step of version 3 or newer");
-    assert!(e.message().contains("of policy version 3 or newer"), "{}", e.message());
+    assert!(
+        e.message().contains("of policy version 3 or newer"),
+        "{}",
+        e.message()
+    );
     service.stop().await;
 }
 

@@ -371,9 +371,8 @@ fn mode(deterministic: bool) -> &'static str {
 }
 
 fn write_report(path: &str, block: &str) -> Result<(), Error> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|_| {
-        format!("# Act benchmark\n\n{BEGIN}\n{END}\n")
-    });
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|_| format!("# Act benchmark\n\n{BEGIN}\n{END}\n"));
     let text = match (text.find(BEGIN), text.find(END)) {
         (Some(b), Some(e)) if b < e => {
             format!("{}{block}{}", &text[..b], &text[e + END.len()..])

@@ -508,7 +508,11 @@ fn service_shm_throughput(args: &Args, rt: &Runtime) -> Result<Throughput, Error
             "--segments".into(),
             n.to_string(),
             "--subscriber-buffer".into(),
-            service.config.channel_config().subscriber_buffer.to_string(),
+            service
+                .config
+                .channel_config()
+                .subscriber_buffer
+                .to_string(),
         ],
     )?;
     let deadline = Instant::now() + Duration::from_secs(300);
@@ -585,7 +589,13 @@ fn grpc_run(
     }
     let elapsed_s = lines
         .iter()
-        .find_map(|l| l.strip_prefix("elapsed_s ")?.split(' ').next()?.parse().ok())
+        .find_map(|l| {
+            l.strip_prefix("elapsed_s ")?
+                .split(' ')
+                .next()?
+                .parse()
+                .ok()
+        })
         .ok_or("gRPC client printed no time")?;
     let calls: Vec<u64> = lines
         .iter()
@@ -754,40 +764,49 @@ fn report(args: &Args, machine: &str, cpu: &str, r: &Results) -> String {
     );
     let shm_insert = &r.shm[r.shm.len() - 1].1;
     let grpc_batched = &r.grpc[0].1;
-    let grpc_best = r
+    let (best_name, grpc_best) = r
         .grpc
         .iter()
-        .map(|(_, t)| t.segments_per_s)
-        .fold(0.0, f64::max);
+        .max_by(|a, b| a.1.segments_per_s.total_cmp(&b.1.segments_per_s))
+        .map(|(n, t)| (n.as_str(), t))
+        .unwrap_or((r.grpc[0].0.as_str(), grpc_batched));
     let shm_backoff = &r.shm_latency[r.shm_latency.len() - 1].1;
+    let ratio = |a: f64, b: f64| format!("{:.1}x", a / b);
     let _ = writeln!(
         s,
         "### Shared memory against gRPC, same run\n\n\
          | measure | shared memory | gRPC `Insert` | shared memory / gRPC |\n|---|---:|---:|---:|\n\
-         | into the replay service, segments/s (gRPC: calls of {}) | {:.0} | {:.0} | {:.1}x |\n\
-         | into the replay service, segments/s (gRPC: its best row below) | {:.0} | {:.0} | {:.1}x |\n\
-         | into a `Replay` (shared memory: bare subscriber) vs the service (gRPC: calls of {}), segments/s | {:.0} | {:.0} | {:.1}x |\n\
-         | latency p50, us (gRPC / shared memory in the last column) | {:.1} | {:.1} | {:.1}x |\n\
-         | latency p99, us (gRPC / shared memory in the last column) | {:.1} | {:.1} | {:.1}x |\n\n\
+         | segments/s into the replay service (gRPC: calls of {}, as actors send) | {:.0} | {:.0} | {} |",
+        args.insert_batch,
+        r.service_shm.segments_per_s,
+        grpc_batched.segments_per_s,
+        ratio(r.service_shm.segments_per_s, grpc_batched.segments_per_s),
+    );
+    if !std::ptr::eq(grpc_best, grpc_batched) {
+        let _ = writeln!(
+            s,
+            "| segments/s into the replay service (gRPC: its fastest row, {best_name}) | {:.0} | {:.0} | {} |",
+            r.service_shm.segments_per_s,
+            grpc_best.segments_per_s,
+            ratio(r.service_shm.segments_per_s, grpc_best.segments_per_s),
+        );
+    }
+    let _ = writeln!(
+        s,
+        "| segments/s, shared memory into a bare `Replay` (no service) | {:.0} | {:.0} | {} |\n\
+         | latency p50, us (last column: gRPC / shared memory) | {:.1} | {:.1} | {} |\n\
+         | latency p99, us (last column: gRPC / shared memory) | {:.1} | {:.1} | {} |\n\n\
          Latency compares the backoff receiver (one way, what the replay service uses) with a \
          one-segment `Insert` call (round trip: sent, decoded, stored, answered).\n",
-        args.insert_batch,
-        r.service_shm.segments_per_s,
-        grpc_batched.segments_per_s,
-        r.service_shm.segments_per_s / grpc_batched.segments_per_s,
-        r.service_shm.segments_per_s,
-        grpc_best,
-        r.service_shm.segments_per_s / grpc_best,
-        args.insert_batch,
         shm_insert.segments_per_s,
         grpc_batched.segments_per_s,
-        shm_insert.segments_per_s / grpc_batched.segments_per_s,
+        ratio(shm_insert.segments_per_s, grpc_batched.segments_per_s),
         shm_backoff.p50_us,
         r.grpc_latency.p50_us,
-        r.grpc_latency.p50_us / shm_backoff.p50_us,
+        ratio(r.grpc_latency.p50_us, shm_backoff.p50_us),
         shm_backoff.p99_us,
         r.grpc_latency.p99_us,
-        r.grpc_latency.p99_us / shm_backoff.p99_us,
+        ratio(r.grpc_latency.p99_us, shm_backoff.p99_us),
     );
     let _ = writeln!(
         s,
@@ -805,7 +824,10 @@ fn report(args: &Args, machine: &str, cpu: &str, r: &Results) -> String {
     let _ = writeln!(
         s,
         "| iceoryx2 | replay service (ingest thread; until `Stats` counts all) | {} | {:.0} | {:.0} | {} |",
-        args.grpc_segments, r.service_shm.segments_per_s, r.service_shm.mb_per_s, r.service_shm.sender
+        args.grpc_segments,
+        r.service_shm.segments_per_s,
+        r.service_shm.mb_per_s,
+        r.service_shm.sender
     );
     for (name, t) in &r.grpc {
         let n = if name.starts_with("1 segment") {
@@ -882,7 +904,10 @@ fn main() -> Result<(), Error> {
 
     let mut shm = Vec::new();
     for (name, sink) in [
-        ("bare subscriber, read in place (`receive_with`)", Sink::ReadInPlace),
+        (
+            "bare subscriber, read in place (`receive_with`)",
+            Sink::ReadInPlace,
+        ),
         ("bare subscriber, decode (`receive`)", Sink::Decode),
         ("bare subscriber, decode + `Replay::insert`", Sink::Insert),
     ] {
@@ -902,7 +927,10 @@ fn main() -> Result<(), Error> {
     let n = args.grpc_segments;
     for (name, tag, segments, batch) in [
         (
-            format!("calls of {} segments (the actor's default)", args.insert_batch),
+            format!(
+                "calls of {} segments (the actor's default)",
+                args.insert_batch
+            ),
             "b",
             n,
             args.insert_batch,
