@@ -40,7 +40,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 use tonic::{Code, Request};
 use tracing::{debug, error, info, warn};
 
@@ -116,19 +116,7 @@ async fn blocking<T: Send + 'static>(
 /// A channel that connects on first use and reconnects after a failure, so that the learner
 /// may start before the services it calls.
 fn lazy_channel(addr: &str) -> Result<Channel, Error> {
-    let uri = if addr.contains("://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
-    let endpoint = Endpoint::from_shared(uri).map_err(|e| mscv_proto::Error::BadAddress {
-        addr: addr.to_string(),
-        reason: e.to_string(),
-    })?;
-    Ok(endpoint
-        .tcp_nodelay(true)
-        .connect_timeout(Duration::from_secs(5))
-        .connect_lazy())
+    Ok(client::connect_lazy(addr, Duration::from_secs(5))?)
 }
 
 /// Codes after which asking again may succeed: replay not ready, not reachable, restarting.

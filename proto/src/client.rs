@@ -138,6 +138,19 @@ pub async fn connect(addr: &str) -> Result<Channel, Error> {
 
 /// As [`connect`], with the given keepalive (`None`: no pings).
 pub async fn connect_with(addr: &str, keepalive: Option<Keepalive>) -> Result<Channel, Error> {
+    Ok(endpoint(addr, keepalive)?.connect().await?)
+}
+
+/// A channel that connects on first use and reconnects after a failure (so that a process may
+/// start before the services it calls), with the keepalive of [`Keepalive::from_env`] and
+/// `connect_timeout` for each attempt.
+pub fn connect_lazy(addr: &str, connect_timeout: Duration) -> Result<Channel, Error> {
+    Ok(endpoint(addr, Keepalive::from_env()?)?
+        .connect_timeout(connect_timeout)
+        .connect_lazy())
+}
+
+fn endpoint(addr: &str, keepalive: Option<Keepalive>) -> Result<Endpoint, Error> {
     let uri = if addr.contains("://") {
         addr.to_string()
     } else {
@@ -148,14 +161,13 @@ pub async fn connect_with(addr: &str, keepalive: Option<Keepalive>) -> Result<Ch
         reason: e.to_string(),
     })?;
     let endpoint = endpoint.tcp_nodelay(true);
-    let endpoint = match keepalive {
+    Ok(match keepalive {
         Some(k) => endpoint
             .http2_keep_alive_interval(k.interval)
             .keep_alive_timeout(k.timeout)
             .keep_alive_while_idle(true),
         None => endpoint,
-    };
-    Ok(endpoint.connect().await?)
+    })
 }
 
 /// A `PolicyService` client that attaches the token.
