@@ -245,6 +245,12 @@ pub struct MscvConfig {
     pub draws: usize,
     /// Subtract the batch mean of A^ - eta A-bar (a constant baseline: no bias).
     pub center_advantages: bool,
+    /// Ablation switch, not part of the method: `false` forces eta = 0 at every iteration
+    /// while everything else stays MSCV's (the off-policy value function, the model, the
+    /// covariance test, whose k, Cov and corr are still logged). It separates what the
+    /// off-policy value function costs from what the control variate adds; the spec's TRPO
+    /// baseline is `--algo trpo` (value fitted on-policy), not this.
+    pub control_variate: bool,
 }
 
 impl Default for MscvConfig {
@@ -256,6 +262,7 @@ impl Default for MscvConfig {
             noise: RolloutNoise::Recorded,
             draws: 1,
             center_advantages: true,
+            control_variate: true,
         }
     }
 }

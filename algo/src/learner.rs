@@ -62,6 +62,8 @@ pub struct IterationStats {
     pub corr: Vec<f64>,
     /// Var(A^ - eta A-bar) / Var(A^): below 1 means the control variate reduced variance.
     pub var_ratio: f64,
+    /// How well V_psi predicted this batch's discounted returns (see `GradientEstimate`).
+    pub value_explained_variance: f64,
     pub adv_mean: f64,
     pub adv_std: f64,
     /// |g| = |G1 + G2|.
@@ -87,6 +89,10 @@ impl IterationStats {
             ("mscv/k".into(), self.k as f64),
             ("mscv/eta".into(), self.eta),
             ("mscv/var_ratio".into(), self.var_ratio),
+            (
+                "losses/value_explained_variance".into(),
+                self.value_explained_variance,
+            ),
             ("losses/adv_mean".into(), self.adv_mean),
             ("losses/adv_std".into(), self.adv_std),
             ("losses/grad_norm".into(), self.grad_norm),
@@ -315,6 +321,7 @@ impl Learner {
             cov: est.selection.cov,
             corr: est.selection.corr,
             var_ratio: est.var_ratio,
+            value_explained_variance: est.value_explained_variance,
             adv_mean,
             adv_std: mscv::variance(a).sqrt(),
             grad_norm: est.g.iter().map(|x| x * x).sum::<f64>().sqrt(),

@@ -488,7 +488,8 @@ impl Imagination {
 /// The outcome of the dynamic rollout (ALGORITHM.md step 3).
 #[derive(Debug, Clone, PartialEq)]
 pub struct KSelection {
-    /// The chosen k (k_max when eta = 0, for reporting).
+    /// The chosen k (k_max when no k passes the test, for reporting; with
+    /// `mscv.control_variate = false`, the k the test chose although eta is 0).
     pub k: usize,
     pub eta: f64,
     /// Cov(A^, A-bar^(k)) for k = 1..=k_max.
@@ -625,6 +626,9 @@ pub struct GradientEstimate {
     pub a_bar: Vec<f64>,
     /// Var(A^ - eta A-bar) / Var(A^).
     pub var_ratio: f64,
+    /// 1 - Var(R - V) / Var(R) over the batch, R the discounted return to the end of each
+    /// trajectory (bootstrapped with V where it was cut, not terminated).
+    pub value_explained_variance: f64,
     /// L(theta_old).
     pub surrogate_old: f64,
     pub timings: EstimatorTimings,
@@ -665,6 +669,11 @@ pub fn estimate(
     signals
         .iter()
         .try_for_each(|s| ensure_all_finite("learning signal", s))?;
+    // every signal subtracts V(s_t), so how well V predicts the batch's returns tells an
+    // off-policy V from an on-policy one in the logs
+    let returns = gae::discounted_returns(&p.rewards, &p.ends, &p.values, gamma);
+    let value_explained_variance =
+        1.0 - variance(&sub(&returns, &p.values.v)) / variance(&returns).max(1e-300);
     tm.advantages = start.elapsed().as_secs_f64();
 
     // the policy at theta_old, frozen: every gradient below is a hand-written adjoint
@@ -701,7 +710,10 @@ pub fn estimate(
             let hats: Vec<&[f64]> = (0..k_max)
                 .map(|k| signals[if kstep { k } else { 0 }].as_slice())
                 .collect();
-            let sel = select_k(&hats, &a_bar, cfg.mscv.fixed_k);
+            let mut sel = select_k(&hats, &a_bar, cfg.mscv.fixed_k);
+            if !cfg.mscv.control_variate {
+                sel.eta = 0.0;
+            }
             tm.selection = start.elapsed().as_secs_f64();
             rollout = Some(ro);
             (Some(im), sel, a_bar)
@@ -825,6 +837,7 @@ pub fn estimate(
             a_hat,
             a_bar: a_bar_k,
             var_ratio,
+            value_explained_variance,
             surrogate_old,
             timings: tm,
         },

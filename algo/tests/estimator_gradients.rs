@@ -231,3 +231,28 @@ fn the_surrogate_gradient_at_theta_old_is_g() {
         assert!(obj.kl(&p).unwrap().abs() < 1e-12);
     }
 }
+
+#[test]
+fn without_the_control_variate_the_estimate_is_trpos_with_the_same_value_function() {
+    let mut s = setup(2);
+    s.cfg.mscv.fixed_k = None;
+    s.cfg.mscv.control_variate = false;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let (plain, _) = mscv::estimate(
+        &s.cfg,
+        &s.policy,
+        &s.batch,
+        ControlVariate::None,
+        &s.value,
+        &mut rng,
+        false,
+    )
+    .unwrap();
+    let ablated = estimate(&s);
+    assert_eq!(ablated.selection.eta, 0.0);
+    // the covariance test still ran, for the logs
+    assert_eq!(ablated.selection.cov.len(), 2);
+    assert_eq!(ablated.g, plain.g);
+    assert_eq!(ablated.surrogate_old, plain.surrogate_old);
+    assert!(ablated.value_explained_variance.is_finite());
+}

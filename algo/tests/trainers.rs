@@ -6,6 +6,7 @@
 use candle_core::DType;
 use mscv_algo::data::{synthetic_batch, transitions_from_batch, windows_from_batch};
 use mscv_algo::{AlgoConfig, AlgoError, Learner, ModelTrainer, ValueTrainer};
+use rand::{Rng, SeedableRng};
 
 const OBS: usize = 4;
 const ACT: usize = 2;
@@ -139,4 +140,61 @@ fn non_finite_losses_are_refused_and_change_nothing() {
     assert!(mstate(&m) == before, "model trainer changed");
     w.obs.pop();
     assert!(matches!(m.train_step(&w), Err(AlgoError::BadShape { .. })));
+}
+
+#[test]
+fn the_off_policy_td_fit_converges_to_the_value_of_a_chain() {
+    // a chain of L steps, reward 1 each, terminated at the end, the state says how many steps
+    // are left: V(n) = (1 - gamma^n) / (1 - gamma). Transitions are sampled uniformly as from
+    // replay and acted by the current policy (w = 1), so only TD(0) with its target net is
+    // tested, against the exact answer
+    const L: usize = 20;
+    let mut cfg = AlgoConfig::default();
+    cfg.gamma = 0.9;
+    cfg.value.polyak = 0.9;
+    let (learner, _) = data(10);
+    let mut pi = mscv_algo::PolicyInference::new(&learner.snapshot().unwrap()).unwrap();
+    let state = |n: usize| [n as f32 / L as f32, 0.5, -0.5, 0.25];
+    let mut v = ValueTrainer::new(&cfg, OBS, DType::F32, 7).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+    for _ in 0..1500 {
+        let mut t = mscv_types::TransitionBatch {
+            obs_dim: OBS,
+            act_dim: ACT,
+            obs: vec![],
+            actions: vec![],
+            rewards: vec![],
+            next_obs: vec![],
+            terminated: vec![],
+            logp: vec![],
+            policy_version: vec![],
+        };
+        for _ in 0..64 {
+            let n = rng.random_range(1..=L);
+            let (s, s1) = (state(n), state(n - 1));
+            let a = [
+                rng.random_range(-1.0f32..1.0),
+                rng.random_range(-1.0f32..1.0),
+            ];
+            t.logp.push(pi.log_prob(&s, &a));
+            t.obs.extend(s);
+            t.next_obs.extend(s1);
+            t.actions.extend(a);
+            t.rewards.push(1.0);
+            t.terminated.push(n == 1);
+            t.policy_version.push(0);
+        }
+        v.train_step(&t, learner.policy()).unwrap();
+    }
+    let obs: Vec<f32> = (1..=L).flat_map(state).collect();
+    let got = v.value().predict(&obs).unwrap();
+    let truth = |n: usize| (1.0 - 0.9f64.powi(n as i32)) / 0.1;
+    let worst = (1..=L)
+        .map(|n| (got[n - 1] as f64 - truth(n)).abs())
+        .fold(0.0, f64::max);
+    println!("chain values {got:?}, worst error {worst:.3}");
+    // the far end is reached only through L bootstraps; the kink at the terminal end is
+    // what a small tanh net smooths over (~0.6 there)
+    assert!((got[L - 1] as f64 - truth(L)).abs() < 0.3, "{got:?}");
+    assert!(worst < 1.0, "worst error {worst}");
 }
