@@ -62,7 +62,12 @@ impl Default for CollectConfig {
 pub struct ModelTrainerConfig {
     /// Model gradient steps per collected batch (the paper's n; it gives no number).
     pub model_updates_per_batch: usize,
-    /// Off-policy value gradient steps per collected batch.
+    /// Off-policy value gradient steps per collected batch (neither the paper nor ALGORITHM.md
+    /// gives a number). TD(0) against a Polyak 0.995 target moves information one bootstrap
+    /// per ~200 steps, so at gamma 0.995 V needs thousands of steps per batch to keep up with
+    /// the policy: with 100, V explained none of Hopper's batch returns (explained variance
+    /// -0.1) and MSCV stalled below 400; with 2000 it explains ~0.75, about as much as TRPO's
+    /// on-policy fit (results/issue3).
     pub value_updates_per_batch: usize,
     /// Replay capacity in steps (FIFO): the off-policy data the model and value see.
     pub replay_capacity: usize,
@@ -74,7 +79,7 @@ impl Default for ModelTrainerConfig {
     fn default() -> Self {
         ModelTrainerConfig {
             model_updates_per_batch: 100,
-            value_updates_per_batch: 100,
+            value_updates_per_batch: 2000,
             replay_capacity: 200_000,
             max_staleness: 10,
         }
