@@ -144,6 +144,7 @@ segment_len = 100
 
 [model_trainer]
 model_updates_per_batch = 20
+value_updates_per_batch = 100
 
 [algorithm.model]
 hidden = [32, 32]
@@ -176,6 +177,7 @@ min_size = 1000
 learner = "learner:50051"
 replay = "replay:50052"
 min_updates_per_batch = 20
+value_steps_per_update = 5
 publish_every = 20
 min_replay_steps = 1000
 checkpoint_dir = "/var/lib/mscv/model-trainer"

@@ -64,6 +64,7 @@ segment_len = 100
 
 [model_trainer]
 model_updates_per_batch = 20
+value_updates_per_batch = 100
 replay_capacity = 20000
 
 [algorithm.model]

@@ -64,6 +64,10 @@ pub struct IterationStats {
     pub var_ratio: f64,
     /// How well V_psi predicted this batch's discounted returns (see `GradientEstimate`).
     pub value_explained_variance: f64,
+    /// Normalized state and reward error of imagined step j = 1..=k_max against the real
+    /// trajectory (see `mscv::ModelStepError`; empty for TRPO).
+    pub model_state_nmse: Vec<f64>,
+    pub model_reward_nmse: Vec<f64>,
     pub adv_mean: f64,
     pub adv_std: f64,
     /// |g| = |G1 + G2|.
@@ -118,6 +122,15 @@ impl IterationStats {
         for (i, (c, r)) in self.cov.iter().zip(&self.corr).enumerate() {
             m.push((format!("mscv/cov_k{}", i + 1), *c));
             m.push((format!("mscv/corr_k{}", i + 1), *r));
+        }
+        for (j, (s, r)) in self
+            .model_state_nmse
+            .iter()
+            .zip(&self.model_reward_nmse)
+            .enumerate()
+        {
+            m.push((format!("model/state_nmse_j{}", j + 1), *s));
+            m.push((format!("model/reward_nmse_j{}", j + 1), *r));
         }
         let t = &self.timings;
         for (name, v) in [
@@ -322,6 +335,8 @@ impl Learner {
             corr: est.selection.corr,
             var_ratio: est.var_ratio,
             value_explained_variance: est.value_explained_variance,
+            model_state_nmse: est.model_error.iter().map(|e| e.state_nmse).collect(),
+            model_reward_nmse: est.model_error.iter().map(|e| e.reward_nmse).collect(),
             adv_mean,
             adv_std: mscv::variance(a).sqrt(),
             grad_norm: est.g.iter().map(|x| x * x).sum::<f64>().sqrt(),

@@ -219,6 +219,9 @@ pub(crate) struct Rollout {
     steps: Vec<StepCache>,
     /// norm_m's derivative at s'_{t+j}, j = 0..=k.
     model_norm: Vec<Option<Tensor>>,
+    /// s'_{t+j+1} in the model's normalized units, `[R, n]` each: what the model error
+    /// along the real trajectory is measured on.
+    states_n: Vec<Tensor>,
 }
 
 /// Everything frozen that an imagined rollout needs, built once per iteration so that the
@@ -344,6 +347,7 @@ impl Imagination {
             values: Vec::with_capacity(k),
             steps: Vec::with_capacity(k),
             model_norm: vec![sn_d.clone()],
+            states_n: Vec::with_capacity(k),
         };
         for j in 0..k {
             let start = Instant::now();
@@ -397,6 +401,7 @@ impl Imagination {
                 });
                 out.model_norm.push(sn_next_d.clone());
             }
+            out.states_n.push(sn_next.clone());
             s = s_next;
             sn = sn_next;
             sn_d = sn_next_d;
@@ -523,6 +528,70 @@ pub fn select_k(a_hat: &[&[f64]], a_bar: &[Vec<f64>], fixed: Option<usize>) -> K
     KSelection { k, eta, cov, corr }
 }
 
+/// How far the embedding drifts from the real trajectory it embeds, per imagined step: the
+/// model's multi-step error on the fresh batch, with the policy's own feedback.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelStepError {
+    /// Mean over t and state dimensions of (s'_{t+j} - s_{t+j})^2 in the model's normalized
+    /// units (1 = an error as large as the spread of the states), for j = this step + 1.
+    pub state_nmse: f64,
+    /// Mean of (r'_{t+j-1} - r_{t+j-1})^2 over Var(r): 1 = no better than the mean reward.
+    pub reward_nmse: f64,
+}
+
+impl Rollout {
+    /// The error of each imagined step against the real trajectory, where the embedding
+    /// reproduces it exactly under an exact model: recorded noise (`draws == 1`) for every
+    /// step, fresh noise only for the first, whose action is the real one. Steps past the
+    /// end of t's trajectory are left out.
+    fn model_error(
+        &self,
+        p: &Prepared,
+        norm: &FrozenNorm,
+        draws: usize,
+    ) -> Result<Vec<ModelStepError>> {
+        let n = p.obs_n.dim(1)?;
+        let real = to_host(&norm.normalize(&p.obs)?.flatten_all()?)?;
+        let r_mean = p.rewards.iter().map(|&r| r as f64).sum::<f64>() / p.len.max(1) as f64;
+        let r_var = p
+            .rewards
+            .iter()
+            .map(|&r| (r as f64 - r_mean).powi(2))
+            .sum::<f64>()
+            / p.len.max(1) as f64;
+        let steps = if draws == 1 { self.states_n.len() } else { 1 };
+        let mut out = Vec::with_capacity(steps);
+        for j in 0..steps {
+            let imagined = to_host(&self.states_n[j].flatten_all()?)?;
+            let rewards = to_host(&self.rewards[j])?;
+            let (mut se, mut ns, mut re, mut nr) = (0.0, 0usize, 0.0, 0usize);
+            for t in 0..p.len {
+                // r'_{t+j} is the (j+1)-th imagined reward; r_{t+j} is real while j < steps_left
+                if j < p.steps_left[t] {
+                    re += (rewards[t] - p.rewards[t + j] as f64).powi(2);
+                    nr += 1;
+                }
+                // s'_{t+j+1} against s_{t+j+1}, stored while j + 1 < steps_left
+                if j + 1 < p.steps_left[t] {
+                    let a = &imagined[t * n..(t + 1) * n];
+                    let b = &real[(t + j + 1) * n..(t + j + 2) * n];
+                    se += a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+                    ns += n;
+                }
+            }
+            out.push(ModelStepError {
+                state_nmse: if ns > 0 { se / ns as f64 } else { f64::NAN },
+                reward_nmse: if nr > 0 {
+                    re / nr as f64 / r_var.max(1e-300)
+                } else {
+                    f64::NAN
+                },
+            });
+        }
+        Ok(out)
+    }
+}
+
 /// Wall time of the estimator's phases, seconds.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct EstimatorTimings {
@@ -629,6 +698,9 @@ pub struct GradientEstimate {
     /// 1 - Var(R - V) / Var(R) over the batch, R the discounted return to the end of each
     /// trajectory (bootstrapped with V where it was cut, not terminated).
     pub value_explained_variance: f64,
+    /// The model's error along the batch's real trajectories, per imagined step (empty for
+    /// TRPO; only the first step with fresh noise).
+    pub model_error: Vec<ModelStepError>,
     /// L(theta_old).
     pub surrogate_old: f64,
     pub timings: EstimatorTimings,
@@ -692,6 +764,7 @@ pub fn estimate(
 
     // steps 2-3: embedding, Q-bar^(k), dynamic k
     let mut rollout = None;
+    let mut model_error = Vec::new();
     let (imagination, selection, a_bar) = match cv {
         ControlVariate::Model(model) => {
             let im = Imagination::new(&p, policy, model, value, cfg, rng)?;
@@ -715,6 +788,7 @@ pub fn estimate(
                 sel.eta = 0.0;
             }
             tm.selection = start.elapsed().as_secs_f64();
+            model_error = ro.model_error(&p, &im.model.obs, im.draws)?;
             rollout = Some(ro);
             (Some(im), sel, a_bar)
         }
@@ -838,6 +912,7 @@ pub fn estimate(
             a_bar: a_bar_k,
             var_ratio,
             value_explained_variance,
+            model_error,
             surrogate_old,
             timings: tm,
         },

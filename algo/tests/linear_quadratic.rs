@@ -482,3 +482,57 @@ fn the_learner_improves_the_expected_return_with_either_algorithm() {
         );
     }
 }
+
+#[test]
+fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
+    // deterministic dynamics: with recorded noise the exact model's embedding is the trajectory
+    let lq = problem(0.0);
+    let exact = linear_model(lq.a, lq.b, lq.p, lq.q, 0.0);
+    let wrong = linear_model(
+        [
+            [lq.a[0][0] + 0.15, lq.a[0][1] - 0.1],
+            [lq.a[1][0] + 0.1, lq.a[1][1] + 0.05],
+        ],
+        [
+            [lq.b[0][0] * 1.3, 0.2],
+            [lq.b[1][0] - 0.1, lq.b[1][1] * 0.7],
+        ],
+        [lq.p[0] * 1.5, lq.p[1] * 0.6],
+        [lq.q[0] * 0.5, lq.q[1] * 2.0],
+        0.3,
+    );
+    let cfg = config(3);
+    let (policy, value) = setup(&cfg);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let batch = simulate(&lq, 8, &mut rng);
+    let errors = |model| {
+        let (e, _) = mscv::estimate(
+            &cfg,
+            &policy,
+            &batch,
+            ControlVariate::Model(model),
+            &value,
+            &mut rng.clone(),
+            false,
+        )
+        .unwrap();
+        e.model_error
+    };
+    let (good, bad) = (errors(&exact), errors(&wrong));
+    assert_eq!(good.len(), 3);
+    assert_eq!(bad.len(), 3);
+    for (j, (g, b)) in good.iter().zip(&bad).enumerate() {
+        assert!(
+            g.state_nmse < 1e-8 && g.reward_nmse < 1e-8,
+            "exact model, step {}: {g:?}",
+            j + 1
+        );
+        assert!(
+            b.state_nmse > 1e-3 && b.reward_nmse > 1e-3,
+            "wrong model, step {}: {b:?}",
+            j + 1
+        );
+    }
+    // errors compound along the embedding
+    assert!(bad[2].state_nmse > bad[0].state_nmse, "{bad:?}");
+}

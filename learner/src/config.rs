@@ -67,7 +67,9 @@ pub struct ModelTrainerConfig {
     /// per ~200 steps, so at gamma 0.995 V needs thousands of steps per batch to keep up with
     /// the policy: with 100, V explained none of Hopper's batch returns (explained variance
     /// -0.1) and MSCV stalled below 400; with 2000 it explains ~0.75, about as much as TRPO's
-    /// on-policy fit (results/issue3).
+    /// on-policy fit (results/issue3). With `--actors N` the model trainer runs
+    /// `value_updates_per_batch / model_updates_per_batch` value steps per model step (its
+    /// `value_steps_per_update`), so a batch gets the same budget.
     pub value_updates_per_batch: usize,
     /// Replay capacity in steps (FIFO): the off-policy data the model and value see.
     pub replay_capacity: usize,

@@ -68,7 +68,12 @@ impl IterationRow<'_> {
         ];
         row.extend(self.stats.metrics());
         for k in 1..=self.k_max {
-            for name in [format!("mscv/cov_k{k}"), format!("mscv/corr_k{k}")] {
+            for name in [
+                format!("mscv/cov_k{k}"),
+                format!("mscv/corr_k{k}"),
+                format!("model/state_nmse_j{k}"),
+                format!("model/reward_nmse_j{k}"),
+            ] {
                 if !row.iter().any(|(n, _)| *n == name) {
                     row.push((name, f64::NAN));
                 }

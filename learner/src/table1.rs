@@ -126,6 +126,9 @@ pub struct Outcome {
     pub median_k: Option<f64>,
     pub median_corr: Option<f64>,
     pub median_var_ratio: Option<f64>,
+    /// Median normalized state error of the embedding after 1 and after 2 imagined steps
+    /// (`model/state_nmse_j1`, `_j2`), where the run logged them.
+    pub median_model_error: [Option<f64>; 2],
 }
 
 fn median(mut v: Vec<f64>) -> Option<f64> {
@@ -161,6 +164,8 @@ pub fn outcome(csv: &Path, threshold: f64) -> Result<Outcome> {
     let mut o = Outcome::default();
     let mut elapsed = 0.0;
     let (mut ks, mut corrs, mut vars) = (vec![], vec![], vec![]);
+    let err_cols = [col("model/state_nmse_j1"), col("model/state_nmse_j2")];
+    let mut errs = [vec![], vec![]];
     for row in &rows {
         let Some(it) = get(row, step) else { continue };
         let it = it as u64;
@@ -190,10 +195,14 @@ pub fn outcome(csv: &Path, threshold: f64) -> Result<Outcome> {
         if let Some(v) = get(row, var) {
             vars.push(v);
         }
+        for (e, c) in errs.iter_mut().zip(err_cols) {
+            e.extend(get(row, c));
+        }
     }
     o.median_k = median(ks);
     o.median_corr = median(corrs);
     o.median_var_ratio = median(vars);
+    o.median_model_error = errs.map(median);
     Ok(o)
 }
 
@@ -269,14 +278,16 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
     writeln!(
         diag,
         "\n## Diagnostics per run\n\nMedians over a run's iterations of the chosen k, \
-         corr(A^, A-bar) at that k, and Var(A^ - eta A-bar)/Var(A^) (MSCV only; below 1 \
-         means the control variate reduced variance).\n"
+         corr(A^, A-bar) at that k, Var(A^ - eta A-bar)/Var(A^) (MSCV only; below 1 \
+         means the control variate reduced variance), and the model's error along the \
+         batch's real trajectories after 1 and 2 imagined steps (mean squared state error in \
+         the model's normalized units; 1 = as large as the spread of the states).\n"
     )?;
     writeln!(
         diag,
-        "| run | iterations | batch | eval | best return | median k | median corr | median var ratio |"
+        "| run | iterations | batch | eval | best return | median k | median corr | median var ratio | model error j=1 / j=2 |"
     )?;
-    writeln!(diag, "|---|---|---|---|---|---|---|---|")?;
+    writeln!(diag, "|---|---|---|---|---|---|---|---|---|")?;
 
     let mut tasks: Vec<Task> = Vec::new();
     for k in keys {
@@ -385,7 +396,7 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
                 };
                 writeln!(
                     diag,
-                    "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                    "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                     k.name(),
                     o.iterations,
                     o.batch_reached.map_or("-".into(), |i| i.to_string()),
@@ -394,6 +405,10 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
                     mscv(o.median_k, 1),
                     mscv(o.median_corr, 2),
                     mscv(o.median_var_ratio, 2),
+                    match o.median_model_error {
+                        [None, None] => "-".into(),
+                        [a, b] => format!("{} / {}", fmt_opt(a, 3), fmt_opt(b, 3)),
+                    },
                 )?;
             }
             if let Some(s) = spread(outcomes.iter().map(|(_, o)| &o.curve)) {
@@ -454,7 +469,7 @@ mod tests {
         std::fs::create_dir_all(dir).unwrap();
         let p = dir.join("metrics.csv");
         let mut s = String::from(
-            "step,charts/episode_return,charts/eval_return,time/iteration_s,mscv/k,mscv/corr_k1,mscv/corr_k2,mscv/var_ratio\n",
+            "step,charts/episode_return,charts/eval_return,time/iteration_s,mscv/k,mscv/corr_k1,mscv/corr_k2,mscv/var_ratio,model/state_nmse_j1,model/state_nmse_j2\n",
         );
         for (i, r, e) in rows {
             let e = if e.is_nan() {
@@ -462,7 +477,10 @@ mod tests {
             } else {
                 e.to_string()
             };
-            s.push_str(&format!("{i},{r},{e},2.0,2,0.1,0.5,0.8\n"));
+            s.push_str(&format!(
+                "{i},{r},{e},2.0,2,0.1,0.5,0.8,{},0.2\n",
+                0.01 * *i as f64
+            ));
         }
         std::fs::write(&p, s).unwrap();
         p
@@ -488,6 +506,8 @@ mod tests {
         assert_eq!(o.best_return, Some(99.0));
         assert_eq!(o.median_k, Some(2.0));
         assert_eq!(o.median_corr, Some(0.5));
+        let [e1, e2] = o.median_model_error.map(Option::unwrap);
+        assert!((e1 - 0.025).abs() < 1e-12 && e2 == 0.2, "{e1} {e2}");
         assert!(o.complete(100, true));
         let not_yet = outcome(&p, 100.0).unwrap();
         assert_eq!(not_yet.batch_reached, None);

@@ -44,6 +44,12 @@ pub struct Config {
     /// Fit the off-policy value function (ALGORITHM.md, "Value function"). MSCV needs it; with
     /// `false` only the model is trained and snapshots carry empty `value` bytes.
     pub train_value: bool,
+    /// Value steps per model update, each on its own minibatch of `algorithm.value.minibatch`
+    /// transitions (one sampling call brings all of them). TD(0) against a Polyak target needs
+    /// far more steps than the model: `learner --actors N` sets this to the in-process
+    /// trainer's `value_updates_per_batch / model_updates_per_batch` (2000 / 100), so that both
+    /// topologies fit V equally hard (results/issue3 shows what too few steps cost).
+    pub value_steps_per_update: u32,
     /// The update gate: updates needed after policy version v arrives before a snapshot counts
     /// as trained for batch v. A snapshot is published the moment the gate opens.
     pub min_updates_per_batch: u64,
@@ -80,6 +86,7 @@ impl Default for Config {
             act_dim: None,
             seed: 0,
             train_value: true,
+            value_steps_per_update: 20,
             min_updates_per_batch: 100,
             publish_every: 100,
             // one on-policy batch of the paper (section 6): pretraining sees a full batch of
@@ -246,6 +253,7 @@ impl Config {
         let positive = [
             ("publish_every", self.publish_every),
             ("prefetch", self.prefetch as u64),
+            ("value_steps_per_update", self.value_steps_per_update as u64),
             ("retain_snapshots", self.retain_snapshots as u64),
         ];
         for (field, value) in positive {
@@ -263,6 +271,10 @@ impl Config {
             ("algorithm.model.window", model.window),
             ("algorithm.model.minibatch", model.minibatch),
             ("algorithm.value.minibatch", value.minibatch),
+            (
+                "value_steps_per_update",
+                value.minibatch * self.value_steps_per_update as usize,
+            ),
         ] {
             if v > u32::MAX as usize {
                 return Err(Error::config(field, "too large"));
@@ -318,6 +330,9 @@ pub struct Args {
     /// Fit the off-policy value function: true or false.
     #[arg(long, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub train_value: Option<bool>,
+    /// Value steps per model update, each on its own minibatch.
+    #[arg(long)]
+    pub value_steps_per_update: Option<u32>,
     /// Updates after a new policy before a snapshot counts as trained for its batch.
     #[arg(long)]
     pub min_updates_per_batch: Option<u64>,
@@ -360,6 +375,7 @@ impl Args {
             seed => c.seed,
             env => c.env,
             train_value => c.train_value,
+            value_steps_per_update => c.value_steps_per_update,
             min_updates_per_batch => c.min_updates_per_batch,
             publish_every => c.publish_every,
             min_replay_steps => c.min_replay_steps,

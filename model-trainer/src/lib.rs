@@ -156,8 +156,10 @@ pub async fn run(
             if c.train_value {
                 fetchers.spawn(sources::prefetch(
                     client,
+                    // one call for all of an update's value minibatches
                     Kind::Transitions {
-                        count: c.algorithm.value.minibatch as u32,
+                        count: (c.algorithm.value.minibatch * c.value_steps_per_update as usize)
+                            as u32,
                     },
                     Seeds::new(c.seed, 2),
                     expected,

@@ -3,8 +3,8 @@
 //! the async runtime; its only waits are for the next prefetched batch, a policy, or stop.
 //!
 //! One *update* is one Adam step of the model on a window batch, followed (when the value is
-//! trained) by one step of the value on a transition batch with importance weights of the newest
-//! policy. Updates are counted by the model trainer's `updates`, which checkpoints carry, so a
+//! trained) by `value_steps_per_update` steps of the value, each on its own minibatch of
+//! transitions, with importance weights of the newest policy. Updates are counted by the model trainer's `updates`, which checkpoints carry, so a
 //! resumed trainer continues the count.
 //!
 //! Pretraining (Algorithm 1: "initialize f to pretrained model") is the first
@@ -123,6 +123,8 @@ pub(crate) struct Trainer {
     obs_dim: usize,
     act_dim: usize,
     w_max: f64,
+    /// Transitions per value step: a sampled batch holds `value_steps_per_update` of them.
+    value_minibatch: usize,
     pretrain_steps: u64,
     publish_every: u64,
     checkpoint_every: u64,
@@ -270,6 +272,7 @@ impl Trainer {
             obs_dim,
             act_dim,
             w_max: config.algorithm.value.w_max,
+            value_minibatch: config.algorithm.value.minibatch,
             pretrain_steps,
             publish_every: config.publish_every,
             checkpoint_every: config.checkpoint_every,
@@ -392,22 +395,24 @@ impl Trainer {
             Err(e) => return Err(e.into()),
         }
         if let (Some(vt), Some(t), Some(p)) = (&mut self.value, transitions, &mut self.policy) {
-            let w = mean_weight(&mut p.inference, t, self.w_max);
-            match vt.train_step(t, &p.policy) {
-                Ok(s) => {
-                    let i = &mut self.interval;
-                    i.value_steps += 1;
-                    i.value_loss += s.loss;
-                    self.since_publish.value.add(s.loss);
-                    i.mean_weight += w;
-                    i.ess_fraction += s.effective_sample_size / t.count().max(1) as f64;
-                    i.truncated += s.truncated_fraction;
+            for part in t.chunks(self.value_minibatch) {
+                let w = mean_weight(&mut p.inference, &part, self.w_max);
+                match vt.train_step(&part, &p.policy) {
+                    Ok(s) => {
+                        let i = &mut self.interval;
+                        i.value_steps += 1;
+                        i.value_loss += s.loss;
+                        self.since_publish.value.add(s.loss);
+                        i.mean_weight += w;
+                        i.ess_fraction += s.effective_sample_size / part.count().max(1) as f64;
+                        i.truncated += s.truncated_fraction;
+                    }
+                    Err(AlgoError::NonFinite { what }) => {
+                        warn!(what, "value update refused");
+                        self.interval.refused += 1;
+                    }
+                    Err(e) => return Err(e.into()),
                 }
-                Err(AlgoError::NonFinite { what }) => {
-                    warn!(what, "value update refused");
-                    self.interval.refused += 1;
-                }
-                Err(e) => return Err(e.into()),
             }
         }
         Ok(())

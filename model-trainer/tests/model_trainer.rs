@@ -396,6 +396,18 @@ async fn restarting_resumes_from_its_checkpoint() {
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("state.json")).unwrap()).unwrap();
     let last1 = run1.last().unwrap();
+    // every model update came with value_steps_per_update value steps (the first ones may
+    // precede the first policy, which the value fit needs for its importance weights)
+    let saved = mscv_model_trainer::checkpoint::CheckpointDir::open(&dir)
+        .unwrap()
+        .load(&config.algorithm, DType::F32)
+        .unwrap();
+    let (model_steps, value_steps) = (saved.model.unwrap().updates, saved.value.unwrap().updates);
+    let per = config.value_steps_per_update as u64;
+    assert!(
+        value_steps <= model_steps * per && value_steps + 10 * per >= model_steps * per,
+        "{value_steps} value steps for {model_steps} model updates at {per} per update"
+    );
     assert!(state["snapshot_version"].as_u64().unwrap() >= last1.version);
 
     // second run: resumes, publishes the resumed model at once (a fresh start would first

@@ -429,11 +429,65 @@ impl TransitionBatch {
     pub fn count(&self) -> usize {
         self.rewards.len()
     }
+
+    /// The batch cut into consecutive batches of `size` transitions (the last one may be
+    /// shorter): one sampled batch serving several minibatch steps.
+    pub fn chunks(&self, size: usize) -> impl Iterator<Item = TransitionBatch> + '_ {
+        let size = size.max(1);
+        let (n, m) = (self.obs_dim, self.act_dim);
+        (0..self.count()).step_by(size).map(move |a| {
+            let b = (a + size).min(self.count());
+            TransitionBatch {
+                obs_dim: n,
+                act_dim: m,
+                obs: self.obs[a * n..b * n].to_vec(),
+                actions: self.actions[a * m..b * m].to_vec(),
+                rewards: self.rewards[a..b].to_vec(),
+                next_obs: self.next_obs[a * n..b * n].to_vec(),
+                terminated: self.terminated[a..b].to_vec(),
+                logp: self.logp[a..b].to_vec(),
+                policy_version: self.policy_version[a..b].to_vec(),
+            }
+        })
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn transition_chunks_cover_the_batch_in_order() {
+        let (n, m, count) = (2, 1, 7);
+        let t = TransitionBatch {
+            obs_dim: n,
+            act_dim: m,
+            obs: (0..count * n).map(|i| i as f32).collect(),
+            actions: (0..count * m).map(|i| -(i as f32)).collect(),
+            rewards: (0..count).map(|i| i as f32 * 10.0).collect(),
+            next_obs: (0..count * n).map(|i| i as f32 + 0.5).collect(),
+            terminated: (0..count).map(|i| i % 3 == 0).collect(),
+            logp: (0..count).map(|i| i as f32 * 0.1).collect(),
+            policy_version: (0..count as u64).collect(),
+        };
+        let parts: Vec<_> = t.chunks(3).collect();
+        assert_eq!(
+            parts.iter().map(|p| p.count()).collect::<Vec<_>>(),
+            [3, 3, 1]
+        );
+        let cat = |f: fn(&TransitionBatch) -> Vec<f32>| -> Vec<f32> {
+            parts.iter().flat_map(f).collect()
+        };
+        assert_eq!(cat(|p| p.obs.clone()), t.obs);
+        assert_eq!(cat(|p| p.actions.clone()), t.actions);
+        assert_eq!(cat(|p| p.rewards.clone()), t.rewards);
+        assert_eq!(cat(|p| p.next_obs.clone()), t.next_obs);
+        assert_eq!(cat(|p| p.logp.clone()), t.logp);
+        let flags: Vec<bool> = parts.iter().flat_map(|p| p.terminated.clone()).collect();
+        assert_eq!(flags, t.terminated);
+        assert_eq!(parts[2].policy_version, [6]);
+        assert!(parts.iter().all(|p| p.obs_dim == n && p.act_dim == m));
+    }
 
     fn segment(len: usize, flags: u32, version: u64) -> Segment {
         let (n, m) = (2, 1);
