@@ -146,9 +146,56 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), MetricsError> {
     Ok(())
 }
 
+/// Rewrites the part of a generated document between two marker lines: the text from `begin`
+/// through `end` in the file at `path` becomes `block` (which should carry both markers again,
+/// so that the next run finds them), and the hand-written rest of the file stays. A file
+/// without the markers gets `block` appended; a missing file starts as `template`. Benchmarks
+/// use it to refresh their section of a doc in place. Written atomically.
+pub fn replace_marked_block(
+    path: &Path,
+    begin: &str,
+    end: &str,
+    block: &str,
+    template: &str,
+) -> Result<(), MetricsError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => template.to_string(),
+        Err(e) => return Err(io_err(path)(e)),
+    };
+    let text = match (text.find(begin), text.find(end)) {
+        (Some(b), Some(e)) if b < e => {
+            format!("{}{block}{}", &text[..b], &text[e + end.len()..])
+        }
+        _ => format!("{}\n{block}\n", text.trim_end()),
+    };
+    write_atomic(path, text.as_bytes())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_marked_block_is_replaced_in_place_and_the_rest_kept() {
+        let d = tempdir("marked");
+        let p = d.join("doc.md");
+        let (b, e) = ("<!-- x:begin -->", "<!-- x:end -->");
+        let block = |n: u32| format!("{b}\nrun {n}\n{e}");
+        replace_marked_block(&p, b, e, &block(1), "# Doc\n").unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            format!("# Doc\n{}\n", block(1))
+        );
+        let with_tail = format!("# Doc\nintro\n{}\nhand-written tail\n", block(1));
+        std::fs::write(&p, &with_tail).unwrap();
+        replace_marked_block(&p, b, e, &block(2), "unused").unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            format!("# Doc\nintro\n{}\nhand-written tail\n", block(2))
+        );
+        let _ = std::fs::remove_dir_all(&d);
+    }
 
     fn tempdir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("mscv-metrics-{name}-{}", std::process::id()));

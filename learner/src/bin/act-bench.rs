@@ -370,19 +370,6 @@ fn mode(deterministic: bool) -> &'static str {
     }
 }
 
-fn write_report(path: &str, block: &str) -> Result<(), Error> {
-    let text = std::fs::read_to_string(path)
-        .unwrap_or_else(|_| format!("# Act benchmark\n\n{BEGIN}\n{END}\n"));
-    let text = match (text.find(BEGIN), text.find(END)) {
-        (Some(b), Some(e)) if b < e => {
-            format!("{}{block}{}", &text[..b], &text[e + END.len()..])
-        }
-        _ => format!("{}\n{block}\n", text.trim_end()),
-    };
-    std::fs::write(path, text)?;
-    Ok(())
-}
-
 fn main() -> Result<(), Error> {
     let args = Args::parse();
     if args.role == Role::Server {
@@ -552,7 +539,13 @@ fn main() -> Result<(), Error> {
         );
     }
     let _ = write!(s, "{END}");
-    write_report(&args.out, &s)?;
+    mscv_metrics::replace_marked_block(
+        std::path::Path::new(&args.out),
+        BEGIN,
+        END,
+        &s,
+        "# Act benchmark\n",
+    )?;
     println!("wrote {}", args.out);
     Ok(())
 }

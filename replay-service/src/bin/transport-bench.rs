@@ -870,19 +870,6 @@ How fast trajectory segments move from an actor to replay. Sizes are Hopper's: 1
 segments, obs 11, act 3.\n\n\
 <!-- transport-bench:begin -->\n<!-- transport-bench:end -->\n";
 
-/// Replaces the text between the markers (creating the file from the template if needed).
-fn write_report(path: &str, block: &str) -> Result<(), Error> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|_| TEMPLATE.to_string());
-    let text = match (text.find(BEGIN), text.find(END)) {
-        (Some(b), Some(e)) if b < e => {
-            format!("{}{block}{}", &text[..b], &text[e + END.len()..])
-        }
-        _ => format!("{}\n{block}\n", text.trim_end()),
-    };
-    std::fs::write(path, text)?;
-    Ok(())
-}
-
 fn main() -> Result<(), Error> {
     set_log_level(LogLevel::Error);
     let mut args = Args::parse();
@@ -973,7 +960,13 @@ fn main() -> Result<(), Error> {
         shm_latency: shm_lat,
         grpc_latency,
     };
-    write_report(&args.out, &report(&args, &machine, &cpu, &results))?;
+    mscv_metrics::replace_marked_block(
+        std::path::Path::new(&args.out),
+        BEGIN,
+        END,
+        &report(&args, &machine, &cpu, &results),
+        TEMPLATE,
+    )?;
     let out =
         std::fs::canonicalize(&args.out).map_or(args.out.clone(), |p| p.display().to_string());
     println!("wrote {out}");
