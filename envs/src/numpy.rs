@@ -11,8 +11,51 @@
 //! - `np.linalg.norm(x)` of a vector is `sqrt(x.dot(x))`, and `dot` is BLAS `ddot`. numpy's
 //!   bundled OpenBLAS runs vectors shorter than its SIMD block (16) through a scalar tail loop
 //!   that its compiler contracts into fused multiply-adds: `dot = fma(x[i], x[i], dot)` from
-//!   `0.0`. This held bit for bit on every 2- and 3-vector tried; a BLAS built without FMA would
-//!   round differently, which the parity tests would catch.
+//!   `0.0`. That is the default here ([`NormRounding::Fused`]). It is not a property of numpy
+//!   alone: OpenBLAS picks its kernel for the CPU it runs on, and on other machines the same
+//!   numpy wheel rounds each square before adding it ([`NormRounding::Unfused`]). Only the last
+//!   bit of a norm differs, but parity is bit for bit, so the recorder probes which of the two
+//!   the local numpy does and the parity tests set the same with [`set_norm_rounding`].
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+/// How the dot product inside `np.linalg.norm` of a short vector rounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NormRounding {
+    /// `dot = fma(x[i], x[i], dot)`: one rounding per element.
+    Fused,
+    /// `dot = dot + x[i] * x[i]`: the square is rounded, then the sum.
+    Unfused,
+}
+
+impl std::str::FromStr for NormRounding {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fused" => Ok(NormRounding::Fused),
+            "unfused" => Ok(NormRounding::Unfused),
+            other => Err(format!(
+                "unknown norm rounding {other:?} (expected \"fused\" or \"unfused\")"
+            )),
+        }
+    }
+}
+
+static NORM_ROUNDING: AtomicU8 = AtomicU8::new(0);
+
+/// Sets how [`norm`] rounds, for the whole process: to mirror the numpy a reference trace was
+/// recorded with. Training does not care (the two differ in the last bit).
+pub fn set_norm_rounding(r: NormRounding) {
+    NORM_ROUNDING.store(r as u8, Ordering::Relaxed);
+}
+
+/// How [`norm`] rounds now; [`NormRounding::Fused`] unless set.
+pub fn norm_rounding() -> NormRounding {
+    match NORM_ROUNDING.load(Ordering::Relaxed) {
+        0 => NormRounding::Fused,
+        _ => NormRounding::Unfused,
+    }
+}
 
 /// `np.sum(f(a))` for a contiguous float64 array `a`, with `f` applied elementwise first (as
 /// `np.square` or `np.clip` make a new array before the sum).
@@ -63,10 +106,24 @@ pub fn sum_of_squares(a: &[f64]) -> f64 {
 
 /// `np.linalg.norm(a)` for a short float64 vector (fewer than 16 elements), see the module doc.
 pub fn norm(a: &[f64]) -> f64 {
+    norm_with(a, norm_rounding())
+}
+
+/// [`norm`] with the rounding given.
+pub fn norm_with(a: &[f64], rounding: NormRounding) -> f64 {
     debug_assert!(a.len() < 16, "only the scalar ddot path is mirrored");
     let mut dot = 0.0f64;
-    for &x in a {
-        dot = x.mul_add(x, dot);
+    match rounding {
+        NormRounding::Fused => {
+            for &x in a {
+                dot = x.mul_add(x, dot);
+            }
+        }
+        NormRounding::Unfused => {
+            for &x in a {
+                dot += x * x;
+            }
+        }
     }
     dot.sqrt()
 }
@@ -132,12 +189,33 @@ mod tests {
     }
 
     #[test]
-    fn norm_accumulates_with_fused_multiply_adds() {
+    fn norm_rounds_fused_by_default_or_unfused_when_asked() {
         let a = [0.1, 0.7, -0.3];
-        let expected = (-0.3f64)
+        let fused = (-0.3f64)
             .mul_add(-0.3, 0.7f64.mul_add(0.7, 0.1 * 0.1))
             .sqrt();
-        assert_eq!(norm(&a).to_bits(), expected.to_bits());
+        let unfused = (0.1f64 * 0.1 + 0.7 * 0.7 + (-0.3) * (-0.3)).sqrt();
+        // nothing in this test binary sets the mode
+        assert_eq!(norm_rounding(), NormRounding::Fused);
+        assert_eq!(norm(&a).to_bits(), fused.to_bits());
+        assert_eq!(
+            norm_with(&a, NormRounding::Fused).to_bits(),
+            fused.to_bits()
+        );
+        assert_eq!(
+            norm_with(&a, NormRounding::Unfused).to_bits(),
+            unfused.to_bits()
+        );
+        // vectors where the two differ exist, or the mode would not matter
+        let differ = (0..1000).any(|i| {
+            let v = [(i as f64 * 0.37).sin(), (i as f64 * 0.91).cos()];
+            let f = v[1].mul_add(v[1], v[0] * v[0]);
+            let u = v[0] * v[0] + v[1] * v[1];
+            f.to_bits() != u.to_bits()
+        });
+        assert!(differ);
+        assert_eq!("unfused".parse(), Ok(NormRounding::Unfused));
+        assert!("other".parse::<NormRounding>().is_err());
         assert_eq!(norm(&[3.0, 4.0]), 5.0);
     }
 

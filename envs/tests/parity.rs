@@ -11,6 +11,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
+use mscv_envs::numpy::{NormRounding, set_norm_rounding};
 use mscv_envs::{EnvBuilder, EnvError, EnvId};
 use serde::Deserialize;
 
@@ -130,6 +131,16 @@ fn replay(case: &str) -> Coverage {
             "{case}.json was recorded with another {package}: rerun scripts/setup.sh"
         );
     }
+    // how the recording machine's numpy rounded np.linalg.norm (its BLAS kernel depends on the
+    // CPU); traces from before the probe existed were all recorded with the fused kernel
+    let rounding = trace
+        .versions
+        .get("numpy_norm")
+        .map_or(Ok(NormRounding::Fused), |s| s.parse())
+        .unwrap_or_else(|e| {
+            panic!("{case}.json: {e}: this numpy rounds np.linalg.norm in a way not mirrored")
+        });
+    set_norm_rounding(rounding);
     let id: EnvId = trace.env_id.parse().expect("trace of a known task");
     let mut env = EnvBuilder::new(id)
         .max_episode_steps(trace.max_episode_steps)

@@ -6,7 +6,7 @@ versions `scripts/setup.sh` installs) through a few episodes and writes, per cas
 `<case>.json` into `--out DIR`:
 
     {"format": 1, "case": ..., "env_id": "Hopper-v5", "max_episode_steps": 1000,
-     "versions": {"gymnasium": ..., "mujoco": ..., "numpy": ...},
+     "versions": {"gymnasium": ..., "mujoco": ..., "numpy": ..., "numpy_norm": "fused"},
      "episodes": [{"seed": 3, "action_scale": 1.5,
                    "reset": {"qpos": [...], "qvel": [...], "obs": [...]},
                    "actions": [[...], ...], "obs": [[...], ...], "reward": [...],
@@ -21,11 +21,17 @@ episode runs until Gymnasium reports terminated or truncated, as a training loop
 It also writes `resets.json`: for every task, the qpos and qvel of `RESETS` consecutive resets
 (the first seeded), so the Rust side can check its reset noise against Gymnasium's samples.
 
+`numpy_norm` says how this machine's numpy rounds `np.linalg.norm` of a short vector, which the
+Reacher, Swimmer and Ant rewards and infos use: OpenBLAS picks its `ddot` kernel for the CPU, and
+some kernels fuse each multiply into the add ("fused") while others round the square first
+("unfused"). The Rust side mirrors whichever the trace names.
+
 Floats are written with Python's `repr`, which round-trips exactly; the Rust side parses them with
 serde_json's `float_roundtrip`. Only the standard library, numpy and gymnasium are used.
 """
 
 import argparse
+import fractions
 import json
 import os
 import sys
@@ -120,6 +126,26 @@ def coincident_case():
     return (name, env_id, {"max_episode_steps": steps}, [(seed, scale)])
 
 
+def norm_rounding():
+    """How np.linalg.norm rounds here: "fused", "unfused", or "other" (neither mirrored)."""
+    rng = np.random.default_rng(0)
+    fused_ok = unfused_ok = True
+    for n in (2, 3) * 300:
+        v = rng.uniform(-1.0, 1.0, n)
+        got = float(np.linalg.norm(v))
+        fused = unfused = 0.0
+        for x in v.tolist():
+            # fma(x, x, fused): exact rational arithmetic, rounded once
+            fused = float(fractions.Fraction(x) * fractions.Fraction(x) + fractions.Fraction(fused))
+            unfused = unfused + x * x
+        fused_ok &= got == float(np.sqrt(fused))
+        unfused_ok &= got == float(np.sqrt(unfused))
+    return "fused" if fused_ok else "unfused" if unfused_ok else "other"
+
+
+NORM_ROUNDING = None
+
+
 def write_case(out, name, env_id, kwargs, episodes):
     env = gym.make(env_id, **kwargs)
     trace = {
@@ -131,6 +157,7 @@ def write_case(out, name, env_id, kwargs, episodes):
             "gymnasium": gym.__version__,
             "mujoco": mujoco.__version__,
             "numpy": np.__version__,
+            "numpy_norm": NORM_ROUNDING,
         },
         "episodes": [record_episode(env, seed, scale) for seed, scale in episodes],
     }
@@ -180,6 +207,9 @@ def main():
         )
     os.makedirs(args.out, exist_ok=True)
     start = time.time()
+    global NORM_ROUNDING
+    NORM_ROUNDING = norm_rounding()
+    print(f"record: np.linalg.norm rounds {NORM_ROUNDING} on this machine")
     for case in CASES + [coincident_case()]:
         write_case(args.out, *case)
     write_resets(args.out)
