@@ -233,33 +233,6 @@ fn decode_model(m: &v1::ModelSnapshot, n: usize, k: usize) -> Result<ModelInputs
     })
 }
 
-/// Removes the csv rows of iterations after `iteration`: a process killed between its metrics
-/// row and its checkpoint left rows that the resumed run writes again.
-fn drop_rows_after(path: &std::path::Path, iteration: u64) -> Result<(), Error> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let mut lines = text.lines();
-    let mut kept: Vec<&str> = lines.next().into_iter().collect();
-    let before = text.lines().count();
-    kept.extend(lines.filter(|l| {
-        l.split(',')
-            .next()
-            .and_then(|s| s.parse::<u64>().ok())
-            .is_some_and(|step| step <= iteration)
-    }));
-    if kept.len() < before {
-        warn!(
-            dropped = before - kept.len(),
-            iteration, "metrics rows after the checkpoint dropped"
-        );
-        let mut out = kept.join("\n");
-        out.push('\n');
-        mscv_metrics::write_atomic(path, out.as_bytes())?;
-    }
-    Ok(())
-}
-
 impl Core {
     fn open(cfg: TrainConfig, resume: bool) -> Result<Core, Error> {
         cfg.validate()?;
@@ -330,11 +303,11 @@ impl Core {
                 Err(e) => return Err(e.into()),
             }
         }
-        let append = resume && state.iteration > 0;
-        if append {
-            drop_rows_after(&run_dir.join("metrics.csv"), state.iteration)?;
-        }
-        let metrics = MetricsLog::create(&run_dir, append)?;
+        let metrics = if resume && state.iteration > 0 {
+            MetricsLog::resume(&run_dir, state.iteration)?
+        } else {
+            MetricsLog::create(&run_dir, false)?
+        };
         let unused_model = (algo == Algo::Trpo)
             .then(|| {
                 DynamicsModel::new(

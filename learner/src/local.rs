@@ -283,7 +283,11 @@ pub fn run(
             Err(e) => return Err(e.into()),
         }
     }
-    let mut metrics = mscv_metrics::MetricsLog::create(&run_dir, resume && state.iteration > 0)?;
+    let mut metrics = if resume && state.iteration > 0 {
+        mscv_metrics::MetricsLog::resume(&run_dir, state.iteration)?
+    } else {
+        mscv_metrics::MetricsLog::create(&run_dir, false)?
+    };
 
     let mut rcfg = ReplayConfig::new(n, m);
     rcfg.capacity_steps = cfg.model_trainer.replay_capacity;

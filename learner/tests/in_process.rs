@@ -99,6 +99,17 @@ fn a_resumed_run_continues_from_the_checkpoints_iteration() {
         vec!["1", "2", "3"],
         "the csv continues after a resume"
     );
+    // a run killed after logging iteration 4 but before checkpointing it: the resumed run
+    // logs 4 again, and the csv must hold it once
+    let csv = d.join("metrics.csv");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let last = text.lines().last().unwrap().to_string();
+    let orphan = last.replacen("3,", "4,", 1);
+    std::fs::write(&csv, format!("{text}{orphan}\n")).unwrap();
+    c.iterations = 4;
+    local::run(&c, true, &stop, false).unwrap();
+    let steps: Vec<String> = curve(&d).iter().map(|r| r[0].clone()).collect();
+    assert_eq!(steps, vec!["1", "2", "3", "4"], "each iteration once");
     std::fs::remove_dir_all(&d).unwrap();
 }
 

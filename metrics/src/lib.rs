@@ -74,6 +74,14 @@ impl MetricsLog {
         })
     }
 
+    /// Continues the run in `dir` from its checkpoint at `iteration`: rows of later steps (a
+    /// crashed run wrote them after its last checkpoint, and the resumed run logs those steps
+    /// again) are dropped first, so that every step appears once.
+    pub fn resume(dir: &Path, iteration: u64) -> Result<Self, MetricsError> {
+        drop_rows_after(&dir.join("metrics.csv"), iteration)?;
+        Self::create(dir, true)
+    }
+
     pub fn dir(&self) -> &Path {
         &self.dir
     }
@@ -110,6 +118,35 @@ impl MetricsLog {
         self.events.scalars(step as i64, metrics)?;
         Ok(())
     }
+}
+
+/// Keeps the header and the rows whose step is at most `iteration`; no file, nothing to do.
+fn drop_rows_after(path: &Path, iteration: u64) -> Result<(), MetricsError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io_err(path)(e)),
+    };
+    let mut lines = text.lines();
+    let mut kept: Vec<&str> = lines.next().into_iter().collect();
+    let before = text.lines().count();
+    kept.extend(lines.filter(|l| {
+        l.split(',')
+            .next()
+            .and_then(|s| s.parse::<u64>().ok())
+            .is_some_and(|step| step <= iteration)
+    }));
+    if kept.len() < before {
+        tracing::warn!(
+            dropped = before - kept.len(),
+            iteration,
+            "metrics rows after the checkpoint dropped"
+        );
+        let mut out = kept.join("\n");
+        out.push('\n');
+        write_atomic(path, out.as_bytes())?;
+    }
+    Ok(())
 }
 
 /// Reads a metrics csv back as (column names, rows); empty cells are NaN.
@@ -225,6 +262,15 @@ mod tests {
         drop(log);
         let (_, rows) = read_csv(&d.join("metrics.csv")).unwrap();
         assert_eq!(rows.len(), 3);
+        // resumed from a checkpoint at step 1: the row of step 2 is logged again, once
+        let mut log = MetricsLog::resume(&d, 1).unwrap();
+        log.log(2, &[("a", 7.0), ("b", 8.0)]).unwrap();
+        log.log(3, &[("a", 9.0), ("b", 10.0)]).unwrap();
+        drop(log);
+        let (_, rows) = read_csv(&d.join("metrics.csv")).unwrap();
+        let steps: Vec<f64> = rows.iter().map(|r| r[0]).collect();
+        assert_eq!(steps, [0.0, 1.0, 2.0, 3.0]);
+        assert_eq!(rows[2][1], 7.0);
         std::fs::remove_dir_all(&d).unwrap();
     }
 
