@@ -541,14 +541,14 @@ pub struct ModelStepError {
 
 impl Rollout {
     /// The error of each imagined step against the real trajectory, where the embedding
-    /// reproduces it exactly under an exact model: recorded noise (`draws == 1`) for every
-    /// step, fresh noise only for the first, whose action is the real one. Steps past the
-    /// end of t's trajectory are left out.
+    /// reproduces it exactly under an exact model: every step with recorded noise, only the
+    /// first with fresh noise (its action is the real one; later ones are not, by design).
+    /// Steps past the end of t's trajectory are left out.
     fn model_error(
         &self,
         p: &Prepared,
         norm: &FrozenNorm,
-        draws: usize,
+        noise: RolloutNoise,
     ) -> Result<Vec<ModelStepError>> {
         let n = p.obs_n.dim(1)?;
         let real = to_host(&norm.normalize(&p.obs)?.flatten_all()?)?;
@@ -559,7 +559,10 @@ impl Rollout {
             .map(|&r| (r as f64 - r_mean).powi(2))
             .sum::<f64>()
             / p.len.max(1) as f64;
-        let steps = if draws == 1 { self.states_n.len() } else { 1 };
+        let steps = match noise {
+            RolloutNoise::Recorded => self.states_n.len(),
+            RolloutNoise::Fresh => 1,
+        };
         let mut out = Vec::with_capacity(steps);
         for j in 0..steps {
             let imagined = to_host(&self.states_n[j].flatten_all()?)?;
@@ -788,7 +791,7 @@ pub fn estimate(
                 sel.eta = 0.0;
             }
             tm.selection = start.elapsed().as_secs_f64();
-            model_error = ro.model_error(&p, &im.model.obs, im.draws)?;
+            model_error = ro.model_error(&p, &im.model.obs, cfg.mscv.noise)?;
             rollout = Some(ro);
             (Some(im), sel, a_bar)
         }

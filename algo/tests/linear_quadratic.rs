@@ -302,12 +302,9 @@ fn fmt(v: &[f64]) -> String {
         .join(" ")
 }
 
-#[test]
-fn g1_plus_g2_is_unbiased_even_with_a_deliberately_wrong_model() {
-    let lq = problem(0.05);
-    let truth = true_gradient(&lq);
-    // wrong dynamics, wrong reward weights, a reward offset
-    let wrong = linear_model(
+/// Wrong dynamics, wrong reward weights and a reward offset.
+fn wrong_model(lq: &Lq) -> DynamicsModel {
+    linear_model(
         [
             [lq.a[0][0] + 0.15, lq.a[0][1] - 0.1],
             [lq.a[1][0] + 0.1, lq.a[1][1] + 0.05],
@@ -319,7 +316,14 @@ fn g1_plus_g2_is_unbiased_even_with_a_deliberately_wrong_model() {
         [lq.p[0] * 1.5, lq.p[1] * 0.6],
         [lq.q[0] * 0.5, lq.q[1] * 2.0],
         0.3,
-    );
+    )
+}
+
+#[test]
+fn g1_plus_g2_is_unbiased_even_with_a_deliberately_wrong_model() {
+    let lq = problem(0.05);
+    let truth = true_gradient(&lq);
+    let wrong = wrong_model(&lq);
     let exact = linear_model(lq.a, lq.b, lq.p, lq.q, 0.0);
     let batches = 2500;
     let episodes = 8;
@@ -488,19 +492,7 @@ fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
     // deterministic dynamics: with recorded noise the exact model's embedding is the trajectory
     let lq = problem(0.0);
     let exact = linear_model(lq.a, lq.b, lq.p, lq.q, 0.0);
-    let wrong = linear_model(
-        [
-            [lq.a[0][0] + 0.15, lq.a[0][1] - 0.1],
-            [lq.a[1][0] + 0.1, lq.a[1][1] + 0.05],
-        ],
-        [
-            [lq.b[0][0] * 1.3, 0.2],
-            [lq.b[1][0] - 0.1, lq.b[1][1] * 0.7],
-        ],
-        [lq.p[0] * 1.5, lq.p[1] * 0.6],
-        [lq.q[0] * 0.5, lq.q[1] * 2.0],
-        0.3,
-    );
+    let wrong = wrong_model(&lq);
     let cfg = config(3);
     let (policy, value) = setup(&cfg);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -535,4 +527,19 @@ fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
     }
     // errors compound along the embedding
     assert!(bad[2].state_nmse > bad[0].state_nmse, "{bad:?}");
+    // with fresh noise only the first step follows the real trajectory: only it is measured
+    let mut fresh = cfg.clone();
+    fresh.mscv.noise = RolloutNoise::Fresh;
+    let (e, _) = mscv::estimate(
+        &fresh,
+        &policy,
+        &batch,
+        ControlVariate::Model(&exact),
+        &value,
+        &mut rng.clone(),
+        false,
+    )
+    .unwrap();
+    assert_eq!(e.model_error.len(), 1, "{:?}", e.model_error);
+    assert!(e.model_error[0].state_nmse < 1e-8, "{:?}", e.model_error);
 }
