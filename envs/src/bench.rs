@@ -478,11 +478,16 @@ pub fn markdown(
     ));
     out.push_str(&format!(
         "- Machine: {} logical CPUs (`nproc`), {}.\n- Load average (1, 5, 15 min) before the run: \
-         {}; after: {load_after}.\n- MuJoCo 3.17.0; Gymnasium 1.4.0 from `.deps/venv`; release build.\n\
+         {}; after: {load_after}.\n- MuJoCo 3.17.0; Gymnasium 1.4.0 from `.deps/venv`; {} build.\n\
          - {} rounds of {:.1} s per measurement after a warm-up; see the notes below the table.\n\n",
         machine.cpus,
         machine.cpu_model,
         machine.load,
+        if cfg!(debug_assertions) {
+            "dev profile (opt-level 2, debug assertions)"
+        } else {
+            "release"
+        },
         options.rounds,
         options.round.as_secs_f64(),
     ));

@@ -250,7 +250,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         cfg.trpo.fisher_fraction * 100.0,
         cfg.trpo.cg_iters
     ));
-    md.push_str("```\ncargo run --release -p mscv-algo --bin learner-bench\n```\n\n");
+    md.push_str(&format!(
+        "```\ncargo run{} -p mscv-algo --bin learner-bench\n```\n\n",
+        // the dev profile is optimized too, so the report must say which one ran
+        if cfg!(debug_assertions) {
+            ""
+        } else {
+            " --release"
+        }
+    ));
     md.push_str(
         "The goal: one learner iteration in no more time than collecting the 5000 Hopper steps it \
          consumes (~0.3 s on one core). `RAYON_NUM_THREADS=1` runs it on one core. The learner's \

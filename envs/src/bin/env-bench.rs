@@ -78,7 +78,13 @@ fn main() -> ExitCode {
         }
     }
     let command = format!(
-        "cargo run --release -p mscv-envs --bin env-bench -- {}",
+        "cargo run{} -p mscv-envs --bin env-bench -- {}",
+        // the dev profile is optimized too, so the report must say which one ran
+        if cfg!(debug_assertions) {
+            ""
+        } else {
+            " --release"
+        },
         args.join(" ")
     );
     let report = markdown(

@@ -436,7 +436,7 @@ fn main() -> Result<(), Error> {
     let _ = writeln!(
         s,
         "Written by the benchmark itself; edit outside the markers.\n\n\
-         - command: `cargo run --release -p mscv-learner --bin act-bench -- --closed-secs {} \
+         - command: `cargo run{} -p mscv-learner --bin act-bench -- --closed-secs {} \
          --concurrency {} --rate {} --open-secs {} --client-threads {} --server-threads {} \
          --out docs/bench-act.md`\n\
          - machine: {}; load average {load_before} before, {load_after} after\n\
@@ -446,6 +446,12 @@ fn main() -> Result<(), Error> {
          - every request: batch of 1 observation, `seed` absent (fresh noise when sampled)\n\
          - reference: the server's per-call work in this process without gRPC (clone the \
          decoded policy, one forward pass or sample), measured in the same run\n",
+        // the dev profile is optimized too, so the report must say which one ran
+        if cfg!(debug_assertions) {
+            ""
+        } else {
+            " --release"
+        },
         args.closed_secs,
         args.concurrency
             .iter()

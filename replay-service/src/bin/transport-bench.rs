@@ -729,9 +729,15 @@ struct Results {
 
 fn command(args: &Args) -> String {
     format!(
-        "cargo run --release -p mscv-replay-service --bin transport-bench -- --segments {} \
+        "cargo run{} -p mscv-replay-service --bin transport-bench -- --segments {} \
          --grpc-segments {} --latency-segments {} --rate {} --subscriber-buffer {} \
          --insert-batch {}",
+        // the dev profile is optimized too, so the report must say which one ran
+        if cfg!(debug_assertions) {
+            ""
+        } else {
+            " --release"
+        },
         args.segments,
         args.grpc_segments,
         args.latency_segments,
