@@ -491,17 +491,19 @@ pub fn markdown(
         options.rounds,
         options.round.as_secs_f64(),
     ));
-    let busy = |load: &str| {
+    let busy = |load: &str, above: f64| {
         load.split_whitespace()
             .next()
             .and_then(|l| l.parse::<f64>().ok())
-            .is_some_and(|l| l > 0.5)
+            .is_some_and(|l| l > above)
     };
-    if busy(&machine.load) || busy(load_after) {
+    // The run itself keeps one CPU busy (two in the VecEnv part), which lifts the 1-minute load
+    // it ends on to about 1 on an otherwise idle machine.
+    if busy(&machine.load, 0.5) || busy(load_after, 1.5) {
         out.push_str(
-            "**The machine was busy during the run** (1-minute load above 0.5): other processes \
-             took CPU time, so the rates, and most of all the two-thread scaling, are lower than on \
-             a quiet machine.",
+            "**The machine was busy during the run** (1-minute load above 0.5 before it, or \
+             above 1.5 after it, the run's own load included): other processes took CPU time, so \
+             the rates, and most of all the two-thread scaling, are lower than on a quiet machine.",
         );
         if machine.autogroup {
             out.push_str(
