@@ -497,9 +497,9 @@ fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
     let (policy, value) = setup(&cfg);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let batch = simulate(&lq, 8, &mut rng);
-    let errors = |model| {
+    let errors = |cfg: &AlgoConfig, model| {
         let (e, _) = mscv::estimate(
-            &cfg,
+            cfg,
             &policy,
             &batch,
             ControlVariate::Model(model),
@@ -510,7 +510,7 @@ fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
         .unwrap();
         e.model_error
     };
-    let (good, bad) = (errors(&exact), errors(&wrong));
+    let (good, bad) = (errors(&cfg, &exact), errors(&cfg, &wrong));
     assert_eq!(good.len(), 3);
     assert_eq!(bad.len(), 3);
     for (j, (g, b)) in good.iter().zip(&bad).enumerate() {
@@ -530,16 +530,7 @@ fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
     // with fresh noise only the first step follows the real trajectory: only it is measured
     let mut fresh = cfg.clone();
     fresh.mscv.noise = RolloutNoise::Fresh;
-    let (e, _) = mscv::estimate(
-        &fresh,
-        &policy,
-        &batch,
-        ControlVariate::Model(&exact),
-        &value,
-        &mut rng.clone(),
-        false,
-    )
-    .unwrap();
-    assert_eq!(e.model_error.len(), 1, "{:?}", e.model_error);
-    assert!(e.model_error[0].state_nmse < 1e-8, "{:?}", e.model_error);
+    let first = errors(&fresh, &exact);
+    assert_eq!(first.len(), 1, "{first:?}");
+    assert!(first[0].state_nmse < 1e-8, "{first:?}");
 }
