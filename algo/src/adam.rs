@@ -1,96 +1,124 @@
-//! Adam (Kingma & Ba) over a list of `Var`s, with its state on the host so that it can be
-//! checkpointed exactly and a non-finite gradient can be refused before anything is written.
-
-use candle_core::backprop::GradStore;
-use candle_core::{DType, Tensor, Var};
+//! Adam (Kingma & Ba) over one flat parameter vector, with its state on the host in f64 so
+//! that it can be checkpointed exactly and a non-finite gradient can be refused before
+//! anything is written.
+//!
+//! The state is kept per tensor of the networks it trains (`segments`: W_0, b_0, W_1, ... in
+//! the order of the flat vector), which is how checkpoints store it.
 
 use crate::config::AdamConfig;
 use crate::error::{AlgoError, Result};
-use crate::nets::DEVICE;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Adam {
     pub cfg: AdamConfig,
     /// Steps taken so far (for the bias correction).
     pub step: u64,
-    /// First and second moment estimates, one vector per variable.
-    pub m: Vec<Vec<f64>>,
-    pub v: Vec<Vec<f64>>,
-}
-
-/// Gradients of `vars` as host vectors (zero for a variable the loss does not touch).
-pub(crate) fn host_grads(vars: &[Var], grads: &GradStore) -> Result<Vec<Vec<f64>>> {
-    vars.iter()
-        .map(|v| match grads.get(v.as_tensor()) {
-            Some(g) => Ok(g.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?),
-            None => Ok(vec![0.0; v.elem_count()]),
-        })
-        .collect()
+    /// First and second moment estimates over the whole flat parameter vector.
+    pub m: Vec<f64>,
+    pub v: Vec<f64>,
+    /// Length of each tensor, in order: the moments' split in checkpoints.
+    segments: Vec<usize>,
 }
 
 impl Adam {
-    pub fn new(cfg: &AdamConfig, vars: &[Var]) -> Self {
+    /// Fresh state for parameters made of tensors of these lengths.
+    pub fn new(cfg: &AdamConfig, segments: impl IntoIterator<Item = usize>) -> Self {
+        let segments: Vec<usize> = segments.into_iter().collect();
+        let len = segments.iter().sum();
         Adam {
             cfg: cfg.clone(),
             step: 0,
-            m: vars.iter().map(|v| vec![0.0; v.elem_count()]).collect(),
-            v: vars.iter().map(|v| vec![0.0; v.elem_count()]).collect(),
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            segments,
         }
     }
 
-    /// One step on the gradients in `grads`. Returns the gradient's global norm (before
-    /// clipping). A non-finite gradient is refused and nothing changes.
-    pub fn step(&mut self, vars: &[Var], grads: &GradStore) -> Result<f64> {
-        let g = host_grads(vars, grads)?;
-        self.step_host(vars, g)
+    pub fn len(&self) -> usize {
+        self.m.len()
     }
 
-    pub(crate) fn step_host(&mut self, vars: &[Var], mut g: Vec<Vec<f64>>) -> Result<f64> {
-        if vars.len() != self.m.len()
-            || vars
-                .iter()
-                .zip(&self.m)
-                .any(|(v, m)| v.elem_count() != m.len())
-        {
+    pub fn is_empty(&self) -> bool {
+        self.m.is_empty()
+    }
+
+    pub fn segments(&self) -> &[usize] {
+        &self.segments
+    }
+
+    /// One step on `grads` (same length as `params`). Returns the gradient's global norm
+    /// (before clipping). A non-finite gradient is refused and nothing changes.
+    pub fn step(&mut self, params: &mut [f32], grads: &[f32]) -> Result<f64> {
+        self.step_parts(&mut [(params, grads)])
+    }
+
+    /// One step over parameters held in several slices (e.g. two networks), in the order of
+    /// this optimizer's state; the norm and its clipping are global over all of them.
+    pub fn step_parts(&mut self, parts: &mut [(&mut [f32], &[f32])]) -> Result<f64> {
+        let len: usize = parts.iter().map(|(p, _)| p.len()).sum();
+        if len != self.m.len() || parts.iter().any(|(p, g)| p.len() != g.len()) {
             return Err(AlgoError::BadShape {
-                what: "adam variables",
-                got: vars.len(),
+                what: "adam parameters",
+                got: len,
                 expected: self.m.len(),
             });
         }
-        let norm = g.iter().flatten().map(|x| x * x).sum::<f64>().sqrt();
+        let norm = parts
+            .iter()
+            .flat_map(|(_, g)| g.iter())
+            .map(|&x| (x as f64) * (x as f64))
+            .sum::<f64>()
+            .sqrt();
         if !norm.is_finite() {
             return Err(AlgoError::NonFinite { what: "gradient" });
         }
-        if let Some(max) = self.cfg.max_grad_norm
-            && norm > max
-        {
-            let s = max / norm;
-            g.iter_mut().flatten().for_each(|x| *x *= s);
-        }
-        let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
+        let clip = match self.cfg.max_grad_norm {
+            Some(max) if norm > max => max / norm,
+            _ => 1.0,
+        };
+        let (b1, b2, eps) = (self.cfg.beta1, self.cfg.beta2, self.cfg.eps);
         let t = (self.step + 1) as i32;
         let lr_t = self.cfg.lr * (1.0 - b2.powi(t)).sqrt() / (1.0 - b1.powi(t));
-        let mut new_values = Vec::with_capacity(vars.len());
-        for (i, var) in vars.iter().enumerate() {
-            let mut p: Vec<f64> = var
-                .as_tensor()
-                .to_dtype(DType::F64)?
-                .flatten_all()?
-                .to_vec1()?;
-            let (m, v) = (&mut self.m[i], &mut self.v[i]);
-            for j in 0..p.len() {
-                m[j] = b1 * m[j] + (1.0 - b1) * g[i][j];
-                v[j] = b2 * v[j] + (1.0 - b2) * g[i][j] * g[i][j];
-                p[j] -= lr_t * m[j] / (v[j].sqrt() + self.cfg.eps);
+        let mut off = 0;
+        for (params, grads) in parts.iter_mut() {
+            let n = params.len();
+            for (((p, &g), m), v) in params
+                .iter_mut()
+                .zip(grads.iter())
+                .zip(&mut self.m[off..off + n])
+                .zip(&mut self.v[off..off + n])
+            {
+                let g = g as f64 * clip;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p = (*p as f64 - lr_t * *m / (v.sqrt() + eps)) as f32;
             }
-            new_values.push(Tensor::from_vec(p, var.shape(), &DEVICE)?.to_dtype(var.dtype())?);
-        }
-        for (var, t) in vars.iter().zip(new_values) {
-            var.set(&t)?;
+            off += n;
         }
         self.step += 1;
         Ok(norm)
+    }
+
+    /// The moments split per tensor, as checkpoints store them.
+    pub(crate) fn split(&self) -> Vec<(Vec<f64>, Vec<f64>)> {
+        let mut out = Vec::with_capacity(self.segments.len());
+        let mut off = 0;
+        for &len in &self.segments {
+            out.push((
+                self.m[off..off + len].to_vec(),
+                self.v[off..off + len].to_vec(),
+            ));
+            off += len;
+        }
+        out
+    }
+
+    /// Copies tensor `i`'s moments in from a checkpoint (lengths checked by the caller).
+    pub(crate) fn set_segment(&mut self, i: usize, m: &[f64], v: &[f64]) {
+        let off: usize = self.segments[..i].iter().sum();
+        let len = self.segments[i];
+        self.m[off..off + len].copy_from_slice(m);
+        self.v[off..off + len].copy_from_slice(v);
     }
 }
 
@@ -100,29 +128,40 @@ mod tests {
 
     #[test]
     fn adam_minimizes_a_quadratic_and_refuses_nan() {
-        let x = Var::new(&[3.0f32, -2.0], &DEVICE).unwrap();
+        let mut x = vec![3.0f32, -2.0];
         let cfg = AdamConfig {
             lr: 0.1,
             ..AdamConfig::default()
         };
-        let mut opt = Adam::new(&cfg, std::slice::from_ref(&x));
+        let mut opt = Adam::new(&cfg, [1, 1]);
         for _ in 0..300 {
-            let loss = x.as_tensor().sqr().unwrap().sum_all().unwrap();
-            opt.step(std::slice::from_ref(&x), &loss.backward().unwrap())
-                .unwrap();
+            let g: Vec<f32> = x.iter().map(|v| 2.0 * v).collect();
+            opt.step(&mut x, &g).unwrap();
         }
-        let v: Vec<f32> = x.as_tensor().to_vec1().unwrap();
-        assert!(v.iter().all(|a| a.abs() < 1e-2), "{v:?}");
-        let before = opt.clone();
-        let loss = x
-            .as_tensor()
-            .affine(f64::NAN, 0.0)
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        let err = opt.step(std::slice::from_ref(&x), &loss.backward().unwrap());
+        assert!(x.iter().all(|a| a.abs() < 1e-2), "{x:?}");
+        let (before, xb) = (opt.clone(), x.clone());
+        let err = opt.step(&mut x, &[f32::NAN, 1.0]);
         assert!(matches!(err, Err(AlgoError::NonFinite { .. })));
         assert_eq!(opt, before);
-        assert_eq!(x.as_tensor().to_vec1::<f32>().unwrap(), v);
+        assert_eq!(x, xb);
+    }
+
+    #[test]
+    fn gradients_are_clipped_to_the_global_norm() {
+        let cfg = AdamConfig {
+            lr: 0.1,
+            max_grad_norm: Some(1.0),
+            ..AdamConfig::default()
+        };
+        let (mut a, mut b) = (Adam::new(&cfg, [2]), Adam::new(&cfg, [2]));
+        let (mut pa, mut pb) = (vec![0.0f32; 2], vec![0.0f32; 2]);
+        assert_eq!(a.step(&mut pa, &[30.0, 40.0]).unwrap(), 50.0);
+        b.step(&mut pb, &[0.6, 0.8]).unwrap();
+        for (x, y) in a.m.iter().zip(&b.m) {
+            assert!((x - y).abs() < 1e-8, "{x} vs {y}");
+        }
+        for (x, y) in pa.iter().zip(&pb) {
+            assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+        }
     }
 }

@@ -77,6 +77,7 @@
 pub mod adam;
 pub mod config;
 pub mod data;
+pub mod dense;
 pub mod error;
 pub mod fisher;
 pub mod gae;

@@ -11,6 +11,9 @@
 //! actions, loss `mean_j |norm(s^_{j+1}) - norm(s_{j+1})|^2 + alpha (r_j - r^_j)^2`. The state
 //! term uses the difference scaled by 1/std without the clip, so that outliers still get a
 //! gradient; it equals the normalized difference wherever nothing is clipped.
+//!
+//! The loss and its backpropagation through the K-step unroll are written out by hand on the
+//! dense kernels ([`Unroll`]); the learner uses the model as candle tensors ([`ModelGraph`]).
 
 use candle_core::{DType, Tensor};
 use mscv_types::WindowBatch;
@@ -19,21 +22,25 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::adam::Adam;
 use crate::config::{AlgoConfig, ModelConfig};
+use crate::dense::{DenseMlp, MlpShape, Real, RowNorm, Tape, ensure_len};
 use crate::error::{AlgoError, Result, ensure_finite};
-use crate::nets::{DEVICE, Mlp, MlpParams, MlpWeights};
+use crate::nets::{MlpParams, MlpWeights};
 use crate::normalizer::{FrozenNorm, RunningNorm};
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct DynamicsModel {
-    delta: Mlp,
-    reward: Mlp,
+    delta: DenseMlp,
+    reward: DenseMlp,
     /// Statistics of observations: the inputs of D and R.
     pub obs_norm: RunningNorm,
     /// Statistics of one-step deltas s_{t+1} - s_t: the scale of D's output.
     pub delta_norm: RunningNorm,
+    /// The dtype of the graphs the learner builds from it ([`DynamicsModel::frozen`]); the
+    /// weights themselves are f32.
+    dtype: DType,
 }
 
-/// The model as constants inside a graph (or with live parameters, for training).
+/// The model as constants inside a graph.
 #[derive(Debug, Clone)]
 pub struct ModelGraph {
     pub obs: FrozenNorm,
@@ -73,20 +80,25 @@ impl DynamicsModel {
         rs.extend(&cfg.hidden);
         rs.push(1);
         Ok(DynamicsModel {
-            delta: Mlp::new(&ds, cfg.activation, 1.0, dtype, rng)?,
-            reward: Mlp::new(&rs, cfg.activation, 1.0, dtype, rng)?,
+            delta: DenseMlp::new(&ds, cfg.activation, 1.0, rng)?,
+            reward: DenseMlp::new(&rs, cfg.activation, 1.0, rng)?,
             obs_norm: RunningNorm::new(obs_dim, cfg.normalize, cfg.obs_clip),
             delta_norm: RunningNorm::new(obs_dim, cfg.normalize, f64::MAX),
+            dtype,
         })
     }
 
-    /// A model from explicit networks (e.g. a linear model: `delta` with no hidden layer).
+    /// A model from explicit networks (e.g. a linear model: `delta` with no hidden layer),
+    /// whose graphs the learner builds in `dtype`.
     pub fn from_parts(
-        delta: Mlp,
-        reward: Mlp,
+        delta: &MlpWeights,
+        reward: &MlpWeights,
         obs_norm: RunningNorm,
         delta_norm: RunningNorm,
+        dtype: DType,
     ) -> Result<Self> {
+        delta.check()?;
+        reward.check()?;
         let (n, m) = (
             delta.output_dim(),
             delta.input_dim().saturating_sub(delta.output_dim()),
@@ -102,10 +114,11 @@ impl DynamicsModel {
             ));
         }
         Ok(DynamicsModel {
-            delta,
-            reward,
+            delta: DenseMlp::from_weights(delta),
+            reward: DenseMlp::from_weights(reward),
             obs_norm,
             delta_norm,
+            dtype,
         })
     }
 
@@ -116,62 +129,44 @@ impl DynamicsModel {
         self.delta.input_dim() - self.delta.output_dim()
     }
     pub fn dtype(&self) -> DType {
-        self.delta.dtype()
+        self.dtype
     }
-    pub fn delta_net(&self) -> &Mlp {
+    pub fn delta_net(&self) -> &DenseMlp {
         &self.delta
     }
-    pub fn reward_net(&self) -> &Mlp {
+    pub fn reward_net(&self) -> &DenseMlp {
         &self.reward
-    }
-
-    pub fn vars(&self) -> Vec<candle_core::Var> {
-        let mut v = self.delta.vars();
-        v.extend(self.reward.vars());
-        v
     }
 
     /// phi frozen: the form the learner uses.
     pub fn frozen(&self) -> Result<ModelGraph> {
-        self.graph(false)
-    }
-
-    fn graph(&self, live: bool) -> Result<ModelGraph> {
-        let dt = self.dtype();
+        let dt = self.dtype;
         Ok(ModelGraph {
             obs: self.obs_norm.frozen(dt)?,
             delta: self.delta_norm.frozen(dt)?,
-            d: if live {
-                self.delta.params()
-            } else {
-                self.delta.detached()?
-            },
-            r: if live {
-                self.reward.params()
-            } else {
-                self.reward.detached()?
-            },
+            d: self.delta.to_params(dt)?,
+            r: self.reward.to_params(dt)?,
         })
     }
 
     pub fn snapshot(&self, version: u64) -> Result<ModelSnapshot> {
         Ok(ModelSnapshot {
             version,
-            delta: self.delta.to_weights()?,
-            reward: self.reward.to_weights()?,
+            delta: self.delta.to_weights(),
+            reward: self.reward.to_weights(),
             obs_norm: self.obs_norm.clone(),
             delta_norm: self.delta_norm.clone(),
         })
     }
 
     pub fn from_snapshot(s: &ModelSnapshot, dtype: DType) -> Result<Self> {
-        s.delta.check()?;
-        s.reward.check()?;
+        s.check()?;
         Self::from_parts(
-            Mlp::from_weights(&s.delta, dtype)?,
-            Mlp::from_weights(&s.reward, dtype)?,
+            &s.delta,
+            &s.reward,
             s.obs_norm.clone(),
             s.delta_norm.clone(),
+            dtype,
         )
     }
 }
@@ -218,6 +213,280 @@ pub struct ModelStats {
     pub grad_norm: f64,
 }
 
+/// The model's parameters and statistics as the kernels read them.
+#[derive(Debug, Clone, Copy)]
+pub struct ModelView<'a, T> {
+    pub d_shape: &'a MlpShape,
+    pub d: &'a [T],
+    pub r_shape: &'a MlpShape,
+    pub r: &'a [T],
+    pub obs: &'a RowNorm<T>,
+    pub delta: &'a RowNorm<T>,
+}
+
+/// `count` windows of `k` steps: states `[count, k + 1, n]`, actions `[count, k, m]`,
+/// rewards `[count, k]`, as in [`WindowBatch`].
+#[derive(Debug, Clone, Copy)]
+pub struct WindowView<'a, T> {
+    pub obs: &'a [T],
+    pub actions: &'a [T],
+    pub rewards: &'a [T],
+    pub count: usize,
+    pub k: usize,
+    pub n: usize,
+    pub m: usize,
+}
+
+impl<'a> WindowView<'a, f32> {
+    pub fn of(w: &'a WindowBatch) -> Self {
+        WindowView {
+            obs: &w.obs,
+            actions: &w.actions,
+            rewards: &w.rewards,
+            count: w.count(),
+            k: w.k,
+            n: w.obs_dim,
+            m: w.act_dim,
+        }
+    }
+}
+
+/// What the forward pass of imagined step j keeps (rows are windows).
+#[derive(Debug, Clone, Default)]
+struct StepTape<T> {
+    /// norm(s^_j), `[c, n]`.
+    sn: Vec<T>,
+    /// D's input `[norm(s^_j), a_j]`.
+    d_in: Vec<T>,
+    d_tape: Tape<T>,
+    /// s^_{j+1}.
+    s_next: Vec<T>,
+    /// norm(s^_{j+1}).
+    sn_next: Vec<T>,
+    /// R's input `[norm(s^_j), a_j, norm(s^_{j+1})]`.
+    r_in: Vec<T>,
+    r_tape: Tape<T>,
+    /// (s^_{j+1} - s_{j+1}) / std.
+    err_s: Vec<T>,
+    /// r^_j - r_j.
+    err_r: Vec<T>,
+}
+
+/// The multi-step loss of ALGORITHM.md "Model training" and its gradient by backpropagation
+/// through the K-step unroll, by hand: forward with [`Unroll::loss`], then
+/// [`Unroll::backward`]. Generic so the tests can check the f32 kernels against the same
+/// code in f64 and against finite differences.
+#[derive(Debug, Clone, Default)]
+pub struct Unroll<T> {
+    steps: Vec<StepTape<T>>,
+    rows: usize,
+    s_hat0: Vec<T>,
+    g_snext: Vec<T>,
+    g_dout: Vec<T>,
+    g_din: Vec<T>,
+    g_rin: Vec<T>,
+    g_r: Vec<T>,
+    carry: Vec<T>,
+}
+
+impl<T: Real> Unroll<T> {
+    pub fn new() -> Self {
+        Unroll {
+            steps: Vec::new(),
+            rows: 0,
+            s_hat0: Vec::new(),
+            g_snext: Vec::new(),
+            g_dout: Vec::new(),
+            g_din: Vec::new(),
+            g_rin: Vec::new(),
+            g_r: Vec::new(),
+            carry: Vec::new(),
+        }
+    }
+
+    /// The loss of the model on `w`: `(loss, state part, reward part before alpha)`. Keeps
+    /// the unroll for [`Unroll::backward`].
+    pub fn loss(&mut self, p: &ModelView<'_, T>, w: &WindowView<'_, T>, alpha: f64) -> (f64, f64, f64) {
+        let (c, k, n, m) = (w.count, w.k, w.n, w.m);
+        self.rows = c;
+        if self.steps.len() < k {
+            self.steps.resize_with(k, StepTape::default);
+        }
+        ensure_len(&mut self.s_hat0, c * n);
+        for r in 0..c {
+            self.s_hat0[r * n..(r + 1) * n]
+                .copy_from_slice(&w.obs[r * (k + 1) * n..r * (k + 1) * n + n]);
+        }
+        let (din, rin) = (n + m, 2 * n + m);
+        let (mut state, mut reward) = (0.0f64, 0.0f64);
+        for j in 0..k {
+            let (done, rest) = self.steps.split_at_mut(j);
+            let st = &mut rest[0];
+            let s_hat: &[T] = if j == 0 {
+                &self.s_hat0
+            } else {
+                &done[j - 1].s_next
+            };
+            for v in [&mut st.sn, &mut st.s_next, &mut st.sn_next, &mut st.err_s] {
+                ensure_len(v, c * n);
+            }
+            ensure_len(&mut st.d_in, c * din);
+            ensure_len(&mut st.r_in, c * rin);
+            ensure_len(&mut st.err_r, c);
+            // norm(s^_j) is the previous step's norm(s^_{j+1})
+            if j == 0 {
+                p.obs.normalize_rows(&s_hat[..c * n], &mut st.sn[..c * n]);
+            } else {
+                st.sn[..c * n].copy_from_slice(&done[j - 1].sn_next[..c * n]);
+            }
+            for r in 0..c {
+                let a = &w.actions[(r * k + j) * m..(r * k + j + 1) * m];
+                let row = &mut st.d_in[r * din..(r + 1) * din];
+                row[..n].copy_from_slice(&st.sn[r * n..(r + 1) * n]);
+                row[n..].copy_from_slice(a);
+            }
+            p.d_shape.forward(p.d, &st.d_in, c, &mut st.d_tape);
+            // s^_{j+1} = s^_j + denorm(D)
+            let d_out = st.d_tape.output();
+            for r in 0..c {
+                for i in 0..n {
+                    let d = d_out[r * n + i];
+                    let delta = if p.delta.enabled {
+                        d * p.delta.std[i] + p.delta.mean[i]
+                    } else {
+                        d
+                    };
+                    st.s_next[r * n + i] = s_hat[r * n + i] + delta;
+                }
+            }
+            p.obs
+                .normalize_rows(&st.s_next[..c * n], &mut st.sn_next[..c * n]);
+            for r in 0..c {
+                let a = &w.actions[(r * k + j) * m..(r * k + j + 1) * m];
+                let row = &mut st.r_in[r * rin..(r + 1) * rin];
+                row[..n].copy_from_slice(&st.sn[r * n..(r + 1) * n]);
+                row[n..n + m].copy_from_slice(a);
+                row[n + m..].copy_from_slice(&st.sn_next[r * n..(r + 1) * n]);
+            }
+            p.r_shape.forward(p.r, &st.r_in, c, &mut st.r_tape);
+            let (mut sj, mut rj) = (0.0f64, 0.0f64);
+            for r in 0..c {
+                let real = &w.obs[r * (k + 1) * n + (j + 1) * n..r * (k + 1) * n + (j + 2) * n];
+                for i in 0..n {
+                    let diff = st.s_next[r * n + i] - real[i];
+                    let e = if p.obs.enabled {
+                        diff * p.obs.inv_std[i]
+                    } else {
+                        diff
+                    };
+                    st.err_s[r * n + i] = e;
+                    sj += (e * e).to_f64();
+                }
+                let er = st.r_tape.output()[r] - w.rewards[r * k + j];
+                st.err_r[r] = er;
+                rj += (er * er).to_f64();
+            }
+            state += sj / c as f64;
+            reward += rj / c as f64;
+        }
+        let (state, reward) = (state / k as f64, reward / k as f64);
+        (state + alpha * reward, state, reward)
+    }
+
+    /// Adds the gradient of the last [`Unroll::loss`] with respect to D's and R's parameters
+    /// to `g_d` and `g_r`: backpropagation through the unroll, last step first.
+    pub fn backward(
+        &mut self,
+        p: &ModelView<'_, T>,
+        w: &WindowView<'_, T>,
+        alpha: f64,
+        g_d: &mut [T],
+        g_r: &mut [T],
+    ) {
+        let (c, k, n, m) = (self.rows, w.k, w.n, w.m);
+        let (din, rin) = (n + m, 2 * n + m);
+        let ck = T::from_f64((c * k) as f64);
+        let two = T::ONE + T::ONE;
+        let (ws, wr) = (two / ck, T::from_f64(alpha) * two / ck);
+        for v in [&mut self.g_snext, &mut self.g_dout, &mut self.carry] {
+            ensure_len(v, c * n);
+        }
+        ensure_len(&mut self.g_din, c * din);
+        ensure_len(&mut self.g_rin, c * rin);
+        ensure_len(&mut self.g_r, c);
+        for j in (0..k).rev() {
+            let st = &mut self.steps[j];
+            // the reward head first: its input holds s^_{j+1} too
+            for r in 0..c {
+                self.g_r[r] = wr * st.err_r[r];
+            }
+            p.r_shape.backward(
+                p.r,
+                &st.r_in,
+                &mut st.r_tape,
+                &self.g_r,
+                Some(&mut *g_r),
+                Some(&mut self.g_rin[..c * rin]),
+            );
+            // dL/ds^_{j+1}: the state term, R's input norm(s^_{j+1}), and the steps after j
+            for r in 0..c {
+                let g = &mut self.g_snext[r * n..(r + 1) * n];
+                g.copy_from_slice(&self.g_rin[r * rin + n + m..(r + 1) * rin]);
+                p.obs.backward_row(&st.sn_next[r * n..(r + 1) * n], g);
+                for i in 0..n {
+                    let e = st.err_s[r * n + i];
+                    let scale = if p.obs.enabled { p.obs.inv_std[i] } else { T::ONE };
+                    g[i] += ws * e * scale;
+                    if j + 1 < k {
+                        g[i] += self.carry[r * n + i];
+                    }
+                }
+            }
+            // through the de-normalization into D's output
+            for r in 0..c {
+                for i in 0..n {
+                    let g = self.g_snext[r * n + i];
+                    self.g_dout[r * n + i] = if p.delta.enabled { g * p.delta.std[i] } else { g };
+                }
+            }
+            let need_input = j > 0;
+            p.d_shape.backward(
+                p.d,
+                &st.d_in,
+                &mut st.d_tape,
+                &self.g_dout,
+                Some(&mut *g_d),
+                need_input.then_some(&mut self.g_din[..c * din]),
+            );
+            if need_input {
+                // dL/ds^_j: the residual path, and norm(s^_j) in both D's and R's inputs
+                for r in 0..c {
+                    let carry = &mut self.carry[r * n..(r + 1) * n];
+                    for i in 0..n {
+                        carry[i] = self.g_din[r * din + i] + self.g_rin[r * rin + i];
+                    }
+                    p.obs.backward_row(&st.sn[r * n..(r + 1) * n], carry);
+                    for i in 0..n {
+                        carry[i] += self.g_snext[r * n + i];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Buffers of a model training step, reused.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    unroll: Unroll<f32>,
+    obs: RowNorm<f32>,
+    delta: RowNorm<f32>,
+    g_d: Vec<f32>,
+    g_r: Vec<f32>,
+    deltas: Vec<f32>,
+    saved: Option<(RunningNorm, RunningNorm)>,
+}
+
 /// Owns the dynamics model and its optimizer.
 #[derive(Debug)]
 pub struct ModelTrainer {
@@ -225,6 +494,7 @@ pub struct ModelTrainer {
     model: DynamicsModel,
     adam: Adam,
     rng: ChaCha8Rng,
+    scratch: Scratch,
     /// Adam steps taken so far: the version of the model snapshots this trainer publishes.
     pub updates: u64,
 }
@@ -245,12 +515,19 @@ impl ModelTrainer {
     /// A trainer around an existing model, with a fresh optimizer.
     pub fn from_model(cfg: &AlgoConfig, model: DynamicsModel, seed: u64) -> Result<Self> {
         cfg.validate()?;
-        let adam = Adam::new(&cfg.model.adam, &model.vars());
+        let segments: Vec<usize> = model
+            .delta
+            .shape
+            .tensor_lens()
+            .chain(model.reward.shape.tensor_lens())
+            .collect();
+        let adam = Adam::new(&cfg.model.adam, segments);
         Ok(ModelTrainer {
             cfg: cfg.model.clone(),
             model,
             adam,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            scratch: Scratch::default(),
             updates: 0,
         })
     }
@@ -274,7 +551,8 @@ impl ModelTrainer {
     /// Folds a batch's states and deltas into the model's statistics.
     fn observe(&mut self, w: &WindowBatch) -> Result<()> {
         let (k, n) = (w.k, w.obs_dim);
-        let mut deltas = Vec::with_capacity(w.count() * k * n);
+        let deltas = &mut self.scratch.deltas;
+        deltas.clear();
         for win in w.obs.chunks_exact((k + 1) * n) {
             for j in 0..k {
                 for i in 0..n {
@@ -283,82 +561,88 @@ impl ModelTrainer {
             }
         }
         self.model.obs_norm.update(&w.obs)?;
-        self.model.delta_norm.update(&deltas)
+        self.model.delta_norm.update(deltas)
     }
 
     /// One Adam step of the multi-step loss on `w`, after folding its data into the
-    /// statistics. A non-finite loss or gradient is refused: weights and statistics unchanged.
+    /// statistics. A non-finite loss or gradient is refused: weights, optimizer and
+    /// statistics unchanged.
     pub fn train_step(&mut self, w: &WindowBatch) -> Result<ModelStats> {
         check_windows(w, &self.model)?;
-        let saved = (self.model.obs_norm.clone(), self.model.delta_norm.clone());
-        self.observe(w)?;
-        let out = self.step(w);
-        if out.is_err() {
-            (self.model.obs_norm, self.model.delta_norm) = saved;
+        match &mut self.scratch.saved {
+            Some((o, d)) => {
+                o.clone_from(&self.model.obs_norm);
+                d.clone_from(&self.model.delta_norm);
+            }
+            None => {
+                self.scratch.saved =
+                    Some((self.model.obs_norm.clone(), self.model.delta_norm.clone()))
+            }
+        }
+        let out = self.observe(w).and_then(|()| self.step(w));
+        if out.is_err()
+            && let Some((o, d)) = &self.scratch.saved
+        {
+            self.model.obs_norm.clone_from(o);
+            self.model.delta_norm.clone_from(d);
         }
         out
     }
 
     /// The multi-step loss of the current model on `w` (no step, no statistics update).
-    pub fn loss(&self, w: &WindowBatch) -> Result<ModelStats> {
+    pub fn loss(&mut self, w: &WindowBatch) -> Result<ModelStats> {
         check_windows(w, &self.model)?;
-        let (loss, s, r) = self.loss_graph(w, false)?;
+        let (loss, state_loss, reward_loss) = self.forward(w);
         Ok(ModelStats {
-            loss: loss.to_dtype(DType::F64)?.to_scalar()?,
-            state_loss: s,
-            reward_loss: r,
+            loss,
+            state_loss,
+            reward_loss,
             grad_norm: 0.0,
         })
     }
 
-    fn loss_graph(&self, w: &WindowBatch, live: bool) -> Result<(Tensor, f64, f64)> {
-        let (c, k, n, m) = (w.count(), w.k, w.obs_dim, w.act_dim);
-        let dt = self.model.dtype();
-        let g = self.model.graph(live)?;
-        // rows of step j of every window, as [c, dim] tensors
-        let take = |src: &[f32], per: usize, len: usize, j: usize| -> Result<Tensor> {
-            let mut v = Vec::with_capacity(c * len);
-            for win in src.chunks_exact(per) {
-                v.extend_from_slice(&win[j * len..(j + 1) * len]);
-            }
-            Ok(Tensor::from_vec(v, (c, len), &DEVICE)?.to_dtype(dt)?)
+    fn forward(&mut self, w: &WindowBatch) -> (f64, f64, f64) {
+        let s = &mut self.scratch;
+        s.obs.set(&self.model.obs_norm);
+        s.delta.set(&self.model.delta_norm);
+        let view = ModelView {
+            d_shape: &self.model.delta.shape,
+            d: &self.model.delta.params,
+            r_shape: &self.model.reward.shape,
+            r: &self.model.reward.params,
+            obs: &s.obs,
+            delta: &s.delta,
         };
-        let mut s_hat = take(&w.obs, (k + 1) * n, n, 0)?;
-        let mut state_terms = Vec::with_capacity(k);
-        let mut reward_terms = Vec::with_capacity(k);
-        for j in 0..k {
-            let a = take(&w.actions, k * m, m, j)?;
-            let s_real = take(&w.obs, (k + 1) * n, n, j + 1)?;
-            let r_real = take(&w.rewards, k, 1, j)?.squeeze(1)?;
-            // unrolled with the real actions: s^_{j+1} = s^_j + D(s^_j, a_j)
-            let (s_next, r_hat) = g.step(&s_hat, &a)?;
-            state_terms.push(
-                g.obs
-                    .scale_difference(&s_next.sub(&s_real)?)?
-                    .sqr()?
-                    .sum(1)?
-                    .mean_all()?,
-            );
-            reward_terms.push(r_real.sub(&r_hat)?.sqr()?.mean_all()?);
-            s_hat = s_next;
-        }
-        let state = Tensor::stack(&state_terms, 0)?.mean_all()?;
-        let reward = Tensor::stack(&reward_terms, 0)?.mean_all()?;
-        let loss = state.add(&reward.affine(self.cfg.alpha, 0.0)?)?;
-        let sv = state.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        let rv = reward.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        Ok((loss, sv, rv))
+        s.unroll.loss(&view, &WindowView::of(w), self.cfg.alpha)
     }
 
     fn step(&mut self, w: &WindowBatch) -> Result<ModelStats> {
-        let (loss, s, r) = self.loss_graph(w, true)?;
-        let l = ensure_finite("model loss", loss.to_dtype(DType::F64)?.to_scalar()?)?;
-        let grad_norm = self.adam.step(&self.model.vars(), &loss.backward()?)?;
+        let (loss, state_loss, reward_loss) = self.forward(w);
+        let loss = ensure_finite("model loss", loss)?;
+        let s = &mut self.scratch;
+        s.g_d.clear();
+        s.g_d.resize(self.model.delta.shape.len(), 0.0);
+        s.g_r.clear();
+        s.g_r.resize(self.model.reward.shape.len(), 0.0);
+        let view = ModelView {
+            d_shape: &self.model.delta.shape,
+            d: &self.model.delta.params,
+            r_shape: &self.model.reward.shape,
+            r: &self.model.reward.params,
+            obs: &s.obs,
+            delta: &s.delta,
+        };
+        s.unroll
+            .backward(&view, &WindowView::of(w), self.cfg.alpha, &mut s.g_d, &mut s.g_r);
+        let grad_norm = self.adam.step_parts(&mut [
+            (&mut self.model.delta.params, &s.g_d),
+            (&mut self.model.reward.params, &s.g_r),
+        ])?;
         self.updates += 1;
         Ok(ModelStats {
-            loss: l,
-            state_loss: s,
-            reward_loss: r,
+            loss,
+            state_loss,
+            reward_loss,
             grad_norm,
         })
     }

@@ -250,24 +250,12 @@ impl Mlp {
         dtype: DType,
         rng: &mut impl Rng,
     ) -> Result<Self> {
-        if sizes.len() < 2 || sizes.contains(&0) {
-            return Err(AlgoError::InvalidConfig {
-                field: "hidden",
-                reason: format!("bad layer sizes {sizes:?}"),
-            });
-        }
+        let layers = Self::init_layers(sizes, output_gain, rng)?;
         let mut weights = Vec::new();
         let mut biases = Vec::new();
-        let layers = sizes.len() - 1;
-        for l in 0..layers {
+        for (l, w) in layers.into_iter().enumerate() {
             let (i, o) = (sizes[l], sizes[l + 1]);
-            let gain = if l + 1 == layers {
-                output_gain
-            } else {
-                std::f64::consts::SQRT_2
-            };
-            let w =
-                Tensor::from_vec(orthogonal(i, o, gain, rng), (i, o), &DEVICE)?.to_dtype(dtype)?;
+            let w = Tensor::from_vec(w, (i, o), &DEVICE)?.to_dtype(dtype)?;
             weights.push(Var::from_tensor(&w)?);
             biases.push(Var::zeros(o, dtype, &DEVICE)?);
         }
@@ -276,6 +264,46 @@ impl Mlp {
             activation,
             weights,
             biases,
+        })
+    }
+
+    /// The weights [`Mlp::new`] starts from (f64, one `[in, out]` matrix per layer).
+    fn init_layers(sizes: &[usize], output_gain: f64, rng: &mut impl Rng) -> Result<Vec<Vec<f64>>> {
+        if sizes.len() < 2 || sizes.contains(&0) {
+            return Err(AlgoError::InvalidConfig {
+                field: "hidden",
+                reason: format!("bad layer sizes {sizes:?}"),
+            });
+        }
+        let layers = sizes.len() - 1;
+        Ok((0..layers)
+            .map(|l| {
+                let gain = if l + 1 == layers {
+                    output_gain
+                } else {
+                    std::f64::consts::SQRT_2
+                };
+                orthogonal(sizes[l], sizes[l + 1], gain, rng)
+            })
+            .collect())
+    }
+
+    /// [`Mlp::new`]'s initial values as plain f32 weights, from the same random stream.
+    pub fn init_weights(
+        sizes: &[usize],
+        activation: Activation,
+        output_gain: f64,
+        rng: &mut impl Rng,
+    ) -> Result<MlpWeights> {
+        let layers = Self::init_layers(sizes, output_gain, rng)?;
+        Ok(MlpWeights {
+            sizes: sizes.to_vec(),
+            activation,
+            biases: sizes[1..].iter().map(|&o| vec![0.0; o]).collect(),
+            weights: layers
+                .into_iter()
+                .map(|w| w.into_iter().map(|x| x as f32).collect())
+                .collect(),
         })
     }
 

@@ -18,10 +18,10 @@ use candle_core::{DType, Tensor};
 use crate::error::{AlgoError, Result};
 use crate::nets::DEVICE;
 
-const VAR_EPS: f64 = 1e-8;
+pub(crate) const VAR_EPS: f64 = 1e-8;
 const INITIAL_COUNT: f64 = 1e-4;
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct RunningNorm {
     /// When false the normalizer is the identity and ignores updates.
     pub enabled: bool,
@@ -29,6 +29,27 @@ pub struct RunningNorm {
     count: f64,
     mean: Vec<f64>,
     var: Vec<f64>,
+}
+
+impl Clone for RunningNorm {
+    fn clone(&self) -> Self {
+        RunningNorm {
+            enabled: self.enabled,
+            clip: self.clip,
+            count: self.count,
+            mean: self.mean.clone(),
+            var: self.var.clone(),
+        }
+    }
+
+    /// Reuses the buffers: the trainers keep a copy to restore after every step.
+    fn clone_from(&mut self, source: &Self) {
+        self.enabled = source.enabled;
+        self.clip = source.clip;
+        self.count = source.count;
+        self.mean.clone_from(&source.mean);
+        self.var.clone_from(&source.var);
+    }
 }
 
 impl RunningNorm {
@@ -83,6 +104,11 @@ impl RunningNorm {
         &self.var
     }
 
+    /// The standard deviation of dimension `i`.
+    pub fn std_at(&self, i: usize) -> f64 {
+        (self.var[i] + VAR_EPS).sqrt()
+    }
+
     pub fn std(&self) -> Vec<f64> {
         self.var.iter().map(|v| (v + VAR_EPS).sqrt()).collect()
     }
@@ -106,24 +132,20 @@ impl RunningNorm {
             });
         }
         let n = (rows.len() / d) as f64;
-        let mut bmean = vec![0.0; d];
-        for r in rows.chunks_exact(d) {
-            bmean.iter_mut().zip(r).for_each(|(m, &x)| *m += x as f64);
-        }
-        bmean.iter_mut().for_each(|m| *m /= n);
-        let mut bvar = vec![0.0; d];
-        for r in rows.chunks_exact(d) {
-            for ((v, &x), m) in bvar.iter_mut().zip(r).zip(&bmean) {
-                *v += (x as f64 - m).powi(2);
-            }
-        }
-        bvar.iter_mut().for_each(|v| *v /= n);
         let total = self.count + n;
+        // column by column, so that an update allocates nothing
         for i in 0..d {
-            let delta = bmean[i] - self.mean[i];
+            let bmean = rows.iter().skip(i).step_by(d).map(|&x| x as f64).sum::<f64>() / n;
+            let bvar = rows
+                .iter()
+                .skip(i)
+                .step_by(d)
+                .map(|&x| (x as f64 - bmean).powi(2))
+                .sum::<f64>()
+                / n;
+            let delta = bmean - self.mean[i];
             self.mean[i] += delta * n / total;
-            let m2 =
-                self.var[i] * self.count + bvar[i] * n + delta * delta * self.count * n / total;
+            let m2 = self.var[i] * self.count + bvar * n + delta * delta * self.count * n / total;
             self.var[i] = m2 / total;
         }
         self.count = total;

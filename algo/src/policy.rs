@@ -12,6 +12,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use crate::config::PolicyConfig;
+use crate::dense::{DenseMlp, RowNorm, Tape, ensure_len};
 use crate::error::{AlgoError, Result};
 use crate::nets::{DEVICE, Mlp, MlpParams, MlpWeights};
 use crate::normalizer::RunningNorm;
@@ -236,6 +237,83 @@ impl PolicySnapshot {
             ));
         }
         Ok(())
+    }
+}
+
+/// pi_theta's log-density over many rows at once, on the dense kernels: what the off-policy
+/// value fit needs for its importance weights, without candle.
+#[derive(Debug, Clone)]
+pub struct PolicyDensity {
+    version: u64,
+    mu: DenseMlp,
+    norm: RowNorm<f32>,
+    inv_std: Vec<f32>,
+    /// -sum(log_std) - m/2 ln(2 pi), as the candle path's `log_prob` adds it
+    logp_const: f32,
+}
+
+/// Scratch for [`PolicyDensity::log_prob_rows`], reused across calls.
+#[derive(Debug, Clone, Default)]
+pub struct DensityScratch {
+    xn: Vec<f32>,
+    tape: Tape<f32>,
+}
+
+impl PolicyDensity {
+    pub fn new(s: &PolicySnapshot) -> Result<Self> {
+        s.check()?;
+        let m = s.act_dim();
+        let sum_log_std: f32 = s.log_std.iter().sum();
+        Ok(PolicyDensity {
+            version: s.version,
+            mu: DenseMlp::from_weights(&s.mu),
+            norm: RowNorm::from_running(&s.obs_norm),
+            inv_std: s.log_std.iter().map(|l| (-l).exp()).collect(),
+            logp_const: (-0.5 * m as f64 * (2.0 * PI).ln()) as f32 - sum_log_std,
+        })
+    }
+
+    /// The learner's policy as it is now.
+    pub fn from_policy(p: &GaussianPolicy) -> Result<Self> {
+        Self::new(&p.snapshot(0)?)
+    }
+
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.mu.input_dim()
+    }
+    pub fn act_dim(&self) -> usize {
+        self.mu.output_dim()
+    }
+
+    /// log pi(a_i|s_i) for `rows` observations and actions, into `out`.
+    pub fn log_prob_rows(
+        &self,
+        obs: &[f32],
+        actions: &[f32],
+        rows: usize,
+        scratch: &mut DensityScratch,
+        out: &mut [f64],
+    ) {
+        let (n, m) = (self.obs_dim(), self.act_dim());
+        ensure_len(&mut scratch.xn, rows * n);
+        self.norm
+            .normalize_rows(&obs[..rows * n], &mut scratch.xn[..rows * n]);
+        self.mu
+            .shape
+            .forward(&self.mu.params, &scratch.xn, rows, &mut scratch.tape);
+        let mu = scratch.tape.output();
+        for (i, o) in out[..rows].iter_mut().enumerate() {
+            let sq: f32 = (0..m)
+                .map(|j| {
+                    let z = (actions[i * m + j] - mu[i * m + j]) * self.inv_std[j];
+                    z * z
+                })
+                .sum();
+            *o = (-0.5 * sq + self.logp_const) as f64;
+        }
     }
 }
 

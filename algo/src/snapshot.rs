@@ -197,22 +197,25 @@ impl Archive {
 
     fn put_adam(&mut self, adam: &Adam) {
         self.set("adam.step", adam.step);
-        self.set("adam.tensors", adam.m.len());
-        for (i, (m, v)) in adam.m.iter().zip(&adam.v).enumerate() {
-            self.put_f64(&format!("adam.m.{i}"), vec![m.len()], m.clone());
-            self.put_f64(&format!("adam.v.{i}"), vec![v.len()], v.clone());
+        let parts = adam.split();
+        self.set("adam.tensors", parts.len());
+        for (i, (m, v)) in parts.into_iter().enumerate() {
+            self.put_f64(&format!("adam.m.{i}"), vec![m.len()], m);
+            self.put_f64(&format!("adam.v.{i}"), vec![v.len()], v);
         }
     }
 
     fn adam_into(&self, adam: &mut Adam) -> Result<()> {
-        if self.parse::<usize>("adam.tensors")? != adam.m.len() {
+        let lens = adam.segments().to_vec();
+        if self.parse::<usize>("adam.tensors")? != lens.len() {
             return Err(mismatch(
                 "optimizer state has a different number of tensors",
             ));
         }
-        for i in 0..adam.m.len() {
-            adam.m[i] = self.f64(&format!("adam.m.{i}"), adam.m[i].len())?;
-            adam.v[i] = self.f64(&format!("adam.v.{i}"), adam.v[i].len())?;
+        for (i, &len) in lens.iter().enumerate() {
+            let m = self.f64(&format!("adam.m.{i}"), len)?;
+            let v = self.f64(&format!("adam.v.{i}"), len)?;
+            adam.set_segment(i, &m, &v);
         }
         adam.step = self.parse("adam.step")?;
         Ok(())

@@ -5,6 +5,10 @@
 //! - **on-policy**, the TRPO baseline's fit on the batch's GAE returns (ALGORITHM.md step 7),
 //!   done the way sb3-contrib's TRPO does it: `onpolicy_epochs` passes of shuffled minibatch
 //!   Adam steps over the batch, targets the lambda-returns computed with V before the fit.
+//!
+//! Both fits run on the dense kernels ([`crate::dense`]): a step allocates nothing once its
+//! scratch has grown to the minibatch, and a refused step restores the weights from copies
+//! kept in that scratch rather than cloning the networks.
 
 use candle_core::{DType, Tensor};
 use mscv_types::{Batch, TransitionBatch};
@@ -14,21 +18,26 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::adam::Adam;
 use crate::config::{AlgoConfig, ValueConfig};
+use crate::dense::{DenseMlp, RowNorm, Tape, ensure_len};
 use crate::error::{AlgoError, Result, ensure_all_finite, ensure_finite};
 use crate::gae;
-use crate::nets::{DEVICE, Mlp, MlpParams, MlpWeights};
+use crate::nets::{MlpParams, MlpWeights};
 use crate::normalizer::{FrozenNorm, RunningNorm};
-use crate::policy::{GaussianPolicy, log_prob};
+use crate::policy::{DensityScratch, PolicyDensity};
 
 /// V_psi(s) = MLP(norm_v(s)), n-64-64-1 tanh, plus the target copy psi'.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct ValueFunction {
-    net: Mlp,
-    target: Mlp,
+    net: DenseMlp,
+    /// psi', flat in the layout of `net.params`.
+    target: Vec<f32>,
     /// The value net's own observation statistics (see `normalizer`).
     pub obs_norm: RunningNorm,
     /// Running statistics of the fit's targets: V = std * net + mean (`normalize_returns`).
     pub ret_norm: RunningNorm,
+    /// The dtype of the graphs the learner builds from it ([`ValueFunction::frozen`]); the
+    /// weights themselves are f32.
+    dtype: DType,
 }
 
 /// A value net frozen for use inside a graph: constant psi, differentiable in s.
@@ -61,41 +70,44 @@ impl ValueFunction {
         let mut sizes = vec![obs_dim];
         sizes.extend(&cfg.hidden);
         sizes.push(1);
-        let net = Mlp::new(&sizes, cfg.activation, 1.0, dtype, rng)?;
-        let target = net.deep_clone()?;
+        let net = DenseMlp::new(&sizes, cfg.activation, 1.0, rng)?;
+        let target = net.params.clone();
         Ok(ValueFunction {
             net,
             target,
             obs_norm: RunningNorm::new(obs_dim, cfg.normalize_obs, cfg.obs_clip),
             ret_norm: RunningNorm::new(1, cfg.normalize_returns, f64::MAX),
+            dtype,
         })
     }
 
     /// (scale, shift) of the output: V = scale * net + shift.
     pub fn output_affine(&self) -> (f64, f64) {
         if self.ret_norm.enabled {
-            (self.ret_norm.std()[0], self.ret_norm.mean()[0])
+            (self.ret_norm.std_at(0), self.ret_norm.mean()[0])
         } else {
             (1.0, 0.0)
         }
     }
 
-    /// Folds targets into the return statistics and rescales the last layer of net and target
-    /// so that V(s) is unchanged (PopArt, van Hasselt et al. 2016, "preserving outputs"):
-    /// W' = W s / s', b' = (s b + m - m') / s'.
-    fn observe_targets(&mut self, y: &[f64]) -> Result<()> {
+    /// Folds targets (given in f32 in `y`) into the return statistics and rescales the last
+    /// layer of net and target so that V(s) is unchanged (PopArt, van Hasselt et al. 2016,
+    /// "preserving outputs"): W' = W s / s', b' = (s b + m - m') / s'.
+    fn observe_targets(&mut self, y: &[f32]) -> Result<()> {
         if !self.ret_norm.enabled {
             return Ok(());
         }
         let (s0, m0) = self.output_affine();
-        let ys: Vec<f32> = y.iter().map(|&v| v as f32).collect();
-        self.ret_norm.update(&ys)?;
+        self.ret_norm.update(y)?;
         let (s1, m1) = self.output_affine();
-        for net in [&self.net, &self.target] {
-            let vars = net.vars();
-            let (w, b) = (&vars[vars.len() - 2], &vars[vars.len() - 1]);
-            w.set(&w.as_tensor().affine(s0 / s1, 0.0)?)?;
-            b.set(&b.as_tensor().affine(s0 / s1, (m0 - m1) / s1)?)?;
+        let (mul, add) = ((s0 / s1) as f32, ((m0 - m1) / s1) as f32);
+        let shape = &self.net.shape;
+        let last = shape.layers() - 1;
+        for p in [&mut self.net.params, &mut self.target] {
+            p[shape.weight(last)].iter_mut().for_each(|w| *w *= mul);
+            p[shape.bias(last)]
+                .iter_mut()
+                .for_each(|b| *b = *b * mul + add);
         }
         Ok(())
     }
@@ -104,35 +116,39 @@ impl ValueFunction {
         self.net.input_dim()
     }
     pub fn dtype(&self) -> DType {
-        self.net.dtype()
+        self.dtype
     }
-    pub fn net(&self) -> &Mlp {
+    /// psi, shape and flat weights.
+    pub fn net(&self) -> &DenseMlp {
         &self.net
     }
-    pub fn target(&self) -> &Mlp {
+    /// psi', flat in the layout of [`ValueFunction::net`].
+    pub fn target(&self) -> &[f32] {
         &self.target
+    }
+
+    fn frozen_with(&self, params: &[f32]) -> Result<FrozenValue> {
+        let (scale, shift) = self.output_affine();
+        let net = DenseMlp {
+            shape: self.net.shape.clone(),
+            params: params.to_vec(),
+        };
+        Ok(FrozenValue {
+            norm: self.obs_norm.frozen(self.dtype)?,
+            params: net.to_params(self.dtype)?,
+            scale,
+            shift,
+        })
     }
 
     /// psi frozen (constants), with the current statistics.
     pub fn frozen(&self) -> Result<FrozenValue> {
-        let (scale, shift) = self.output_affine();
-        Ok(FrozenValue {
-            norm: self.obs_norm.frozen(self.dtype())?,
-            params: self.net.detached()?,
-            scale,
-            shift,
-        })
+        self.frozen_with(&self.net.params)
     }
 
     /// psi' frozen.
     pub fn frozen_target(&self) -> Result<FrozenValue> {
-        let (scale, shift) = self.output_affine();
-        Ok(FrozenValue {
-            norm: self.obs_norm.frozen(self.dtype())?,
-            params: self.target.detached()?,
-            scale,
-            shift,
-        })
+        self.frozen_with(&self.target)
     }
 
     /// V_psi of raw observations (`rows * obs_dim` values), on the host.
@@ -145,32 +161,48 @@ impl ValueFunction {
                 expected: obs.len() / n * n,
             });
         }
-        if obs.is_empty() {
-            return Ok(Vec::new());
+        let rows = obs.len() / n;
+        let mut xn = vec![0.0; obs.len()];
+        RowNorm::from_running(&self.obs_norm).normalize_rows(obs, &mut xn);
+        let mut tape = Tape::new();
+        let mut out = vec![0.0; rows];
+        self.forward_into(&self.net.params, &xn, rows, &mut tape, &mut out);
+        Ok(out)
+    }
+
+    /// `scale * net(xn) + shift` for normalized inputs, with the parameters `params`.
+    fn forward_into(
+        &self,
+        params: &[f32],
+        xn: &[f32],
+        rows: usize,
+        tape: &mut Tape<f32>,
+        out: &mut [f32],
+    ) {
+        if rows == 0 {
+            return;
         }
-        let s = Tensor::from_slice(obs, (obs.len() / n, n), &DEVICE)?.to_dtype(self.dtype())?;
-        Ok(self
-            .frozen()?
-            .forward(&s)?
-            .to_dtype(DType::F32)?
-            .to_vec1()?)
+        let (scale, shift) = self.output_affine();
+        let (scale, shift) = (scale as f32, shift as f32);
+        self.net.shape.forward(params, xn, rows, tape);
+        for (o, &v) in out.iter_mut().zip(tape.output()) {
+            *o = v * scale + shift;
+        }
     }
 
     /// psi' <- sigma psi' + (1 - sigma) psi.
-    fn polyak(&self, sigma: f64) -> Result<()> {
-        for (t, p) in self.target.vars().iter().zip(self.net.vars()) {
-            let new =
-                (t.as_tensor().affine(sigma, 0.0)? + p.as_tensor().affine(1.0 - sigma, 0.0)?)?;
-            t.set(&new)?;
+    fn polyak(&mut self, sigma: f64) {
+        let (a, b) = (sigma as f32, (1.0 - sigma) as f32);
+        for (t, &p) in self.target.iter_mut().zip(&self.net.params) {
+            *t = *t * a + p * b;
         }
-        Ok(())
     }
 
     pub fn snapshot(&self, version: u64) -> Result<ValueSnapshot> {
         Ok(ValueSnapshot {
             version,
-            net: self.net.to_weights()?,
-            target: self.target.to_weights()?,
+            net: self.net.to_weights(),
+            target: self.net.shape.unflatten(&self.target),
             obs_norm: self.obs_norm.clone(),
             ret_norm: self.ret_norm.clone(),
         })
@@ -178,11 +210,14 @@ impl ValueFunction {
 
     pub fn from_snapshot(s: &ValueSnapshot, dtype: DType) -> Result<Self> {
         s.check()?;
+        let net = DenseMlp::from_weights(&s.net);
+        let target = net.shape.flatten(&s.target);
         Ok(ValueFunction {
-            net: Mlp::from_weights(&s.net, dtype)?,
-            target: Mlp::from_weights(&s.target, dtype)?,
+            net,
+            target,
             obs_norm: s.obs_norm.clone(),
             ret_norm: s.ret_norm.clone(),
+            dtype,
         })
     }
 }
@@ -203,6 +238,7 @@ impl ValueSnapshot {
         self.net.check()?;
         self.target.check()?;
         if self.net.sizes != self.target.sizes
+            || self.net.activation != self.target.activation
             || self.net.output_dim() != 1
             || self.obs_norm.dim() != self.net.input_dim()
             || self.ret_norm.dim() != 1
@@ -229,6 +265,32 @@ pub struct ValueStats {
     pub effective_sample_size: f64,
 }
 
+/// Every buffer a value step needs, grown to the largest minibatch and then reused.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    norm: RowNorm<f32>,
+    density: DensityScratch,
+    tape: Tape<f32>,
+    xn: Vec<f32>,
+    logp: Vec<f64>,
+    w: Vec<f64>,
+    y: Vec<f64>,
+    y32: Vec<f32>,
+    w32: Vec<f32>,
+    v_next: Vec<f32>,
+    g_out: Vec<f32>,
+    grads: Vec<f32>,
+    /// The on-policy fit's normalized batch and targets, and one gathered minibatch.
+    batch_xn: Vec<f32>,
+    batch_y: Vec<f32>,
+    order: Vec<u32>,
+    /// What a refused step restores.
+    saved_net: Vec<f32>,
+    saved_target: Vec<f32>,
+    saved_obs_norm: Option<RunningNorm>,
+    saved_ret_norm: Option<RunningNorm>,
+}
+
 /// Owns the value function and its optimizer.
 #[derive(Debug)]
 pub struct ValueTrainer {
@@ -238,6 +300,7 @@ pub struct ValueTrainer {
     value: ValueFunction,
     adam: Adam,
     rng: ChaCha8Rng,
+    scratch: Scratch,
     /// Adam steps taken so far: the version of the value snapshots this trainer publishes.
     pub updates: u64,
 }
@@ -252,7 +315,7 @@ impl ValueTrainer {
     /// A trainer around an existing value function, with a fresh optimizer.
     pub fn from_value(cfg: &AlgoConfig, value: ValueFunction, seed: u64) -> Result<Self> {
         cfg.validate()?;
-        let adam = Adam::new(&cfg.value.adam, &value.net.vars());
+        let adam = Adam::new(&cfg.value.adam, value.net.shape.tensor_lens());
         Ok(ValueTrainer {
             cfg: cfg.value.clone(),
             gamma: cfg.gamma,
@@ -260,6 +323,7 @@ impl ValueTrainer {
             value,
             adam,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            scratch: Scratch::default(),
             updates: 0,
         })
     }
@@ -280,28 +344,50 @@ impl ValueTrainer {
         &self.rng
     }
 
+    /// Keeps what a refused step must restore, in buffers reused from step to step.
+    fn save_for_refusal(&mut self) {
+        let s = &mut self.scratch;
+        s.saved_net.clear();
+        s.saved_net.extend_from_slice(&self.value.net.params);
+        s.saved_target.clear();
+        s.saved_target.extend_from_slice(&self.value.target);
+        match &mut s.saved_obs_norm {
+            Some(n) => n.clone_from(&self.value.obs_norm),
+            None => s.saved_obs_norm = Some(self.value.obs_norm.clone()),
+        }
+        match &mut s.saved_ret_norm {
+            Some(n) => n.clone_from(&self.value.ret_norm),
+            None => s.saved_ret_norm = Some(self.value.ret_norm.clone()),
+        }
+    }
+
+    fn restore(&mut self) {
+        let s = &self.scratch;
+        self.value.net.params.copy_from_slice(&s.saved_net);
+        self.value.target.copy_from_slice(&s.saved_target);
+        if let Some(n) = &s.saved_obs_norm {
+            self.value.obs_norm.clone_from(n);
+        }
+        if let Some(n) = &s.saved_ret_norm {
+            self.value.ret_norm.clone_from(n);
+        }
+    }
+
     /// One step of Algorithm 2 on `batch`: w = min(pi_theta(a|s) / pi_behaviour(a|s), w_max),
     /// self-normalized over the batch; loss sum_i w~_i / 2 (y_i - V_psi(s_i))^2 with
     /// y = r + gamma (1 - terminated) V_psi'(s'); then the Polyak update of psi'.
-    /// A non-finite loss or gradient is refused: weights and statistics stay unchanged.
+    /// A non-finite loss or gradient is refused: weights, optimizer and statistics stay
+    /// unchanged.
     pub fn train_step(
         &mut self,
         batch: &TransitionBatch,
-        policy: &GaussianPolicy,
+        policy: &PolicyDensity,
     ) -> Result<ValueStats> {
         check_transitions(batch, self.value.obs_dim(), policy)?;
-        let saved = (
-            self.value.obs_norm.clone(),
-            self.value.ret_norm.clone(),
-            self.value.net.deep_clone()?,
-            self.value.target.deep_clone()?,
-        );
+        self.save_for_refusal();
         let out = self.off_policy_step(batch, policy);
         if out.is_err() {
-            self.value.obs_norm = saved.0;
-            self.value.ret_norm = saved.1;
-            self.value.net.assign(&saved.2)?;
-            self.value.target.assign(&saved.3)?;
+            self.restore();
         }
         out
     }
@@ -309,61 +395,68 @@ impl ValueTrainer {
     fn off_policy_step(
         &mut self,
         batch: &TransitionBatch,
-        policy: &GaussianPolicy,
+        policy: &PolicyDensity,
     ) -> Result<ValueStats> {
-        let (b, n, m) = (batch.count(), batch.obs_dim, batch.act_dim);
-        let dtype = self.value.dtype();
+        let (b, n) = (batch.count(), batch.obs_dim);
+        let s = &mut self.scratch;
         self.value.obs_norm.update(&batch.obs)?;
-        let obs = Tensor::from_slice(&batch.obs, (b, n), &DEVICE)?.to_dtype(dtype)?;
-        let next = Tensor::from_slice(&batch.next_obs, (b, n), &DEVICE)?.to_dtype(dtype)?;
 
         // importance weights, current policy over behaviour
-        let pn = policy.obs_norm.frozen(policy.dtype())?;
-        let pobs = obs.to_dtype(policy.dtype())?;
-        let actions =
-            Tensor::from_slice(&batch.actions, (b, m), &DEVICE)?.to_dtype(policy.dtype())?;
-        let pd = policy.detached()?;
-        let logp: Vec<f64> = log_prob(&pd.mean(&pn.normalize(&pobs)?)?, &pd.log_std, &actions)?
-            .to_dtype(DType::F64)?
-            .to_vec1()?;
-        let mut w: Vec<f64> = logp
-            .iter()
-            .zip(&batch.logp)
-            .map(|(lp, lb)| (lp - *lb as f64).exp().min(self.cfg.w_max))
-            .collect();
-        let truncated = w.iter().filter(|&&x| x >= self.cfg.w_max).count();
-        let sum: f64 = w.iter().sum();
+        ensure_len(&mut s.logp, b);
+        policy.log_prob_rows(
+            &batch.obs,
+            &batch.actions,
+            b,
+            &mut s.density,
+            &mut s.logp,
+        );
+        s.w.clear();
+        s.w.extend(
+            s.logp[..b]
+                .iter()
+                .zip(&batch.logp)
+                .map(|(lp, lb)| (lp - *lb as f64).exp().min(self.cfg.w_max)),
+        );
+        let truncated = s.w.iter().filter(|&&x| x >= self.cfg.w_max).count();
+        let sum: f64 = s.w.iter().sum();
         ensure_finite("importance weights", sum)?;
-        w.iter_mut().for_each(|x| *x /= sum);
-        let ess = 1.0 / w.iter().map(|x| x * x).sum::<f64>();
+        s.w.iter_mut().for_each(|x| *x /= sum);
+        let ess = 1.0 / s.w.iter().map(|x| x * x).sum::<f64>();
 
         // y = r + gamma (1 - terminated) V_psi'(s')
-        let v_next: Vec<f64> = self
-            .value
-            .frozen_target()?
-            .forward(&next)?
-            .to_dtype(DType::F64)?
-            .to_vec1()?;
-        let y: Vec<f64> = (0..b)
-            .map(|i| {
-                let cont = if batch.terminated[i] { 0.0 } else { 1.0 };
-                batch.rewards[i] as f64 + self.gamma * cont * v_next[i]
-            })
-            .collect();
-        ensure_all_finite("value targets", &y)?;
+        s.norm.set(&self.value.obs_norm);
+        ensure_len(&mut s.xn, b * n);
+        s.norm.normalize_rows(&batch.next_obs, &mut s.xn[..b * n]);
+        ensure_len(&mut s.v_next, b);
+        self.value.forward_into(
+            &self.value.target,
+            &s.xn,
+            b,
+            &mut s.tape,
+            &mut s.v_next,
+        );
+        s.y.clear();
+        s.y.extend((0..b).map(|i| {
+            let cont = if batch.terminated[i] { 0.0 } else { 1.0 };
+            batch.rewards[i] as f64 + self.gamma * cont * s.v_next[i] as f64
+        }));
+        ensure_all_finite("value targets", &s.y)?;
         // the net is fitted in the units of the target statistics
-        self.value.observe_targets(&y)?;
+        s.y32.clear();
+        s.y32.extend(s.y.iter().map(|&v| v as f32));
+        self.value.observe_targets(&s.y32)?;
         let (scale, shift) = self.value.output_affine();
-        let y: Vec<f64> = y.iter().map(|v| (v - shift) / scale).collect();
-        let y = Tensor::from_vec(y, b, &DEVICE)?.to_dtype(dtype)?;
-        let w = Tensor::from_vec(w, b, &DEVICE)?.to_dtype(dtype)?;
+        s.y32.clear();
+        s.y32.extend(s.y.iter().map(|v| ((v - shift) / scale) as f32));
+        s.w32.clear();
+        s.w32.extend(s.w.iter().map(|&v| v as f32));
 
-        let x = self.value.obs_norm.frozen(dtype)?.normalize(&obs)?;
-        let loss_value = weighted_step(&self.value.net, &mut self.adam, &x, &y, &w)?;
-        self.value.polyak(self.cfg.polyak)?;
+        s.norm.normalize_rows(&batch.obs, &mut s.xn[..b * n]);
+        let loss = weighted_step(&mut self.value.net, &mut self.adam, s, b)?;
+        self.value.polyak(self.cfg.polyak);
         self.updates += 1;
         Ok(ValueStats {
-            loss: loss_value,
+            loss,
             steps: 1,
             truncated_fraction: truncated as f64 / b as f64,
             effective_sample_size: ess,
@@ -377,20 +470,12 @@ impl ValueTrainer {
     /// A non-finite loss or gradient stops the fit and restores V (weights, target,
     /// statistics and optimizer) as it was before the call.
     pub fn fit_on_policy(&mut self, batch: &Batch) -> Result<ValueStats> {
-        let saved = (
-            self.value.net.deep_clone()?,
-            self.value.target.deep_clone()?,
-            self.value.obs_norm.clone(),
-            self.value.ret_norm.clone(),
-            self.adam.clone(),
-        );
+        self.save_for_refusal();
+        let adam = self.adam.clone();
         let out = self.on_policy_fit(batch);
         if out.is_err() {
-            self.value.net.assign(&saved.0)?;
-            self.value.target.assign(&saved.1)?;
-            self.value.obs_norm = saved.2;
-            self.value.ret_norm = saved.3;
-            self.adam = saved.4;
+            self.restore();
+            self.adam = adam;
         }
         out
     }
@@ -400,30 +485,39 @@ impl ValueTrainer {
         ensure_all_finite("value targets", &returns)?;
         let (nb, n) = (batch.len(), batch.obs_dim);
         self.value.obs_norm.update(&batch.obs)?;
-        self.value.observe_targets(&returns)?;
+        let r32: Vec<f32> = returns.iter().map(|&v| v as f32).collect();
+        self.value.observe_targets(&r32)?;
         let (scale, shift) = self.value.output_affine();
-        let returns: Vec<f64> = returns.iter().map(|v| (v - shift) / scale).collect();
-        let dtype = self.value.dtype();
-        let norm = self.value.obs_norm.frozen(dtype)?;
-        let obs =
-            norm.normalize(&Tensor::from_slice(&batch.obs, (nb, n), &DEVICE)?.to_dtype(dtype)?)?;
-        let targets = Tensor::from_vec(returns, nb, &DEVICE)?.to_dtype(dtype)?;
-        let mut order: Vec<u32> = (0..nb as u32).collect();
+        let s = &mut self.scratch;
+        s.batch_y.clear();
+        s.batch_y
+            .extend(returns.iter().map(|v| ((v - shift) / scale) as f32));
+        s.norm.set(&self.value.obs_norm);
+        ensure_len(&mut s.batch_xn, nb * n);
+        s.norm.normalize_rows(&batch.obs, &mut s.batch_xn[..nb * n]);
+        s.order.clear();
+        s.order.extend(0..nb as u32);
         let mb = self.cfg.onpolicy_minibatch.min(nb);
         let (mut total, mut steps) = (0.0, 0);
         for _ in 0..self.cfg.onpolicy_epochs {
-            order.shuffle(&mut self.rng);
-            for chunk in order.chunks(mb) {
-                let idx = Tensor::from_slice(chunk, chunk.len(), &DEVICE)?;
-                let x = obs.index_select(&idx, 0)?;
-                let y = targets.index_select(&idx, 0)?;
-                let w = Tensor::full(1.0 / chunk.len() as f64, chunk.len(), &DEVICE)?
-                    .to_dtype(dtype)?;
-                total += weighted_step(&self.value.net, &mut self.adam, &x, &y, &w)?;
+            s.order.shuffle(&mut self.rng);
+            for c in 0..nb.div_ceil(mb) {
+                let chunk_len = mb.min(nb - c * mb);
+                ensure_len(&mut s.xn, chunk_len * n);
+                s.y32.clear();
+                for (r, &i) in s.order[c * mb..c * mb + chunk_len].iter().enumerate() {
+                    let i = i as usize;
+                    s.xn[r * n..(r + 1) * n].copy_from_slice(&s.batch_xn[i * n..(i + 1) * n]);
+                    s.y32.push(s.batch_y[i]);
+                }
+                s.w32.clear();
+                s.w32
+                    .resize(chunk_len, (1.0 / chunk_len as f64) as f32);
+                total += weighted_step(&mut self.value.net, &mut self.adam, s, chunk_len)?;
                 steps += 1;
             }
         }
-        self.value.target.assign(&self.value.net)?;
+        self.value.target.copy_from_slice(&self.value.net.params);
         self.updates += 1;
         Ok(ValueStats {
             loss: scale * scale * total / steps.max(1) as f64,
@@ -433,35 +527,40 @@ impl ValueTrainer {
     }
 }
 
-/// One Adam step on sum_i w_i / 2 (y_i - net(x_i))^2, returning the loss before the step.
-/// The gradient comes from the hand-written adjoint pass rather than candle's autodiff: the
-/// step runs hundreds of times per batch on small minibatches, where graph bookkeeping would
-/// dominate. A non-finite loss or gradient is refused before anything is written.
-fn weighted_step(net: &Mlp, adam: &mut Adam, x: &Tensor, y: &Tensor, w: &Tensor) -> Result<f64> {
-    let params = net.params();
-    let (out, cache) = params.forward_cached(x)?;
-    let err = out.squeeze(1)?.sub(y)?;
-    let loss = err
-        .sqr()?
-        .mul(w)?
-        .sum_all()?
-        .to_dtype(DType::F64)?
-        .to_scalar::<f64>()?
-        * 0.5;
-    ensure_finite("value loss", loss)?;
-    let flat = params.backward_params(&cache, &err.mul(w)?.unsqueeze(1)?)?;
-    let vars = net.vars();
-    let mut grads = Vec::with_capacity(vars.len());
-    let mut off = 0;
-    for v in &vars {
-        grads.push(flat[off..off + v.elem_count()].to_vec());
-        off += v.elem_count();
+/// One Adam step on sum_i w_i / 2 (y_i - net(x_i))^2 over the `rows` rows of `s.xn`,
+/// `s.y32` and `s.w32`, returning the loss before the step. A non-finite loss or gradient is
+/// refused before anything is written.
+fn weighted_step(net: &mut DenseMlp, adam: &mut Adam, s: &mut Scratch, rows: usize) -> Result<f64> {
+    let shape = &net.shape;
+    shape.forward(&net.params, &s.xn, rows, &mut s.tape);
+    ensure_len(&mut s.g_out, rows);
+    let mut loss = 0.0f64;
+    for (((g, &out), &y), &w) in s.g_out[..rows]
+        .iter_mut()
+        .zip(s.tape.output())
+        .zip(&s.y32)
+        .zip(&s.w32)
+    {
+        let err = out - y;
+        loss += (err * err * w) as f64;
+        *g = err * w;
     }
-    adam.step_host(&vars, grads)?;
+    let loss = ensure_finite("value loss", loss * 0.5)?;
+    s.grads.clear();
+    s.grads.resize(shape.len(), 0.0);
+    shape.backward(
+        &net.params,
+        &s.xn,
+        &mut s.tape,
+        &s.g_out,
+        Some(&mut s.grads),
+        None,
+    );
+    adam.step(&mut net.params, &s.grads)?;
     Ok(loss)
 }
 
-fn check_transitions(b: &TransitionBatch, obs_dim: usize, policy: &GaussianPolicy) -> Result<()> {
+fn check_transitions(b: &TransitionBatch, obs_dim: usize, policy: &PolicyDensity) -> Result<()> {
     let c = b.count();
     if c == 0 {
         return Err(AlgoError::Empty("transition batch"));
