@@ -88,6 +88,7 @@ pub mod nets;
 pub mod normalizer;
 pub mod ops;
 pub mod policy;
+pub mod reference;
 pub mod snapshot;
 pub mod trpo;
 pub mod value;

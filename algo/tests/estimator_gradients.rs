@@ -59,7 +59,14 @@ fn setup(k: usize) -> Setup {
     let mut dn = RunningNorm::new(n, true, f64::MAX);
     dn.update(&stats.iter().map(|x| 0.2 * x + 0.05).collect::<Vec<_>>())
         .unwrap();
-    let model = DynamicsModel::from_parts(dm, rm, on, dn).unwrap();
+    let model = DynamicsModel::from_parts(
+        &dm.to_weights().unwrap(),
+        &rm.to_weights().unwrap(),
+        on,
+        dn,
+        DType::F64,
+    )
+    .unwrap();
     cfg.value.hidden = vec![4];
     let mut value = ValueFunction::new(&cfg.value, n, DType::F64, &mut rng).unwrap();
     value.obs_norm.update(&stats).unwrap();

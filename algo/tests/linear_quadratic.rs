@@ -18,7 +18,7 @@ use candle_core::DType;
 use mscv_algo::config::{AlgoConfig, RolloutNoise, Signal};
 use mscv_algo::model::DynamicsModel;
 use mscv_algo::mscv::{self, ControlVariate};
-use mscv_algo::nets::{Activation, Mlp, MlpWeights};
+use mscv_algo::nets::{Activation, MlpWeights};
 use mscv_algo::normalizer::RunningNorm;
 use mscv_algo::policy::GaussianPolicy;
 use mscv_algo::value::ValueFunction;
@@ -223,10 +223,11 @@ fn linear_model(
         biases: vec![vec![0.0; hidden], vec![bias as f32]],
     };
     DynamicsModel::from_parts(
-        Mlp::from_weights(&delta, DType::F64).unwrap(),
-        Mlp::from_weights(&reward, DType::F64).unwrap(),
+        &delta,
+        &reward,
         RunningNorm::new(N, false, 10.0),
         RunningNorm::new(N, false, 10.0),
+        DType::F64,
     )
     .unwrap()
 }

@@ -20,8 +20,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, anyhow, bail};
 use candle_core::DType;
 use mscv_actor::{ActingPolicy, RolloutWorker};
+use mscv_algo::policy::PolicyDensity;
 use mscv_algo::{
-    Algo, DynamicsModel, GaussianPolicy, IterationStats, Learner, ModelSnapshot, ModelTrainer,
+    Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, ModelTrainer,
     PolicyInference, PolicySnapshot, ValueFunction, ValueSnapshot, ValueTrainer,
 };
 use mscv_envs::{EnvBuilder, EnvId};
@@ -165,7 +166,7 @@ fn spawn_model_trainer(
                         );
                         pretrained = true;
                     }
-                    let policy = GaussianPolicy::from_snapshot(&req.policy, DType::F32)?;
+                    let policy = PolicyDensity::new(&req.policy)?;
                     let mut model_loss = f64::NAN;
                     let mut value_loss = f64::NAN;
                     let mut ess = f64::NAN;

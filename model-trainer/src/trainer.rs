@@ -21,7 +21,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use candle_core::DType;
 use mscv_algo::AlgoError;
 use mscv_algo::model::ModelTrainer;
-use mscv_algo::policy::{GaussianPolicy, PolicyInference, PolicySnapshot};
+use mscv_algo::policy::{PolicyDensity, PolicyInference, PolicySnapshot};
 use mscv_algo::value::ValueTrainer;
 use mscv_proto::v1;
 use mscv_replay::{UpdateGate, UpdateGateConfig};
@@ -52,11 +52,11 @@ pub(crate) struct Inputs {
     pub stop: watch::Receiver<bool>,
 }
 
-/// The newest policy: trainable form for the importance weights of the value fit, plain form
-/// for the logged mean weight.
+/// The newest policy: batched log-densities for the importance weights of the value fit,
+/// per-row form for the logged mean weight.
 struct ActivePolicy {
     version: u64,
-    policy: GaussianPolicy,
+    policy: PolicyDensity,
     inference: PolicyInference,
 }
 
@@ -361,7 +361,7 @@ impl Trainer {
         }
         self.policy = Some(ActivePolicy {
             version: v,
-            policy: GaussianPolicy::from_snapshot(snapshot, DTYPE)?,
+            policy: PolicyDensity::new(snapshot)?,
             inference: PolicyInference::new(snapshot)?,
         });
         // batch v's counter starts at zero now

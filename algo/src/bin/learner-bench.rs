@@ -149,8 +149,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tb.logp.truncate(keep);
     tb.terminated.truncate(keep);
     tb.policy_version.truncate(keep);
+    let density = mscv_algo::policy::PolicyDensity::from_policy(learner.policy())?;
     let value_step = time_ms(reps, || {
-        values.train_step(&tb, learner.policy()).unwrap();
+        values.train_step(&tb, &density).unwrap();
     });
     let value_fit = time_ms(reps.min(3), || {
         values.fit_on_policy(&batch).unwrap();

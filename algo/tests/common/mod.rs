@@ -48,6 +48,20 @@ impl PlainMlp {
         }
     }
 
+    pub fn from_dense(m: &mscv_algo::dense::DenseMlp) -> Self {
+        let shape = &m.shape;
+        PlainMlp {
+            sizes: m.sizes().to_vec(),
+            act: shape.activation(),
+            layers: (0..shape.layers())
+                .map(|l| {
+                    let f = |r: std::ops::Range<usize>| m.params[r].iter().map(|&x| x as f64).collect();
+                    (f(shape.weight(l)), f(shape.bias(l)))
+                })
+                .collect(),
+        }
+    }
+
     /// Reads the layers from the front of `flat`; returns the net and the rest.
     pub fn from_flat<'a>(sizes: &[usize], act: Activation, flat: &'a [f64]) -> (Self, &'a [f64]) {
         let mut rest = flat;
@@ -177,8 +191,8 @@ pub struct PlainModel {
 impl PlainModel {
     pub fn new(m: &DynamicsModel) -> Self {
         PlainModel {
-            d: PlainMlp::from_mlp(m.delta_net()),
-            r: PlainMlp::from_mlp(m.reward_net()),
+            d: PlainMlp::from_dense(m.delta_net()),
+            r: PlainMlp::from_dense(m.reward_net()),
             obs: PlainNorm::new(&m.obs_norm),
             delta: PlainNorm::new(&m.delta_norm),
         }
@@ -208,7 +222,7 @@ impl PlainValue {
     pub fn new(v: &ValueFunction) -> Self {
         let (scale, shift) = v.output_affine();
         PlainValue {
-            net: PlainMlp::from_mlp(v.net()),
+            net: PlainMlp::from_dense(v.net()),
             norm: PlainNorm::new(&v.obs_norm),
             scale,
             shift,
