@@ -395,7 +395,10 @@ impl MlpShape {
     /// [`MlpShape::backward`] needs in `tape`; the output is `tape.output()`.
     pub fn forward<T: Real>(&self, params: &[T], x: &[T], rows: usize, tape: &mut Tape<T>) {
         debug_assert_eq!(params.len(), self.len);
-        assert!(x.len() >= rows * self.input_dim(), "forward input too short");
+        assert!(
+            x.len() >= rows * self.input_dim(),
+            "forward input too short"
+        );
         tape.prepare(self, rows);
         let last = self.layers() - 1;
         for l in 0..self.layers() {
@@ -449,15 +452,24 @@ impl MlpShape {
     ) {
         let rows = tape.rows;
         let layers = self.layers();
-        assert!(g_out.len() >= rows * self.output_dim(), "gradient too short");
-        let Tape { outs, pre, ga, gb, .. } = tape;
+        assert!(
+            g_out.len() >= rows * self.output_dim(),
+            "gradient too short"
+        );
+        let Tape {
+            outs, pre, ga, gb, ..
+        } = tape;
         // ga holds the gradient of layer l's pre-activation output, gb the next one down
         ga[..rows * self.output_dim()].copy_from_slice(&g_out[..rows * self.output_dim()]);
         let mut g_x = g_x;
         for l in (0..layers).rev() {
             let (i, o) = (self.sizes[l], self.sizes[l + 1]);
             let g = &ga[..rows * o];
-            let input: &[T] = if l == 0 { &x[..rows * i] } else { &outs[l - 1][..rows * i] };
+            let input: &[T] = if l == 0 {
+                &x[..rows * i]
+            } else {
+                &outs[l - 1][..rows * i]
+            };
             if let Some(grads) = grads.as_deref_mut() {
                 // dW += input^T g, db += column sums of g
                 gemm(
@@ -521,9 +533,12 @@ impl DenseMlp {
         output_gain: f64,
         rng: &mut impl rand::Rng,
     ) -> crate::Result<Self> {
-        Ok(Self::from_weights(
-            &crate::nets::Mlp::init_weights(sizes, activation, output_gain, rng)?,
-        ))
+        Ok(Self::from_weights(&crate::nets::Mlp::init_weights(
+            sizes,
+            activation,
+            output_gain,
+            rng,
+        )?))
     }
 
     /// The flat form of checked plain weights.
@@ -576,16 +591,13 @@ fn act_grad<T: Real>(act: Activation, g: &mut [T], saved: &[T]) {
         Activation::Tanh => g
             .iter_mut()
             .zip(saved)
-            .for_each(|(g, &h)| *g = *g * (T::ONE - h * h)),
+            .for_each(|(g, &h)| *g *= T::ONE - h * h),
         Activation::Relu => g.iter_mut().zip(saved).for_each(|(g, &h)| {
             if h <= T::ZERO {
                 *g = T::ZERO
             }
         }),
-        Activation::Square => g
-            .iter_mut()
-            .zip(saved)
-            .for_each(|(g, &z)| *g = *g * two * z),
+        Activation::Square => g.iter_mut().zip(saved).for_each(|(g, &z)| *g *= two * z),
     }
 }
 
@@ -765,7 +777,13 @@ mod tests {
         let b: Vec<f64> = (0..6).map(|v| (v * v) as f64).collect(); // [2, 3]
         let mut c = vec![0.0; 4];
         // A B^T: [2, 3] x [3, 2]
-        gemm(1.0, View::rows(&a, 2, 3), View::transposed(&b, 2, 3), 0.0, &mut c);
+        gemm(
+            1.0,
+            View::rows(&a, 2, 3),
+            View::transposed(&b, 2, 3),
+            0.0,
+            &mut c,
+        );
         let want = [
             0.0 * 0.0 + 1.0 * 1.0 + 2.0 * 4.0,
             0.0 * 9.0 + 1.0 * 16.0 + 2.0 * 25.0,
@@ -826,14 +844,22 @@ mod tests {
                 a[i] += h;
                 b[i] -= h;
                 let fd = (loss(&a, &x) - loss(&b, &x)) / (2.0 * h);
-                assert!((fd - grads[i]).abs() < 1e-6, "{act:?} param {i}: {fd} vs {}", grads[i]);
+                assert!(
+                    (fd - grads[i]).abs() < 1e-6,
+                    "{act:?} param {i}: {fd} vs {}",
+                    grads[i]
+                );
             }
             for i in 0..x.len() {
                 let (mut a, mut b) = (x.clone(), x.clone());
                 a[i] += h;
                 b[i] -= h;
                 let fd = (loss(&p, &a) - loss(&p, &b)) / (2.0 * h);
-                assert!((fd - gx[i]).abs() < 1e-6, "{act:?} input {i}: {fd} vs {}", gx[i]);
+                assert!(
+                    (fd - gx[i]).abs() < 1e-6,
+                    "{act:?} input {i}: {fd} vs {}",
+                    gx[i]
+                );
             }
         }
     }

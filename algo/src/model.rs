@@ -289,6 +289,8 @@ pub struct Unroll<T> {
     carry: Vec<T>,
 }
 
+// index loops over the state's coordinates read like the equations they implement
+#[allow(clippy::needless_range_loop)]
 impl<T: Real> Unroll<T> {
     pub fn new() -> Self {
         Unroll {
@@ -306,7 +308,12 @@ impl<T: Real> Unroll<T> {
 
     /// The loss of the model on `w`: `(loss, state part, reward part before alpha)`. Keeps
     /// the unroll for [`Unroll::backward`].
-    pub fn loss(&mut self, p: &ModelView<'_, T>, w: &WindowView<'_, T>, alpha: f64) -> (f64, f64, f64) {
+    pub fn loss(
+        &mut self,
+        p: &ModelView<'_, T>,
+        w: &WindowView<'_, T>,
+        alpha: f64,
+    ) -> (f64, f64, f64) {
         let (c, k, n, m) = (w.count, w.k, w.n, w.m);
         self.rows = c;
         if self.steps.len() < k {
@@ -435,7 +442,11 @@ impl<T: Real> Unroll<T> {
                 p.obs.backward_row(&st.sn_next[r * n..(r + 1) * n], g);
                 for i in 0..n {
                     let e = st.err_s[r * n + i];
-                    let scale = if p.obs.enabled { p.obs.inv_std[i] } else { T::ONE };
+                    let scale = if p.obs.enabled {
+                        p.obs.inv_std[i]
+                    } else {
+                        T::ONE
+                    };
                     g[i] += ws * e * scale;
                     if j + 1 < k {
                         g[i] += self.carry[r * n + i];
@@ -446,7 +457,11 @@ impl<T: Real> Unroll<T> {
             for r in 0..c {
                 for i in 0..n {
                     let g = self.g_snext[r * n + i];
-                    self.g_dout[r * n + i] = if p.delta.enabled { g * p.delta.std[i] } else { g };
+                    self.g_dout[r * n + i] = if p.delta.enabled {
+                        g * p.delta.std[i]
+                    } else {
+                        g
+                    };
                 }
             }
             let need_input = j > 0;
@@ -616,7 +631,46 @@ impl ModelTrainer {
         s.unroll.loss(&view, &WindowView::of(w), self.cfg.alpha)
     }
 
+    /// The multi-step loss on `w` at the current parameters and statistics, and its gradient
+    /// (flat: D's W_0, b_0, ..., then R's), without a step or a statistics update.
+    pub fn gradient(&mut self, w: &WindowBatch) -> Result<(ModelStats, Vec<f32>)> {
+        check_windows(w, &self.model)?;
+        let (loss, state_loss, reward_loss) = self.loss_and_gradient(w)?;
+        let s = &self.scratch;
+        let stats = ModelStats {
+            loss,
+            state_loss,
+            reward_loss,
+            grad_norm: s
+                .g_d
+                .iter()
+                .chain(&s.g_r)
+                .map(|&g| (g as f64).powi(2))
+                .sum::<f64>()
+                .sqrt(),
+        };
+        Ok((stats, [s.g_d.as_slice(), &s.g_r].concat()))
+    }
+
     fn step(&mut self, w: &WindowBatch) -> Result<ModelStats> {
+        let (loss, state_loss, reward_loss) = self.loss_and_gradient(w)?;
+        let s = &mut self.scratch;
+        let grad_norm = self.adam.step_parts(&mut [
+            (&mut self.model.delta.params, &s.g_d),
+            (&mut self.model.reward.params, &s.g_r),
+        ])?;
+        self.updates += 1;
+        Ok(ModelStats {
+            loss,
+            state_loss,
+            reward_loss,
+            grad_norm,
+        })
+    }
+
+    /// The loss and its gradient into `scratch.g_d`, `scratch.g_r`; a non-finite loss is
+    /// refused.
+    fn loss_and_gradient(&mut self, w: &WindowBatch) -> Result<(f64, f64, f64)> {
         let (loss, state_loss, reward_loss) = self.forward(w);
         let loss = ensure_finite("model loss", loss)?;
         let s = &mut self.scratch;
@@ -632,19 +686,14 @@ impl ModelTrainer {
             obs: &s.obs,
             delta: &s.delta,
         };
-        s.unroll
-            .backward(&view, &WindowView::of(w), self.cfg.alpha, &mut s.g_d, &mut s.g_r);
-        let grad_norm = self.adam.step_parts(&mut [
-            (&mut self.model.delta.params, &s.g_d),
-            (&mut self.model.reward.params, &s.g_r),
-        ])?;
-        self.updates += 1;
-        Ok(ModelStats {
-            loss,
-            state_loss,
-            reward_loss,
-            grad_norm,
-        })
+        s.unroll.backward(
+            &view,
+            &WindowView::of(w),
+            self.cfg.alpha,
+            &mut s.g_d,
+            &mut s.g_r,
+        );
+        Ok((loss, state_loss, reward_loss))
     }
 
     /// Pretraining on the initial policy's data (Algorithm 1: "initialize f to pretrained

@@ -135,7 +135,13 @@ impl RunningNorm {
         let total = self.count + n;
         // column by column, so that an update allocates nothing
         for i in 0..d {
-            let bmean = rows.iter().skip(i).step_by(d).map(|&x| x as f64).sum::<f64>() / n;
+            let bmean = rows
+                .iter()
+                .skip(i)
+                .step_by(d)
+                .map(|&x| x as f64)
+                .sum::<f64>()
+                / n;
             let bvar = rows
                 .iter()
                 .skip(i)

@@ -61,10 +61,7 @@ impl CandleValueTrainer {
     pub fn from_value(cfg: &AlgoConfig, value: &ValueFunction, dtype: DType) -> Result<Self> {
         let snap = value.snapshot(0)?;
         let net = Mlp::from_weights(&snap.net, dtype)?;
-        let adam = Adam::new(
-            &cfg.value.adam,
-            net.vars().iter().map(|v| v.elem_count()),
-        );
+        let adam = Adam::new(&cfg.value.adam, net.vars().iter().map(|v| v.elem_count()));
         Ok(CandleValueTrainer {
             cfg: cfg.value.clone(),
             gamma: cfg.gamma,
@@ -194,6 +191,61 @@ impl CandleValueTrainer {
             truncated_fraction: truncated as f64 / b as f64,
             effective_sample_size: ess,
         })
+    }
+
+    /// The dense form of this trainer's value function (for GAE and comparisons).
+    pub fn to_value(&self) -> Result<ValueFunction> {
+        ValueFunction::from_snapshot(
+            &crate::value::ValueSnapshot {
+                version: self.updates,
+                net: self.net.to_weights()?,
+                target: self.target.to_weights()?,
+                obs_norm: self.obs_norm.clone(),
+                ret_norm: self.ret_norm.clone(),
+            },
+            self.net.dtype(),
+        )
+    }
+
+    /// The TRPO baseline's on-policy fit (see [`crate::ValueTrainer::fit_on_policy`]), its
+    /// minibatches shuffled by `rng`; returns the mean loss in the targets' units.
+    pub fn fit_on_policy(
+        &mut self,
+        batch: &mscv_types::Batch,
+        gae_lambda: f64,
+        rng: &mut impl rand::Rng,
+    ) -> Result<f64> {
+        use rand::seq::SliceRandom;
+        let returns = crate::gae::lambda_returns(batch, &self.to_value()?, self.gamma, gae_lambda)?;
+        let (nb, n) = (batch.len(), batch.obs_dim);
+        self.obs_norm.update(&batch.obs)?;
+        self.observe_targets(&returns)?;
+        let (scale, shift) = self.output_affine();
+        let returns: Vec<f64> = returns.iter().map(|v| (v - shift) / scale).collect();
+        let dtype = self.net.dtype();
+        let obs = self
+            .obs_norm
+            .frozen(dtype)?
+            .normalize(&Tensor::from_slice(&batch.obs, (nb, n), &DEVICE)?.to_dtype(dtype)?)?;
+        let targets = Tensor::from_vec(returns, nb, &DEVICE)?.to_dtype(dtype)?;
+        let mut order: Vec<u32> = (0..nb as u32).collect();
+        let mb = self.cfg.onpolicy_minibatch.min(nb);
+        let (mut total, mut steps) = (0.0, 0);
+        for _ in 0..self.cfg.onpolicy_epochs {
+            order.shuffle(rng);
+            for chunk in order.chunks(mb) {
+                let idx = Tensor::from_slice(chunk, chunk.len(), &DEVICE)?;
+                let x = obs.index_select(&idx, 0)?;
+                let y = targets.index_select(&idx, 0)?;
+                let w = Tensor::full(1.0 / chunk.len() as f64, chunk.len(), &DEVICE)?
+                    .to_dtype(dtype)?;
+                total += weighted_step(&self.net, &mut self.adam, &x, &y, &w)?;
+                steps += 1;
+            }
+        }
+        self.target.assign(&self.net)?;
+        self.updates += 1;
+        Ok(scale * scale * total / steps.max(1) as f64)
     }
 
     /// One on-policy minibatch step on already normalized inputs `x` (`[rows, n]`) and

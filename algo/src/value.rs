@@ -397,19 +397,39 @@ impl ValueTrainer {
         batch: &TransitionBatch,
         policy: &PolicyDensity,
     ) -> Result<ValueStats> {
+        self.value.obs_norm.update(&batch.obs)?;
+        let (truncated, ess) = self.weights_and_targets(batch, policy)?;
+        // the net is fitted in the units of the target statistics
+        let s = &mut self.scratch;
+        s.y32.clear();
+        s.y32.extend(s.y.iter().map(|&v| v as f32));
+        self.value.observe_targets(&s.y32)?;
+        let loss = self.loss_and_gradient(batch)?;
+        self.adam
+            .step(&mut self.value.net.params, &self.scratch.grads)?;
+        self.value.polyak(self.cfg.polyak);
+        self.updates += 1;
+        let b = batch.count();
+        Ok(ValueStats {
+            loss,
+            steps: 1,
+            truncated_fraction: truncated as f64 / b as f64,
+            effective_sample_size: ess,
+        })
+    }
+
+    /// Into the scratch: the self-normalized importance weights w~ (current policy over
+    /// behaviour, truncated at w_max) and the targets y = r + gamma (1 - terminated)
+    /// V_psi'(s'). Returns (weights truncated, effective sample size).
+    fn weights_and_targets(
+        &mut self,
+        batch: &TransitionBatch,
+        policy: &PolicyDensity,
+    ) -> Result<(usize, f64)> {
         let (b, n) = (batch.count(), batch.obs_dim);
         let s = &mut self.scratch;
-        self.value.obs_norm.update(&batch.obs)?;
-
-        // importance weights, current policy over behaviour
         ensure_len(&mut s.logp, b);
-        policy.log_prob_rows(
-            &batch.obs,
-            &batch.actions,
-            b,
-            &mut s.density,
-            &mut s.logp,
-        );
+        policy.log_prob_rows(&batch.obs, &batch.actions, b, &mut s.density, &mut s.logp);
         s.w.clear();
         s.w.extend(
             s.logp[..b]
@@ -423,44 +443,50 @@ impl ValueTrainer {
         s.w.iter_mut().for_each(|x| *x /= sum);
         let ess = 1.0 / s.w.iter().map(|x| x * x).sum::<f64>();
 
-        // y = r + gamma (1 - terminated) V_psi'(s')
         s.norm.set(&self.value.obs_norm);
         ensure_len(&mut s.xn, b * n);
         s.norm.normalize_rows(&batch.next_obs, &mut s.xn[..b * n]);
         ensure_len(&mut s.v_next, b);
-        self.value.forward_into(
-            &self.value.target,
-            &s.xn,
-            b,
-            &mut s.tape,
-            &mut s.v_next,
-        );
+        self.value
+            .forward_into(&self.value.target, &s.xn, b, &mut s.tape, &mut s.v_next);
         s.y.clear();
         s.y.extend((0..b).map(|i| {
             let cont = if batch.terminated[i] { 0.0 } else { 1.0 };
             batch.rewards[i] as f64 + self.gamma * cont * s.v_next[i] as f64
         }));
         ensure_all_finite("value targets", &s.y)?;
-        // the net is fitted in the units of the target statistics
-        s.y32.clear();
-        s.y32.extend(s.y.iter().map(|&v| v as f32));
-        self.value.observe_targets(&s.y32)?;
+        Ok((truncated, ess))
+    }
+
+    /// The weighted loss sum_i w~_i / 2 (y_i - net(norm(s_i)))^2 in the net's units (targets
+    /// scaled by the current return statistics), with its gradient into `scratch.grads`.
+    fn loss_and_gradient(&mut self, batch: &TransitionBatch) -> Result<f64> {
+        let (b, n) = (batch.count(), batch.obs_dim);
         let (scale, shift) = self.value.output_affine();
+        let s = &mut self.scratch;
         s.y32.clear();
-        s.y32.extend(s.y.iter().map(|v| ((v - shift) / scale) as f32));
+        s.y32
+            .extend(s.y.iter().map(|v| ((v - shift) / scale) as f32));
         s.w32.clear();
         s.w32.extend(s.w.iter().map(|&v| v as f32));
-
+        // s.norm holds the statistics weights_and_targets used
         s.norm.normalize_rows(&batch.obs, &mut s.xn[..b * n]);
-        let loss = weighted_step(&mut self.value.net, &mut self.adam, s, b)?;
-        self.value.polyak(self.cfg.polyak);
-        self.updates += 1;
-        Ok(ValueStats {
-            loss,
-            steps: 1,
-            truncated_fraction: truncated as f64 / b as f64,
-            effective_sample_size: ess,
-        })
+        weighted_loss_grad(&self.value.net, s, b)
+    }
+
+    /// Algorithm 2's loss on `batch` at the current psi, psi' and statistics, in the net's
+    /// units, and its gradient with respect to psi (flat, in the layout of
+    /// [`ValueFunction::net`]): what [`ValueTrainer::train_step`] steps on, without folding
+    /// the batch into the statistics first.
+    pub fn off_policy_gradient(
+        &mut self,
+        batch: &TransitionBatch,
+        policy: &PolicyDensity,
+    ) -> Result<(f64, Vec<f32>)> {
+        check_transitions(batch, self.value.obs_dim(), policy)?;
+        self.weights_and_targets(batch, policy)?;
+        let loss = self.loss_and_gradient(batch)?;
+        Ok((loss, self.scratch.grads.clone()))
     }
 
     /// The TRPO baseline's on-policy fit: targets are the GAE(gamma, lambda) returns
@@ -511,8 +537,7 @@ impl ValueTrainer {
                     s.y32.push(s.batch_y[i]);
                 }
                 s.w32.clear();
-                s.w32
-                    .resize(chunk_len, (1.0 / chunk_len as f64) as f32);
+                s.w32.resize(chunk_len, (1.0 / chunk_len as f64) as f32);
                 total += weighted_step(&mut self.value.net, &mut self.adam, s, chunk_len)?;
                 steps += 1;
             }
@@ -527,10 +552,9 @@ impl ValueTrainer {
     }
 }
 
-/// One Adam step on sum_i w_i / 2 (y_i - net(x_i))^2 over the `rows` rows of `s.xn`,
-/// `s.y32` and `s.w32`, returning the loss before the step. A non-finite loss or gradient is
-/// refused before anything is written.
-fn weighted_step(net: &mut DenseMlp, adam: &mut Adam, s: &mut Scratch, rows: usize) -> Result<f64> {
+/// The loss sum_i w_i / 2 (y_i - net(x_i))^2 over the `rows` rows of `s.xn`, `s.y32` and
+/// `s.w32`, with its gradient into `s.grads`. A non-finite loss is refused.
+fn weighted_loss_grad(net: &DenseMlp, s: &mut Scratch, rows: usize) -> Result<f64> {
     let shape = &net.shape;
     shape.forward(&net.params, &s.xn, rows, &mut s.tape);
     ensure_len(&mut s.g_out, rows);
@@ -556,6 +580,13 @@ fn weighted_step(net: &mut DenseMlp, adam: &mut Adam, s: &mut Scratch, rows: usi
         Some(&mut s.grads),
         None,
     );
+    Ok(loss)
+}
+
+/// [`weighted_loss_grad`] and one Adam step on it, returning the loss before the step. A
+/// non-finite loss or gradient is refused before anything is written.
+fn weighted_step(net: &mut DenseMlp, adam: &mut Adam, s: &mut Scratch, rows: usize) -> Result<f64> {
+    let loss = weighted_loss_grad(net, s, rows)?;
     adam.step(&mut net.params, &s.grads)?;
     Ok(loss)
 }

@@ -5,10 +5,10 @@
 #![allow(clippy::field_reassign_with_default)]
 
 use candle_core::{DType, Tensor};
-use mscv_algo::policy::PolicyDensity;
 use mscv_algo::config::RolloutNoise;
 use mscv_algo::data::{synthetic_batch, transitions_from_batch, windows_from_batch};
 use mscv_algo::nets::DEVICE;
+use mscv_algo::policy::PolicyDensity;
 use mscv_algo::{
     Algo, AlgoConfig, AlgoError, GaussianPolicy, Learner, ModelSnapshot, ModelTrainer,
     PolicyInference, PolicySnapshot, ValueSnapshot, ValueTrainer,
@@ -126,14 +126,26 @@ fn trainer_checkpoints_restore_weights_statistics_and_optimizer_state() {
     assert_eq!(m.updates, m2.updates);
 
     let mut v = ValueTrainer::new(&c, OBS, DType::F32, 6).unwrap();
-    v.train_step(&transitions, &PolicyDensity::from_policy(policy.policy()).unwrap()).unwrap();
+    v.train_step(
+        &transitions,
+        &PolicyDensity::from_policy(policy.policy()).unwrap(),
+    )
+    .unwrap();
     v.fit_on_policy(&batch).unwrap();
     let path = tmp("value.safetensors");
     v.save(&path).unwrap();
     let mut v2 = ValueTrainer::load(&c, &path, DType::F32).unwrap();
     std::fs::remove_file(&path).unwrap();
-    v.train_step(&transitions, &PolicyDensity::from_policy(policy.policy()).unwrap()).unwrap();
-    v2.train_step(&transitions, &PolicyDensity::from_policy(policy.policy()).unwrap()).unwrap();
+    v.train_step(
+        &transitions,
+        &PolicyDensity::from_policy(policy.policy()).unwrap(),
+    )
+    .unwrap();
+    v2.train_step(
+        &transitions,
+        &PolicyDensity::from_policy(policy.policy()).unwrap(),
+    )
+    .unwrap();
     v.fit_on_policy(&batch).unwrap();
     v2.fit_on_policy(&batch).unwrap();
     assert_eq!(

@@ -4,8 +4,8 @@
 #![allow(clippy::field_reassign_with_default)]
 
 use candle_core::DType;
-use mscv_algo::policy::PolicyDensity;
 use mscv_algo::data::{synthetic_batch, transitions_from_batch, windows_from_batch};
+use mscv_algo::policy::PolicyDensity;
 use mscv_algo::{AlgoConfig, AlgoError, Learner, ModelTrainer, ValueTrainer};
 use rand::{Rng, SeedableRng};
 
@@ -52,7 +52,9 @@ fn importance_weights_are_truncated_and_self_normalized() {
     let mut t = transitions_from_batch(&batch);
     let mut v = ValueTrainer::new(&cfg, OBS, DType::F32, 4).unwrap();
     // acted by the current policy: w = 1 everywhere
-    let s = v.train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap()).unwrap();
+    let s = v
+        .train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap())
+        .unwrap();
     assert_eq!(s.truncated_fraction, 0.0);
     assert!(
         (s.effective_sample_size - 300.0).abs() < 1.0,
@@ -63,7 +65,9 @@ fn importance_weights_are_truncated_and_self_normalized() {
     for lp in t.logp.iter_mut().step_by(2) {
         *lp -= 10.0;
     }
-    let s = v.train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap()).unwrap();
+    let s = v
+        .train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap())
+        .unwrap();
     assert!((s.truncated_fraction - 0.5).abs() < 1e-9);
     // weights 5 and 1, self-normalized: ESS = (sum w)^2 / sum w^2 = (150*6)^2 / (150*26)
     let ess = (150.0f64 * 6.0).powi(2) / (150.0 * 26.0);
@@ -109,7 +113,8 @@ fn non_finite_losses_are_refused_and_change_nothing() {
     let (learner, batch) = data(200);
     let mut t = transitions_from_batch(&batch);
     let mut v = ValueTrainer::new(&cfg, OBS, DType::F32, 6).unwrap();
-    v.train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap()).unwrap();
+    v.train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap())
+        .unwrap();
     // (checkpoint bytes are not compared: safetensors writes its metadata map in hash order)
     let state = |v: &ValueTrainer| (v.value().snapshot(0).unwrap(), v.adam().clone(), v.updates);
     let before = state(&v);
@@ -185,7 +190,8 @@ fn the_off_policy_td_fit_converges_to_the_value_of_a_chain() {
             t.terminated.push(n == 1);
             t.policy_version.push(0);
         }
-        v.train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap()).unwrap();
+        v.train_step(&t, &PolicyDensity::from_policy(learner.policy()).unwrap())
+            .unwrap();
     }
     let obs: Vec<f32> = (1..=L).flat_map(state).collect();
     let got = v.value().predict(&obs).unwrap();

@@ -22,8 +22,8 @@ use candle_core::DType;
 use mscv_actor::{ActingPolicy, RolloutWorker};
 use mscv_algo::policy::PolicyDensity;
 use mscv_algo::{
-    Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, ModelTrainer,
-    PolicyInference, PolicySnapshot, ValueFunction, ValueSnapshot, ValueTrainer,
+    Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, ModelTrainer, PolicyInference,
+    PolicySnapshot, ValueFunction, ValueSnapshot, ValueTrainer,
 };
 use mscv_envs::{EnvBuilder, EnvId};
 use mscv_replay::{Replay, ReplayConfig};

@@ -55,7 +55,8 @@ impl PlainMlp {
             act: shape.activation(),
             layers: (0..shape.layers())
                 .map(|l| {
-                    let f = |r: std::ops::Range<usize>| m.params[r].iter().map(|&x| x as f64).collect();
+                    let f =
+                        |r: std::ops::Range<usize>| m.params[r].iter().map(|&x| x as f64).collect();
                     (f(shape.weight(l)), f(shape.bias(l)))
                 })
                 .collect(),
