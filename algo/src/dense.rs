@@ -47,6 +47,10 @@ pub trait Real:
     fn tanh(self) -> Self;
     fn exp(self) -> Self;
     fn is_finite(self) -> bool;
+    /// [`Real::tanh`] of every element, in place.
+    fn tanh_slice(v: &mut [Self]) {
+        v.iter_mut().for_each(|x| *x = x.tanh());
+    }
 
     /// `C = alpha A B + beta C` on raw strided views; see [`gemm`] for the checked wrapper.
     ///
@@ -124,6 +128,37 @@ unsafe fn narrow_gemm<T: 'static + Copy + PartialEq + Default>(
     }
 }
 
+/// The rational f32 tanh over a slice, vectorized as wide as the CPU allows: the crate is
+/// built for the x86-64 baseline (SSE2), where the approximation's division made tanh a third
+/// of a value step; AVX2 and AVX-512 code paths are chosen at run time.
+fn tanh_slice_f32(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the feature the function is compiled for
+            return unsafe { tanh_slice_avx512(v) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above
+            return unsafe { tanh_slice_avx2(v) };
+        }
+    }
+    v.iter_mut().for_each(|x| *x = tanh_f32(*x));
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tanh_slice_avx512(v: &mut [f32]) {
+    v.iter_mut().for_each(|x| *x = tanh_f32(*x));
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tanh_slice_avx2(v: &mut [f32]) {
+    v.iter_mut().for_each(|x| *x = tanh_f32(*x));
+}
+
 impl Real for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
@@ -142,6 +177,9 @@ impl Real for f32 {
     #[inline]
     fn exp(self) -> Self {
         f32::exp(self)
+    }
+    fn tanh_slice(v: &mut [Self]) {
+        tanh_slice_f32(v)
     }
     #[inline]
     fn is_finite(self) -> bool {
@@ -265,6 +303,96 @@ impl<'a, T> View<'a, T> {
     }
 }
 
+/// One product a kernel ran: its shape and strides, for the benchmark's gemm-only bound.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GemmCall {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    pub a_strides: (usize, usize),
+    pub b_strides: (usize, usize),
+    pub accumulate: bool,
+}
+
+thread_local! {
+    static RECORDING: std::cell::RefCell<Option<Vec<GemmCall>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f` and returns, with its result, every product [`gemm`] computed on this thread
+/// meanwhile: what `learner-bench` replays to time the arithmetic alone.
+pub fn record_gemms<R>(f: impl FnOnce() -> R) -> (R, Vec<GemmCall>) {
+    RECORDING.with(|r| *r.borrow_mut() = Some(Vec::new()));
+    let out = f();
+    let calls = RECORDING
+        .with(|r| r.borrow_mut().take())
+        .unwrap_or_default();
+    (out, calls)
+}
+
+/// Buffers for replaying recorded products in f32 with nothing else around them.
+#[derive(Debug)]
+pub struct GemmReplay {
+    calls: Vec<GemmCall>,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+}
+
+impl GemmReplay {
+    pub fn new(calls: Vec<GemmCall>) -> Self {
+        let extent = |rows: usize, cols: usize, (rs, cs): (usize, usize)| {
+            if rows == 0 || cols == 0 {
+                0
+            } else {
+                (rows - 1) * rs + (cols - 1) * cs + 1
+            }
+        };
+        let (mut na, mut nb, mut nc) = (0, 0, 0);
+        for g in &calls {
+            na = na.max(extent(g.m, g.k, g.a_strides));
+            nb = nb.max(extent(g.k, g.n, g.b_strides));
+            nc = nc.max(g.m * g.n);
+        }
+        let fill = |len: usize| (0..len).map(|i| ((i % 97) as f32) * 0.01 - 0.4).collect();
+        GemmReplay {
+            calls,
+            a: fill(na),
+            b: fill(nb),
+            c: vec![0.0; nc],
+        }
+    }
+
+    /// Multiply-adds of one replay.
+    pub fn macs(&self) -> usize {
+        self.calls.iter().map(|g| g.m * g.k * g.n).sum()
+    }
+
+    pub fn calls(&self) -> &[GemmCall] {
+        &self.calls
+    }
+
+    /// Every recorded product once.
+    pub fn run(&mut self) {
+        for g in &self.calls {
+            let view = |data, rows, cols, (rs, cs): (usize, usize)| View {
+                data,
+                rows,
+                cols,
+                rs,
+                cs,
+            };
+            gemm(
+                1.0,
+                view(&self.a, g.m, g.k, g.a_strides),
+                view(&self.b, g.k, g.n, g.b_strides),
+                if g.accumulate { 1.0 } else { 0.0 },
+                &mut self.c,
+            );
+        }
+    }
+}
+
 /// `C = alpha A B + beta C`, `C` row-major `[A.rows, B.cols]` in the first elements of `c`.
 /// Panics if a view reaches outside its slice or the shapes disagree (a bug, never data).
 pub fn gemm<T: Real>(alpha: T, a: View<'_, T>, b: View<'_, T>, beta: T, c: &mut [T]) {
@@ -278,6 +406,18 @@ pub fn gemm<T: Real>(alpha: T, a: View<'_, T>, b: View<'_, T>, beta: T, c: &mut 
     if m == 0 || n == 0 {
         return;
     }
+    RECORDING.with(|r| {
+        if let Some(calls) = r.borrow_mut().as_mut() {
+            calls.push(GemmCall {
+                m,
+                k,
+                n,
+                a_strides: (a.rs, a.cs),
+                b_strides: (b.rs, b.cs),
+                accumulate: beta != T::ZERO,
+            });
+        }
+    });
     // SAFETY: `fits` and the length check above bound every element the strides address
     unsafe {
         T::gemm_raw(
@@ -419,13 +559,12 @@ impl MlpShape {
             );
             if l < last {
                 match self.activation {
-                    Activation::Tanh => out.iter_mut().for_each(|v| *v = v.tanh()),
-                    // written so that NaN propagates (a max would turn it into 0)
-                    Activation::Relu => out.iter_mut().for_each(|v| {
-                        if *v < T::ZERO {
-                            *v = T::ZERO
-                        }
-                    }),
+                    Activation::Tanh => T::tanh_slice(out),
+                    // a select, not a conditional store, so that it vectorizes; written so
+                    // that NaN propagates (a max would turn it into 0)
+                    Activation::Relu => out
+                        .iter_mut()
+                        .for_each(|v| *v = if *v < T::ZERO { T::ZERO } else { *v }),
                     Activation::Square => {
                         let pre = &mut tape.pre[l][..rows * o];
                         pre.copy_from_slice(out);
@@ -592,11 +731,10 @@ fn act_grad<T: Real>(act: Activation, g: &mut [T], saved: &[T]) {
             .iter_mut()
             .zip(saved)
             .for_each(|(g, &h)| *g *= T::ONE - h * h),
-        Activation::Relu => g.iter_mut().zip(saved).for_each(|(g, &h)| {
-            if h <= T::ZERO {
-                *g = T::ZERO
-            }
-        }),
+        Activation::Relu => g
+            .iter_mut()
+            .zip(saved)
+            .for_each(|(g, &h)| *g = if h <= T::ZERO { T::ZERO } else { *g }),
         Activation::Square => g.iter_mut().zip(saved).for_each(|(g, &z)| *g *= two * z),
     }
 }

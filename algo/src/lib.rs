@@ -91,6 +91,7 @@ pub mod policy;
 pub mod reference;
 pub mod snapshot;
 pub mod trpo;
+pub mod update;
 pub mod value;
 
 pub use config::{Algo, AlgoConfig};

@@ -155,6 +155,7 @@ impl CandleValueTrainer {
         ensure_finite("importance weights", sum)?;
         w.iter_mut().for_each(|x| *x /= sum);
         let ess = 1.0 / w.iter().map(|x| x * x).sum::<f64>();
+        let mean_weight = sum / b as f64;
 
         let (scale, shift) = self.output_affine();
         let norm = self.obs_norm.frozen(dtype)?;
@@ -190,6 +191,7 @@ impl CandleValueTrainer {
             steps: 1,
             truncated_fraction: truncated as f64 / b as f64,
             effective_sample_size: ess,
+            mean_weight,
         })
     }
 

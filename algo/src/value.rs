@@ -263,6 +263,40 @@ pub struct ValueStats {
     pub truncated_fraction: f64,
     /// Off-policy fit: effective sample size of the self-normalized weights over the batch.
     pub effective_sample_size: f64,
+    /// Off-policy fit: mean of min(pi(a|s) / pi_behaviour(a|s), w_max) before the
+    /// self-normalization, how far the policy has moved from the data (1 on its own data in
+    /// expectation).
+    pub mean_weight: f64,
+}
+
+/// Rows of a [`TransitionBatch`], borrowed: one minibatch of a larger sampled batch.
+#[derive(Debug, Clone, Copy)]
+struct Rows<'a> {
+    count: usize,
+    obs_dim: usize,
+    obs: &'a [f32],
+    next_obs: &'a [f32],
+    actions: &'a [f32],
+    rewards: &'a [f32],
+    logp: &'a [f32],
+    terminated: &'a [bool],
+}
+
+impl<'a> Rows<'a> {
+    /// Rows `r` of a checked batch.
+    fn of(b: &'a TransitionBatch, r: std::ops::Range<usize>) -> Self {
+        let (n, m) = (b.obs_dim, b.act_dim);
+        Rows {
+            count: r.len(),
+            obs_dim: n,
+            obs: &b.obs[r.start * n..r.end * n],
+            next_obs: &b.next_obs[r.start * n..r.end * n],
+            actions: &b.actions[r.start * m..r.end * m],
+            rewards: &b.rewards[r.clone()],
+            logp: &b.logp[r.clone()],
+            terminated: &b.terminated[r],
+        }
+    }
 }
 
 /// Every buffer a value step needs, grown to the largest minibatch and then reused.
@@ -383,22 +417,37 @@ impl ValueTrainer {
         batch: &TransitionBatch,
         policy: &PolicyDensity,
     ) -> Result<ValueStats> {
+        self.train_step_rows(batch, 0..batch.count(), policy)
+    }
+
+    /// [`ValueTrainer::train_step`] on rows `rows` of `batch` (one minibatch of a larger
+    /// sampled batch), without copying them out.
+    pub fn train_step_rows(
+        &mut self,
+        batch: &TransitionBatch,
+        rows: std::ops::Range<usize>,
+        policy: &PolicyDensity,
+    ) -> Result<ValueStats> {
         check_transitions(batch, self.value.obs_dim(), policy)?;
+        if rows.is_empty() || rows.end > batch.count() {
+            return Err(AlgoError::BadShape {
+                what: "transition rows",
+                got: rows.end,
+                expected: batch.count(),
+            });
+        }
+        let rows = Rows::of(batch, rows);
         self.save_for_refusal();
-        let out = self.off_policy_step(batch, policy);
+        let out = self.off_policy_step(rows, policy);
         if out.is_err() {
             self.restore();
         }
         out
     }
 
-    fn off_policy_step(
-        &mut self,
-        batch: &TransitionBatch,
-        policy: &PolicyDensity,
-    ) -> Result<ValueStats> {
-        self.value.obs_norm.update(&batch.obs)?;
-        let (truncated, ess) = self.weights_and_targets(batch, policy)?;
+    fn off_policy_step(&mut self, batch: Rows<'_>, policy: &PolicyDensity) -> Result<ValueStats> {
+        self.value.obs_norm.update(batch.obs)?;
+        let (truncated, ess, mean_weight) = self.weights_and_targets(batch, policy)?;
         // the net is fitted in the units of the target statistics
         let s = &mut self.scratch;
         s.y32.clear();
@@ -409,32 +458,34 @@ impl ValueTrainer {
             .step(&mut self.value.net.params, &self.scratch.grads)?;
         self.value.polyak(self.cfg.polyak);
         self.updates += 1;
-        let b = batch.count();
+        let b = batch.count;
         Ok(ValueStats {
             loss,
             steps: 1,
             truncated_fraction: truncated as f64 / b as f64,
             effective_sample_size: ess,
+            mean_weight,
         })
     }
 
     /// Into the scratch: the self-normalized importance weights w~ (current policy over
     /// behaviour, truncated at w_max) and the targets y = r + gamma (1 - terminated)
-    /// V_psi'(s'). Returns (weights truncated, effective sample size).
+    /// V_psi'(s'). Returns (weights truncated, effective sample size, mean weight before the
+    /// normalization).
     fn weights_and_targets(
         &mut self,
-        batch: &TransitionBatch,
+        batch: Rows<'_>,
         policy: &PolicyDensity,
-    ) -> Result<(usize, f64)> {
-        let (b, n) = (batch.count(), batch.obs_dim);
+    ) -> Result<(usize, f64, f64)> {
+        let (b, n) = (batch.count, batch.obs_dim);
         let s = &mut self.scratch;
         ensure_len(&mut s.logp, b);
-        policy.log_prob_rows(&batch.obs, &batch.actions, b, &mut s.density, &mut s.logp);
+        policy.log_prob_rows(batch.obs, batch.actions, b, &mut s.density, &mut s.logp);
         s.w.clear();
         s.w.extend(
             s.logp[..b]
                 .iter()
-                .zip(&batch.logp)
+                .zip(batch.logp)
                 .map(|(lp, lb)| (lp - *lb as f64).exp().min(self.cfg.w_max)),
         );
         let truncated = s.w.iter().filter(|&&x| x >= self.cfg.w_max).count();
@@ -442,10 +493,11 @@ impl ValueTrainer {
         ensure_finite("importance weights", sum)?;
         s.w.iter_mut().for_each(|x| *x /= sum);
         let ess = 1.0 / s.w.iter().map(|x| x * x).sum::<f64>();
+        let mean_weight = sum / b as f64;
 
         s.norm.set(&self.value.obs_norm);
         ensure_len(&mut s.xn, b * n);
-        s.norm.normalize_rows(&batch.next_obs, &mut s.xn[..b * n]);
+        s.norm.normalize_rows(batch.next_obs, &mut s.xn[..b * n]);
         ensure_len(&mut s.v_next, b);
         self.value
             .forward_into(&self.value.target, &s.xn, b, &mut s.tape, &mut s.v_next);
@@ -455,13 +507,13 @@ impl ValueTrainer {
             batch.rewards[i] as f64 + self.gamma * cont * s.v_next[i] as f64
         }));
         ensure_all_finite("value targets", &s.y)?;
-        Ok((truncated, ess))
+        Ok((truncated, ess, mean_weight))
     }
 
     /// The weighted loss sum_i w~_i / 2 (y_i - net(norm(s_i)))^2 in the net's units (targets
     /// scaled by the current return statistics), with its gradient into `scratch.grads`.
-    fn loss_and_gradient(&mut self, batch: &TransitionBatch) -> Result<f64> {
-        let (b, n) = (batch.count(), batch.obs_dim);
+    fn loss_and_gradient(&mut self, batch: Rows<'_>) -> Result<f64> {
+        let (b, n) = (batch.count, batch.obs_dim);
         let (scale, shift) = self.value.output_affine();
         let s = &mut self.scratch;
         s.y32.clear();
@@ -470,7 +522,7 @@ impl ValueTrainer {
         s.w32.clear();
         s.w32.extend(s.w.iter().map(|&v| v as f32));
         // s.norm holds the statistics weights_and_targets used
-        s.norm.normalize_rows(&batch.obs, &mut s.xn[..b * n]);
+        s.norm.normalize_rows(batch.obs, &mut s.xn[..b * n]);
         weighted_loss_grad(&self.value.net, s, b)
     }
 
@@ -484,8 +536,9 @@ impl ValueTrainer {
         policy: &PolicyDensity,
     ) -> Result<(f64, Vec<f32>)> {
         check_transitions(batch, self.value.obs_dim(), policy)?;
-        self.weights_and_targets(batch, policy)?;
-        let loss = self.loss_and_gradient(batch)?;
+        let rows = Rows::of(batch, 0..batch.count());
+        self.weights_and_targets(rows, policy)?;
+        let loss = self.loss_and_gradient(rows)?;
         Ok((loss, self.scratch.grads.clone()))
     }
 

@@ -186,6 +186,8 @@ struct Updated {
     /// The model trainer's, from the snapshot the update used; NaN without one (TRPO).
     model_loss: f64,
     value_loss: f64,
+    /// TRPO's on-policy value fit.
+    value_fit_s: f64,
     snapshot: PolicySnapshot,
 }
 
@@ -361,6 +363,7 @@ impl Core {
             }
         };
         let stats = self.learner.update(batch, model, value, self.algo)?;
+        let fit_start = Instant::now();
         let value_loss = match &mut self.onpolicy_value {
             Some(t) => t.fit_on_policy(batch)?.loss,
             // MSCV's value function is the model trainer's off-policy fit
@@ -370,6 +373,7 @@ impl Core {
             stats,
             model_loss,
             value_loss,
+            value_fit_s: fit_start.elapsed().as_secs_f64(),
             snapshot: self.learner.snapshot()?,
         })
     }
@@ -388,6 +392,7 @@ impl Core {
         state.env_steps += batch.len() as u64;
         state.episodes += batch.episode_returns.len() as u64;
         let iteration = state.iteration;
+        let eval_start = Instant::now();
         let eval = (self.cfg.eval_every > 0
             && (iteration as usize).is_multiple_of(self.cfg.eval_every))
         .then(|| {
@@ -400,6 +405,7 @@ impl Core {
         })
         .transpose()
         .map_err(|e| Error::Internal(format!("evaluation: {e:#}")))?;
+        let eval_s = eval_start.elapsed().as_secs_f64();
         let mean_return = batch.mean_episode_return();
         let row = IterationRow {
             batch,
@@ -410,7 +416,10 @@ impl Core {
             value_loss: u.value_loss,
             value_ess: f64::NAN,
             collect_s,
+            replay_s: 0.0,
             model_value_s: model_s,
+            value_fit_s: u.value_fit_s,
+            eval_s,
             iteration_s: started.elapsed().as_secs_f64(),
             k_max: self.cfg.algorithm.mscv.k_max,
         };

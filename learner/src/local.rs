@@ -21,6 +21,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use candle_core::DType;
 use mscv_actor::{ActingPolicy, RolloutWorker};
 use mscv_algo::policy::PolicyDensity;
+use mscv_algo::update::ValueWork;
 use mscv_algo::{
     Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, ModelTrainer, PolicyInference,
     PolicySnapshot, ValueFunction, ValueSnapshot, ValueTrainer,
@@ -130,7 +131,7 @@ struct Trained {
 fn spawn_model_trainer(
     cfg: TrainConfig,
     mut model: ModelTrainer,
-    mut value: ValueTrainer,
+    mut value_trainer: ValueTrainer,
     mut pretrained: bool,
     replay: Arc<Mutex<Replay>>,
     mut rng: ChaCha8Rng,
@@ -168,38 +169,62 @@ fn spawn_model_trainer(
                     }
                     let policy = PolicyDensity::new(&req.policy)?;
                     let mut model_loss = f64::NAN;
-                    let mut value_loss = f64::NAN;
-                    let mut ess = f64::NAN;
-                    let steps = req.model_updates.max(req.value_updates);
-                    for i in 0..steps {
+                    let mut value = mscv_algo::update::ValueSums::default();
+                    // as the model-trainer process does it: updates of one model step and
+                    // its share of the value steps, the two on two threads
+                    let per = req.value_updates.div_ceil(req.model_updates.max(1));
+                    let rounds = req
+                        .model_updates
+                        .max(req.value_updates.div_ceil(per.max(1)));
+                    let mut value_left = req.value_updates;
+                    for u in 0..rounds {
                         let (w, t) = {
                             let mut r = replay.lock().map_err(|_| anyhow!("replay poisoned"))?;
-                            let w = (i < req.model_updates)
+                            let w = (u < req.model_updates)
                                 .then(|| r.sample_windows(k, a.model.minibatch, &mut rng))
                                 .flatten();
-                            let t = (i < req.value_updates)
-                                .then(|| r.sample_transitions(a.value.minibatch, &mut rng))
+                            let steps = per.min(value_left);
+                            value_left -= steps;
+                            let t = (steps > 0)
+                                .then(|| r.sample_transitions(steps * a.value.minibatch, &mut rng))
                                 .flatten();
                             (w, t)
                         };
-                        if let Some(w) = w {
-                            model_loss = model.train_step(&w)?.loss;
+                        let work = t.as_ref().map(|t| ValueWork {
+                            trainer: &mut value_trainer,
+                            transitions: t,
+                            minibatch: a.value.minibatch,
+                            policy: &policy,
+                        });
+                        let out = match &w {
+                            Some(w) => mscv_algo::update::update(&mut model, w, work)?,
+                            None => mscv_algo::update::update_value(work)?,
+                        };
+                        if let Some(s) = out.model {
+                            model_loss = s.loss;
                         }
-                        if let Some(t) = t {
-                            let s = value.train_step(&t, &policy)?;
-                            value_loss = s.loss;
-                            ess = s.effective_sample_size;
+                        for what in &out.refused {
+                            tracing::warn!(what, "update refused");
                         }
+                        value.merge(&out.value);
                     }
+                    let (value_loss, ess) = if value.steps > 0 {
+                        (
+                            value.loss / value.steps as f64,
+                            value.ess / value.steps as f64,
+                        )
+                    } else {
+                        (f64::NAN, f64::NAN)
+                    };
                     Ok(Trained {
                         model: model.model().snapshot(req.policy.version)?,
-                        value: value.value().snapshot(req.policy.version)?,
+                        value: value_trainer.value().snapshot(req.policy.version)?,
                         model_loss,
                         value_loss,
                         ess,
                         secs: start.elapsed().as_secs_f64(),
                         model_ckpt: model.checkpoint_bytes()?,
-                        value_ckpt: value.checkpoint_bytes()?,
+                        value_ckpt: value_trainer.checkpoint_bytes()?,
                     })
                 })();
                 if tx_out.send(result.map(|t| (t, rng.clone()))).is_err() {
@@ -352,6 +377,7 @@ pub fn run(
             .recv()
             .map_err(|_| anyhow!("actor thread ended"))??;
         let mut steps = 0usize;
+        let replay_start = Instant::now();
         {
             let mut r = replay.lock().map_err(|_| anyhow!("replay poisoned"))?;
             for s in collected.segments {
@@ -362,6 +388,7 @@ pub fn run(
             }
         }
         state.env_steps += steps as u64;
+        let mut replay_s = replay_start.elapsed().as_secs_f64();
 
         let trained_secs = match (&to_trainer, &from_trainer) {
             (Some(tx), Some(rx)) => {
@@ -385,11 +412,13 @@ pub fn run(
             _ => 0.0,
         };
 
+        let take_start = Instant::now();
         let batch = replay
             .lock()
             .map_err(|_| anyhow!("replay poisoned"))?
             .take_batch(v, cfg.batch_steps)
             .ok_or_else(|| anyhow!("replay could not assemble a batch of version {v}"))?;
+        replay_s += take_start.elapsed().as_secs_f64();
         let value_fn = match (&value, &onpolicy_value) {
             (Some(v), _) => v,
             (None, Some(t)) => t.value(),
@@ -397,12 +426,15 @@ pub fn run(
         };
         let stats: IterationStats = learner.update(&batch, &model, value_fn, algo)?;
         let mut value_loss = last_trained.as_ref().map_or(f64::NAN, |t| t.value_loss);
+        let fit_start = Instant::now();
         if let Some(t) = onpolicy_value.as_mut() {
             value_loss = t.fit_on_policy(&batch)?.loss;
         }
+        let value_fit_s = fit_start.elapsed().as_secs_f64();
         state.iteration += 1;
         state.episodes += batch.episode_returns.len() as u64;
 
+        let eval_start = Instant::now();
         let eval = (cfg.eval_every > 0
             && (state.iteration as usize).is_multiple_of(cfg.eval_every))
         .then(|| {
@@ -414,6 +446,7 @@ pub fn run(
             )
         })
         .transpose()?;
+        let eval_s = eval_start.elapsed().as_secs_f64();
         let mean_return = batch.mean_episode_return();
         let row = IterationRow {
             batch: &batch,
@@ -424,7 +457,10 @@ pub fn run(
             value_loss,
             value_ess: last_trained.as_ref().map_or(f64::NAN, |t| t.ess),
             collect_s: collected.secs,
+            replay_s,
             model_value_s: trained_secs,
+            value_fit_s,
+            eval_s,
             iteration_s: iter_start.elapsed().as_secs_f64(),
             k_max: a.mscv.k_max,
         };

@@ -37,8 +37,17 @@ pub struct IterationRow<'a> {
     pub value_ess: f64,
     /// Collecting (in process) or waiting for the batch (distributed).
     pub collect_s: f64,
-    /// Training (in process) or waiting for the model snapshot (distributed).
+    /// In process: inserting the batch into replay and assembling it back (0 distributed,
+    /// where it is part of the wait for the batch).
+    pub replay_s: f64,
+    /// MSCV: training model and value (in process) or waiting for the model snapshot
+    /// (distributed); 0 for TRPO.
     pub model_value_s: f64,
+    /// TRPO: the on-policy value fit after the update; 0 for MSCV.
+    pub value_fit_s: f64,
+    /// The deterministic evaluation (0 when none ran).
+    pub eval_s: f64,
+    /// From the start of the iteration to this row, checkpoints excepted (they follow it).
     pub iteration_s: f64,
     pub k_max: usize,
 }
@@ -62,8 +71,23 @@ impl IterationRow<'_> {
             ("losses/value".into(), self.value_loss),
             ("losses/value_ess".into(), self.value_ess),
             ("time/collect_s".into(), self.collect_s),
+            ("time/replay_s".into(), self.replay_s),
             ("time/model_value_s".into(), self.model_value_s),
             ("time/update_s".into(), self.stats.timings.total),
+            ("time/value_fit_s".into(), self.value_fit_s),
+            ("time/eval_s".into(), self.eval_s),
+            // whatever the named phases leave: snapshots, statistics, bookkeeping
+            (
+                "time/other_s".into(),
+                (self.iteration_s
+                    - self.collect_s
+                    - self.replay_s
+                    - self.model_value_s
+                    - self.stats.timings.total
+                    - self.value_fit_s
+                    - self.eval_s)
+                    .max(0.0),
+            ),
             ("time/iteration_s".into(), self.iteration_s),
         ];
         row.extend(self.stats.metrics());

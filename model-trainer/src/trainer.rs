@@ -19,9 +19,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use candle_core::DType;
-use mscv_algo::AlgoError;
 use mscv_algo::model::ModelTrainer;
-use mscv_algo::policy::{PolicyDensity, PolicyInference, PolicySnapshot};
+use mscv_algo::policy::{PolicyDensity, PolicySnapshot};
+use mscv_algo::update::{ValueSums, ValueWork};
 use mscv_algo::value::ValueTrainer;
 use mscv_proto::v1;
 use mscv_replay::{UpdateGate, UpdateGateConfig};
@@ -52,12 +52,10 @@ pub(crate) struct Inputs {
     pub stop: watch::Receiver<bool>,
 }
 
-/// The newest policy: batched log-densities for the importance weights of the value fit,
-/// per-row form for the logged mean weight.
+/// The newest policy, as the importance weights of the value fit need it.
 struct ActivePolicy {
     version: u64,
     policy: PolicyDensity,
-    inference: PolicyInference,
 }
 
 /// Sums over one logging interval.
@@ -66,11 +64,7 @@ struct Interval {
     start: Instant,
     updates: u64,
     model_loss: f64,
-    value_steps: u64,
-    value_loss: f64,
-    mean_weight: f64,
-    ess_fraction: f64,
-    truncated: f64,
+    value: ValueSums,
     refused: u64,
     waited: Duration,
 }
@@ -81,11 +75,7 @@ impl Interval {
             start: Instant::now(),
             updates: 0,
             model_loss: 0.0,
-            value_steps: 0,
-            value_loss: 0.0,
-            mean_weight: 0.0,
-            ess_fraction: 0.0,
-            truncated: 0.0,
+            value: ValueSums::default(),
             refused: 0,
             waited: Duration::ZERO,
         }
@@ -101,8 +91,12 @@ struct MeanSince {
 
 impl MeanSince {
     fn add(&mut self, x: f64) {
-        self.sum += x;
-        self.n += 1;
+        self.add_sum(x, 1);
+    }
+
+    fn add_sum(&mut self, sum: f64, n: u64) {
+        self.sum += sum;
+        self.n += n;
     }
 
     /// The mean so far (`None` without values), and a fresh start.
@@ -122,7 +116,6 @@ struct LossesSincePublish {
 pub(crate) struct Trainer {
     obs_dim: usize,
     act_dim: usize,
-    w_max: f64,
     /// Transitions per value step: a sampled batch holds `value_steps_per_update` of them.
     value_minibatch: usize,
     pretrain_steps: u64,
@@ -225,23 +218,6 @@ fn now_unix_ms() -> u64 {
         .unwrap_or(0)
 }
 
-/// Mean of min(pi(a|s) / pi_behaviour(a|s), w_max) over the batch, before self-normalization:
-/// how far the newest policy has moved from the data (1 on its own data in expectation).
-fn mean_weight(p: &mut PolicyInference, t: &TransitionBatch, w_max: f64) -> f64 {
-    let (n, m) = (t.obs_dim, t.act_dim);
-    let count = t.count();
-    if count == 0 {
-        return 0.0;
-    }
-    let sum: f64 = (0..count)
-        .map(|i| {
-            let lp = p.log_prob(&t.obs[i * n..(i + 1) * n], &t.actions[i * m..(i + 1) * m]);
-            ((lp - t.logp[i]) as f64).exp().min(w_max)
-        })
-        .sum();
-    sum / count as f64
-}
-
 /// The next batch, or `None` once stopped (or the prefetcher is gone, which happens only then).
 fn next_batch(
     handle: &tokio::runtime::Handle,
@@ -271,7 +247,6 @@ impl Trainer {
         Ok(Trainer {
             obs_dim,
             act_dim,
-            w_max: config.algorithm.value.w_max,
             value_minibatch: config.algorithm.value.minibatch,
             pretrain_steps,
             publish_every: config.publish_every,
@@ -362,7 +337,6 @@ impl Trainer {
         self.policy = Some(ActivePolicy {
             version: v,
             policy: PolicyDensity::new(snapshot)?,
-            inference: PolicyInference::new(snapshot)?,
         });
         // batch v's counter starts at zero now
         self.gate.record_batch(v);
@@ -374,47 +348,39 @@ impl Trainer {
         self.maybe_publish()
     }
 
-    /// One update. A step refused for a non-finite loss or gradient leaves its net unchanged
-    /// and is skipped; any other failure is fatal.
+    /// One update: the model step and its value steps, on two threads
+    /// ([`mscv_algo::update`]). A step refused for a non-finite loss or gradient leaves its net
+    /// unchanged and is skipped; any other failure is fatal.
     fn update(
         &mut self,
         windows: &WindowBatch,
         transitions: Option<&TransitionBatch>,
     ) -> Result<(), Error> {
-        match self.model.train_step(windows) {
-            Ok(s) => {
-                self.gate.record_update();
-                self.interval.updates += 1;
-                self.interval.model_loss += s.loss;
-                self.since_publish.model.add(s.loss);
-            }
-            Err(AlgoError::NonFinite { what }) => {
-                warn!(what, "model update refused");
-                self.interval.refused += 1;
-            }
-            Err(e) => return Err(e.into()),
+        let value = match (&mut self.value, transitions, &self.policy) {
+            (Some(trainer), Some(t), Some(p)) => Some(ValueWork {
+                trainer,
+                transitions: t,
+                minibatch: self.value_minibatch,
+                policy: &p.policy,
+            }),
+            _ => None,
+        };
+        let out = mscv_algo::update::update(&mut self.model, windows, value)?;
+        if let Some(s) = &out.model {
+            self.gate.record_update();
+            self.interval.updates += 1;
+            self.interval.model_loss += s.loss;
+            self.since_publish.model.add(s.loss);
         }
-        if let (Some(vt), Some(t), Some(p)) = (&mut self.value, transitions, &mut self.policy) {
-            for part in t.chunks(self.value_minibatch) {
-                let w = mean_weight(&mut p.inference, &part, self.w_max);
-                match vt.train_step(&part, &p.policy) {
-                    Ok(s) => {
-                        let i = &mut self.interval;
-                        i.value_steps += 1;
-                        i.value_loss += s.loss;
-                        self.since_publish.value.add(s.loss);
-                        i.mean_weight += w;
-                        i.ess_fraction += s.effective_sample_size / part.count().max(1) as f64;
-                        i.truncated += s.truncated_fraction;
-                    }
-                    Err(AlgoError::NonFinite { what }) => {
-                        warn!(what, "value update refused");
-                        self.interval.refused += 1;
-                    }
-                    Err(e) => return Err(e.into()),
-                }
-            }
+        for what in &out.refused {
+            warn!(what, "update refused");
         }
+        let i = &mut self.interval;
+        i.refused += out.refused.len() as u64;
+        i.value.merge(&out.value);
+        self.since_publish
+            .value
+            .add_sum(out.value.loss, out.value.steps);
         Ok(())
     }
 
@@ -532,10 +498,10 @@ impl Trainer {
             updates = self.model.updates,
             updates_per_s = per(i.updates as f64 / secs, 1, 1),
             model_loss = per(i.model_loss, i.updates, 5),
-            value_loss = per(i.value_loss, i.value_steps, 5),
-            mean_weight = per(i.mean_weight, i.value_steps, 3),
-            ess_fraction = per(i.ess_fraction, i.value_steps, 3),
-            truncated = per(i.truncated, i.value_steps, 3),
+            value_loss = per(i.value.loss, i.value.steps, 5),
+            mean_weight = per(i.value.mean_weight, i.value.steps, 3),
+            ess_fraction = per(i.value.ess_fraction, i.value.steps, 3),
+            truncated = per(i.value.truncated, i.value.steps, 3),
             refused = i.refused,
             // fraction of the interval spent waiting for sampled batches
             waiting = per(i.waited.as_secs_f64() / secs, 1, 2),

@@ -8,9 +8,11 @@ use std::time::Instant;
 
 use candle_core::{DType, Tensor};
 use mscv_algo::data::{synthetic_batch, transitions_from_batch, windows_from_batch};
+use mscv_algo::dense::{GemmReplay, record_gemms};
 use mscv_algo::fisher::Fisher;
 use mscv_algo::mscv::{self, ControlVariate};
 use mscv_algo::nets::DEVICE;
+use mscv_algo::reference::{CandleModelTrainer, CandleValueTrainer};
 use mscv_algo::{
     Algo, AlgoConfig, IterationStats, Learner, ModelTrainer, PolicyInference, ValueTrainer,
 };
@@ -156,6 +158,74 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let value_fit = time_ms(reps.min(3), || {
         values.fit_on_policy(&batch).unwrap();
     });
+
+    // the training kernels, step by step: dense, candle, and the products alone
+    let mut kernel_rows = Vec::new();
+    {
+        let mut kernel = |name: String,
+                          dense: &mut dyn FnMut(),
+                          candle: &mut dyn FnMut(),
+                          per: f64,
+                          candle_reps: usize| {
+            let d = time_ms(reps * 3, &mut *dense) / per;
+            let c = time_ms(candle_reps, &mut *candle) / per;
+            let ((), calls) = record_gemms(&mut *dense);
+            let mut replay = GemmReplay::new(calls);
+            let macs = replay.macs() as f64 / per;
+            let b = time_ms(reps * 3, || replay.run()) / per;
+            kernel_rows.push((name, d, c, b, macs));
+        };
+        let mut dv = ValueTrainer::from_value(&cfg, values.value().clone(), 9)?;
+        let mut cv = CandleValueTrainer::from_value(&cfg, values.value(), DType::F32)?;
+        kernel(
+            format!("value off-policy step, {} transitions", tb.count()),
+            &mut || {
+                dv.train_step(&tb, &density).unwrap();
+            },
+            &mut || {
+                cv.train_step(&tb, learner.policy()).unwrap();
+            },
+            1.0,
+            reps,
+        );
+        let steps =
+            (cfg.value.onpolicy_epochs * STEPS.div_ceil(cfg.value.onpolicy_minibatch)) as f64;
+        let mut dv = ValueTrainer::from_value(&cfg, values.value().clone(), 9)?;
+        let mut cv = CandleValueTrainer::from_value(&cfg, values.value(), DType::F32)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        kernel(
+            format!(
+                "value on-policy step, {} rows (TRPO's fit: {} epochs over {STEPS} steps)",
+                cfg.value.onpolicy_minibatch, cfg.value.onpolicy_epochs
+            ),
+            &mut || {
+                dv.fit_on_policy(&batch).unwrap();
+            },
+            &mut || {
+                cv.fit_on_policy(&batch, cfg.gae_lambda, &mut rng).unwrap();
+            },
+            steps,
+            reps.min(3),
+        );
+        let mut dm = ModelTrainer::from_model(&cfg, models.model().clone(), 9)?;
+        let mut cm = CandleModelTrainer::from_model(&cfg, models.model(), DType::F32)?;
+        kernel(
+            format!(
+                "model step, {} windows of K = {} (D and R, 2x{})",
+                wb.count(),
+                wb.k,
+                cfg.model.hidden[0]
+            ),
+            &mut || {
+                dm.train_step(&wb).unwrap();
+            },
+            &mut || {
+                cm.train_step(&wb).unwrap();
+            },
+            1.0,
+            reps,
+        );
+    }
 
     let best = |f: &dyn Fn(&IterationStats) -> f64, s: &[IterationStats]| {
         fastest(s.iter().map(f).collect()) * 1e3
@@ -307,6 +377,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "| value on-policy fit (TRPO baseline), {STEPS} steps, {} epochs of minibatch {} | {value_fit:.0} ms |\n",
         cfg.value.onpolicy_epochs, cfg.value.onpolicy_minibatch
     ));
+    md.push_str(
+        "\n## The small networks' training steps\n\nEach step as the trainers run it (dense \
+         kernels, one thread), as the candle path ran it before them (`mscv_algo::reference`, \
+         candle's own threads), and the bound: the same step's matrix products alone, \
+         replayed back to back with the same gemm (recorded from the dense step). \
+         Milliseconds per step.\n\n",
+    );
+    md.push_str("| step | dense | candle | gemm bound | dense vs candle | dense / bound | GMAC/s (dense) |\n|---|---:|---:|---:|---:|---:|---:|\n");
+    for (name, d, c, b, macs) in &kernel_rows {
+        md.push_str(&format!(
+            "| {name} | {d:.3} | {c:.3} | {b:.3} | {:.1}x faster | {:.2} | {:.1} |\n",
+            c / d,
+            d / b,
+            macs / (d * 1e-3) / 1e9
+        ));
+    }
     md.push_str(&format!(
         "\nLast MSCV iteration: k = {}, eta = {}, corr(A^, A-bar^(k)) = {:?}, Var(A^ - eta A-bar)/Var(A^) = {:.3}; \
          |g| = {:.3e}.\n",
