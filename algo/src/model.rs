@@ -237,6 +237,22 @@ pub struct WindowView<'a, T> {
     pub m: usize,
 }
 
+impl<'a, T> WindowView<'a, T> {
+    /// Windows `r` of these.
+    pub fn windows(&self, r: std::ops::Range<usize>) -> Self {
+        let (k, n, m) = (self.k, self.n, self.m);
+        WindowView {
+            obs: &self.obs[r.start * (k + 1) * n..r.end * (k + 1) * n],
+            actions: &self.actions[r.start * k * m..r.end * k * m],
+            rewards: &self.rewards[r.start * k..r.end * k],
+            count: r.len(),
+            k,
+            n,
+            m,
+        }
+    }
+}
+
 impl<'a> WindowView<'a, f32> {
     pub fn of(w: &'a WindowBatch) -> Self {
         WindowView {
@@ -498,8 +514,22 @@ struct Scratch {
     delta: RowNorm<f32>,
     g_d: Vec<f32>,
     g_r: Vec<f32>,
+    /// The second half of a step split over two threads.
+    second: Option<Box<Half>>,
     deltas: Vec<f32>,
     saved: Option<(RunningNorm, RunningNorm)>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Half {
+    unroll: Unroll<f32>,
+    g_d: Vec<f32>,
+    g_r: Vec<f32>,
+}
+
+fn zeroed(v: &mut Vec<f32>, len: usize) {
+    v.clear();
+    v.resize(len, 0.0);
 }
 
 /// Owns the dynamics model and its optimizer.
@@ -594,7 +624,7 @@ impl ModelTrainer {
                     Some((self.model.obs_norm.clone(), self.model.delta_norm.clone()))
             }
         }
-        let out = self.observe(w).and_then(|()| self.step(w));
+        let out = self.observe(w).and_then(|()| self.step(w, false));
         if out.is_err()
             && let Some((o, d)) = &self.scratch.saved
         {
@@ -635,7 +665,7 @@ impl ModelTrainer {
     /// (flat: D's W_0, b_0, ..., then R's), without a step or a statistics update.
     pub fn gradient(&mut self, w: &WindowBatch) -> Result<(ModelStats, Vec<f32>)> {
         check_windows(w, &self.model)?;
-        let (loss, state_loss, reward_loss) = self.loss_and_gradient(w)?;
+        let (loss, state_loss, reward_loss) = self.loss_and_gradient(w, false)?;
         let s = &self.scratch;
         let stats = ModelStats {
             loss,
@@ -652,8 +682,8 @@ impl ModelTrainer {
         Ok((stats, [s.g_d.as_slice(), &s.g_r].concat()))
     }
 
-    fn step(&mut self, w: &WindowBatch) -> Result<ModelStats> {
-        let (loss, state_loss, reward_loss) = self.loss_and_gradient(w)?;
+    fn step(&mut self, w: &WindowBatch, split: bool) -> Result<ModelStats> {
+        let (loss, state_loss, reward_loss) = self.loss_and_gradient(w, split)?;
         let s = &mut self.scratch;
         let grad_norm = self.adam.step_parts(&mut [
             (&mut self.model.delta.params, &s.g_d),
@@ -669,45 +699,104 @@ impl ModelTrainer {
     }
 
     /// The loss and its gradient into `scratch.g_d`, `scratch.g_r`; a non-finite loss is
-    /// refused.
-    fn loss_and_gradient(&mut self, w: &WindowBatch) -> Result<(f64, f64, f64)> {
-        let (loss, state_loss, reward_loss) = self.forward(w);
-        let loss = ensure_finite("model loss", loss)?;
-        let s = &mut self.scratch;
-        s.g_d.clear();
-        s.g_d.resize(self.model.delta.shape.len(), 0.0);
-        s.g_r.clear();
-        s.g_r.resize(self.model.reward.shape.len(), 0.0);
+    /// refused. `split` computes the two halves of the windows on two threads and combines
+    /// them (the same gradient up to rounding).
+    fn loss_and_gradient(&mut self, w: &WindowBatch, split: bool) -> Result<(f64, f64, f64)> {
+        let alpha = self.cfg.alpha;
+        let Scratch {
+            unroll,
+            obs,
+            delta,
+            g_d,
+            g_r,
+            second,
+            ..
+        } = &mut self.scratch;
+        obs.set(&self.model.obs_norm);
+        delta.set(&self.model.delta_norm);
         let view = ModelView {
             d_shape: &self.model.delta.shape,
             d: &self.model.delta.params,
             r_shape: &self.model.reward.shape,
             r: &self.model.reward.params,
-            obs: &s.obs,
-            delta: &s.delta,
+            obs,
+            delta,
         };
-        s.unroll.backward(
-            &view,
-            &WindowView::of(w),
-            self.cfg.alpha,
-            &mut s.g_d,
-            &mut s.g_r,
-        );
-        Ok((loss, state_loss, reward_loss))
+        let (ld, lr) = (self.model.delta.shape.len(), self.model.reward.shape.len());
+        zeroed(g_d, ld);
+        zeroed(g_r, lr);
+        let all = WindowView::of(w);
+        let c = all.count;
+        if !split || c < 2 {
+            let (loss, state, reward) = unroll.loss(&view, &all, alpha);
+            let loss = ensure_finite("model loss", loss)?;
+            unroll.backward(&view, &all, alpha, g_d, g_r);
+            return Ok((loss, state, reward));
+        }
+        let half = c / 2;
+        let (a, b) = (all.windows(0..half), all.windows(half..c));
+        let other = second.get_or_insert_with(Default::default);
+        zeroed(&mut other.g_d, ld);
+        zeroed(&mut other.g_r, lr);
+        let (la, lb) = std::thread::scope(|scope| {
+            let h = scope.spawn(|| {
+                let l = other.unroll.loss(&view, &b, alpha);
+                other
+                    .unroll
+                    .backward(&view, &b, alpha, &mut other.g_d, &mut other.g_r);
+                l
+            });
+            let l = unroll.loss(&view, &a, alpha);
+            unroll.backward(&view, &a, alpha, g_d, g_r);
+            (l, h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+        });
+        // each half is the mean over its own windows
+        let (fa, fb) = (half as f64 / c as f64, (c - half) as f64 / c as f64);
+        let (fa32, fb32) = (fa as f32, fb as f32);
+        for (g, o) in g_d.iter_mut().zip(&other.g_d) {
+            *g = *g * fa32 + o * fb32;
+        }
+        for (g, o) in g_r.iter_mut().zip(&other.g_r) {
+            *g = *g * fa32 + o * fb32;
+        }
+        let mix = |x: f64, y: f64| fa * x + fb * y;
+        let loss = ensure_finite("model loss", mix(la.0, lb.0))?;
+        Ok((loss, mix(la.1, lb.1), mix(la.2, lb.2)))
     }
 
     /// Pretraining on the initial policy's data (Algorithm 1: "initialize f to pretrained
     /// model"): the statistics are set from all of `data` once, then `steps` Adam steps on
     /// minibatches of `minibatch` windows drawn uniformly with replacement. Returns the loss
-    /// of every step.
+    /// of every step. Both wirings pretrain this way: the in-process trainer on every window
+    /// of the initial batch, the model-trainer process on as many windows sampled from
+    /// replay ([`ModelTrainer::begin_pretraining`] and [`ModelTrainer::pretrain_steps`], so
+    /// that it can stop in between).
     pub fn pretrain(
         &mut self,
         data: &WindowBatch,
         steps: usize,
         minibatch: usize,
     ) -> Result<Vec<f64>> {
+        self.begin_pretraining(data)?;
+        self.pretrain_steps(data, steps, minibatch)
+    }
+
+    /// Checks the pretraining data and folds all of it into the statistics.
+    pub fn begin_pretraining(&mut self, data: &WindowBatch) -> Result<()> {
         check_windows(data, &self.model)?;
-        self.observe(data)?;
+        self.observe(data)
+    }
+
+    /// `steps` pretraining steps on minibatches drawn from `data` (after
+    /// [`ModelTrainer::begin_pretraining`] on the same data). Nothing else trains meanwhile,
+    /// so each step is split over two threads.
+    pub fn pretrain_steps(
+        &mut self,
+        data: &WindowBatch,
+        steps: usize,
+        minibatch: usize,
+    ) -> Result<Vec<f64>> {
+        check_windows(data, &self.model)?;
         let (c, k, n, m) = (data.count(), data.k, data.obs_dim, data.act_dim);
         let mut losses = Vec::with_capacity(steps);
         let mut mb = WindowBatch {
@@ -729,7 +818,7 @@ impl ModelTrainer {
                 mb.rewards
                     .extend_from_slice(&data.rewards[i * k..(i + 1) * k]);
             }
-            losses.push(self.step(&mb)?.loss);
+            losses.push(self.step(&mb, true)?.loss);
         }
         Ok(losses)
     }
@@ -764,4 +853,38 @@ fn check_windows(w: &WindowBatch, model: &DynamicsModel) -> Result<()> {
     crate::error::ensure_all_finite("window obs", &w.obs)?;
     crate::error::ensure_all_finite("window actions", &w.actions)?;
     crate::error::ensure_all_finite("window rewards", &w.rewards)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{synthetic_batch, windows_from_batch};
+
+    #[test]
+    fn a_step_split_over_two_threads_has_the_unsplit_gradient() {
+        let mut cfg = AlgoConfig::default();
+        cfg.model.hidden = vec![32, 24];
+        let learner = crate::Learner::new(cfg.clone(), 4, 2, 0).unwrap();
+        let batch = synthetic_batch(learner.policy(), 0, 300, 2).unwrap();
+        let mut w = windows_from_batch(&batch, 4);
+        // an odd count: the halves differ in size
+        let keep = 77;
+        w.obs.truncate(keep * 5 * 4);
+        w.actions.truncate(keep * 4 * 2);
+        w.rewards.truncate(keep * 4);
+        let mut t = ModelTrainer::new(&cfg, 4, 2, DType::F32, 3).unwrap();
+        t.begin_pretraining(&w).unwrap();
+        let whole = t.loss_and_gradient(&w, false).unwrap();
+        let g_whole = [t.scratch.g_d.clone(), t.scratch.g_r.clone()].concat();
+        let split = t.loss_and_gradient(&w, true).unwrap();
+        let g_split = [t.scratch.g_d.clone(), t.scratch.g_r.clone()].concat();
+        assert!(
+            (whole.0 - split.0).abs() < 1e-6 * whole.0,
+            "{whole:?} vs {split:?}"
+        );
+        let scale = g_whole.iter().fold(0f32, |m, x| m.max(x.abs()));
+        for (a, b) in g_whole.iter().zip(&g_split) {
+            assert!((a - b).abs() <= 1e-5 * scale, "{a} vs {b}");
+        }
+    }
 }

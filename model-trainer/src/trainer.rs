@@ -2,18 +2,18 @@
 //! function"), the update gate, publication and checkpoints. Runs on its own OS thread, never on
 //! the async runtime; its only waits are for the next prefetched batch, a policy, or stop.
 //!
-//! One *update* is one Adam step of the model on a window batch, followed (when the value is
-//! trained) by `value_steps_per_update` steps of the value, each on its own minibatch of
-//! transitions, with importance weights of the newest policy. Updates are counted by the model trainer's `updates`, which checkpoints carry, so a
-//! resumed trainer continues the count.
+//! One *update* is one Adam step of the model on a window batch together with
+//! `value_steps_per_update` steps of the value, each on its own minibatch of transitions, with
+//! importance weights of the newest policy; the two halves run on two threads
+//! ([`mscv_algo::update`]). Updates are counted by the model trainer's `updates`, which
+//! checkpoints carry, so a resumed trainer continues the count.
 //!
-//! Pretraining (Algorithm 1: "initialize f to pretrained model") is the first
-//! `algorithm.model.pretrain_steps` updates: training starts once replay holds
-//! `min_replay_steps`, while the learner still waits for its first usable snapshot, so those
-//! minibatches come from the initial policy's data. Nothing is published before it is done.
-//! (Each minibatch is folded into the model's statistics as it is trained on, as in the rest of
-//! the run, rather than setting them once from a fixed pretraining set as
-//! `ModelTrainer::pretrain` does: the data is a stream here, and stop stays responsive.)
+//! Pretraining (Algorithm 1: "initialize f to pretrained model") comes first, done as the
+//! in-process trainer does it ([`ModelTrainer::pretrain`]): once replay holds
+//! `min_replay_steps` (the initial policy's batch), `algorithm.model.pretrain_steps` model-only
+//! steps on windows sampled from it, then a checkpoint. Nothing is published before it is
+//! done, and batch v's count of updates restarts after it, so the first snapshot the learner
+//! uses has its value function trained as in process.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -119,6 +119,9 @@ pub(crate) struct Trainer {
     /// Transitions per value step: a sampled batch holds `value_steps_per_update` of them.
     value_minibatch: usize,
     pretrain_steps: u64,
+    /// Windows sampled from replay to pretrain on.
+    pretrain_windows: usize,
+    model_minibatch: usize,
     publish_every: u64,
     checkpoint_every: u64,
     log_every: Duration,
@@ -249,6 +252,9 @@ impl Trainer {
             act_dim,
             value_minibatch: config.algorithm.value.minibatch,
             pretrain_steps,
+            pretrain_windows: (config.min_replay_steps as usize)
+                .max(config.algorithm.model.minibatch),
+            model_minibatch: config.algorithm.model.minibatch,
             publish_every: config.publish_every,
             checkpoint_every: config.checkpoint_every,
             log_every: Duration::from_secs_f64(config.log_every_secs),
@@ -299,8 +305,8 @@ impl Trainer {
                 updates = self.model.updates,
                 "training (pretraining already done)"
             );
-        } else {
-            info!(steps = self.pretrain_steps, "pretraining");
+        } else if !self.pretrain(inputs)? {
+            return Ok(());
         }
         self.interval = Interval::new();
         loop {
@@ -327,6 +333,78 @@ impl Trainer {
             self.update(&windows, transitions.as_ref())?;
             self.after_update()?;
         }
+    }
+
+    /// Pretraining, as the in-process trainer does it ([`ModelTrainer::pretrain`]): the model
+    /// alone, on `pretrain_windows` windows sampled from replay once it holds the initial
+    /// policy's batch, statistics from all of them, then `pretrain_steps` minibatch steps
+    /// drawn from them. A resumed trainer finishes the steps its checkpoint had not done.
+    /// Then a checkpoint, so that a restarted trainer never pretrains again, and batch v's
+    /// count of updates starts afresh: the value function has not trained yet. False if
+    /// stopped first.
+    fn pretrain(&mut self, inputs: &mut Inputs) -> Result<bool, Error> {
+        let left = self.pretrain_steps - self.model.updates;
+        info!(
+            steps = left,
+            windows = self.pretrain_windows,
+            "pretraining: gathering windows"
+        );
+        let mut data: Option<WindowBatch> = None;
+        while data.as_ref().map_or(0, |d| d.count()) < self.pretrain_windows {
+            let Some(Sampled::Windows(w)) =
+                next_batch(&inputs.handle, &mut inputs.windows, &mut inputs.stop)
+            else {
+                return Ok(false);
+            };
+            match &mut data {
+                None => data = Some(w),
+                Some(d) => {
+                    d.obs.extend_from_slice(&w.obs);
+                    d.actions.extend_from_slice(&w.actions);
+                    d.rewards.extend_from_slice(&w.rewards);
+                }
+            }
+        }
+        let data = data.expect("gathered above");
+        self.model.begin_pretraining(&data)?;
+        info!(steps = left, windows = data.count(), "pretraining");
+        let started = Instant::now();
+        let mut interval = (Instant::now(), 0.0f64, 0u64);
+        while !self.pretrained() {
+            if *inputs.stop.borrow() {
+                return Ok(false);
+            }
+            // in chunks, so that stop stays responsive
+            let n = (self.pretrain_steps - self.model.updates).min(50) as usize;
+            let before = self.model.updates;
+            let losses = self.model.pretrain_steps(&data, n, self.model_minibatch)?;
+            self.gate.record_updates(self.model.updates - before);
+            interval.1 += losses.iter().sum::<f64>();
+            interval.2 += losses.len() as u64;
+            if interval.0.elapsed() >= self.log_every {
+                let secs = interval.0.elapsed().as_secs_f64();
+                info!(
+                    updates = self.model.updates,
+                    steps_per_s = (interval.2 as f64 / secs * 10.0).round() / 10.0,
+                    model_loss = interval.1 / interval.2.max(1) as f64,
+                    "pretraining"
+                );
+                interval = (Instant::now(), 0.0, 0);
+            }
+        }
+        info!(
+            updates = self.model.updates,
+            secs = (started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
+            "pretraining done"
+        );
+        if let Some(v) = self.policy.as_ref().map(|p| p.version) {
+            self.gate.record_batch(v);
+        }
+        if let Err(e) = self.checkpoint("pretrained") {
+            error!(error = %e, "checkpoint failed");
+        }
+        self.maybe_publish()?;
+        Ok(true)
     }
 
     fn set_policy(&mut self, snapshot: &PolicySnapshot) -> Result<(), Error> {
@@ -386,12 +464,6 @@ impl Trainer {
 
     fn after_update(&mut self) -> Result<(), Error> {
         let updates = self.model.updates;
-        if updates == self.pretrain_steps
-            && self.interval.updates > 0
-            && self.published_at.is_none()
-        {
-            info!(updates, "pretraining done");
-        }
         self.maybe_publish()?;
         if self.checkpoint_every > 0 && updates >= self.checkpointed_at + self.checkpoint_every {
             // a failed periodic checkpoint does not stop training; the final one reports
