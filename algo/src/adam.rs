@@ -8,6 +8,55 @@
 use crate::config::AdamConfig;
 use crate::error::{AlgoError, Result};
 
+/// The constants of one step.
+struct Coefficients {
+    clip: f64,
+    b1: f64,
+    b2: f64,
+    eps: f64,
+    lr_t: f64,
+}
+
+#[inline(always)]
+fn update_scalar(c: &Coefficients, p: &mut [f32], g: &[f32], m: &mut [f64], v: &mut [f64]) {
+    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
+        let g = g as f64 * c.clip;
+        *m = c.b1 * *m + (1.0 - c.b1) * g;
+        *v = c.b2 * *v + (1.0 - c.b2) * g * g;
+        *p = (*p as f64 - c.lr_t * *m / (v.sqrt() + c.eps)) as f32;
+    }
+}
+
+/// The update over one slice, as wide as the CPU allows: the crate targets the x86-64
+/// baseline, where this f64 loop with a square root and a division per parameter took 6 % of
+/// a model step. Every lane computes exactly what the scalar loop does.
+fn update(c: &Coefficients, p: &mut [f32], g: &[f32], m: &mut [f64], v: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the feature the function is compiled for
+            return unsafe { update_avx512(c, p, g, m, v) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above
+            return unsafe { update_avx2(c, p, g, m, v) };
+        }
+    }
+    update_scalar(c, p, g, m, v)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn update_avx512(c: &Coefficients, p: &mut [f32], g: &[f32], m: &mut [f64], v: &mut [f64]) {
+    update_scalar(c, p, g, m, v)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn update_avx2(c: &Coefficients, p: &mut [f32], g: &[f32], m: &mut [f64], v: &mut [f64]) {
+    update_scalar(c, p, g, m, v)
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Adam {
     pub cfg: AdamConfig,
@@ -79,20 +128,23 @@ impl Adam {
         let (b1, b2, eps) = (self.cfg.beta1, self.cfg.beta2, self.cfg.eps);
         let t = (self.step + 1) as i32;
         let lr_t = self.cfg.lr * (1.0 - b2.powi(t)).sqrt() / (1.0 - b1.powi(t));
+        let c = Coefficients {
+            clip,
+            b1,
+            b2,
+            eps,
+            lr_t,
+        };
         let mut off = 0;
         for (params, grads) in parts.iter_mut() {
             let n = params.len();
-            for (((p, &g), m), v) in params
-                .iter_mut()
-                .zip(grads.iter())
-                .zip(&mut self.m[off..off + n])
-                .zip(&mut self.v[off..off + n])
-            {
-                let g = g as f64 * clip;
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p = (*p as f64 - lr_t * *m / (v.sqrt() + eps)) as f32;
-            }
+            update(
+                &c,
+                params,
+                grads,
+                &mut self.m[off..off + n],
+                &mut self.v[off..off + n],
+            );
             off += n;
         }
         self.step += 1;

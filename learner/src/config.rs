@@ -144,6 +144,12 @@ pub struct ClusterConfig {
     pub max_fast_crashes: u32,
     /// After SIGTERM, how long children get to exit before SIGKILL, in seconds.
     pub stop_grace_secs: u64,
+    /// Scheduling niceness (0-19) of the actors the supervisor starts. On a host they share
+    /// with the learner and the model trainer, actors that outrun a batch only step with a
+    /// policy about to be replaced, so they yield the CPU to the training processes: with 10,
+    /// the first MSCV iteration on a 2-core machine comes while pretraining runs at full
+    /// speed rather than beside two stepping actors. 0 gives them the learner's priority.
+    pub actor_niceness: i32,
 }
 
 impl Default for ClusterConfig {
@@ -166,6 +172,7 @@ impl Default for ClusterConfig {
             stable_after_secs: 30,
             max_fast_crashes: 5,
             stop_grace_secs: 10,
+            actor_niceness: 10,
         }
     }
 }
@@ -239,6 +246,9 @@ impl ClusterConfig {
         }
         if self.batch_poll_ms > u64::from(u32::MAX) {
             return Err(invalid("cluster.batch_poll_ms", "too large"));
+        }
+        if !(0..=19).contains(&self.actor_niceness) {
+            return Err(invalid("cluster.actor_niceness", "must be 0 to 19"));
         }
         Ok(())
     }

@@ -71,6 +71,8 @@ struct ChildSpec {
     token: Option<String>,
     /// Actors: the seed of the first start; restarts step away from it.
     seed: Option<u64>,
+    /// Scheduling niceness the child starts with (0: the learner's own).
+    nice: i32,
 }
 
 /// The binary `name` next to the running learner.
@@ -179,6 +181,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
         log: logs.join("replay.log"),
         token: c.token.clone(),
         seed: None,
+        nice: 0,
     });
 
     if cfg.algo == AlgoKind::Mscv {
@@ -216,6 +219,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             log: logs.join("model-trainer.log"),
             token: c.token.clone(),
             seed: None,
+            nice: 0,
         });
     }
 
@@ -250,6 +254,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             log: logs.join(format!("{name}.log")),
             token: c.token.clone(),
             seed: Some(base_seed),
+            nice: c.actor_niceness,
         });
     }
     Ok(Plan {
@@ -298,10 +303,14 @@ fn spawn(spec: &ChildSpec, start: u64) -> Result<Child, Error> {
     #[cfg(target_os = "linux")]
     {
         let parent = std::process::id();
+        let nice = spec.nice;
         // SAFETY: between fork and exec the closure only makes async-signal-safe calls
-        // (prctl, getppid) and allocates nothing.
+        // (prctl, getppid, setpriority) and allocates nothing.
         unsafe {
             cmd.pre_exec(move || {
+                if nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
                 // the child gets SIGTERM when the learner dies, even by SIGKILL
                 if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                     return Err(std::io::Error::last_os_error());
@@ -656,6 +665,7 @@ mod tests {
             log: dir.join("crasher.log"),
             token: None,
             seed: Some(1),
+            nice: 0,
         };
         let policy = Policy {
             first_delay: Duration::from_millis(10),

@@ -17,6 +17,9 @@
 
 use std::ops::Range;
 
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+
 use crate::nets::{Activation, MlpWeights};
 use crate::ops::tanh_f32;
 
@@ -79,6 +82,71 @@ pub trait Real:
 /// the columns to its register tile and packs B for them, which made a `[256, 200] x [200,
 /// 11]` product 2-4x and a matrix-vector product 10x slower than `gemm` (bench-kernels).
 const NARROW: usize = 16;
+
+thread_local! {
+    /// B transposed into row-major order for [`tiled_gemm`], reused.
+    static B_ROWS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The AVX-512 tiles ([`avx512`]) where they apply: alpha 1, beta 0 or 1, C row-major, B
+/// row-major or transposed (copied into rows first: a few percent of the product). False
+/// where they do not apply, for the caller to fall back.
+///
+/// # Safety
+/// As [`Real::gemm_raw`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn tiled_gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    csb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+    csc: isize,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let plain = alpha == 1.0 && (beta == 0.0 || beta == 1.0) && csc == 1 && rsc >= n as isize;
+        if !plain || rsa < 0 || csa < 0 || !std::arch::is_x86_feature_detected!("avx512f") {
+            return false;
+        }
+        let (rsa, csa, ldc, accumulate) = (rsa as usize, csa as usize, rsc as usize, beta == 1.0);
+        if csb == 1 && rsb >= n as isize {
+            // SAFETY: the caller's contract; the feature is present
+            unsafe { avx512::gemm(m, k, n, a, rsa, csa, b, rsb as usize, accumulate, c, ldc) };
+            return true;
+        }
+        if rsb < 0 || csb < 0 {
+            return false;
+        }
+        B_ROWS.with(|rows| {
+            let mut rows = rows.borrow_mut();
+            rows.clear();
+            rows.reserve(k * n);
+            for p in 0..k {
+                // SAFETY: element (p, j) of B is addressed by the caller's strides
+                rows.extend(
+                    (0..n).map(|j| unsafe { *b.offset(p as isize * rsb + j as isize * csb) }),
+                );
+            }
+            // SAFETY: as above, with B now row-major in `rows`
+            unsafe { avx512::gemm(m, k, n, a, rsa, csa, rows.as_ptr(), n, accumulate, c, ldc) };
+        });
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);
+        false
+    }
+}
 
 /// `C = alpha A B + beta C` through the `gemm` crate (whose own alpha scales C and beta AB).
 ///
@@ -205,7 +273,7 @@ impl Real for f32 {
         unsafe {
             if n < NARROW {
                 narrow_gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
-            } else {
+            } else if !tiled_gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc) {
                 matrixmultiply::sgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
             }
         }
@@ -929,6 +997,65 @@ mod tests {
             3.0 * 9.0 + 4.0 * 16.0 + 5.0 * 25.0,
         ];
         assert_eq!(c, want);
+    }
+
+    #[test]
+    fn every_f32_product_path_matches_f64_arithmetic() {
+        // shapes through each path: narrow outputs, the AVX-512 tiles with partial row,
+        // column and depth blocks, transposed and strided operands, accumulation
+        let shapes = [
+            (7, 5, 3),
+            (13, 70, 11),
+            (256, 11, 64),
+            (37, 130, 200),
+            (6, 64, 16),
+            (1, 200, 17),
+            (19, 1, 33),
+            (64, 0, 20),
+        ];
+        for &(m, k, n) in &shapes {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 7 % 23) as f32) * 0.1 - 1.0)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 5 % 19) as f32) * 0.1 - 0.9)
+                .collect();
+            for (at, bt, acc) in [
+                (false, false, false),
+                (true, false, true),
+                (false, true, false),
+                (true, true, true),
+            ] {
+                let av = if at {
+                    View::transposed(&a, k, m)
+                } else {
+                    View::rows(&a, m, k)
+                };
+                let bv = if bt {
+                    View::transposed(&b, n, k)
+                } else {
+                    View::rows(&b, k, n)
+                };
+                let c0: Vec<f32> = (0..m * n).map(|i| (i % 5) as f32 * 0.25).collect();
+                let mut c = c0.clone();
+                gemm(1.0f32, av, bv, if acc { 1.0 } else { 0.0 }, &mut c);
+                for i in 0..m {
+                    for j in 0..n {
+                        let mut want = if acc { c0[i * n + j] as f64 } else { 0.0 };
+                        for p in 0..k {
+                            let x = a[if at { p * m + i } else { i * k + p }] as f64;
+                            let y = b[if bt { j * k + p } else { p * n + j }] as f64;
+                            want += x * y;
+                        }
+                        let got = c[i * n + j] as f64;
+                        assert!(
+                            (got - want).abs() < 1e-4 * (1.0 + want.abs()),
+                            "[{m}, {k}] x [{k}, {n}] at={at} bt={bt} acc={acc} ({i}, {j}): {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
