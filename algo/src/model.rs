@@ -303,6 +303,9 @@ pub struct Unroll<T> {
     g_rin: Vec<T>,
     g_r: Vec<T>,
     carry: Vec<T>,
+    /// D's and R's weights transposed, once per backward pass through the K steps.
+    d_t: Vec<T>,
+    r_t: Vec<T>,
 }
 
 // index loops over the state's coordinates read like the equations they implement
@@ -319,6 +322,8 @@ impl<T: Real> Unroll<T> {
             g_rin: Vec::new(),
             g_r: Vec::new(),
             carry: Vec::new(),
+            d_t: Vec::new(),
+            r_t: Vec::new(),
         }
     }
 
@@ -437,14 +442,17 @@ impl<T: Real> Unroll<T> {
         ensure_len(&mut self.g_din, c * din);
         ensure_len(&mut self.g_rin, c * rin);
         ensure_len(&mut self.g_r, c);
+        p.d_shape.transpose_weights(p.d, &mut self.d_t);
+        p.r_shape.transpose_weights(p.r, &mut self.r_t);
         for j in (0..k).rev() {
             let st = &mut self.steps[j];
             // the reward head first: its input holds s^_{j+1} too
             for r in 0..c {
                 self.g_r[r] = wr * st.err_r[r];
             }
-            p.r_shape.backward(
+            p.r_shape.backward_with(
                 p.r,
+                Some(&self.r_t),
                 &st.r_in,
                 &mut st.r_tape,
                 &self.g_r,
@@ -481,8 +489,9 @@ impl<T: Real> Unroll<T> {
                 }
             }
             let need_input = j > 0;
-            p.d_shape.backward(
+            p.d_shape.backward_with(
                 p.d,
+                Some(&self.d_t),
                 &st.d_in,
                 &mut st.d_tape,
                 &self.g_dout,

@@ -78,9 +78,9 @@ pub trait Real:
     );
 }
 
-/// Below this many output columns a product goes to `gemm`'s kernels: matrixmultiply pads
-/// the columns to its register tile and packs B for them, which made a `[256, 200] x [200,
-/// 11]` product 2-4x and a matrix-vector product 10x slower than `gemm` (bench-kernels).
+/// Without AVX-512, below this many output columns a product goes to `gemm`'s kernels:
+/// matrixmultiply pads the columns to its register tile and packs B for them, which made a
+/// `[256, 200] x [200, 11]` product 2-4x and a matrix-vector product 10x slower than `gemm`.
 const NARROW: usize = 16;
 
 thread_local! {
@@ -271,9 +271,12 @@ impl Real for f32 {
     ) {
         // SAFETY: forwarded from the caller's contract
         unsafe {
+            if tiled_gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc) {
+                return;
+            }
             if n < NARROW {
                 narrow_gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
-            } else if !tiled_gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc) {
+            } else {
                 matrixmultiply::sgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
             }
         }
@@ -654,6 +657,39 @@ impl MlpShape {
         x: &[T],
         tape: &mut Tape<T>,
         g_out: &[T],
+        grads: Option<&mut [T]>,
+        g_x: Option<&mut [T]>,
+    ) {
+        self.backward_with(params, None, x, tape, g_out, grads, g_x)
+    }
+
+    /// Every W_l transposed (`[out, in]` row-major, at W_l's offsets) into `out`: what
+    /// [`MlpShape::backward_with`] multiplies by, computed once for several backward passes
+    /// through the same parameters.
+    pub fn transpose_weights<T: Real>(&self, params: &[T], out: &mut Vec<T>) {
+        ensure_len(out, self.len);
+        for l in 0..self.layers() {
+            let (i, o) = (self.sizes[l], self.sizes[l + 1]);
+            let w = &params[self.weight(l)];
+            let t = &mut out[self.weight(l)];
+            for (r, row) in w.chunks_exact(o).enumerate() {
+                for (c, &v) in row.iter().enumerate() {
+                    t[c * i + r] = v;
+                }
+            }
+        }
+    }
+
+    /// [`MlpShape::backward`], with the weights' transposes from
+    /// [`MlpShape::transpose_weights`] when given (else each product transposes its own).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_with<T: Real>(
+        &self,
+        params: &[T],
+        transposed: Option<&[T]>,
+        x: &[T],
+        tape: &mut Tape<T>,
+        g_out: &[T],
         mut grads: Option<&mut [T]>,
         g_x: Option<&mut [T]>,
     ) {
@@ -703,13 +739,11 @@ impl MlpShape {
             } else {
                 &mut gb[..rows * i]
             };
-            gemm(
-                T::ONE,
-                View::rows(g, rows, o),
-                View::transposed(&params[self.weight(l)], i, o),
-                T::ZERO,
-                target,
-            );
+            let wt = match transposed {
+                Some(t) => View::rows(&t[self.weight(l)], o, i),
+                None => View::transposed(&params[self.weight(l)], i, o),
+            };
+            gemm(T::ONE, View::rows(g, rows, o), wt, T::ZERO, target);
             if l > 0 {
                 let gi = &mut gb[..rows * i];
                 let saved = match self.activation {
