@@ -379,6 +379,9 @@ impl Trainer {
             let before = self.model.updates;
             let losses = self.model.pretrain_steps(&data, n, self.model_minibatch)?;
             self.gate.record_updates(self.model.updates - before);
+            self.since_publish
+                .model
+                .add_sum(losses.iter().sum(), losses.len() as u64);
             interval.1 += losses.iter().sum::<f64>();
             interval.2 += losses.len() as u64;
             if interval.0.elapsed() >= self.log_every {

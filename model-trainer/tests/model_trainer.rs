@@ -74,18 +74,25 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
         got.last().is_some_and(|s| model_updates(s) >= 800)
     })
     .await;
-    let first = &got[0];
-    assert_eq!(first.version, 1, "versions count from 1");
+    // versions count from 1; the watch may connect after the first ones went out (model-only
+    // pretraining is quick here), so version 1 is asked for by number
+    let first = client
+        .get_model(GetModelRequest { version: Some(1) })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(got[0].version >= 1);
     assert!(
-        model_updates(first) >= 40,
+        model_updates(&first) >= 40,
         "the first snapshot comes after pretraining, got {} updates",
-        model_updates(first)
+        model_updates(&first)
     );
+    let first = &first;
     for pair in got.windows(2) {
         assert!(pair[1].version > pair[0].version);
         assert!(model_updates(&pair[1]) >= model_updates(&pair[0]));
     }
-    for s in &got {
+    for s in std::iter::once(first).chain(&got) {
         assert_eq!((s.obs_dim, s.act_dim), (OBS as u32, ACT as u32));
         assert_eq!(s.policy_version_trained_against, 0);
         assert!(s.created_unix_ms > 0);
@@ -101,8 +108,10 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
         assert_eq!(v.net.input_dim(), OBS);
     }
     let last = got.last().unwrap();
-    // the gate counts every update since policy 0 arrived, pretraining included
-    assert_eq!(last.updates_since_batch, model_updates(last));
+    // the gate counts the updates since pretraining ended (the value function trains only
+    // then), for policy 0 whose batch was in replay all along
+    let pretrain = tiny_algo().model.pretrain_steps as u64;
+    assert_eq!(last.updates_since_batch, model_updates(last) - pretrain);
 
     let untrained = {
         let fresh = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 0).unwrap();
@@ -125,12 +134,6 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
         .unwrap()
         .into_inner();
     assert!(newest.version >= last.version);
-    let one = client
-        .get_model(GetModelRequest { version: Some(1) })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(one, *first);
     let err = client
         .get_model(GetModelRequest {
             version: Some(1_000_000),
@@ -396,17 +399,19 @@ async fn restarting_resumes_from_its_checkpoint() {
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("state.json")).unwrap()).unwrap();
     let last1 = run1.last().unwrap();
-    // every model update came with value_steps_per_update value steps (the first ones may
-    // precede the first policy, which the value fit needs for its importance weights)
+    // pretraining trains the model alone; every later update came with
+    // value_steps_per_update value steps
     let saved = mscv_model_trainer::checkpoint::CheckpointDir::open(&dir)
         .unwrap()
         .load(&config.algorithm, DType::F32)
         .unwrap();
     let (model_steps, value_steps) = (saved.model.unwrap().updates, saved.value.unwrap().updates);
     let per = config.value_steps_per_update as u64;
-    assert!(
-        value_steps <= model_steps * per && value_steps + 10 * per >= model_steps * per,
-        "{value_steps} value steps for {model_steps} model updates at {per} per update"
+    let after = model_steps - config.algorithm.model.pretrain_steps as u64;
+    assert_eq!(
+        value_steps,
+        after * per,
+        "{value_steps} value steps for {after} model updates after pretraining at {per} per update"
     );
     assert!(state["snapshot_version"].as_u64().unwrap() >= last1.version);
 
