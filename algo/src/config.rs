@@ -231,15 +231,128 @@ pub enum RolloutNoise {
     Fresh,
 }
 
+/// How eta, the control variate's coefficient, is chosen (ALGORITHM.md step 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EtaRule {
+    /// The paper's: the largest k with Cov(A^, A-bar^(k)) > 0, eta = 1; none: eta = 0. Cov > 0
+    /// alone admits a control variate that adds variance unless Cov > Var(A-bar) / 2.
+    Paper,
+    /// The variance-minimizing coefficient eta* = Cov(A^, A-bar) / Var(A-bar) clipped to
+    /// [0, 1], at the k whose A-bar^(k) correlates best with A^ (the largest variance
+    /// reduction, 1 - corr^2 where eta* is not clipped).
+    Optimal,
+}
+
+/// What the imagined rollout's control variate is (ALGORITHM.md step 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CvForm {
+    /// The paper's Q-bar^(k): k imagined rewards and the value at s'_{t+k}.
+    Qbar,
+    /// The lambda-matched form, meant for the `gae` signal (any signal keeps it unbiased):
+    /// A-bar = sum_{j<k} (gamma lambda)^j
+    /// delta'_{t+j}, the imagined TD residuals delta'_i = r'_i + gamma V(s'_{i+1}) - V(s'_i),
+    /// weighted as GAE weighs the real ones; lambda = 1 gives Q-bar^(k) - V. Its G2 is its
+    /// pathwise gradient, unbiased by the same identity (paper eq. 5).
+    Lambda,
+}
+
+/// A named estimator: the values it gives `signal`, `k_max`, `eta_rule` and `cv_form`
+/// (ALGORITHM.md step 1-3 and the project's deviations, docs/DEVIATIONS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    /// The paper's estimator exactly: the k-step return as signal, Q-bar^(k), k_max 2, the
+    /// covariance test with eta = 1.
+    Paper,
+    /// The first implementation's: GAE(gamma, lambda) as signal, the paper's Q-bar^(k),
+    /// k_max 2, the covariance test with eta = 1.
+    Gae,
+}
+
+impl Preset {
+    pub const ALL: [Preset; 2] = [Preset::Paper, Preset::Gae];
+    pub const NAMES: [&'static str; 2] = ["paper", "gae"];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Paper => "paper",
+            Preset::Gae => "gae",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
+    }
+
+    /// The estimator fields this preset sets, as `[mscv]` TOML values.
+    pub fn fields(self) -> toml::Table {
+        let text = match self {
+            Preset::Paper => {
+                r#"signal = "kstep"
+k_max = 2
+eta_rule = "paper"
+cv_form = "qbar""#
+            }
+            Preset::Gae => {
+                r#"signal = "gae"
+k_max = 2
+eta_rule = "paper"
+cv_form = "qbar""#
+            }
+        };
+        text.parse().expect("preset fields are valid TOML")
+    }
+
+    /// The default estimator with this preset's fields.
+    pub fn config(self) -> MscvConfig {
+        let mut t = self.fields();
+        t.insert("preset".into(), toml::Value::String(self.name().into()));
+        t.try_into().expect("preset fields deserialize")
+    }
+}
+
+/// Fills an `[mscv]` table from its `preset` key: every estimator field the preset sets and
+/// the table does not give itself. An unknown preset name is left for deserialization to
+/// report.
+pub fn expand_preset(mscv: &mut toml::Table) {
+    let Some(preset) = mscv
+        .get("preset")
+        .and_then(|v| v.as_str())
+        .and_then(Preset::from_name)
+    else {
+        return;
+    };
+    for (k, v) in preset.fields() {
+        mscv.entry(k).or_insert(v);
+    }
+}
+
+/// [`expand_preset`] on the `[mscv]` table of an `[algorithm]` table, if any.
+pub fn expand_algorithm_presets(algorithm: &mut toml::Table) {
+    if let Some(toml::Value::Table(m)) = algorithm.get_mut("mscv") {
+        expand_preset(m);
+    }
+}
+
 /// The MSCV estimator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MscvConfig {
+    /// The named estimator these fields started from (recorded; the fields below are what
+    /// runs). In a config file, `preset = "paper"` fills every estimator field not given
+    /// beside it.
+    pub preset: Option<Preset>,
     /// Largest model rollout tried by the dynamic rollout (paper: k = 2 was best).
     pub k_max: usize,
     /// Use exactly this k with eta = 1 instead of the covariance test; `None` = dynamic.
     pub fixed_k: Option<usize>,
     pub signal: Signal,
+    /// How eta is chosen (paper: the covariance test, eta = 1).
+    pub eta_rule: EtaRule,
+    /// The control variate's form (paper: Q-bar^(k)).
+    pub cv_form: CvForm,
     pub noise: RolloutNoise,
     /// M, the number of fresh draws when `noise = "fresh"`.
     pub draws: usize,
@@ -253,12 +366,28 @@ pub struct MscvConfig {
     pub control_variate: bool,
 }
 
+impl MscvConfig {
+    /// Sets the fields `preset` names (the others stay) and records it.
+    pub fn apply_preset(&mut self, preset: Preset) {
+        let p = preset.config();
+        self.preset = Some(preset);
+        self.signal = p.signal;
+        self.k_max = p.k_max;
+        self.eta_rule = p.eta_rule;
+        self.cv_form = p.cv_form;
+        self.fixed_k = None;
+    }
+}
+
 impl Default for MscvConfig {
     fn default() -> Self {
         MscvConfig {
+            preset: None,
             k_max: 2,
             fixed_k: None,
             signal: Signal::Gae,
+            eta_rule: EtaRule::Paper,
+            cv_form: CvForm::Qbar,
             noise: RolloutNoise::Recorded,
             draws: 1,
             center_advantages: true,
@@ -394,6 +523,7 @@ impl AlgoConfig {
             "must be in 1..=k_max",
         )?;
         check(s.draws >= 1, "mscv.draws", "must be at least 1")?;
+
         let t = &self.trpo;
         check(t.max_kl > 0.0, "trpo.max_kl", "must be positive")?;
         check(t.cg_iters >= 1, "trpo.cg_iters", "must be at least 1")?;
@@ -462,5 +592,27 @@ mod tests {
         assert_eq!(c.mscv.signal, Signal::Full);
         assert_eq!(c.mscv.k_max, 2);
         assert!(serde_json::from_str::<AlgoConfig>(r#"{"trpo": {"maxkl": 0.1}}"#).is_err());
+    }
+
+    #[test]
+    fn a_preset_fills_the_estimator_and_fields_beside_it_win() {
+        let mut t: toml::Table = "preset = \"paper\"\nk_max = 5".parse().unwrap();
+        expand_preset(&mut t);
+        let m: MscvConfig = t.try_into().unwrap();
+        assert_eq!(m.preset, Some(Preset::Paper));
+        assert_eq!(m.signal, Signal::Kstep);
+        assert_eq!(m.k_max, 5);
+        assert_eq!(m.eta_rule, EtaRule::Paper);
+        assert_eq!(Preset::Gae.config().signal, Signal::Gae);
+        let mut d = MscvConfig::default();
+        d.apply_preset(Preset::Paper);
+        assert_eq!(
+            (d.signal, d.k_max, d.preset),
+            (Signal::Kstep, 2, Some(Preset::Paper))
+        );
+        // an unknown name is left for deserialization to refuse
+        let mut t: toml::Table = "preset = \"papr\"".parse().unwrap();
+        expand_preset(&mut t);
+        assert!(t.try_into::<MscvConfig>().is_err());
     }
 }

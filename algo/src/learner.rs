@@ -18,7 +18,7 @@ use crate::config::{Algo, AlgoConfig};
 use crate::error::{AlgoError, Result};
 use crate::fisher::Fisher;
 use crate::model::DynamicsModel;
-use crate::mscv::{self, ControlVariate};
+use crate::mscv::{self, ControlVariate, GradientEstimate, Objective};
 use crate::nets::DEVICE;
 use crate::policy::{GaussianPolicy, PolicySnapshot, entropy};
 use crate::snapshot;
@@ -152,6 +152,22 @@ impl IterationStats {
     }
 }
 
+/// What one batch says about the policy update, before any step: see [`Learner::direction`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Direction {
+    /// g = G1 + G2, flat in `GaussianPolicy::vars` order.
+    pub g: Vec<f64>,
+    /// The TRPO search direction, (F + damping I)^-1 g.
+    pub x: Vec<f64>,
+    pub k: usize,
+    pub eta: f64,
+    /// corr(A^, A-bar^(k)) at the chosen k (`None` for TRPO).
+    pub corr: Option<f64>,
+    /// Var(A^ - eta A-bar) / Var(A^).
+    pub var_ratio: f64,
+    pub value_explained_variance: f64,
+}
+
 /// Owns the policy (with its normalizer) and the TRPO state between iterations.
 #[derive(Debug)]
 pub struct Learner {
@@ -250,15 +266,16 @@ impl Learner {
         out
     }
 
-    fn step(
+    /// The gradient estimate for `batch` at the current policy and the TRPO search direction
+    /// x solving (F + damping I) x = g, with (F + damping I) x: steps 1-6 up to the line
+    /// search. Changes nothing but the fresh-noise stream.
+    fn estimate_direction(
         &mut self,
         batch: &Batch,
         model: &DynamicsModel,
         value: &ValueFunction,
         algo: Algo,
-        theta_old: &[f64],
-    ) -> Result<IterationStats> {
-        let total = Instant::now();
+    ) -> Result<(GradientEstimate, Objective, Vec<f64>, Vec<f64>, f64)> {
         let cv = match algo {
             Algo::Mscv => ControlVariate::Model(model),
             Algo::Trpo => ControlVariate::None,
@@ -292,7 +309,49 @@ impl Learner {
             self.cfg.trpo.cg_residual_tol,
         )?;
         let fx = fvp(&x)?;
-        let fisher_cg = start.elapsed().as_secs_f64();
+        Ok((est, objective, x, fx, start.elapsed().as_secs_f64()))
+    }
+
+    /// The raw gradient g and the search direction x this batch would give, without taking
+    /// the step (gradient-quality measurements). The batch must be acted by the current
+    /// version.
+    pub fn direction(
+        &mut self,
+        batch: &Batch,
+        model: &DynamicsModel,
+        value: &ValueFunction,
+        algo: Algo,
+    ) -> Result<Direction> {
+        if batch.policy_version != self.version {
+            return Err(AlgoError::StaleBatch {
+                got: batch.policy_version,
+                expected: self.version,
+            });
+        }
+        let (est, _, x, _, _) = self.estimate_direction(batch, model, value, algo)?;
+        let k = est.selection.k;
+        Ok(Direction {
+            corr: est.selection.corr.get(k.wrapping_sub(1)).copied(),
+            k,
+            eta: est.selection.eta,
+            var_ratio: est.var_ratio,
+            value_explained_variance: est.value_explained_variance,
+            g: est.g,
+            x,
+        })
+    }
+
+    fn step(
+        &mut self,
+        batch: &Batch,
+        model: &DynamicsModel,
+        value: &ValueFunction,
+        algo: Algo,
+        theta_old: &[f64],
+    ) -> Result<IterationStats> {
+        let total = Instant::now();
+        let (est, objective, x, fx, fisher_cg) =
+            self.estimate_direction(batch, model, value, algo)?;
 
         let start = Instant::now();
         let policy = &self.policy;

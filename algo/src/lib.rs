@@ -96,7 +96,7 @@ pub mod value;
 
 pub use config::{Algo, AlgoConfig};
 pub use error::{AlgoError, Result};
-pub use learner::{IterationStats, Learner, PhaseTimings};
+pub use learner::{Direction, IterationStats, Learner, PhaseTimings};
 pub use model::{DynamicsModel, ModelSnapshot, ModelTrainer};
 pub use policy::{GaussianPolicy, PolicyInference, PolicySnapshot};
 pub use value::{ValueFunction, ValueSnapshot, ValueTrainer};

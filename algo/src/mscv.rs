@@ -28,7 +28,7 @@ use mscv_types::{Batch, StepEnd};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use crate::config::{AlgoConfig, RolloutNoise, Signal};
+use crate::config::{AlgoConfig, CvForm, EtaRule, RolloutNoise, Signal};
 use crate::error::{AlgoError, Result, ensure_all_finite};
 use crate::gae::{self, StepValues};
 use crate::model::{DynamicsModel, ModelGraph};
@@ -150,17 +150,30 @@ impl Prepared {
     /// Coefficients of Q-bar^(k): Q-bar^(k)_t = sum_j cr_j[t] r'_{t+j} + cv_j[t] V(s'_{t+j+1}),
     /// with cr_j = gamma^j for j < k' and cv_j = gamma^k' at j = k' - 1 unless t's trajectory
     /// terminated there.
-    fn qbar_coefficients(&self, k: usize, gamma: f64) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    ///
+    /// With `lambda` (the lambda-matched form, [`CvForm::Lambda`]) the same sum is
+    /// V(s_t) + sum_{j<k'} (gamma lambda)^j delta'_{t+j}: rewards weighted (gamma lambda)^j and
+    /// the intermediate values gamma^{j+1} lambda^j (1 - lambda), the last gamma^k' lambda^(k'-1);
+    /// lambda = 1 is Q-bar^(k).
+    fn qbar_coefficients(
+        &self,
+        k: usize,
+        gamma: f64,
+        lambda: f64,
+    ) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
         let mut cr = vec![vec![0.0; self.len]; k];
         let mut cv = vec![vec![0.0; self.len]; k];
         for t in 0..self.len {
             let kk = k.min(self.steps_left[t]);
             for (j, c) in cr.iter_mut().enumerate().take(kk) {
-                c[t] = gamma.powi(j as i32);
+                c[t] = (gamma * lambda).powi(j as i32);
+            }
+            for (j, c) in cv.iter_mut().enumerate().take(kk - 1) {
+                c[t] = gamma.powi(j as i32 + 1) * lambda.powi(j as i32) * (1.0 - lambda);
             }
             let terminated = kk == self.steps_left[t] && self.ends_in_termination[t];
             if !terminated {
-                cv[kk - 1][t] = gamma.powi(kk as i32);
+                cv[kk - 1][t] = gamma.powi(kk as i32) * lambda.powi(kk as i32 - 1);
             }
         }
         (cr, cv)
@@ -292,7 +305,11 @@ impl Imagination {
         }
         let mut coefficients = Vec::with_capacity(k_max);
         for k in 1..=k_max {
-            let (cr, cv) = p.qbar_coefficients(k, cfg.gamma);
+            let lambda = match cfg.mscv.cv_form {
+                CvForm::Qbar => 1.0,
+                CvForm::Lambda => cfg.gae_lambda,
+            };
+            let (cr, cv) = p.qbar_coefficients(k, cfg.gamma, lambda);
             let rep = |v: &Vec<f64>| tensor(v.repeat(draws), p.dtype);
             coefficients.push(
                 cr.iter()
@@ -503,9 +520,20 @@ pub struct KSelection {
     pub corr: Vec<f64>,
 }
 
-/// The largest k with Cov(A^(k), A-bar^(k)) > 0 and eta = 1; none: eta = 0. `a_hat[k-1]` and
-/// `a_bar[k-1]` belong to rollout length k. `fixed` skips the test: that k, eta = 1.
+/// The paper's rule: the largest k with Cov(A^(k), A-bar^(k)) > 0 and eta = 1; none: eta = 0.
+/// `a_hat[k-1]` and `a_bar[k-1]` belong to rollout length k. `fixed` skips the test: that k,
+/// eta = 1. See [`select`] for the rule of `mscv.eta_rule`.
 pub fn select_k(a_hat: &[&[f64]], a_bar: &[Vec<f64>], fixed: Option<usize>) -> KSelection {
+    select(a_hat, a_bar, fixed, EtaRule::Paper)
+}
+
+/// k and eta by `rule` ([`EtaRule`]); `fixed` fixes k (and, for the paper's rule, eta = 1).
+pub fn select(
+    a_hat: &[&[f64]],
+    a_bar: &[Vec<f64>],
+    fixed: Option<usize>,
+    rule: EtaRule,
+) -> KSelection {
     let cov: Vec<f64> = a_hat
         .iter()
         .zip(a_bar)
@@ -518,12 +546,24 @@ pub fn select_k(a_hat: &[&[f64]], a_bar: &[Vec<f64>], fixed: Option<usize>) -> K
         .map(|((h, b), c)| c / (variance(h) * variance(b)).sqrt().max(1e-300))
         .collect();
     let k_max = a_bar.len();
-    let (k, eta) = match fixed {
-        Some(k) => (k, 1.0),
-        None => match (1..=k_max).rev().find(|&k| cov[k - 1] > 0.0) {
+    // eta* = Cov / Var(A-bar), clipped to [0, 1]
+    let optimal = |k: usize| (cov[k - 1] / variance(&a_bar[k - 1]).max(1e-300)).clamp(0.0, 1.0);
+    let (k, eta) = match (rule, fixed) {
+        (EtaRule::Paper, Some(k)) => (k, 1.0),
+        (EtaRule::Paper, None) => match (1..=k_max).rev().find(|&k| cov[k - 1] > 0.0) {
             Some(k) => (k, 1.0),
             None => (k_max, 0.0),
         },
+        (EtaRule::Optimal, Some(k)) => (k, optimal(k)),
+        (EtaRule::Optimal, None) => {
+            let best = (1..=k_max)
+                .filter(|&k| cov[k - 1] > 0.0)
+                .max_by(|&a, &b| corr[a - 1].total_cmp(&corr[b - 1]));
+            match best {
+                Some(k) => (k, optimal(k)),
+                None => (k_max, 0.0),
+            }
+        }
     };
     KSelection { k, eta, cov, corr }
 }
@@ -786,7 +826,7 @@ pub fn estimate(
             let hats: Vec<&[f64]> = (0..k_max)
                 .map(|k| signals[if kstep { k } else { 0 }].as_slice())
                 .collect();
-            let mut sel = select_k(&hats, &a_bar, cfg.mscv.fixed_k);
+            let mut sel = select(&hats, &a_bar, cfg.mscv.fixed_k, cfg.mscv.eta_rule);
             if !cfg.mscv.control_variate {
                 sel.eta = 0.0;
             }
@@ -921,4 +961,54 @@ pub fn estimate(
         },
         objective,
     ))
+}
+
+#[cfg(test)]
+mod selection_tests {
+    use super::*;
+
+    #[test]
+    fn the_optimal_eta_minimizes_the_signal_variance_and_the_paper_rule_may_not() {
+        // A^ = b + noise with Var(b) large: Cov > 0 but below Var(A-bar) / 2, where eta = 1
+        // adds variance
+        let b: Vec<f64> = (0..400)
+            .map(|i| ((i * 37 % 101) as f64 - 50.0) * 0.1)
+            .collect();
+        let noise: Vec<f64> = (0..400)
+            .map(|i| ((i * 53 % 97) as f64 - 48.0) * 0.1)
+            .collect();
+        let a_hat: Vec<f64> = b.iter().zip(&noise).map(|(x, n)| 0.3 * x + n).collect();
+        let bars = vec![b.clone()];
+        let paper = select(&[&a_hat], &bars, None, EtaRule::Paper);
+        let best = select(&[&a_hat], &bars, None, EtaRule::Optimal);
+        assert_eq!(paper.eta, 1.0);
+        assert!((best.eta - 0.3).abs() < 0.05, "eta* = {}", best.eta);
+        let var_with = |eta: f64| {
+            variance(
+                &a_hat
+                    .iter()
+                    .zip(&b)
+                    .map(|(h, x)| h - eta * x)
+                    .collect::<Vec<_>>(),
+            )
+        };
+        assert!(
+            var_with(1.0) > variance(&a_hat),
+            "eta = 1 raises the variance here"
+        );
+        for d in [-0.05, 0.05] {
+            assert!(var_with(best.eta) <= var_with(best.eta + d));
+        }
+        // no positive covariance: no control variate
+        let neg: Vec<f64> = b.iter().map(|x| -x).collect();
+        assert_eq!(select(&[&a_hat], &[neg], None, EtaRule::Optimal).eta, 0.0);
+        // of two rollout lengths, the better correlated one
+        let sel = select(
+            &[&a_hat, &a_hat],
+            &[b.clone(), noise.clone()],
+            None,
+            EtaRule::Optimal,
+        );
+        assert_eq!(sel.k, 2, "corr {:?}", sel.corr);
+    }
 }

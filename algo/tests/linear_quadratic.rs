@@ -15,7 +15,7 @@
 mod common;
 
 use candle_core::DType;
-use mscv_algo::config::{AlgoConfig, RolloutNoise, Signal};
+use mscv_algo::config::{AlgoConfig, CvForm, RolloutNoise, Signal};
 use mscv_algo::model::DynamicsModel;
 use mscv_algo::mscv::{self, ControlVariate};
 use mscv_algo::nets::{Activation, MlpWeights};
@@ -339,6 +339,15 @@ fn g1_plus_g2_is_unbiased_even_with_a_deliberately_wrong_model() {
         &exact,
         0.0,
     ));
+    let mut lambda = config(3);
+    lambda.mscv.cv_form = CvForm::Lambda;
+    lambda.gae_lambda = 0.8;
+    cases.push((
+        "wrong model, k = 3, lambda-matched control variate",
+        lambda,
+        &wrong,
+        0.0,
+    ));
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     for (name, cfg, model, _) in cases {
         let (policy, value) = setup(&cfg);
@@ -392,6 +401,51 @@ fn g1_plus_g2_is_unbiased_even_with_a_deliberately_wrong_model() {
             z2.iter().any(|z| z.abs() > 6.0),
             "{name}: G2 alone indistinguishable from the truth"
         );
+    }
+}
+
+#[test]
+fn with_an_exact_model_the_lambda_matched_control_variate_is_the_first_k_td_residuals() {
+    // deterministic dynamics: the embedding reproduces every real trajectory, so A-bar is
+    // sum_{j<k'} (gamma lambda)^j delta_{t+j} of the real rewards and values
+    let lq = problem(0.0);
+    let exact = linear_model(lq.a, lq.b, lq.p, lq.q, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for k in [1, 3, H + 2] {
+        let mut cfg = config(k);
+        cfg.gamma = 0.9;
+        cfg.gae_lambda = 0.7;
+        cfg.mscv.cv_form = CvForm::Lambda;
+        cfg.mscv.signal = Signal::Gae;
+        let (policy, value) = setup(&cfg);
+        let batch = simulate(&lq, 6, &mut rng);
+        let (e, _) = mscv::estimate(
+            &cfg,
+            &policy,
+            &batch,
+            ControlVariate::Model(&exact),
+            &value,
+            &mut rng,
+            false,
+        )
+        .unwrap();
+        let sv = mscv_algo::gae::step_values(&batch, &value).unwrap();
+        let left = batch.steps_left();
+        let gl = cfg.gamma * cfg.gae_lambda;
+        for t in 0..batch.len() {
+            let want: f64 = (0..k.min(left[t]))
+                .map(|j| {
+                    let i = t + j;
+                    let delta = batch.rewards[i] as f64 + cfg.gamma * sv.v_next[i] - sv.v[i];
+                    gl.powi(j as i32) * delta
+                })
+                .sum();
+            assert!(
+                (e.a_bar[t] - want).abs() < 1e-4 * (1.0 + want.abs()),
+                "k = {k}, t = {t}: A-bar {} vs {want}",
+                e.a_bar[t]
+            );
+        }
     }
 }
 

@@ -347,10 +347,19 @@ impl TrainConfig {
             path: path.into(),
             source,
         })?;
-        toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        Self::from_toml_str(&text).map_err(|message| ConfigError::Parse {
             path: path.into(),
-            message: e.to_string(),
+            message,
         })
+    }
+
+    /// Parses TOML, expanding `algorithm.mscv.preset` first (the fields given beside it win).
+    pub fn from_toml_str(text: &str) -> Result<Self, String> {
+        let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| e.to_string())?;
+        if let Some(toml::Value::Table(a)) = table.get_mut("algorithm") {
+            mscv_algo::config::expand_algorithm_presets(a);
+        }
+        table.try_into().map_err(|e: toml::de::Error| e.to_string())
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {

@@ -54,6 +54,11 @@ struct Cli {
     /// Update rule.
     #[arg(long, value_enum)]
     algo: Option<AlgoKind>,
+    /// MSCV's estimator by name (`algorithm.mscv.preset`): `paper`, the paper's exact
+    /// estimator (k-step signal, Q-bar, covariance test); `gae`, GAE with the paper's Q-bar.
+    /// Sets the signal, k_max, eta rule and control-variate form.
+    #[arg(long, value_parser = parse_preset)]
+    preset: Option<mscv_algo::config::Preset>,
     #[arg(long)]
     seed: Option<u64>,
     /// Policy updates to run.
@@ -119,6 +124,9 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
     }
     set!(env);
     set!(algo);
+    if let Some(p) = cli.preset {
+        cfg.algorithm.mscv.apply_preset(p);
+    }
     set!(seed);
     set!(iterations);
     set!(batch_steps);
@@ -150,6 +158,15 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
     }
     cfg.validate()?;
     Ok(cfg)
+}
+
+fn parse_preset(s: &str) -> Result<mscv_algo::config::Preset, String> {
+    mscv_algo::config::Preset::from_name(s).ok_or_else(|| {
+        format!(
+            "unknown preset {s:?}; known: {}",
+            mscv_algo::config::Preset::NAMES.join(", ")
+        )
+    })
 }
 
 /// `HOST` or `HOST:PORT` (`[::1]:50051` for IPv6 with a port).
