@@ -4,8 +4,11 @@
 # MSCV's pretraining), and with --to-threshold the wall-clock of whole runs to the task's
 # threshold against sb3-contrib's TRPO run one after the other on the same machine.
 #
-# Usage: scripts/bench-iteration.sh [--env ID] [--iterations N] [--seeds 0,1,2]
+# Usage: scripts/bench-iteration.sh [--env ID] [--iterations N] [--repeats N] [--seeds 0,1,2]
 #            [--to-threshold] [--sb3-python PATH] [--bin-dir DIR] [--out FILE]
+# --repeats runs TRPO and MSCV N times in turn and reports, per phase, the fastest run's
+# median: on a shared or virtualized machine the speed of the host drifts by up to 2x
+# between minutes, which one pair of runs would measure as a difference between the algorithms.
 # --to-threshold trains every seed of both algorithms until the batch return reaches the
 # threshold (Hopper-v5: 2000), and sb3-contrib's TRPO (../shared/anchors/sb3/run_trpo.py,
 # with the python of its venv, --sb3-python) on the same seeds; it takes ~30 minutes on Hopper.
@@ -16,6 +19,7 @@ cd "$ROOT"
 
 ENV_ID=Hopper-v5
 ITERATIONS=8
+REPEATS=1
 SEEDS=0
 TO_THRESHOLD=0
 SB3_PY=""
@@ -27,12 +31,13 @@ while [[ $# -gt 0 ]]; do
     case "$1" in
         --env) ENV_ID="$2"; shift 2 ;;
         --iterations) ITERATIONS="$2"; shift 2 ;;
+        --repeats) REPEATS="$2"; shift 2 ;;
         --seeds) SEEDS="$2"; shift 2 ;;
         --to-threshold) TO_THRESHOLD=1; shift ;;
         --sb3-python) SB3_PY="$2"; shift 2 ;;
         --bin-dir) BIN_DIR="$2"; shift 2 ;;
         --out) OUT="$2"; shift 2 ;;
-        -h|--help) sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "bench-iteration: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -68,9 +73,11 @@ if [[ "$TO_THRESHOLD" == 1 && -z "$THRESHOLD" ]]; then
     echo "bench-iteration: no threshold known for $ENV_ID" >&2; exit 2
 fi
 IFS=, read -r -a SEED_LIST <<<"$SEEDS"
-for algo in trpo mscv; do
-    echo "bench-iteration: $algo, $ITERATIONS iterations, seed ${SEED_LIST[0]}" >&2
-    run_ours "$algo" "${SEED_LIST[0]}" "$WORK/phases-$algo" --iterations "$ITERATIONS"
+for rep in $(seq 1 "$REPEATS"); do
+    for algo in trpo mscv; do
+        echo "bench-iteration: $algo, $ITERATIONS iterations, seed ${SEED_LIST[0]}, repeat $rep" >&2
+        run_ours "$algo" "${SEED_LIST[0]}" "$WORK/phases-$algo-r$rep" --iterations "$ITERATIONS"
+    done
 done
 
 if [[ "$TO_THRESHOLD" == 1 ]]; then
@@ -112,13 +119,18 @@ phases = [
     ("time/other_s", "everything else"),
     ("time/iteration_s", "**whole iteration**"),
 ]
-t, m = rows(f"{work}/phases-trpo"), rows(f"{work}/phases-mscv")
+def fastest(algo):
+    # the repeat whose whole iteration has the smallest median
+    runs = [rows(d) for d in sorted(glob.glob(f"{work}/phases-{algo}-r*")) if os.path.isdir(d)]
+    return min(runs, key=lambda rs: med(rs, "time/iteration_s")), len(runs)
+(t, repeats), (m, _) = fastest("trpo"), fastest("mscv")
 md = [f"# One iteration, phase by phase, and wall-clock to the threshold\n",
       f"`scripts/bench-iteration.sh {args}`\n",
       f"`learner --in-process` on {env}, paper settings (batch 5000), the default config of each "
-      f"algorithm. Medians over iterations 2-{len(t)} of seed {seeds[0]}, seconds; the first "
-      f"iteration is left out because MSCV pretrains its model in it. {cores} cores; load "
-      f"average {load0} before the runs, {load1} after.\n",
+      f"algorithm. Medians over iterations 2-{len(t)} of seed {seeds[0]}, seconds, of the "
+      f"fastest of {repeats} runs of each (TRPO and MSCV in turn); the first iteration is left "
+      f"out because MSCV pretrains its model in it. {cores} cores; load average {load0} before "
+      f"the runs, {load1} after.\n",
       "| phase | TRPO (s) | MSCV (s) |", "|---|---:|---:|"]
 for col, name in phases:
     md.append(f"| {name} | {med(t, col):.3f} | {med(m, col):.3f} |")

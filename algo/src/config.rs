@@ -364,6 +364,12 @@ pub struct MscvConfig {
     /// off-policy value function costs from what the control variate adds; the spec's TRPO
     /// baseline is `--algo trpo` (value fitted on-policy), not this.
     pub control_variate: bool,
+    /// Study ablation, not part of the method: before each MSCV update, a copy of the
+    /// off-policy value function is fitted on the batch's lambda-returns with the TRPO
+    /// baseline's on-policy epochs, and the copy serves this update only. Fitting V on the
+    /// batch it is then a baseline for pulls the advantages toward zero (TRPO fits after its
+    /// update for that reason); it tells how much of MSCV's gap to TRPO is its value function.
+    pub refine_value: bool,
 }
 
 impl MscvConfig {
@@ -392,6 +398,7 @@ impl Default for MscvConfig {
             draws: 1,
             center_advantages: true,
             control_variate: true,
+            refine_value: false,
         }
     }
 }

@@ -152,6 +152,16 @@ impl IterationStats {
     }
 }
 
+/// The estimate, the objective of its line search, the search direction x, (F + damping) x,
+/// and the seconds the Fisher and CG took.
+struct Estimated {
+    est: GradientEstimate,
+    objective: Objective,
+    x: Vec<f64>,
+    fx: Vec<f64>,
+    fisher_cg: f64,
+}
+
 /// What one batch says about the policy update, before any step: see [`Learner::direction`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Direction {
@@ -258,6 +268,15 @@ impl Learner {
                 expected: self.version,
             });
         }
+        let refined;
+        let value = if self.cfg.mscv.refine_value && algo == Algo::Mscv {
+            let mut t = crate::ValueTrainer::from_value(&self.cfg, value.clone(), self.version)?;
+            t.fit_on_policy(batch)?;
+            refined = t.value().clone();
+            &refined
+        } else {
+            value
+        };
         let theta_old = self.policy.flat()?;
         let out = self.step(batch, model, value, algo, &theta_old);
         if out.is_err() {
@@ -275,7 +294,7 @@ impl Learner {
         model: &DynamicsModel,
         value: &ValueFunction,
         algo: Algo,
-    ) -> Result<(GradientEstimate, Objective, Vec<f64>, Vec<f64>, f64)> {
+    ) -> Result<Estimated> {
         let cv = match algo {
             Algo::Mscv => ControlVariate::Model(model),
             Algo::Trpo => ControlVariate::None,
@@ -309,7 +328,13 @@ impl Learner {
             self.cfg.trpo.cg_residual_tol,
         )?;
         let fx = fvp(&x)?;
-        Ok((est, objective, x, fx, start.elapsed().as_secs_f64()))
+        Ok(Estimated {
+            est,
+            objective,
+            x,
+            fx,
+            fisher_cg: start.elapsed().as_secs_f64(),
+        })
     }
 
     /// The raw gradient g and the search direction x this batch would give, without taking
@@ -328,7 +353,7 @@ impl Learner {
                 expected: self.version,
             });
         }
-        let (est, _, x, _, _) = self.estimate_direction(batch, model, value, algo)?;
+        let Estimated { est, x, .. } = self.estimate_direction(batch, model, value, algo)?;
         let k = est.selection.k;
         Ok(Direction {
             corr: est.selection.corr.get(k.wrapping_sub(1)).copied(),
@@ -350,8 +375,13 @@ impl Learner {
         theta_old: &[f64],
     ) -> Result<IterationStats> {
         let total = Instant::now();
-        let (est, objective, x, fx, fisher_cg) =
-            self.estimate_direction(batch, model, value, algo)?;
+        let Estimated {
+            est,
+            objective,
+            x,
+            fx,
+            fisher_cg,
+        } = self.estimate_direction(batch, model, value, algo)?;
 
         let start = Instant::now();
         let policy = &self.policy;

@@ -6,6 +6,11 @@
 //! - [`config`]: every hyperparameter, documented, with the paper's defaults.
 //! - [`error`]: the crate's one error enum.
 //! - [`nets`]: MLPs, trainable (candle) and plain (`f32` vectors); [`ops`]: a fast f32 tanh.
+//! - [`dense`]: the small networks' training kernels: MLP forward and backward passes on flat
+//!   f32 buffers over a register-tiled matrix product; [`reference`]: the same losses in
+//!   candle, for tests and benchmarks.
+//! - [`update`]: one update of the model trainer's inner loop, model and value steps on two
+//!   threads.
 //! - [`normalizer`]: running observation statistics, and who owns which.
 //! - [`policy`]: the Gaussian policy, its log-density and KL, and [`policy::PolicyInference`],
 //!   the actors' candle-free forward pass.
@@ -39,7 +44,7 @@
 //! // before the first update: pretrain the model on the initial policy's data
 //! models.pretrain(&windows_from_batch(&batch, cfg.model.window), cfg.model.pretrain_steps, cfg.model.minibatch)?;
 //! // (continuously, in the model trainer: models.train_step(&windows),
-//! //  values.train_step(&transitions, &current_policy))
+//! //  values.train_step(&transitions, &PolicyDensity::new(&newest_policy)?))
 //! let stats = learner.update(&batch, models.model(), values.value(), Algo::Mscv)?;
 //! println!("k = {}, eta = {}, kl = {}", stats.k, stats.eta, stats.kl);
 //! // the TRPO baseline instead: learner.update(&batch, models.model(), values.value(),
@@ -71,8 +76,11 @@
 //! # Speed
 //! The learner's hot path runs on frozen parameters with hand-written adjoint and tangent
 //! passes (fused bias + activation kernels, a rational f32 tanh) instead of candle's autodiff:
-//! every op is batched over the whole batch, none loops over t. `learner-bench` measures it
-//! (docs/bench-learner.md). Model training keeps candle's autodiff.
+//! every op is batched over the whole batch, none loops over t. The small networks' training
+//! (value fits, the model's K-step loss) runs on [`dense`]'s kernels, with every gradient
+//! written out by hand; [`reference`] keeps candle's formulation of the same losses to test
+//! and time them against. `learner-bench` measures both (docs/bench-learner.md,
+//! docs/bench-kernels.md).
 
 pub mod adam;
 pub mod config;

@@ -233,7 +233,7 @@ impl RunReport {
             (!points.is_empty()).then(|| Series {
                 name: label.into(),
                 points,
-                band: vec![],
+                ..Series::default()
             })
         };
         let fig = Figure {

@@ -266,14 +266,15 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
          (ALGORITHM.md: batch 5000, Walker 25000; gamma 0.995; GAE lambda 0.97; k_max 2; \
          alpha 10; [64, 64]). \"Batch\" = first iteration whose batch's finished episodes have a \
          mean return at or above the threshold; \"eval\" = first iteration whose \
-         deterministic-policy evaluation reaches it. Cells: median [range] over the seeds that \
+         deterministic-policy evaluation reaches it; env steps = that batch iteration times \
+         the batch size. Cells: median [range] over the seeds that \
          reached (reached/seeds), and the best return of those that did not.\n"
     )?;
     writeln!(
         md,
-        "| task | threshold | algo | seeds | batch | eval | paper (v1) | sb3 TRPO (v5) | median s to batch threshold |"
+        "| task | threshold | algo | seeds | batch | eval | env steps to batch threshold | paper (v1) | sb3 TRPO (v5) | median s to batch threshold |"
     )?;
-    writeln!(md, "|---|---|---|---|---|---|---|---|---|")?;
+    writeln!(md, "|---|---|---|---|---|---|---|---|---|---|")?;
     let mut diag = String::new();
     writeln!(
         diag,
@@ -298,7 +299,7 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
     for task in &tasks {
         let mut fig = Figure {
             title: format!(
-                "{}: batch mean return, median and range over seeds",
+                "{}: batch mean return, median and range over seeds (thin: each seed)",
                 task.env
             ),
             x_label: "iteration".into(),
@@ -361,9 +362,16 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
                 "-"
             };
             let seeds: Vec<String> = outcomes.iter().map(|(k, _)| k.seed.to_string()).collect();
+            let steps = median(
+                batch
+                    .iter()
+                    .flatten()
+                    .map(|&i| (i as usize * task.batch_steps) as f64)
+                    .collect(),
+            );
             writeln!(
                 md,
-                "| {} | {} | {} | {}{} | {} | {} | {paper} | {sb3} | {} |",
+                "| {} | {} | {} | {}{} | {} | {} | {} | {paper} | {sb3} | {} |",
                 task.env,
                 task.threshold,
                 algo.name(),
@@ -383,6 +391,7 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
                 } else {
                     "off".into()
                 },
+                steps.map_or("-".into(), |s| format!("{:.0}k", s / 1000.0)),
                 fmt_opt(secs, 0),
             )?;
             for (k, o) in &outcomes {
@@ -458,6 +467,8 @@ fn spread<'a>(curves: impl Iterator<Item = &'a Vec<(f64, f64)>>) -> Option<Serie
         name: String::new(),
         points,
         band,
+        // each seed to its own end: the band stops where the first seed stopped
+        runs: curves.iter().map(|c| c.to_vec()).collect(),
     })
 }
 

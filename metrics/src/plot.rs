@@ -11,12 +11,14 @@ use plotters::prelude::*;
 
 use crate::MetricsError;
 
-/// One curve: (x, y) points and optionally a (x, low, high) band, e.g. the range over seeds.
+/// One curve: (x, y) points and optionally a (x, low, high) band, e.g. the range over seeds,
+/// and the individual runs behind them, drawn thin in the same colour to each run's own end.
 #[derive(Debug, Clone, Default)]
 pub struct Series {
     pub name: String,
     pub points: Vec<(f64, f64)>,
     pub band: Vec<(f64, f64, f64)>,
+    pub runs: Vec<Vec<(f64, f64)>>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -71,6 +73,10 @@ fn bounds(fig: &Figure) -> Option<(f64, f64, f64, f64)> {
             xs.push(x);
             ys.push(lo);
             ys.push(hi);
+        }
+        for &(x, y) in s.runs.iter().flatten() {
+            xs.push(x);
+            ys.push(y);
         }
     }
     ys.extend(fig.threshold);
@@ -138,12 +144,21 @@ pub fn draw_png(path: &Path, fig: &Figure) -> Result<(), MetricsError> {
                 .draw_series(std::iter::once(Polygon::new(poly, color.mix(0.2).filled())))
                 .map_err(perr)?;
         }
-        let pts: Vec<(f64, f64)> = s
-            .points
-            .iter()
-            .copied()
-            .filter(|(x, y)| x.is_finite() && y.is_finite())
-            .collect();
+        let finite = |p: &[(f64, f64)]| -> Vec<(f64, f64)> {
+            p.iter()
+                .copied()
+                .filter(|(x, y)| x.is_finite() && y.is_finite())
+                .collect()
+        };
+        for run in &s.runs {
+            chart
+                .draw_series(LineSeries::new(
+                    finite(run),
+                    color.mix(0.45).stroke_width(1),
+                ))
+                .map_err(perr)?;
+        }
+        let pts = finite(&s.points);
         let drawn = chart
             .draw_series(LineSeries::new(pts, color.stroke_width(2)))
             .map_err(perr)?;
@@ -186,6 +201,7 @@ mod tests {
                 band: (0..10)
                     .map(|i| (i as f64, i as f64 - 1.0, i as f64 + 1.0))
                     .collect(),
+                runs: vec![(0..14).map(|i| (i as f64, i as f64 + 0.5)).collect()],
             }],
         };
         draw_png(&p, &fig).unwrap();

@@ -56,6 +56,11 @@ struct Cli {
     /// Override every task's iteration budget (e.g. for a quick look).
     #[arg(long)]
     budget: Option<usize>,
+    /// Steps per batch instead of the paper's (5000, Walker 25000); the iteration budget grows
+    /// in proportion, so that a run gets the same environment steps. For the batch-size grid
+    /// of results/cv-study.
+    #[arg(long)]
+    batch_steps: Option<usize>,
     /// Only rewrite the table and the curves from the runs that exist.
     #[arg(long)]
     report_only: bool,
@@ -74,7 +79,14 @@ fn sibling_learner() -> Result<PathBuf> {
 }
 
 fn budget(cli: &Cli, task: &Task) -> usize {
-    cli.budget.unwrap_or(task.budget)
+    cli.budget.unwrap_or_else(|| {
+        let scale = task.batch_steps as f64 / batch_steps(cli, task) as f64;
+        (task.budget as f64 * scale.max(1.0)).ceil() as usize
+    })
+}
+
+fn batch_steps(cli: &Cli, task: &Task) -> usize {
+    cli.batch_steps.unwrap_or(task.batch_steps)
 }
 
 /// The run's own config file, from the base file and the harness's settings.
@@ -86,7 +98,7 @@ fn write_run_config(cli: &Cli, key: &RunKey, dir: &Path) -> Result<PathBuf> {
     cfg.env = key.task.env.into();
     cfg.algo = key.algo;
     cfg.seed = key.seed;
-    cfg.batch_steps = key.task.batch_steps;
+    cfg.batch_steps = batch_steps(cli, &key.task);
     cfg.iterations = budget(cli, &key.task);
     cfg.target_return = Some(key.task.threshold);
     cfg.target_needs_eval = cli.eval_every > 0;
@@ -140,6 +152,7 @@ fn main() -> Result<()> {
         match table1::task(name) {
             Some(t) => tasks.push(Task {
                 budget: budget(&cli, &t),
+                batch_steps: batch_steps(&cli, &t),
                 ..t
             }),
             None => {

@@ -1,0 +1,338 @@
+//! Gradient quality at fixed policies: how close one batch's policy gradient g and TRPO
+//! search direction x = (F + damping)^-1 g come to the direction many batches of the same
+//! policy agree on, for TRPO and each MSCV estimator, at several batch sizes.
+//!
+//! For each checkpoint of an MSCV run (policy, model, off-policy value) and each batch size
+//! b, it collects `--batches` independent batches of b steps with that policy, computes every
+//! variant's g and x on each, and writes per (checkpoint, size, variant):
+//!
+//! - `cos_g`, `cos_x`: the mean over batches of the cosine between the batch's g (x) and the
+//!   mean of the other batches' (leave-one-out, so that a batch is not compared with itself);
+//! - `rel_var_g`: sum of the per-coordinate variances of g across the batches over |mean g|^2,
+//!   the noise-to-signal ratio one batch carries; its inverse is how many batches one needs for
+//!   a unit signal-to-noise ratio;
+//! - the estimator's own diagnostics, averaged: k, eta, corr(A^, A-bar), Var(A^ - eta A-bar) /
+//!   Var(A^).
+//!
+//! Every variant sees the same batches, model and value function, so differences between
+//! variants are the estimators', not the data's.
+//!
+//! `gradient-quality --run-dir runs/Hopper-v5-mscv-s0 --at 10,30 --sizes 1000,2000,5000
+//!  --batches 20 --variant trpo:algo=trpo --variant mscv --out results/cv-study/quality.csv`
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::DType;
+use clap::Parser;
+use mscv_actor::RolloutWorker;
+use mscv_algo::{
+    Algo, AlgoConfig, DynamicsModel, Learner, ModelTrainer, PolicyInference, ValueTrainer,
+};
+use mscv_envs::{EnvBuilder, EnvId};
+use mscv_learner::checkpoint::Checkpoints;
+use mscv_learner::local::InferencePolicy;
+use mscv_metrics::plot::{Figure, Series, draw_png};
+use mscv_types::Batch;
+
+#[derive(Parser, Debug)]
+#[command(about = "Policy-gradient quality of TRPO and MSCV estimators at fixed policies")]
+struct Cli {
+    /// An MSCV run directory with checkpoints (`checkpoints/iter-N/`).
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Iterations whose checkpoints to measure at (default: the latest).
+    #[arg(long, value_delimiter = ',')]
+    at: Vec<u64>,
+    /// Batch sizes in environment steps (multiples of the actor's 8 environments).
+    #[arg(long, value_delimiter = ',', default_value = "1000,2000,5000")]
+    sizes: Vec<usize>,
+    /// Independent batches per size.
+    #[arg(long, default_value_t = 20)]
+    batches: usize,
+    /// An estimator: `name` or `name:key=value,key=value` with keys of `[algorithm.mscv]`,
+    /// `algo=trpo|mscv`, and `max_kl`. Repeat for several; default: TRPO and the default MSCV.
+    #[arg(long = "variant")]
+    variants: Vec<String>,
+    /// The csv to write (the directory is created); a PNG per checkpoint goes beside it
+    /// (`<out stem>-iter<N>.png`: cos(x, reference) against batch size per variant).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of the environments' resets and the policy's noise for the collected batches.
+    #[arg(long, default_value_t = 1_000_003)]
+    seed: u64,
+}
+
+/// An estimator to measure.
+#[derive(Debug, Clone)]
+struct Variant {
+    name: String,
+    algo: Algo,
+    cfg: AlgoConfig,
+}
+
+fn parse_variant(spec: &str, base: &AlgoConfig) -> Result<Variant> {
+    let (name, rest) = spec.split_once(':').unwrap_or((spec, ""));
+    let mut algo = Algo::Mscv;
+    let mut table: toml::Table = toml::Table::try_from(base.clone())?;
+    for kv in rest.split(',').filter(|s| !s.is_empty()) {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("variant {name}: {kv} is not key=value"))?;
+        let value: toml::Value = v
+            .parse::<i64>()
+            .map(toml::Value::Integer)
+            .or_else(|_| v.parse::<f64>().map(toml::Value::Float))
+            .or_else(|_| v.parse::<bool>().map(toml::Value::Boolean))
+            .unwrap_or_else(|_| toml::Value::String(v.to_string()));
+        match k {
+            "algo" => {
+                algo = match v {
+                    "trpo" => Algo::Trpo,
+                    "mscv" => Algo::Mscv,
+                    other => bail!("variant {name}: unknown algo {other}"),
+                }
+            }
+            "max_kl" => {
+                table
+                    .get_mut("trpo")
+                    .and_then(|t| t.as_table_mut())
+                    .context("config has no [trpo]")?
+                    .insert("max_kl".into(), value);
+            }
+            _ => {
+                table
+                    .get_mut("mscv")
+                    .and_then(|t| t.as_table_mut())
+                    .context("config has no [mscv]")?
+                    .insert(k.into(), value);
+            }
+        }
+    }
+    let cfg: AlgoConfig = table
+        .try_into()
+        .with_context(|| format!("variant {name}: {rest}"))?;
+    cfg.validate()
+        .with_context(|| format!("variant {name}: {rest}"))?;
+    Ok(Variant {
+        name: name.to_string(),
+        algo,
+        cfg,
+    })
+}
+
+/// `count` batches of `steps` steps each, acted by `policy`, every one from fresh resets of its
+/// own random stream.
+fn collect(
+    builder: &EnvBuilder,
+    policy: &mscv_algo::PolicySnapshot,
+    steps: usize,
+    count: usize,
+    seed: u64,
+) -> Result<Vec<Batch>> {
+    const ENVS: usize = 8;
+    if !steps.is_multiple_of(ENVS) {
+        bail!("batch size {steps} is not a multiple of {ENVS} environments");
+    }
+    let (n, m) = (policy.obs_dim(), policy.act_dim());
+    let mut out = Vec::with_capacity(count);
+    for b in 0..count {
+        let mut worker = RolloutWorker::new(
+            builder,
+            ENVS,
+            2,
+            seed.wrapping_add((b as u64).wrapping_mul(7919)),
+            0,
+            steps,
+        )?;
+        let mut acting = InferencePolicy(PolicyInference::new(policy)?);
+        let mut segments = Vec::new();
+        for _ in 0..steps / ENVS {
+            worker.step(&mut acting, &mut |s| segments.push(s))?;
+        }
+        worker.flush(&mut |s| segments.push(s));
+        let mut batch = Batch::new(policy.version, n, m);
+        for s in &segments {
+            batch.push_segment(s, s.len())?;
+        }
+        out.push(batch);
+    }
+    Ok(out)
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn cosine(a: &[f64], b: &[f64]) -> f64 {
+    dot(a, b) / (dot(a, a).sqrt() * dot(b, b).sqrt()).max(1e-300)
+}
+
+/// Mean over i of cos(v_i, mean of the others), and the noise-to-signal ratio
+/// sum_j Var(v_.j) / |mean v|^2.
+fn agreement(vs: &[Vec<f64>]) -> (f64, f64, f64) {
+    let n = vs.len();
+    let d = vs[0].len();
+    let mut sum = vec![0.0; d];
+    for v in vs {
+        sum.iter_mut().zip(v).for_each(|(s, x)| *s += x);
+    }
+    let coss: Vec<f64> = vs
+        .iter()
+        .map(|v| {
+            let others: Vec<f64> = sum
+                .iter()
+                .zip(v)
+                .map(|(s, x)| (s - x) / (n - 1) as f64)
+                .collect();
+            cosine(v, &others)
+        })
+        .collect();
+    let mean_cos = coss.iter().sum::<f64>() / n as f64;
+    let se =
+        (coss.iter().map(|c| (c - mean_cos).powi(2)).sum::<f64>() / ((n - 1) * n) as f64).sqrt();
+    let mean: Vec<f64> = sum.iter().map(|s| s / n as f64).collect();
+    let var: f64 = vs
+        .iter()
+        .map(|v| {
+            v.iter()
+                .zip(&mean)
+                .map(|(x, m)| (x - m).powi(2))
+                .sum::<f64>()
+        })
+        .sum::<f64>()
+        / (n - 1) as f64;
+    (mean_cos, se, var / dot(&mean, &mean).max(1e-300))
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .init();
+    let cli = Cli::parse();
+    if cli.batches < 3 {
+        bail!("--batches must be at least 3");
+    }
+    let config = mscv_learner::TrainConfig::from_toml_file(&cli.run_dir.join("config.toml"))?;
+    let env_id: EnvId = config.env.parse()?;
+    let builder = EnvBuilder::new(env_id);
+    let base = config.algorithm.clone();
+    let specs = if cli.variants.is_empty() {
+        vec!["trpo:algo=trpo".to_string(), "mscv".to_string()]
+    } else {
+        cli.variants.clone()
+    };
+    let variants: Vec<Variant> = specs
+        .iter()
+        .map(|s| parse_variant(s, &base))
+        .collect::<Result<_>>()?;
+    let checkpoints = Checkpoints::new(&cli.run_dir);
+    let dirs: Vec<(u64, PathBuf)> = if cli.at.is_empty() {
+        let (state, dir) = checkpoints.latest()?;
+        vec![(state.iteration, dir)]
+    } else {
+        cli.at
+            .iter()
+            .map(|&i| (i, checkpoints.dir().join(format!("iter-{i:06}"))))
+            .collect()
+    };
+    if let Some(parent) = cli.out.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    let mut csv = String::from(
+        "env,iteration,batch_steps,variant,batches,cos_g,cos_g_se,cos_x,cos_x_se,rel_var_g,rel_var_x,k,eta,corr,var_ratio,value_explained_variance\n",
+    );
+    let mut points: Vec<(u64, String, usize, f64, f64)> = Vec::new();
+    for (iteration, dir) in dirs {
+        let read = |f: &str| {
+            Checkpoints::read(&dir, f).with_context(|| format!("{}", dir.join(f).display()))
+        };
+        let start = Instant::now();
+        let model =
+            ModelTrainer::from_checkpoint(&base, &read("model.safetensors")?, DType::F32)
+                .context("the run must be an MSCV run (its checkpoints hold model.safetensors)")?;
+        let value = ValueTrainer::from_checkpoint(&base, &read("value.safetensors")?, DType::F32)?;
+        let learner_bytes = read("learner.safetensors")?;
+        let snapshot =
+            Learner::from_checkpoint(base.clone(), &learner_bytes, DType::F32)?.snapshot()?;
+        for &size in &cli.sizes {
+            let batches = collect(&builder, &snapshot, size, cli.batches, cli.seed ^ iteration)?;
+            for v in &variants {
+                let mut learner =
+                    Learner::from_checkpoint(v.cfg.clone(), &learner_bytes, DType::F32)?;
+                let model: &DynamicsModel = model.model();
+                let (mut gs, mut xs, mut diag) = (Vec::new(), Vec::new(), [0.0f64; 5]);
+                for b in &batches {
+                    let d = learner.direction(b, model, value.value(), v.algo)?;
+                    diag[0] += d.k as f64;
+                    diag[1] += d.eta;
+                    diag[2] += d.corr.unwrap_or(f64::NAN);
+                    diag[3] += d.var_ratio;
+                    diag[4] += d.value_explained_variance;
+                    gs.push(d.g);
+                    xs.push(d.x);
+                }
+                let (cg, cg_se, rg) = agreement(&gs);
+                let (cx, cx_se, rx) = agreement(&xs);
+                let nb = batches.len() as f64;
+                let line = format!(
+                    "{},{iteration},{size},{},{},{cg:.5},{cg_se:.5},{cx:.5},{cx_se:.5},{rg:.4},{rx:.4},{:.3},{:.3},{:.4},{:.4},{:.4}\n",
+                    config.env,
+                    v.name,
+                    batches.len(),
+                    diag[0] / nb,
+                    diag[1] / nb,
+                    diag[2] / nb,
+                    diag[3] / nb,
+                    diag[4] / nb
+                );
+                eprint!("{line}");
+                csv.push_str(&line);
+                points.push((iteration, v.name.clone(), size, cx, cx_se));
+                // keep what is done if a later checkpoint fails
+                std::fs::write(&cli.out, &csv)?;
+            }
+        }
+        eprintln!(
+            "gradient-quality: iteration {iteration} done in {:.0} s",
+            start.elapsed().as_secs_f64()
+        );
+        let fig = Figure {
+            title: format!(
+                "{} at iteration {iteration}: cos(search direction, {}-batch reference)",
+                config.env,
+                cli.batches - 1
+            ),
+            x_label: "batch size (environment steps)".into(),
+            y_label: "cosine to the leave-one-out mean direction".into(),
+            series: variants
+                .iter()
+                .map(|v| {
+                    let pts: Vec<&(u64, String, usize, f64, f64)> = points
+                        .iter()
+                        .filter(|p| p.0 == iteration && p.1 == v.name)
+                        .collect();
+                    Series {
+                        name: v.name.clone(),
+                        points: pts.iter().map(|p| (p.2 as f64, p.3)).collect(),
+                        band: pts
+                            .iter()
+                            .map(|p| (p.2 as f64, p.3 - 2.0 * p.4, p.3 + 2.0 * p.4))
+                            .collect(),
+                        ..Series::default()
+                    }
+                })
+                .collect(),
+            threshold: None,
+        };
+        let stem = cli.out.with_extension("");
+        let png = PathBuf::from(format!("{}-iter{iteration}.png", stem.display()));
+        draw_png(&png, &fig)?;
+    }
+    std::fs::write(&cli.out, &csv)?;
+    eprintln!("wrote {}", cli.out.display());
+    Ok(())
+}

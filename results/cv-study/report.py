@@ -1,0 +1,101 @@
+#!/usr/bin/env python3
+"""Collects the control-variate study's learning runs into one table.
+
+Reads every `curves/<variant>/runs/<env>-<algo>-s<seed>/metrics.csv` that the `table1`
+harness wrote (one harness output per variant) and prints, per task and variant, the
+iterations and environment steps to the task's threshold on the batch return (median [range]
+over seeds, with how many seeds reached), the evaluation's iterations, and the medians of the
+estimator's diagnostics. Usage: python3 results/cv-study/report.py [--out FILE]
+"""
+import argparse
+import csv
+import glob
+import os
+import statistics
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+THRESHOLDS = {"Swimmer-v5": 90.0, "Reacher-v5": -7.0, "Hopper-v5": 2000.0, "Walker2d-v5": 2500.0}
+
+
+def read(path):
+    rows = list(csv.DictReader(open(path)))
+    return rows
+
+
+def num(r, k):
+    try:
+        v = float(r.get(k, "nan"))
+    except ValueError:
+        return float("nan")
+    return v
+
+
+def first_reach(rows, col, thr):
+    for r in rows:
+        v = num(r, col)
+        if v == v and v >= thr:
+            return int(float(r["step"])), num(r, "charts/env_steps")
+    return None, None
+
+
+def cell(vals, n):
+    hit = [v for v in vals if v is not None]
+    if not hit:
+        return f"not reached (0/{n})"
+    m = statistics.median(hit)
+    return f"{m:.0f} [{min(hit):.0f}-{max(hit):.0f}] ({len(hit)}/{n})"
+
+
+def kcell(vals, n):
+    hit = [v / 1000 for v in vals if v is not None]
+    if not hit:
+        return "-"
+    return f"{statistics.median(hit):.0f}k [{min(hit):.0f}-{max(hit):.0f}k]"
+
+
+def med(rows, col):
+    vs = [num(r, col) for r in rows]
+    vs = [v for v in vs if v == v]
+    return statistics.median(vs) if vs else float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    runs = {}
+    for path in sorted(glob.glob(os.path.join(HERE, "curves", "*", "runs", "*", "metrics.csv"))):
+        variant = path.split(os.sep)[-4]
+        run = path.split(os.sep)[-2]
+        env, algo, seed = run.rsplit("-", 2)
+        runs.setdefault((env, variant), []).append((seed, read(path)))
+    lines = [
+        "| task | variant | seeds | iterations to threshold (batch) | env steps to threshold | "
+        "iterations (eval) | median k | median eta | median corr | median var ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (env, variant), rs in sorted(runs.items()):
+        thr = THRESHOLDS[env]
+        its, steps, evals = [], [], []
+        for _, rows in rs:
+            i, s = first_reach(rows, "charts/episode_return", thr)
+            its.append(i)
+            steps.append(s)
+            evals.append(first_reach(rows, "charts/eval_return", thr)[0])
+        allrows = [r for _, rows in rs for r in rows]
+        k = med(allrows, "mscv/k")
+        lines.append(
+            f"| {env} | {variant} | {', '.join(sorted(s.lstrip('s') for s, _ in rs))} | "
+            f"{cell(its, len(rs))} | {kcell(steps, len(rs))} | {cell(evals, len(rs))} | "
+            f"{k:.1f} | {med(allrows, 'mscv/eta'):.2f} | "
+            f"{med(allrows, 'mscv/corr_k' + str(int(k)) if k == k else 'x'):.2f} | "
+            f"{med(allrows, 'mscv/var_ratio'):.2f} |"
+        )
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        open(args.out, "w").write(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
