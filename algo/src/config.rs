@@ -24,6 +24,12 @@ pub struct AlgoConfig {
     pub model: ModelConfig,
     pub mscv: MscvConfig,
     pub trpo: TrpoConfig,
+    /// Measure the gradient's quality every iteration (0: off): the batch is also split into
+    /// this many disjoint sub-batches of whole trajectories, each gives its own g and search
+    /// direction, and `quality/*` in metrics.csv reports their agreement with the whole batch's
+    /// (see `quality::GradientQuality`). Costs this many extra gradient estimates per
+    /// iteration; changes nothing the update does.
+    pub gradient_splits: usize,
 }
 
 impl Default for AlgoConfig {
@@ -36,6 +42,7 @@ impl Default for AlgoConfig {
             model: ModelConfig::default(),
             mscv: MscvConfig::default(),
             trpo: TrpoConfig::default(),
+            gradient_splits: 0,
         }
     }
 }
@@ -485,6 +492,11 @@ impl AlgoConfig {
             (0.0..=1.0).contains(&self.gae_lambda),
             "gae_lambda",
             "must be in [0, 1]",
+        )?;
+        check(
+            self.gradient_splits != 1 && self.gradient_splits <= 64,
+            "gradient_splits",
+            "must be 0 (off) or 2 to 64",
         )?;
         let p = &self.policy;
         check_hidden(&p.hidden, "policy.hidden")?;

@@ -21,6 +21,7 @@ use crate::model::DynamicsModel;
 use crate::mscv::{self, ControlVariate, GradientEstimate, Objective};
 use crate::nets::DEVICE;
 use crate::policy::{GaussianPolicy, PolicySnapshot, entropy};
+use crate::quality::GradientQuality;
 use crate::snapshot;
 use crate::trpo::{self, StepOutcome};
 use crate::value::ValueFunction;
@@ -83,6 +84,8 @@ pub struct IterationStats {
     pub surrogate_improvement: f64,
     pub expected_improvement: f64,
     pub timings: PhaseTimings,
+    /// Sub-batch agreement of this batch's gradient (`gradient_splits`; `None` when off).
+    pub quality: Option<GradientQuality>,
 }
 
 impl IterationStats {
@@ -147,6 +150,9 @@ impl IterationStats {
         }
         for (j, v) in t.embedding_steps.iter().enumerate() {
             m.push((format!("time/embedding_step{}_s", j + 1), *v));
+        }
+        if let Some(q) = &self.quality {
+            m.extend(q.metrics());
         }
         m
     }
@@ -382,6 +388,11 @@ impl Learner {
             fx,
             fisher_cg,
         } = self.estimate_direction(batch, model, value, algo)?;
+        let quality = if self.cfg.gradient_splits >= 2 {
+            Some(self.gradient_quality(batch, model, value, algo, &est.g, &x)?)
+        } else {
+            None
+        };
 
         let start = Instant::now();
         let policy = &self.policy;
@@ -446,7 +457,49 @@ impl Learner {
                 line_search,
                 total: total.elapsed().as_secs_f64(),
             },
+            quality,
         })
+    }
+
+    /// The estimate of each of `gradient_splits` disjoint sub-batches against the whole
+    /// batch's (`g`, `x`). The fresh-noise stream is restored after, so measuring changes
+    /// nothing the update does.
+    fn gradient_quality(
+        &mut self,
+        batch: &Batch,
+        model: &DynamicsModel,
+        value: &ValueFunction,
+        algo: Algo,
+        g: &[f64],
+        x: &[f64],
+    ) -> Result<GradientQuality> {
+        let parts = batch.split_trajectories(self.cfg.gradient_splits);
+        let saved = self.rng.clone();
+        let mut gs = Vec::with_capacity(parts.len());
+        let mut xs = Vec::with_capacity(parts.len());
+        for part in parts.iter().filter(|p| p.len() >= 2) {
+            let e = self.estimate_direction(part, model, value, algo);
+            let e = match e {
+                Ok(e) => e,
+                Err(err) => {
+                    self.rng = saved;
+                    return Err(err);
+                }
+            };
+            gs.push(e.est.g);
+            xs.push(e.x);
+        }
+        self.rng = saved;
+        if gs.len() < 2 {
+            return Ok(GradientQuality {
+                splits: gs.len(),
+                cos_g_split: f64::NAN,
+                cos_x_split: f64::NAN,
+                nsr_g: f64::NAN,
+                nsr_x: f64::NAN,
+            });
+        }
+        Ok(GradientQuality::from_splits(g, x, &gs, &xs))
     }
 
     /// Policy, normalizer, version and RNG, as safetensors bytes.

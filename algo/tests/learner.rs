@@ -175,3 +175,38 @@ fn fresh_noise_draws_and_every_signal_run_end_to_end() {
         assert!(stats.metrics().iter().any(|(k, _)| k == "mscv/corr_k3"));
     }
 }
+
+/// `gradient_splits` measures and changes nothing: the same batches give the same policy with
+/// it on and off, for both algorithms and fresh rollout noise, and its numbers are sane.
+#[test]
+fn measuring_gradient_quality_changes_no_update() {
+    for algo in [Algo::Mscv, Algo::Trpo] {
+        let mut cfg = AlgoConfig::default();
+        cfg.mscv.noise = mscv_algo::config::RolloutNoise::Fresh;
+        let (models, values) = trainers(&cfg);
+        let mut plain = Learner::new(cfg.clone(), OBS, ACT, 0).unwrap();
+        cfg.gradient_splits = 4;
+        let mut measured = Learner::new(cfg, OBS, ACT, 0).unwrap();
+        for it in 0..2 {
+            let batch = synthetic_batch(plain.policy(), plain.version(), 1200, 40 + it).unwrap();
+            let a = plain
+                .update(&batch, models.model(), values.value(), algo)
+                .unwrap();
+            let b = measured
+                .update(&batch, models.model(), values.value(), algo)
+                .unwrap();
+            assert!(a.quality.is_none());
+            let q = b.quality.expect("quality measured");
+            assert!((2..=4).contains(&q.splits), "{algo:?}: {q:?}");
+            for c in [q.cos_g_split, q.cos_x_split] {
+                assert!((-1.0..=1.0).contains(&c), "{algo:?}: {q:?}");
+            }
+            assert!(q.nsr_g > 0.0 && q.nsr_x > 0.0, "{algo:?}: {q:?}");
+            assert_eq!(
+                plain.policy().flat().unwrap(),
+                measured.policy().flat().unwrap(),
+                "{algo:?}"
+            );
+        }
+    }
+}

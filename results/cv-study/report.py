@@ -5,7 +5,11 @@ Reads every `curves/<variant>/runs/<env>-<algo>-s<seed>/metrics.csv` that the `t
 harness wrote (one harness output per variant) and prints, per task and variant, the
 iterations and environment steps to the task's threshold on the batch return (median [range]
 over seeds, with how many seeds reached), the evaluation's iterations, and the medians of the
-estimator's diagnostics. Usage: python3 results/cv-study/report.py [--out FILE]
+estimator's diagnostics. With --quality, it prints instead the gradient-quality tables from `quality-<task>.csv`
+(written by the `gradient-quality` binary): per checkpoint and batch size, each estimator's
+cosine of one batch's gradient to the independent reference, then of its search direction.
+
+Usage: python3 results/cv-study/report.py [--out FILE] [--quality]
 """
 import argparse
 import csv
@@ -59,10 +63,48 @@ def med(rows, col):
     return statistics.median(vs) if vs else float("nan")
 
 
+def quality_tables():
+    out = []
+    for path in sorted(glob.glob(os.path.join(HERE, "quality-*.csv"))):
+        rows = read(path)
+        if not rows:
+            continue
+        env = rows[0]["env"]
+        refs = [r for r in rows if r["variant"].startswith("reference:")]
+        rows = [r for r in rows if not r["variant"].startswith("reference:")]
+        names = list(dict.fromkeys(r["variant"] for r in rows))
+        for col, what in (("cos_g_ref", "gradient g"), ("cos_x_ref", "search direction x")):
+            out.append(f"\n{env}: cos(one batch's {what}, reference), mean over batches\n")
+            out.append("| iteration | batch | " + " | ".join(names) + " |")
+            out.append("|---|---|" + "---|" * len(names))
+            for it in dict.fromkeys(r["iteration"] for r in rows):
+                for size in dict.fromkeys(r["batch_steps"] for r in rows):
+                    cells = {r["variant"]: num(r, col) for r in rows
+                             if r["iteration"] == it and r["batch_steps"] == size}
+                    if not cells:
+                        continue
+                    best = max(cells.values())
+                    out.append(f"| {it} | {size} | " + " | ".join(
+                        ("**{:.2f}**" if cells.get(n) == best else "{:.2f}").format(cells.get(n, float("nan")))
+                        for n in names) + " |")
+        out.append(f"\n{env}: the references (first variant, independent batches): "
+                   + "; ".join(f"iteration {r['iteration']}: {r['batches']} x {r['batch_steps']} steps, "
+                               f"cos to the true mean allowed by their noise g {num(r, 'cos_g_ref'):.2f}, "
+                               f"x {num(r, 'cos_x_ref'):.2f}" for r in refs))
+    return "\n".join(out) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=None)
+    ap.add_argument("--quality", action="store_true")
     args = ap.parse_args()
+    if args.quality:
+        text = quality_tables()
+        if args.out:
+            open(args.out, "w").write(text)
+        print(text)
+        return
     runs = {}
     for path in sorted(glob.glob(os.path.join(HERE, "curves", "*", "runs", "*", "metrics.csv"))):
         variant = path.split(os.sep)[-4]

@@ -376,6 +376,46 @@ impl Batch {
         Ok(())
     }
 
+    /// Splits the batch into at most `parts` batches of whole trajectories, in order, of about
+    /// equal steps (fewer when it holds fewer trajectories). Episode returns stay with the
+    /// original: the parts are for estimating, not reporting.
+    pub fn split_trajectories(&self, parts: usize) -> Vec<Batch> {
+        let (n, m) = (self.obs_dim, self.act_dim);
+        let parts = parts.max(1);
+        let mut out = Vec::new();
+        let (mut start, mut boundary) = (0, 0);
+        let mut part = Batch::new(self.policy_version, n, m);
+        for t in 0..self.len() {
+            if !self.ends[t].boundary {
+                continue;
+            }
+            let end = t + 1;
+            part.obs.extend_from_slice(&self.obs[start * n..end * n]);
+            part.noise
+                .extend_from_slice(&self.noise[start * m..end * m]);
+            part.actions
+                .extend_from_slice(&self.actions[start * m..end * m]);
+            part.logp.extend_from_slice(&self.logp[start..end]);
+            part.rewards.extend_from_slice(&self.rewards[start..end]);
+            part.ends.extend_from_slice(&self.ends[start..end]);
+            part.bootstrap_obs
+                .extend_from_slice(&self.bootstrap_obs[boundary * n..(boundary + 1) * n]);
+            boundary += 1;
+            start = end;
+            // cut where the running total passes the next 1/parts of the batch
+            if end * parts >= (out.len() + 1) * self.len() && out.len() + 1 < parts {
+                out.push(std::mem::replace(
+                    &mut part,
+                    Batch::new(self.policy_version, n, m),
+                ));
+            }
+        }
+        if !part.is_empty() {
+            out.push(part);
+        }
+        out
+    }
+
     /// Mean return of the episodes that ended in this batch, if any did.
     pub fn mean_episode_return(&self) -> Option<f64> {
         if self.episode_returns.is_empty() {
@@ -509,6 +549,41 @@ mod tests {
             rewards: vec![1.0; len],
             next_obs: vec![100.0, 101.0],
         }
+    }
+
+    /// Parts hold whole trajectories, in order, and together are the batch again.
+    #[test]
+    fn split_trajectories_keeps_whole_trajectories() {
+        let mut batch = Batch::new(7, 2, 1);
+        for (i, len) in [5usize, 3, 8, 2, 6, 4].into_iter().enumerate() {
+            let flags = if i % 2 == 0 {
+                flags::TERMINATED
+            } else {
+                flags::TRUNCATED
+            };
+            batch.push_segment(&segment(len, flags, 7), len).unwrap();
+        }
+        for parts in [1, 2, 3, 4, 6, 10] {
+            let split = batch.split_trajectories(parts);
+            assert!(split.len() <= parts.min(6), "{parts}: {}", split.len());
+            let mut joined = Batch::new(7, 2, 1);
+            for p in &split {
+                assert!(p.ends.last().unwrap().boundary);
+                let boundaries = p.ends.iter().filter(|e| e.boundary).count();
+                assert_eq!(p.bootstrap_obs.len(), boundaries * 2);
+                joined.obs.extend_from_slice(&p.obs);
+                joined.noise.extend_from_slice(&p.noise);
+                joined.actions.extend_from_slice(&p.actions);
+                joined.logp.extend_from_slice(&p.logp);
+                joined.rewards.extend_from_slice(&p.rewards);
+                joined.ends.extend_from_slice(&p.ends);
+                joined.bootstrap_obs.extend_from_slice(&p.bootstrap_obs);
+            }
+            joined.episode_returns = batch.episode_returns.clone();
+            joined.episode_lengths = batch.episode_lengths.clone();
+            assert_eq!(joined, batch, "{parts}");
+        }
+        assert_eq!(batch.split_trajectories(3).len(), 3);
     }
 
     #[test]

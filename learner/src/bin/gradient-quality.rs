@@ -8,9 +8,19 @@
 //!
 //! - `cos_g`, `cos_x`: the mean over batches of the cosine between the batch's g (x) and the
 //!   mean of the other batches' (leave-one-out, so that a batch is not compared with itself);
-//! - `rel_var_g`: sum of the per-coordinate variances of g across the batches over |mean g|^2,
-//!   the noise-to-signal ratio one batch carries; its inverse is how many batches one needs for
-//!   a unit signal-to-noise ratio;
+//! - `cos_g_ref`, `cos_x_ref`: the mean over batches of the cosine between one batch's g (x)
+//!   and the reference, the first variant's mean over `--reference-batches` batches collected
+//!   apart from the measured ones (so that no estimator shares the reference's noise): bias and
+//!   noise together, the number that says whose step goes where the gradient is. Put the least
+//!   biased estimator first (`mc:algo=trpo,gae_lambda=1`, Monte Carlo returns). A row
+//!   `reference:<name>` gives the reference's own quality: its leave-one-out cosines, and in
+//!   the `cos_*_ref` columns 1 / sqrt(1 + r / n), the cosine to the true mean its
+//!   noise-to-signal ratio r allows (every `cos_*_ref` is lowered by about this factor);
+//! - `cos_mean_g_ref`: cosine between the variant's mean g and the reference: where the
+//!   estimator aims, whatever its noise (a biased signal shows here);
+//! - `rel_var_g`, `rel_var_x`: sum of the per-coordinate variances across the batches over
+//!   |mean|^2, the noise-to-signal ratio one batch carries; its inverse is how many batches one
+//!   needs for a unit signal-to-noise ratio;
 //! - the estimator's own diagnostics, averaged: k, eta, corr(A^, A-bar), Var(A^ - eta A-bar) /
 //!   Var(A^).
 //!
@@ -18,7 +28,8 @@
 //! variants are the estimators', not the data's.
 //!
 //! `gradient-quality --run-dir runs/Hopper-v5-mscv-s0 --at 10,30 --sizes 1000,2000,5000
-//!  --batches 20 --variant trpo:algo=trpo --variant mscv --out results/cv-study/quality.csv`
+//!  --batches 20 --variant mc:algo=trpo,gae_lambda=1 --variant trpo:algo=trpo --variant mscv
+//!  --out results/cv-study/quality.csv`
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -27,6 +38,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::DType;
 use clap::Parser;
 use mscv_actor::RolloutWorker;
+use mscv_algo::quality::{agreement, cosine, mean};
 use mscv_algo::{
     Algo, AlgoConfig, DynamicsModel, Learner, ModelTrainer, PolicyInference, ValueTrainer,
 };
@@ -52,13 +64,23 @@ struct Cli {
     #[arg(long, default_value_t = 20)]
     batches: usize,
     /// An estimator: `name` or `name:key=value,key=value` with keys of `[algorithm.mscv]`,
-    /// `algo=trpo|mscv`, and `max_kl`. Repeat for several; default: TRPO and the default MSCV.
+    /// `algo=trpo|mscv`, `gamma`, `gae_lambda` and `max_kl`. Repeat for several; default: TRPO
+    /// and the default MSCV. The first is the reference the others are measured against
+    /// (`cos_*_ref`: each batch's cosine to the mean of the first variant's batches), so put the
+    /// least biased estimator first, e.g. `mc:algo=trpo,gae_lambda=1` (Monte Carlo returns).
     #[arg(long = "variant")]
     variants: Vec<String>,
     /// The csv to write (the directory is created); a PNG per checkpoint goes beside it
-    /// (`<out stem>-iter<N>.png`: cos(x, reference) against batch size per variant).
+    /// (`<out stem>-iter<N>.png`: cos(search direction, the first variant's mean) against batch
+    /// size per variant).
     #[arg(long)]
     out: PathBuf,
+    /// Batches of the reference (the first variant's mean), collected apart from the measured ones.
+    #[arg(long, default_value_t = 40)]
+    reference_batches: usize,
+    /// Steps per reference batch (default: the largest of `--sizes`).
+    #[arg(long)]
+    reference_size: Option<usize>,
     /// Seed of the environments' resets and the policy's noise for the collected batches.
     #[arg(long, default_value_t = 1_000_003)]
     seed: u64,
@@ -93,6 +115,9 @@ fn parse_variant(spec: &str, base: &AlgoConfig) -> Result<Variant> {
                     "mscv" => Algo::Mscv,
                     other => bail!("variant {name}: unknown algo {other}"),
                 }
+            }
+            "gamma" | "gae_lambda" => {
+                table.insert(k.into(), value);
             }
             "max_kl" => {
                 table
@@ -161,51 +186,6 @@ fn collect(
     Ok(out)
 }
 
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
-fn cosine(a: &[f64], b: &[f64]) -> f64 {
-    dot(a, b) / (dot(a, a).sqrt() * dot(b, b).sqrt()).max(1e-300)
-}
-
-/// Mean over i of cos(v_i, mean of the others), and the noise-to-signal ratio
-/// sum_j Var(v_.j) / |mean v|^2.
-fn agreement(vs: &[Vec<f64>]) -> (f64, f64, f64) {
-    let n = vs.len();
-    let d = vs[0].len();
-    let mut sum = vec![0.0; d];
-    for v in vs {
-        sum.iter_mut().zip(v).for_each(|(s, x)| *s += x);
-    }
-    let coss: Vec<f64> = vs
-        .iter()
-        .map(|v| {
-            let others: Vec<f64> = sum
-                .iter()
-                .zip(v)
-                .map(|(s, x)| (s - x) / (n - 1) as f64)
-                .collect();
-            cosine(v, &others)
-        })
-        .collect();
-    let mean_cos = coss.iter().sum::<f64>() / n as f64;
-    let se =
-        (coss.iter().map(|c| (c - mean_cos).powi(2)).sum::<f64>() / ((n - 1) * n) as f64).sqrt();
-    let mean: Vec<f64> = sum.iter().map(|s| s / n as f64).collect();
-    let var: f64 = vs
-        .iter()
-        .map(|v| {
-            v.iter()
-                .zip(&mean)
-                .map(|(x, m)| (x - m).powi(2))
-                .sum::<f64>()
-        })
-        .sum::<f64>()
-        / (n - 1) as f64;
-    (mean_cos, se, var / dot(&mean, &mean).max(1e-300))
-}
-
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -213,8 +193,8 @@ fn main() -> Result<()> {
         )
         .init();
     let cli = Cli::parse();
-    if cli.batches < 3 {
-        bail!("--batches must be at least 3");
+    if cli.batches < 3 || cli.reference_batches < 3 {
+        bail!("--batches and --reference-batches must be at least 3");
     }
     let config = mscv_learner::TrainConfig::from_toml_file(&cli.run_dir.join("config.toml"))?;
     let env_id: EnvId = config.env.parse()?;
@@ -243,7 +223,7 @@ fn main() -> Result<()> {
         std::fs::create_dir_all(parent)?;
     }
     let mut csv = String::from(
-        "env,iteration,batch_steps,variant,batches,cos_g,cos_g_se,cos_x,cos_x_se,rel_var_g,rel_var_x,k,eta,corr,var_ratio,value_explained_variance\n",
+        "env,iteration,batch_steps,variant,batches,cos_g,cos_g_se,cos_x,cos_x_se,cos_mean_g_ref,cos_g_ref,cos_x_ref,rel_var_g,rel_var_x,k,eta,corr,var_ratio,value_explained_variance\n",
     );
     let mut points: Vec<(u64, String, usize, f64, f64)> = Vec::new();
     for (iteration, dir) in dirs {
@@ -258,40 +238,95 @@ fn main() -> Result<()> {
         let learner_bytes = read("learner.safetensors")?;
         let snapshot =
             Learner::from_checkpoint(base.clone(), &learner_bytes, DType::F32)?.snapshot()?;
+        let model: &DynamicsModel = model.model();
+        let measure = |v: &Variant, batches: &[Batch]| -> Result<(Vec<Vec<f64>>, Vec<Vec<f64>>, [f64; 5])> {
+            let mut learner = Learner::from_checkpoint(v.cfg.clone(), &learner_bytes, DType::F32)?;
+            let (mut gs, mut xs, mut diag) = (Vec::new(), Vec::new(), [0.0f64; 5]);
+            for b in batches {
+                let d = learner.direction(b, model, value.value(), v.algo)?;
+                diag[0] += d.k as f64;
+                diag[1] += d.eta;
+                diag[2] += d.corr.unwrap_or(f64::NAN);
+                diag[3] += d.var_ratio;
+                diag[4] += d.value_explained_variance;
+                gs.push(d.g);
+                xs.push(d.x);
+            }
+            diag.iter_mut().for_each(|d| *d /= batches.len() as f64);
+            Ok((gs, xs, diag))
+        };
+        // The reference: the first variant's mean over batches of their own, so that its noise
+        // is independent of every measured batch's (a reference made of the measured batches
+        // would favour the estimators that share its noise).
+        let ref_size = cli.reference_size.unwrap_or(*cli.sizes.iter().max().unwrap_or(&5000));
+        let ref_batches = collect(
+            &builder,
+            &snapshot,
+            ref_size,
+            cli.reference_batches,
+            (cli.seed ^ iteration).wrapping_add(0x5eed_0000_0000),
+        )?;
+        let (rgs, rxs, rdiag) = measure(&variants[0], &ref_batches)?;
+        let (ref_g, ref_x) = (mean(&rgs), mean(&rxs));
+        drop(ref_batches);
+        {
+            let (ag, ax) = (agreement(&rgs), agreement(&rxs));
+            // a mean of n estimates has 1/n of one estimate's noise-to-signal ratio
+            let n = rgs.len() as f64;
+            let line = format!(
+                "{},{iteration},{ref_size},reference:{},{},{:.5},{:.5},{:.5},{:.5},1,{:.5},{:.5},{:.4},{:.4},{:.3},{:.3},{:.4},{:.4},{:.4}\n",
+                config.env,
+                variants[0].name,
+                rgs.len(),
+                ag.loo_cos,
+                ag.loo_cos_se,
+                ax.loo_cos,
+                ax.loo_cos_se,
+                1.0 / (1.0 + ag.noise_to_signal / n).sqrt(),
+                1.0 / (1.0 + ax.noise_to_signal / n).sqrt(),
+                ag.noise_to_signal,
+                ax.noise_to_signal,
+                rdiag[0],
+                rdiag[1],
+                rdiag[2],
+                rdiag[3],
+                rdiag[4]
+            );
+            eprint!("{line}");
+            csv.push_str(&line);
+        }
         for &size in &cli.sizes {
             let batches = collect(&builder, &snapshot, size, cli.batches, cli.seed ^ iteration)?;
             for v in &variants {
-                let mut learner =
-                    Learner::from_checkpoint(v.cfg.clone(), &learner_bytes, DType::F32)?;
-                let model: &DynamicsModel = model.model();
-                let (mut gs, mut xs, mut diag) = (Vec::new(), Vec::new(), [0.0f64; 5]);
-                for b in &batches {
-                    let d = learner.direction(b, model, value.value(), v.algo)?;
-                    diag[0] += d.k as f64;
-                    diag[1] += d.eta;
-                    diag[2] += d.corr.unwrap_or(f64::NAN);
-                    diag[3] += d.var_ratio;
-                    diag[4] += d.value_explained_variance;
-                    gs.push(d.g);
-                    xs.push(d.x);
-                }
-                let (cg, cg_se, rg) = agreement(&gs);
-                let (cx, cx_se, rx) = agreement(&xs);
-                let nb = batches.len() as f64;
+                let (gs, xs, diag) = measure(v, &batches)?;
+                let ag = agreement(&gs);
+                let ax = agreement(&xs);
+                let (cg, cg_se, rg) = (ag.loo_cos, ag.loo_cos_se, ag.noise_to_signal);
+                let (cx, cx_se, rx) = (ax.loo_cos, ax.loo_cos_se, ax.noise_to_signal);
+                let cos_mean = cosine(&mean(&gs), &ref_g);
+                let to_ref = |vs: &[Vec<f64>], r: &[f64]| {
+                    let c: Vec<f64> = vs.iter().map(|v| cosine(v, r)).collect();
+                    let m = c.iter().sum::<f64>() / c.len() as f64;
+                    let se = (c.iter().map(|x| (x - m).powi(2)).sum::<f64>()
+                        / (c.len() * (c.len() - 1)) as f64)
+                        .sqrt();
+                    (m, se)
+                };
+                let ((cg_ref, cg_ref_se), (cx_ref, _)) = (to_ref(&gs, &ref_g), to_ref(&xs, &ref_x));
                 let line = format!(
-                    "{},{iteration},{size},{},{},{cg:.5},{cg_se:.5},{cx:.5},{cx_se:.5},{rg:.4},{rx:.4},{:.3},{:.3},{:.4},{:.4},{:.4}\n",
+                    "{},{iteration},{size},{},{},{cg:.5},{cg_se:.5},{cx:.5},{cx_se:.5},{cos_mean:.5},{cg_ref:.5},{cx_ref:.5},{rg:.4},{rx:.4},{:.3},{:.3},{:.4},{:.4},{:.4}\n",
                     config.env,
                     v.name,
                     batches.len(),
-                    diag[0] / nb,
-                    diag[1] / nb,
-                    diag[2] / nb,
-                    diag[3] / nb,
-                    diag[4] / nb
+                    diag[0],
+                    diag[1],
+                    diag[2],
+                    diag[3],
+                    diag[4]
                 );
                 eprint!("{line}");
                 csv.push_str(&line);
-                points.push((iteration, v.name.clone(), size, cx, cx_se));
+                points.push((iteration, v.name.clone(), size, cg_ref, cg_ref_se));
                 // keep what is done if a later checkpoint fails
                 std::fs::write(&cli.out, &csv)?;
             }
@@ -302,12 +337,11 @@ fn main() -> Result<()> {
         );
         let fig = Figure {
             title: format!(
-                "{} at iteration {iteration}: cos(search direction, {}-batch reference)",
-                config.env,
-                cli.batches - 1
+                "{} at iteration {iteration}: cos(g, {}'s mean over {} independent batches)",
+                config.env, variants[0].name, cli.reference_batches
             ),
             x_label: "batch size (environment steps)".into(),
-            y_label: "cosine to the leave-one-out mean direction".into(),
+            y_label: "cosine of one batch's gradient to the reference".into(),
             series: variants
                 .iter()
                 .map(|v| {
