@@ -86,6 +86,10 @@ struct Cli {
     seed: u64,
 }
 
+/// Each batch's g and x, and the mean diagnostics k, eta, corr, var_ratio and the value's
+/// explained variance.
+type Measured = (Vec<Vec<f64>>, Vec<Vec<f64>>, [f64; 5]);
+
 /// An estimator to measure.
 #[derive(Debug, Clone)]
 struct Variant {
@@ -239,7 +243,7 @@ fn main() -> Result<()> {
         let snapshot =
             Learner::from_checkpoint(base.clone(), &learner_bytes, DType::F32)?.snapshot()?;
         let model: &DynamicsModel = model.model();
-        let measure = |v: &Variant, batches: &[Batch]| -> Result<(Vec<Vec<f64>>, Vec<Vec<f64>>, [f64; 5])> {
+        let measure = |v: &Variant, batches: &[Batch]| -> Result<Measured> {
             let mut learner = Learner::from_checkpoint(v.cfg.clone(), &learner_bytes, DType::F32)?;
             let (mut gs, mut xs, mut diag) = (Vec::new(), Vec::new(), [0.0f64; 5]);
             for b in batches {
@@ -258,7 +262,9 @@ fn main() -> Result<()> {
         // The reference: the first variant's mean over batches of their own, so that its noise
         // is independent of every measured batch's (a reference made of the measured batches
         // would favour the estimators that share its noise).
-        let ref_size = cli.reference_size.unwrap_or(*cli.sizes.iter().max().unwrap_or(&5000));
+        let ref_size = cli
+            .reference_size
+            .unwrap_or(*cli.sizes.iter().max().unwrap_or(&5000));
         let ref_batches = collect(
             &builder,
             &snapshot,
