@@ -265,8 +265,9 @@ pub enum CvForm {
     Lambda,
 }
 
-/// A named estimator: the values it gives `signal`, `k_max`, `eta_rule` and `cv_form`
-/// (ALGORITHM.md step 1-3 and the project's deviations, docs/DEVIATIONS.md).
+/// A named estimator: the values it gives `signal`, `k_max`, `eta_rule`, `cv_form` and
+/// `refine_value` (ALGORITHM.md step 1-3 and the project's deviations, docs/DEVIATIONS.md).
+/// The default estimator is `refined`'s, chosen on the evidence of results/cv-study.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Preset {
@@ -274,18 +275,22 @@ pub enum Preset {
     /// covariance test with eta = 1.
     Paper,
     /// The first implementation's: GAE(gamma, lambda) as signal, the paper's Q-bar^(k),
-    /// k_max 2, the covariance test with eta = 1.
+    /// k_max 2, the covariance test with eta = 1, the off-policy value function alone.
     Gae,
+    /// The default: `gae` with the variance-minimizing eta* and the off-policy value function
+    /// refined on each batch by the TRPO baseline's on-policy epochs.
+    Refined,
 }
 
 impl Preset {
-    pub const ALL: [Preset; 2] = [Preset::Paper, Preset::Gae];
-    pub const NAMES: [&'static str; 2] = ["paper", "gae"];
+    pub const ALL: [Preset; 3] = [Preset::Paper, Preset::Gae, Preset::Refined];
+    pub const NAMES: [&'static str; 3] = ["paper", "gae", "refined"];
 
     pub fn name(self) -> &'static str {
         match self {
             Preset::Paper => "paper",
             Preset::Gae => "gae",
+            Preset::Refined => "refined",
         }
     }
 
@@ -300,13 +305,22 @@ impl Preset {
                 r#"signal = "kstep"
 k_max = 2
 eta_rule = "paper"
-cv_form = "qbar""#
+cv_form = "qbar"
+refine_value = false"#
             }
             Preset::Gae => {
                 r#"signal = "gae"
 k_max = 2
 eta_rule = "paper"
-cv_form = "qbar""#
+cv_form = "qbar"
+refine_value = false"#
+            }
+            Preset::Refined => {
+                r#"signal = "gae"
+k_max = 2
+eta_rule = "optimal"
+cv_form = "qbar"
+refine_value = true"#
             }
         };
         text.parse().expect("preset fields are valid TOML")
@@ -353,10 +367,12 @@ pub struct MscvConfig {
     pub preset: Option<Preset>,
     /// Largest model rollout tried by the dynamic rollout (paper: k = 2 was best).
     pub k_max: usize,
-    /// Use exactly this k with eta = 1 instead of the covariance test; `None` = dynamic.
+    /// Use exactly this k instead of the covariance test (with eta = 1 under the paper's rule,
+    /// eta* under the optimal one); `None` = dynamic.
     pub fixed_k: Option<usize>,
     pub signal: Signal,
-    /// How eta is chosen (paper: the covariance test, eta = 1).
+    /// How eta is chosen (paper: the covariance test, eta = 1; default: eta*, which never
+    /// raises the signal's variance).
     pub eta_rule: EtaRule,
     /// The control variate's form (paper: Q-bar^(k)).
     pub cv_form: CvForm,
@@ -371,11 +387,13 @@ pub struct MscvConfig {
     /// off-policy value function costs from what the control variate adds; the spec's TRPO
     /// baseline is `--algo trpo` (value fitted on-policy), not this.
     pub control_variate: bool,
-    /// Study ablation, not part of the method: before each MSCV update, a copy of the
-    /// off-policy value function is fitted on the batch's lambda-returns with the TRPO
-    /// baseline's on-policy epochs, and the copy serves this update only. Fitting V on the
-    /// batch it is then a baseline for pulls the advantages toward zero (TRPO fits after its
-    /// update for that reason); it tells how much of MSCV's gap to TRPO is its value function.
+    /// Before each MSCV update, a copy of the off-policy value function is fitted on the
+    /// batch's lambda-returns with the TRPO baseline's on-policy epochs, and the copy serves
+    /// this update only (the off-policy one trains on, as Algorithm 2 says). On by default:
+    /// the paper's off-policy V alone left MSCV behind TRPO (results/cv-study: Hopper 57
+    /// against 44 iterations, Swimmer 80 against 29). Fitting V on the batch it is then a
+    /// baseline for pulls the advantages toward zero a little; TRPO fits after its update for
+    /// that reason, but MSCV's V must be the one the control variate was built with.
     pub refine_value: bool,
 }
 
@@ -388,6 +406,7 @@ impl MscvConfig {
         self.k_max = p.k_max;
         self.eta_rule = p.eta_rule;
         self.cv_form = p.cv_form;
+        self.refine_value = p.refine_value;
         self.fixed_k = None;
     }
 }
@@ -399,13 +418,13 @@ impl Default for MscvConfig {
             k_max: 2,
             fixed_k: None,
             signal: Signal::Gae,
-            eta_rule: EtaRule::Paper,
+            eta_rule: EtaRule::Optimal,
             cv_form: CvForm::Qbar,
             noise: RolloutNoise::Recorded,
             draws: 1,
             center_advantages: true,
             control_variate: true,
-            refine_value: false,
+            refine_value: true,
         }
     }
 }
@@ -623,6 +642,11 @@ mod tests {
         assert_eq!(m.k_max, 5);
         assert_eq!(m.eta_rule, EtaRule::Paper);
         assert_eq!(Preset::Gae.config().signal, Signal::Gae);
+        assert!(!Preset::Gae.config().refine_value && !Preset::Paper.config().refine_value);
+        // the default estimator is the `refined` preset's
+        let mut r = Preset::Refined.config();
+        r.preset = None;
+        assert_eq!(r, MscvConfig::default());
         let mut d = MscvConfig::default();
         d.apply_preset(Preset::Paper);
         assert_eq!(

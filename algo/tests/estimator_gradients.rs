@@ -10,7 +10,7 @@ mod common;
 
 use candle_core::DType;
 use common::*;
-use mscv_algo::config::{AlgoConfig, Signal};
+use mscv_algo::config::{AlgoConfig, EtaRule, Signal};
 use mscv_algo::model::DynamicsModel;
 use mscv_algo::mscv::{self, ControlVariate};
 use mscv_algo::nets::{Activation, Mlp};
@@ -37,6 +37,8 @@ fn setup(k: usize) -> Setup {
     cfg.policy.log_std_init = -0.4;
     cfg.mscv.k_max = k;
     cfg.mscv.fixed_k = Some(k);
+    // the identities below are for eta = 1 at the fixed k
+    cfg.mscv.eta_rule = EtaRule::Paper;
     cfg.mscv.signal = Signal::Full;
     cfg.mscv.center_advantages = false;
     let (n, m) = (3, 2);

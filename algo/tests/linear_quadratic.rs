@@ -15,7 +15,7 @@
 mod common;
 
 use candle_core::DType;
-use mscv_algo::config::{AlgoConfig, CvForm, RolloutNoise, Signal};
+use mscv_algo::config::{AlgoConfig, CvForm, EtaRule, RolloutNoise, Signal};
 use mscv_algo::model::DynamicsModel;
 use mscv_algo::mscv::{self, ControlVariate};
 use mscv_algo::nets::{Activation, MlpWeights};
@@ -242,6 +242,8 @@ fn config(k: usize) -> AlgoConfig {
     cfg.mscv.signal = Signal::Full;
     cfg.mscv.k_max = k;
     cfg.mscv.fixed_k = Some(k);
+    // eta = 1 at the fixed k: a coefficient estimated from the batch (eta*) is a small bias
+    cfg.mscv.eta_rule = EtaRule::Paper;
     // centering with the batch's own mean is a (tiny) bias; keep the estimator exact
     cfg.mscv.center_advantages = false;
     cfg

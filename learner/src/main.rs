@@ -54,9 +54,11 @@ struct Cli {
     /// Update rule.
     #[arg(long, value_enum)]
     algo: Option<AlgoKind>,
-    /// MSCV's estimator by name (`algorithm.mscv.preset`): `paper`, the paper's exact
-    /// estimator (k-step signal, Q-bar, covariance test); `gae`, GAE with the paper's Q-bar.
-    /// Sets the signal, k_max, eta rule and control-variate form.
+    /// MSCV's estimator by name (`algorithm.mscv.preset`): `refined`, the default (GAE signal,
+    /// Q-bar, eta*, the off-policy value refined on each batch); `paper`, the paper's exact
+    /// estimator (k-step signal, Q-bar, covariance test with eta = 1, off-policy value alone);
+    /// `gae`, the first implementation's (GAE with the paper's Q-bar and eta rule). Sets the
+    /// signal, k_max, eta rule, control-variate form and value refinement.
     #[arg(long, value_parser = parse_preset)]
     preset: Option<mscv_algo::config::Preset>,
     #[arg(long)]
