@@ -438,6 +438,58 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
     Ok(md)
 }
 
+/// One figure per task with the median curve (and band, and each seed) of every labelled
+/// harness output in `dirs` that has runs of that task; returns the PNGs written.
+pub fn compare(tasks: &[Task], dirs: &[(String, PathBuf)], out: &Path) -> Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    for task in tasks {
+        let mut fig = Figure {
+            title: format!(
+                "{}: batch mean return, median and range over seeds (thin: each seed)",
+                task.env
+            ),
+            x_label: "iteration".into(),
+            y_label: "mean episode return".into(),
+            threshold: Some(task.threshold),
+            ..Default::default()
+        };
+        for (label, dir) in dirs {
+            let runs = dir.join("runs");
+            let mut curves = Vec::new();
+            let Ok(entries) = std::fs::read_dir(&runs) else {
+                continue;
+            };
+            let mut names: Vec<String> = entries
+                .filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(&format!("{}-", task.env)))
+                .collect();
+            names.sort();
+            for name in names {
+                let csv = runs.join(&name).join("metrics.csv");
+                if csv.exists() {
+                    let o = outcome(&csv, task.threshold)?;
+                    if o.iterations > 0 {
+                        curves.push(o.curve);
+                    }
+                }
+            }
+            if let Some(s) = spread(curves.iter()) {
+                fig.series.push(Series {
+                    name: format!("{label} ({} seeds)", curves.len()),
+                    ..s
+                });
+            }
+        }
+        if !fig.series.is_empty() {
+            let png = out.join(format!("{}-compare.png", task.env));
+            draw_png(&png, &fig).with_context(|| format!("drawing {}", png.display()))?;
+            written.push(png);
+        }
+    }
+    Ok(written)
+}
+
 /// The median curve over runs, with the min-max band, at the iterations every run has reached.
 fn spread<'a>(curves: impl Iterator<Item = &'a Vec<(f64, f64)>>) -> Option<Series> {
     let curves: Vec<&Vec<(f64, f64)>> = curves.filter(|c| !c.is_empty()).collect();

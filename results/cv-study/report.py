@@ -47,6 +47,7 @@ def cell(vals, n):
     if not hit:
         return f"not reached (0/{n})"
     m = statistics.median(hit)
+    # the median and range of the seeds that reached; (reached/run) says how many did
     return f"{m:.0f} [{min(hit):.0f}-{max(hit):.0f}] ({len(hit)}/{n})"
 
 
@@ -133,6 +134,9 @@ def main():
             f"{med(allrows, 'mscv/corr_k' + str(int(k)) if k == k else 'x'):.2f} | "
             f"{med(allrows, 'mscv/var_ratio'):.2f} |"
         )
+    if all(r.get("charts/eval_return", "") in ("", "nan") for rs in runs.values() for _, rows in rs for r in rows):
+        # no run evaluated: drop the empty column
+        lines = ["|".join(c for i, c in enumerate(l.split("|")) if i != 6) for l in lines]
     text = "\n".join(lines) + "\n"
     if args.out:
         open(args.out, "w").write(text)

@@ -64,6 +64,11 @@ struct Cli {
     /// Only rewrite the table and the curves from the runs that exist.
     #[arg(long)]
     report_only: bool,
+    /// Runs nothing: draws, per task, the median curves of several harness outputs in one
+    /// figure, `<out>/<task>-compare.png` (`label=dir`, comma-separated; each dir is another
+    /// run's `--out`, e.g. one per variant of results/cv-study).
+    #[arg(long, value_delimiter = ',', value_name = "LABEL=DIR")]
+    compare: Vec<String>,
 }
 
 fn sibling_learner() -> Result<PathBuf> {
@@ -169,6 +174,21 @@ fn main() -> Result<()> {
         TrainConfig::from_toml_file(p)?;
     }
     std::fs::create_dir_all(&cli.out)?;
+    if !cli.compare.is_empty() {
+        let dirs: Vec<(String, PathBuf)> = cli
+            .compare
+            .iter()
+            .map(|c| {
+                c.split_once('=')
+                    .map(|(l, d)| (l.to_string(), PathBuf::from(d)))
+                    .with_context(|| format!("--compare {c:?}: expected LABEL=DIR"))
+            })
+            .collect::<Result<_>>()?;
+        for png in table1::compare(&tasks, &dirs, &cli.out)? {
+            println!("wrote {}", png.display());
+        }
+        return Ok(());
+    }
     let keys = table1::grid(&tasks, &cli.algos, &cli.seeds);
     let needs_eval = cli.eval_every > 0;
     let command = command_line();
