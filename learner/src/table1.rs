@@ -75,11 +75,47 @@ pub fn task(env: &str) -> Option<Task> {
     TASKS.iter().copied().find(|t| t.env == env)
 }
 
+/// A row of the table: an algorithm, and for MSCV which estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Row {
+    /// MSCV with the default estimator (and whatever `--config` says).
+    Mscv,
+    /// MSCV with the paper's exact estimator (`--preset paper`, applied after `--config`).
+    MscvPaper,
+    Trpo,
+}
+
+impl Row {
+    pub const ALL: [Row; 3] = [Row::Mscv, Row::MscvPaper, Row::Trpo];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Row::Mscv => "mscv",
+            Row::MscvPaper => "mscv-paper",
+            Row::Trpo => "trpo",
+        }
+    }
+
+    pub fn algo(self) -> AlgoKind {
+        match self {
+            Row::Mscv | Row::MscvPaper => AlgoKind::Mscv,
+            Row::Trpo => AlgoKind::Trpo,
+        }
+    }
+
+    pub fn preset(self) -> Option<mscv_algo::config::Preset> {
+        match self {
+            Row::MscvPaper => Some(mscv_algo::config::Preset::Paper),
+            _ => None,
+        }
+    }
+}
+
 /// One run of the grid.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunKey {
     pub task: Task,
-    pub algo: AlgoKind,
+    pub algo: Row,
     pub seed: u64,
 }
 
@@ -95,7 +131,7 @@ impl RunKey {
 
 /// The grid in the order it runs: seed by seed, so that a stopped harness leaves every task and
 /// algorithm with about as many seeds done.
-pub fn grid(tasks: &[Task], algos: &[AlgoKind], seeds: &[u64]) -> Vec<RunKey> {
+pub fn grid(tasks: &[Task], algos: &[Row], seeds: &[u64]) -> Vec<RunKey> {
     let mut keys = Vec::new();
     for &seed in seeds {
         for &task in tasks {
@@ -307,7 +343,7 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
             threshold: Some(task.threshold),
             ..Default::default()
         };
-        for algo in [AlgoKind::Mscv, AlgoKind::Trpo] {
+        for algo in Row::ALL {
             let runs: Vec<&RunKey> = keys
                 .iter()
                 .filter(|k| k.task == *task && k.algo == algo)
@@ -352,11 +388,11 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
                 .iter()
                 .filter(|(_, o)| !o.complete(task.budget, needs_eval))
                 .count();
-            let paper = match algo {
+            let paper = match algo.algo() {
                 AlgoKind::Mscv => task.paper_mscv,
                 AlgoKind::Trpo => task.paper_trpo,
             };
-            let sb3 = if algo == AlgoKind::Trpo {
+            let sb3 = if algo == Row::Trpo {
                 task.sb3_trpo
             } else {
                 "-"
@@ -397,7 +433,7 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
             for (k, o) in &outcomes {
                 // TRPO has no control variate: its k and variance ratio columns are constants
                 let mscv = |v: Option<f64>, d: usize| {
-                    if k.algo == AlgoKind::Mscv {
+                    if k.algo.algo() == AlgoKind::Mscv {
                         fmt_opt(v, d)
                     } else {
                         "-".into()
@@ -597,7 +633,7 @@ mod tests {
 
     #[test]
     fn the_grid_goes_seed_by_seed() {
-        let g = grid(&TASKS[..2], &[AlgoKind::Mscv, AlgoKind::Trpo], &[0, 1]);
+        let g = grid(&TASKS[..2], &[Row::Mscv, Row::Trpo], &[0, 1]);
         assert_eq!(g.len(), 8);
         assert_eq!(g[0].name(), "Swimmer-v5-mscv-s0");
         assert_eq!(g[3].name(), "Reacher-v5-trpo-s0");

@@ -7,11 +7,11 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use mscv_learner::table1::{self, RunKey, Task};
-use mscv_learner::{AlgoKind, TrainConfig};
+use mscv_learner::TrainConfig;
+use mscv_learner::table1::{self, Row, RunKey, Task};
 
-/// Runs MSCV and TRPO on Swimmer-v5, Reacher-v5, Hopper-v5 and Walker2d-v5 with the paper's
-/// settings, several seeds each, and writes `<out>/table1.md` (iterations to threshold on the
+/// Runs MSCV (the default estimator and the paper's) and TRPO on Swimmer-v5, Reacher-v5,
+/// Hopper-v5 and Walker2d-v5 with the paper's settings, several seeds each, and writes `<out>/table1.md` (iterations to threshold on the
 /// batch mean return and on a deterministic-policy evaluation, median and range over seeds,
 /// the paper's numbers beside them) and a learning-curve PNG per task.
 ///
@@ -30,9 +30,10 @@ struct Cli {
         default_value = "Swimmer-v5,Reacher-v5,Hopper-v5,Walker2d-v5"
     )]
     tasks: Vec<String>,
-    /// Algorithms, comma-separated.
-    #[arg(long, value_delimiter = ',', value_enum, default_values_t = [AlgoKind::Mscv, AlgoKind::Trpo])]
-    algos: Vec<AlgoKind>,
+    /// Rows, comma-separated: `mscv` (the default estimator), `mscv-paper` (the paper's exact
+    /// estimator, `--preset paper`), `trpo`.
+    #[arg(long, value_delimiter = ',', value_enum, default_values_t = Row::ALL)]
+    algos: Vec<Row>,
     /// Seeds, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
     seeds: Vec<u64>,
@@ -101,7 +102,10 @@ fn write_run_config(cli: &Cli, key: &RunKey, dir: &Path) -> Result<PathBuf> {
         None => TrainConfig::default(),
     };
     cfg.env = key.task.env.into();
-    cfg.algo = key.algo;
+    cfg.algo = key.algo.algo();
+    if let Some(p) = key.algo.preset() {
+        cfg.algorithm.mscv.apply_preset(p);
+    }
     cfg.seed = key.seed;
     cfg.batch_steps = batch_steps(cli, &key.task);
     cfg.iterations = budget(cli, &key.task);
