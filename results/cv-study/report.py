@@ -12,6 +12,7 @@ cosine of one batch's gradient to the independent reference, then of its search 
 Usage: python3 results/cv-study/report.py [--out FILE] [--quality]
 """
 import argparse
+import re
 import csv
 import glob
 import os
@@ -99,6 +100,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=None)
     ap.add_argument("--quality", action="store_true")
+    ap.add_argument("--grid", action="store_true",
+                    help="only the batch-size x max-KL grid's variants (<name>-b<N>-kl<M>)")
     args = ap.parse_args()
     if args.quality:
         text = quality_tables()
@@ -109,9 +112,12 @@ def main():
     runs = {}
     for path in sorted(glob.glob(os.path.join(HERE, "curves", "*", "runs", "*", "metrics.csv"))):
         variant = path.split(os.sep)[-4]
+        if bool(re.search(r"-b\d+-kl\d+$", variant)) != args.grid:
+            continue
         run = path.split(os.sep)[-2]
         env, algo, seed = run.rsplit("-", 2)
-        runs.setdefault((env, variant), []).append((seed, read(path)))
+        done = os.path.exists(os.path.join(os.path.dirname(path), "summary.json"))
+        runs.setdefault((env, variant), []).append((seed if done else seed + " (running)", read(path)))
     lines = [
         "| task | variant | seeds | iterations to threshold (batch) | env steps to threshold | "
         "iterations (eval) | median k | median eta | median corr | median var ratio |",
