@@ -475,30 +475,16 @@ impl Learner {
     ) -> Result<GradientQuality> {
         let parts = batch.split_trajectories(self.cfg.gradient_splits);
         let saved = self.rng.clone();
-        let mut gs = Vec::with_capacity(parts.len());
-        let mut xs = Vec::with_capacity(parts.len());
-        for part in parts.iter().filter(|p| p.len() >= 2) {
-            let e = self.estimate_direction(part, model, value, algo);
-            let e = match e {
-                Ok(e) => e,
-                Err(err) => {
-                    self.rng = saved;
-                    return Err(err);
-                }
-            };
-            gs.push(e.est.g);
-            xs.push(e.x);
-        }
+        let estimates: Result<Vec<(Vec<f64>, Vec<f64>)>> = parts
+            .iter()
+            .filter(|p| p.len() >= 2)
+            .map(|part| {
+                self.estimate_direction(part, model, value, algo)
+                    .map(|e| (e.est.g, e.x))
+            })
+            .collect();
         self.rng = saved;
-        if gs.len() < 2 {
-            return Ok(GradientQuality {
-                splits: gs.len(),
-                cos_g_split: f64::NAN,
-                cos_x_split: f64::NAN,
-                nsr_g: f64::NAN,
-                nsr_x: f64::NAN,
-            });
-        }
+        let (gs, xs): (Vec<_>, Vec<_>) = estimates?.into_iter().unzip();
         Ok(GradientQuality::from_splits(g, x, &gs, &xs))
     }
 

@@ -88,8 +88,18 @@ pub struct GradientQuality {
 }
 
 impl GradientQuality {
+    /// NaN measures when fewer than two sub-batches could be estimated.
     pub fn from_splits(g: &[f64], x: &[f64], gs: &[Vec<f64>], xs: &[Vec<f64>]) -> Self {
         let n = gs.len();
+        if n < 2 {
+            return GradientQuality {
+                splits: n,
+                cos_g_split: f64::NAN,
+                cos_x_split: f64::NAN,
+                nsr_g: f64::NAN,
+                nsr_x: f64::NAN,
+            };
+        }
         let mean_cos = |full: &[f64], vs: &[Vec<f64>]| {
             vs.iter().map(|v| cosine(v, full)).sum::<f64>() / vs.len() as f64
         };
@@ -145,6 +155,13 @@ mod tests {
         let expect = 1.0 / ((1.0 + r) * (1.0 + r / (n - 1) as f64)).sqrt();
         assert!((a.loo_cos - expect).abs() < 0.02, "{a:?} vs {expect}");
         assert!(cosine(&mean(&vs), &truth) > 0.99);
+    }
+
+    #[test]
+    fn one_split_gives_nan_measures_not_a_panic() {
+        let q = GradientQuality::from_splits(&[1.0], &[1.0], &[vec![1.0]], &[vec![1.0]]);
+        assert_eq!(q.splits, 1);
+        assert!(q.cos_g_split.is_nan() && q.nsr_x.is_nan());
     }
 
     #[test]

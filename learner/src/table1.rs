@@ -333,16 +333,7 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
         }
     }
     for task in &tasks {
-        let mut fig = Figure {
-            title: format!(
-                "{}: batch mean return, median and range over seeds (thin: each seed)",
-                task.env
-            ),
-            x_label: "iteration".into(),
-            y_label: "mean episode return".into(),
-            threshold: Some(task.threshold),
-            ..Default::default()
-        };
+        let mut fig = curves_figure(task);
         for algo in Row::ALL {
             let runs: Vec<&RunKey> = keys
                 .iter()
@@ -474,21 +465,26 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
     Ok(md)
 }
 
+/// The empty learning-curve figure of a task, for [`report`] and [`compare`].
+fn curves_figure(task: &Task) -> Figure {
+    Figure {
+        title: format!(
+            "{}: batch mean return, median and range over seeds (thin: each seed)",
+            task.env
+        ),
+        x_label: "iteration".into(),
+        y_label: "mean episode return".into(),
+        threshold: Some(task.threshold),
+        ..Default::default()
+    }
+}
+
 /// One figure per task with the median curve (and band, and each seed) of every labelled
 /// harness output in `dirs` that has runs of that task; returns the PNGs written.
 pub fn compare(tasks: &[Task], dirs: &[(String, PathBuf)], out: &Path) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     for task in tasks {
-        let mut fig = Figure {
-            title: format!(
-                "{}: batch mean return, median and range over seeds (thin: each seed)",
-                task.env
-            ),
-            x_label: "iteration".into(),
-            y_label: "mean episode return".into(),
-            threshold: Some(task.threshold),
-            ..Default::default()
-        };
+        let mut fig = curves_figure(task);
         for (label, dir) in dirs {
             let runs = dir.join("runs");
             let mut curves = Vec::new();

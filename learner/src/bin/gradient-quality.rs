@@ -65,14 +65,15 @@ struct Cli {
     batches: usize,
     /// An estimator: `name` or `name:key=value,key=value` with keys of `[algorithm.mscv]`,
     /// `algo=trpo|mscv`, `gamma`, `gae_lambda` and `max_kl`. Repeat for several; default: TRPO
-    /// and the default MSCV. The first is the reference the others are measured against
-    /// (`cos_*_ref`: each batch's cosine to the mean of the first variant's batches), so put the
-    /// least biased estimator first, e.g. `mc:algo=trpo,gae_lambda=1` (Monte Carlo returns).
+    /// and the default MSCV. The first also makes the reference every variant is measured against
+    /// (`cos_*_ref`: each batch's cosine to the first variant's mean over the separate
+    /// `--reference-batches`), so put the least biased estimator first, e.g.
+    /// `mc:algo=trpo,gae_lambda=1` (Monte Carlo returns).
     #[arg(long = "variant")]
     variants: Vec<String>,
     /// The csv to write (the directory is created); a PNG per checkpoint goes beside it
-    /// (`<out stem>-iter<N>.png`: cos(search direction, the first variant's mean) against batch
-    /// size per variant).
+    /// (`<out stem>-iter<N>.png`: `cos_g_ref`, one batch's gradient against the reference, by
+    /// batch size per variant).
     #[arg(long)]
     out: PathBuf,
     /// Batches of the reference (the first variant's mean), collected apart from the measured ones.

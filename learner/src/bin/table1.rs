@@ -11,9 +11,10 @@ use mscv_learner::TrainConfig;
 use mscv_learner::table1::{self, Row, RunKey, Task};
 
 /// Runs MSCV (the default estimator and the paper's) and TRPO on Swimmer-v5, Reacher-v5,
-/// Hopper-v5 and Walker2d-v5 with the paper's settings, several seeds each, and writes `<out>/table1.md` (iterations to threshold on the
-/// batch mean return and on a deterministic-policy evaluation, median and range over seeds,
-/// the paper's numbers beside them) and a learning-curve PNG per task.
+/// Hopper-v5 and Walker2d-v5 with the paper's settings, several seeds each, and writes
+/// `<out>/table1.md` (iterations to threshold on the batch mean return and on a
+/// deterministic-policy evaluation, median and range over seeds, the paper's numbers beside
+/// them) and a learning-curve PNG per task.
 ///
 /// Each run is a `learner --in-process` child in `<out>/runs/<env>-<algo>-s<seed>/` (its log in
 /// `learner.log` there). Stop the harness at any time (Ctrl-C, or kill it); started again with
