@@ -48,14 +48,9 @@ pub fn accept(m: &v1::PolicySnapshot, env: EnvId) -> Result<PolicyInference, Act
     if s.version != m.version {
         return Err(bad(format!("weights carry version {}", s.version)));
     }
-    let mut p = PolicyInference::new(&s).map_err(|e| bad(e.to_string()))?;
-    // a NaN or infinite weight reaches the mean of any input; acting with it would end the actor
-    let mut mean = vec![0.0; want.1];
-    p.mean(&vec![0.0; want.0], &mut mean);
-    if !mean.iter().chain(p.log_std()).all(|x| x.is_finite()) {
-        return Err(bad("non-finite weights".into()));
-    }
-    Ok(p)
+    // finite but absurd numbers (log_std 1e30) would end the actor at its first action
+    s.validate().map_err(bad)?;
+    PolicyInference::new(&s).map_err(|e| bad(e.to_string()))
 }
 
 /// Runs until aborted, sending every accepted policy to `tx`.

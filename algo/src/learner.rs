@@ -86,6 +86,9 @@ pub struct IterationStats {
     pub timings: PhaseTimings,
     /// Sub-batch agreement of this batch's gradient (`gradient_splits`; `None` when off).
     pub quality: Option<GradientQuality>,
+    /// What came out non-finite with the model's control variate when this MSCV iteration
+    /// fell back to eta = 0 (`mscv/cv_fallback` = 1 in the metrics).
+    pub cv_fallback: Option<&'static str>,
 }
 
 impl IterationStats {
@@ -96,6 +99,10 @@ impl IterationStats {
             ("mscv/k".into(), self.k as f64),
             ("mscv/eta".into(), self.eta),
             ("mscv/var_ratio".into(), self.var_ratio),
+            (
+                "mscv/cv_fallback".into(),
+                if self.cv_fallback.is_some() { 1.0 } else { 0.0 },
+            ),
             (
                 "losses/value_explained_variance".into(),
                 self.value_explained_variance,
@@ -458,6 +465,7 @@ impl Learner {
                 total: total.elapsed().as_secs_f64(),
             },
             quality,
+            cv_fallback: est.fallback,
         })
     }
 

@@ -96,6 +96,7 @@ pub mod nets;
 pub mod normalizer;
 pub mod ops;
 pub mod policy;
+pub mod probe;
 pub mod quality;
 pub mod reference;
 pub mod snapshot;

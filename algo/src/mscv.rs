@@ -747,6 +747,9 @@ pub struct GradientEstimate {
     /// L(theta_old).
     pub surrogate_old: f64,
     pub timings: EstimatorTimings,
+    /// What came out non-finite with the control variate, when this estimate fell back to
+    /// eta = 0 (the plain TRPO gradient) for that reason.
+    pub fallback: Option<&'static str>,
 }
 
 /// Whether the estimate uses the model (MSCV) or forces eta = 0 (TRPO).
@@ -758,7 +761,37 @@ pub enum ControlVariate<'a> {
 
 /// Steps 1-5: the gradient g = G1 + G2 at the policy's current theta, and the objective the
 /// line search evaluates. `split` also returns G1 and G2 separately (tests, benchmarks).
+///
+/// One bad number from the model must not end a run: when the imagined advantages or the
+/// gradient with G2 come out non-finite (a diverged or hostile model), the iteration falls
+/// back to eta = 0, the control-variate-free gradient, with a warning, and says so in
+/// [`GradientEstimate::fallback`]. A non-finite signal or plain gradient is still an error:
+/// it does not involve the model.
 pub fn estimate(
+    cfg: &AlgoConfig,
+    policy: &GaussianPolicy,
+    batch: &Batch,
+    cv: ControlVariate<'_>,
+    value: &ValueFunction,
+    rng: &mut impl Rng,
+    split: bool,
+) -> Result<(GradientEstimate, Objective)> {
+    match estimate_with(cfg, policy, batch, cv, value, rng, split) {
+        Err(AlgoError::NonFinite { what }) if matches!(cv, ControlVariate::Model(_)) => {
+            tracing::warn!(
+                what,
+                "non-finite {what} with the model's control variate: this iteration falls back to eta = 0"
+            );
+            let (mut est, objective) =
+                estimate_with(cfg, policy, batch, ControlVariate::None, value, rng, split)?;
+            est.fallback = Some(what);
+            Ok((est, objective))
+        }
+        r => r,
+    }
+}
+
+fn estimate_with(
     cfg: &AlgoConfig,
     policy: &GaussianPolicy,
     batch: &Batch,
@@ -958,6 +991,7 @@ pub fn estimate(
             model_error,
             surrogate_old,
             timings: tm,
+            fallback: None,
         },
         objective,
     ))

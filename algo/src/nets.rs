@@ -454,7 +454,8 @@ impl MlpWeights {
         }
         for l in 0..layers {
             let (i, o) = (self.sizes[l], self.sizes[l + 1]);
-            if self.weights[l].len() != i * o || self.biases[l].len() != o {
+            // sizes come from a snapshot's metadata: a product that overflows is a mismatch
+            if i.checked_mul(o) != Some(self.weights[l].len()) || self.biases[l].len() != o {
                 return Err(AlgoError::SnapshotMismatch(format!(
                     "mlp layer {l} should be {i}x{o}"
                 )));

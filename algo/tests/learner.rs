@@ -132,22 +132,66 @@ fn an_update_that_would_write_nan_is_refused_and_changes_nothing() {
         .unwrap_err();
     assert!(matches!(err, AlgoError::NonFinite { .. }), "{err}");
 
-    // a model that imagines NaN: A-bar is NaN
-    let mut ms = models.model().snapshot(0).unwrap();
-    ms.delta.biases[0][3] = f32::NAN;
-    let nan_model = mscv_algo::DynamicsModel::from_snapshot(&ms, DType::F32).unwrap();
-    let err = learner
-        .update(&batch, &nan_model, values.value(), Algo::Mscv)
-        .unwrap_err();
-    assert!(matches!(err, AlgoError::NonFinite { .. }), "{err}");
-
     assert_eq!(learner.snapshot().unwrap(), before);
     assert_eq!(learner.version(), 0);
     // and the learner still works afterwards
-    learner
+    let stats = learner
         .update(&batch, models.model(), values.value(), Algo::Mscv)
         .unwrap();
     assert_eq!(learner.version(), 1);
+    assert_eq!(stats.cv_fallback, None);
+}
+
+#[test]
+fn a_model_that_imagines_nonsense_costs_one_iteration_its_control_variate_not_the_run() {
+    let mut cfg = AlgoConfig::default();
+    // the refined value is MSCV's alone; without it eta = 0 is exactly TRPO's step
+    cfg.mscv.refine_value = false;
+    let (models, values) = trainers(&cfg);
+    let mut learner = Learner::new(cfg.clone(), OBS, ACT, 0).unwrap();
+    let mut trpo = Learner::new(cfg.clone(), OBS, ACT, 0).unwrap();
+    let poison: [(&str, fn(&mut mscv_algo::ModelSnapshot)); 3] = [
+        ("NaN bias", |m| m.delta.biases[0][3] = f32::NAN),
+        ("NaN reward weight", |m| m.reward.weights[1][7] = f32::NAN),
+        ("infinite reward bias", |m| {
+            m.reward.biases[2][0] = f32::INFINITY
+        }),
+    ];
+    for (it, (what, poison)) in poison.into_iter().enumerate() {
+        let batch = synthetic_batch(learner.policy(), learner.version(), 300, it as u64).unwrap();
+        let mut ms = models.model().snapshot(0).unwrap();
+        poison(&mut ms);
+        let bad = mscv_algo::DynamicsModel::from_snapshot(&ms, DType::F32).unwrap();
+        let stats = learner
+            .update(&batch, &bad, values.value(), Algo::Mscv)
+            .unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert!(stats.cv_fallback.is_some(), "{what}: no fallback");
+        assert_eq!(stats.eta, 0.0, "{what}");
+        assert!(stats.metrics().contains(&("mscv/cv_fallback".into(), 1.0)));
+        // eta = 0 is TRPO's step: the same theta as a TRPO learner on the same batch
+        trpo.update(&batch, models.model(), values.value(), Algo::Trpo)
+            .unwrap();
+        assert_eq!(
+            learner.snapshot().unwrap(),
+            trpo.snapshot().unwrap(),
+            "{what}: the fallback is the plain TRPO step"
+        );
+    }
+    // weights that overflow inside the model: the observation clip keeps what it imagines
+    // finite, so this is a useless control variate, not a broken one; the update goes on
+    let mut ms = models.model().snapshot(0).unwrap();
+    ms.delta
+        .weights
+        .iter_mut()
+        .flatten()
+        .for_each(|w| *w = 1e30);
+    let bad = mscv_algo::DynamicsModel::from_snapshot(&ms, DType::F32).unwrap();
+    let batch = synthetic_batch(learner.policy(), learner.version(), 300, 9).unwrap();
+    learner
+        .update(&batch, &bad, values.value(), Algo::Mscv)
+        .unwrap();
+    assert!(learner.snapshot().unwrap().validate().is_ok());
+    assert_eq!(learner.version(), 4);
 }
 
 #[test]

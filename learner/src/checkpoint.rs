@@ -1,7 +1,12 @@
 //! Atomic checkpoints: a directory per saved iteration, made complete under a temporary name and
 //! then renamed, and a `LATEST` file naming the newest complete one, itself replaced atomically.
 //! A process killed at any moment leaves either the previous checkpoint or the new one, never a
-//! half-written one; `--resume` reads `LATEST`.
+//! half-written one. `LATEST` is a hint for readers: `--resume` scans the `iter-*` directories
+//! newest first and takes the newest that loads, warning about each broken one it skips, so a
+//! corrupt or missing newest checkpoint falls back to the previous one.
+//!
+//! A run directory holds one run: a fresh start into a directory that holds one is refused
+//! ([`RunDirMode::Fresh`]), unless the caller asks to move it aside ([`RunDirMode::Restart`]).
 //!
 //! ```text
 //! <run>/checkpoints/LATEST            "iter-000040"
@@ -25,6 +30,144 @@ pub enum CheckpointError {
     None(PathBuf),
     #[error("corrupt checkpoint {path}: {message}")]
     Corrupt { path: PathBuf, message: String },
+    /// Every checkpoint directory failed to load; each is named with its error.
+    #[error("no usable checkpoint in {dir}: {tried}")]
+    NoneUsable { dir: PathBuf, tried: String },
+    /// `--resume` from a checkpoint of another task or algorithm.
+    #[error("checkpoint in {dir} is for {saved}, not {wanted}")]
+    Mismatch {
+        dir: PathBuf,
+        saved: String,
+        wanted: String,
+    },
+    /// A fresh start into a directory that already holds a run.
+    #[error(
+        "{} already holds a run ({what}); pass --resume to continue it, or --restart to move it aside (to <dir>.replaced-<time>) and start over",
+        dir.display()
+    )]
+    Occupied { dir: PathBuf, what: String },
+}
+
+/// How a run directory is opened.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum RunDirMode {
+    /// A new run; refused if the directory holds one.
+    #[default]
+    Fresh,
+    /// Continue from the newest usable checkpoint (or from zero if there is none).
+    Resume,
+    /// A new run; a run already in the directory is moved aside first.
+    Restart,
+}
+
+/// What in `run_dir` says that a run was made there, if anything.
+fn previous_run(run_dir: &Path) -> Option<String> {
+    let mut what = Vec::new();
+    let n = Checkpoints::new(run_dir).list().len();
+    if n > 0 {
+        what.push(format!("{n} checkpoints"));
+    }
+    let rows = std::fs::read_to_string(run_dir.join("metrics.csv"))
+        .map(|t| t.lines().count().saturating_sub(1))
+        .unwrap_or(0);
+    if rows > 0 {
+        what.push(format!("{rows} rows of metrics.csv"));
+    }
+    (!what.is_empty()).then(|| what.join(", "))
+}
+
+/// Makes `run_dir` ready for a run in `mode`: refuses to start fresh over a previous run,
+/// moves one aside for a restart (saying so), and removes what dead writers left behind.
+pub fn prepare_run_dir(run_dir: &Path, mode: RunDirMode) -> Result<(), CheckpointError> {
+    match (mode, previous_run(run_dir)) {
+        (RunDirMode::Fresh, Some(what)) => {
+            return Err(CheckpointError::Occupied {
+                dir: run_dir.to_path_buf(),
+                what,
+            });
+        }
+        (RunDirMode::Restart, Some(what)) => {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            let mut aside = run_dir.as_os_str().to_owned();
+            aside.push(format!(".replaced-{secs}"));
+            let aside = PathBuf::from(aside);
+            std::fs::rename(run_dir, &aside).map_err(io(run_dir))?;
+            tracing::warn!(
+                previous = %what,
+                moved_to = %aside.display(),
+                "--restart: the previous run in {} was moved aside",
+                run_dir.display()
+            );
+        }
+        _ => {}
+    }
+    std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+    remove_dead_temps(run_dir);
+    remove_dead_temps(&run_dir.join("checkpoints"));
+    Ok(())
+}
+
+/// The writer's pid in a temporary name `.<name>.tmp<pid>`, if it has one.
+fn temp_owner(name: &str) -> Option<Option<u32>> {
+    if !name.starts_with('.') {
+        return None;
+    }
+    let (_, pid) = name.rsplit_once(".tmp")?;
+    Some(pid.parse().ok())
+}
+
+/// Removes the temporary files and directories of writers that are no longer running: a
+/// writer killed mid-checkpoint leaves one behind, and nothing else would ever delete it.
+fn remove_dead_temps(dir: &Path) {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return;
+    };
+    let me = std::process::id();
+    for e in rd.filter_map(|e| e.ok()) {
+        let Ok(name) = e.file_name().into_string() else {
+            continue;
+        };
+        let Some(owner) = temp_owner(&name) else {
+            continue;
+        };
+        let alive =
+            owner.is_some_and(|pid| pid != me && Path::new(&format!("/proc/{pid}")).exists());
+        if alive {
+            continue;
+        }
+        let p = e.path();
+        let removed = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        match removed {
+            Ok(()) => tracing::info!(path = %p.display(), "removed a dead writer's temporary file"),
+            Err(err) => tracing::warn!(path = %p.display(), %err, "cannot remove a temporary file"),
+        }
+    }
+}
+
+/// The files of a checkpoint directory, for messages about a broken one.
+fn listing(dir: &Path) -> String {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .map(|e| {
+                    let len = e.metadata().map_or(0, |m| m.len());
+                    format!("{} ({len} B)", e.file_name().to_string_lossy())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    if names.is_empty() {
+        "no files".into()
+    } else {
+        names.join(", ")
+    }
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
@@ -72,6 +215,27 @@ impl Checkpoints {
         &self.dir
     }
 
+    /// Renames the checkpoints newer than `iteration` (those a resume skipped as broken) to
+    /// `broken-iter-*`, so that they are kept for inspection but neither resumed from nor
+    /// counted when old checkpoints are pruned.
+    pub fn set_aside_newer(&self, iteration: u64) {
+        for (it, dir) in self.list() {
+            if it <= iteration {
+                continue;
+            }
+            let to = self.dir.join(format!("broken-iter-{it:06}"));
+            let _ = std::fs::remove_dir_all(&to);
+            match std::fs::rename(&dir, &to) {
+                Ok(()) => {
+                    tracing::warn!(from = %dir.display(), to = %to.display(), "set a broken checkpoint aside")
+                }
+                Err(e) => {
+                    tracing::warn!(dir = %dir.display(), error = %e, "cannot set a broken checkpoint aside")
+                }
+            }
+        }
+    }
+
     /// Writes a complete checkpoint for `state.iteration` and points `LATEST` at it.
     pub fn save(
         &self,
@@ -114,38 +278,115 @@ impl Checkpoints {
         Ok(dest)
     }
 
+    /// The checkpoint directories, newest first, by the iteration in their name (never by
+    /// the name's spelling, so that a wider number sorts right).
+    pub fn list(&self) -> Vec<(u64, PathBuf)> {
+        let Ok(rd) = std::fs::read_dir(&self.dir) else {
+            return Vec::new();
+        };
+        let mut out: Vec<(u64, PathBuf)> = rd
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let name = e.file_name().into_string().ok()?;
+                let it = name.strip_prefix("iter-")?.parse().ok()?;
+                e.path().is_dir().then(|| (it, e.path()))
+            })
+            .collect();
+        out.sort_by(|a, b| b.0.cmp(&a.0));
+        out
+    }
+
     /// Keeps the newest `keep` checkpoints.
     fn prune(&self, keep: usize) {
-        let Ok(rd) = std::fs::read_dir(&self.dir) else {
-            return;
-        };
-        let mut names: Vec<String> = rd
-            .filter_map(|e| e.ok())
-            .filter_map(|e| e.file_name().into_string().ok())
-            .filter(|n| n.starts_with("iter-"))
-            .collect();
-        names.sort();
-        let n = names.len();
-        for old in names.into_iter().take(n.saturating_sub(keep)) {
-            let _ = std::fs::remove_dir_all(self.dir.join(old));
+        for (_, old) in self.list().into_iter().skip(keep) {
+            let _ = std::fs::remove_dir_all(old);
         }
     }
 
-    /// The newest complete checkpoint: its state and its directory.
-    pub fn latest(&self) -> Result<(RunState, PathBuf), CheckpointError> {
-        let latest = self.dir.join("LATEST");
-        if !latest.exists() {
-            return Err(CheckpointError::None(self.dir.clone()));
-        }
-        let name = std::fs::read_to_string(&latest).map_err(io(&latest))?;
-        let dir = self.dir.join(name.trim());
+    fn read_state(dir: &Path) -> Result<RunState, CheckpointError> {
         let state_path = dir.join("state.json");
         let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
-        let state = serde_json::from_slice(&bytes).map_err(|e| CheckpointError::Corrupt {
+        serde_json::from_slice(&bytes).map_err(|e| CheckpointError::Corrupt {
             path: state_path,
             message: e.to_string(),
-        })?;
-        Ok((state, dir))
+        })
+    }
+
+    /// The newest checkpoint whose state reads: its state and its directory.
+    pub fn latest(&self) -> Result<(RunState, PathBuf), CheckpointError> {
+        self.newest_usable(None, |_, _| Ok::<_, CheckpointError>(()))?
+            .map(|(s, d, ())| (s, d))
+            .ok_or_else(|| CheckpointError::None(self.dir.clone()))
+    }
+
+    /// The newest checkpoint that `load` accepts, with what it loaded; `None` if the
+    /// directory holds no checkpoint. Each one that fails (its state, or `load`) is skipped
+    /// with a warning naming its files, so a corrupt newest checkpoint falls back to the one
+    /// before; if all fail, the error names each. `expect` = (env, algo) refuses, without
+    /// falling back, a checkpoint of another run.
+    pub fn newest_usable<T, E: std::fmt::Display>(
+        &self,
+        expect: Option<(&str, &str)>,
+        mut load: impl FnMut(&RunState, &Path) -> Result<T, E>,
+    ) -> Result<Option<(RunState, PathBuf, T)>, CheckpointError> {
+        let hint = std::fs::read_to_string(self.dir.join("LATEST"))
+            .ok()
+            .map(|s| s.trim().to_string());
+        let candidates = self.list();
+        let mut tried = Vec::new();
+        for (it, dir) in &candidates {
+            let attempt = Self::read_state(dir).and_then(|state| {
+                if state.iteration != *it {
+                    return Err(CheckpointError::Corrupt {
+                        path: dir.join("state.json"),
+                        message: format!(
+                            "iteration {} in a directory named for {it}",
+                            state.iteration
+                        ),
+                    });
+                }
+                if let Some((env, algo)) = expect
+                    && (state.env != env || state.algo != algo)
+                {
+                    return Err(CheckpointError::Mismatch {
+                        dir: dir.clone(),
+                        saved: format!("{} {}", state.env, state.algo),
+                        wanted: format!("{env} {algo}"),
+                    });
+                }
+                Ok(state)
+            });
+            let state = match attempt {
+                Ok(s) => s,
+                Err(e @ CheckpointError::Mismatch { .. }) => return Err(e),
+                Err(e) => {
+                    tracing::warn!(checkpoint = %dir.display(), files = %listing(dir), error = %e, "skipping a broken checkpoint");
+                    tried.push(format!("{}: {e}", dir.display()));
+                    continue;
+                }
+            };
+            match load(&state, dir) {
+                Ok(t) => {
+                    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned());
+                    if hint.is_some() && hint != name {
+                        tracing::warn!(latest = ?hint, using = ?name, "LATEST does not name the newest usable checkpoint");
+                    }
+                    return Ok(Some((state, dir.clone(), t)));
+                }
+                Err(e) => {
+                    tracing::warn!(checkpoint = %dir.display(), files = %listing(dir), error = %e, "skipping a checkpoint that does not load");
+                    tried.push(format!("{}: {e}", dir.display()));
+                }
+            }
+        }
+        if candidates.is_empty() {
+            Ok(None)
+        } else {
+            Err(CheckpointError::NoneUsable {
+                dir: self.dir.clone(),
+                tried: tried.join("; "),
+            })
+        }
     }
 
     /// Reads one file of a checkpoint directory.

@@ -44,7 +44,7 @@ use tonic::transport::Channel;
 use tonic::{Code, Request};
 use tracing::{debug, error, info, warn};
 
-use crate::checkpoint::{CheckpointError, Checkpoints, RunState};
+use crate::checkpoint::{Checkpoints, RunDirMode, RunState, prepare_run_dir};
 use crate::config::TrainConfig;
 use crate::error::Error;
 use crate::eval::evaluate;
@@ -60,8 +60,9 @@ const BACKOFF_MAX: Duration = Duration::from_secs(2);
 /// How a run starts.
 #[derive(Debug, Default)]
 pub struct Launch {
-    /// Continue from the run directory's latest checkpoint (a fresh start when there is none).
-    pub resume: bool,
+    /// Fresh, resume from the newest usable checkpoint (a fresh start when there is none), or
+    /// restart with the previous run moved aside.
+    pub mode: RunDirMode,
     /// Show a progress bar (else a log line per iteration).
     pub progress: bool,
     /// The supervisor's view of its children, for the progress bar.
@@ -229,6 +230,8 @@ fn decode_model(m: &v1::ModelSnapshot, n: usize, k: usize) -> Result<ModelInputs
     if value.net.input_dim() != n {
         return Err(unusable("value network does not fit the task".into()));
     }
+    model.validate().map_err(&unusable)?;
+    value.validate().map_err(&unusable)?;
     Ok(ModelInputs {
         model: DynamicsModel::from_snapshot(&model, DType::F32)?,
         value: ValueFunction::from_snapshot(&value, DType::F32)?,
@@ -236,7 +239,7 @@ fn decode_model(m: &v1::ModelSnapshot, n: usize, k: usize) -> Result<ModelInputs
 }
 
 impl Core {
-    fn open(cfg: TrainConfig, resume: bool) -> Result<Core, Error> {
+    fn open(cfg: TrainConfig, mode: RunDirMode) -> Result<Core, Error> {
         cfg.validate()?;
         let env: EnvId = cfg.env.parse()?;
         let builder = EnvBuilder::new(env);
@@ -244,7 +247,7 @@ impl Core {
         let algo: Algo = cfg.algo.into();
         let a = &cfg.algorithm;
         let run_dir = cfg.run_dir();
-        std::fs::create_dir_all(&run_dir).map_err(Error::io(&run_dir))?;
+        prepare_run_dir(&run_dir, mode)?;
         let config_toml =
             toml::to_string_pretty(&cfg).map_err(|e| Error::Internal(e.to_string()))?;
         let config_path = run_dir.join("config.toml");
@@ -266,27 +269,28 @@ impl Core {
             rngs: vec![],
             config_toml,
         };
-        if resume {
-            match checkpoints.latest() {
-                Ok((saved, dir)) => {
-                    if saved.env != cfg.env || saved.algo != algo.name() {
-                        return Err(Error::ResumeMismatch {
-                            dir,
-                            saved: format!("{} {}", saved.env, saved.algo),
-                            wanted: format!("{} {}", cfg.env, algo.name()),
-                        });
-                    }
-                    learner = Learner::from_checkpoint(
-                        a.clone(),
-                        &Checkpoints::read(&dir, "learner.safetensors")?,
+        if mode == RunDirMode::Resume {
+            let loaded = checkpoints.newest_usable(Some((&cfg.env, algo.name())), |_, dir| {
+                let learner = Learner::from_checkpoint(
+                    a.clone(),
+                    &Checkpoints::read(dir, "learner.safetensors")?,
+                    DType::F32,
+                )?;
+                let value = match onpolicy_value {
+                    Some(_) => Some(ValueTrainer::from_checkpoint(
+                        a,
+                        &Checkpoints::read(dir, "value.safetensors")?,
                         DType::F32,
-                    )?;
-                    if onpolicy_value.is_some() {
-                        onpolicy_value = Some(ValueTrainer::from_checkpoint(
-                            a,
-                            &Checkpoints::read(&dir, "value.safetensors")?,
-                            DType::F32,
-                        )?);
+                    )?),
+                    None => None,
+                };
+                Ok::<_, Error>((learner, value))
+            })?;
+            match loaded {
+                Some((saved, dir, (l, v))) => {
+                    learner = l;
+                    if v.is_some() {
+                        onpolicy_value = v;
                     }
                     info!(
                         iteration = saved.iteration,
@@ -294,18 +298,17 @@ impl Core {
                         dir = %dir.display(),
                         "resumed from checkpoint"
                     );
+                    checkpoints.set_aside_newer(saved.iteration);
                     state = RunState {
                         config_toml: state.config_toml,
                         ..saved
                     };
                 }
-                Err(CheckpointError::None(_)) => {
-                    info!("no checkpoint to resume from; starting fresh")
-                }
-                Err(e) => return Err(e.into()),
+                None => info!("no checkpoint to resume from; starting fresh"),
             }
         }
-        let metrics = if resume && state.iteration > 0 {
+        // a resume, from a checkpoint or from zero, keeps each logged step once
+        let metrics = if mode == RunDirMode::Resume {
             MetricsLog::resume(&run_dir, state.iteration)?
         } else {
             MetricsLog::create(&run_dir, false)?
@@ -609,7 +612,14 @@ type NewestModel = watch::Receiver<Option<Arc<v1::ModelSnapshot>>>;
 
 /// Follows the model trainer's `WatchModel` stream into `tx`, reconnecting for as long as the
 /// run lasts (the model trainer may start later, or restart).
-async fn watch_models(mut client: ModelClient, tx: watch::Sender<Option<Arc<v1::ModelSnapshot>>>) {
+///
+/// A snapshot that does not decode or fails validation by effect is skipped with a warning:
+/// the previous one stays current, so a bad publication never reaches an update.
+async fn watch_models(
+    mut client: ModelClient,
+    dims: (usize, usize),
+    tx: watch::Sender<Option<Arc<v1::ModelSnapshot>>>,
+) {
     let mut have: Option<u64> = None;
     let mut backoff = BACKOFF_MIN;
     let mut logged: Option<Instant> = None;
@@ -634,7 +644,25 @@ async fn watch_models(mut client: ModelClient, tx: watch::Sender<Option<Arc<v1::
                                 "model snapshot"
                             );
                             have = Some(m.version);
-                            tx.send_replace(Some(Arc::new(m)));
+                            let m = Arc::new(m);
+                            let check = m.clone();
+                            let checked = tokio::task::spawn_blocking(move || {
+                                decode_model(&check, dims.0, dims.1).map(|_| ())
+                            })
+                            .await;
+                            match checked {
+                                Ok(Ok(())) => {
+                                    tx.send_replace(Some(m));
+                                }
+                                Ok(Err(e)) => warn!(
+                                    version = m.version,
+                                    error = %e,
+                                    "unusable model snapshot skipped; the previous one stays"
+                                ),
+                                Err(e) => {
+                                    warn!(version = m.version, error = %e, "model check failed")
+                                }
+                            }
                         }
                         Ok(None) => break "stream ended".to_string(),
                         Err(status) => break status.message().to_string(),
@@ -722,7 +750,7 @@ pub async fn run(
 ) -> Result<RunReport, Error> {
     let core = {
         let cfg = cfg.clone();
-        blocking("opening the run", move || Core::open(cfg, launch.resume)).await??
+        blocking("opening the run", move || Core::open(cfg, launch.mode)).await??
     };
     let token = BearerToken::new(cfg.cluster.token.as_deref())?;
     let auth = mscv_proto::Auth::new(cfg.cluster.token.clone())?;
@@ -766,7 +794,10 @@ pub async fn run(
     let (models_tx, mut models) = watch::channel(None);
     let _watcher = if core.algo == Algo::Mscv {
         let model = client::model_client(lazy_channel(&cfg.cluster.model_addr())?, token);
-        Some(AbortOnDrop(tokio::spawn(watch_models(model, models_tx))))
+        let dims = (core.env.obs_dim(), core.env.act_dim());
+        Some(AbortOnDrop(tokio::spawn(watch_models(
+            model, dims, models_tx,
+        ))))
     } else {
         None
     };
@@ -784,6 +815,7 @@ pub async fn run(
     let algo = core.algo;
     let mut env_steps = core.state.env_steps;
     let mut slot = Some(core);
+    state.set_training(true);
     let outcome: Result<(), Error> = async {
         loop {
             let (done, v) = match &slot {
@@ -864,6 +896,8 @@ pub async fn run(
         Ok(())
     }
     .await;
+    // from here on this learner only serves: external publishers may take over
+    state.set_training(false);
     if let Err(e) = &outcome {
         error!(error = %e, "training stopped");
     }

@@ -17,7 +17,7 @@ use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use anyhow::{Context, Result, anyhow, bail};
+use anyhow::{Result, anyhow, bail};
 use candle_core::DType;
 use mscv_actor::{ActingPolicy, RolloutWorker};
 use mscv_algo::policy::PolicyDensity;
@@ -33,7 +33,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tracing::info;
 
-use crate::checkpoint::{Checkpoints, RunState, restore_rng, rng_state};
+use crate::checkpoint::{
+    Checkpoints, RunDirMode, RunState, prepare_run_dir, restore_rng, rng_state,
+};
 use crate::config::TrainConfig;
 use crate::eval::evaluate;
 use crate::report::{IterationRow, RunReport};
@@ -239,7 +241,7 @@ fn spawn_model_trainer(
 /// Runs a training job in process until `cfg.iterations`, the target return, or `stop`.
 pub fn run(
     cfg: &TrainConfig,
-    resume: bool,
+    mode: RunDirMode,
     stop: &AtomicBool,
     progress: bool,
 ) -> Result<RunReport> {
@@ -251,7 +253,7 @@ pub fn run(
     let algo: Algo = cfg.algo.into();
     let a = &cfg.algorithm;
     let run_dir = cfg.run_dir();
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    prepare_run_dir(&run_dir, mode)?;
     let config_toml = toml::to_string_pretty(cfg)?;
     std::fs::write(run_dir.join("config.toml"), &config_toml)?;
     let checkpoints = Checkpoints::new(&run_dir);
@@ -272,44 +274,44 @@ pub fn run(
     };
     let mut pretrained = false;
     let mut trainer_rng = None;
-    if resume {
-        match checkpoints.latest() {
-            Ok((saved, dir)) => {
-                if saved.env != cfg.env || saved.algo != algo.name() {
-                    bail!(
-                        "checkpoint in {} is for {} {}, not {} {}",
-                        dir.display(),
-                        saved.env,
-                        saved.algo,
-                        cfg.env,
-                        algo.name()
-                    );
-                }
-                learner = Learner::from_checkpoint(
-                    a.clone(),
-                    &Checkpoints::read(&dir, "learner.safetensors")?,
-                    DType::F32,
-                )?;
-                value_trainer = ValueTrainer::from_checkpoint(
-                    a,
-                    &Checkpoints::read(&dir, "value.safetensors")?,
-                    DType::F32,
-                )?;
-                if let Ok(bytes) = Checkpoints::read(&dir, "model.safetensors") {
-                    model_trainer = ModelTrainer::from_checkpoint(a, &bytes, DType::F32)?;
+    if mode == RunDirMode::Resume {
+        let loaded = checkpoints.newest_usable(Some((&cfg.env, algo.name())), |_, dir| {
+            let learner = Learner::from_checkpoint(
+                a.clone(),
+                &Checkpoints::read(dir, "learner.safetensors")?,
+                DType::F32,
+            )?;
+            let value = ValueTrainer::from_checkpoint(
+                a,
+                &Checkpoints::read(dir, "value.safetensors")?,
+                DType::F32,
+            )?;
+            // TRPO checkpoints have no model; an MSCV one without its model is broken
+            let model = match Checkpoints::read(dir, "model.safetensors") {
+                Ok(bytes) => Some(ModelTrainer::from_checkpoint(a, &bytes, DType::F32)?),
+                Err(_) if algo == Algo::Trpo => None,
+                Err(e) => return Err(anyhow::Error::from(e)),
+            };
+            anyhow::Ok((learner, value, model))
+        })?;
+        match loaded {
+            Some((saved, dir, (l, v, m))) => {
+                learner = l;
+                value_trainer = v;
+                if let Some(m) = m {
+                    model_trainer = m;
                     pretrained = true;
                 }
                 trainer_rng = restore_rng(&saved, "trainer");
                 info!(iteration = saved.iteration, dir = %dir.display(), "resumed from checkpoint");
+                checkpoints.set_aside_newer(saved.iteration);
                 state = saved;
             }
-            Err(crate::checkpoint::CheckpointError::None(_)) => {
-                info!("no checkpoint to resume from; starting fresh");
-            }
-            Err(e) => return Err(e.into()),
+            None => info!("no checkpoint to resume from; starting fresh"),
         }
     }
-    let mut metrics = if resume && state.iteration > 0 {
+    // a resume, from a checkpoint or from zero, keeps each logged step once
+    let mut metrics = if mode == RunDirMode::Resume {
         mscv_metrics::MetricsLog::resume(&run_dir, state.iteration)?
     } else {
         mscv_metrics::MetricsLog::create(&run_dir, false)?

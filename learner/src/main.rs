@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::distributed::{self, Launch};
 use mscv_learner::{AlgoKind, TrainConfig, local, supervisor};
 use tracing_subscriber::EnvFilter;
@@ -87,9 +88,15 @@ struct Cli {
     /// Evaluate the deterministic policy every N iterations (0: never).
     #[arg(long)]
     eval_every: Option<usize>,
-    /// Continue from the run directory's latest checkpoint.
-    #[arg(long)]
+    /// Continue from the run directory's newest usable checkpoint (LATEST is a hint: broken
+    /// checkpoints are skipped with a warning). Without it, a run directory that already holds
+    /// a run is refused.
+    #[arg(long, conflicts_with = "restart")]
     resume: bool,
+    /// Start over in a run directory that holds a run: the old one is moved aside to
+    /// `<run_dir>.replaced-<unix time>` (nothing is deleted).
+    #[arg(long)]
+    restart: bool,
     /// No progress bar (log a line per iteration instead).
     #[arg(long)]
     no_progress: bool,
@@ -109,6 +116,16 @@ fn init_tracing(format: &str) {
         builder.json().init();
     } else {
         builder.init();
+    }
+}
+
+impl Cli {
+    fn mode(&self) -> RunDirMode {
+        match (self.resume, self.restart) {
+            (true, _) => RunDirMode::Resume,
+            (_, true) => RunDirMode::Restart,
+            _ => RunDirMode::Fresh,
+        }
     }
 }
 
@@ -193,10 +210,10 @@ fn main() -> Result<()> {
             let stop = stop.clone();
             ctrlc_handler(move || stop.store(true, Ordering::SeqCst))?;
         }
-        local::run(&cfg, cli.resume, &stop, !cli.no_progress).context(what)?
+        local::run(&cfg, cli.mode(), &stop, !cli.no_progress).context(what)?
     } else {
         let launch = Launch {
-            resume: cli.resume,
+            mode: cli.mode(),
             progress: !cli.no_progress,
             cluster: None,
             linger: None,

@@ -87,6 +87,9 @@ pub struct PolicyState {
     retain: usize,
     progress: Mutex<Progress>,
     closing: watch::Sender<bool>,
+    /// While a learner trains, it alone publishes: an external PublishPolicy would take the
+    /// version its next update needs. Cleared when training ends (the learner then serves).
+    training: std::sync::atomic::AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -109,13 +112,9 @@ fn invalid(field: &'static str, reason: impl Into<String>) -> mscv_proto::Error 
 
 /// Decodes and checks a snapshot: it must fit the task and act with finite numbers.
 fn decode(snapshot: &PolicySnapshot, message: v1::PolicySnapshot) -> Result<Published, Error> {
+    // by effect: finite numbers, log_std in bounds, finite actions across the normalizer's range
+    snapshot.validate().map_err(|why| invalid("weights", why))?;
     let inference = PolicyInference::new(snapshot)?;
-    let mut probe = inference.clone();
-    let mut mean = vec![0.0; probe.act_dim()];
-    probe.mean(&vec![0.0; probe.obs_dim()], &mut mean);
-    if !mean.iter().chain(probe.log_std()).all(|x| x.is_finite()) {
-        return Err(invalid("weights", "non-finite weights").into());
-    }
     let params = snapshot
         .mu
         .sizes
@@ -153,6 +152,7 @@ impl PolicyState {
             retain: retain.max(1),
             progress: Mutex::new(Progress::default()),
             closing,
+            training: std::sync::atomic::AtomicBool::new(false),
         }))
     }
 
@@ -200,8 +200,22 @@ impl PolicyState {
         self.install(published)
     }
 
+    /// Marks whether this learner is training (and so refuses external publications).
+    pub fn set_training(&self, training: bool) {
+        self.training
+            .store(training, std::sync::atomic::Ordering::SeqCst);
+    }
+
     /// Publishes a snapshot that arrived over `PublishPolicy`, after checking it fits.
     fn publish_message(&self, m: v1::PolicySnapshot) -> Result<u64, Error> {
+        if self.training.load(std::sync::atomic::Ordering::SeqCst) {
+            return Err(mscv_proto::Error::Precondition(
+                "this learner is training and publishes its own policies; PublishPolicy from \
+                 elsewhere is accepted once training has ended and the learner only serves"
+                    .into(),
+            )
+            .into());
+        }
         if m.env_id != self.env_id {
             return Err(invalid(
                 "env_id",

@@ -505,7 +505,10 @@ pub async fn run(
     if cfg.cluster.run_name.is_none() {
         cfg.cluster.run_name = Some(derive_run_name(&run_dir));
     }
-    let iteration = if launch.resume {
+    // before anything of a previous run is touched: a fresh start over one is refused here
+    crate::checkpoint::prepare_run_dir(&run_dir, launch.mode)?;
+    let resume = launch.mode == crate::checkpoint::RunDirMode::Resume;
+    let iteration = if resume {
         crate::checkpoint::Checkpoints::new(&run_dir)
             .latest()
             .map_or(0, |(s, _)| s.iteration)
@@ -514,7 +517,6 @@ pub async fn run(
     };
     let plan = {
         let cfg = cfg.clone();
-        let resume = launch.resume;
         tokio::task::spawn_blocking(move || plan(&cfg, learner_port, resume, iteration))
             .await
             .map_err(|e| Error::Internal(e.to_string()))??

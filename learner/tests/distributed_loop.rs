@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use candle_core::DType;
 use mscv_algo::{AlgoConfig, GaussianPolicy, ModelTrainer, PolicySnapshot, ValueTrainer};
+use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::distributed::{self, Launch};
 use mscv_learner::{AlgoKind, TrainConfig};
 use mscv_proto::client::{self, BearerToken};
@@ -373,7 +374,7 @@ async fn trpo_needs_no_model_trainer_and_resume_continues_from_the_checkpoint() 
         },
     ));
     let launch = Launch {
-        resume: true,
+        mode: RunDirMode::Resume,
         ..Launch::default()
     };
     let report = tokio::time::timeout(

@@ -3,6 +3,7 @@
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
+use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::{AlgoKind, TrainConfig, local};
 
 fn tiny(algo: AlgoKind, dir: &Path) -> TrainConfig {
@@ -57,8 +58,8 @@ fn curve(dir: &Path) -> Vec<Vec<String>> {
 fn the_same_seed_gives_the_same_learning_curve() {
     let stop = AtomicBool::new(false);
     let (a, b) = (tempdir("det-a"), tempdir("det-b"));
-    local::run(&tiny(AlgoKind::Mscv, &a), false, &stop, false).unwrap();
-    local::run(&tiny(AlgoKind::Mscv, &b), false, &stop, false).unwrap();
+    local::run(&tiny(AlgoKind::Mscv, &a), RunDirMode::Fresh, &stop, false).unwrap();
+    local::run(&tiny(AlgoKind::Mscv, &b), RunDirMode::Fresh, &stop, false).unwrap();
     let (ca, cb) = (curve(&a), curve(&b));
     assert_eq!(ca.len(), 3);
     assert_eq!(ca, cb);
@@ -72,7 +73,7 @@ fn the_same_seed_gives_the_same_learning_curve() {
     }
     let mut other = tiny(AlgoKind::Mscv, &tempdir("det-c"));
     other.seed = 12;
-    local::run(&other, false, &stop, false).unwrap();
+    local::run(&other, RunDirMode::Fresh, &stop, false).unwrap();
     assert_ne!(
         curve(other.run_dir.as_ref().unwrap()),
         ca,
@@ -89,9 +90,9 @@ fn a_resumed_run_continues_from_the_checkpoints_iteration() {
     let d = tempdir("resume");
     let mut c = tiny(AlgoKind::Trpo, &d);
     c.iterations = 2;
-    local::run(&c, false, &stop, false).unwrap();
+    local::run(&c, RunDirMode::Fresh, &stop, false).unwrap();
     c.iterations = 3;
-    let report = local::run(&c, true, &stop, false).unwrap();
+    let report = local::run(&c, RunDirMode::Resume, &stop, false).unwrap();
     assert_eq!(report.iterations, 3);
     let steps: Vec<String> = curve(&d).iter().map(|r| r[0].clone()).collect();
     assert_eq!(
@@ -107,7 +108,7 @@ fn a_resumed_run_continues_from_the_checkpoints_iteration() {
     let orphan = last.replacen("3,", "4,", 1);
     std::fs::write(&csv, format!("{text}{orphan}\n")).unwrap();
     c.iterations = 4;
-    local::run(&c, true, &stop, false).unwrap();
+    local::run(&c, RunDirMode::Resume, &stop, false).unwrap();
     let steps: Vec<String> = curve(&d).iter().map(|r| r[0].clone()).collect();
     assert_eq!(steps, vec!["1", "2", "3", "4"], "each iteration once");
     std::fs::remove_dir_all(&d).unwrap();
@@ -118,6 +119,118 @@ fn a_bad_config_is_refused_with_the_field_named() {
     let stop = AtomicBool::new(false);
     let mut c = tiny(AlgoKind::Mscv, &tempdir("bad"));
     c.batch_steps = 0;
-    let e = local::run(&c, false, &stop, false).unwrap_err().to_string();
+    let e = local::run(&c, RunDirMode::Fresh, &stop, false)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("batch_steps"), "{e}");
+}
+
+fn steps(d: &Path) -> Vec<String> {
+    curve(d).iter().map(|r| r[0].clone()).collect()
+}
+
+/// Every scalar step of the run directory's TensorBoard files, sorted.
+fn event_steps(d: &Path) -> Vec<i64> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(d).unwrap() {
+        let p = e.unwrap().path();
+        if p.to_string_lossy().contains("tfevents") {
+            out.extend(
+                mscv_metrics::tfevents::read_events(&p)
+                    .unwrap()
+                    .into_iter()
+                    .filter(|e| e.summary.is_some())
+                    .map(|e| e.step),
+            );
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn checkpoints_never_lose_history() {
+    let stop = AtomicBool::new(false);
+    let d = tempdir("history");
+    let mut c = tiny(AlgoKind::Trpo, &d);
+    c.eval_every = 0;
+    local::run(&c, RunDirMode::Fresh, &stop, false).unwrap();
+    let ckpt = d.join("checkpoints");
+
+    // a fresh start over a run is refused, naming the way out, and touches nothing
+    let before = std::fs::read(d.join("metrics.csv")).unwrap();
+    let e = local::run(&c, RunDirMode::Fresh, &stop, false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("--resume") && e.contains("--restart"),
+        "the refusal names both ways on: {e}"
+    );
+    assert_eq!(std::fs::read(d.join("metrics.csv")).unwrap(), before);
+    assert!(ckpt.join("iter-000003").is_dir());
+
+    // LATEST lost, the newest checkpoint torn, a dead writer's temp left behind: the resume
+    // takes iteration 2, says so, sets 3 aside and logs 3 and 4 again, each once
+    std::fs::remove_file(ckpt.join("LATEST")).unwrap();
+    std::fs::write(ckpt.join("iter-000003/learner.safetensors"), b"torn").unwrap();
+    let dead = ckpt.join(".iter-000009.tmp4194000");
+    std::fs::create_dir_all(&dead).unwrap();
+    c.iterations = 4;
+    let report = local::run(&c, RunDirMode::Resume, &stop, false).unwrap();
+    assert_eq!(report.iterations, 4);
+    assert_eq!(steps(&d), ["1", "2", "3", "4"], "each iteration once");
+    assert_eq!(
+        event_steps(&d),
+        [1, 2, 3, 4],
+        "each step once in TensorBoard"
+    );
+    assert!(!dead.exists(), "a dead writer's temp directory is removed");
+    assert!(
+        ckpt.join("broken-iter-000003").is_dir(),
+        "kept for inspection"
+    );
+    assert_eq!(
+        std::fs::read_to_string(ckpt.join("LATEST")).unwrap(),
+        "iter-000004"
+    );
+
+    // every checkpoint broken: an error naming each, not a silent fresh start
+    for it in ["iter-000002", "iter-000003", "iter-000004"] {
+        if ckpt.join(it).exists() {
+            std::fs::write(ckpt.join(it).join("state.json"), b"{").unwrap();
+        }
+    }
+    let e = local::run(&c, RunDirMode::Resume, &stop, false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("no usable checkpoint") && e.contains("iter-000004"),
+        "{e}"
+    );
+    assert_eq!(steps(&d), ["1", "2", "3", "4"], "the refusal keeps the csv");
+
+    // --restart moves the old run aside and starts at 1
+    c.iterations = 1;
+    local::run(&c, RunDirMode::Restart, &stop, false).unwrap();
+    assert_eq!(steps(&d), ["1"]);
+    let parent = d.parent().unwrap();
+    let name = d.file_name().unwrap().to_string_lossy().into_owned();
+    let aside: Vec<_> = std::fs::read_dir(parent)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with(&format!("{name}.replaced-"))
+        })
+        .collect();
+    assert_eq!(aside.len(), 1, "{aside:?}");
+    assert_eq!(
+        steps(&aside[0]),
+        ["1", "2", "3", "4"],
+        "the old run is intact"
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+    std::fs::remove_dir_all(&aside[0]).unwrap();
 }

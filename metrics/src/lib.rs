@@ -1,5 +1,5 @@
 //! Per-iteration training metrics, written three ways: a CSV file (one row per iteration, the
-//! columns fixed by the first row), TensorBoard event files (scalars under namespaced tags such as
+//! columns set by the first row, widened when a later row brings a new metric), TensorBoard event files (scalars under namespaced tags such as
 //! `charts/episode_return`), and a PNG learning curve.
 //!
 //! # Layout
@@ -23,8 +23,6 @@ pub enum MetricsError {
     },
     #[error("csv error: {0}")]
     Csv(#[from] csv::Error),
-    #[error("metric '{0}' was not in the first row; the csv columns are fixed by the first row")]
-    NewColumn(String),
     #[error("plot error: {0}")]
     Plot(String),
 }
@@ -79,6 +77,7 @@ impl MetricsLog {
     /// again) are dropped first, so that every step appears once.
     pub fn resume(dir: &Path, iteration: u64) -> Result<Self, MetricsError> {
         drop_rows_after(&dir.join("metrics.csv"), iteration)?;
+        tfevents::drop_events_after(dir, iteration)?;
         Self::create(dir, true)
     }
 
@@ -98,8 +97,15 @@ impl MetricsLog {
                 self.columns = Some(header);
             }
             Some(cols) => {
-                if let Some((k, _)) = metrics.iter().find(|(k, _)| !cols.iter().any(|c| c == k)) {
-                    return Err(MetricsError::NewColumn(k.to_string()));
+                let new: Vec<String> = metrics
+                    .iter()
+                    .filter(|(k, _)| !cols.iter().any(|c| c == k))
+                    .map(|(k, _)| k.to_string())
+                    .collect();
+                if !new.is_empty() {
+                    // a metric that first shows up later (a resumed run of a newer build, an
+                    // iteration that logs more): widen the file rather than lose the run
+                    self.widen(new)?;
                 }
             }
         }
@@ -116,6 +122,43 @@ impl MetricsLog {
         self.csv.write_record(&row)?;
         self.csv.flush().map_err(io_err(&self.dir))?;
         self.events.scalars(step as i64, metrics)?;
+        Ok(())
+    }
+}
+
+impl MetricsLog {
+    /// Rewrites `metrics.csv` with `new` columns appended (empty in the earlier rows) and
+    /// continues appending to it.
+    fn widen(&mut self, new: Vec<String>) -> Result<(), MetricsError> {
+        let path = self.dir.join("metrics.csv");
+        self.csv.flush().map_err(io_err(&path))?;
+        let mut cols = self.columns.take().unwrap_or_default();
+        let mut out = csv::WriterBuilder::new().from_writer(Vec::new());
+        let mut header = cols.clone();
+        header.extend(new.iter().cloned());
+        out.write_record(&header)?;
+        let mut r = csv::ReaderBuilder::new().flexible(true).from_path(&path)?;
+        for rec in r.records() {
+            let rec = rec?;
+            let mut row: Vec<&str> = rec.iter().collect();
+            row.resize(header.len(), "");
+            out.write_record(&row)?;
+        }
+        let bytes = out.into_inner().map_err(|e| MetricsError::Io {
+            path: path.clone(),
+            source: e.into_error(),
+        })?;
+        write_atomic(&path, &bytes)?;
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        self.csv = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(file);
+        tracing::info!(columns = ?new, "metrics.csv widened with columns this build logs");
+        cols.extend(new);
+        self.columns = Some(cols);
         Ok(())
     }
 }
@@ -246,10 +289,6 @@ mod tests {
         let mut log = MetricsLog::create(&d, false).unwrap();
         log.log(0, &[("a", 1.0), ("b", 2.0)]).unwrap();
         log.log(1, &[("b", 3.0), ("a", f64::NAN)]).unwrap();
-        assert!(matches!(
-            log.log(2, &[("c", 1.0)]),
-            Err(MetricsError::NewColumn(_))
-        ));
         drop(log);
         let (h, rows) = read_csv(&d.join("metrics.csv")).unwrap();
         assert_eq!(h, vec!["step", "a", "b"]);
@@ -271,6 +310,66 @@ mod tests {
         let steps: Vec<f64> = rows.iter().map(|r| r[0]).collect();
         assert_eq!(steps, [0.0, 1.0, 2.0, 3.0]);
         assert_eq!(rows[2][1], 7.0);
+        // a newer build resuming logs a metric the file lacks: the file widens, nothing lost
+        let mut log = MetricsLog::resume(&d, 3).unwrap();
+        log.log(4, &[("a", 1.0), ("b", 2.0), ("c", 3.0)]).unwrap();
+        log.log(5, &[("a", 1.5), ("b", 2.5), ("c", 3.5)]).unwrap();
+        drop(log);
+        let (h, rows) = read_csv(&d.join("metrics.csv")).unwrap();
+        assert_eq!(h, vec!["step", "a", "b", "c"]);
+        let steps: Vec<f64> = rows.iter().map(|r| r[0]).collect();
+        assert_eq!(steps, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert!(rows[3][3].is_nan());
+        assert_eq!(rows[5][3], 3.5);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    /// Every scalar step across the directory's event files, sorted.
+    fn event_steps(d: &Path) -> Vec<i64> {
+        let mut steps = Vec::new();
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("events.out")
+            {
+                steps.extend(
+                    tfevents::read_events(&p)
+                        .unwrap()
+                        .into_iter()
+                        .filter(|e| e.summary.is_some())
+                        .map(|e| e.step),
+                );
+            }
+        }
+        steps.sort();
+        steps
+    }
+
+    #[test]
+    fn a_resume_leaves_each_step_once_in_the_event_files() {
+        let d = tempdir("events");
+        let mut log = MetricsLog::create(&d, false).unwrap();
+        for s in 1..=5 {
+            log.log(s, &[("a", s as f64)]).unwrap();
+        }
+        drop(log);
+        // a writer killed mid-record leaves a torn tail
+        let file = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.to_string_lossy().contains("events.out"))
+            .unwrap();
+        let mut bytes = std::fs::read(&file).unwrap();
+        bytes.extend_from_slice(&[7, 0, 0, 0, 0, 0, 0, 0, 1, 2]);
+        std::fs::write(&file, &bytes).unwrap();
+        let mut log = MetricsLog::resume(&d, 3).unwrap();
+        for s in 4..=6 {
+            log.log(s, &[("a", s as f64)]).unwrap();
+        }
+        drop(log);
+        assert_eq!(event_steps(&d), vec![1, 2, 3, 4, 5, 6]);
         std::fs::remove_dir_all(&d).unwrap();
     }
 

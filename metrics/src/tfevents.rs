@@ -62,12 +62,30 @@ impl EventWriter {
         let host = std::fs::read_to_string("/etc/hostname")
             .map(|h| h.trim().to_string())
             .unwrap_or_else(|_| "localhost".into());
-        let path = dir.join(format!(
+        let base = format!(
             "events.out.tfevents.{}.{host}.{}",
             now() as u64,
             std::process::id()
-        ));
-        let file = File::create(&path).map_err(io_err(&path))?;
+        );
+        // a run resumed within the same second by the same process must not truncate the
+        // file it wrote before: never open an existing one
+        let mut n = 0u32;
+        let (path, file) = loop {
+            let path = dir.join(if n == 0 {
+                base.clone()
+            } else {
+                format!("{base}.{n}")
+            });
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(f) => break (path, f),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 1000 => n += 1,
+                Err(e) => return Err(io_err(&path)(e)),
+            }
+        };
         let mut w = EventWriter {
             out: BufWriter::new(file),
             path,
@@ -82,13 +100,7 @@ impl EventWriter {
     }
 
     fn write_event(&mut self, e: &Event) -> Result<(), MetricsError> {
-        let data = prost::Message::encode_to_vec(e);
-        let len = (data.len() as u64).to_le_bytes();
-        let mut rec = Vec::with_capacity(data.len() + 16);
-        rec.extend_from_slice(&len);
-        rec.extend_from_slice(&masked_crc(&len).to_le_bytes());
-        rec.extend_from_slice(&data);
-        rec.extend_from_slice(&masked_crc(&data).to_le_bytes());
+        let rec = encode_record(e);
         self.out.write_all(&rec).map_err(io_err(&self.path))?;
         self.out.flush().map_err(io_err(&self.path))
     }
@@ -115,34 +127,91 @@ impl EventWriter {
 /// Reads every event of a file back, checking both CRCs of each record.
 pub fn read_events(path: &Path) -> Result<Vec<Event>, String> {
     let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
-    let mut out = Vec::new();
-    let mut i = 0;
-    while i < bytes.len() {
-        let need = |i: usize, n: usize| {
-            if i + n > bytes.len() {
-                Err("truncated record".to_string())
-            } else {
-                Ok(())
-            }
-        };
-        need(i, 12)?;
-        let len_bytes = &bytes[i..i + 8];
-        let len = u64::from_le_bytes(len_bytes.try_into().expect("8 bytes")) as usize;
-        let crc = u32::from_le_bytes(bytes[i + 8..i + 12].try_into().expect("4 bytes"));
-        if crc != masked_crc(len_bytes) {
-            return Err(format!("bad length crc at byte {i}"));
-        }
-        i += 12;
-        need(i, len + 4)?;
-        let data = &bytes[i..i + len];
-        let crc = u32::from_le_bytes(bytes[i + len..i + len + 4].try_into().expect("4 bytes"));
-        if crc != masked_crc(data) {
-            return Err(format!("bad data crc at byte {i}"));
-        }
-        out.push(prost::Message::decode(data).map_err(|e| e.to_string())?);
-        i += len + 4;
+    let (events, bad) = decode_records(&bytes);
+    match bad {
+        Some(e) => Err(e),
+        None => Ok(events),
     }
-    Ok(out)
+}
+
+/// The events of `bytes` up to the first record that does not check out, and what was wrong
+/// with it. Sizes come from the file, so every offset is checked arithmetic.
+fn decode_records(bytes: &[u8]) -> (Vec<Event>, Option<String>) {
+    let mut out = Vec::new();
+    let mut i = 0usize;
+    while i < bytes.len() {
+        let Some(head) = bytes.get(i..i.saturating_add(12)).filter(|h| h.len() == 12) else {
+            return (out, Some(format!("truncated record header at byte {i}")));
+        };
+        let len_bytes = &head[..8];
+        let crc = u32::from_le_bytes(head[8..12].try_into().expect("4 bytes"));
+        if crc != masked_crc(len_bytes) {
+            return (out, Some(format!("bad length crc at byte {i}")));
+        }
+        let len = u64::from_le_bytes(len_bytes.try_into().expect("8 bytes"));
+        let start = i + 12;
+        let end = usize::try_from(len)
+            .ok()
+            .and_then(|l| start.checked_add(l))
+            .filter(|&e| e.checked_add(4).is_some_and(|e4| e4 <= bytes.len()));
+        let Some(end) = end else {
+            return (out, Some(format!("truncated record at byte {i}")));
+        };
+        let data = &bytes[start..end];
+        let crc = u32::from_le_bytes(bytes[end..end + 4].try_into().expect("4 bytes"));
+        if crc != masked_crc(data) {
+            return (out, Some(format!("bad data crc at byte {start}")));
+        }
+        match prost::Message::decode(data) {
+            Ok(e) => out.push(e),
+            Err(e) => return (out, Some(e.to_string())),
+        }
+        i = end + 4;
+    }
+    (out, None)
+}
+
+fn encode_record(e: &Event) -> Vec<u8> {
+    let data = prost::Message::encode_to_vec(e);
+    let len = (data.len() as u64).to_le_bytes();
+    let mut rec = Vec::with_capacity(data.len() + 16);
+    rec.extend_from_slice(&len);
+    rec.extend_from_slice(&masked_crc(&len).to_le_bytes());
+    rec.extend_from_slice(&data);
+    rec.extend_from_slice(&masked_crc(&data).to_le_bytes());
+    rec
+}
+
+/// Drops, from every event file in `dir`, the scalars of steps after `iteration` and any
+/// record a killed writer left half-written, so that a resumed run, which logs those steps
+/// again in a new file, leaves each step in the directory once. Files are rewritten
+/// atomically; one that reads cleanly and holds nothing to drop is left alone.
+pub fn drop_events_after(dir: &Path, iteration: u64) -> Result<(), MetricsError> {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return Ok(());
+    };
+    for e in rd.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !name.starts_with("events.out.tfevents.") {
+            continue;
+        }
+        let path = e.path();
+        let bytes = std::fs::read(&path).map_err(io_err(&path))?;
+        let (events, bad) = decode_records(&bytes);
+        let keep = |ev: &Event| ev.summary.is_none() || ev.step as i128 <= iteration as i128;
+        let dropped = events.iter().filter(|ev| !keep(ev)).count();
+        if bad.is_none() && dropped == 0 {
+            continue;
+        }
+        let kept: Vec<u8> = events
+            .iter()
+            .filter(|ev| keep(ev))
+            .flat_map(encode_record)
+            .collect();
+        tracing::warn!(file = %path.display(), dropped, damaged = ?bad, iteration, "event records after the checkpoint dropped");
+        crate::write_atomic(&path, &kept)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -154,6 +154,11 @@ impl SnapshotStore {
                 reason: "network sizes do not match obs_dim and act_dim".into(),
             });
         }
+        // by effect: a well-formed model with 1e30 weights imagines infinities downstream
+        model.validate().map_err(|reason| WireError::Invalid {
+            field: "model",
+            reason,
+        })?;
         if !s.value.is_empty() {
             let value = ValueWeights::from_bytes(&s.value).map_err(|e| WireError::Invalid {
                 field: "value",
@@ -165,6 +170,10 @@ impl SnapshotStore {
                     reason: "network input size does not match obs_dim".into(),
                 });
             }
+            value.validate().map_err(|reason| WireError::Invalid {
+                field: "value",
+                reason,
+            })?;
         }
         Ok(())
     }

@@ -205,6 +205,10 @@ pub(crate) async fn watch_policies(
                                     continue;
                                 }
                             };
+                            if let Err(why) = snapshot.validate() {
+                                warn!(version = p.version, %why, "unusable policy, skipped");
+                                continue;
+                            }
                             expected.dims(
                                 "policy weights",
                                 snapshot.obs_dim(),

@@ -63,6 +63,10 @@ pub enum Error {
     /// The server is shutting down.
     #[error("shutting down")]
     ShuttingDown,
+    /// The request is well-formed but the server's state does not allow it now (e.g. an
+    /// external PublishPolicy while the learner trains).
+    #[error("{0}")]
+    Precondition(String),
 }
 
 impl Error {
@@ -74,7 +78,7 @@ impl Error {
             }
             // UNAVAILABLE is the code gRPC clients treat as "retry": the data may arrive.
             Error::NotReady(_) | Error::ShuttingDown | Error::Transport(_) => Code::Unavailable,
-            Error::Stale { .. } => Code::FailedPrecondition,
+            Error::Stale { .. } | Error::Precondition(_) => Code::FailedPrecondition,
             Error::UnknownVersion { .. } => Code::NotFound,
             Error::VersionExists { .. } => Code::AlreadyExists,
             Error::Unauthenticated => Code::Unauthenticated,

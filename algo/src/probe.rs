@@ -1,0 +1,199 @@
+//! Validation by effect: a snapshot that arrives from another process (a publisher over gRPC,
+//! the model trainer, the learner) is used only if every number in it is finite and it computes
+//! finite outputs on probe inputs spread across its own normalizer's range. A well-formed
+//! snapshot can still end a run downstream (a `log_std` of 1e30 makes every action infinite; a
+//! model with 1e30 weights imagines infinities), so checking shapes and checksums is not
+//! enough: the check runs the networks.
+//!
+//! Each check returns the first thing that failed, phrased for an INVALID_ARGUMENT status or a
+//! warning: "log_std[1] = 1e30 is outside [-20, 2]", "imagined reward is NaN at probe 3".
+
+use candle_core::{DType, Tensor};
+
+use crate::DynamicsModel;
+use crate::model::ModelSnapshot;
+use crate::nets::DEVICE;
+use crate::nets::MlpWeights;
+use crate::normalizer::RunningNorm;
+use crate::policy::{PolicyInference, PolicySnapshot};
+use crate::value::{ValueFunction, ValueSnapshot};
+
+/// The range a policy's `log_std` must lie in: exp(-20) ~ 2e-9 is far below any useful
+/// exploration noise and exp(2) ~ 7.4 far above a unit action range, while both keep the
+/// Gaussian's density and its gradients finite in f32.
+pub const LOG_STD_MIN: f32 = -20.0;
+pub const LOG_STD_MAX: f32 = 2.0;
+
+/// The first non-finite entry of an MLP, as "weights[l][i]" or "biases[l][i]".
+fn non_finite(net: &MlpWeights, name: &str) -> Result<(), String> {
+    for (kind, arrays) in [("weights", &net.weights), ("biases", &net.biases)] {
+        for (l, a) in arrays.iter().enumerate() {
+            if let Some(i) = a.iter().position(|x| !x.is_finite()) {
+                return Err(format!("{name} {kind}[{l}][{i}] = {} is not finite", a[i]));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn norm_finite(norm: &RunningNorm, name: &str) -> Result<(), String> {
+    if let Some(i) = norm.mean().iter().position(|x| !x.is_finite()) {
+        return Err(format!("{name} mean[{i}] is not finite"));
+    }
+    if let Some(i) = norm.var().iter().position(|x| !x.is_finite() || *x < 0.0) {
+        return Err(format!(
+            "{name} var[{i}] = {} is not a variance",
+            norm.var()[i]
+        ));
+    }
+    Ok(())
+}
+
+/// Observations across the normalizer's range: the mean, the mean +- 1 and +- clip standard
+/// deviations in every dimension at once, and an alternating-sign corner, so that a network
+/// fine at the mean but overflowing at the edge of what it will be fed is caught. A disabled
+/// normalizer is the identity: then +- 1 and +- 10 in raw units.
+pub fn probe_observations(norm: &RunningNorm, dim: usize) -> Vec<Vec<f32>> {
+    let (mean, std): (Vec<f64>, Vec<f64>) = if norm.enabled && norm.dim() == dim {
+        (norm.mean().to_vec(), norm.std())
+    } else {
+        (vec![0.0; dim], vec![1.0; dim])
+    };
+    let edge = if norm.enabled {
+        norm.clip.max(1.0)
+    } else {
+        10.0
+    };
+    let mut rows = Vec::new();
+    for k in [0.0, 1.0, -1.0, edge, -edge] {
+        rows.push((0..dim).map(|i| (mean[i] + k * std[i]) as f32).collect());
+    }
+    rows.push(
+        (0..dim)
+            .map(|i| {
+                let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+                (mean[i] + sign * edge * std[i]) as f32
+            })
+            .collect(),
+    );
+    rows
+}
+
+/// Actions a model is probed with: 0, +-1 (a unit action range) and +-3 (exploration noise).
+fn probe_actions(dim: usize) -> Vec<Vec<f32>> {
+    [0.0f32, 1.0, -1.0, 3.0, -3.0]
+        .iter()
+        .map(|&a| (0..dim).map(|i| if i % 2 == 0 { a } else { -a }).collect())
+        .collect()
+}
+
+impl PolicySnapshot {
+    /// Finite weights and normalizer, `log_std` within [`LOG_STD_MIN`, `LOG_STD_MAX`], and
+    /// finite actions and log-densities on the probe observations.
+    pub fn validate(&self) -> Result<(), String> {
+        self.check().map_err(|e| e.to_string())?;
+        non_finite(&self.mu, "policy")?;
+        norm_finite(&self.obs_norm, "policy normalizer")?;
+        if let Some((i, x)) = self
+            .log_std
+            .iter()
+            .enumerate()
+            .find(|(_, x)| !(LOG_STD_MIN..=LOG_STD_MAX).contains(*x))
+        {
+            return Err(format!(
+                "log_std[{i}] = {x} is outside [{LOG_STD_MIN}, {LOG_STD_MAX}]"
+            ));
+        }
+        let mut inference = PolicyInference::new(self).map_err(|e| e.to_string())?;
+        let mut mean = vec![0.0; self.act_dim()];
+        for (p, obs) in probe_observations(&self.obs_norm, self.obs_dim())
+            .iter()
+            .enumerate()
+        {
+            inference.mean(obs, &mut mean);
+            if let Some(i) = mean.iter().position(|x| !x.is_finite()) {
+                return Err(format!("action[{i}] is {} at probe {p}", mean[i]));
+            }
+            // a draw one standard deviation out: the density an actor records
+            let a: Vec<f32> = mean
+                .iter()
+                .zip(&self.log_std)
+                .map(|(m, l)| m + l.exp())
+                .collect();
+            let lp = inference.log_prob(obs, &a);
+            if !lp.is_finite() {
+                return Err(format!("log-probability is {lp} at probe {p}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl ValueSnapshot {
+    /// Finite weights and normalizers, and finite values on the probe observations.
+    pub fn validate(&self) -> Result<(), String> {
+        self.check().map_err(|e| e.to_string())?;
+        non_finite(&self.net, "value")?;
+        non_finite(&self.target, "value target")?;
+        norm_finite(&self.obs_norm, "value normalizer")?;
+        norm_finite(&self.ret_norm, "value return normalizer")?;
+        let n = self.net.input_dim();
+        let v = ValueFunction::from_snapshot(self, DType::F32).map_err(|e| e.to_string())?;
+        let rows: Vec<f32> = probe_observations(&self.obs_norm, n)
+            .into_iter()
+            .flatten()
+            .collect();
+        let values = v.predict(&rows).map_err(|e| e.to_string())?;
+        if let Some(p) = values.iter().position(|x| !x.is_finite()) {
+            return Err(format!("value is {} at probe {p}", values[p]));
+        }
+        Ok(())
+    }
+}
+
+impl ModelSnapshot {
+    /// Finite weights and normalizers, and finite imagined next states and rewards on every
+    /// pair of probe observation and probe action.
+    pub fn validate(&self) -> Result<(), String> {
+        self.check().map_err(|e| e.to_string())?;
+        non_finite(&self.delta, "model")?;
+        non_finite(&self.reward, "model reward")?;
+        norm_finite(&self.obs_norm, "model normalizer")?;
+        norm_finite(&self.delta_norm, "model delta normalizer")?;
+        let n = self.delta.output_dim();
+        let m = self.delta.input_dim() - n;
+        let model = DynamicsModel::from_snapshot(self, DType::F32).map_err(|e| e.to_string())?;
+        let graph = model.frozen().map_err(|e| e.to_string())?;
+        let (mut s, mut a) = (Vec::new(), Vec::new());
+        let obs = probe_observations(&self.obs_norm, n);
+        let acts = probe_actions(m);
+        for o in &obs {
+            for u in &acts {
+                s.extend_from_slice(o);
+                a.extend_from_slice(u);
+            }
+        }
+        let rows = obs.len() * acts.len();
+        let run = || -> candle_core::Result<(Vec<f32>, Vec<f32>)> {
+            let s = Tensor::from_vec(s, (rows, n), &DEVICE)?;
+            let a = Tensor::from_vec(a, (rows, m), &DEVICE)?;
+            let (next, r) = graph.step(&s, &a)?;
+            Ok((
+                next.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
+                r.to_dtype(DType::F32)?.to_vec1()?,
+            ))
+        };
+        let (next, r) = run().map_err(|e| e.to_string())?;
+        if let Some(i) = next.iter().position(|x| !x.is_finite()) {
+            return Err(format!(
+                "imagined state is {} at probe {}",
+                next[i],
+                i / n.max(1)
+            ));
+        }
+        if let Some(p) = r.iter().position(|x| !x.is_finite()) {
+            return Err(format!("imagined reward is {} at probe {p}", r[p]));
+        }
+        Ok(())
+    }
+}
