@@ -457,9 +457,21 @@ mod tests {
             })
             .count();
         assert_eq!(n, 3);
-        // a corrupt state file is an error, not a panic
+        // a corrupt newest state falls back to the one before; all corrupt is an error
+        // naming each, not a panic and not a silent fresh start
         std::fs::write(dir.join("state.json"), b"{not json").unwrap();
-        assert!(matches!(c.latest(), Err(CheckpointError::Corrupt { .. })));
+        assert_eq!(c.latest().unwrap().0, state(4));
+        for (_, d) in c.list() {
+            std::fs::write(d.join("state.json"), b"{not json").unwrap();
+        }
+        match c.latest() {
+            Err(CheckpointError::NoneUsable { tried, .. }) => {
+                for it in ["iter-000003", "iter-000004", "iter-000005"] {
+                    assert!(tried.contains(it), "{tried}");
+                }
+            }
+            other => panic!("{other:?}"),
+        }
         std::fs::remove_dir_all(&d).unwrap();
     }
 

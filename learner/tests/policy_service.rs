@@ -390,6 +390,33 @@ async fn publish_policy_needs_the_token_and_a_newer_version_that_fits() {
         ),
         Code::InvalidArgument
     );
+    // well-formed, checksummed, and absurd: refused by effect, naming what failed
+    for (what, poison) in [
+        (
+            "log_std 1e30",
+            (|s: &mut PolicySnapshot| s.log_std[0] = 1e30) as fn(&mut _),
+        ),
+        ("log_std -1e30", |s| s.log_std[1] = -1e30),
+        ("NaN weight", |s| s.mu.weights[0][0] = f32::NAN),
+        ("overflowing weights", |s| {
+            s.mu.weights.iter_mut().flatten().for_each(|w| *w = 1e38)
+        }),
+    ] {
+        let mut bad = s4.clone();
+        poison(&mut bad);
+        let status = trainer
+            .publish_policy(publish(&bad, ENV))
+            .await
+            .unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{what}: {status:?}");
+        assert!(status.message().contains("weights"), "{what}: {status:?}");
+    }
+    // while the learner trains, it alone publishes
+    server.state.set_training(true);
+    let status = trainer.publish_policy(publish(&s4, ENV)).await.unwrap_err();
+    assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+    assert!(status.message().contains("training"), "{status:?}");
+    server.state.set_training(false);
     assert_eq!(server.state.version(), 3);
     trainer.publish_policy(publish(&s4, ENV)).await.unwrap();
 

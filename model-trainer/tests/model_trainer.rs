@@ -304,6 +304,43 @@ async fn publish_model_needs_the_token_and_reading_does_not() {
         .unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument);
 
+    // checksummed and well-formed, but numbers that would end the learner: refused by effect
+    let t = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 5).unwrap();
+    let poisons: [(&str, fn(&mut ModelWeights)); 3] = [
+        ("NaN weight", |m| m.delta.weights[0][1] = f32::NAN),
+        ("+inf bias", |m| m.reward.biases[0][0] = f32::INFINITY),
+        ("1e30 weights", |m| {
+            m.delta.weights.iter_mut().flatten().for_each(|w| *w = 1e30)
+        }),
+    ];
+    for (what, poison) in poisons {
+        let mut m = t.model().snapshot(0).unwrap();
+        poison(&mut m);
+        let mut bad = valid_snapshot(7);
+        bad.model = Bytes::from(m.to_bytes());
+        let err = authed
+            .publish_model(PublishModelRequest {
+                snapshot: Some(bad),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{what}: {err:?}");
+        assert!(err.message().contains("model"), "{what}: {err:?}");
+    }
+    let v = mscv_algo::ValueTrainer::new(&tiny_algo(), OBS, DType::F32, 6).unwrap();
+    let mut vs = v.value().snapshot(0).unwrap();
+    vs.net.biases[0][0] = f32::NAN;
+    let mut bad = valid_snapshot(7);
+    bad.value = Bytes::from(vs.to_bytes());
+    let err = authed
+        .publish_model(PublishModelRequest {
+            snapshot: Some(bad),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("value"), "{err:?}");
+
     let mut stream = open
         .watch_model(WatchModelRequest { have_version: None })
         .await
