@@ -232,7 +232,9 @@ impl Archive {
         use rand::SeedableRng;
         let hex = self.get("rng.seed")?;
         let mut seed = [0u8; 32];
-        if hex.len() != 64 {
+        // 64 bytes of ASCII hex digits: byte offsets are then character boundaries, which a
+        // crafted string of multi-byte characters would not give
+        if hex.len() != 64 || !hex.bytes().all(|b| b.is_ascii_hexdigit()) {
             return Err(mismatch("bad rng.seed"));
         }
         for (i, s) in seed.iter_mut().enumerate() {

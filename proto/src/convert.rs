@@ -157,9 +157,9 @@ impl TryFrom<v1::Batch> for Batch {
     fn try_from(m: v1::Batch) -> Result<Self, Error> {
         let (n, k) = (m.obs_dim as usize, m.act_dim as usize);
         let steps = m.rewards.len();
-        check("obs", &m.obs, steps * n)?;
-        check("noise", &m.noise, steps * k)?;
-        check("actions", &m.actions, steps * k)?;
+        check("obs", &m.obs, steps.saturating_mul(n))?;
+        check("noise", &m.noise, steps.saturating_mul(k))?;
+        check("actions", &m.actions, steps.saturating_mul(k))?;
         check("logp", &m.logp, steps)?;
         check("rewards", &m.rewards, steps)?;
         check_len("boundary", m.boundary.len(), steps)?;
@@ -177,7 +177,11 @@ impl TryFrom<v1::Batch> for Batch {
             });
         }
         let boundaries = m.boundary.iter().filter(|&&b| b).count();
-        check("bootstrap_obs", &m.bootstrap_obs, boundaries * n)?;
+        check(
+            "bootstrap_obs",
+            &m.bootstrap_obs,
+            boundaries.saturating_mul(n),
+        )?;
         check_len(
             "episode_lengths",
             m.episode_lengths.len(),
@@ -249,8 +253,17 @@ impl TryFrom<v1::WindowBatch> for WindowBatch {
                 reason: format!("{} values are not whole windows of {k}", m.rewards.len()),
             });
         }
-        check("obs", &m.obs, count * (k + 1) * n)?;
-        check("actions", &m.actions, count * k * a)?;
+        // dimensions come from the wire: a product that overflows is a size no array has
+        check(
+            "obs",
+            &m.obs,
+            count.saturating_mul(k.saturating_add(1)).saturating_mul(n),
+        )?;
+        check(
+            "actions",
+            &m.actions,
+            count.saturating_mul(k).saturating_mul(a),
+        )?;
         check_finite("rewards", &m.rewards)?;
         Ok(WindowBatch {
             k,
@@ -286,10 +299,10 @@ impl TryFrom<v1::TransitionBatch> for TransitionBatch {
     fn try_from(m: v1::TransitionBatch) -> Result<Self, Error> {
         let (n, a) = (m.obs_dim as usize, m.act_dim as usize);
         let count = m.rewards.len();
-        check("obs", &m.obs, count * n)?;
-        check("actions", &m.actions, count * a)?;
+        check("obs", &m.obs, count.saturating_mul(n))?;
+        check("actions", &m.actions, count.saturating_mul(a))?;
         check("rewards", &m.rewards, count)?;
-        check("next_obs", &m.next_obs, count * n)?;
+        check("next_obs", &m.next_obs, count.saturating_mul(n))?;
         check_len("terminated", m.terminated.len(), count)?;
         check("logp", &m.logp, count)?;
         check_len("policy_version", m.policy_version.len(), count)?;

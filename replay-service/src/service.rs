@@ -253,7 +253,12 @@ impl ReplayService for ReplayServer {
         }
         let (k, count) = (r.k as usize, r.count as u64);
         let obs_dim = self.shared.table().replay.config().obs_dim as u64;
-        check_size(count * (k as u64 + 1) * (obs_dim + 8))?;
+        // the request's numbers: saturate, so that a huge request is refused, not a panic
+        check_size(
+            count
+                .saturating_mul(k as u64 + 1)
+                .saturating_mul(obs_dim + 8),
+        )?;
         let mut rng = seeded(r.seed);
         let windows = {
             let mut table = self.shared.table();
@@ -293,7 +298,7 @@ impl ReplayService for ReplayServer {
         }
         let count = r.count as u64;
         let obs_dim = self.shared.table().replay.config().obs_dim as u64;
-        check_size(count * (2 * obs_dim + 16))?;
+        check_size(count.saturating_mul(2 * obs_dim + 16))?;
         let mut rng = seeded(r.seed);
         let transitions = {
             let mut table = self.shared.table();

@@ -124,8 +124,14 @@ pub struct Segment {
 
 impl Segment {
     /// Payload size in `f32`s, in the order of [`Segment::to_payload`].
+    ///
+    /// The sizes come from headers in shared memory and on the wire: a size that does not fit
+    /// a `usize` saturates to `usize::MAX`, which no payload matches, instead of overflowing.
     pub fn payload_len_for(len: usize, obs_dim: usize, act_dim: usize) -> usize {
-        len * (obs_dim + 2 * act_dim + 2) + obs_dim
+        let per_step = obs_dim
+            .saturating_add(act_dim.saturating_mul(2))
+            .saturating_add(2);
+        len.saturating_mul(per_step).saturating_add(obs_dim)
     }
 
     pub fn len(&self) -> usize {
@@ -147,9 +153,9 @@ impl Segment {
             return Err(DataError::BadFlags(h.flags));
         }
         let shapes: [(&'static str, &[f32], usize); 6] = [
-            ("obs", &self.obs, len * n),
-            ("noise", &self.noise, len * m),
-            ("actions", &self.actions, len * m),
+            ("obs", &self.obs, len.saturating_mul(n)),
+            ("noise", &self.noise, len.saturating_mul(m)),
+            ("actions", &self.actions, len.saturating_mul(m)),
             ("logp", &self.logp, len),
             ("rewards", &self.rewards, len),
             ("next_obs", &self.next_obs, n),
