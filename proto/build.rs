@@ -21,6 +21,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .file_descriptor_set_path(out_dir.join("mscv_v1_descriptor.bin"))
         // Weights blobs go to every watching client: `Bytes` shares one buffer instead of copying.
         .bytes(".mscv.v1")
+        // a request that does not parse is the caller's error: INVALID_ARGUMENT, not INTERNAL
+        .codec_path("crate::codec::StrictCodec")
         .compile_protos(PROTOS, &["."])?;
     Ok(())
 }

@@ -10,6 +10,7 @@ use tracing_subscriber::EnvFilter;
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args = ActorArgs::parse();
+    mscv_proto::exit_on_panic();
     let shutdown = shutdown_signal().context("cannot install signal handlers")?;
     init_tracing(args.log_format);
     let config = args.resolve()?;

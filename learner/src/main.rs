@@ -201,6 +201,7 @@ fn parse_listen(s: &str) -> Result<(IpAddr, Option<u16>), String> {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     init_tracing(&cli.log_format);
+    mscv_proto::exit_on_panic();
     let cfg = resolve(&cli)?;
     tracing::info!(config = %serde_json::to_string(&cfg)?, "resolved config");
     let what = format!("training {} with {}", cfg.env, cfg.algo.name());

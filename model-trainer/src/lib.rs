@@ -103,12 +103,17 @@ pub async fn run(
     };
 
     let mut tasks: JoinSet<Result<(), Error>> = JoinSet::new();
+    // NOT_SERVING until there is a model to serve (after pretraining, or one resumed)
+    let mut first = store.subscribe();
     let services = Services::new()
         .auth(auth)
         .add_service(server::model_service(ModelServer::new(
             store.clone(),
             stop_rx.clone(),
-        )));
+        )))
+        .ready_after(async move {
+            let _ = first.wait_for(|s| s.is_some()).await;
+        });
     let mut server_stop = stop_rx.clone();
     tasks.spawn(async move {
         let stopped = async move {

@@ -22,11 +22,31 @@
 
 pub mod backoff;
 pub mod client;
+pub mod codec;
 pub mod convert;
 pub mod error;
 pub mod server;
 
 pub use client::{BearerToken, Keepalive, connect, connect_with};
+
+/// Makes a panic on any thread end the process (exit status 101) after the usual message.
+///
+/// A service thread that panics (replay's shared-memory ingest, a tokio task serving an rpc)
+/// would otherwise die alone and leave the process half alive: still answering health checks,
+/// no longer doing its job. Exiting lets the supervisor or the orchestrator restart it. Every
+/// binary calls this first thing in `main`.
+pub fn exit_on_panic() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        default(info);
+        let thread = std::thread::current();
+        tracing::error!(
+            thread = thread.name().unwrap_or("unnamed"),
+            "a thread panicked; exiting so that the process is restarted whole"
+        );
+        std::process::exit(101);
+    }));
+}
 pub use error::{Error, to_status};
 pub use prost::bytes::Bytes;
 pub use server::{Auth, Services, bind, serve};
@@ -35,7 +55,20 @@ pub use server::{Auth, Services, bind, serve};
 ///
 /// tonic decodes at most 4 MiB by default; an on-policy batch of a few thousand steps of a large
 /// observation (Humanoid: 348 floats) is already bigger.
+/// Clients decode answers up to this size; servers encode up to it.
 pub const MAX_MESSAGE_BYTES: usize = 256 << 20;
+
+/// Largest request the policy service decodes (an `Act` batch of observations, or a
+/// `PublishPolicy` snapshot: 16 MiB holds 4M floats, a policy far beyond [64, 64]). The
+/// service is open to any client for `Act`, so it must not buffer hundreds of MiB per call.
+pub const POLICY_REQUEST_BYTES: usize = 16 << 20;
+
+/// Largest request message replay decodes: one `Insert` segment (a 500-step Humanoid segment is
+/// under 1 MiB) or a sampling request.
+pub const REPLAY_REQUEST_BYTES: usize = 32 << 20;
+
+/// Largest request the model service decodes: a `PublishModel` snapshot with its value function.
+pub const MODEL_REQUEST_BYTES: usize = 64 << 20;
 
 /// Generated code for the `mscv.v1` package.
 pub mod v1 {

@@ -79,24 +79,25 @@ pub async fn bind(host: Option<IpAddr>, port: u16) -> Result<TcpListener, Error>
         .map_err(|source| Error::Bind { addr, source })
 }
 
-/// `PolicyServiceServer` with this crate's message size limits.
+/// `PolicyServiceServer` with this crate's message size limits ([`crate::POLICY_REQUEST_BYTES`]
+/// in, [`MAX_MESSAGE_BYTES`] out); a larger request is answered OUT_OF_RANGE (tonic's code).
 pub fn policy_service<T: PolicyService>(svc: T) -> PolicyServiceServer<T> {
     PolicyServiceServer::new(svc)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(crate::POLICY_REQUEST_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
 /// `ReplayServiceServer` with this crate's message size limits.
 pub fn replay_service<T: ReplayService>(svc: T) -> ReplayServiceServer<T> {
     ReplayServiceServer::new(svc)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(crate::REPLAY_REQUEST_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
 /// `ModelServiceServer` with this crate's message size limits.
 pub fn model_service<T: ModelService>(svc: T) -> ModelServiceServer<T> {
     ModelServiceServer::new(svc)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(crate::MODEL_REQUEST_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
@@ -256,6 +257,7 @@ pub struct Services {
     descriptors: Vec<&'static [u8]>,
     auth: Auth,
     grace: Duration,
+    ready: Option<Pin<Box<dyn Future<Output = ()> + Send>>>,
 }
 
 impl Default for Services {
@@ -286,7 +288,16 @@ impl Services {
             ],
             auth: Auth::open(),
             grace: DEFAULT_GRACE,
+            ready: None,
         }
+    }
+
+    /// Health reports the services NOT_SERVING until `ready` resolves, then SERVING: for a
+    /// server that listens before it can do its job (a model trainer pretraining), so that an
+    /// orchestrator's readiness probe does not route to it early.
+    pub fn ready_after(mut self, ready: impl Future<Output = ()> + Send + 'static) -> Self {
+        self.ready = Some(Box::pin(ready));
+        self
     }
 
     /// Adds a generated server (e.g. [`policy_service`]`(impl)`); health reports it SERVING and
@@ -357,14 +368,54 @@ pub async fn serve(
         descriptors,
         auth,
         grace,
+        ready,
     } = services;
 
     let (reporter, health) = tonic_health::server::health_reporter();
-    for name in &names {
-        reporter
-            .set_service_status(*name, ServingStatus::Serving)
-            .await;
+    let ready_task: Option<tokio::task::JoinHandle<()>> = match ready {
+        None => {
+            for name in &names {
+                reporter
+                    .set_service_status(*name, ServingStatus::Serving)
+                    .await;
+            }
+            None
+        }
+        Some(ready) => {
+            reporter
+                .set_service_status("", ServingStatus::NotServing)
+                .await;
+            for name in &names {
+                reporter
+                    .set_service_status(*name, ServingStatus::NotServing)
+                    .await;
+            }
+            let (reporter, names) = (reporter.clone(), names.clone());
+            Some(tokio::spawn(async move {
+                ready.await;
+                info!("ready: health reports SERVING");
+                reporter
+                    .set_service_status("", ServingStatus::Serving)
+                    .await;
+                for name in &names {
+                    reporter
+                        .set_service_status(*name, ServingStatus::Serving)
+                        .await;
+                }
+            }))
+        }
+    };
+    // never SERVING after shutdown began, nor a task left waiting after serve returns
+    struct AbortGuard(Option<tokio::task::AbortHandle>);
+    impl Drop for AbortGuard {
+        fn drop(&mut self) {
+            if let Some(h) = &self.0 {
+                h.abort();
+            }
+        }
     }
+    let ready_abort = ready_task.as_ref().map(|t| t.abort_handle());
+    let _ready_guard = AbortGuard(ready_abort.clone());
 
     let mut v1_builder = tonic_reflection::server::Builder::configure();
     let mut v1alpha_builder = tonic_reflection::server::Builder::configure();
@@ -410,6 +461,9 @@ pub async fn serve(
     let signal = async move {
         shutdown.await;
         info!("shutting down");
+        if let Some(h) = &ready_abort {
+            h.abort();
+        }
         // Health watchers and load balancers learn first, while connections still drain.
         reporter
             .set_service_status("", ServingStatus::NotServing)

@@ -223,6 +223,69 @@ async fn health_reports_the_server_and_each_service_serving() {
 }
 
 #[tokio::test]
+async fn health_is_not_serving_until_the_server_says_it_is_ready() {
+    let listener = server::bind(None, 0).await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let (ready_tx, ready_rx) = oneshot::channel::<()>();
+    let services = Services::new()
+        .add_service(server::policy_service(TestPolicy::new()))
+        .ready_after(async {
+            let _ = ready_rx.await;
+        });
+    let server = tokio::spawn(server::serve(services, listener, async {
+        let _ = stopped.await;
+    }));
+    let running = Running {
+        addr,
+        stop: Some(stop),
+        server,
+    };
+    let health = HealthClient::new(running.channel().await);
+    let status = |service: &'static str| {
+        let mut health = health.clone();
+        async move {
+            health
+                .check(HealthCheckRequest {
+                    service: service.into(),
+                })
+                .await
+                .unwrap()
+                .into_inner()
+                .status()
+        }
+    };
+    for service in ["", "mscv.v1.PolicyService"] {
+        assert_eq!(
+            status(service).await,
+            ServingStatus::NotServing,
+            "{service:?}"
+        );
+    }
+    ready_tx.send(()).unwrap();
+    // the watch stream sees the change when it happens: no polling loop with a sleep
+    let mut watch = health
+        .clone()
+        .watch(HealthCheckRequest {
+            service: "mscv.v1.PolicyService".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let serving = tokio::time::timeout(Duration::from_secs(10), async {
+        while let Some(r) = watch.message().await.unwrap() {
+            if r.status() == ServingStatus::Serving {
+                return;
+            }
+        }
+    });
+    serving.await.expect("SERVING after ready");
+    drop(watch);
+    assert_eq!(status("").await, ServingStatus::Serving);
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[tokio::test]
 async fn reflection_v1_and_v1alpha_list_the_served_services() {
     use tonic_reflection::pb::{v1, v1alpha};
 
@@ -446,4 +509,95 @@ async fn shutdown_reports_not_serving_and_ends_serve_despite_open_streams() {
         .expect("serve did not return after the grace period")
         .unwrap()
         .unwrap();
+}
+
+/// Sends raw bytes as a request body, and reads the answer as raw bytes.
+#[derive(Clone, Default)]
+struct RawCodec;
+
+struct RawEncoder;
+struct RawDecoder;
+
+impl tonic::codec::Encoder for RawEncoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        buf: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        use prost::bytes::BufMut;
+        buf.put_slice(&item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawDecoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn decode(
+        &mut self,
+        buf: &mut tonic::codec::DecodeBuf<'_>,
+    ) -> Result<Option<Vec<u8>>, tonic::Status> {
+        use prost::bytes::Buf;
+        let mut out = vec![0; buf.remaining()];
+        buf.copy_to_slice(&mut out);
+        Ok(Some(out))
+    }
+}
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawEncoder;
+    type Decoder = RawDecoder;
+    fn encoder(&mut self) -> RawEncoder {
+        RawEncoder
+    }
+    fn decoder(&mut self) -> RawDecoder {
+        RawDecoder
+    }
+}
+
+#[tokio::test]
+async fn a_malformed_request_is_invalid_argument_and_the_server_keeps_answering() {
+    let running = start(Auth::open(), Duration::from_secs(5)).await;
+    let mut grpc = tonic::client::Grpc::new(running.channel().await);
+    for garbage in [
+        vec![0xff, 0xff, 0xff, 0xff],
+        vec![0x0a, 0x7f, 0x01],
+        vec![0x0b; 17],
+    ] {
+        grpc.ready().await.unwrap();
+        let status = grpc
+            .unary(
+                Request::new(garbage.clone()),
+                tonic::codegen::http::uri::PathAndQuery::from_static("/mscv.v1.PolicyService/Act"),
+                RawCodec,
+            )
+            .await
+            .unwrap_err();
+        assert_eq!(
+            status.code(),
+            Code::InvalidArgument,
+            "{garbage:?}: {status:?}"
+        );
+        assert!(status.message().contains("malformed"), "{status:?}");
+    }
+    let mut policy =
+        client::policy_client(running.channel().await, BearerToken::new(None).unwrap());
+    policy.act(act_request(1)).await.unwrap();
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[tokio::test]
+async fn an_act_request_over_the_policy_limit_is_refused_before_it_is_buffered() {
+    let running = start(Auth::open(), Duration::from_secs(5)).await;
+    let mut policy =
+        client::policy_client(running.channel().await, BearerToken::new(None).unwrap());
+    let rows = (mscv_proto::POLICY_REQUEST_BYTES / (4 * OBS_DIM)) as u32 + 1;
+    let status = policy.act(act_request(rows)).await.unwrap_err();
+    assert_eq!(status.code(), Code::OutOfRange, "{status:?}");
+    policy.act(act_request(1)).await.unwrap();
+    running.shut_down_within(Duration::from_secs(10)).await;
 }
