@@ -150,7 +150,8 @@ fn a_model_that_imagines_nonsense_costs_one_iteration_its_control_variate_not_th
     let (models, values) = trainers(&cfg);
     let mut learner = Learner::new(cfg.clone(), OBS, ACT, 0).unwrap();
     let mut trpo = Learner::new(cfg.clone(), OBS, ACT, 0).unwrap();
-    let poison: [(&str, fn(&mut mscv_algo::ModelSnapshot)); 3] = [
+    type Poison = fn(&mut mscv_algo::ModelSnapshot);
+    let poison: [(&str, Poison); 3] = [
         ("NaN bias", |m| m.delta.biases[0][3] = f32::NAN),
         ("NaN reward weight", |m| m.reward.weights[1][7] = f32::NAN),
         ("infinite reward bias", |m| {

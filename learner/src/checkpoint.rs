@@ -292,7 +292,7 @@ impl Checkpoints {
                 e.path().is_dir().then(|| (it, e.path()))
             })
             .collect();
-        out.sort_by(|a, b| b.0.cmp(&a.0));
+        out.sort_by_key(|c| std::cmp::Reverse(c.0));
         out
     }
 

@@ -306,7 +306,8 @@ async fn publish_model_needs_the_token_and_reading_does_not() {
 
     // checksummed and well-formed, but numbers that would end the learner: refused by effect
     let t = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 5).unwrap();
-    let poisons: [(&str, fn(&mut ModelWeights)); 3] = [
+    type Poison = fn(&mut ModelWeights);
+    let poisons: [(&str, Poison); 3] = [
         ("NaN weight", |m| m.delta.weights[0][1] = f32::NAN),
         ("+inf bias", |m| m.reward.biases[0][0] = f32::INFINITY),
         ("1e30 weights", |m| {
