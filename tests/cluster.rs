@@ -10,11 +10,12 @@ const RUN_TIMEOUT: Duration = Duration::from_secs(240);
 
 #[test]
 fn the_whole_pipeline_trains_and_stops_its_children() {
+    let _one = one_cluster_at_a_time();
     let dir = run_dir("pipeline");
     let token = "pipeline-s3cret";
     let mut learner = start_learner(
         &dir,
-        &tiny_config("mscv", 3, free_port()),
+        &tiny_config("mscv", 3, 0),
         &["--actors", "2", "--token", token],
     );
     let pid = learner.id();
@@ -50,12 +51,9 @@ fn the_whole_pipeline_trains_and_stops_its_children() {
 
 #[test]
 fn a_killed_actor_is_restarted_and_training_goes_on() {
+    let _one = one_cluster_at_a_time();
     let dir = run_dir("actor-kill");
-    let mut learner = start_learner(
-        &dir,
-        &tiny_config("trpo", 5, free_port()),
-        &["--actors", "2"],
-    );
+    let mut learner = start_learner(&dir, &tiny_config("trpo", 5, 0), &["--actors", "2"]);
     let pid = learner.id();
     wait_until("the first iteration", Duration::from_secs(90), || {
         !metric_steps(&dir).is_empty()
@@ -90,8 +88,9 @@ fn a_killed_actor_is_restarted_and_training_goes_on() {
 
 #[test]
 fn a_killed_learner_takes_its_children_down_and_resumes_from_its_checkpoint() {
+    let _one = one_cluster_at_a_time();
     let dir = run_dir("learner-kill");
-    let config = tiny_config("mscv", 5, free_port());
+    let config = tiny_config("mscv", 5, 0);
     let mut learner = start_learner(&dir, &config, &["--actors", "1"]);
     let pid = learner.id();
     wait_until("checkpoint 2", Duration::from_secs(150), || {

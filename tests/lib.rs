@@ -38,7 +38,16 @@ pub fn run_dir(name: &str) -> PathBuf {
     d
 }
 
-/// A port nobody listens on now.
+/// One cluster at a time: a cluster is 4-5 processes, and several on two cores measure
+/// contention (and time out) rather than the behavior under test. Hold the guard for the test.
+pub fn one_cluster_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static CLUSTER: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    // a test that failed while holding it poisons it; the next one may still run
+    CLUSTER.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A port nobody listens on now, for a server that is not ours to bind (a container's published
+/// port); a process this test starts binds port 0 itself instead, which has no race.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
