@@ -417,3 +417,41 @@ async fn shutdown_while_waiting_for_a_batch_ends_the_run_with_the_report() {
     assert!(dir.join("summary.json").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
+    let dir = temp_dir("poison");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 1);
+    let mut c = Cluster::start(&mut cfg).await;
+    let listener = c.listener.take().unwrap();
+    let run = tokio::spawn(distributed::run(
+        cfg.clone(),
+        Launch::default(),
+        listener,
+        std::future::pending(),
+    ));
+    // checksummed and fresh for batch 0, but NaN inside: used, it would end the run
+    let a = AlgoConfig::default();
+    let mut m = ModelTrainer::new(&a, OBS, ACT, DType::F32, 3)
+        .unwrap()
+        .model()
+        .snapshot(1)
+        .unwrap();
+    m.delta.weights[0][0] = f32::NAN;
+    let mut bad = model_snapshot(1, 0, 100);
+    bad.model = m.to_bytes().into();
+    c.models.send_replace(Some(bad));
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert!(
+        !run.is_finished(),
+        "the learner must not stop on a bad snapshot"
+    );
+    assert_eq!(c.status().await.policy_version, 0, "nor use it");
+    c.models.send_replace(Some(model_snapshot(2, 0, 100)));
+    let report = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.iterations, 1);
+}
