@@ -5,7 +5,8 @@
 #
 # Settings: the files in ./config (or MSCV_CONFIG_DIR), and these variables (from the shell or
 # deploy/.env): MSCV_ENV (task, default Hopper-v5), MSCV_ALGO (mscv or trpo), MSCV_PORT (the
-# learner's port on the host's loopback, default 50051), MSCV_TOKEN (guards PublishPolicy,
+# learner's port on the host's loopback, default 50051; 0 lets the engine pick a free one, which
+# `docker compose port learner 50051` prints), MSCV_TOKEN (guards PublishPolicy,
 # Insert and PublishModel), MSCV_IMAGE (default mscv:latest). More actors:
 # `docker compose up --scale actor=4`.
 

@@ -1,5 +1,5 @@
 //! `learner --actors N` with every real binary: the whole pipeline, a killed actor, a killed
-//! and resumed learner. Each run is tiny (Hopper, batches of 1000 steps) and takes well under
+//! model trainer and replay, a killed and resumed learner. Each run is tiny (Hopper, batches of 1000 steps) and takes well under
 //! two minutes on two cores.
 
 use std::time::Duration;
@@ -83,6 +83,70 @@ fn a_killed_actor_is_restarted_and_training_goes_on() {
         logs.contains(" start 1 ---"),
         "no restart in the actor logs"
     );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The child of `pid` named `comm`, waiting for it to be there.
+fn child_named(pid: u32, comm: &str) -> u32 {
+    let mut found = None;
+    wait_until(comm, Duration::from_secs(60), || {
+        found = children_of(pid)
+            .into_iter()
+            .find(|(_, c)| c == comm)
+            .map(|(p, _)| p);
+        found.is_some()
+    });
+    found.unwrap()
+}
+
+#[test]
+fn a_killed_model_trainer_resumes_without_pretraining_and_a_killed_replay_keeps_its_port() {
+    let _one = one_cluster_at_a_time();
+    let dir = run_dir("service-kill");
+    let mut learner = start_learner(&dir, &tiny_config("mscv", 6, 0), &["--actors", "1"]);
+    let pid = learner.id();
+    wait_until("the first iteration", Duration::from_secs(120), || {
+        !metric_steps(&dir).is_empty()
+    });
+    kill9(child_named(pid, "model-trainer"));
+    let log = dir.join("logs/model-trainer.log");
+    let second_start = || {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        text.split_once(" start 1 ---")
+            .map(|(_, after)| after.to_string())
+    };
+    wait_until(
+        "the model trainer's restart",
+        Duration::from_secs(60),
+        || second_start().is_some_and(|t| t.contains("resumed from checkpoint")),
+    );
+    let at_replay_kill = metric_steps(&dir).len();
+    kill9(child_named(pid, "replay"));
+    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    assert!(
+        status.success(),
+        "{status}: {}",
+        tail(&dir.join("learner.stderr"))
+    );
+    assert!(at_replay_kill < 6, "the run ended before replay was killed");
+    assert_eq!(metric_steps(&dir), vec![1, 2, 3, 4, 5, 6]);
+    let text = std::fs::read_to_string(&log).unwrap();
+    let (first, restarted) = text.split_once(" start 1 ---").unwrap();
+    assert!(first.contains("trainer: pretraining "), "{first}");
+    assert!(
+        !restarted.contains("trainer: pretraining "),
+        "the restarted model trainer pretrained again:\n{restarted}"
+    );
+    // the supervisor's socket, inherited by each start: both serve on the same address
+    let replay_log = std::fs::read_to_string(dir.join("logs/replay.log")).unwrap();
+    let addrs: Vec<&str> = replay_log
+        .lines()
+        .filter(|l| l.contains("replay starting"))
+        .filter_map(|l| l.split("addr=").nth(1))
+        .map(|a| a.split_whitespace().next().unwrap_or(a))
+        .collect();
+    assert_eq!(addrs.len(), 2, "replay was not restarted:\n{replay_log}");
+    assert_eq!(addrs[0], addrs[1], "{replay_log}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

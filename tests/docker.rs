@@ -52,7 +52,6 @@ struct Cluster {
     project: String,
     image: String,
     config_dir: PathBuf,
-    port: u16,
     token: String,
 }
 
@@ -66,7 +65,8 @@ impl Cluster {
             .arg(repo_root().join("deploy/docker-compose.yml"))
             .env("MSCV_IMAGE", &self.image)
             .env("MSCV_CONFIG_DIR", &self.config_dir)
-            .env("MSCV_PORT", self.port.to_string())
+            // the engine picks a free host port when it publishes (no race); asked for below
+            .env("MSCV_PORT", "0")
             .env("MSCV_TOKEN", &self.token)
             .env("MSCV_ENV", "Hopper-v5")
             .env("MSCV_ALGO", "mscv");
@@ -81,6 +81,17 @@ impl Cluster {
             text(&out)
         );
         String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
+    /// The host port the engine published the learner's 50051 on.
+    fn learner_port(&self) -> u16 {
+        let out = self.compose_ok(&["port", "learner", "50051"]);
+        out.trim()
+            .rsplit(':')
+            .next()
+            .and_then(|p| p.parse().ok())
+            .filter(|&p| p != 0)
+            .unwrap_or_else(|| panic!("no published port for the learner's 50051: {out:?}"))
     }
 
     fn actor_containers(&self) -> Vec<String> {
@@ -268,7 +279,6 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
         project: format!("mscvtest{id}"),
         image: format!("mscv-test:{id}"),
         config_dir,
-        port: free_port(),
         token: format!("docker-test-{id}"),
     };
 
@@ -286,15 +296,16 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     );
 
     cluster.compose_ok(&["up", "--detach"]);
+    let port = cluster.learner_port();
     let actors = cluster.actor_containers();
     assert_eq!(actors.len(), 2, "two actor containers: {actors:?}");
 
     let rt = runtime();
-    wait_for_iteration(&rt, cluster.port, 3, Duration::from_secs(300));
+    wait_for_iteration(&rt, port, 3, Duration::from_secs(300));
 
     // Act from the host, through the port published on loopback
     rt.block_on(async {
-        let mut c = connect(cluster.port).await.expect("learner reachable");
+        let mut c = connect(port).await.expect("learner reachable");
         let obs: Vec<f32> = (0..2 * HOPPER_OBS)
             .map(|i| (i as f32 * 0.37).sin())
             .collect();
@@ -330,8 +341,8 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     let victim = &actors[0];
     let killed = run(Command::new("docker").args(["kill", victim]));
     assert!(killed.status.success(), "docker kill: {}", text(&killed));
-    let at_kill = iteration(&rt, cluster.port).expect("learner answers");
-    wait_for_iteration(&rt, cluster.port, at_kill + 2, Duration::from_secs(180));
+    let at_kill = iteration(&rt, port).expect("learner answers");
+    wait_for_iteration(&rt, port, at_kill + 2, Duration::from_secs(180));
     assert!(
         container_running(&actors[1]),
         "the other actor stopped:\n{}",
@@ -341,7 +352,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     // started again, it follows the newest policy and acts
     let started = run(Command::new("docker").args(["start", victim]));
     assert!(started.status.success(), "docker start: {}", text(&started));
-    let after_start = iteration(&rt, cluster.port).expect("learner answers");
+    let after_start = iteration(&rt, port).expect("learner answers");
     wait_until(
         "the restarted actor to act again",
         Duration::from_secs(120),
@@ -352,7 +363,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
                 >= 2
         },
     );
-    wait_for_iteration(&rt, cluster.port, after_start + 2, Duration::from_secs(180));
+    wait_for_iteration(&rt, port, after_start + 2, Duration::from_secs(180));
     assert!(container_running(victim), "{}", container_logs(victim));
     let logs = container_logs(victim);
     let rejoined = logs

@@ -46,15 +46,6 @@ pub fn one_cluster_at_a_time() -> std::sync::MutexGuard<'static, ()> {
     CLUSTER.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// A port nobody listens on now, for a server that is not ours to bind (a container's published
-/// port); a process this test starts binds port 0 itself instead, which has no race.
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("free port")
-        .port()
-}
-
 /// A run small enough for two cores: Hopper, batches of 1000 steps, small model.
 pub fn tiny_config(algo: &str, iterations: usize, learner_port: u16) -> String {
     format!(

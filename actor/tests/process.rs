@@ -331,10 +331,13 @@ async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
 
     learner.publish(snapshot(1, 11, 3));
     wait_until(&mut c, "version 1 steps", |s| steps_of(s, 1) >= 300).await;
-    // the switch cuts every open segment of version 0 in the same step; after that, none
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // the switch cuts every open segment of version 0 in the same step; after that, none: the
+    // actor goes on for 300 more steps of version 1 (its cut segments are in by then), and for
+    // 300 more after that, and the count of version 0 stays where it was
+    let at = steps_of(&stats(&mut c).await, 1);
+    wait_until(&mut c, "300 more steps", |s| steps_of(s, 1) >= at + 300).await;
     let v0 = steps_of(&stats(&mut c).await, 0);
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    wait_until(&mut c, "300 more steps", |s| steps_of(s, 1) >= at + 600).await;
 
     let _ = stop.send(());
     tokio::time::timeout(Duration::from_secs(10), task)
@@ -393,14 +396,21 @@ async fn a_snapshot_that_does_not_fit_the_environment_is_refused_and_the_old_pol
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_actor_started_before_the_learner_waits_and_then_connects() {
     logs();
-    // a free port, for the learner to bind later
-    let learner_addr = bind().await.1;
+    // the learner's address: nothing serves there yet, and every dial is hung up on
+    let (dialed, learner_addr) = bind().await;
     let (replay_config, mut actor) = configs("late", &learner_addr);
     let replay = RunningReplay::start(replay_config).await;
     actor.max_steps = 100;
     let (_stop, task) = spawn_actor(actor);
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    for dial in 0..3 {
+        let (hung_up, _) = tokio::time::timeout(Duration::from_secs(30), dialed.accept())
+            .await
+            .unwrap_or_else(|_| panic!("the actor stopped dialing after {dial} tries"))
+            .unwrap();
+        drop(hung_up);
+    }
     assert!(!task.is_finished(), "the actor waits for the learner");
+    drop(dialed);
     let mut c = replay.client().await;
     assert_eq!(stats(&mut c).await.steps, 0);
 

@@ -619,6 +619,7 @@ async fn watch_models(
     mut client: ModelClient,
     dims: (usize, usize),
     tx: watch::Sender<Option<Arc<v1::ModelSnapshot>>>,
+    state: Arc<PolicyState>,
 ) {
     let mut have: Option<u64> = None;
     let mut backoff = BACKOFF_MIN;
@@ -654,11 +655,14 @@ async fn watch_models(
                                 Ok(Ok(())) => {
                                     tx.send_replace(Some(m));
                                 }
-                                Ok(Err(e)) => warn!(
-                                    version = m.version,
-                                    error = %e,
-                                    "unusable model snapshot skipped; the previous one stays"
-                                ),
+                                Ok(Err(e)) => {
+                                    state.count_refused_model();
+                                    warn!(
+                                        version = m.version,
+                                        error = %e,
+                                        "unusable model snapshot skipped; the previous one stays"
+                                    )
+                                }
                                 Err(e) => {
                                     warn!(version = m.version, error = %e, "model check failed")
                                 }
@@ -686,6 +690,7 @@ async fn model_for(
     cfg: &TrainConfig,
     v: u64,
     stop: &mut watch::Receiver<bool>,
+    state: &PolicyState,
 ) -> Result<Option<Arc<v1::ModelSnapshot>>, Error> {
     let min_updates = cfg.min_model_updates();
     let stall = cfg.cluster.stall_timeout_secs;
@@ -708,6 +713,9 @@ async fn model_for(
                 m.version, m.policy_version_trained_against, m.updates_since_batch
             ),
         };
+        state.set_waiting(format!(
+            "a model snapshot for policy {v} after {min_updates} updates; {seen}"
+        ));
         tokio::select! {
             changed = models.changed() => {
                 if changed.is_err() {
@@ -796,7 +804,10 @@ pub async fn run(
         let model = client::model_client(lazy_channel(&cfg.cluster.model_addr())?, token);
         let dims = (core.env.obs_dim(), core.env.act_dim());
         Some(AbortOnDrop(tokio::spawn(watch_models(
-            model, dims, models_tx,
+            model,
+            dims,
+            models_tx,
+            state.clone(),
         ))))
     } else {
         None
@@ -826,19 +837,24 @@ pub async fn run(
                 break;
             }
             let started = Instant::now();
+            state.set_waiting(format!(
+                "a batch of {} steps of policy {v} from replay",
+                cfg.batch_steps
+            ));
             let Some(batch) = next_batch(&mut replay, &cfg, v, &mut stop).await? else {
                 break;
             };
             let collect_s = started.elapsed().as_secs_f64();
             let waited = Instant::now();
             let model = match algo {
-                Algo::Mscv => match model_for(&mut models, &cfg, v, &mut stop).await? {
+                Algo::Mscv => match model_for(&mut models, &cfg, v, &mut stop, &state).await? {
                     Some(m) => Some(m),
                     None => break,
                 },
                 Algo::Trpo => None,
             };
             let model_s = waited.elapsed().as_secs_f64();
+            state.set_waiting("");
             if let Some(m) = &model {
                 debug!(
                     version = v,
@@ -898,6 +914,7 @@ pub async fn run(
     .await;
     // from here on this learner only serves: external publishers may take over
     state.set_training(false);
+    state.set_waiting("");
     if let Err(e) = &outcome {
         error!(error = %e, "training stopped");
     }

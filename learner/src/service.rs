@@ -90,6 +90,9 @@ pub struct PolicyState {
     /// While a learner trains, it alone publishes: an external PublishPolicy would take the
     /// version its next update needs. Cleared when training ends (the learner then serves).
     training: std::sync::atomic::AtomicBool,
+    /// What the training loop waits for, for Status.
+    waiting: Mutex<String>,
+    models_refused: std::sync::atomic::AtomicU64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -153,6 +156,8 @@ impl PolicyState {
             progress: Mutex::new(Progress::default()),
             closing,
             training: std::sync::atomic::AtomicBool::new(false),
+            waiting: Mutex::new(String::new()),
+            models_refused: std::sync::atomic::AtomicU64::new(0),
         }))
     }
 
@@ -295,6 +300,17 @@ impl PolicyState {
         *lock(&self.progress) = p;
     }
 
+    /// What the training loop waits for now ("" while it computes), as Status reports it.
+    pub fn set_waiting(&self, what: impl Into<String>) {
+        *lock(&self.waiting) = what.into();
+    }
+
+    /// A model snapshot failed validation and was skipped.
+    pub fn count_refused_model(&self) {
+        self.models_refused
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+
     /// Ends every watch stream and refuses new ones; called when the server shuts down.
     pub fn close(&self) {
         self.closing.send_replace(true);
@@ -311,6 +327,10 @@ impl PolicyState {
             recent_return: p.recent_return,
             recent_episodes: p.recent_episodes,
             env_steps: p.env_steps,
+            waiting_for: lock(&self.waiting).clone(),
+            models_refused: self
+                .models_refused
+                .load(std::sync::atomic::Ordering::Relaxed),
         }
     }
 }

@@ -6,9 +6,13 @@
 //! this run), and starts them as child processes logging to `<run>/logs/<name>.log`, while this
 //! process serves the policy and runs the training loop ([`crate::distributed`]).
 //!
-//! - **Start order**: the policy service's listener is bound first (children that dial it
-//!   early queue in its backlog), then replay; once replay accepts connections, the model
-//!   trainer and the actors.
+//! - **Start order**: the policy service's listener is bound first, and the listeners of replay
+//!   and the model trainer too (children that dial early queue in a backlog); then replay; once
+//!   replay's health service answers SERVING, the model trainer and the actors.
+//! - **Ports**: the learner binds replay's and the model trainer's ports itself (port 0: the
+//!   kernel's choice, with no race) and each start of the child inherits the socket
+//!   (`--listen-fd 3`), so a restarted child serves on the same port and its callers reconnect
+//!   to where they were.
 //! - **Restarts**: a child that exits while training runs is restarted after a backoff
 //!   (`cluster.restart_backoff_ms`, doubling up to 10 s) and its exit status logged. A child
 //!   that ran `cluster.stable_after_secs` was stable and starts a new count; after
@@ -73,6 +77,8 @@ struct ChildSpec {
     seed: Option<u64>,
     /// Scheduling niceness the child starts with (0: the learner's own).
     nice: i32,
+    /// The socket a serving child inherits as [`mscv_proto::server::INHERITED_LISTENER_FD`].
+    listener: Option<Arc<std::net::TcpListener>>,
 }
 
 /// The binary `name` next to the running learner.
@@ -87,16 +93,15 @@ fn sibling(name: &'static str) -> Result<PathBuf, Error> {
     }
 }
 
-/// A port nobody listens on now (the kernel's choice), for a child told to use port 0.
-fn free_port(host: IpAddr) -> Result<u16, Error> {
-    let addr = SocketAddr::new(host, 0);
-    let listener = std::net::TcpListener::bind(addr)
-        .map_err(|source| Error::Wire(mscv_proto::Error::Bind { addr, source }))?;
-    let port = listener
-        .local_addr()
-        .map_err(Error::io("a free port"))?
-        .port();
-    Ok(port)
+/// The listening socket of a child that serves on `host:port` (port 0: the kernel's choice).
+/// The supervisor holds it for the whole run and hands it to every start of the child
+/// (`--listen-fd`): no race between choosing a port and listening on it, the same port after a
+/// restart, and callers that dial meanwhile wait in its backlog instead of being refused.
+fn bind_for_child(host: IpAddr, port: u16) -> Result<Arc<std::net::TcpListener>, Error> {
+    let addr = SocketAddr::new(host, port);
+    std::net::TcpListener::bind(addr)
+        .map(Arc::new)
+        .map_err(|source| Error::Wire(mscv_proto::Error::Bind { addr, source }))
 }
 
 /// An iceoryx2 run name unique to this run: the run directory's name and the learner's pid.
@@ -182,6 +187,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
         token: c.token.clone(),
         seed: None,
         nice: 0,
+        listener: None,
     });
 
     if cfg.algo == AlgoKind::Mscv {
@@ -220,6 +226,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             token: c.token.clone(),
             seed: None,
             nice: 0,
+            listener: None,
         });
     }
 
@@ -255,6 +262,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             token: c.token.clone(),
             seed: Some(base_seed),
             nice: c.actor_niceness,
+            listener: None,
         });
     }
     Ok(Plan {
@@ -289,6 +297,14 @@ fn spawn(spec: &ChildSpec, start: u64) -> Result<Child, Error> {
         let seed = seed.wrapping_add(start.wrapping_mul(RESTART_SEED_STEP));
         cmd.arg("--seed").arg(seed.to_string());
     }
+    let inherit = spec.listener.as_ref().map(|l| {
+        use std::os::fd::AsRawFd;
+        l.as_raw_fd()
+    });
+    if inherit.is_some() {
+        cmd.arg("--listen-fd")
+            .arg(mscv_proto::server::INHERITED_LISTENER_FD.to_string());
+    }
     match &spec.token {
         Some(t) => cmd.env("MSCV_TOKEN", t),
         None => cmd.env_remove("MSCV_TOKEN"),
@@ -305,9 +321,22 @@ fn spawn(spec: &ChildSpec, start: u64) -> Result<Child, Error> {
         let parent = std::process::id();
         let nice = spec.nice;
         // SAFETY: between fork and exec the closure only makes async-signal-safe calls
-        // (prctl, getppid, setpriority) and allocates nothing.
+        // (dup2, fcntl, prctl, getppid, setpriority) and allocates nothing. The listener's
+        // descriptor stays open in the learner for the whole run, so it is valid here.
         unsafe {
             cmd.pre_exec(move || {
+                if let Some(fd) = inherit {
+                    let to = mscv_proto::server::INHERITED_LISTENER_FD;
+                    // dup2 onto itself would keep close-on-exec set: clear it instead
+                    let rc = if fd == to {
+                        libc::fcntl(fd, libc::F_SETFD, 0)
+                    } else {
+                        libc::dup2(fd, to)
+                    };
+                    if rc == -1 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                }
                 if nice != 0 && libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0 {
                     return Err(std::io::Error::last_os_error());
                 }
@@ -398,8 +427,12 @@ async fn supervise(
             let mut stop = stop.clone();
             tokio::spawn(async move {
                 let deadline = Instant::now() + READY_TIMEOUT;
+                // a connect alone proves nothing: the learner holds the socket and the kernel
+                // accepts into its backlog before the child serves; the health service answers
+                // only once it does
+                let addr = addr.to_string();
                 while Instant::now() < deadline && !*stop.borrow() {
-                    if tokio::net::TcpStream::connect(addr).await.is_ok() {
+                    if matches!(mscv_proto::server::is_serving(&addr, "").await, Ok(true)) {
                         break;
                     }
                     tokio::select! {
@@ -482,20 +515,21 @@ pub async fn run(
         .map_err(Error::io("policy listener"))?
         .port();
     cfg.cluster.learner_port = learner_port;
-    let model_needed = cfg.algo == AlgoKind::Mscv;
-    for (port, needed) in [
-        (&mut cfg.cluster.replay_port, true),
-        (&mut cfg.cluster.model_port, model_needed),
-    ] {
-        if *port == 0 {
-            *port = free_port(host)?;
-        } else if needed {
-            // a busy port would only show as a child crashing at start, five times
-            let addr = SocketAddr::new(host, *port);
-            std::net::TcpListener::bind(addr)
-                .map_err(|source| Error::Wire(mscv_proto::Error::Bind { addr, source }))?;
-        }
-    }
+    let replay_listener = bind_for_child(host, cfg.cluster.replay_port)?;
+    cfg.cluster.replay_port = replay_listener
+        .local_addr()
+        .map_err(Error::io("replay's listener"))?
+        .port();
+    let model_listener = if cfg.algo == AlgoKind::Mscv {
+        let l = bind_for_child(host, cfg.cluster.model_port)?;
+        cfg.cluster.model_port = l
+            .local_addr()
+            .map_err(Error::io("the model trainer's listener"))?
+            .port();
+        Some(l)
+    } else {
+        None
+    };
     if cfg.cluster.replay_addr.is_some() || cfg.cluster.model_addr.is_some() {
         warn!("cluster.replay_addr and cluster.model_addr are ignored: --actors starts them here");
         cfg.cluster.replay_addr = None;
@@ -515,12 +549,19 @@ pub async fn run(
     } else {
         0
     };
-    let plan = {
+    let mut plan = {
         let cfg = cfg.clone();
         tokio::task::spawn_blocking(move || plan(&cfg, learner_port, resume, iteration))
             .await
             .map_err(|e| Error::Internal(e.to_string()))??
     };
+    for spec in &mut plan.children {
+        spec.listener = match spec.role {
+            Role::Replay => Some(replay_listener.clone()),
+            Role::ModelTrainer => model_listener.clone(),
+            Role::Actor => None,
+        };
+    }
     info!(
         learner = %cfg.cluster.local_addr(learner_port),
         replay = %plan.replay,
@@ -668,6 +709,7 @@ mod tests {
             token: None,
             seed: Some(1),
             nice: 0,
+            listener: None,
         };
         let policy = Policy {
             first_delay: Duration::from_millis(10),

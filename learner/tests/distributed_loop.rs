@@ -238,6 +238,20 @@ fn latest(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("checkpoints/LATEST")).unwrap()
 }
 
+/// Waits until the learner's Status says it waits for something that contains `what`.
+async fn wait_for_waiting(c: &Cluster, what: &str) -> v1::LearnerStatus {
+    let mut last = String::new();
+    for _ in 0..600 {
+        let s = c.status().await;
+        if s.waiting_for.contains(what) {
+            return s;
+        }
+        last = s.waiting_for;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("the learner never waited for {what:?}; last: {last:?}");
+}
+
 async fn wait_for_version(c: &Cluster, v: u64) {
     for _ in 0..600 {
         if c.status().await.policy_version >= v {
@@ -262,10 +276,11 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     ));
 
     // a snapshot for the right policy with too few updates, and one for another policy: not used
+    // (the learner's Status says which snapshot it weighed and why it waits on)
     c.models.send_replace(Some(model_snapshot(1, 0, 9)));
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    wait_for_waiting(&c, "newest is version 1 for policy 0 after 9 updates").await;
     c.models.send_replace(Some(model_snapshot(2, 5, 100)));
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    wait_for_waiting(&c, "newest is version 2 for policy 5 after 100 updates").await;
     let s = c.status().await;
     assert_eq!((s.policy_version, s.iteration), (0, 0));
     assert!(
@@ -402,11 +417,27 @@ async fn shutdown_while_waiting_for_a_batch_ends_the_run_with_the_report() {
     // nothing listens there: the learner keeps retrying until told to stop
     cfg.cluster.replay_addr = Some("127.0.0.1:1".into());
     let listener = mscv_proto::bind(None, 0).await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
     let (tx, rx) = oneshot::channel::<()>();
     let run = tokio::spawn(distributed::run(cfg, Launch::default(), listener, async {
         let _ = rx.await;
     }));
-    tokio::time::sleep(Duration::from_millis(800)).await;
+    // stopped while it waits for the batch, not before the loop began
+    let mut learner = client::policy_client(
+        client::connect(&addr).await.unwrap(),
+        BearerToken::default(),
+    );
+    let mut waiting = String::new();
+    for _ in 0..600 {
+        if let Ok(s) = learner.status(v1::StatusRequest {}).await {
+            waiting = s.into_inner().waiting_for;
+            if waiting.contains("a batch of") {
+                break;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(waiting.contains("a batch of"), "waiting for {waiting:?}");
     tx.send(()).unwrap();
     let report = tokio::time::timeout(Duration::from_secs(20), run)
         .await
@@ -441,12 +472,22 @@ async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
     let mut bad = model_snapshot(1, 0, 100);
     bad.model = m.to_bytes().into();
     c.models.send_replace(Some(bad));
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let mut s = c.status().await;
+    for _ in 0..600 {
+        if s.models_refused > 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        s = c.status().await;
+    }
+    assert_eq!(s.models_refused, 1, "the learner refuses the snapshot");
+    // never handed to the loop: once it has its batch it waits with no snapshot at all
+    let s = wait_for_waiting(&c, "no snapshot yet").await;
     assert!(
         !run.is_finished(),
         "the learner must not stop on a bad snapshot"
     );
-    assert_eq!(c.status().await.policy_version, 0, "nor use it");
+    assert_eq!(s.policy_version, 0, "nor use it");
     c.models.send_replace(Some(model_snapshot(2, 0, 100)));
     let report = tokio::time::timeout(Duration::from_secs(60), run)
         .await

@@ -306,6 +306,11 @@ pub struct Args {
     /// Address to serve ModelService on.
     #[arg(long)]
     pub listen: Option<SocketAddr>,
+    /// Serve on the listening socket inherited as this file descriptor instead of binding
+    /// `listen` (how `learner --actors N` starts its children: it binds their ports, so a
+    /// restarted child keeps its port and callers wait in the socket's backlog meanwhile).
+    #[arg(long, value_name = "FD")]
+    pub listen_fd: Option<i32>,
     /// The learner's PolicyService address.
     #[arg(long)]
     pub learner: Option<String>,

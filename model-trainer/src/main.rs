@@ -17,7 +17,7 @@ async fn main() -> anyhow::Result<()> {
         .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none())
         .init();
     let config = args.resolve()?;
-    let listener = mscv_proto::bind(Some(config.listen.ip()), config.listen.port()).await?;
+    let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;
     run(config, listener, shutdown_signal()).await?;
     Ok(())
 }

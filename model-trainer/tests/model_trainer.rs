@@ -44,8 +44,14 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
     let trainer = start_trainer(tiny_config(&l.addr, &r.addr)).await;
     let mut client = trainer.client(None).await;
 
-    // nothing before replay has data
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // nothing before replay has data: three polls of replay's Stats and still no model
+    until("three Stats polls", Duration::from_secs(10), || {
+        replay
+            .stats_calls
+            .load(std::sync::atomic::Ordering::Relaxed)
+            >= 3
+    })
+    .await;
     let err = client
         .get_model(GetModelRequest { version: None })
         .await

@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use common::*;
 use mscv_proto::client::{self, BearerToken};
@@ -60,7 +60,11 @@ async fn trains_from_the_replay_service_and_follows_new_policies() {
     assert!(steps < 1000);
     let r = inserter.insert(insert(first)).await.unwrap();
     assert_eq!(r.into_inner().rejected, 0);
-    tokio::time::sleep(Duration::from_millis(800)).await;
+    // the trainer asks and replay's rate limiter says no, twice, and there is still no model
+    until_stats(&mut inserter, "two refused samples", |s| {
+        s.samples_refused >= 2
+    })
+    .await;
     let err = client
         .get_model(v1::GetModelRequest { version: None })
         .await
@@ -74,7 +78,10 @@ async fn trains_from_the_replay_service_and_follows_new_policies() {
     // policy 1: replay hears of it from the learner, the trainer too
     let p1 = policy(1, 9);
     learner.publish(wire_policy(&p1, "Hopper-v5"));
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    until_stats(&mut inserter, "replay to hear of policy 1", |s| {
+        s.latest_policy_version >= 1
+    })
+    .await;
     let r = inserter
         .insert(insert(rollouts(&p1, 400, 52, 1)))
         .await
@@ -99,4 +106,28 @@ async fn trains_from_the_replay_service_and_follows_new_policies() {
         .unwrap()
         .unwrap()
         .unwrap();
+}
+
+/// Polls replay's Stats until `cond` holds, failing after 30 s with `what`.
+async fn until_stats(
+    client: &mut client::ReplayClient,
+    what: &str,
+    cond: impl Fn(&v1::ReplayStats) -> bool,
+) {
+    let start = Instant::now();
+    loop {
+        let s = client
+            .stats(v1::ReplayStatsRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        if cond(&s) {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "timed out waiting for {what}: {s:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 }

@@ -56,6 +56,9 @@ pub enum Error {
         addr: SocketAddr,
         source: std::io::Error,
     },
+    /// `--listen-fd` names a descriptor that is not an inherited listening TCP socket.
+    #[error("file descriptor {fd} is not a listening socket to serve on: {reason}")]
+    InheritedListener { fd: i32, reason: String },
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
     #[error("reflection: {0}")]
@@ -86,6 +89,7 @@ impl Error {
             | Error::BadSetting { .. }
             | Error::BadAddress { .. }
             | Error::Bind { .. }
+            | Error::InheritedListener { .. }
             | Error::Reflection(_) => Code::Internal,
         }
     }

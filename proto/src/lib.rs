@@ -49,7 +49,7 @@ pub fn exit_on_panic() {
 }
 pub use error::{Error, to_status};
 pub use prost::bytes::Bytes;
-pub use server::{Auth, Services, bind, serve};
+pub use server::{Auth, Services, bind, listen, serve};
 
 /// Largest message a server or client of this crate encodes or decodes.
 ///

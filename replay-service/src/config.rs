@@ -153,6 +153,11 @@ pub struct ServiceArgs {
     /// Listen address, e.g. 127.0.0.1:50052.
     #[arg(long)]
     pub listen: Option<SocketAddr>,
+    /// Serve on the listening socket inherited as this file descriptor instead of binding
+    /// `listen` (how `learner --actors N` starts its children: it binds their ports, so a
+    /// restarted child keeps its port and callers wait in the socket's backlog meanwhile).
+    #[arg(long, value_name = "FD")]
+    pub listen_fd: Option<i32>,
     /// Run name (the shared-memory service is mscv/<run>/segments).
     #[arg(long)]
     pub run: Option<String>,

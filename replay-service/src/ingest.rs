@@ -124,6 +124,7 @@ fn insert(
                 Err(r) => rejected.push((r.reason, r.detail)),
             }
         }
+        table.held_segments = held.len() as u64;
     }
     if accepted > 0 {
         shared.inserted.notify_waiters();

@@ -58,6 +58,8 @@ pub async fn run(
     let table = Table {
         replay: Replay::new(config.replay_config())?,
         limiter: RateLimiter::new(config.rate_limiter)?,
+        samples_refused: 0,
+        held_segments: 0,
     };
     let shared = Arc::new(Shared::new(
         table,

@@ -14,9 +14,7 @@ async fn main() -> anyhow::Result<()> {
     let shutdown = shutdown_signal().context("cannot install signal handlers")?;
     init_tracing(args.log_format);
     let config = args.resolve()?;
-    let listener = tokio::net::TcpListener::bind(config.listen)
-        .await
-        .with_context(|| format!("cannot listen on {}", config.listen))?;
+    let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;
     mscv_replay_service::run(config, listener, shutdown).await?;
     Ok(())
 }

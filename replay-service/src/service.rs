@@ -229,6 +229,9 @@ impl ReplayService for ReplayServer {
                     None => std::future::pending().await,
                 }
             };
+            self.shared
+                .batch_waits
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             tokio::select! {
                 () = inserted => {}
                 _ = announced.changed() => {}
@@ -270,6 +273,8 @@ impl ReplayService for ReplayServer {
                 .sample_windows_since(k, count as usize, min_version, &mut rng);
             if w.is_some() {
                 table.limiter.record_sample(count);
+            } else {
+                table.samples_refused += 1;
             }
             w
         };
@@ -310,6 +315,8 @@ impl ReplayService for ReplayServer {
                 .sample_transitions_since(count as usize, min_version, &mut rng);
             if t.is_some() {
                 table.limiter.record_sample(count);
+            } else {
+                table.samples_refused += 1;
             }
             t
         };
@@ -327,7 +334,15 @@ impl ReplayService for ReplayServer {
         &self,
         _: Request<v1::ReplayStatsRequest>,
     ) -> Result<Response<v1::ReplayStats>, Status> {
-        let s = self.shared.table().replay.stats();
+        let (s, samples_refused, latest_policy_version, held_segments) = {
+            let table = self.shared.table();
+            (
+                table.replay.stats(),
+                table.samples_refused,
+                table.replay.latest_version(),
+                table.held_segments,
+            )
+        };
         Ok(Response::new(v1::ReplayStats {
             segments: s.segments as u64,
             steps: s.steps as u64,
@@ -351,6 +366,13 @@ impl ReplayService for ReplayServer {
                 })
                 .collect(),
             uptime_ms: self.shared.started.elapsed().as_millis() as u64,
+            samples_refused,
+            latest_policy_version,
+            held_segments,
+            batch_waits: self
+                .shared
+                .batch_waits
+                .load(std::sync::atomic::Ordering::Relaxed),
         }))
     }
 }

@@ -19,6 +19,10 @@ use tracing::info;
 pub(crate) struct Table {
     pub replay: Replay,
     pub limiter: RateLimiter,
+    /// Sampling requests answered UNAVAILABLE since start (too little stored, rate limited).
+    pub samples_refused: u64,
+    /// Segments the ingest holds back for a version replay has not heard of yet.
+    pub held_segments: u64,
 }
 
 impl Table {
@@ -34,10 +38,12 @@ impl Table {
     }
 
     /// Why `count` items may not be sampled now, or `None` when they may.
-    pub fn sample_refusal(&self, count: u64) -> Option<String> {
+    /// Counted in `samples_refused` when refused.
+    pub fn sample_refusal(&mut self, count: u64) -> Option<String> {
         if self.limiter.can_sample(count) {
             return None;
         }
+        self.samples_refused += 1;
         let min = match self.limiter.config() {
             RateLimiterConfig::MinSize { min_size } => min_size,
             RateLimiterConfig::SampleToInsertRatio {
@@ -71,6 +77,8 @@ pub(crate) struct Shared {
     pub started: Instant,
     pub max_staleness: u64,
     pub future_hold: Duration,
+    /// Times a GetBatch call found too few steps and went to wait for more.
+    pub batch_waits: std::sync::atomic::AtomicU64,
 }
 
 impl Shared {
@@ -85,6 +93,7 @@ impl Shared {
             started: Instant::now(),
             max_staleness,
             future_hold,
+            batch_waits: std::sync::atomic::AtomicU64::new(0),
         }
     }
 

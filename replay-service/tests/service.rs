@@ -132,20 +132,28 @@ async fn stats(c: &mut ReplayClient) -> v1::ReplayStats {
         .into_inner()
 }
 
-async fn wait_for_steps(c: &mut ReplayClient, steps: u64) -> v1::ReplayStats {
+/// Polls Stats until `cond` holds, failing after 10 s with `what`.
+async fn wait_until_stats(
+    c: &mut ReplayClient,
+    what: &str,
+    cond: impl Fn(&v1::ReplayStats) -> bool,
+) -> v1::ReplayStats {
     let start = Instant::now();
     loop {
         let s = stats(c).await;
-        if s.steps >= steps {
+        if cond(&s) {
             return s;
         }
         assert!(
             start.elapsed() < Duration::from_secs(10),
-            "only {} of {steps} steps arrived",
-            s.steps
+            "timed out waiting for {what}: {s:?}"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+}
+
+async fn wait_for_steps(c: &mut ReplayClient, steps: u64) -> v1::ReplayStats {
+    wait_until_stats(c, &format!("{steps} steps"), |s| s.steps >= steps).await
 }
 
 fn get_batch(version: u64, steps: u32, timeout_ms: Option<u32>) -> v1::GetBatchRequest {
@@ -365,22 +373,28 @@ async fn get_batch_waits_for_steps_that_arrive_during_the_call() {
     logs();
     let service = Running::start(test_config("wait")).await;
     let mut waiting = service.client(None).await;
-    let call = tokio::spawn(async move { waiting.get_batch(get_batch(0, 50, Some(5000))).await });
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    assert!(!call.is_finished());
+    let call = tokio::spawn(async move {
+        let r = waiting.get_batch(get_batch(0, 50, Some(5000))).await;
+        (r, Instant::now())
+    });
     let mut c = service.client(None).await;
+    wait_until_stats(&mut c, "the call to wait", |s| s.batch_waits >= 1).await;
     insert(&mut c, vec![segment(0, 0, 30, 0).into()])
         .await
         .unwrap();
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    assert!(!call.is_finished(), "30 of 50 steps are not enough");
-    let start = Instant::now();
+    // woken by the insert, it looks, and 30 of 50 steps are not enough: it waits again
+    wait_until_stats(&mut c, "the call to wait again", |s| s.batch_waits >= 2).await;
+    let second = Instant::now();
     insert(&mut c, vec![segment(0, 1, 30, 0).into()])
         .await
         .unwrap();
-    let b = call.await.unwrap().unwrap().into_inner();
+    let (r, answered) = call.await.unwrap();
+    let b = r.unwrap().into_inner();
     assert_eq!(b.rewards.len(), 50);
-    assert!(start.elapsed() < Duration::from_secs(1));
+    // the answer came after the second insert began, and well before the call's 5 s deadline
+    // (the insert woke it)
+    assert!(answered > second, "answered before the steps were there");
+    assert!(answered - second < Duration::from_millis(2500));
     service.stop().await;
 }
 
@@ -661,14 +675,8 @@ async fn shm_segments_of_a_version_not_announced_yet_wait_for_it_and_other_strea
     publisher.send(&segment(0, 0, 10, 1)).unwrap();
     publisher.send(&segment(0, 1, 10, 1)).unwrap();
     publisher.send(&segment(1, 0, 20, 0)).unwrap();
-    let s = wait_for_steps(&mut c, 20).await;
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let s2 = stats(&mut c).await;
-    assert_eq!(
-        (s.steps, s2.steps),
-        (20, 20),
-        "version 1 waits, version 0 goes in"
-    );
+    let s = wait_until_stats(&mut c, "two held segments", |s| s.held_segments == 2).await;
+    assert_eq!(s.steps, 20, "version 1 waits, version 0 goes in");
     learner.current.send_replace(snapshot(1));
     let s = wait_for_steps(&mut c, 40).await;
     assert_eq!((s.rejected_segments, s.lost_segments), (0, 0));

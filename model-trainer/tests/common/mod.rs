@@ -137,6 +137,7 @@ pub struct TestReplay {
     pub replay: Arc<Mutex<Replay>>,
     pub window_calls: Arc<AtomicUsize>,
     pub unavailable: Arc<AtomicUsize>,
+    pub stats_calls: Arc<AtomicUsize>,
 }
 
 impl TestReplay {
@@ -147,6 +148,7 @@ impl TestReplay {
             )),
             window_calls: Arc::new(AtomicUsize::new(0)),
             unavailable: Arc::new(AtomicUsize::new(0)),
+            stats_calls: Arc::new(AtomicUsize::new(0)),
         }
     }
 
@@ -226,6 +228,7 @@ impl ReplayService for TestReplay {
         &self,
         _: Request<v1::ReplayStatsRequest>,
     ) -> Result<Response<v1::ReplayStats>, Status> {
+        self.stats_calls.fetch_add(1, Ordering::Relaxed);
         let s = self.replay.lock().unwrap().stats();
         Ok(Response::new(v1::ReplayStats {
             segments: s.segments as u64,
@@ -446,6 +449,18 @@ pub async fn watch_until(
         got.push(msg);
     }
     got
+}
+
+/// Polls `cond` every 20 ms until it holds, failing after `limit` with `what`.
+pub async fn until(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(
+            start.elapsed() < limit,
+            "timed out after {limit:?} waiting for {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 }
 
 /// A fresh directory under the system temp dir.
