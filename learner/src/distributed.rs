@@ -8,9 +8,11 @@
 //!    of version v (or answers UNAVAILABLE after `cluster.batch_poll_ms`, and the learner asks
 //!    again, with backoff when replay is not reachable);
 //! 3. MSCV only: the newest model snapshot is awaited until one has
-//!    `policy_version_trained_against == v` and `updates_since_batch >= min_model_updates`, i.e.
-//!    the model trainer has done n model and value updates since policy v reached it (Algorithm
-//!    1's "for n iterations" after adding the batch). TRPO needs no model trainer: it fits its
+//!    `policy_version_trained_against == v`, `batch_steps_in_replay >= batch_steps` and
+//!    `updates_since_batch >= min_model_updates`, i.e. the model trainer has done n model and
+//!    value updates, on data sampled after batch v was in replay (Algorithm 1's "for n
+//!    iterations" after adding the batch); a snapshot that has not seen batch v is not used
+//!    for it. TRPO needs no model trainer: it fits its
 //!    value function on the batch, on-policy, after the update, exactly as the in-process trainer;
 //! 4. `Learner::update` on a blocking thread, never on the async runtime;
 //! 5. policy v + 1 is published; then evaluation, the metrics row (the same columns as in
@@ -700,14 +702,24 @@ async fn model_for(
             return Ok(None);
         }
         let newest = models.borrow_and_update().clone();
+        let batch = cfg.batch_steps as u64;
         if let Some(m) = &newest
             && m.policy_version_trained_against == v
+            && m.batch_steps_in_replay >= batch
             && m.updates_since_batch >= min_updates
         {
             return Ok(Some(m.clone()));
         }
         let seen = match &newest {
             None => "no snapshot yet (pretraining, or not reachable)".to_string(),
+            Some(m) if m.policy_version_trained_against == v && m.batch_steps_in_replay < batch => {
+                format!(
+                    "newest is version {} for policy {v}, counted from {} of its steps in replay, \
+                     fewer than this learner's batch of {batch} (a model trainer with another \
+                     batch_steps counts too early; give both the same)",
+                    m.version, m.batch_steps_in_replay
+                )
+            }
             Some(m) => format!(
                 "newest is version {} for policy {} after {} updates",
                 m.version, m.policy_version_trained_against, m.updates_since_batch

@@ -142,6 +142,7 @@ fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelS
         created_unix_ms: 0,
         model_loss: Some(snapshot_loss(version, 0)),
         value_loss: Some(snapshot_loss(version, 1)),
+        batch_steps_in_replay: STEPS as u64,
     }
 }
 
@@ -294,11 +295,18 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
             >= 2
     );
 
-    c.models.send_replace(Some(model_snapshot(3, 0, 10)));
+    // enough updates for policy 0, but counted before batch 0 was in replay: not used
+    let mut early = model_snapshot(3, 0, 100);
+    early.batch_steps_in_replay = 0;
+    c.models.send_replace(Some(early));
+    wait_for_waiting(&c, "counted from 0 of its steps in replay").await;
+    assert_eq!(c.status().await.policy_version, 0);
+
+    c.models.send_replace(Some(model_snapshot(4, 0, 10)));
     wait_for_version(&c, 1).await;
     let s = c.status().await;
     assert_eq!((s.iteration, s.env_steps), (1, STEPS as u64));
-    c.models.send_replace(Some(model_snapshot(4, 1, 12)));
+    c.models.send_replace(Some(model_snapshot(5, 1, 12)));
     let report = tokio::time::timeout(Duration::from_secs(60), run)
         .await
         .unwrap()
@@ -320,7 +328,7 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     ] {
         assert!(header.iter().any(|h| h == col), "{col} in {header:?}");
     }
-    // the losses of the snapshots each update used: versions 3 and 4
+    // the losses of the snapshots each update used: versions 4 and 5
     let (header, values) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
     let column = |name: &str| {
         let i = header.iter().position(|h| h == name).unwrap();
@@ -328,11 +336,11 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     };
     assert_eq!(
         column("losses/model"),
-        vec![snapshot_loss(3, 0), snapshot_loss(4, 0)]
+        vec![snapshot_loss(4, 0), snapshot_loss(5, 0)]
     );
     assert_eq!(
         column("losses/value"),
-        vec![snapshot_loss(3, 1), snapshot_loss(4, 1)]
+        vec![snapshot_loss(4, 1), snapshot_loss(5, 1)]
     );
     assert_eq!(latest(&dir), "iter-000002");
     assert!(

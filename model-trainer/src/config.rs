@@ -1,7 +1,7 @@
 //! The model trainer's configuration: one struct, defaults in code, loadable from a TOML file,
 //! overridable by flags ([`Args`]), validated once at start and logged resolved.
 //!
-//! The top-level `env` and `seed` keys and the `[algorithm]` table have the learner's names and
+//! The top-level `env`, `seed` and `batch_steps` keys and the `[algorithm]` table have the learner's names and
 //! shape; `--learner-config FILE` reads exactly those from the learner's own file (ignoring its
 //! other keys), so one file configures both processes. Precedence: defaults, then the learner's
 //! file, then `--config`, then flags.
@@ -50,9 +50,13 @@ pub struct Config {
     /// trainer's `value_updates_per_batch / model_updates_per_batch` (2000 / 100), so that both
     /// topologies fit V equally hard (results/issue3 shows what too few steps cost).
     pub value_steps_per_update: u32,
-    /// The update gate: updates needed after policy version v arrives before a snapshot counts
-    /// as trained for batch v. A snapshot is published the moment the gate opens.
+    /// The update gate: updates needed after batch v is in replay before a snapshot counts as
+    /// trained for batch v. A snapshot is published the moment the gate opens.
     pub min_updates_per_batch: u64,
+    /// Steps of one learner batch (the learner's `batch_steps`, read from `--learner-config`
+    /// when given). Batch v is in replay once replay holds this many steps of policy v; the gate
+    /// counts batch v's updates from then, on data sampled after it (Algorithm 1's order).
+    pub batch_steps: u64,
     /// Publish a snapshot at least every this many updates (once pretraining is done).
     pub publish_every: u64,
     /// Steps replay must hold before training starts.
@@ -64,7 +68,8 @@ pub struct Config {
     pub retain_snapshots: usize,
     /// Where checkpoints go, and are resumed from when present. `None`: no checkpoints.
     pub checkpoint_dir: Option<PathBuf>,
-    /// Checkpoint every this many updates (and always at shutdown); 0: only at shutdown.
+    /// Checkpoint every this many updates (and always after pretraining, after each batch's
+    /// gate-open snapshot, and at shutdown); 0: only at those.
     pub checkpoint_every: u64,
     /// Seconds between progress logs.
     pub log_every_secs: f64,
@@ -88,6 +93,7 @@ impl Default for Config {
             train_value: true,
             value_steps_per_update: 20,
             min_updates_per_batch: 100,
+            batch_steps: 5000,
             publish_every: 100,
             // one on-policy batch of the paper (section 6): pretraining sees a full batch of
             // the initial policy
@@ -123,7 +129,7 @@ pub fn env_dims(env: &str) -> Option<(usize, usize)> {
 }
 
 /// The keys of the learner's config file that mean the same here.
-const SHARED_KEYS: &[&str] = &["env", "seed", "algorithm"];
+const SHARED_KEYS: &[&str] = &["env", "seed", "batch_steps", "algorithm"];
 
 fn read_text(path: &Path) -> Result<String, Error> {
     std::fs::read_to_string(path).map_err(|source| Error::ReadConfig {
@@ -252,6 +258,7 @@ impl Config {
         }
         let positive = [
             ("publish_every", self.publish_every),
+            ("batch_steps", self.batch_steps),
             ("prefetch", self.prefetch as u64),
             ("value_steps_per_update", self.value_steps_per_update as u64),
             ("retain_snapshots", self.retain_snapshots as u64),
@@ -299,7 +306,7 @@ pub struct Args {
     /// TOML file with any of the config keys (see `Config`).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// The learner's TOML file: its `env`, `seed` and `[algorithm]` table are used, its other
+    /// The learner's TOML file: its `env`, `seed`, `batch_steps` and `[algorithm]` table are used, its other
     /// keys ignored. `--config` and flags override it.
     #[arg(long, value_name = "FILE")]
     pub learner_config: Option<PathBuf>,
@@ -338,9 +345,12 @@ pub struct Args {
     /// Value steps per model update, each on its own minibatch.
     #[arg(long)]
     pub value_steps_per_update: Option<u32>,
-    /// Updates after a new policy before a snapshot counts as trained for its batch.
+    /// Updates after batch v is in replay before a snapshot counts as trained for it.
     #[arg(long)]
     pub min_updates_per_batch: Option<u64>,
+    /// Steps of one learner batch (the learner's batch_steps).
+    #[arg(long)]
+    pub batch_steps: Option<u64>,
     /// Publish a snapshot at least every this many updates.
     #[arg(long)]
     pub publish_every: Option<u64>,
@@ -382,6 +392,7 @@ impl Args {
             train_value => c.train_value,
             value_steps_per_update => c.value_steps_per_update,
             min_updates_per_batch => c.min_updates_per_batch,
+            batch_steps => c.batch_steps,
             publish_every => c.publish_every,
             min_replay_steps => c.min_replay_steps,
             pretrain_steps => c.algorithm.model.pretrain_steps,

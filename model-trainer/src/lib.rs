@@ -125,6 +125,7 @@ pub async fn run(
     });
 
     let (policy_tx, policy_rx) = watch::channel(None);
+    let (batches_tx, batches_rx) = watch::channel(None);
     tasks.spawn(sources::watch_policies(
         config.learner.clone(),
         token.clone(),
@@ -138,6 +139,8 @@ pub async fn run(
     {
         let c = config.clone();
         let mut s = stop_rx.clone();
+        let policies = policy_rx.clone();
+        let batches = batches_rx.clone();
         tasks.spawn(async move {
             let Some(mut client) = sources::replay_client(&c.replay, &token, &mut s).await else {
                 return Ok(());
@@ -147,6 +150,13 @@ pub async fn run(
             }
             let model = &c.algorithm.model;
             let mut fetchers = JoinSet::new();
+            fetchers.spawn(sources::watch_batches(
+                client.clone(),
+                c.batch_steps,
+                policies,
+                batches_tx,
+                s.clone(),
+            ));
             fetchers.spawn(sources::prefetch(
                 client.clone(),
                 Kind::Windows {
@@ -155,6 +165,7 @@ pub async fn run(
                 },
                 Seeds::new(c.seed, 1),
                 expected.clone(),
+                batches.clone(),
                 windows_tx,
                 s.clone(),
             ));
@@ -168,6 +179,7 @@ pub async fn run(
                     },
                     Seeds::new(c.seed, 2),
                     expected,
+                    batches,
                     transitions_tx,
                     s,
                 ));
@@ -184,6 +196,7 @@ pub async fn run(
         windows: windows_rx,
         transitions: config.train_value.then_some(transitions_rx),
         policies: policy_rx,
+        batches: batches_rx,
         stop: stop_rx.clone(),
     };
     let (done_tx, done_rx) = oneshot::channel();

@@ -3,6 +3,8 @@
 //! - [`watch_policies`]: the learner's policy stream, reconnected with backoff, decoded, checked
 //!   and handed on through a `watch` channel (the trainer only ever wants the newest).
 //! - [`wait_for_replay`]: polls replay's `Stats` until it holds `min_replay_steps`.
+//! - [`watch_batches`]: polls replay's `Stats` until the newest policy's batch is in replay,
+//!   which starts the gate's count for that batch.
 //! - [`prefetch`]: one task per kind of batch keeps a bounded channel of sampled batches full,
 //!   so that the training thread rarely waits on a round trip. UNAVAILABLE (replay has no
 //!   window or transition yet) and transport errors back off and retry.
@@ -316,11 +318,83 @@ pub(crate) enum Kind {
     Transitions { count: u32 },
 }
 
-/// A sampled batch of either kind.
+/// A sampled batch of either kind, with the newest learner batch that was in replay when it was
+/// asked for: an update counts toward batch v only on data sampled after batch v was there.
 #[derive(Debug)]
 pub(crate) enum Sampled {
-    Windows(WindowBatch),
-    Transitions(TransitionBatch),
+    Windows(WindowBatch, Option<u64>),
+    Transitions(TransitionBatch, Option<u64>),
+}
+
+/// A learner batch in replay: replay held `steps` (at least the batch size) of policy
+/// `version` when the model trainer saw it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct BatchIn {
+    pub version: u64,
+    pub steps: u64,
+}
+
+/// How often replay's Stats is read while a new policy's batch is still on its way.
+const BATCH_POLL: Duration = Duration::from_millis(50);
+
+/// Tells the training thread when the batch of the newest policy is in replay: once replay's
+/// Stats shows at least `batch_steps` steps of it. Algorithm 1 trains the model and the value
+/// function on batch v after it is collected; counting from the policy's publication instead
+/// would let the learner use, for batch v, a model that never saw a step of it.
+pub(crate) async fn watch_batches(
+    mut client: ReplayClient,
+    batch_steps: u64,
+    mut policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
+    tx: watch::Sender<Option<BatchIn>>,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), Error> {
+    let mut backoff = Backoff::new();
+    loop {
+        if stopped(&stop) {
+            return Ok(());
+        }
+        let newest = policies.borrow_and_update().as_ref().map(|p| p.version);
+        let have = tx.borrow().map(|b| b.version);
+        let Some(v) = newest.filter(|&v| have.is_none_or(|h| v > h)) else {
+            tokio::select! {
+                r = policies.changed() => if r.is_err() { return Ok(()) },
+                _ = stop.wait_for(|s| *s) => return Ok(()),
+            }
+            continue;
+        };
+        let r = tokio::select! {
+            r = client.stats(ReplayStatsRequest {}) => r,
+            _ = stop.wait_for(|s| *s) => return Ok(()),
+        };
+        match r {
+            Ok(s) => {
+                backoff.reset();
+                let steps = s
+                    .into_inner()
+                    .versions
+                    .iter()
+                    .find(|x| x.policy_version == v)
+                    .map_or(0, |x| x.steps);
+                if steps >= batch_steps {
+                    debug!(version = v, steps, "batch in replay");
+                    tx.send_replace(Some(BatchIn { version: v, steps }));
+                    continue;
+                }
+                tokio::select! {
+                    () = tokio::time::sleep(BATCH_POLL) => {}
+                    _ = stop.wait_for(|s| *s) => return Ok(()),
+                }
+            }
+            Err(status) => {
+                if backoff.failures == 0 {
+                    warn!(code = ?status.code(), reason = status.message(), "replay stats failed, retrying");
+                }
+                if !backoff.wait(&mut stop).await {
+                    return Ok(());
+                }
+            }
+        }
+    }
 }
 
 /// Keeps `out` full of freshly sampled batches of `kind`. Ends when stopped or when the
@@ -330,6 +404,7 @@ pub(crate) async fn prefetch(
     kind: Kind,
     mut seeds: Seeds,
     expected: Expected,
+    batches: watch::Receiver<Option<BatchIn>>,
     out: mpsc::Sender<Sampled>,
     mut stop: watch::Receiver<bool>,
 ) -> Result<(), Error> {
@@ -340,6 +415,8 @@ pub(crate) async fn prefetch(
     };
     while !stopped(&stop) {
         let seed = Some(seeds.next());
+        // read before the request leaves: what replay held when it sampled is at least this
+        let after = batches.borrow().map(|b| b.version);
         let call = async {
             match kind {
                 Kind::Windows { count, k } => {
@@ -349,10 +426,9 @@ pub(crate) async fn prefetch(
                         seed,
                         min_policy_version: None,
                     };
-                    client
-                        .sample_windows(req)
-                        .await
-                        .map(|r| WindowBatch::try_from(r.into_inner()).map(Sampled::Windows))
+                    client.sample_windows(req).await.map(|r| {
+                        WindowBatch::try_from(r.into_inner()).map(|w| Sampled::Windows(w, after))
+                    })
                 }
                 Kind::Transitions { count } => {
                     let req = SampleTransitionsRequest {
@@ -361,7 +437,8 @@ pub(crate) async fn prefetch(
                         min_policy_version: None,
                     };
                     client.sample_transitions(req).await.map(|r| {
-                        TransitionBatch::try_from(r.into_inner()).map(Sampled::Transitions)
+                        TransitionBatch::try_from(r.into_inner())
+                            .map(|t| Sampled::Transitions(t, after))
                     })
                 }
             }
@@ -373,8 +450,8 @@ pub(crate) async fn prefetch(
         match r {
             Ok(Ok(batch)) => {
                 let (n, m) = match &batch {
-                    Sampled::Windows(w) => (w.obs_dim, w.act_dim),
-                    Sampled::Transitions(t) => (t.obs_dim, t.act_dim),
+                    Sampled::Windows(w, _) => (w.obs_dim, w.act_dim),
+                    Sampled::Transitions(t, _) => (t.obs_dim, t.act_dim),
                 };
                 expected.dims("replay data", n, m)?;
                 if backoff.failures > 0 {

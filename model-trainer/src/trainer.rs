@@ -33,7 +33,7 @@ use crate::checkpoint::{CheckpointDir, State};
 use crate::config::Config;
 use crate::error::Error;
 use crate::service::SnapshotStore;
-use crate::sources::Sampled;
+use crate::sources::{BatchIn, Sampled};
 
 /// Networks train in f32: the precision snapshots ship in, and twice the speed of f64.
 pub(crate) const DTYPE: DType = DType::F32;
@@ -49,6 +49,8 @@ pub(crate) struct Inputs {
     /// `None` when the value is not trained.
     pub transitions: Option<mpsc::Receiver<Sampled>>,
     pub policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
+    /// The newest learner batch in replay ([`crate::sources::watch_batches`]).
+    pub batches: watch::Receiver<Option<BatchIn>>,
     pub stop: watch::Receiver<bool>,
 }
 
@@ -129,6 +131,8 @@ pub(crate) struct Trainer {
     value: Option<ValueTrainer>,
     gate: UpdateGate,
     policy: Option<ActivePolicy>,
+    /// The newest learner batch in replay: the gate counts its updates.
+    batch: Option<BatchIn>,
     store: Arc<SnapshotStore>,
     checkpoints: Option<CheckpointDir>,
     /// Model updates at this process's last publication.
@@ -263,6 +267,7 @@ impl Trainer {
             value: built.value,
             gate,
             policy: None,
+            batch: None,
             store,
             checkpoints: built.checkpoints,
             published_at: None,
@@ -316,21 +321,31 @@ impl Trainer {
                     self.set_policy(&p)?;
                 }
             }
+            if inputs.batches.has_changed().unwrap_or(false) {
+                let b = *inputs.batches.borrow_and_update();
+                if let Some(b) = b {
+                    self.set_batch(b)?;
+                }
+            }
             let waiting = Instant::now();
-            let Some(Sampled::Windows(windows)) =
+            let Some(Sampled::Windows(windows, windows_after)) =
                 next_batch(&inputs.handle, &mut inputs.windows, &mut inputs.stop)
             else {
                 return Ok(());
             };
-            let transitions = match &mut inputs.transitions {
+            let (transitions, transitions_after) = match &mut inputs.transitions {
                 Some(rx) => match next_batch(&inputs.handle, rx, &mut inputs.stop) {
-                    Some(Sampled::Transitions(t)) => Some(t),
+                    Some(Sampled::Transitions(t, after)) => (Some(t), after),
                     _ => return Ok(()),
                 },
-                None => None,
+                None => (None, windows_after),
             };
             self.interval.waited += waiting.elapsed();
-            self.update(&windows, transitions.as_ref())?;
+            // prefetched before the batch was in replay: it trains, but does not count for it
+            let counts = self
+                .batch
+                .is_some_and(|b| windows_after.min(transitions_after) >= Some(b.version));
+            self.update(&windows, transitions.as_ref(), counts)?;
             self.after_update()?;
         }
     }
@@ -351,7 +366,7 @@ impl Trainer {
         );
         let mut data: Option<WindowBatch> = None;
         while data.as_ref().map_or(0, |d| d.count()) < self.pretrain_windows {
-            let Some(Sampled::Windows(w)) =
+            let Some(Sampled::Windows(w, _)) =
                 next_batch(&inputs.handle, &mut inputs.windows, &mut inputs.stop)
             else {
                 return Ok(false);
@@ -400,8 +415,9 @@ impl Trainer {
             secs = (started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
             "pretraining done"
         );
-        if let Some(v) = self.policy.as_ref().map(|p| p.version) {
-            self.gate.record_batch(v);
+        // the value function has not trained yet: the newest batch's count starts now
+        if let Some(b) = *inputs.batches.borrow_and_update() {
+            self.set_batch(b)?;
         }
         if let Err(e) = self.checkpoint("pretrained") {
             error!(error = %e, "checkpoint failed");
@@ -419,12 +435,23 @@ impl Trainer {
             version: v,
             policy: PolicyDensity::new(snapshot)?,
         });
-        // batch v's counter starts at zero now
-        self.gate.record_batch(v);
+        debug!(version = v, updates = self.model.updates, "new policy");
+        Ok(())
+    }
+
+    /// Batch v is in replay: its count of updates starts at zero now, and only updates on data
+    /// sampled from here on count toward it.
+    fn set_batch(&mut self, b: BatchIn) -> Result<(), Error> {
+        if self.batch.is_some_and(|have| have.version > b.version) {
+            return Ok(());
+        }
+        self.batch = Some(b);
+        self.gate.record_batch(b.version);
         info!(
-            version = v,
+            version = b.version,
+            steps = b.steps,
             updates = self.model.updates,
-            "new policy, gate reset"
+            "batch in replay, gate reset"
         );
         self.maybe_publish()
     }
@@ -436,6 +463,7 @@ impl Trainer {
         &mut self,
         windows: &WindowBatch,
         transitions: Option<&TransitionBatch>,
+        counts: bool,
     ) -> Result<(), Error> {
         let value = match (&mut self.value, transitions, &self.policy) {
             (Some(trainer), Some(t), Some(p)) => Some(ValueWork {
@@ -448,7 +476,9 @@ impl Trainer {
         };
         let out = mscv_algo::update::update(&mut self.model, windows, value)?;
         if let Some(s) = &out.model {
-            self.gate.record_update();
+            if counts {
+                self.gate.record_update();
+            }
             self.interval.updates += 1;
             self.interval.model_loss += s.loss;
             self.since_publish.model.add(s.loss);
@@ -486,18 +516,32 @@ impl Trainer {
         if !self.pretrained() {
             return Ok(());
         }
-        let Some(v) = self.policy.as_ref().map(|p| p.version) else {
+        // the batch the count is for; before any batch is in replay, the newest policy (the
+        // snapshot then says it has seen none of its steps)
+        let Some(v) = self
+            .batch
+            .map(|b| b.version)
+            .or(self.policy.as_ref().map(|p| p.version))
+        else {
             return Ok(());
         };
         let updates = self.model.updates;
-        let ready = self.gate.snapshot_ready(v);
+        let ready = self.batch.is_some() && self.gate.snapshot_ready(v);
         let reason = match self.published_at {
             None => "first",
             Some(_) if ready && self.ready_published_for != Some(v) => "gate",
             Some(at) if updates >= at + self.publish_every => "periodic",
             Some(_) => return Ok(()),
         };
-        self.publish(v, ready, reason)
+        self.publish(v, ready, reason)?;
+        if reason == "gate" {
+            // once per batch, after the learner has its snapshot: a killed trainer loses at
+            // most one batch's training, its value function included
+            if let Err(e) = self.checkpoint("batch") {
+                error!(error = %e, "checkpoint failed");
+            }
+        }
+        Ok(())
     }
 
     fn publish(
@@ -512,6 +556,10 @@ impl Trainer {
             None => Vec::new(),
         };
         let since = self.gate.updates_since(policy_version).unwrap_or(0);
+        let batch_steps_in_replay = self
+            .batch
+            .filter(|b| b.version == policy_version)
+            .map_or(0, |b| b.steps);
         let version = self.store.publish_next(v1::ModelSnapshot {
             version: 0,
             policy_version_trained_against: policy_version,
@@ -523,6 +571,7 @@ impl Trainer {
             created_unix_ms: now_unix_ms(),
             model_loss: self.since_publish.model.take(),
             value_loss: self.since_publish.value.take(),
+            batch_steps_in_replay,
         });
         self.published_at = Some(self.model.updates);
         if ready {
@@ -582,7 +631,8 @@ impl Trainer {
             waiting = per(i.waited.as_secs_f64() / secs, 1, 2),
             snapshot = self.store.newest_version(),
             policy,
-            since_batch = policy.and_then(|v| self.gate.updates_since(v)),
+            batch = self.batch.map(|b| b.version),
+            since_batch = self.batch.and_then(|b| self.gate.updates_since(b.version)),
             "training"
         );
     }

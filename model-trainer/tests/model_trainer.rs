@@ -115,9 +115,17 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
     }
     let last = got.last().unwrap();
     // the gate counts the updates since pretraining ended (the value function trains only
-    // then), for policy 0 whose batch was in replay all along
+    // then), for policy 0 whose batch was in replay all along: all but the few on data
+    // prefetched before the trainer had seen that batch
     let pretrain = tiny_algo().model.pretrain_steps as u64;
-    assert_eq!(last.updates_since_batch, model_updates(last) - pretrain);
+    let after_pretraining = model_updates(last) - pretrain;
+    let prefetched = 2 * mscv_model_trainer::Config::default().prefetch as u64 + 2;
+    assert!(
+        last.updates_since_batch <= after_pretraining
+            && last.updates_since_batch + prefetched >= after_pretraining,
+        "{} counted of {after_pretraining}",
+        last.updates_since_batch
+    );
 
     let untrained = {
         let fresh = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 0).unwrap();
@@ -157,7 +165,7 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_new_policy_resets_updates_since_batch_and_reopens_the_gate() {
+async fn the_gate_counts_from_the_new_batch_in_replay_not_from_the_new_policy() {
     let learner = TestLearner::new();
     let p0 = policy(0, 2);
     learner.publish(wire_policy(&p0, "Hopper-v5"));
@@ -169,7 +177,7 @@ async fn a_new_policy_resets_updates_since_batch_and_reopens_the_gate() {
     );
     let mut config = tiny_config(&l.addr, &r.addr);
     config.min_updates_per_batch = 60;
-    config.publish_every = 1000;
+    config.publish_every = 50;
     let min = config.min_updates_per_batch;
     let trainer = start_trainer(config).await;
     let mut client = trainer.client(None).await;
@@ -179,10 +187,30 @@ async fn a_new_policy_resets_updates_since_batch_and_reopens_the_gate() {
     })
     .await;
     assert!(before.iter().all(|s| s.policy_version_trained_against == 0));
+    let at_policy = model_updates(before.last().unwrap());
 
+    // policy 1 is out, but none of its steps is in replay: 150 more updates, and every snapshot
+    // still counts for batch 0 (Algorithm 1 trains on batch v after it is collected)
     let p1 = policy(1, 2);
-    replay.insert(1, rollouts(&p1, 500, 12, 1));
     learner.publish(wire_policy(&p1, "Hopper-v5"));
+    let waiting = watch_until(&mut client, Duration::from_secs(30), |got| {
+        got.last()
+            .is_some_and(|s| model_updates(s) >= at_policy + 150)
+    })
+    .await;
+    for s in &waiting {
+        assert_eq!(
+            (
+                s.policy_version_trained_against,
+                s.batch_steps_in_replay >= 500
+            ),
+            (0, true),
+            "snapshot {} counts for a batch replay does not hold",
+            s.version
+        );
+    }
+
+    replay.insert(1, rollouts(&p1, 500, 12, 1));
     let after = watch_until(&mut client, Duration::from_secs(30), |got| {
         got.iter()
             .any(|s| s.policy_version_trained_against == 1 && s.updates_since_batch >= min)
@@ -192,26 +220,22 @@ async fn a_new_policy_resets_updates_since_batch_and_reopens_the_gate() {
         .iter()
         .filter(|s| s.policy_version_trained_against == 1)
         .collect();
-    // with publish_every far away, the first snapshot for policy 1 is the one published when
-    // its gate opened: exactly `min` updates after the policy arrived
+    for s in &v1 {
+        assert!(s.batch_steps_in_replay >= 500, "{s:?}");
+    }
+    // the snapshot published when batch 1's gate opened: exactly `min` counted updates after
+    // its steps were in replay (periodic ones before it have fewer)
+    let opened = v1.iter().find(|s| s.updates_since_batch >= min).unwrap();
     assert_eq!(
-        v1[0].updates_since_batch,
+        opened.updates_since_batch,
         min,
         "{:?}",
         v1.iter().map(|s| s.updates_since_batch).collect::<Vec<_>>()
     );
-    assert!(v1[0].version > before.last().unwrap().version);
-    let prev = after
-        .iter()
-        .filter(|s| s.policy_version_trained_against == 0)
-        .map(|s| s.updates_since_batch)
-        .max()
-        .unwrap_or(0)
-        .max(before.last().unwrap().updates_since_batch);
-    assert!(
-        v1[0].updates_since_batch < prev,
-        "the counter restarted at the new policy"
-    );
+    // and the model made more updates than it counted: the ones before the batch, and those on
+    // data prefetched before it, do not count
+    let last0 = waiting.last().unwrap();
+    assert!(model_updates(opened) - model_updates(last0) >= min);
     trainer
         .shut_down_within(Duration::from_secs(10))
         .await
@@ -240,6 +264,8 @@ async fn follows_the_learner_across_a_learner_restart() {
     let second = TestLearner::new();
     second.publish(wire_policy(&p1, "Hopper-v5"));
     let _l = serve_learner_on(second, port).await;
+    // its batch: the count for it starts once replay holds it
+    replay.insert(1, rollouts(&p1, 1000, 42, 1));
     let got = watch_until(&mut client, Duration::from_secs(30), |g| {
         g.iter().any(|s| s.policy_version_trained_against == 1)
     })
@@ -264,6 +290,7 @@ fn valid_snapshot(version: u64) -> ModelSnapshot {
         created_unix_ms: 1,
         model_loss: None,
         value_loss: None,
+        batch_steps_in_replay: 0,
     }
 }
 

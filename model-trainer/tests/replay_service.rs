@@ -83,7 +83,7 @@ async fn trains_from_the_replay_service_and_follows_new_policies() {
     })
     .await;
     let r = inserter
-        .insert(insert(rollouts(&p1, 400, 52, 1)))
+        .insert(insert(rollouts(&p1, 600, 52, 1)))
         .await
         .unwrap();
     assert_eq!(r.into_inner().rejected, 0);

@@ -53,6 +53,7 @@ pub fn tiny_config(learner: &str, replay: &str) -> Config {
         learner: learner.into(),
         replay: replay.into(),
         min_replay_steps: 500,
+        batch_steps: 500,
         min_updates_per_batch: 20,
         // a few, so that the split of a sampled batch into value steps is exercised
         value_steps_per_update: 3,
@@ -234,6 +235,15 @@ impl ReplayService for TestReplay {
             segments: s.segments as u64,
             steps: s.steps as u64,
             accepted_segments: s.inserts,
+            versions: s
+                .versions
+                .iter()
+                .map(|(&policy_version, v)| v1::VersionSteps {
+                    policy_version,
+                    segments: v.segments as u64,
+                    steps: v.steps as u64,
+                })
+                .collect(),
             ..Default::default()
         }))
     }
