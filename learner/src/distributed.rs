@@ -35,6 +35,7 @@ use mscv_algo::{
 };
 use mscv_envs::{EnvBuilder, EnvId};
 use mscv_metrics::MetricsLog;
+use mscv_proto::backoff::{Backoff, BackoffConfig};
 use mscv_proto::client::{self, BearerToken, ModelClient, ReplayClient};
 use mscv_proto::v1;
 use mscv_types::Batch;
@@ -56,8 +57,11 @@ use crate::service::{self, PolicyState, Progress};
 /// How often a wait logs that it is still waiting.
 const WAIT_LOG_EVERY: Duration = Duration::from_secs(10);
 /// Reconnect backoff towards replay and the model trainer.
-const BACKOFF_MIN: Duration = Duration::from_millis(100);
-const BACKOFF_MAX: Duration = Duration::from_secs(2);
+/// Retries of replay and the model trainer, both local peers the loop waits on.
+const RETRY: BackoffConfig = BackoffConfig {
+    initial_ms: 100,
+    max_ms: 2000,
+};
 
 /// How a run starts.
 #[derive(Debug, Default)]
@@ -133,14 +137,6 @@ fn retryable(code: Code) -> bool {
             | Code::Unknown
             | Code::ResourceExhausted
     )
-}
-
-/// Sleeps `d` unless `stop` turns true first; whether to go on.
-async fn sleep_or_stop(d: Duration, stop: &mut watch::Receiver<bool>) -> bool {
-    tokio::select! {
-        () = tokio::time::sleep(d) => !*stop.borrow(),
-        _ = stop.changed() => false,
-    }
 }
 
 fn lost() -> Error {
@@ -534,7 +530,7 @@ async fn next_batch(
     let stall = cfg.cluster.stall_timeout_secs;
     let start = Instant::now();
     let mut logged = Instant::now();
-    let mut backoff = BACKOFF_MIN;
+    let mut backoff = Backoff::new(RETRY);
     loop {
         if *stop.borrow() {
             return Ok(None);
@@ -600,12 +596,11 @@ async fn next_batch(
         }
         // a quick failure is an unreachable replay; a slow one was replay's own wait
         if asked.elapsed() < Duration::from_millis(200) {
-            if !sleep_or_stop(backoff, stop).await {
+            if !backoff.wait(stop).await {
                 return Ok(None);
             }
-            backoff = (backoff * 2).min(BACKOFF_MAX);
         } else {
-            backoff = BACKOFF_MIN;
+            backoff.reset();
         }
     }
 }
@@ -624,7 +619,7 @@ async fn watch_models(
     state: Arc<PolicyState>,
 ) {
     let mut have: Option<u64> = None;
-    let mut backoff = BACKOFF_MIN;
+    let mut backoff = Backoff::new(RETRY);
     let mut logged: Option<Instant> = None;
     loop {
         let why = match client
@@ -636,7 +631,7 @@ async fn watch_models(
                 loop {
                     match stream.message().await {
                         Ok(Some(m)) => {
-                            backoff = BACKOFF_MIN;
+                            backoff.reset();
                             if have.is_some_and(|h| m.version <= h) {
                                 continue;
                             }
@@ -681,8 +676,7 @@ async fn watch_models(
             info!(error = %why, "model trainer not reachable, retrying");
             logged = Some(Instant::now());
         }
-        tokio::time::sleep(backoff).await;
-        backoff = (backoff * 2).min(BACKOFF_MAX);
+        tokio::time::sleep(backoff.next_delay()).await;
     }
 }
 

@@ -17,6 +17,7 @@ use std::time::Duration;
 
 use mscv_algo::policy::PolicySnapshot;
 use mscv_proto::BearerToken;
+use mscv_proto::backoff::{Backoff, BackoffConfig, error_chain};
 use mscv_proto::client::{self, PolicyClient, ReplayClient};
 use mscv_proto::v1::{
     ReplayStatsRequest, SampleTransitionsRequest, SampleWindowsRequest, WatchPolicyRequest,
@@ -29,59 +30,12 @@ use tracing::{debug, info, warn};
 
 use crate::error::Error;
 
-/// Doubling waits between retries, from `MIN` to `MAX`.
-#[derive(Debug)]
-pub(crate) struct Backoff {
-    next: Duration,
-    /// Failures since the last success; the first of a run is logged louder.
-    pub failures: u32,
-}
-
-impl Backoff {
-    const MIN: Duration = Duration::from_millis(50);
-    const MAX: Duration = Duration::from_secs(2);
-
-    pub fn new() -> Self {
-        Backoff {
-            next: Self::MIN,
-            failures: 0,
-        }
-    }
-
-    pub fn reset(&mut self) {
-        self.next = Self::MIN;
-        self.failures = 0;
-    }
-
-    /// Sleeps the current wait and doubles it; false if stopped meanwhile.
-    pub async fn wait(&mut self, stop: &mut watch::Receiver<bool>) -> bool {
-        let d = self.next;
-        self.next = (self.next * 2).min(Self::MAX);
-        self.failures += 1;
-        tokio::select! {
-            () = tokio::time::sleep(d) => true,
-            _ = stop.wait_for(|s| *s) => false,
-        }
-    }
-}
-
-/// An error with its sources, for logs: transport errors say little at the top level.
-fn chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
-    let mut last = s.clone();
-    let mut cur = e.source();
-    while let Some(c) = cur {
-        let piece = c.to_string();
-        // wrappers often repeat their source's message
-        if piece != last && !last.ends_with(&piece) {
-            s.push_str(": ");
-            s.push_str(&piece);
-        }
-        last = piece;
-        cur = c.source();
-    }
-    s
-}
+/// Retries of the model trainer's calls: it is a local peer of replay and the learner, and
+/// waits on them, so it retries sooner than the actors' default.
+const RETRY: BackoffConfig = BackoffConfig {
+    initial_ms: 50,
+    max_ms: 2000,
+};
 
 /// Whether the stop flag is set.
 pub(crate) fn stopped(stop: &watch::Receiver<bool>) -> bool {
@@ -95,7 +49,7 @@ async fn connect(
     addr: &str,
     stop: &mut watch::Receiver<bool>,
 ) -> Option<Channel> {
-    let mut backoff = Backoff::new();
+    let mut backoff = Backoff::new(RETRY);
     loop {
         match client::connect(addr).await {
             Ok(ch) => {
@@ -103,8 +57,8 @@ async fn connect(
                 return Some(ch);
             }
             Err(e) => {
-                let error = chain(&e);
-                if backoff.failures == 0 {
+                let error = error_chain(&e);
+                if backoff.attempt() == 0 {
                     warn!(what, addr, error, "cannot connect, retrying");
                 } else {
                     debug!(what, addr, error, "cannot connect, retrying");
@@ -171,7 +125,7 @@ pub(crate) async fn watch_policies(
         return Ok(());
     };
     let mut have: Option<u64> = None;
-    let mut backoff = Backoff::new();
+    let mut backoff = Backoff::new(RETRY);
     while !stopped(&stop) {
         let call = client.watch_policy(WatchPolicyRequest { have_version: have });
         let response = tokio::select! {
@@ -234,7 +188,7 @@ pub(crate) async fn watch_policies(
                 }
             }
             Err(status) => {
-                if backoff.failures == 0 {
+                if backoff.attempt() == 0 {
                     warn!(code = ?status.code(), reason = status.message(), "cannot watch policies, retrying");
                 }
             }
@@ -252,7 +206,7 @@ pub(crate) async fn wait_for_replay(
     min_steps: u64,
     stop: &mut watch::Receiver<bool>,
 ) -> bool {
-    let mut backoff = Backoff::new();
+    let mut backoff = Backoff::new(RETRY);
     let mut logged = false;
     loop {
         let call = client.stats(ReplayStatsRequest {});
@@ -279,7 +233,7 @@ pub(crate) async fn wait_for_replay(
                 }
             }
             Err(status) => {
-                if backoff.failures == 0 {
+                if backoff.attempt() == 0 {
                     warn!(code = ?status.code(), reason = status.message(), "replay stats failed, retrying");
                 }
             }
@@ -348,7 +302,7 @@ pub(crate) async fn watch_batches(
     tx: watch::Sender<Option<BatchIn>>,
     mut stop: watch::Receiver<bool>,
 ) -> Result<(), Error> {
-    let mut backoff = Backoff::new();
+    let mut backoff = Backoff::new(RETRY);
     loop {
         if stopped(&stop) {
             return Ok(());
@@ -386,7 +340,7 @@ pub(crate) async fn watch_batches(
                 }
             }
             Err(status) => {
-                if backoff.failures == 0 {
+                if backoff.attempt() == 0 {
                     warn!(code = ?status.code(), reason = status.message(), "replay stats failed, retrying");
                 }
                 if !backoff.wait(&mut stop).await {
@@ -408,7 +362,7 @@ pub(crate) async fn prefetch(
     out: mpsc::Sender<Sampled>,
     mut stop: watch::Receiver<bool>,
 ) -> Result<(), Error> {
-    let mut backoff = Backoff::new();
+    let mut backoff = Backoff::new(RETRY);
     let what = match kind {
         Kind::Windows { .. } => "windows",
         Kind::Transitions { .. } => "transitions",
@@ -454,7 +408,7 @@ pub(crate) async fn prefetch(
                     Sampled::Transitions(t, _) => (t.obs_dim, t.act_dim),
                 };
                 expected.dims("replay data", n, m)?;
-                if backoff.failures > 0 {
+                if backoff.attempt() > 0 {
                     info!(what, "replay sampling resumed");
                 }
                 backoff.reset();
@@ -466,7 +420,7 @@ pub(crate) async fn prefetch(
             }
             Ok(Err(e)) => warn!(what, error = %e, "replay sent a malformed batch, skipped"),
             Err(status) if status.code() == Code::Unavailable => {
-                if backoff.failures == 0 {
+                if backoff.attempt() == 0 {
                     info!(
                         what,
                         reason = status.message(),
@@ -475,7 +429,7 @@ pub(crate) async fn prefetch(
                 }
             }
             Err(status) => {
-                if backoff.failures == 0 {
+                if backoff.attempt() == 0 {
                     warn!(what, code = ?status.code(), reason = status.message(), "sampling failed, backing off");
                 }
             }

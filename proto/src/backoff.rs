@@ -71,6 +71,15 @@ impl Backoff {
     pub fn reset(&mut self) {
         self.attempt = 0;
     }
+
+    /// Sleeps the next delay; `false` if `stop` turned true first.
+    pub async fn wait(&mut self, stop: &mut tokio::sync::watch::Receiver<bool>) -> bool {
+        let d = self.next_delay();
+        tokio::select! {
+            () = tokio::time::sleep(d) => true,
+            _ = stop.wait_for(|s| *s) => false,
+        }
+    }
 }
 
 /// An error and its sources, `a: b: c`. tonic's transport errors say what went wrong (refused,
