@@ -48,13 +48,6 @@ pub enum Error {
     /// Someone else published the version this learner was about to publish.
     #[error("policy version {version} was published by another trainer; this learner is at {ours}")]
     Superseded { version: u64, ours: u64 },
-    /// `--resume` from a checkpoint of another task or algorithm.
-    #[error("checkpoint in {dir} is for {saved}, not {wanted}")]
-    ResumeMismatch {
-        dir: PathBuf,
-        saved: String,
-        wanted: String,
-    },
     #[error("io on {path}: {source}")]
     Io {
         path: PathBuf,

@@ -464,35 +464,18 @@ pub async fn serve(
 
     let (reporter, health) = tonic_health::server::health_reporter();
     let ready_task: Option<tokio::task::JoinHandle<()>> = match ready {
+        // tonic-health reports the whole server ("") SERVING from the start
         None => {
-            for name in &names {
-                reporter
-                    .set_service_status(*name, ServingStatus::Serving)
-                    .await;
-            }
+            set_health(&reporter, &names, ServingStatus::Serving, false).await;
             None
         }
         Some(ready) => {
-            reporter
-                .set_service_status("", ServingStatus::NotServing)
-                .await;
-            for name in &names {
-                reporter
-                    .set_service_status(*name, ServingStatus::NotServing)
-                    .await;
-            }
+            set_health(&reporter, &names, ServingStatus::NotServing, true).await;
             let (reporter, names) = (reporter.clone(), names.clone());
             Some(tokio::spawn(async move {
                 ready.await;
                 info!("ready: health reports SERVING");
-                reporter
-                    .set_service_status("", ServingStatus::Serving)
-                    .await;
-                for name in &names {
-                    reporter
-                        .set_service_status(*name, ServingStatus::Serving)
-                        .await;
-                }
+                set_health(&reporter, &names, ServingStatus::Serving, true).await;
             }))
         }
     };
@@ -556,14 +539,7 @@ pub async fn serve(
             h.abort();
         }
         // Health watchers and load balancers learn first, while connections still drain.
-        reporter
-            .set_service_status("", ServingStatus::NotServing)
-            .await;
-        for name in &names {
-            reporter
-                .set_service_status(*name, ServingStatus::NotServing)
-                .await;
-        }
+        set_health(&reporter, &names, ServingStatus::NotServing, true).await;
         let _ = stopping_tx.send(());
     };
     let server = Server::builder().serve_with_incoming_shutdown(service, incoming, signal);
@@ -581,6 +557,22 @@ pub async fn serve(
             warn!(grace_ms = grace.as_millis() as u64, "calls still open after the grace period, returning");
             Ok(())
         }
+    }
+}
+
+/// Sets the health status of every named service, and of the whole server ("") too when
+/// `whole` is set.
+async fn set_health(
+    reporter: &tonic_health::server::HealthReporter,
+    names: &[&'static str],
+    status: ServingStatus,
+    whole: bool,
+) {
+    if whole {
+        reporter.set_service_status("", status).await;
+    }
+    for name in names {
+        reporter.set_service_status(*name, status).await;
     }
 }
 
