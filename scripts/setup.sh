@@ -2,7 +2,8 @@
 # Set up everything the project needs that is not committed, into .deps/ (git-ignored):
 #   .deps/mujoco/{lib,include}   MuJoCo 3.17.0 shared library and headers, from the PyPI wheel
 #   .deps/assets/                Gymnasium 1.4.0's MuJoCo model files (hopper.xml, walker2d_v5.xml, ...)
-#   .deps/venv/                  Python venv with gymnasium==1.4.0 + mujoco==3.17.0 (parity reference)
+#   .deps/venv/                  Python venv with gymnasium==1.4.0 + mujoco==3.17.0 (parity reference),
+#                                and the Python client (clients/python) with grpcio-tools
 #   .deps/parity/                traces recorded from Gymnasium, replayed bit for bit by `cargo test parity`
 # Idempotent: each step leaves a stamp and is skipped when done, so it works offline afterwards.
 # Usage: scripts/setup.sh [--no-python]   (--no-python skips the venv and the parity traces)
@@ -88,7 +89,24 @@ if [ "$WITH_PYTHON" = 1 ]; then
     mark venv-$GYMNASIUM_VERSION-$MUJOCO_VERSION
   fi
 
-  # 4. Parity traces. Re-recorded whenever the recorder changes.
+  # 4. The Python client (clients/python), installed as a user would, and the stub generator
+  #    its test checks the committed stubs with. Reinstalled whenever the client changes.
+  TOOLS_VERSION="$(cat "$ROOT/clients/python/GRPCIO_TOOLS_VERSION")"
+  client_sum=$(cd "$ROOT/clients/python" && find pyproject.toml mscv_client -name '*.py' -o -name '*.toml' \
+    | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16)
+  if ! stamp client-$client_sum-$TOOLS_VERSION; then
+    say "installing the Python client (pip install ./clients/python) and grpcio-tools==$TOOLS_VERSION"
+    if ! "$VENV/bin/python" -m pip install --quiet "grpcio-tools==$TOOLS_VERSION" "$ROOT/clients/python" \
+        >"$DEPS/pip-client.log" 2>&1; then
+      cat "$DEPS/pip-client.log" >&2
+      die "could not install the Python client into $VENV"
+    fi
+    rm -rf "$ROOT/clients/python/build" "$ROOT"/clients/python/*.egg-info
+    rm -f "$DEPS"/.stamp-client-*
+    mark client-$client_sum-$TOOLS_VERSION
+  fi
+
+  # 5. Parity traces. Re-recorded whenever the recorder changes.
   RECORDER="$ROOT/scripts/parity/record.py"
   sum=$(sha256sum "$RECORDER" | cut -c1-16)
   if ! stamp parity-$sum || [ ! -d "$DEPS/parity" ]; then

@@ -1,0 +1,75 @@
+//! The Python client (`clients/python`, installed into the project venv by `scripts/setup.sh`)
+//! against a real learner: its committed gRPC stubs are current, it acts, reads the policy as
+//! numpy and computes the same actions, follows WatchPolicy, reports the server's refusals, and
+//! `python -m mscv_client.evaluate` runs the served policy in Gymnasium's own Hopper.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use mscv_tests::*;
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the tests crate sits in the workspace root")
+        .to_path_buf()
+}
+
+/// The address the learner's log says its PolicyService serves on.
+fn policy_address(stderr: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(stderr).ok()?;
+    text.lines()
+        .filter(|l| l.contains("mscv.v1.PolicyService"))
+        .find_map(|l| l.split("addr=Some(").nth(1)?.split(')').next())
+        .map(String::from)
+}
+
+#[test]
+fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
+    let root = repo_root();
+    let python = root.join(".deps/venv/bin/python");
+    if !python.is_file() {
+        eprintln!("skipped: no project venv (scripts/setup.sh without --no-python makes it)");
+        return;
+    }
+    let stubs = Command::new(&python)
+        .arg(root.join("clients/python/tests/check_stubs.py"))
+        .output()
+        .expect("python runs");
+    assert!(
+        stubs.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&stubs.stdout),
+        String::from_utf8_lossy(&stubs.stderr)
+    );
+
+    let _one = one_cluster_at_a_time();
+    let dir = run_dir("python-client");
+    let mut learner = start_learner(&dir, &tiny_config("trpo", 100_000, 0), &["--actors", "1"]);
+    let stderr = dir.join("learner.stderr");
+    wait_until("the first update", Duration::from_secs(120), || {
+        !metric_steps(&dir).is_empty()
+    });
+    let addr = policy_address(&stderr).expect("the learner logs where it serves");
+    let out = Command::new(&python)
+        .arg(root.join("clients/python/tests/check_server.py"))
+        .arg("--address")
+        .arg(&addr)
+        .output()
+        .expect("python runs");
+    // SAFETY: kill(2) on our own child's pid; no memory is involved.
+    unsafe {
+        libc::kill(learner.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let _ = wait_exit(&mut learner, &dir, Duration::from_secs(60));
+    assert!(
+        out.status.success(),
+        "{}{}\nlearner: {}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+        tail(&stderr)
+    );
+    eprintln!("{}", String::from_utf8_lossy(&out.stdout).trim());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
