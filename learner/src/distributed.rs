@@ -29,29 +29,22 @@ use std::time::{Duration, Instant};
 
 use candle_core::DType;
 use indicatif::ProgressBar;
-use mscv_algo::{
-    Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, PolicySnapshot, ValueFunction,
-    ValueSnapshot, ValueTrainer,
-};
-use mscv_envs::{EnvBuilder, EnvId};
-use mscv_metrics::MetricsLog;
+use mscv_algo::{Algo, DynamicsModel, ModelSnapshot, ValueFunction, ValueSnapshot};
 use mscv_proto::backoff::{Backoff, BackoffConfig};
 use mscv_proto::client::{self, BearerToken, ModelClient, ReplayClient};
 use mscv_proto::v1;
 use mscv_types::Batch;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tonic::transport::Channel;
 use tonic::{Code, Request};
 use tracing::{debug, error, info, warn};
 
-use crate::checkpoint::{Checkpoints, RunDirMode, RunState, prepare_run_dir};
+use crate::checkpoint::RunDirMode;
 use crate::config::TrainConfig;
+use crate::core::{Gathered, ModelInputs, RunCore};
 use crate::error::Error;
-use crate::eval::evaluate;
-use crate::report::{IterationRow, RunReport};
+use crate::report::RunReport;
 use crate::service::{self, PolicyState, Progress};
 
 /// How often a wait logs that it is still waiting.
@@ -143,11 +136,11 @@ fn lost() -> Error {
     Error::Internal("the run state was lost to a panicked blocking task".into())
 }
 
-/// Runs `f` on the run's [`Core`] on a blocking thread, moving it there and back.
+/// Runs `f` on the run's [`RunCore`] on a blocking thread, moving it there and back.
 async fn with_core<T: Send + 'static>(
-    slot: &mut Option<Core>,
+    slot: &mut Option<RunCore>,
     what: &'static str,
-    f: impl FnOnce(&mut Core) -> T + Send + 'static,
+    f: impl FnOnce(&mut RunCore) -> T + Send + 'static,
 ) -> Result<T, Error> {
     let mut core = slot.take().ok_or_else(lost)?;
     let (core, out) = blocking(what, move || {
@@ -159,50 +152,7 @@ async fn with_core<T: Send + 'static>(
     Ok(out)
 }
 
-/// Everything of the run that blocks: networks, files, evaluation. It moves to a blocking
-/// thread for each piece of work and back.
-struct Core {
-    cfg: TrainConfig,
-    algo: Algo,
-    env: EnvId,
-    builder: EnvBuilder,
-    learner: Learner,
-    /// TRPO's on-policy value function.
-    onpolicy_value: Option<ValueTrainer>,
-    /// The update takes a model even when TRPO ignores it.
-    unused_model: Option<DynamicsModel>,
-    state: RunState,
-    checkpoints: Checkpoints,
-    metrics: MetricsLog,
-    report: RunReport,
-    /// Iteration of the newest checkpoint written by this process.
-    saved: Option<u64>,
-}
-
-/// The result of one update, before its bookkeeping.
-struct Updated {
-    stats: IterationStats,
-    /// The model trainer's, from the snapshot the update used; NaN without one (TRPO).
-    model_loss: f64,
-    value_loss: f64,
-    /// TRPO's on-policy value fit.
-    value_fit_s: f64,
-    snapshot: PolicySnapshot,
-}
-
-/// What the async side needs from one finished iteration.
-struct Recorded {
-    iteration: u64,
-    message: String,
-    reached: bool,
-}
-
-/// The model trainer's networks as the update reads them.
-struct ModelInputs {
-    model: DynamicsModel,
-    value: ValueFunction,
-}
-
+/// The model trainer's snapshot, checked and decoded for the update.
 fn decode_model(m: &v1::ModelSnapshot, n: usize, k: usize) -> Result<ModelInputs, Error> {
     let unusable = |reason: String| Error::Unusable {
         service: "model trainer",
@@ -233,239 +183,10 @@ fn decode_model(m: &v1::ModelSnapshot, n: usize, k: usize) -> Result<ModelInputs
     Ok(ModelInputs {
         model: DynamicsModel::from_snapshot(&model, DType::F32)?,
         value: ValueFunction::from_snapshot(&value, DType::F32)?,
+        model_loss: m.model_loss.unwrap_or(f64::NAN),
+        value_loss: m.value_loss.unwrap_or(f64::NAN),
+        value_ess: f64::NAN,
     })
-}
-
-impl Core {
-    fn open(cfg: TrainConfig, mode: RunDirMode) -> Result<Core, Error> {
-        cfg.validate()?;
-        let env: EnvId = cfg.env.parse()?;
-        let builder = EnvBuilder::new(env);
-        let (n, m) = (env.obs_dim(), env.act_dim());
-        let algo: Algo = cfg.algo.into();
-        let a = &cfg.algorithm;
-        let run_dir = cfg.run_dir();
-        prepare_run_dir(&run_dir, mode)?;
-        let config_toml =
-            toml::to_string_pretty(&cfg).map_err(|e| Error::Internal(e.to_string()))?;
-        let config_path = run_dir.join("config.toml");
-        std::fs::write(&config_path, &config_toml).map_err(Error::io(&config_path))?;
-        let checkpoints = Checkpoints::new(&run_dir);
-        let seed = cfg.seed;
-        // the same seeds as in process: a fresh run starts from the same networks
-        let mut learner = Learner::new(a.clone(), n, m, seed)?;
-        let mut onpolicy_value = (algo == Algo::Trpo)
-            .then(|| ValueTrainer::new(a, n, DType::F32, seed.wrapping_add(1)))
-            .transpose()?;
-        let mut state = RunState {
-            iteration: 0,
-            env_steps: 0,
-            episodes: 0,
-            seed,
-            env: cfg.env.clone(),
-            algo: algo.name().into(),
-            rngs: vec![],
-            config_toml,
-        };
-        if mode == RunDirMode::Resume {
-            let loaded = checkpoints.newest_usable(Some((&cfg.env, algo.name())), |_, dir| {
-                let learner = Learner::from_checkpoint(
-                    a.clone(),
-                    &Checkpoints::read(dir, "learner.safetensors")?,
-                    DType::F32,
-                )?;
-                let value = match onpolicy_value {
-                    Some(_) => Some(ValueTrainer::from_checkpoint(
-                        a,
-                        &Checkpoints::read(dir, "value.safetensors")?,
-                        DType::F32,
-                    )?),
-                    None => None,
-                };
-                Ok::<_, Error>((learner, value))
-            })?;
-            match loaded {
-                Some((saved, dir, (l, v))) => {
-                    learner = l;
-                    if v.is_some() {
-                        onpolicy_value = v;
-                    }
-                    info!(
-                        iteration = saved.iteration,
-                        version = learner.version(),
-                        dir = %dir.display(),
-                        "resumed from checkpoint"
-                    );
-                    checkpoints.set_aside_newer(saved.iteration);
-                    state = RunState {
-                        config_toml: state.config_toml,
-                        ..saved
-                    };
-                }
-                None => info!("no checkpoint to resume from; starting fresh"),
-            }
-        }
-        // a resume, from a checkpoint or from zero, keeps each logged step once
-        let metrics = if mode == RunDirMode::Resume {
-            MetricsLog::resume(&run_dir, state.iteration)?
-        } else {
-            MetricsLog::create(&run_dir, false)?
-        };
-        let unused_model = (algo == Algo::Trpo)
-            .then(|| {
-                DynamicsModel::new(
-                    &a.model,
-                    n,
-                    m,
-                    DType::F32,
-                    &mut ChaCha8Rng::seed_from_u64(seed),
-                )
-            })
-            .transpose()?;
-        let report = RunReport::new(&cfg, &run_dir);
-        Ok(Core {
-            algo,
-            env,
-            builder,
-            learner,
-            onpolicy_value,
-            unused_model,
-            state,
-            checkpoints,
-            metrics,
-            report,
-            saved: None,
-            cfg,
-        })
-    }
-
-    fn done(&self) -> bool {
-        self.state.iteration as usize >= self.cfg.iterations
-    }
-
-    fn update(
-        &mut self,
-        batch: &Batch,
-        model: Option<&v1::ModelSnapshot>,
-    ) -> Result<Updated, Error> {
-        let (n, m) = (self.env.obs_dim(), self.env.act_dim());
-        let (model_loss, snapshot_value_loss) = (
-            model.and_then(|s| s.model_loss).unwrap_or(f64::NAN),
-            model.and_then(|s| s.value_loss).unwrap_or(f64::NAN),
-        );
-        let decoded = model.map(|s| decode_model(s, n, m)).transpose()?;
-        let (model, value) = match (&decoded, &self.onpolicy_value, &self.unused_model) {
-            (Some(d), _, _) => (&d.model, &d.value),
-            (None, Some(v), Some(model)) => (model, v.value()),
-            _ => {
-                return Err(Error::Internal(
-                    "no model snapshot for an mscv update".into(),
-                ));
-            }
-        };
-        let stats = self.learner.update(batch, model, value, self.algo)?;
-        let fit_start = Instant::now();
-        let value_loss = match &mut self.onpolicy_value {
-            Some(t) => t.fit_on_policy(batch)?.loss,
-            // MSCV's value function is the model trainer's off-policy fit
-            None => snapshot_value_loss,
-        };
-        Ok(Updated {
-            stats,
-            model_loss,
-            value_loss,
-            value_fit_s: fit_start.elapsed().as_secs_f64(),
-            snapshot: self.learner.snapshot()?,
-        })
-    }
-
-    /// Evaluation, metrics, report and checkpoint of the iteration just done.
-    fn record(
-        &mut self,
-        batch: &Batch,
-        u: &Updated,
-        collect_s: f64,
-        model_s: f64,
-        started: Instant,
-    ) -> Result<Recorded, Error> {
-        let state = &mut self.state;
-        state.iteration += 1;
-        state.env_steps += batch.len() as u64;
-        state.episodes += batch.episode_returns.len() as u64;
-        let iteration = state.iteration;
-        let eval_start = Instant::now();
-        let eval = (self.cfg.eval_every > 0
-            && (iteration as usize).is_multiple_of(self.cfg.eval_every))
-        .then(|| {
-            evaluate(
-                &self.builder,
-                &u.snapshot,
-                self.cfg.eval_episodes,
-                self.cfg.seed ^ iteration,
-            )
-        })
-        .transpose()
-        .map_err(|e| Error::Internal(format!("evaluation: {e:#}")))?;
-        let eval_s = eval_start.elapsed().as_secs_f64();
-        let mean_return = batch.mean_episode_return();
-        let row = IterationRow {
-            batch,
-            stats: &u.stats,
-            env_steps: state.env_steps,
-            eval,
-            model_loss: u.model_loss,
-            value_loss: u.value_loss,
-            value_ess: f64::NAN,
-            collect_s,
-            replay_s: 0.0,
-            model_value_s: model_s,
-            value_fit_s: u.value_fit_s,
-            eval_s,
-            iteration_s: started.elapsed().as_secs_f64(),
-            k_max: self.cfg.algorithm.mscv.k_max,
-        };
-        let message = row.message();
-        let row = row.metrics();
-        let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
-        self.metrics.log(iteration, &refs)?;
-        self.report
-            .record(iteration, mean_return, eval, state.env_steps);
-        let reached = self.cfg.target_reached(
-            self.report.iterations_to_threshold.is_some(),
-            self.report.eval_iterations_to_threshold.is_some(),
-        );
-        let every = self.cfg.checkpoint_every;
-        if self.done() || reached || (every > 0 && (iteration as usize).is_multiple_of(every)) {
-            self.save()?;
-        }
-        Ok(Recorded {
-            iteration,
-            message,
-            reached,
-        })
-    }
-
-    fn save(&mut self) -> Result<(), Error> {
-        let mut files = vec![("learner.safetensors", self.learner.checkpoint_bytes()?)];
-        if let Some(t) = &self.onpolicy_value {
-            files.push(("value.safetensors", t.checkpoint_bytes()?));
-        }
-        let dir = self.checkpoints.save(&self.state, &files)?;
-        self.saved = Some(self.state.iteration);
-        debug!(iteration = self.state.iteration, dir = %dir.display(), "checkpoint written");
-        Ok(())
-    }
-
-    /// The final checkpoint (unless this iteration's is written) and the report files.
-    fn finish(&mut self) -> Result<RunReport, Error> {
-        if self.saved != Some(self.state.iteration) && self.state.iteration > 0 {
-            self.save()?;
-        }
-        self.report
-            .finish(&self.metrics)
-            .map_err(|e| Error::Report(format!("{e:#}")))?;
-        Ok(self.report.clone())
-    }
 }
 
 /// The progress bar (its cluster part refreshed every second), or a log line per iteration.
@@ -764,7 +485,10 @@ pub async fn run(
 ) -> Result<RunReport, Error> {
     let core = {
         let cfg = cfg.clone();
-        blocking("opening the run", move || Core::open(cfg, launch.mode)).await??
+        blocking("opening the run", move || {
+            RunCore::open(cfg, launch.mode, |_| Ok(())).map(|(core, _)| core)
+        })
+        .await??
     };
     let token = BearerToken::new(cfg.cluster.token.as_deref())?;
     let auth = mscv_proto::Auth::new(cfg.cluster.token.clone())?;
@@ -873,7 +597,9 @@ pub async fn run(
             let updated = {
                 let batch = batch.clone();
                 with_core(&mut slot, "policy update", move |c| {
-                    c.update(&batch, model.as_deref())
+                    let (n, k) = (c.env.obs_dim(), c.env.act_dim());
+                    let inputs = model.map(|m| decode_model(&m, n, k)).transpose()?;
+                    c.update(&batch, inputs.as_ref())
                 })
                 .await??
             };
@@ -903,7 +629,14 @@ pub async fn run(
                 recent_episodes: batch.episode_returns.len() as u32,
             });
             let r = with_core(&mut slot, "recording the iteration", move |c| {
-                c.record(&batch, &updated, collect_s, model_s, started)
+                let gathered = Gathered {
+                    env_steps: batch.len() as u64,
+                    collect_s,
+                    replay_s: 0.0,
+                    model_s,
+                    started,
+                };
+                c.record(&batch, &updated, gathered)
             })
             .await??;
             display.show(r.iteration, r.message);

@@ -23,8 +23,8 @@ use mscv_actor::{ActingPolicy, RolloutWorker};
 use mscv_algo::policy::PolicyDensity;
 use mscv_algo::update::ValueWork;
 use mscv_algo::{
-    Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, ModelTrainer, PolicyInference,
-    PolicySnapshot, ValueFunction, ValueSnapshot, ValueTrainer,
+    Algo, DynamicsModel, ModelSnapshot, ModelTrainer, PolicyInference, PolicySnapshot,
+    ValueFunction, ValueSnapshot, ValueTrainer,
 };
 use mscv_envs::{EnvBuilder, EnvId};
 use mscv_replay::{Replay, ReplayConfig};
@@ -33,12 +33,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tracing::info;
 
-use crate::checkpoint::{
-    Checkpoints, RunDirMode, RunState, prepare_run_dir, restore_rng, rng_state,
-};
+use crate::checkpoint::{Checkpoints, RunDirMode, restore_rng, rng_state};
 use crate::config::TrainConfig;
-use crate::eval::evaluate;
-use crate::report::{IterationRow, RunReport};
+use crate::core::{Gathered, ModelInputs, RunCore};
+use crate::report::RunReport;
 
 /// [`PolicyInference`] as the rollout worker's policy.
 pub struct InferencePolicy(pub PolicyInference);
@@ -245,76 +243,38 @@ pub fn run(
     stop: &AtomicBool,
     progress: bool,
 ) -> Result<RunReport> {
-    cfg.validate()?;
     let env_id: EnvId = cfg.env.parse()?;
     let builder = EnvBuilder::new(env_id);
-    let spec = builder.build()?.spec().clone();
-    let (n, m) = (spec.obs_dim, spec.act_dim);
-    let algo: Algo = cfg.algo.into();
+    let (n, m) = (env_id.obs_dim(), env_id.act_dim());
     let a = &cfg.algorithm;
-    let run_dir = cfg.run_dir();
-    prepare_run_dir(&run_dir, mode)?;
-    let config_toml = toml::to_string_pretty(cfg)?;
-    std::fs::write(run_dir.join("config.toml"), &config_toml)?;
-    let checkpoints = Checkpoints::new(&run_dir);
-
     let seed = cfg.seed;
-    let mut learner = Learner::new(a.clone(), n, m, seed)?;
-    let mut value_trainer = ValueTrainer::new(a, n, DType::F32, seed.wrapping_add(1))?;
-    let mut model_trainer = ModelTrainer::new(a, n, m, DType::F32, seed.wrapping_add(2))?;
-    let mut state = RunState {
-        iteration: 0,
-        env_steps: 0,
-        episodes: 0,
-        seed,
-        env: cfg.env.clone(),
-        algo: algo.name().into(),
-        rngs: vec![],
-        config_toml: config_toml.clone(),
-    };
-    let mut pretrained = false;
-    let mut trainer_rng = None;
-    if mode == RunDirMode::Resume {
-        let loaded = checkpoints.newest_usable(Some((&cfg.env, algo.name())), |_, dir| {
-            let learner = Learner::from_checkpoint(
-                a.clone(),
-                &Checkpoints::read(dir, "learner.safetensors")?,
-                DType::F32,
-            )?;
-            let value = ValueTrainer::from_checkpoint(
-                a,
-                &Checkpoints::read(dir, "value.safetensors")?,
-                DType::F32,
-            )?;
-            // TRPO checkpoints have no model; an MSCV one without its model is broken
-            let model = match Checkpoints::read(dir, "model.safetensors") {
-                Ok(bytes) => Some(ModelTrainer::from_checkpoint(a, &bytes, DType::F32)?),
-                Err(_) if algo == Algo::Trpo => None,
-                Err(e) => return Err(anyhow::Error::from(e)),
-            };
-            anyhow::Ok((learner, value, model))
-        })?;
-        match loaded {
-            Some((saved, dir, (l, v, m))) => {
-                learner = l;
-                value_trainer = v;
-                if let Some(m) = m {
-                    model_trainer = m;
-                    pretrained = true;
-                }
-                trainer_rng = restore_rng(&saved, "trainer");
-                info!(iteration = saved.iteration, dir = %dir.display(), "resumed from checkpoint");
-                checkpoints.set_aside_newer(saved.iteration);
-                state = saved;
-            }
-            None => info!("no checkpoint to resume from; starting fresh"),
+    let mscv = Algo::from(cfg.algo) == Algo::Mscv;
+    // MSCV: the model-trainer thread's networks are part of every checkpoint, and a resume
+    // loads them with the learner's (an MSCV checkpoint without them is broken)
+    let (mut core, resumed) = RunCore::open(cfg.clone(), mode, |dir| {
+        if !mscv {
+            return Ok(None);
         }
-    }
-    // a resume, from a checkpoint or from zero, keeps each logged step once
-    let mut metrics = if mode == RunDirMode::Resume {
-        mscv_metrics::MetricsLog::resume(&run_dir, state.iteration)?
-    } else {
-        mscv_metrics::MetricsLog::create(&run_dir, false)?
+        let value = ValueTrainer::from_checkpoint(
+            a,
+            &Checkpoints::read(dir, "value.safetensors")?,
+            DType::F32,
+        )?;
+        let model = ModelTrainer::from_checkpoint(
+            a,
+            &Checkpoints::read(dir, "model.safetensors")?,
+            DType::F32,
+        )?;
+        Ok(Some((value, model)))
+    })?;
+    let trainers = match resumed.flatten() {
+        Some((value, model)) => Some((value, model, true)),
+        None if mscv => Some((
+            ValueTrainer::new(a, n, DType::F32, seed.wrapping_add(1))?,
+            ModelTrainer::new(a, n, m, DType::F32, seed.wrapping_add(2))?,
+            false,
+        )),
+        None => None,
     };
 
     let mut rcfg = ReplayConfig::new(n, m);
@@ -328,46 +288,26 @@ pub fn run(
         &builder,
         cfg.collect.num_envs,
         cfg.collect.threads,
-        seed.wrapping_add(state.iteration.wrapping_mul(1_000_003)),
+        seed.wrapping_add(core.state.iteration.wrapping_mul(1_000_003)),
         0,
         cfg.collect.segment_len,
     )?;
     let steps_per_env = cfg.batch_steps.div_ceil(cfg.collect.num_envs);
     let (to_actor, from_actor) = spawn_actor(worker, steps_per_env);
-    let trainer_rng =
-        trainer_rng.unwrap_or_else(|| ChaCha8Rng::seed_from_u64(seed.wrapping_add(3)));
     // MSCV: the value function is trained off-policy on the model-trainer thread, which owns
-    // its trainer; TRPO: fitted on-policy here, after each update
-    let (to_trainer, from_trainer, mut onpolicy_value) = if algo == Algo::Mscv {
-        let (tx, rx) = spawn_model_trainer(
-            cfg.clone(),
-            model_trainer,
-            value_trainer,
-            pretrained,
-            replay.clone(),
-            trainer_rng,
-        );
-        (Some(tx), Some(rx), None)
-    } else {
-        (None, None, Some(value_trainer))
-    };
-    // TRPO never uses the model, but the update takes one
-    let mut model = DynamicsModel::new(
-        &a.model,
-        n,
-        m,
-        DType::F32,
-        &mut ChaCha8Rng::seed_from_u64(seed),
-    )?;
-    let mut value: Option<ValueFunction> = None;
-    let mut report = RunReport::new(cfg, &run_dir);
-    let bar = progress.then(|| crate::report::progress_bar(cfg.iterations as u64, state.iteration));
+    // its trainer; TRPO: fitted on-policy by the core, after each update
+    let trainer = trainers.map(|(value, model, pretrained)| {
+        let rng = restore_rng(&core.state, "trainer")
+            .unwrap_or_else(|| ChaCha8Rng::seed_from_u64(seed.wrapping_add(3)));
+        spawn_model_trainer(cfg.clone(), model, value, pretrained, replay.clone(), rng)
+    });
+    let bar =
+        progress.then(|| crate::report::progress_bar(cfg.iterations as u64, core.state.iteration));
 
-    let mut last_trained: Option<Trained> = None;
-    while (state.iteration as usize) < cfg.iterations && !stop.load(Ordering::SeqCst) {
-        let v = learner.version();
-        let iter_start = Instant::now();
-        let snapshot = learner.snapshot()?;
+    while !core.done() && !stop.load(Ordering::SeqCst) {
+        let v = core.learner.version();
+        let started = Instant::now();
+        let snapshot = core.learner.snapshot()?;
         replay
             .lock()
             .map_err(|_| anyhow!("replay poisoned"))?
@@ -389,13 +329,12 @@ pub fn run(
                 }
             }
         }
-        state.env_steps += steps as u64;
         let mut replay_s = replay_start.elapsed().as_secs_f64();
 
-        let trained_secs = match (&to_trainer, &from_trainer) {
-            (Some(tx), Some(rx)) => {
+        let (inputs, model_s) = match &trainer {
+            Some((tx, rx)) => {
                 tx.send(TrainRequest {
-                    policy: snapshot.clone(),
+                    policy: snapshot,
                     model_updates: cfg.model_trainer.model_updates_per_batch,
                     value_updates: cfg.model_trainer.value_updates_per_batch,
                 })
@@ -403,15 +342,22 @@ pub fn run(
                 let (t, rng) = rx
                     .recv()
                     .map_err(|_| anyhow!("model-trainer thread ended"))??;
-                state.rngs.retain(|r| r.0 != "trainer");
-                state.rngs.push(rng_state("trainer", &rng));
-                model = DynamicsModel::from_snapshot(&t.model, DType::F32)?;
-                value = Some(ValueFunction::from_snapshot(&t.value, DType::F32)?);
-                let secs = t.secs;
-                last_trained = Some(t);
-                secs
+                core.state.rngs.retain(|r| r.0 != "trainer");
+                core.state.rngs.push(rng_state("trainer", &rng));
+                core.extra_files = vec![
+                    ("value.safetensors", t.value_ckpt),
+                    ("model.safetensors", t.model_ckpt),
+                ];
+                let inputs = ModelInputs {
+                    model: DynamicsModel::from_snapshot(&t.model, DType::F32)?,
+                    value: ValueFunction::from_snapshot(&t.value, DType::F32)?,
+                    model_loss: t.model_loss,
+                    value_loss: t.value_loss,
+                    value_ess: t.ess,
+                };
+                (Some(inputs), t.secs)
             }
-            _ => 0.0,
+            None => (None, 0.0),
         };
 
         let take_start = Instant::now();
@@ -421,92 +367,29 @@ pub fn run(
             .take_batch(v, cfg.batch_steps)
             .ok_or_else(|| anyhow!("replay could not assemble a batch of version {v}"))?;
         replay_s += take_start.elapsed().as_secs_f64();
-        let value_fn = match (&value, &onpolicy_value) {
-            (Some(v), _) => v,
-            (None, Some(t)) => t.value(),
-            (None, None) => bail!("no value function"),
-        };
-        let stats: IterationStats = learner.update(&batch, &model, value_fn, algo)?;
-        let mut value_loss = last_trained.as_ref().map_or(f64::NAN, |t| t.value_loss);
-        let fit_start = Instant::now();
-        if let Some(t) = onpolicy_value.as_mut() {
-            value_loss = t.fit_on_policy(&batch)?.loss;
-        }
-        let value_fit_s = fit_start.elapsed().as_secs_f64();
-        state.iteration += 1;
-        state.episodes += batch.episode_returns.len() as u64;
-
-        let eval_start = Instant::now();
-        let eval = (cfg.eval_every > 0
-            && (state.iteration as usize).is_multiple_of(cfg.eval_every))
-        .then(|| {
-            evaluate(
-                &builder,
-                &learner.snapshot()?,
-                cfg.eval_episodes,
-                seed ^ state.iteration,
-            )
-        })
-        .transpose()?;
-        let eval_s = eval_start.elapsed().as_secs_f64();
-        let mean_return = batch.mean_episode_return();
-        let row = IterationRow {
-            batch: &batch,
-            stats: &stats,
-            env_steps: state.env_steps,
-            eval,
-            model_loss: last_trained.as_ref().map_or(f64::NAN, |t| t.model_loss),
-            value_loss,
-            value_ess: last_trained.as_ref().map_or(f64::NAN, |t| t.ess),
+        let updated = core.update(&batch, inputs.as_ref())?;
+        let gathered = Gathered {
+            env_steps: steps as u64,
             collect_s: collected.secs,
             replay_s,
-            model_value_s: trained_secs,
-            value_fit_s,
-            eval_s,
-            iteration_s: iter_start.elapsed().as_secs_f64(),
-            k_max: a.mscv.k_max,
+            model_s,
+            started,
         };
-        let msg = row.message();
-        let row = row.metrics();
-        let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
-        metrics.log(state.iteration, &refs)?;
-        report.record(state.iteration, mean_return, eval, state.env_steps);
-
+        let recorded = core.record(&batch, &updated, gathered)?;
         match &bar {
             Some(b) => {
-                b.set_position(state.iteration);
-                b.set_message(msg);
+                b.set_position(recorded.iteration);
+                b.set_message(recorded.message);
             }
-            None => info!(iteration = state.iteration, "{msg}"),
+            None => info!(iteration = recorded.iteration, "{}", recorded.message),
         }
-
-        let reached = cfg.target_reached(
-            report.iterations_to_threshold.is_some(),
-            report.eval_iterations_to_threshold.is_some(),
-        );
-        let last = state.iteration as usize >= cfg.iterations || reached;
-        if last
-            || (cfg.checkpoint_every > 0
-                && (state.iteration as usize).is_multiple_of(cfg.checkpoint_every))
-        {
-            let mut files = vec![("learner.safetensors", learner.checkpoint_bytes()?)];
-            if let Some(t) = &last_trained {
-                files.push(("value.safetensors", t.value_ckpt.clone()));
-                files.push(("model.safetensors", t.model_ckpt.clone()));
-            }
-            if let Some(t) = &onpolicy_value {
-                files.push(("value.safetensors", t.checkpoint_bytes()?));
-            }
-            checkpoints.save(&state, &files)?;
-        }
-        if reached {
-            info!(iteration = state.iteration, "target return reached");
+        if recorded.reached {
+            info!(iteration = recorded.iteration, "target return reached");
             break;
         }
     }
     if let Some(b) = &bar {
         b.finish();
     }
-    report.finish(&metrics)?;
-    Ok(report)
+    Ok(core.finish()?)
 }

@@ -1,0 +1,317 @@
+//! One iteration's bookkeeping, written once for both wirings: opening the run directory and
+//! resuming from its newest usable checkpoint, the policy update, evaluation, the metrics row,
+//! the report and checkpoints. [`crate::local`] and [`crate::distributed`] differ only in where
+//! a batch and the model trainer's networks come from (threads and an in-memory replay, or
+//! replay and the model trainer over gRPC) and hand both to [`RunCore`].
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::DType;
+use mscv_algo::{
+    Algo, DynamicsModel, IterationStats, Learner, PolicySnapshot, ValueFunction, ValueTrainer,
+};
+use mscv_envs::{EnvBuilder, EnvId};
+use mscv_metrics::MetricsLog;
+use mscv_types::Batch;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tracing::{debug, info};
+
+use crate::checkpoint::{Checkpoints, RunDirMode, RunState, prepare_run_dir};
+use crate::config::TrainConfig;
+use crate::error::Error;
+use crate::eval::evaluate;
+use crate::report::{IterationRow, RunReport};
+
+/// Everything of the run that blocks: networks, files, evaluation.
+pub(crate) struct RunCore {
+    pub cfg: TrainConfig,
+    pub algo: Algo,
+    pub env: EnvId,
+    pub builder: EnvBuilder,
+    pub learner: Learner,
+    /// TRPO's on-policy value function.
+    onpolicy_value: Option<ValueTrainer>,
+    /// The update takes a model even when TRPO ignores it.
+    unused_model: Option<DynamicsModel>,
+    pub state: RunState,
+    checkpoints: Checkpoints,
+    metrics: MetricsLog,
+    report: RunReport,
+    /// Iteration of the newest checkpoint written by this process.
+    saved: Option<u64>,
+    /// Files the wiring adds to every checkpoint (the in-process model trainer's networks).
+    pub extra_files: Vec<(&'static str, Vec<u8>)>,
+}
+
+/// The model trainer's networks as the update reads them, and their training losses.
+pub(crate) struct ModelInputs {
+    pub model: DynamicsModel,
+    pub value: ValueFunction,
+    /// Mean losses of the model's and the value function's updates behind these networks.
+    pub model_loss: f64,
+    pub value_loss: f64,
+    /// Effective sample size of the value fit's importance weights, as a fraction (NaN: not
+    /// measured).
+    pub value_ess: f64,
+}
+
+/// The result of one update, before its bookkeeping.
+pub(crate) struct Updated {
+    pub stats: IterationStats,
+    /// The model trainer's; NaN without one (TRPO).
+    model_loss: f64,
+    value_loss: f64,
+    value_ess: f64,
+    /// TRPO's on-policy value fit.
+    value_fit_s: f64,
+    pub snapshot: PolicySnapshot,
+}
+
+/// How the wiring got the iteration's batch: its timings and the steps it collected.
+pub(crate) struct Gathered {
+    /// Environment steps collected for the batch (at least its length).
+    pub env_steps: u64,
+    pub collect_s: f64,
+    pub replay_s: f64,
+    pub model_s: f64,
+    pub started: Instant,
+}
+
+/// What the wiring needs from one finished iteration.
+pub(crate) struct Recorded {
+    pub iteration: u64,
+    pub message: String,
+    pub reached: bool,
+}
+
+impl RunCore {
+    /// Prepares the run directory (`mode`), writes the resolved config, and builds the learner
+    /// with the run's seeds; on a resume, from the newest checkpoint that loads, where
+    /// `load_extra` loads the wiring's own files from a checkpoint directory (a failure skips
+    /// that checkpoint as broken) and its result comes back with the core.
+    pub fn open<E>(
+        cfg: TrainConfig,
+        mode: RunDirMode,
+        load_extra: impl Fn(&Path) -> Result<E, Error>,
+    ) -> Result<(RunCore, Option<E>), Error> {
+        cfg.validate()?;
+        let env: EnvId = cfg.env.parse()?;
+        let builder = EnvBuilder::new(env);
+        let (n, m) = (env.obs_dim(), env.act_dim());
+        let algo: Algo = cfg.algo.into();
+        let a = &cfg.algorithm;
+        let run_dir = cfg.run_dir();
+        prepare_run_dir(&run_dir, mode)?;
+        let config_toml =
+            toml::to_string_pretty(&cfg).map_err(|e| Error::Internal(e.to_string()))?;
+        let config_path = run_dir.join("config.toml");
+        std::fs::write(&config_path, &config_toml).map_err(Error::io(&config_path))?;
+        let checkpoints = Checkpoints::new(&run_dir);
+        let seed = cfg.seed;
+        let mut learner = Learner::new(a.clone(), n, m, seed)?;
+        let mut onpolicy_value = (algo == Algo::Trpo)
+            .then(|| ValueTrainer::new(a, n, DType::F32, seed.wrapping_add(1)))
+            .transpose()?;
+        let mut state = RunState {
+            iteration: 0,
+            env_steps: 0,
+            episodes: 0,
+            seed,
+            env: cfg.env.clone(),
+            algo: algo.name().into(),
+            rngs: vec![],
+            config_toml,
+        };
+        let mut resumed = None;
+        if mode == RunDirMode::Resume {
+            let loaded = checkpoints.newest_usable(Some((&cfg.env, algo.name())), |_, dir| {
+                let learner = Learner::from_checkpoint(
+                    a.clone(),
+                    &Checkpoints::read(dir, "learner.safetensors")?,
+                    DType::F32,
+                )?;
+                let value = match onpolicy_value {
+                    Some(_) => Some(ValueTrainer::from_checkpoint(
+                        a,
+                        &Checkpoints::read(dir, "value.safetensors")?,
+                        DType::F32,
+                    )?),
+                    None => None,
+                };
+                Ok::<_, Error>((learner, value, load_extra(dir)?))
+            })?;
+            match loaded {
+                Some((saved, dir, (l, v, extra))) => {
+                    learner = l;
+                    if v.is_some() {
+                        onpolicy_value = v;
+                    }
+                    info!(
+                        iteration = saved.iteration,
+                        version = learner.version(),
+                        dir = %dir.display(),
+                        "resumed from checkpoint"
+                    );
+                    checkpoints.set_aside_newer(saved.iteration);
+                    state = RunState {
+                        config_toml: state.config_toml,
+                        ..saved
+                    };
+                    resumed = Some(extra);
+                }
+                None => info!("no checkpoint to resume from; starting fresh"),
+            }
+        }
+        // a resume, from a checkpoint or from zero, keeps each logged step once
+        let metrics = if mode == RunDirMode::Resume {
+            MetricsLog::resume(&run_dir, state.iteration)?
+        } else {
+            MetricsLog::create(&run_dir, false)?
+        };
+        let unused_model = (algo == Algo::Trpo)
+            .then(|| {
+                DynamicsModel::new(
+                    &a.model,
+                    n,
+                    m,
+                    DType::F32,
+                    &mut ChaCha8Rng::seed_from_u64(seed),
+                )
+            })
+            .transpose()?;
+        let report = RunReport::new(&cfg, &run_dir);
+        let core = RunCore {
+            algo,
+            env,
+            builder,
+            learner,
+            onpolicy_value,
+            unused_model,
+            state,
+            checkpoints,
+            metrics,
+            report,
+            saved: None,
+            extra_files: Vec::new(),
+            cfg,
+        };
+        Ok((core, resumed))
+    }
+
+    pub fn done(&self) -> bool {
+        self.state.iteration as usize >= self.cfg.iterations
+    }
+
+    /// The MSCV step with the model trainer's networks, or the TRPO step (then TRPO's value
+    /// function is fitted on the batch, on-policy).
+    pub fn update(&mut self, batch: &Batch, model: Option<&ModelInputs>) -> Result<Updated, Error> {
+        let (net, value) = match (model, &self.onpolicy_value, &self.unused_model) {
+            (Some(d), _, _) => (&d.model, &d.value),
+            (None, Some(v), Some(unused)) => (unused, v.value()),
+            _ => {
+                return Err(Error::Internal(
+                    "no model snapshot for an mscv update".into(),
+                ));
+            }
+        };
+        let stats = self.learner.update(batch, net, value, self.algo)?;
+        let fit_start = Instant::now();
+        let value_loss = match &mut self.onpolicy_value {
+            Some(t) => t.fit_on_policy(batch)?.loss,
+            // MSCV's value function is the model trainer's off-policy fit
+            None => model.map_or(f64::NAN, |d| d.value_loss),
+        };
+        Ok(Updated {
+            stats,
+            model_loss: model.map_or(f64::NAN, |d| d.model_loss),
+            value_loss,
+            value_ess: model.map_or(f64::NAN, |d| d.value_ess),
+            value_fit_s: fit_start.elapsed().as_secs_f64(),
+            snapshot: self.learner.snapshot()?,
+        })
+    }
+
+    /// Evaluation, metrics, report and checkpoint of the iteration just done.
+    pub fn record(&mut self, batch: &Batch, u: &Updated, g: Gathered) -> Result<Recorded, Error> {
+        let state = &mut self.state;
+        state.iteration += 1;
+        state.env_steps += g.env_steps;
+        state.episodes += batch.episode_returns.len() as u64;
+        let iteration = state.iteration;
+        let eval_start = Instant::now();
+        let eval = (self.cfg.eval_every > 0
+            && (iteration as usize).is_multiple_of(self.cfg.eval_every))
+        .then(|| {
+            evaluate(
+                &self.builder,
+                &u.snapshot,
+                self.cfg.eval_episodes,
+                self.cfg.seed ^ iteration,
+            )
+        })
+        .transpose()
+        .map_err(|e| Error::Internal(format!("evaluation: {e:#}")))?;
+        let eval_s = eval_start.elapsed().as_secs_f64();
+        let mean_return = batch.mean_episode_return();
+        let row = IterationRow {
+            batch,
+            stats: &u.stats,
+            env_steps: state.env_steps,
+            eval,
+            model_loss: u.model_loss,
+            value_loss: u.value_loss,
+            value_ess: u.value_ess,
+            collect_s: g.collect_s,
+            replay_s: g.replay_s,
+            model_value_s: g.model_s,
+            value_fit_s: u.value_fit_s,
+            eval_s,
+            iteration_s: g.started.elapsed().as_secs_f64(),
+            k_max: self.cfg.algorithm.mscv.k_max,
+        };
+        let message = row.message();
+        let row = row.metrics();
+        let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        self.metrics.log(iteration, &refs)?;
+        self.report
+            .record(iteration, mean_return, eval, state.env_steps);
+        let reached = self.cfg.target_reached(
+            self.report.iterations_to_threshold.is_some(),
+            self.report.eval_iterations_to_threshold.is_some(),
+        );
+        let every = self.cfg.checkpoint_every;
+        if self.done() || reached || (every > 0 && (iteration as usize).is_multiple_of(every)) {
+            self.save()?;
+        }
+        Ok(Recorded {
+            iteration,
+            message,
+            reached,
+        })
+    }
+
+    fn save(&mut self) -> Result<(), Error> {
+        let mut files = vec![("learner.safetensors", self.learner.checkpoint_bytes()?)];
+        if let Some(t) = &self.onpolicy_value {
+            files.push(("value.safetensors", t.checkpoint_bytes()?));
+        }
+        files.extend(self.extra_files.iter().cloned());
+        let dir = self.checkpoints.save(&self.state, &files)?;
+        self.saved = Some(self.state.iteration);
+        debug!(iteration = self.state.iteration, dir = %dir.display(), "checkpoint written");
+        Ok(())
+    }
+
+    /// The final checkpoint (unless this iteration's is written) and the report files.
+    pub fn finish(&mut self) -> Result<RunReport, Error> {
+        if self.saved != Some(self.state.iteration) && self.state.iteration > 0 {
+            self.save()?;
+        }
+        self.report
+            .finish(&self.metrics)
+            .map_err(|e| Error::Report(format!("{e:#}")))?;
+        Ok(self.report.clone())
+    }
+}
