@@ -7,6 +7,7 @@ use std::time::Duration;
 use mscv_proto::v1::replay_service_server::ReplayService;
 use mscv_proto::v1::{self, InsertResponse, Rejection};
 use mscv_proto::{Error as WireError, MAX_MESSAGE_BYTES};
+use mscv_replay::RejectReason;
 use mscv_types::{DataError, Segment};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -129,17 +130,20 @@ impl ReplayService for ReplayServer {
                 .header
                 .as_ref()
                 .map_or((0, 0, 0), |h| (h.actor_id, h.env_index, h.seq));
-            let rejection = |reason: String| Rejection {
+            let rejection = |code: RejectReason, reason: String| Rejection {
                 index,
                 actor_id,
                 env_index,
                 seq,
                 reason,
+                code: code.as_str().to_string(),
             };
             match decode(message) {
                 Err(e) => {
                     self.shared.table().replay.count_undecodable();
-                    response.rejections.push(rejection(e.to_string()));
+                    response
+                        .rejections
+                        .push(rejection(RejectReason::Undecodable, e.to_string()));
                 }
                 Ok(segment) => {
                     let version = segment.header.policy_version;
@@ -158,7 +162,7 @@ impl ReplayService for ReplayServer {
                             debug!(reason = r.reason.as_str(), detail = %r.detail, "segment rejected");
                             response
                                 .rejections
-                                .push(rejection(format!("{}: {}", r.reason, r.detail)));
+                                .push(rejection(r.reason, format!("{}: {}", r.reason, r.detail)));
                         }
                     }
                 }
