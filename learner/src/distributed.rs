@@ -12,11 +12,12 @@
 //!    `updates_since_batch >= min_model_updates`, i.e. the model trainer has done n model and
 //!    value updates, on data sampled after batch v was in replay (Algorithm 1's "for n
 //!    iterations" after adding the batch); a snapshot that has not seen batch v is not used
-//!    for it. TRPO needs no model trainer: it fits its
-//!    value function on the batch, on-policy, after the update, exactly as the in-process trainer;
-//! 4. `Learner::update` on a blocking thread, never on the async runtime;
-//! 5. policy v + 1 is published; then evaluation, the metrics row (the same columns as in
-//!    process), the checkpoint, and the progress bar.
+//!    for it. TRPO needs no model trainer: it fits its value function on the batch, on-policy,
+//!    after the update, exactly as the in-process trainer;
+//! 4. the update (module `iteration`, shared with the in-process wiring) on a blocking
+//!    thread, never on the async runtime;
+//! 5. policy v + 1 is published; then evaluation, the metrics row, the checkpoint (module
+//!    `iteration` again) and the progress bar.
 //!
 //! On `--resume` the learner continues from the checkpoint's iteration and version. Versions
 //! only grow, so processes that saw a newer version from the killed learner (an actor still
@@ -42,8 +43,8 @@ use tracing::{debug, error, info, warn};
 
 use crate::checkpoint::RunDirMode;
 use crate::config::TrainConfig;
-use crate::core::{Gathered, ModelInputs, RunCore};
 use crate::error::Error;
+use crate::iteration::{Gathered, ModelInputs, RunCore};
 use crate::report::RunReport;
 use crate::service::{self, PolicyState, Progress};
 

@@ -3,8 +3,8 @@
 //! # Layout
 //! - [`config`]: [`TrainConfig`], the run's one configuration struct, with its `[cluster]`
 //!   section ([`config::ClusterConfig`]) for the distributed wiring.
-//! - `core`: one iteration's bookkeeping for both wirings (resume, update, evaluation, metrics,
-//!   checkpoints).
+//! - `iteration`: one iteration's bookkeeping for both wirings (resume, update, evaluation,
+//!   metrics, checkpoints).
 //! - [`local`]: the in-process trainer (every component on a thread, channels, in-memory replay).
 //! - [`distributed`]: the same iteration against the replay and model-trainer processes:
 //!   batches and model snapshots over gRPC, updates on a blocking thread.
@@ -20,10 +20,10 @@
 
 pub mod checkpoint;
 pub mod config;
-mod core;
 pub mod distributed;
 pub mod error;
 pub mod eval;
+mod iteration;
 pub mod local;
 pub mod report;
 pub mod service;

@@ -11,6 +11,9 @@
 //! 4. replay assembles the on-policy batch of version v; the learner takes the MSCV or TRPO step
 //!    (TRPO then fits its value function on-policy, as standard TRPO does);
 //! 5. metrics, evaluation, checkpoint; policy v + 1 goes to the actor.
+//!
+//! Steps 4 and 5 are the module `iteration`'s, shared with the distributed wiring; this module
+//! brings the batch and the model trainer's networks.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
@@ -35,7 +38,7 @@ use tracing::info;
 
 use crate::checkpoint::{Checkpoints, RunDirMode, restore_rng, rng_state};
 use crate::config::TrainConfig;
-use crate::core::{Gathered, ModelInputs, RunCore};
+use crate::iteration::{Gathered, ModelInputs, RunCore};
 use crate::report::RunReport;
 
 /// [`PolicyInference`] as the rollout worker's policy.
