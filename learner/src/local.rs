@@ -22,7 +22,7 @@ use std::time::Instant;
 
 use anyhow::{Result, anyhow, bail};
 use candle_core::DType;
-use mscv_actor::{ActingPolicy, RolloutWorker};
+use mscv_actor::RolloutWorker;
 use mscv_algo::policy::PolicyDensity;
 use mscv_algo::update::ValueWork;
 use mscv_algo::{
@@ -40,34 +40,6 @@ use crate::checkpoint::{Checkpoints, RunDirMode, restore_rng, rng_state};
 use crate::config::TrainConfig;
 use crate::iteration::{Gathered, ModelInputs, RunCore};
 use crate::report::RunReport;
-
-/// [`PolicyInference`] as the rollout worker's policy.
-pub struct InferencePolicy(pub PolicyInference);
-
-impl ActingPolicy for InferencePolicy {
-    fn version(&self) -> u64 {
-        self.0.version()
-    }
-
-    fn act(
-        &mut self,
-        obs: &[f32],
-        rng: &mut ChaCha8Rng,
-        actions: &mut [f32],
-        noise: &mut [f32],
-        logp: &mut [f32],
-    ) {
-        let (n, m) = (self.0.obs_dim(), self.0.act_dim());
-        for (i, lp) in logp.iter_mut().enumerate() {
-            *lp = self.0.sample(
-                &obs[i * n..(i + 1) * n],
-                rng,
-                &mut actions[i * m..(i + 1) * m],
-                &mut noise[i * m..(i + 1) * m],
-            );
-        }
-    }
-}
 
 /// What the actor thread sends back for one batch.
 struct Collected {
@@ -88,7 +60,7 @@ fn spawn_actor(
             for snapshot in rx_policy {
                 let start = Instant::now();
                 let result = (|| -> Result<Collected> {
-                    let mut policy = InferencePolicy(PolicyInference::new(&snapshot)?);
+                    let mut policy = PolicyInference::new(&snapshot)?;
                     let mut segments = Vec::new();
                     for _ in 0..steps_per_env {
                         worker.step(&mut policy, &mut |s| segments.push(s))?;

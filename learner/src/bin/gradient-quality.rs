@@ -44,7 +44,6 @@ use mscv_algo::{
 };
 use mscv_envs::{EnvBuilder, EnvId};
 use mscv_learner::checkpoint::Checkpoints;
-use mscv_learner::local::InferencePolicy;
 use mscv_metrics::plot::{Figure, Series, draw_png};
 use mscv_types::Batch;
 
@@ -176,7 +175,7 @@ fn collect(
             0,
             steps,
         )?;
-        let mut acting = InferencePolicy(PolicyInference::new(policy)?);
+        let mut acting = PolicyInference::new(policy)?;
         let mut segments = Vec::new();
         for _ in 0..steps / ENVS {
             worker.step(&mut acting, &mut |s| segments.push(s))?;

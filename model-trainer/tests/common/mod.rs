@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use candle_core::DType;
-use mscv_actor::{ActingPolicy, RolloutWorker};
+use mscv_actor::RolloutWorker;
 use mscv_algo::AlgoConfig;
 use mscv_algo::policy::{GaussianPolicy, PolicyInference, PolicySnapshot};
 use mscv_envs::{EnvBuilder, EnvId};
@@ -94,36 +94,10 @@ pub fn wire_policy(p: &PolicySnapshot, env: &str) -> v1::PolicySnapshot {
     }
 }
 
-struct Acting(PolicyInference);
-
-impl ActingPolicy for Acting {
-    fn version(&self) -> u64 {
-        self.0.version()
-    }
-    fn act(
-        &mut self,
-        obs: &[f32],
-        rng: &mut ChaCha8Rng,
-        actions: &mut [f32],
-        noise: &mut [f32],
-        logp: &mut [f32],
-    ) {
-        let (n, m) = (self.0.obs_dim(), self.0.act_dim());
-        for (i, lp) in logp.iter_mut().enumerate() {
-            *lp = self.0.sample(
-                &obs[i * n..(i + 1) * n],
-                rng,
-                &mut actions[i * m..(i + 1) * m],
-                &mut noise[i * m..(i + 1) * m],
-            );
-        }
-    }
-}
-
 /// Real Hopper-v5 segments acted by `p`: at least `steps` steps over 4 environments.
 pub fn rollouts(p: &PolicySnapshot, steps: usize, seed: u64, actor: u32) -> Vec<Segment> {
     let mut w = RolloutWorker::new(&EnvBuilder::new(EnvId::Hopper), 4, 1, seed, actor, 64).unwrap();
-    let mut acting = Acting(PolicyInference::new(p).unwrap());
+    let mut acting = PolicyInference::new(p).unwrap();
     let mut out = Vec::new();
     while (w.total_steps() as usize) < steps {
         w.step(&mut acting, &mut |s| out.push(s)).unwrap();
