@@ -15,8 +15,6 @@
 //! - [`report`]: the metrics row, `summary.json`, the learning-curve PNG, the progress bar.
 //! - [`error`]: [`Error`], the distributed side's error type, and its one mapping to
 //!   `tonic::Status`.
-//! - `src/bin/act-bench.rs`: `Act` throughput and latency against [`service`] in a second
-//!   process, written to `docs/bench-act.md`.
 
 pub mod checkpoint;
 pub mod config;
@@ -28,7 +26,6 @@ pub mod local;
 pub mod report;
 pub mod service;
 pub mod supervisor;
-pub mod table1;
 
 pub use config::{AlgoKind, ClusterConfig, TrainConfig};
 pub use error::Error;

@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use mscv_harness::table1::{self, Row, RunKey, Task};
 use mscv_learner::TrainConfig;
-use mscv_learner::table1::{self, Row, RunKey, Task};
 
 /// Runs MSCV (the default estimator and the paper's) and TRPO on Swimmer-v5, Reacher-v5,
 /// Hopper-v5 and Walker2d-v5 with the paper's settings, several seeds each, and writes

@@ -5,7 +5,7 @@
 //! `--out` between markers, leaving the rest of the file alone.
 //!
 //! ```text
-//! cargo run --release -p mscv-learner --bin act-bench -- --help
+//! cargo run --release -p mscv-harness --bin act-bench -- --help
 //! ```
 
 use std::fmt::Write as _;
@@ -436,7 +436,7 @@ fn main() -> Result<(), Error> {
     let _ = writeln!(
         s,
         "Written by the benchmark itself; edit outside the markers.\n\n\
-         - command: `cargo run{} -p mscv-learner --bin act-bench -- --closed-secs {} \
+         - command: `cargo run{} -p mscv-harness --bin act-bench -- --closed-secs {} \
          --concurrency {} --rate {} --open-secs {} --client-threads {} --server-threads {} \
          --out docs/bench-act.md`\n\
          - machine: {}; load average {load_before} before, {load_after} after\n\

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use mscv_metrics::plot::{Figure, Series, draw_png};
 
-use crate::config::AlgoKind;
+use mscv_learner::AlgoKind;
 
 /// A task of Table 1 with the paper's settings and numbers.
 #[derive(Debug, Clone, Copy, PartialEq)]
