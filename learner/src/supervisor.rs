@@ -433,7 +433,8 @@ async fn supervise(
                 // only once it does
                 let addr = addr.to_string();
                 while Instant::now() < deadline && !*stop.borrow() {
-                    if matches!(mscv_proto::server::is_serving(&addr, "").await, Ok(true)) {
+                    let status = mscv_proto::server::health_status(&addr, "").await;
+                    if matches!(status, Ok(mscv_proto::server::HealthStatus::Serving)) {
                         break;
                     }
                     tokio::select! {

@@ -200,13 +200,38 @@ impl Cluster {
     }
 
     async fn status(&self) -> v1::LearnerStatus {
-        let channel = client::connect(&self.learner).await.unwrap();
-        client::policy_client(channel, BearerToken::default())
-            .status(v1::StatusRequest {})
+        status_of(&self.learner)
             .await
-            .unwrap()
-            .into_inner()
+            .expect("the learner answers Status")
     }
+}
+
+/// The learner's Status at `addr`; `None` while it does not answer.
+async fn status_of(addr: &str) -> Option<v1::LearnerStatus> {
+    let channel = client::connect(addr).await.ok()?;
+    let s = client::policy_client(channel, BearerToken::default())
+        .status(v1::StatusRequest {})
+        .await
+        .ok()?;
+    Some(s.into_inner())
+}
+
+/// Polls the learner's Status at `addr` every 50 ms until `cond` holds; fails after 30 s with
+/// `what` and the last Status.
+async fn until_status(
+    addr: &str,
+    what: &str,
+    cond: impl Fn(&v1::LearnerStatus) -> bool,
+) -> v1::LearnerStatus {
+    let mut last = None;
+    for _ in 0..600 {
+        last = status_of(addr).await;
+        if let Some(s) = last.as_ref().filter(|s| cond(s)) {
+            return s.clone();
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("timed out waiting for {what}; last Status: {last:?}");
 }
 
 fn config(dir: &Path, algo: AlgoKind, iterations: usize) -> TrainConfig {
@@ -241,26 +266,11 @@ fn latest(dir: &Path) -> String {
 
 /// Waits until the learner's Status says it waits for something that contains `what`.
 async fn wait_for_waiting(c: &Cluster, what: &str) -> v1::LearnerStatus {
-    let mut last = String::new();
-    for _ in 0..600 {
-        let s = c.status().await;
-        if s.waiting_for.contains(what) {
-            return s;
-        }
-        last = s.waiting_for;
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("the learner never waited for {what:?}; last: {last:?}");
+    until_status(&c.learner, what, |s| s.waiting_for.contains(what)).await
 }
 
 async fn wait_for_version(c: &Cluster, v: u64) {
-    for _ in 0..600 {
-        if c.status().await.policy_version >= v {
-            return;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("policy version {v} not reached");
+    until_status(&c.learner, "the policy version", |s| s.policy_version >= v).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -431,21 +441,10 @@ async fn shutdown_while_waiting_for_a_batch_ends_the_run_with_the_report() {
         let _ = rx.await;
     }));
     // stopped while it waits for the batch, not before the loop began
-    let mut learner = client::policy_client(
-        client::connect(&addr).await.unwrap(),
-        BearerToken::default(),
-    );
-    let mut waiting = String::new();
-    for _ in 0..600 {
-        if let Ok(s) = learner.status(v1::StatusRequest {}).await {
-            waiting = s.into_inner().waiting_for;
-            if waiting.contains("a batch of") {
-                break;
-            }
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert!(waiting.contains("a batch of"), "waiting for {waiting:?}");
+    until_status(&addr, "the wait for a batch", |s| {
+        s.waiting_for.contains("a batch of")
+    })
+    .await;
     tx.send(()).unwrap();
     let report = tokio::time::timeout(Duration::from_secs(20), run)
         .await
@@ -480,14 +479,7 @@ async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
     let mut bad = model_snapshot(1, 0, 100);
     bad.model = m.to_bytes().into();
     c.models.send_replace(Some(bad));
-    let mut s = c.status().await;
-    for _ in 0..600 {
-        if s.models_refused > 0 {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        s = c.status().await;
-    }
+    let s = until_status(&c.learner, "the refusal", |s| s.models_refused > 0).await;
     assert_eq!(s.models_refused, 1, "the learner refuses the snapshot");
     // never handed to the loop: once it has its batch it waits with no snapshot at all
     let s = wait_for_waiting(&c, "no snapshot yet").await;

@@ -154,9 +154,12 @@ pub async fn listen(addr: SocketAddr, listen_fd: Option<i32>) -> Result<TcpListe
     }
 }
 
-/// Whether `service` ("" for the whole server) at `addr` answers SERVING on the gRPC health
-/// service now; `Ok(false)` for any other status, an error when it does not answer at all.
-pub async fn is_serving(addr: &str, service: &str) -> Result<bool, Error> {
+/// A server's answer on the gRPC health service.
+pub use tonic_health::pb::health_check_response::ServingStatus as HealthStatus;
+
+/// What the gRPC health service at `addr` says of `service` ("" for the whole server); an
+/// error (NotReady, with the status or transport failure) when it does not answer.
+pub async fn health_status(addr: &str, service: &str) -> Result<HealthStatus, Error> {
     use tonic_health::pb::HealthCheckRequest;
     use tonic_health::pb::health_client::HealthClient;
     let channel = crate::connect(addr).await?;
@@ -166,8 +169,7 @@ pub async fn is_serving(addr: &str, service: &str) -> Result<bool, Error> {
         })
         .await
         .map_err(|s| Error::NotReady(format!("health check: {}: {}", s.code(), s.message())))?;
-    Ok(reply.into_inner().status()
-        == tonic_health::pb::health_check_response::ServingStatus::Serving)
+    Ok(reply.into_inner().status())
 }
 
 /// `PolicyServiceServer` with this crate's message size limits ([`crate::POLICY_REQUEST_BYTES`]

@@ -14,7 +14,8 @@ from mscv_client.policy import Policy
 
 class MscvError(Exception):
     """A call the server refused or could not answer: ``code`` (a ``grpc.StatusCode``) and the
-    server's message, which says what was wrong (e.g. "obs has 21 values, expected 22")."""
+    server's message, which says what was wrong (e.g. "bad shape: obs has 21 values, expected
+    22")."""
 
     def __init__(self, code: grpc.StatusCode, message: str):
         super().__init__(f"{code.name}: {message}")

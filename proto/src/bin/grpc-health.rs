@@ -6,9 +6,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
-use tonic_health::pb::HealthCheckRequest;
-use tonic_health::pb::health_check_response::ServingStatus;
-use tonic_health::pb::health_client::HealthClient;
+use mscv_proto::server::HealthStatus as ServingStatus;
 
 /// Exits 0 when the server at ADDR reports SERVING, 1 when it answers anything else, 2 when it
 /// cannot be reached in time. Prints the status either way.
@@ -41,16 +39,9 @@ fn main() -> ExitCode {
     let timeout = Duration::from_millis(cli.timeout_ms);
     let answer = runtime.block_on(async {
         tokio::time::timeout(timeout, async {
-            let channel = mscv_proto::connect(&cli.addr)
+            mscv_proto::server::health_status(&cli.addr, &cli.service)
                 .await
-                .map_err(|e| e.to_string())?;
-            let reply = HealthClient::new(channel)
-                .check(HealthCheckRequest {
-                    service: cli.service.clone(),
-                })
-                .await
-                .map_err(|s| format!("{}: {}", s.code(), s.message()))?;
-            Ok::<_, String>(reply.into_inner().status())
+                .map_err(|e| e.to_string())
         })
         .await
     });
