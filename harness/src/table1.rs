@@ -479,38 +479,52 @@ fn curves_figure(task: &Task) -> Figure {
     }
 }
 
-/// One figure per task with the median curve (and band, and each seed) of every labelled
-/// harness output in `dirs` that has runs of that task; returns the PNGs written.
-pub fn compare(tasks: &[Task], dirs: &[(String, PathBuf)], out: &Path) -> Result<Vec<PathBuf>> {
+/// One figure per task with the median curve (and band, and each seed) of every row of
+/// `algos` in every labelled harness output in `dirs` that has runs of it; returns the PNGs
+/// written.
+pub fn compare(
+    tasks: &[Task],
+    algos: &[Row],
+    dirs: &[(String, PathBuf)],
+    out: &Path,
+) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     for task in tasks {
         let mut fig = curves_figure(task);
         for (label, dir) in dirs {
             let runs = dir.join("runs");
-            let mut curves = Vec::new();
             let Ok(entries) = std::fs::read_dir(&runs) else {
                 continue;
             };
             let mut names: Vec<String> = entries
                 .filter_map(|e| e.ok())
                 .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n.starts_with(&format!("{}-", task.env)))
                 .collect();
             names.sort();
-            for name in names {
-                let csv = runs.join(&name).join("metrics.csv");
-                if csv.exists() {
-                    let o = outcome(&csv, task.threshold)?;
-                    if o.iterations > 0 {
-                        curves.push(o.curve);
+            for row in algos {
+                // `<env>-<row>-s<seed>`: the `-s` keeps mscv from taking mscv-paper's runs
+                let prefix = format!("{}-{}-s", task.env, row.name());
+                let mut curves = Vec::new();
+                for name in names.iter().filter(|n| {
+                    n.strip_prefix(&prefix)
+                        .is_some_and(|seed| seed.parse::<u64>().is_ok())
+                }) {
+                    let csv = runs.join(name).join("metrics.csv");
+                    if csv.exists() {
+                        let o = outcome(&csv, task.threshold)?;
+                        if o.iterations > 0 {
+                            curves.push(o.curve);
+                        }
                     }
                 }
-            }
-            if let Some(s) = spread(curves.iter()) {
-                fig.series.push(Series {
-                    name: format!("{label} ({} seeds)", curves.len()),
-                    ..s
-                });
+                if let Some(s) = spread(curves.iter()) {
+                    let name = if algos.len() > 1 {
+                        format!("{label} {} ({} seeds)", row.name(), curves.len())
+                    } else {
+                        format!("{label} ({} seeds)", curves.len())
+                    };
+                    fig.series.push(Series { name, ..s });
+                }
             }
         }
         if !fig.series.is_empty() {

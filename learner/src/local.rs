@@ -23,13 +23,12 @@ use std::time::Instant;
 use anyhow::{Result, anyhow, bail};
 use candle_core::DType;
 use mscv_actor::RolloutWorker;
-use mscv_algo::policy::PolicyDensity;
-use mscv_algo::update::ValueWork;
 use mscv_algo::{
     Algo, DynamicsModel, ModelSnapshot, ModelTrainer, PolicyInference, PolicySnapshot,
     ValueFunction, ValueSnapshot, ValueTrainer,
 };
 use mscv_envs::{EnvBuilder, EnvId};
+use mscv_model_trainer::fit::Fit;
 use mscv_replay::{Replay, ReplayConfig};
 use mscv_types::Segment;
 use rand::SeedableRng;
@@ -101,13 +100,12 @@ struct Trained {
     value_ckpt: Vec<u8>,
 }
 
-/// The model-trainer thread: Algorithm 1's inner loop, sampling windows and transitions from the
-/// shared replay with its own random stream.
+/// The model-trainer thread: Algorithm 1's inner loop ([`Fit`], as the model-trainer process
+/// runs it), on windows and transitions sampled from the shared replay with its own random
+/// stream, a fixed number of updates per batch.
 fn spawn_model_trainer(
     cfg: TrainConfig,
-    mut model: ModelTrainer,
-    mut value_trainer: ValueTrainer,
-    mut pretrained: bool,
+    mut fit: Fit,
     replay: Arc<Mutex<Replay>>,
     mut rng: ChaCha8Rng,
 ) -> (
@@ -124,7 +122,7 @@ fn spawn_model_trainer(
                 let start = Instant::now();
                 let result = (|| -> Result<Trained> {
                     let k = a.model.window;
-                    if !pretrained {
+                    if !fit.pretrained() {
                         // every window the initial policy produced, once, to set statistics
                         let data = {
                             let mut r = replay.lock().map_err(|_| anyhow!("replay poisoned"))?;
@@ -132,17 +130,18 @@ fn spawn_model_trainer(
                             r.sample_windows(k, windows, &mut rng)
                         }
                         .ok_or_else(|| anyhow!("no model windows in replay for pretraining"))?;
-                        let losses =
-                            model.pretrain(&data, a.model.pretrain_steps, a.model.minibatch)?;
+                        fit.begin_pretraining(&data)?;
+                        let losses = fit.pretrain(&data, fit.pretrain_left(), a.model.minibatch)?;
                         info!(
                             steps = losses.len(),
                             first = losses.first().copied().unwrap_or(f64::NAN),
                             last = losses.last().copied().unwrap_or(f64::NAN),
                             "model pretrained"
                         );
-                        pretrained = true;
                     }
-                    let policy = PolicyDensity::new(&req.policy)?;
+                    // the batch is in replay (the caller inserted it first): its count starts
+                    fit.set_policy(&req.policy)?;
+                    fit.set_batch(req.policy.version);
                     let mut model_loss = f64::NAN;
                     let mut value = mscv_algo::update::ValueSums::default();
                     // as the model-trainer process does it: updates of one model step and
@@ -165,16 +164,7 @@ fn spawn_model_trainer(
                                 .flatten();
                             (w, t)
                         };
-                        let work = t.as_ref().map(|t| ValueWork {
-                            trainer: &mut value_trainer,
-                            transitions: t,
-                            minibatch: a.value.minibatch,
-                            policy: &policy,
-                        });
-                        let out = match &w {
-                            Some(w) => mscv_algo::update::update(&mut model, w, work)?,
-                            None => mscv_algo::update::update_value(work)?,
-                        };
+                        let out = fit.update(w.as_ref(), t.as_ref(), true)?;
                         if let Some(s) = out.model {
                             model_loss = s.loss;
                         }
@@ -182,6 +172,14 @@ fn spawn_model_trainer(
                             tracing::warn!(what, "update refused");
                         }
                         value.merge(&out.value);
+                    }
+                    if !fit.ready() {
+                        // only refused model steps fall short: the snapshot is used anyway, as
+                        // the model-trainer process's periodic ones can be
+                        tracing::warn!(
+                            updates = fit.updates_since(req.policy.version),
+                            "fewer counted model updates than configured for this batch"
+                        );
                     }
                     let (value_loss, ess) = if value.steps > 0 {
                         (
@@ -191,6 +189,11 @@ fn spawn_model_trainer(
                     } else {
                         (f64::NAN, f64::NAN)
                     };
+                    let (model, value_trainer) = (
+                        fit.model(),
+                        fit.value()
+                            .ok_or_else(|| anyhow!("MSCV fits a value function"))?,
+                    );
                     Ok(Trained {
                         model: model.model().snapshot(req.policy.version)?,
                         value: value_trainer.value().snapshot(req.policy.version)?,
@@ -243,11 +246,10 @@ pub fn run(
         Ok(Some((value, model)))
     })?;
     let trainers = match resumed.flatten() {
-        Some((value, model)) => Some((value, model, true)),
+        Some(resumed) => Some(resumed),
         None if mscv => Some((
             ValueTrainer::new(a, n, DType::F32, seed.wrapping_add(1))?,
             ModelTrainer::new(a, n, m, DType::F32, seed.wrapping_add(2))?,
-            false,
         )),
         None => None,
     };
@@ -271,11 +273,19 @@ pub fn run(
     let (to_actor, from_actor) = spawn_actor(worker, steps_per_env);
     // MSCV: the value function is trained off-policy on the model-trainer thread, which owns
     // its trainer; TRPO: fitted on-policy by the core, after each update
-    let trainer = trainers.map(|(value, model, pretrained)| {
+    let trainer = trainers.map(|(value, model)| {
         let rng = restore_rng(&core.state, "trainer")
             .unwrap_or_else(|| ChaCha8Rng::seed_from_u64(seed.wrapping_add(3)));
-        spawn_model_trainer(cfg.clone(), model, value, pretrained, replay.clone(), rng)
+        let fit = Fit::new(
+            model,
+            Some(value),
+            a.value.minibatch,
+            a.model.pretrain_steps as u64,
+            cfg.model_trainer.model_updates_per_batch as u64,
+        )?;
+        anyhow::Ok(spawn_model_trainer(cfg.clone(), fit, replay.clone(), rng))
     });
+    let trainer = trainer.transpose()?;
     let bar =
         progress.then(|| crate::report::progress_bar(cfg.iterations as u64, core.state.iteration));
 

@@ -6,8 +6,10 @@
 //! - [`run`]: the process, given its config, a bound listener and a shutdown future.
 //! - [`config`]: [`Config`], every setting with its default, and [`Args`], the flags that
 //!   override a TOML file.
-//! - `trainer` (private): the training thread: model and value updates, the update gate,
-//!   publication, checkpoints, progress logs.
+//! - [`fit`]: [`fit::Fit`], Algorithm 1's inner loop (pretraining, model and value updates, the
+//!   update gate), shared with the in-process wiring.
+//! - `trainer` (private): the training thread: feeds [`fit::Fit`] prefetched samples, publishes,
+//!   checkpoints, logs progress.
 //! - `sources` (private): the async side that feeds it: the learner's policy stream, replay
 //!   readiness, and prefetching of sampled batches, all with reconnects and backoff.
 //! - [`service`]: [`service::SnapshotStore`] and the `ModelService` implementation (WatchModel,
@@ -22,6 +24,7 @@
 pub mod checkpoint;
 pub mod config;
 mod error;
+pub mod fit;
 pub mod service;
 mod sources;
 mod trainer;

@@ -2,14 +2,13 @@
 //! function"), the update gate, publication and checkpoints. Runs on its own OS thread, never on
 //! the async runtime; its only waits are for the next prefetched batch, a policy, or stop.
 //!
-//! One *update* is one Adam step of the model on a window batch together with
-//! `value_steps_per_update` steps of the value, each on its own minibatch of transitions, with
-//! importance weights of the newest policy; the two halves run on two threads
-//! ([`mscv_algo::update`]). Updates are counted by the model trainer's `updates`, which
-//! checkpoints carry, so a resumed trainer continues the count.
+//! What one update is, pretraining and the gate are [`crate::fit::Fit`]'s, shared with the
+//! in-process wiring; this module feeds it prefetched samples and publishes, checkpoints and
+//! logs. Updates are counted by the model trainer's `updates`, which checkpoints carry, so a
+//! resumed trainer continues the count.
 //!
 //! Pretraining (Algorithm 1: "initialize f to pretrained model") comes first, done as the
-//! in-process trainer does it ([`ModelTrainer::pretrain`]): once replay holds
+//! in-process wiring does it: once replay holds
 //! `min_replay_steps` (the initial policy's batch), `algorithm.model.pretrain_steps` model-only
 //! steps on windows sampled from it, then a checkpoint. Nothing is published before it is
 //! done, and batch v's count of updates restarts after it, so the first snapshot the learner
@@ -20,11 +19,10 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use candle_core::DType;
 use mscv_algo::model::ModelTrainer;
-use mscv_algo::policy::{PolicyDensity, PolicySnapshot};
-use mscv_algo::update::{ValueSums, ValueWork};
+use mscv_algo::policy::PolicySnapshot;
+use mscv_algo::update::ValueSums;
 use mscv_algo::value::ValueTrainer;
 use mscv_proto::v1;
-use mscv_replay::{UpdateGate, UpdateGateConfig};
 use mscv_types::{TransitionBatch, WindowBatch};
 use tokio::sync::{mpsc, watch};
 use tracing::{debug, error, info, warn};
@@ -32,6 +30,7 @@ use tracing::{debug, error, info, warn};
 use crate::checkpoint::{CheckpointDir, State};
 use crate::config::Config;
 use crate::error::Error;
+use crate::fit::Fit;
 use crate::service::SnapshotStore;
 use crate::sources::{BatchIn, Sampled};
 
@@ -52,12 +51,6 @@ pub(crate) struct Inputs {
     /// The newest learner batch in replay ([`crate::sources::watch_batches`]).
     pub batches: watch::Receiver<Option<BatchIn>>,
     pub stop: watch::Receiver<bool>,
-}
-
-/// The newest policy, as the importance weights of the value fit need it.
-struct ActivePolicy {
-    version: u64,
-    policy: PolicyDensity,
 }
 
 /// Sums over one logging interval.
@@ -118,19 +111,13 @@ struct LossesSincePublish {
 pub(crate) struct Trainer {
     obs_dim: usize,
     act_dim: usize,
-    /// Transitions per value step: a sampled batch holds `value_steps_per_update` of them.
-    value_minibatch: usize,
-    pretrain_steps: u64,
     /// Windows sampled from replay to pretrain on.
     pretrain_windows: usize,
     model_minibatch: usize,
     publish_every: u64,
     checkpoint_every: u64,
     log_every: Duration,
-    model: ModelTrainer,
-    value: Option<ValueTrainer>,
-    gate: UpdateGate,
-    policy: Option<ActivePolicy>,
+    fit: Fit,
     /// The newest learner batch in replay: the gate counts its updates.
     batch: Option<BatchIn>,
     store: Arc<SnapshotStore>,
@@ -243,30 +230,25 @@ fn next_batch(
 impl Trainer {
     pub fn new(config: &Config, built: Built, store: Arc<SnapshotStore>) -> Result<Self, Error> {
         let (obs_dim, act_dim) = config.dims()?;
-        let pretrain_steps = config.algorithm.model.pretrain_steps as u64;
-        let mut gate = UpdateGate::new(UpdateGateConfig {
-            min_updates_per_batch: config.min_updates_per_batch,
-            min_pretrain_updates: pretrain_steps,
-        })
-        .map_err(|e| Error::config("min_updates_per_batch", e.to_string()))?;
-        // a resumed trainer has done these already; pretraining is not repeated
-        gate.record_updates(built.model.updates);
+        let checkpointed_at = built.model.updates;
+        let fit = Fit::new(
+            built.model,
+            built.value,
+            config.algorithm.value.minibatch,
+            config.algorithm.model.pretrain_steps as u64,
+            config.min_updates_per_batch,
+        )?;
         Ok(Trainer {
             obs_dim,
             act_dim,
-            value_minibatch: config.algorithm.value.minibatch,
-            pretrain_steps,
             pretrain_windows: (config.min_replay_steps as usize)
                 .max(config.algorithm.model.minibatch),
             model_minibatch: config.algorithm.model.minibatch,
             publish_every: config.publish_every,
             checkpoint_every: config.checkpoint_every,
             log_every: Duration::from_secs_f64(config.log_every_secs),
-            checkpointed_at: built.model.updates,
-            model: built.model,
-            value: built.value,
-            gate,
-            policy: None,
+            checkpointed_at,
+            fit,
             batch: None,
             store,
             checkpoints: built.checkpoints,
@@ -287,10 +269,6 @@ impl Trainer {
         result.and(saved)
     }
 
-    fn pretrained(&self) -> bool {
-        self.model.updates >= self.pretrain_steps
-    }
-
     fn train(&mut self, inputs: &mut Inputs) -> Result<(), Error> {
         // the value fit needs a policy, and every snapshot names one: wait for the first
         let first = inputs.handle.block_on(async {
@@ -305,9 +283,9 @@ impl Trainer {
         };
         inputs.policies.mark_unchanged();
         self.set_policy(&first)?;
-        if self.pretrained() {
+        if self.fit.pretrained() {
             info!(
-                updates = self.model.updates,
+                updates = self.fit.updates(),
                 "training (pretraining already done)"
             );
         } else if !self.pretrain(inputs)? {
@@ -350,7 +328,7 @@ impl Trainer {
         }
     }
 
-    /// Pretraining, as the in-process trainer does it ([`ModelTrainer::pretrain`]): the model
+    /// Pretraining, as the in-process wiring does it ([`Fit::pretrain`]): the model
     /// alone, on `pretrain_windows` windows sampled from replay once it holds the initial
     /// policy's batch, statistics from all of them, then `pretrain_steps` minibatch steps
     /// drawn from them. A resumed trainer finishes the steps its checkpoint had not done.
@@ -358,7 +336,7 @@ impl Trainer {
     /// count of updates starts afresh: the value function has not trained yet. False if
     /// stopped first.
     fn pretrain(&mut self, inputs: &mut Inputs) -> Result<bool, Error> {
-        let left = self.pretrain_steps - self.model.updates;
+        let left = self.fit.pretrain_left();
         info!(
             steps = left,
             windows = self.pretrain_windows,
@@ -381,19 +359,16 @@ impl Trainer {
             }
         }
         let data = data.expect("gathered above");
-        self.model.begin_pretraining(&data)?;
+        self.fit.begin_pretraining(&data)?;
         info!(steps = left, windows = data.count(), "pretraining");
         let started = Instant::now();
         let mut interval = (Instant::now(), 0.0f64, 0u64);
-        while !self.pretrained() {
+        while !self.fit.pretrained() {
             if *inputs.stop.borrow() {
                 return Ok(false);
             }
             // in chunks, so that stop stays responsive
-            let n = (self.pretrain_steps - self.model.updates).min(50) as usize;
-            let before = self.model.updates;
-            let losses = self.model.pretrain_steps(&data, n, self.model_minibatch)?;
-            self.gate.record_updates(self.model.updates - before);
+            let losses = self.fit.pretrain(&data, 50, self.model_minibatch)?;
             self.since_publish
                 .model
                 .add_sum(losses.iter().sum(), losses.len() as u64);
@@ -402,7 +377,7 @@ impl Trainer {
             if interval.0.elapsed() >= self.log_every {
                 let secs = interval.0.elapsed().as_secs_f64();
                 info!(
-                    updates = self.model.updates,
+                    updates = self.fit.updates(),
                     steps_per_s = (interval.2 as f64 / secs * 10.0).round() / 10.0,
                     model_loss = interval.1 / interval.2.max(1) as f64,
                     "pretraining"
@@ -411,7 +386,7 @@ impl Trainer {
             }
         }
         info!(
-            updates = self.model.updates,
+            updates = self.fit.updates(),
             secs = (started.elapsed().as_secs_f64() * 10.0).round() / 10.0,
             "pretraining done"
         );
@@ -427,58 +402,42 @@ impl Trainer {
     }
 
     fn set_policy(&mut self, snapshot: &PolicySnapshot) -> Result<(), Error> {
-        let v = snapshot.version;
-        if self.policy.as_ref().is_some_and(|p| p.version >= v) {
-            return Ok(());
+        if self.fit.set_policy(snapshot)? {
+            debug!(
+                version = snapshot.version,
+                updates = self.fit.updates(),
+                "new policy"
+            );
         }
-        self.policy = Some(ActivePolicy {
-            version: v,
-            policy: PolicyDensity::new(snapshot)?,
-        });
-        debug!(version = v, updates = self.model.updates, "new policy");
         Ok(())
     }
 
     /// Batch v is in replay: its count of updates starts at zero now, and only updates on data
     /// sampled from here on count toward it.
     fn set_batch(&mut self, b: BatchIn) -> Result<(), Error> {
-        if self.batch.is_some_and(|have| have.version > b.version) {
+        if !self.fit.set_batch(b.version) {
             return Ok(());
         }
         self.batch = Some(b);
-        self.gate.record_batch(b.version);
         info!(
             version = b.version,
             steps = b.steps,
-            updates = self.model.updates,
+            updates = self.fit.updates(),
             "batch in replay, gate reset"
         );
         self.maybe_publish()
     }
 
-    /// One update: the model step and its value steps, on two threads
-    /// ([`mscv_algo::update`]). A step refused for a non-finite loss or gradient leaves its net
-    /// unchanged and is skipped; any other failure is fatal.
+    /// One update ([`Fit::update`]); refused steps are logged and skipped, any other failure
+    /// is fatal.
     fn update(
         &mut self,
         windows: &WindowBatch,
         transitions: Option<&TransitionBatch>,
         counts: bool,
     ) -> Result<(), Error> {
-        let value = match (&mut self.value, transitions, &self.policy) {
-            (Some(trainer), Some(t), Some(p)) => Some(ValueWork {
-                trainer,
-                transitions: t,
-                minibatch: self.value_minibatch,
-                policy: &p.policy,
-            }),
-            _ => None,
-        };
-        let out = mscv_algo::update::update(&mut self.model, windows, value)?;
+        let out = self.fit.update(Some(windows), transitions, counts)?;
         if let Some(s) = &out.model {
-            if counts {
-                self.gate.record_update();
-            }
             self.interval.updates += 1;
             self.interval.model_loss += s.loss;
             self.since_publish.model.add(s.loss);
@@ -496,7 +455,7 @@ impl Trainer {
     }
 
     fn after_update(&mut self) -> Result<(), Error> {
-        let updates = self.model.updates;
+        let updates = self.fit.updates();
         self.maybe_publish()?;
         if self.checkpoint_every > 0 && updates >= self.checkpointed_at + self.checkpoint_every {
             // a failed periodic checkpoint does not stop training; the final one reports
@@ -513,20 +472,16 @@ impl Trainer {
     /// Publishes after pretraining: the first time, when the gate opens for the newest policy,
     /// and every `publish_every` updates.
     fn maybe_publish(&mut self) -> Result<(), Error> {
-        if !self.pretrained() {
+        if !self.fit.pretrained() {
             return Ok(());
         }
         // the batch the count is for; before any batch is in replay, the newest policy (the
         // snapshot then says it has seen none of its steps)
-        let Some(v) = self
-            .batch
-            .map(|b| b.version)
-            .or(self.policy.as_ref().map(|p| p.version))
-        else {
+        let Some(v) = self.batch.map(|b| b.version).or(self.fit.policy_version()) else {
             return Ok(());
         };
-        let updates = self.model.updates;
-        let ready = self.batch.is_some() && self.gate.snapshot_ready(v);
+        let updates = self.fit.updates();
+        let ready = self.fit.ready();
         let reason = match self.published_at {
             None => "first",
             Some(_) if ready && self.ready_published_for != Some(v) => "gate",
@@ -550,12 +505,13 @@ impl Trainer {
         ready: bool,
         reason: &'static str,
     ) -> Result<(), Error> {
-        let model = self.model.model().snapshot(self.model.updates)?.to_bytes();
-        let value = match &self.value {
+        let model = self.fit.model();
+        let model = model.model().snapshot(model.updates)?.to_bytes();
+        let value = match self.fit.value() {
             Some(vt) => vt.value().snapshot(vt.updates)?.to_bytes(),
             None => Vec::new(),
         };
-        let since = self.gate.updates_since(policy_version).unwrap_or(0);
+        let since = self.fit.updates_since(policy_version).unwrap_or(0);
         let batch_steps_in_replay = self
             .batch
             .filter(|b| b.version == policy_version)
@@ -573,7 +529,7 @@ impl Trainer {
             value_loss: self.since_publish.value.take(),
             batch_steps_in_replay,
         });
-        self.published_at = Some(self.model.updates);
+        self.published_at = Some(self.fit.updates());
         if ready {
             self.ready_published_for = Some(policy_version);
         }
@@ -596,16 +552,16 @@ impl Trainer {
         let Some(dir) = &self.checkpoints else {
             return Ok(());
         };
-        if reason == "shutdown" && self.model.updates == self.checkpointed_at {
+        if reason == "shutdown" && self.fit.updates() == self.checkpointed_at {
             // nothing new since the last checkpoint (or since start)
             return Ok(());
         }
         let state = State {
             snapshot_version: self.store.newest_version(),
         };
-        dir.save(&self.model, self.value.as_ref(), state)?;
-        self.checkpointed_at = self.model.updates;
-        info!(updates = self.model.updates, reason, dir = %dir.path().display(), "checkpoint written");
+        dir.save(self.fit.model(), self.fit.value(), state)?;
+        self.checkpointed_at = self.fit.updates();
+        info!(updates = self.fit.updates(), reason, dir = %dir.path().display(), "checkpoint written");
         Ok(())
     }
 
@@ -617,9 +573,9 @@ impl Trainer {
             let scale = 10f64.powi(digits);
             (n > 0).then(|| (sum / n as f64 * scale).round() / scale)
         };
-        let policy = self.policy.as_ref().map(|p| p.version);
+        let policy = self.fit.policy_version();
         info!(
-            updates = self.model.updates,
+            updates = self.fit.updates(),
             updates_per_s = per(i.updates as f64 / secs, 1, 1),
             model_loss = per(i.model_loss, i.updates, 5),
             value_loss = per(i.value.loss, i.value.steps, 5),
@@ -632,7 +588,7 @@ impl Trainer {
             snapshot = self.store.newest_version(),
             policy,
             batch = self.batch.map(|b| b.version),
-            since_batch = self.batch.and_then(|b| self.gate.updates_since(b.version)),
+            since_batch = self.batch.and_then(|b| self.fit.updates_since(b.version)),
             "training"
         );
     }

@@ -16,8 +16,8 @@ use mscv_learner::TrainConfig;
 /// deterministic-policy evaluation, median and range over seeds, the paper's numbers beside
 /// them) and a learning-curve PNG per task.
 ///
-/// Each run is a `learner --in-process` child in `<out>/runs/<env>-<algo>-s<seed>/` (its log in
-/// `learner.log` there). Stop the harness at any time (Ctrl-C, or kill it); started again with
+/// Each run is a `learner --in-process` child (with `--actors N`, a `learner --actors N` local
+/// cluster) in `<out>/runs/<env>-<algo>-s<seed>/` (its log in `learner.log` there). Stop the harness at any time (Ctrl-C, or kill it); started again with
 /// the same arguments it skips the finished runs and resumes the others from their last
 /// checkpoint. The table is rewritten after every finished run, so a partial grid is reported
 /// as far as it got.
@@ -71,6 +71,11 @@ struct Cli {
     /// run's `--out`, e.g. one per variant of results/cv-study).
     #[arg(long, value_delimiter = ',', value_name = "LABEL=DIR")]
     compare: Vec<String>,
+    /// Runs each job as the local cluster (`learner --actors N`: replay, the model trainer and N
+    /// actor processes) instead of in process, to compare the two wirings' learning. Not
+    /// deterministic per seed: the model trainer's updates between batches depend on timing.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    actors: Option<u64>,
 }
 
 fn sibling_learner() -> Result<PathBuf> {
@@ -132,9 +137,12 @@ fn start(cli: &Cli, learner: &Path, key: &RunKey) -> Result<Child> {
         .append(true)
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
-    Command::new(learner)
-        .arg("--in-process")
-        .arg("--config")
+    let mut cmd = Command::new(learner);
+    match cli.actors {
+        Some(n) => cmd.arg("--actors").arg(n.to_string()),
+        None => cmd.arg("--in-process"),
+    };
+    cmd.arg("--config")
         .arg(&config)
         .arg("--resume")
         .arg("--no-progress")
@@ -189,7 +197,7 @@ fn main() -> Result<()> {
                     .with_context(|| format!("--compare {c:?}: expected LABEL=DIR"))
             })
             .collect::<Result<_>>()?;
-        for png in table1::compare(&tasks, &dirs, &cli.out)? {
+        for png in table1::compare(&tasks, &cli.algos, &dirs, &cli.out)? {
             println!("wrote {}", png.display());
         }
         return Ok(());

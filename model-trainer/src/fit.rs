@@ -1,0 +1,171 @@
+//! Algorithm 1's inner loop, once for both wirings: the model and value fits, pretraining first,
+//! and the update gate that says when a snapshot may be used for the newest batch. The
+//! model-trainer process drives it from prefetched samples on its training thread
+//! (`trainer`); the in-process wiring drives it from its in-memory replay on a thread of its
+//! own. Where the data comes from, when snapshots are published and how they are checkpointed
+//! are the drivers' business; what one update does, and what counts toward a batch, is this.
+
+use mscv_algo::model::ModelTrainer;
+use mscv_algo::policy::{PolicyDensity, PolicySnapshot};
+use mscv_algo::update::{UpdateOutcome, ValueWork};
+use mscv_algo::value::ValueTrainer;
+use mscv_replay::{UpdateGate, UpdateGateConfig};
+use mscv_types::{TransitionBatch, WindowBatch};
+
+use crate::error::Error;
+
+/// The fits and their gate. One *update* is one model step on a window batch together with
+/// the value steps on a transition batch that goes with it (each `value_minibatch` rows of it
+/// one step, importance-weighted with the newest policy), on two threads
+/// ([`mscv_algo::update`]).
+pub struct Fit {
+    model: ModelTrainer,
+    value: Option<ValueTrainer>,
+    value_minibatch: usize,
+    pretrain_steps: u64,
+    gate: UpdateGate,
+    policy: Option<(u64, PolicyDensity)>,
+    /// The newest learner batch in replay.
+    batch: Option<u64>,
+}
+
+impl Fit {
+    /// `min_updates_per_batch`: updates after a batch is in replay before a snapshot may be used
+    /// for it. A resumed model trainer's updates count as done: pretraining is not repeated.
+    pub fn new(
+        model: ModelTrainer,
+        value: Option<ValueTrainer>,
+        value_minibatch: usize,
+        pretrain_steps: u64,
+        min_updates_per_batch: u64,
+    ) -> Result<Self, Error> {
+        let mut gate = UpdateGate::new(UpdateGateConfig {
+            min_updates_per_batch,
+            min_pretrain_updates: pretrain_steps,
+        })
+        .map_err(|e| Error::config("min_updates_per_batch", e.to_string()))?;
+        gate.record_updates(model.updates);
+        Ok(Fit {
+            model,
+            value,
+            value_minibatch: value_minibatch.max(1),
+            pretrain_steps,
+            gate,
+            policy: None,
+            batch: None,
+        })
+    }
+
+    pub fn model(&self) -> &ModelTrainer {
+        &self.model
+    }
+
+    pub fn value(&self) -> Option<&ValueTrainer> {
+        self.value.as_ref()
+    }
+
+    /// Model updates so far, pretraining included (checkpoints carry the count).
+    pub fn updates(&self) -> u64 {
+        self.model.updates
+    }
+
+    pub fn pretrained(&self) -> bool {
+        self.model.updates >= self.pretrain_steps
+    }
+
+    /// Pretraining steps not yet done.
+    pub fn pretrain_left(&self) -> u64 {
+        self.pretrain_steps.saturating_sub(self.model.updates)
+    }
+
+    /// Checks the pretraining windows (the initial policy's data) and sets the model's
+    /// statistics from all of them.
+    pub fn begin_pretraining(&mut self, data: &WindowBatch) -> Result<(), Error> {
+        Ok(self.model.begin_pretraining(data)?)
+    }
+
+    /// Up to `steps` model-only pretraining steps on minibatches drawn from `data` (never past
+    /// the configured total); their losses.
+    pub fn pretrain(
+        &mut self,
+        data: &WindowBatch,
+        steps: u64,
+        minibatch: usize,
+    ) -> Result<Vec<f64>, Error> {
+        let n = steps.min(self.pretrain_left()) as usize;
+        let before = self.model.updates;
+        let losses = self.model.pretrain_steps(data, n, minibatch)?;
+        self.gate.record_updates(self.model.updates - before);
+        Ok(losses)
+    }
+
+    /// The value fit's importance weights follow the newest policy; an older one is ignored.
+    /// True if it was taken.
+    pub fn set_policy(&mut self, snapshot: &PolicySnapshot) -> Result<bool, Error> {
+        let v = snapshot.version;
+        if self.policy.as_ref().is_some_and(|(have, _)| *have >= v) {
+            return Ok(false);
+        }
+        self.policy = Some((v, PolicyDensity::new(snapshot)?));
+        Ok(true)
+    }
+
+    pub fn policy_version(&self) -> Option<u64> {
+        self.policy.as_ref().map(|(v, _)| *v)
+    }
+
+    /// Batch `version` is in replay: its count of updates starts at zero now. An older batch
+    /// than the newest is ignored; true if it was taken.
+    pub fn set_batch(&mut self, version: u64) -> bool {
+        if self.batch.is_some_and(|have| have > version) {
+            return false;
+        }
+        self.batch = Some(version);
+        self.gate.record_batch(version);
+        true
+    }
+
+    pub fn batch(&self) -> Option<u64> {
+        self.batch
+    }
+
+    /// Updates counted toward `version` since its batch was in replay.
+    pub fn updates_since(&self, version: u64) -> Option<u64> {
+        self.gate.updates_since(version)
+    }
+
+    /// Pretrained, and enough updates since the newest batch was in replay.
+    pub fn ready(&self) -> bool {
+        self.batch.is_some_and(|v| self.gate.snapshot_ready(v))
+    }
+
+    /// One update: the model step on `windows` (none: the value steps alone) and the value
+    /// steps on `transitions` (when the value is trained and a policy is known). `counts`:
+    /// the data was sampled after the newest batch was in replay, so the update counts toward
+    /// it. A step refused for a non-finite loss or gradient leaves its net unchanged and is
+    /// reported in the outcome; any other failure is an error.
+    pub fn update(
+        &mut self,
+        windows: Option<&WindowBatch>,
+        transitions: Option<&TransitionBatch>,
+        counts: bool,
+    ) -> Result<UpdateOutcome, Error> {
+        let value = match (&mut self.value, transitions, &self.policy) {
+            (Some(trainer), Some(t), Some((_, policy))) => Some(ValueWork {
+                trainer,
+                transitions: t,
+                minibatch: self.value_minibatch,
+                policy,
+            }),
+            _ => None,
+        };
+        let out = match windows {
+            Some(w) => mscv_algo::update::update(&mut self.model, w, value)?,
+            None => mscv_algo::update::update_value(value)?,
+        };
+        if out.model.is_some() && counts {
+            self.gate.record_update();
+        }
+        Ok(out)
+    }
+}
