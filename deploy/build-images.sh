@@ -88,7 +88,7 @@ else
     esac
     say "building ${bins[*]} (profile $profile)"
     (cd "$root" && cargo build --locked --profile "$profile" \
-        -p mscv-learner -p mscv-replay-service -p mscv-model-trainer -p mscv-actor -p mscv-proto --bins)
+        -p mscv-cluster -p mscv-replay-service -p mscv-model-trainer -p mscv-actor -p mscv-proto --bins)
 fi
 
 # 3. the image

@@ -24,13 +24,11 @@
 //! - [`numpy`]: numpy's summation and norm, whose order of operations the rewards depend on.
 //! - [`outcome`]: [`StepOutcome`] and [`NamedValues`] (the reward terms and `info`).
 //! - [`vec_env`]: [`VecEnv`], N environments on a thread pool with auto-reset.
-//! - [`bench`](mod@bench): the measurements behind `env-bench` (`docs/bench-envs.md`).
 //! - [`error`]: [`EnvError`], the crate's one error type.
 //!
 //! Model files are read from [`default_assets_dir`] (`$MSCV_ASSETS_DIR`, else the checkout's
 //! `.deps/assets` from `scripts/setup.sh`, else [`env::INSTALLED_ASSETS_DIR`]).
 
-pub mod bench;
 pub mod env;
 pub mod error;
 pub mod numpy;

@@ -6,5 +6,12 @@
 //!   independent reference (results/cv-study).
 //! - `src/bin/act-bench.rs`: `Act` throughput and latency against the learner's policy service
 //!   in a second process (docs/bench-act.md).
+//! - [`env_bench`] and `src/bin/env-bench.rs`: environment steps per second against raw MuJoCo
+//!   stepping and Gymnasium (docs/bench-envs.md).
+//! - `src/bin/transport-bench.rs`: segments over iceoryx2 against gRPC `Insert` into the replay
+//!   service (docs/bench-transport.md).
+//! - `src/bin/learner-bench.rs`: the learner's and the model trainer's steps, the hand-written
+//!   kernels against candle's autograd (docs/bench-learner.md, docs/bench-kernels.md).
 
+pub mod env_bench;
 pub mod table1;

@@ -1,4 +1,4 @@
-//! The distributed learner: the same iteration as [`crate::local`], with the actors, replay and
+//! The distributed learner: the same iteration as the in-process wiring (`mscv_cluster::local`), with the actors, replay and
 //! the model trainer in other processes.
 //!
 //! One iteration v (Algorithm 1, one pass of the outer loop):

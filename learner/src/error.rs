@@ -1,5 +1,5 @@
-//! The error type of the learner's distributed side ([`crate::service`], [`crate::distributed`],
-//! [`crate::supervisor`]) and its one mapping to `tonic::Status`.
+//! The error type of the learner's distributed side ([`crate::service`], [`crate::distributed`])
+//! and its one mapping to `tonic::Status`.
 
 use std::path::PathBuf;
 
@@ -53,26 +53,6 @@ pub enum Error {
         path: PathBuf,
         source: std::io::Error,
     },
-    /// A sibling binary the supervisor needs is not installed next to the learner.
-    #[error(
-        "`{name}` not found at {}: build every binary of the workspace with `cargo build --release` (or `cargo build` for a debug learner)",
-        path.display()
-    )]
-    MissingBinary { name: &'static str, path: PathBuf },
-    #[error("cannot start {name}: {source}")]
-    Spawn {
-        name: String,
-        source: std::io::Error,
-    },
-    /// A supervised child kept crashing right after it started.
-    #[error("{name} crashed {crashes} times in a row, each within {within_secs} s of starting (last: {last}); see {}", log.display())]
-    GaveUp {
-        name: String,
-        crashes: u32,
-        within_secs: u64,
-        last: String,
-        log: PathBuf,
-    },
     /// The report files (summary.json, the PNG).
     #[error("report: {0}")]
     Report(String),
@@ -117,18 +97,5 @@ mod tests {
         assert_eq!(to_status(&e).code(), Code::NotFound);
         let e = Error::Internal("boom".into());
         assert_eq!(Status::from(e).code(), Code::Internal);
-    }
-
-    #[test]
-    fn a_missing_binary_names_it_and_the_build_command() {
-        let e = Error::MissingBinary {
-            name: "replay",
-            path: "/x/replay".into(),
-        };
-        let s = e.to_string();
-        assert!(
-            s.contains("`replay`") && s.contains("cargo build --release"),
-            "{s}"
-        );
     }
 }

@@ -1,6 +1,6 @@
 //! One iteration's bookkeeping, written once for both wirings: opening the run directory and
 //! resuming from its newest usable checkpoint, the policy update, evaluation, the metrics row,
-//! the report and checkpoints. [`crate::local`] and [`crate::distributed`] differ only in where
+//! the report and checkpoints. `mscv_cluster::local` and [`crate::distributed`] differ only in where
 //! a batch and the model trainer's networks come from (threads and an in-memory replay, or
 //! replay and the model trainer over gRPC) and hand both to [`RunCore`].
 
@@ -25,7 +25,7 @@ use crate::eval::evaluate;
 use crate::report::{IterationRow, RunReport};
 
 /// Everything of the run that blocks: networks, files, evaluation.
-pub(crate) struct RunCore {
+pub struct RunCore {
     pub cfg: TrainConfig,
     pub algo: Algo,
     pub env: EnvId,
@@ -46,7 +46,7 @@ pub(crate) struct RunCore {
 }
 
 /// The model trainer's networks as the update reads them, and their training losses.
-pub(crate) struct ModelInputs {
+pub struct ModelInputs {
     pub model: DynamicsModel,
     pub value: ValueFunction,
     /// Mean losses of the model's and the value function's updates behind these networks.
@@ -58,7 +58,7 @@ pub(crate) struct ModelInputs {
 }
 
 /// The result of one update, before its bookkeeping.
-pub(crate) struct Updated {
+pub struct Updated {
     pub stats: IterationStats,
     /// The model trainer's; NaN without one (TRPO).
     model_loss: f64,
@@ -70,7 +70,7 @@ pub(crate) struct Updated {
 }
 
 /// How the wiring got the iteration's batch: its timings and the steps it collected.
-pub(crate) struct Gathered {
+pub struct Gathered {
     /// Environment steps collected for the batch (at least its length).
     pub env_steps: u64,
     pub collect_s: f64,
@@ -80,7 +80,7 @@ pub(crate) struct Gathered {
 }
 
 /// What the wiring needs from one finished iteration.
-pub(crate) struct Recorded {
+pub struct Recorded {
     pub iteration: u64,
     pub message: String,
     pub reached: bool,

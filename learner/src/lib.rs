@@ -1,15 +1,16 @@
-//! The learner: runs MSCV or TRPO policy updates, in process or as the hub of a distributed run.
+//! The learner: runs MSCV or TRPO policy updates, over either wiring: the policy-update loop
+//! once ([`iteration`]), the distributed learner that drives it from the replay and
+//! model-trainer processes ([`distributed`]), and the policy service. The in-process wiring and
+//! the local cluster's supervisor drive the same loop from the `mscv-cluster` crate.
 //!
 //! # Layout
 //! - [`config`]: [`TrainConfig`], the run's one configuration struct, with its `[cluster]`
 //!   section ([`config::ClusterConfig`]) for the distributed wiring.
-//! - `iteration`: one iteration's bookkeeping for both wirings (resume, update, evaluation,
-//!   metrics, checkpoints).
-//! - [`local`]: the in-process trainer (every component on a thread, channels, in-memory replay).
-//! - [`distributed`]: the same iteration against the replay and model-trainer processes:
-//!   batches and model snapshots over gRPC, updates on a blocking thread.
+//! - [`iteration`]: one iteration for both wirings ([`iteration::RunCore`]: resume, update,
+//!   evaluation, metrics, checkpoints); a wiring brings the batch and the model inputs.
+//! - [`distributed`]: the wiring against the replay and model-trainer processes: batches and
+//!   model snapshots over gRPC, updates on a blocking thread.
 //! - [`service`]: the `PolicyService` (WatchPolicy, GetPolicy, PublishPolicy, Act, Status).
-//! - [`supervisor`]: `learner --actors N`, the whole local cluster as child processes.
 //! - [`checkpoint`]: atomic checkpoints and `--resume`.
 //! - [`eval`]: deterministic-policy evaluation.
 //! - [`report`]: the metrics row, `summary.json`, the learning-curve PNG, the progress bar.
@@ -21,11 +22,9 @@ pub mod config;
 pub mod distributed;
 pub mod error;
 pub mod eval;
-mod iteration;
-pub mod local;
+pub mod iteration;
 pub mod report;
 pub mod service;
-pub mod supervisor;
 
 pub use config::{AlgoKind, ClusterConfig, TrainConfig};
 pub use error::Error;

@@ -14,8 +14,9 @@
 //! - `service` (private): the `ReplayService` handlers.
 //! - [`backoff`]: exponential backoff with jitter.
 //! - [`ServiceError`]: the crate's one error type, and its one mapping to `tonic::Status`.
-//! - `src/bin/transport-bench.rs`: segments over iceoryx2 against gRPC `Insert` into this
-//!   service, in one run, written to `docs/bench-transport.md`.
+//!
+//! The transport benchmark (iceoryx2 against gRPC `Insert` into this service) is the harness
+//! crate's `transport-bench`.
 
 pub use mscv_proto::backoff;
 pub mod config;

@@ -1,6 +1,6 @@
 //! Measures environment throughput and writes the markdown table of `docs/bench-envs.md`.
 //!
-//! `cargo run --release -p mscv-envs --bin env-bench -- --out docs/bench-envs.md`
+//! `cargo run --release -p mscv-harness --bin env-bench -- --out docs/bench-envs.md`
 //! Options: `--out PATH`, `--tasks Hopper-v5,Ant-v5`, `--seconds S` (one round),
 //! `--rounds N`, `--envs N` (VecEnv size), `--python PATH` or `--no-python`.
 
@@ -9,7 +9,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use mscv_envs::EnvId;
-use mscv_envs::bench::{BenchOptions, Machine, load_average, markdown, measure_task};
+use mscv_harness::env_bench::{BenchOptions, Machine, load_average, markdown, measure_task};
 
 fn parse(args: &[String]) -> Result<(BenchOptions, Option<PathBuf>), String> {
     let mut options = BenchOptions::default();
@@ -78,7 +78,7 @@ fn main() -> ExitCode {
         }
     }
     let command = format!(
-        "cargo run{} -p mscv-envs --bin env-bench -- {}",
+        "cargo run{} -p mscv-harness --bin env-bench -- {}",
         // the dev profile is optimized too, so the report must say which one ran
         if cfg!(debug_assertions) {
             ""

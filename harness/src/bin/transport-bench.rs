@@ -5,7 +5,7 @@
 //! `docs/bench-transport.md`, between markers, leaving the rest of the file alone.
 //!
 //! ```text
-//! cargo run --release -p mscv-replay-service --bin transport-bench -- --help
+//! cargo run --release -p mscv-harness --bin transport-bench -- --help
 //! ```
 
 use std::fmt::Write as _;
@@ -729,7 +729,7 @@ struct Results {
 
 fn command(args: &Args) -> String {
     format!(
-        "cargo run{} -p mscv-replay-service --bin transport-bench -- --segments {} \
+        "cargo run{} -p mscv-harness --bin transport-bench -- --segments {} \
          --grpc-segments {} --latency-segments {} --rate {} --subscriber-buffer {} \
          --insert-batch {}",
         // the dev profile is optimized too, so the report must say which one ran

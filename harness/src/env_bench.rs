@@ -16,7 +16,7 @@ use mujoco_rs::prelude::{MjData, MjModel};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::{Env, EnvBuilder, EnvError, EnvId, VecEnv};
+use mscv_envs::{Env, EnvBuilder, EnvError, EnvId, VecEnv};
 
 /// What to measure and for how long.
 #[derive(Clone, Debug)]

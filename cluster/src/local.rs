@@ -20,7 +20,6 @@ use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use anyhow::{Result, anyhow, bail};
 use candle_core::DType;
 use mscv_actor::RolloutWorker;
 use mscv_algo::{
@@ -35,10 +34,20 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tracing::info;
 
-use crate::checkpoint::{Checkpoints, RunDirMode, restore_rng, rng_state};
-use crate::config::TrainConfig;
-use crate::iteration::{Gathered, ModelInputs, RunCore};
-use crate::report::RunReport;
+use mscv_learner::checkpoint::{Checkpoints, RunDirMode, restore_rng, rng_state};
+use mscv_learner::config::TrainConfig;
+use mscv_learner::iteration::{Gathered, ModelInputs, RunCore};
+use mscv_learner::report::RunReport;
+
+use crate::error::Error;
+
+type Result<T, E = Error> = std::result::Result<T, E>;
+
+fn poisoned<T>(_: T) -> Error {
+    Error::InProcess(
+        "the in-process replay's lock is poisoned (a thread panicked holding it)".into(),
+    )
+}
 
 /// What the actor thread sends back for one batch.
 struct Collected {
@@ -125,11 +134,13 @@ fn spawn_model_trainer(
                     if !fit.pretrained() {
                         // every window the initial policy produced, once, to set statistics
                         let data = {
-                            let mut r = replay.lock().map_err(|_| anyhow!("replay poisoned"))?;
+                            let mut r = replay.lock().map_err(poisoned)?;
                             let windows = r.stats().steps;
                             r.sample_windows(k, windows, &mut rng)
                         }
-                        .ok_or_else(|| anyhow!("no model windows in replay for pretraining"))?;
+                        .ok_or_else(|| {
+                            Error::InProcess("no model windows in replay for pretraining".into())
+                        })?;
                         fit.begin_pretraining(&data)?;
                         let losses = fit.pretrain(&data, fit.pretrain_left(), a.model.minibatch)?;
                         info!(
@@ -153,7 +164,7 @@ fn spawn_model_trainer(
                     let mut value_left = req.value_updates;
                     for u in 0..rounds {
                         let (w, t) = {
-                            let mut r = replay.lock().map_err(|_| anyhow!("replay poisoned"))?;
+                            let mut r = replay.lock().map_err(poisoned)?;
                             let w = (u < req.model_updates)
                                 .then(|| r.sample_windows(k, a.model.minibatch, &mut rng))
                                 .flatten();
@@ -191,8 +202,11 @@ fn spawn_model_trainer(
                     };
                     let (model, value_trainer) = (
                         fit.model(),
-                        fit.value()
-                            .ok_or_else(|| anyhow!("MSCV fits a value function"))?,
+                        fit.value().ok_or_else(|| {
+                            Error::Internal(
+                                "the in-process MSCV model trainer has no value function".into(),
+                            )
+                        })?,
                     );
                     Ok(Trained {
                         model: model.model().snapshot(req.policy.version)?,
@@ -283,34 +297,33 @@ pub fn run(
             a.model.pretrain_steps as u64,
             cfg.model_trainer.model_updates_per_batch as u64,
         )?;
-        anyhow::Ok(spawn_model_trainer(cfg.clone(), fit, replay.clone(), rng))
+        Ok::<_, Error>(spawn_model_trainer(cfg.clone(), fit, replay.clone(), rng))
     });
     let trainer = trainer.transpose()?;
-    let bar =
-        progress.then(|| crate::report::progress_bar(cfg.iterations as u64, core.state.iteration));
+    let bar = progress
+        .then(|| mscv_learner::report::progress_bar(cfg.iterations as u64, core.state.iteration));
 
     while !core.done() && !stop.load(Ordering::SeqCst) {
         let v = core.learner.version();
         let started = Instant::now();
         let snapshot = core.learner.snapshot()?;
-        replay
-            .lock()
-            .map_err(|_| anyhow!("replay poisoned"))?
-            .set_latest_version(v);
+        replay.lock().map_err(poisoned)?.set_latest_version(v);
         to_actor
             .send(snapshot.clone())
-            .map_err(|_| anyhow!("actor thread ended"))?;
+            .map_err(|_| Error::ThreadEnded("actor"))?;
         let collected = from_actor
             .recv()
-            .map_err(|_| anyhow!("actor thread ended"))??;
+            .map_err(|_| Error::ThreadEnded("actor"))??;
         let mut steps = 0usize;
         let replay_start = Instant::now();
         {
-            let mut r = replay.lock().map_err(|_| anyhow!("replay poisoned"))?;
+            let mut r = replay.lock().map_err(poisoned)?;
             for s in collected.segments {
                 steps += s.len();
                 if let Err(rej) = r.insert(s) {
-                    bail!("replay refused a segment from the in-process actor: {rej}");
+                    return Err(Error::InProcess(format!(
+                        "replay refused a segment from the in-process actor: {rej}"
+                    )));
                 }
             }
         }
@@ -323,10 +336,10 @@ pub fn run(
                     model_updates: cfg.model_trainer.model_updates_per_batch,
                     value_updates: cfg.model_trainer.value_updates_per_batch,
                 })
-                .map_err(|_| anyhow!("model-trainer thread ended"))?;
+                .map_err(|_| Error::ThreadEnded("model-trainer"))?;
                 let (t, rng) = rx
                     .recv()
-                    .map_err(|_| anyhow!("model-trainer thread ended"))??;
+                    .map_err(|_| Error::ThreadEnded("model-trainer"))??;
                 core.state.rngs.retain(|r| r.0 != "trainer");
                 core.state.rngs.push(rng_state("trainer", &rng));
                 core.extra_files = vec![
@@ -348,9 +361,11 @@ pub fn run(
         let take_start = Instant::now();
         let batch = replay
             .lock()
-            .map_err(|_| anyhow!("replay poisoned"))?
+            .map_err(poisoned)?
             .take_batch(v, cfg.batch_steps)
-            .ok_or_else(|| anyhow!("replay could not assemble a batch of version {v}"))?;
+            .ok_or_else(|| {
+                Error::InProcess(format!("replay could not assemble a batch of version {v}"))
+            })?;
         replay_s += take_start.elapsed().as_secs_f64();
         let updated = core.update(&batch, inputs.as_ref())?;
         let gathered = Gathered {

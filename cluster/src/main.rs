@@ -8,9 +8,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use mscv_cluster::{local, supervisor};
 use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::distributed::{self, Launch};
-use mscv_learner::{AlgoKind, TrainConfig, local, supervisor};
+use mscv_learner::{AlgoKind, TrainConfig};
 use tracing_subscriber::EnvFilter;
 
 /// Trains a policy on a Gymnasium MuJoCo v5 task with MSCV (TRPO with a multi-step model-based
@@ -230,7 +231,7 @@ fn main() -> Result<()> {
                 } else {
                     let listener =
                         mscv_proto::bind(Some(cfg.cluster.host), cfg.cluster.learner_port).await?;
-                    distributed::run(cfg, launch, listener, shutdown_signal()).await
+                    Ok(distributed::run(cfg, launch, listener, shutdown_signal()).await?)
                 }
             })
             .context(what)?

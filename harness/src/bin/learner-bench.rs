@@ -1,7 +1,7 @@
 //! Times one MSCV and one TRPO learner iteration on a synthetic 5000-step batch with
 //! Hopper's shapes (obs 11, act 3), phase by phase, and writes a markdown table.
 //!
-//! `cargo run --release -p mscv-algo --bin learner-bench -- [--reps N] [--out PATH]`
+//! `cargo run --release -p mscv-harness --bin learner-bench -- [--reps N] [--out PATH]`
 //! (default out: docs/bench-learner.md of the workspace).
 
 use std::time::Instant;
@@ -322,7 +322,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         cfg.trpo.cg_iters
     ));
     md.push_str(&format!(
-        "```\ncargo run{} -p mscv-algo --bin learner-bench\n```\n\n",
+        "```\ncargo run{} -p mscv-harness --bin learner-bench\n```\n\n",
         // the dev profile is optimized too, so the report must say which one ran
         if cfg!(debug_assertions) {
             ""

@@ -3,8 +3,9 @@
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
+use mscv_cluster::local;
 use mscv_learner::checkpoint::RunDirMode;
-use mscv_learner::{AlgoKind, TrainConfig, local};
+use mscv_learner::{AlgoKind, TrainConfig};
 
 fn tiny(algo: AlgoKind, dir: &Path) -> TrainConfig {
     let mut c = TrainConfig {

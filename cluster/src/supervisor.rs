@@ -39,10 +39,10 @@ use tokio::process::{Child, Command};
 use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
 
-use crate::config::{AlgoKind, ModelTrainerConfig, TrainConfig};
-use crate::distributed::{self, ClusterHealth, Launch};
 use crate::error::Error;
-use crate::report::RunReport;
+use mscv_learner::config::{AlgoKind, ModelTrainerConfig, TrainConfig};
+use mscv_learner::distributed::{self, ClusterHealth, Launch};
+use mscv_learner::report::RunReport;
 
 /// Longest delay between two restarts of a child.
 const MAX_RESTART_DELAY: Duration = Duration::from_secs(10);
@@ -101,7 +101,7 @@ fn bind_for_child(host: IpAddr, port: u16) -> Result<Arc<std::net::TcpListener>,
     let addr = SocketAddr::new(host, port);
     std::net::TcpListener::bind(addr)
         .map(Arc::new)
-        .map_err(|source| Error::Wire(mscv_proto::Error::Bind { addr, source }))
+        .map_err(|source| Error::from(mscv_proto::Error::Bind { addr, source }))
 }
 
 /// An iceoryx2 run name unique to this run: the run directory's name and the learner's pid.
@@ -504,7 +504,7 @@ pub async fn run(
 ) -> Result<RunReport, Error> {
     cfg.validate()?;
     if cfg.cluster.actors == 0 {
-        return Err(crate::config::ConfigError::Invalid {
+        return Err(mscv_learner::config::ConfigError::Invalid {
             field: "cluster.actors".into(),
             reason: "must be at least 1 to start a cluster".into(),
         }
@@ -542,10 +542,10 @@ pub async fn run(
         cfg.cluster.run_name = Some(derive_run_name(&run_dir));
     }
     // before anything of a previous run is touched: a fresh start over one is refused here
-    crate::checkpoint::prepare_run_dir(&run_dir, launch.mode)?;
-    let resume = launch.mode == crate::checkpoint::RunDirMode::Resume;
+    mscv_learner::checkpoint::prepare_run_dir(&run_dir, launch.mode)?;
+    let resume = launch.mode == mscv_learner::checkpoint::RunDirMode::Resume;
     let iteration = if resume {
-        crate::checkpoint::Checkpoints::new(&run_dir)
+        mscv_learner::checkpoint::Checkpoints::new(&run_dir)
             .latest()
             .map_or(0, |(s, _)| s.iteration)
     } else {
@@ -669,7 +669,7 @@ pub async fn run(
     if let Ok(e) = failure_rx.await {
         return Err(e);
     }
-    report
+    Ok(report?)
 }
 
 #[cfg(test)]

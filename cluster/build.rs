@@ -1,0 +1,3 @@
+fn main() {
+    mscv_build::link_mujoco_rpath();
+}
