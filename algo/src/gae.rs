@@ -7,7 +7,6 @@
 use mscv_types::{Batch, StepEnd};
 
 use crate::error::{AlgoError, Result, ensure_all_finite};
-use crate::value::ValueFunction;
 
 /// V(s_t) and V(s_{t+1}) (0 after termination) for every step of a batch.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,29 +68,6 @@ pub fn check_batch(b: &Batch, obs_dim: usize, act_dim: usize) -> Result<()> {
         ensure_all_finite(what, v)?;
     }
     Ok(())
-}
-
-/// One value forward over the batch's observations and its bootstrap observations.
-pub fn step_values(b: &Batch, value: &ValueFunction) -> Result<StepValues> {
-    let mut all = b.obs.clone();
-    all.extend_from_slice(&b.bootstrap_obs);
-    let vs = value.predict(&all)?;
-    ensure_all_finite("value predictions", &vs)?;
-    let len = b.len();
-    let boot = &vs[len..];
-    let v: Vec<f64> = vs[..len].iter().map(|&x| x as f64).collect();
-    let mut v_next = vec![0.0; len];
-    let mut bi = 0;
-    for t in 0..len {
-        let e = b.ends[t];
-        if e.boundary {
-            v_next[t] = if e.terminated { 0.0 } else { boot[bi] as f64 };
-            bi += 1;
-        } else {
-            v_next[t] = v[t + 1];
-        }
-    }
-    Ok(StepValues { v, v_next })
 }
 
 /// GAE(gamma, lambda): delta_t = r_t + gamma v_next_t - v_t,
@@ -157,19 +133,6 @@ pub fn kstep_returns(
             q + g * sv.v_next[t + kk - 1]
         })
         .collect()
-}
-
-/// GAE lambda-returns A^_t + V(s_t): the on-policy value targets.
-pub fn lambda_returns(
-    b: &Batch,
-    value: &ValueFunction,
-    gamma: f64,
-    lambda: f64,
-) -> Result<Vec<f64>> {
-    check_batch(b, value.obs_dim(), b.act_dim)?;
-    let sv = step_values(b, value)?;
-    let adv = gae(&b.rewards, &b.ends, &sv, gamma, lambda);
-    Ok(adv.iter().zip(&sv.v).map(|(a, v)| a + v).collect())
 }
 
 #[cfg(test)]

@@ -110,7 +110,7 @@ impl Prepared {
             ends: batch.ends.clone(),
             steps_left,
             ends_in_termination,
-            values: gae::step_values(batch, value)?,
+            values: value.step_values(batch)?,
             policy_norm,
             noise_host: batch.noise.clone(),
             act_dim: m,

@@ -7,68 +7,14 @@
 use candle_core::{DType, Device, Tensor, Var};
 use rand::Rng;
 use rand_distr::StandardNormal;
-use serde::{Deserialize, Serialize};
 
 use crate::error::{AlgoError, Result};
-use crate::ops::{self, fused};
+pub use crate::ops::Activation;
+use crate::ops::fused;
 
 /// Every tensor of this crate lives on the CPU: the learner is small enough that candle's CPU
 /// backend (gemm with its own threads) beats moving data to an accelerator.
 pub const DEVICE: Device = Device::Cpu;
-
-/// Hidden-layer nonlinearity. The output layer is always linear.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Activation {
-    Tanh,
-    Relu,
-    /// x^2: with one hidden layer the network is a general quadratic form, which lets a reward
-    /// head represent the linear-quadratic verification problem's reward exactly.
-    Square,
-}
-
-impl Activation {
-    pub fn name(self) -> &'static str {
-        match self {
-            Activation::Tanh => "tanh",
-            Activation::Relu => "relu",
-            Activation::Square => "square",
-        }
-    }
-
-    pub fn from_name(s: &str) -> Option<Self> {
-        match s {
-            "tanh" => Some(Activation::Tanh),
-            "relu" => Some(Activation::Relu),
-            "square" => Some(Activation::Square),
-            _ => None,
-        }
-    }
-
-    pub fn apply(self, z: &Tensor) -> candle_core::Result<Tensor> {
-        match self {
-            Activation::Tanh => ops::tanh(z),
-            Activation::Relu => z.relu(),
-            Activation::Square => z.sqr(),
-        }
-    }
-
-    #[inline]
-    pub fn apply_f32(self, z: f32) -> f32 {
-        match self {
-            Activation::Tanh => ops::tanh_f32(z),
-            // not f32::max, which would turn NaN into 0
-            Activation::Relu => {
-                if z < 0.0 {
-                    0.0
-                } else {
-                    z
-                }
-            }
-            Activation::Square => z * z,
-        }
-    }
-}
 
 /// An MLP's parameters as tensors: either the live `Var`s (gradients flow into them) or
 /// frozen copies (constants to autodiff, still differentiable in the input).

@@ -1,4 +1,5 @@
-//! A fast `tanh` for f32 tensors.
+//! A fast `tanh` for f32 tensors, the hidden layers' [`Activation`]s, and the fused kernels of
+//! the hand-written passes.
 //!
 //! candle's CPU `tanh` calls libm per element (~8 ns each): on a 5000 x 64 batch that is most
 //! of a policy forward pass. This rational approximation (the one Eigen uses for float) is
@@ -6,6 +7,7 @@
 //! finite-difference tests run on exact arithmetic.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
+use serde::{Deserialize, Serialize};
 
 /// tanh(x) for f32, max abs error ~2e-7 (Eigen's `generic_fast_tanh_float`).
 #[inline]
@@ -99,13 +101,67 @@ mod tests {
     }
 }
 
+/// Hidden-layer nonlinearity. The output layer is always linear.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Tanh,
+    Relu,
+    /// x^2: with one hidden layer the network is a general quadratic form, which lets a reward
+    /// head represent the linear-quadratic verification problem's reward exactly.
+    Square,
+}
+
+impl Activation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Activation::Tanh => "tanh",
+            Activation::Relu => "relu",
+            Activation::Square => "square",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "tanh" => Some(Activation::Tanh),
+            "relu" => Some(Activation::Relu),
+            "square" => Some(Activation::Square),
+            _ => None,
+        }
+    }
+
+    pub fn apply(self, z: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Activation::Tanh => tanh(z),
+            Activation::Relu => z.relu(),
+            Activation::Square => z.sqr(),
+        }
+    }
+
+    #[inline]
+    pub fn apply_f32(self, z: f32) -> f32 {
+        match self {
+            Activation::Tanh => tanh_f32(z),
+            // not f32::max, which would turn NaN into 0
+            Activation::Relu => {
+                if z < 0.0 {
+                    0.0
+                } else {
+                    z
+                }
+            }
+            Activation::Square => z * z,
+        }
+    }
+}
+
 /// Elementwise kernels of the hand-written forward and backward passes (no autograd):
 /// `bias_act` fuses `act(z + b)` into one pass over `z`, `act_grad` fuses `g * act'(.)` with
 /// the derivative taken from the saved output (tanh, relu) or pre-activation (square).
 pub(crate) mod fused {
     use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 
-    use crate::nets::Activation;
+    use super::Activation;
 
     fn slices<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
         let (s, e) = l

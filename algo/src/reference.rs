@@ -218,7 +218,9 @@ impl CandleValueTrainer {
         rng: &mut impl rand::Rng,
     ) -> Result<f64> {
         use rand::seq::SliceRandom;
-        let returns = crate::gae::lambda_returns(batch, &self.to_value()?, self.gamma, gae_lambda)?;
+        let returns = self
+            .to_value()?
+            .lambda_returns(batch, self.gamma, gae_lambda)?;
         let (nb, n) = (batch.len(), batch.obs_dim);
         self.obs_norm.update(&batch.obs)?;
         self.observe_targets(&returns)?;

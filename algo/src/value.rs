@@ -20,7 +20,7 @@ use crate::adam::Adam;
 use crate::config::{AlgoConfig, ValueConfig};
 use crate::dense::{DenseMlp, RowNorm, Tape, ensure_len};
 use crate::error::{AlgoError, Result, ensure_all_finite, ensure_finite};
-use crate::gae;
+use crate::gae::{self, StepValues};
 use crate::nets::{MlpParams, MlpWeights};
 use crate::normalizer::{FrozenNorm, RunningNorm};
 use crate::policy::{DensityScratch, PolicyDensity};
@@ -149,6 +149,38 @@ impl ValueFunction {
     /// psi' frozen.
     pub fn frozen_target(&self) -> Result<FrozenValue> {
         self.frozen_with(&self.target)
+    }
+
+    /// V(s_t) and V(s_{t+1}) for every step of `b` (0 after a termination): one forward over
+    /// the batch's observations and its bootstrap observations.
+    pub fn step_values(&self, b: &Batch) -> Result<StepValues> {
+        let mut all = b.obs.clone();
+        all.extend_from_slice(&b.bootstrap_obs);
+        let vs = self.predict(&all)?;
+        ensure_all_finite("value predictions", &vs)?;
+        let len = b.len();
+        let boot = &vs[len..];
+        let v: Vec<f64> = vs[..len].iter().map(|&x| x as f64).collect();
+        let mut v_next = vec![0.0; len];
+        let mut bi = 0;
+        for t in 0..len {
+            let e = b.ends[t];
+            if e.boundary {
+                v_next[t] = if e.terminated { 0.0 } else { boot[bi] as f64 };
+                bi += 1;
+            } else {
+                v_next[t] = v[t + 1];
+            }
+        }
+        Ok(StepValues { v, v_next })
+    }
+
+    /// GAE lambda-returns A^_t + V(s_t) of `b`: the on-policy value targets.
+    pub fn lambda_returns(&self, b: &Batch, gamma: f64, lambda: f64) -> Result<Vec<f64>> {
+        gae::check_batch(b, self.obs_dim(), b.act_dim)?;
+        let sv = self.step_values(b)?;
+        let adv = gae::gae(&b.rewards, &b.ends, &sv, gamma, lambda);
+        Ok(adv.iter().zip(&sv.v).map(|(a, v)| a + v).collect())
     }
 
     /// V_psi of raw observations (`rows * obs_dim` values), on the host.
@@ -560,7 +592,9 @@ impl ValueTrainer {
     }
 
     fn on_policy_fit(&mut self, batch: &Batch) -> Result<ValueStats> {
-        let returns = gae::lambda_returns(batch, &self.value, self.gamma, self.gae_lambda)?;
+        let returns = self
+            .value
+            .lambda_returns(batch, self.gamma, self.gae_lambda)?;
         ensure_all_finite("value targets", &returns)?;
         let (nb, n) = (batch.len(), batch.obs_dim);
         self.value.obs_norm.update(&batch.obs)?;

@@ -431,7 +431,7 @@ fn with_an_exact_model_the_lambda_matched_control_variate_is_the_first_k_td_resi
             false,
         )
         .unwrap();
-        let sv = mscv_algo::gae::step_values(&batch, &value).unwrap();
+        let sv = value.step_values(&batch).unwrap();
         let left = batch.steps_left();
         let gl = cfg.gamma * cfg.gae_lambda;
         for t in 0..batch.len() {

@@ -1,9 +1,10 @@
 //! Deterministic-policy evaluation: the mean action, no noise, whole episodes on a separate
 //! environment, so that it never disturbs the training environments' streams.
 
-use anyhow::Result;
 use mscv_algo::{PolicyInference, PolicySnapshot};
 use mscv_envs::EnvBuilder;
+
+use crate::Error;
 
 /// Mean undiscounted return of `episodes` episodes of the deterministic policy, the i-th reset
 /// with seed `seed + i`.
@@ -12,7 +13,7 @@ pub fn evaluate(
     snapshot: &PolicySnapshot,
     episodes: usize,
     seed: u64,
-) -> Result<f64> {
+) -> Result<f64, Error> {
     let mut env = builder.build()?;
     let mut policy = PolicyInference::new(snapshot)?;
     let (n, m) = (env.spec().obs_dim, env.spec().act_dim);

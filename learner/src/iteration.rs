@@ -251,8 +251,7 @@ impl RunCore {
                 self.cfg.seed ^ iteration,
             )
         })
-        .transpose()
-        .map_err(|e| Error::Internal(format!("evaluation: {e:#}")))?;
+        .transpose()?;
         let eval_s = eval_start.elapsed().as_secs_f64();
         let mean_return = batch.mean_episode_return();
         let row = IterationRow {
@@ -309,9 +308,7 @@ impl RunCore {
         if self.saved != Some(self.state.iteration) && self.state.iteration > 0 {
             self.save()?;
         }
-        self.report
-            .finish(&self.metrics)
-            .map_err(|e| Error::Report(format!("{e:#}")))?;
+        self.report.finish(&self.metrics)?;
         Ok(self.report.clone())
     }
 }

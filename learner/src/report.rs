@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Result;
 use indicatif::{ProgressBar, ProgressStyle};
 use mscv_algo::IterationStats;
 use mscv_metrics::plot::{Figure, Series, draw_png};
@@ -216,9 +215,10 @@ impl RunReport {
     }
 
     /// Writes `summary.json` and `learning_curve.png` into the run directory.
-    pub fn finish(&mut self, metrics: &mscv_metrics::MetricsLog) -> Result<()> {
+    pub fn finish(&mut self, metrics: &mscv_metrics::MetricsLog) -> Result<(), crate::Error> {
         self.wall_seconds = self.start.map_or(0.0, |s| s.elapsed().as_secs_f64());
-        let json = serde_json::to_vec_pretty(self)?;
+        let json = serde_json::to_vec_pretty(self)
+            .map_err(|e| crate::Error::Report(format!("summary.json: {e}")))?;
         mscv_metrics::write_atomic(&self.run_dir.join("summary.json"), &json)?;
         // the whole csv, so that a resumed run's curve includes the iterations before the resume
         let (header, rows) = mscv_metrics::read_csv(&metrics.dir().join("metrics.csv"))?;
