@@ -8,13 +8,14 @@
 
 use mscv_algo::policy::{PolicyInference, PolicySnapshot};
 use mscv_envs::EnvId;
-use mscv_proto::client::{self, BearerToken};
-use mscv_proto::v1::{self, WatchPolicyRequest};
+use mscv_proto::client::BearerToken;
+use mscv_proto::follow::{self, Follow};
+use mscv_proto::v1;
 use tokio::sync::watch;
-use tracing::{error, info, warn};
+use tracing::{error, info};
 
 use crate::ActorError;
-use crate::backoff::{Backoff, BackoffConfig, error_chain, status_chain};
+use crate::backoff::BackoffConfig;
 
 /// Checks a snapshot message against the environment and decodes it.
 pub fn accept(m: &v1::PolicySnapshot, env: EnvId) -> Result<PolicyInference, ActorError> {
@@ -61,62 +62,33 @@ pub(crate) async fn watch(
     env: EnvId,
     tx: watch::Sender<Option<PolicyInference>>,
 ) {
-    let mut backoff = Backoff::new(reconnect);
-    let mut have: Option<u64> = None;
-    loop {
-        let why = match client::connect(&addr).await {
-            Err(e) => error_chain(&e),
-            Ok(channel) => {
-                let mut policy = client::policy_client(channel, token.clone());
-                match policy
-                    .watch_policy(WatchPolicyRequest { have_version: have })
-                    .await
-                {
-                    Err(status) => status_chain(&status),
-                    Ok(response) => {
-                        info!(learner = %addr, have_version = ?have, "watching policy");
-                        backoff.reset();
-                        let mut stream = response.into_inner();
-                        loop {
-                            match stream.message().await {
-                                Ok(Some(m)) => {
-                                    // decoding checksums and copies the weights: off the runtime
-                                    let version = m.version;
-                                    let decoded =
-                                        tokio::task::spawn_blocking(move || accept(&m, env)).await;
-                                    // a refused version is not asked for again on reconnect
-                                    have = Some(version);
-                                    match decoded {
-                                        Ok(Ok(p)) => {
-                                            info!(version, "policy received");
-                                            tx.send_replace(Some(p));
-                                        }
-                                        Ok(Err(e)) => {
-                                            error!(version, error = %e, "refusing policy, keeping the current one");
-                                        }
-                                        Err(e) => {
-                                            error!(version, error = %e, "policy decoding panicked");
-                                        }
-                                    }
-                                }
-                                Ok(None) => break "stream ended".to_string(),
-                                Err(status) => break status_chain(&status),
-                            }
-                        }
+    let how = Follow::new("policy", addr.clone(), reconnect);
+    let followed = follow::follow(
+        &how,
+        None,
+        |have| follow::open_policies(&addr, token.clone(), have),
+        |m: v1::PolicySnapshot| {
+            let tx = &tx;
+            async move {
+                // decoding checksums and copies the weights: off the runtime
+                let version = m.version;
+                match tokio::task::spawn_blocking(move || accept(&m, env)).await {
+                    Ok(Ok(p)) => {
+                        info!(version, "policy received");
+                        tx.send_replace(Some(p));
                     }
+                    Ok(Err(e)) => {
+                        error!(version, error = %e, "refusing policy, keeping the current one");
+                    }
+                    Err(e) => error!(version, error = %e, "policy decoding panicked"),
                 }
+                Ok::<(), std::convert::Infallible>(())
             }
-        };
-        let delay = backoff.next_delay();
-        warn!(
-            learner = %addr,
-            attempt = backoff.attempt(),
-            retry_in_ms = delay.as_millis() as u64,
-            error = %why,
-            "learner not reachable, retrying"
-        );
-        tokio::time::sleep(delay).await;
-    }
+        },
+    )
+    .await;
+    // no stop and an infallible handler: it returns only if aborted
+    let Ok(()) = followed;
 }
 
 #[cfg(test)]

@@ -31,8 +31,9 @@ use std::time::{Duration, Instant};
 use candle_core::DType;
 use indicatif::ProgressBar;
 use mscv_algo::{Algo, DynamicsModel, ModelSnapshot, ValueFunction, ValueSnapshot};
-use mscv_proto::backoff::{Backoff, BackoffConfig};
+use mscv_proto::backoff::{Backoff, BackoffConfig, status_chain};
 use mscv_proto::client::{self, BearerToken, ModelClient, ReplayClient};
+use mscv_proto::follow::{self, Follow};
 use mscv_proto::v1;
 use mscv_types::Batch;
 use tokio::net::TcpListener;
@@ -335,71 +336,62 @@ type NewestModel = watch::Receiver<Option<Arc<v1::ModelSnapshot>>>;
 /// A snapshot that does not decode or fails validation by effect is skipped with a warning:
 /// the previous one stays current, so a bad publication never reaches an update.
 async fn watch_models(
-    mut client: ModelClient,
+    client: ModelClient,
     dims: (usize, usize),
     tx: watch::Sender<Option<Arc<v1::ModelSnapshot>>>,
     state: Arc<PolicyState>,
 ) {
-    let mut have: Option<u64> = None;
-    let mut backoff = Backoff::new(RETRY);
-    let mut logged: Option<Instant> = None;
-    loop {
-        let why = match client
-            .watch_model(v1::WatchModelRequest { have_version: have })
-            .await
-        {
-            Ok(response) => {
-                let mut stream = response.into_inner();
-                loop {
-                    match stream.message().await {
-                        Ok(Some(m)) => {
-                            backoff.reset();
-                            if have.is_some_and(|h| m.version <= h) {
-                                continue;
-                            }
-                            debug!(
-                                version = m.version,
-                                policy_version = m.policy_version_trained_against,
-                                updates_since_batch = m.updates_since_batch,
-                                "model snapshot"
-                            );
-                            have = Some(m.version);
-                            let m = Arc::new(m);
-                            let check = m.clone();
-                            let checked = tokio::task::spawn_blocking(move || {
-                                decode_model(&check, dims.0, dims.1).map(|_| ())
-                            })
-                            .await;
-                            match checked {
-                                Ok(Ok(())) => {
-                                    tx.send_replace(Some(m));
-                                }
-                                Ok(Err(e)) => {
-                                    state.count_refused_model();
-                                    warn!(
-                                        version = m.version,
-                                        error = %e,
-                                        "unusable model snapshot skipped; the previous one stays"
-                                    )
-                                }
-                                Err(e) => {
-                                    warn!(version = m.version, error = %e, "model check failed")
-                                }
-                            }
-                        }
-                        Ok(None) => break "stream ended".to_string(),
-                        Err(status) => break status.message().to_string(),
-                    }
-                }
+    let mut how = Follow::new("model", "the model trainer", RETRY);
+    how.log_every = WAIT_LOG_EVERY;
+    let followed = follow::follow(
+        &how,
+        None,
+        |have| {
+            let mut client = client.clone();
+            async move {
+                client
+                    .watch_model(v1::WatchModelRequest { have_version: have })
+                    .await
+                    .map(|r| r.into_inner())
+                    .map_err(|s| status_chain(&s))
             }
-            Err(status) => status.message().to_string(),
-        };
-        if logged.is_none_or(|t| t.elapsed() >= WAIT_LOG_EVERY) {
-            info!(error = %why, "model trainer not reachable, retrying");
-            logged = Some(Instant::now());
-        }
-        tokio::time::sleep(backoff.next_delay()).await;
-    }
+        },
+        |m: v1::ModelSnapshot| {
+            let (tx, state) = (&tx, &state);
+            async move {
+                debug!(
+                    version = m.version,
+                    policy_version = m.policy_version_trained_against,
+                    updates_since_batch = m.updates_since_batch,
+                    "model snapshot"
+                );
+                let m = Arc::new(m);
+                let check = m.clone();
+                let checked = tokio::task::spawn_blocking(move || {
+                    decode_model(&check, dims.0, dims.1).map(|_| ())
+                })
+                .await;
+                match checked {
+                    Ok(Ok(())) => {
+                        tx.send_replace(Some(m));
+                    }
+                    Ok(Err(e)) => {
+                        state.count_refused_model();
+                        warn!(
+                            version = m.version,
+                            error = %e,
+                            "unusable model snapshot skipped; the previous one stays"
+                        )
+                    }
+                    Err(e) => warn!(version = m.version, error = %e, "model check failed"),
+                }
+                Ok::<(), std::convert::Infallible>(())
+            }
+        },
+    )
+    .await;
+    // no stop and an infallible handler: it returns only if aborted
+    let Ok(()) = followed;
 }
 
 /// Waits for a model snapshot trained for batch `v`; `None` when stopped.

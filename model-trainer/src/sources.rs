@@ -18,10 +18,9 @@ use std::time::Duration;
 use mscv_algo::policy::PolicySnapshot;
 use mscv_proto::BearerToken;
 use mscv_proto::backoff::{Backoff, BackoffConfig, error_chain};
-use mscv_proto::client::{self, PolicyClient, ReplayClient};
-use mscv_proto::v1::{
-    ReplayStatsRequest, SampleTransitionsRequest, SampleWindowsRequest, WatchPolicyRequest,
-};
+use mscv_proto::client::{self, ReplayClient};
+use mscv_proto::follow::{self, Follow};
+use mscv_proto::v1::{self, ReplayStatsRequest, SampleTransitionsRequest, SampleWindowsRequest};
 use mscv_types::{TransitionBatch, WindowBatch};
 use tokio::sync::{mpsc, watch};
 use tonic::Code;
@@ -71,15 +70,6 @@ async fn connect(
     }
 }
 
-pub(crate) async fn policy_client(
-    addr: &str,
-    token: &BearerToken,
-    stop: &mut watch::Receiver<bool>,
-) -> Option<PolicyClient> {
-    let ch = connect("learner", addr, stop).await?;
-    Some(client::policy_client(ch, token.clone()))
-}
-
 pub(crate) async fn replay_client(
     addr: &str,
     token: &BearerToken,
@@ -113,91 +103,62 @@ impl Expected {
     }
 }
 
-/// Follows the learner's policy stream; publishes each newer policy on `out`.
+/// Follows the learner's policy stream; publishes each newer policy on `out`. A policy of
+/// another task or other dimensions ends it with an error (no reconnect can fix that); one that
+/// does not decode or validate is skipped.
 pub(crate) async fn watch_policies(
     addr: String,
     token: BearerToken,
     expected: Expected,
     out: watch::Sender<Option<Arc<PolicySnapshot>>>,
-    mut stop: watch::Receiver<bool>,
+    stop: watch::Receiver<bool>,
 ) -> Result<(), Error> {
-    let Some(mut client) = policy_client(&addr, &token, &mut stop).await else {
-        return Ok(());
-    };
-    let mut have: Option<u64> = None;
-    let mut backoff = Backoff::new(RETRY);
-    while !stopped(&stop) {
-        let call = client.watch_policy(WatchPolicyRequest { have_version: have });
-        let response = tokio::select! {
-            r = call => r,
-            _ = stop.wait_for(|s| *s) => return Ok(()),
-        };
-        match response {
-            Ok(stream) => {
-                let mut stream = stream.into_inner();
-                loop {
-                    let msg = tokio::select! {
-                        m = stream.message() => m,
-                        _ = stop.wait_for(|s| *s) => return Ok(()),
-                    };
-                    match msg {
-                        Ok(Some(p)) => {
-                            backoff.reset();
-                            expected.dims("policy", p.obs_dim as usize, p.act_dim as usize)?;
-                            if !p.env_id.is_empty() && p.env_id != expected.env {
-                                return Err(Error::EnvMismatch {
-                                    got: p.env_id,
-                                    expected: expected.env.clone(),
-                                });
-                            }
-                            if have.is_some_and(|h| p.version <= h) {
-                                warn!(version = p.version, ?have, "ignoring older policy");
-                                continue;
-                            }
-                            let mut snapshot = match PolicySnapshot::from_bytes(&p.weights) {
-                                Ok(s) => s,
-                                Err(e) => {
-                                    warn!(version = p.version, error = %e, "undecodable policy, skipped");
-                                    continue;
-                                }
-                            };
-                            if let Err(why) = snapshot.validate() {
-                                warn!(version = p.version, %why, "unusable policy, skipped");
-                                continue;
-                            }
-                            expected.dims(
-                                "policy weights",
-                                snapshot.obs_dim(),
-                                snapshot.act_dim(),
-                            )?;
-                            // the message's version names it on the wire
-                            snapshot.version = p.version;
-                            have = Some(p.version);
-                            debug!(version = p.version, "policy received");
-                            out.send_replace(Some(Arc::new(snapshot)));
-                        }
-                        Ok(None) => {
-                            info!("policy stream ended, reconnecting");
-                            break;
-                        }
-                        Err(status) => {
-                            warn!(code = ?status.code(), reason = status.message(), "policy stream failed, reconnecting");
-                            break;
-                        }
-                    }
+    let how = Follow::new("policy", addr.clone(), RETRY);
+    follow::follow(
+        &how,
+        Some(stop),
+        |have| follow::open_policies(&addr, token.clone(), have),
+        |p: v1::PolicySnapshot| {
+            let result = accept_policy(p, &expected).map(|snapshot| {
+                if let Some(s) = snapshot {
+                    debug!(version = s.version, "policy received");
+                    out.send_replace(Some(Arc::new(s)));
                 }
-            }
-            Err(status) => {
-                if backoff.attempt() == 0 {
-                    warn!(code = ?status.code(), reason = status.message(), "cannot watch policies, retrying");
-                }
-            }
-        }
-        if !backoff.wait(&mut stop).await {
-            break;
-        }
+            });
+            std::future::ready(result)
+        },
+    )
+    .await
+}
+
+/// Checks a streamed policy against the task: `None` (skipped, with a warning) if it does not
+/// decode or validate, an error if it is for another task or other dimensions.
+fn accept_policy(
+    p: v1::PolicySnapshot,
+    expected: &Expected,
+) -> Result<Option<PolicySnapshot>, Error> {
+    expected.dims("policy", p.obs_dim as usize, p.act_dim as usize)?;
+    if !p.env_id.is_empty() && p.env_id != expected.env {
+        return Err(Error::EnvMismatch {
+            got: p.env_id,
+            expected: expected.env.clone(),
+        });
     }
-    Ok(())
+    let mut snapshot = match PolicySnapshot::from_bytes(&p.weights) {
+        Ok(s) => s,
+        Err(e) => {
+            warn!(version = p.version, error = %e, "undecodable policy, skipped");
+            return Ok(None);
+        }
+    };
+    if let Err(why) = snapshot.validate() {
+        warn!(version = p.version, %why, "unusable policy, skipped");
+        return Ok(None);
+    }
+    expected.dims("policy weights", snapshot.obs_dim(), snapshot.act_dim())?;
+    // the message's version names it on the wire
+    snapshot.version = p.version;
+    Ok(Some(snapshot))
 }
 
 /// Returns once replay holds at least `min_steps` steps: `true`, or `false` if stopped first.

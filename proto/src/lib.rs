@@ -25,6 +25,7 @@ pub mod client;
 pub mod codec;
 pub mod convert;
 pub mod error;
+pub mod follow;
 pub mod server;
 
 pub use client::{BearerToken, Keepalive, connect, connect_with};

@@ -1,0 +1,160 @@
+//! Following a server's stream of versioned snapshots (`WatchPolicy`, `WatchModel`) for as long
+//! as the follower runs: one loop for every process, so that each reconnects, backs off, skips
+//! what it has and logs the same way.
+//!
+//! The peer may start later than the follower, restart, or end its stream: the follower opens
+//! the stream again with the newest version it has seen (`have_version`), so the server
+//! resends nothing older, and a version the handler refused is not asked for again.
+
+use std::future::Future;
+use std::time::{Duration, Instant};
+
+use tokio::sync::watch;
+use tracing::{info, warn};
+
+use crate::backoff::{Backoff, BackoffConfig, status_chain};
+use crate::v1;
+
+/// A streamed message that names its version.
+pub trait Versioned {
+    fn version(&self) -> u64;
+}
+
+impl Versioned for v1::PolicySnapshot {
+    fn version(&self) -> u64 {
+        self.version
+    }
+}
+
+impl Versioned for v1::ModelSnapshot {
+    fn version(&self) -> u64 {
+        self.version
+    }
+}
+
+/// How a follower names itself in logs and retries.
+#[derive(Debug, Clone)]
+pub struct Follow {
+    /// What the stream carries, e.g. "policy".
+    pub what: &'static str,
+    /// Who serves it, e.g. the learner's address.
+    pub peer: String,
+    pub backoff: BackoffConfig,
+    /// Failed attempts in a row are logged at the first and then at most this often.
+    pub log_every: Duration,
+}
+
+impl Follow {
+    pub fn new(what: &'static str, peer: impl Into<String>, backoff: BackoffConfig) -> Self {
+        Follow {
+            what,
+            peer: peer.into(),
+            backoff,
+            log_every: Duration::from_secs(10),
+        }
+    }
+}
+
+/// Resolves when `stop` turns true; never without one (or once its sender is gone, since then
+/// nobody can stop the follower but by aborting it).
+async fn stopped(stop: &mut Option<watch::Receiver<bool>>) {
+    match stop {
+        Some(rx) => {
+            if rx.wait_for(|s| *s).await.is_err() {
+                std::future::pending::<()>().await
+            }
+        }
+        None => std::future::pending::<()>().await,
+    }
+}
+
+/// Follows the stream that `open(have_version)` opens, calling `on_message` with every message
+/// newer than the newest seen, in order, until `stop` turns true (`Ok`) or `on_message` fails
+/// (that error: a condition no reconnect can fix). `open` fails with the reason it could not
+/// open the stream (peer not reachable, refused); a stream that ends or breaks is opened
+/// again after the backoff, which restarts once a message arrives.
+pub async fn follow<M, E, O, OF, H, HF>(
+    how: &Follow,
+    mut stop: Option<watch::Receiver<bool>>,
+    mut open: O,
+    mut on_message: H,
+) -> Result<(), E>
+where
+    M: Versioned,
+    O: FnMut(Option<u64>) -> OF,
+    OF: Future<Output = Result<tonic::Streaming<M>, String>>,
+    H: FnMut(M) -> HF,
+    HF: Future<Output = Result<(), E>>,
+{
+    let mut backoff = Backoff::new(how.backoff);
+    let mut have: Option<u64> = None;
+    let mut logged: Option<Instant> = None;
+    loop {
+        let opened = tokio::select! {
+            biased;
+            () = stopped(&mut stop) => return Ok(()),
+            r = open(have) => r,
+        };
+        let why = match opened {
+            Err(why) => why,
+            Ok(mut stream) => {
+                info!(what = how.what, peer = %how.peer, have_version = ?have, "following");
+                loop {
+                    let next = tokio::select! {
+                        biased;
+                        () = stopped(&mut stop) => return Ok(()),
+                        m = stream.message() => m,
+                    };
+                    match next {
+                        Ok(Some(m)) => {
+                            backoff.reset();
+                            let version = m.version();
+                            if have.is_some_and(|h| version <= h) {
+                                continue;
+                            }
+                            // a refused version is not asked for again on reconnect
+                            have = Some(version);
+                            on_message(m).await?;
+                        }
+                        Ok(None) => break "stream ended".to_string(),
+                        Err(status) => break status_chain(&status),
+                    }
+                }
+            }
+        };
+        let delay = backoff.next_delay();
+        if backoff.attempt() == 1 || logged.is_none_or(|t| t.elapsed() >= how.log_every) {
+            warn!(
+                what = how.what,
+                peer = %how.peer,
+                attempt = backoff.attempt(),
+                retry_in_ms = delay.as_millis() as u64,
+                error = %why,
+                "not following, retrying"
+            );
+            logged = Some(Instant::now());
+        }
+        tokio::select! {
+            biased;
+            () = stopped(&mut stop) => return Ok(()),
+            () = tokio::time::sleep(delay) => {}
+        }
+    }
+}
+
+/// Opens the learner's `WatchPolicy` stream at `addr` from `have_version` on: the `open` of
+/// every policy follower.
+pub async fn open_policies(
+    addr: &str,
+    token: crate::BearerToken,
+    have_version: Option<u64>,
+) -> Result<tonic::Streaming<v1::PolicySnapshot>, String> {
+    let channel = crate::connect(addr)
+        .await
+        .map_err(|e| crate::backoff::error_chain(&e))?;
+    crate::client::policy_client(channel, token)
+        .watch_policy(v1::WatchPolicyRequest { have_version })
+        .await
+        .map(|r| r.into_inner())
+        .map_err(|s| status_chain(&s))
+}

@@ -1,0 +1,163 @@
+//! `follow`, the one loop every process follows a snapshot stream with: it reconnects from the
+//! newest version it has seen, never hands a version twice, ends on the handler's error, and
+//! stops when told, also while its peer is unreachable.
+
+use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use mscv_proto::backoff::BackoffConfig;
+use mscv_proto::follow::{self, Follow};
+use mscv_proto::server::{self, Services};
+use mscv_proto::v1::policy_service_server::PolicyService;
+use mscv_proto::v1::{
+    ActRequest, ActResponse, GetPolicyRequest, LearnerStatus, PolicySnapshot, PublishPolicyRequest,
+    PublishPolicyResponse, StatusRequest, WatchPolicyRequest,
+};
+use mscv_proto::{BearerToken, Bytes};
+use tokio::sync::watch;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+fn snapshot(version: u64) -> PolicySnapshot {
+    PolicySnapshot {
+        version,
+        weights: Bytes::from_static(b"weights"),
+        obs_dim: 3,
+        act_dim: 2,
+        env_id: "Hopper-v5".into(),
+        created_unix_ms: 1,
+    }
+}
+
+/// Each WatchPolicy resends the newest version the caller says it has (or 0), then the next
+/// two, then ends the stream, as a restarting learner would.
+#[derive(Default)]
+struct Restarting {
+    asked: Arc<Mutex<Vec<Option<u64>>>>,
+}
+
+type SnapshotStream = Pin<Box<dyn Stream<Item = Result<PolicySnapshot, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for Restarting {
+    type WatchPolicyStream = SnapshotStream;
+
+    async fn watch_policy(
+        &self,
+        request: Request<WatchPolicyRequest>,
+    ) -> Result<Response<SnapshotStream>, Status> {
+        let have = request.into_inner().have_version;
+        self.asked.lock().unwrap().push(have);
+        let from = have.unwrap_or(0);
+        let items: Vec<_> = (from..=from + 2).map(|v| Ok(snapshot(v))).collect();
+        Ok(Response::new(Box::pin(tokio_stream::iter(items))))
+    }
+
+    async fn get_policy(
+        &self,
+        _: Request<GetPolicyRequest>,
+    ) -> Result<Response<PolicySnapshot>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+
+    async fn publish_policy(
+        &self,
+        _: Request<PublishPolicyRequest>,
+    ) -> Result<Response<PublishPolicyResponse>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+
+    async fn act(&self, _: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+
+    async fn status(&self, _: Request<StatusRequest>) -> Result<Response<LearnerStatus>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+}
+
+const FAST: BackoffConfig = BackoffConfig {
+    initial_ms: 5,
+    max_ms: 20,
+};
+
+#[tokio::test]
+async fn a_follower_reconnects_from_what_it_has_sees_each_version_once_and_ends_on_its_handlers_error()
+ {
+    let asked = Arc::new(Mutex::new(Vec::new()));
+    let listener = server::bind(None, 0).await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let services = Services::new().add_service(server::policy_service(Restarting {
+        asked: asked.clone(),
+    }));
+    let server = tokio::spawn(server::serve(services, listener, std::future::pending()));
+
+    let seen = Mutex::new(Vec::new());
+    let how = Follow::new("policy", addr.clone(), FAST);
+    let result = tokio::time::timeout(
+        Duration::from_secs(20),
+        follow::follow(
+            &how,
+            None,
+            |have| follow::open_policies(&addr, BearerToken::new(None).unwrap(), have),
+            |m: PolicySnapshot| {
+                seen.lock().unwrap().push(m.version);
+                std::future::ready(if m.version == 6 {
+                    Err(m.version)
+                } else {
+                    Ok(())
+                })
+            },
+        ),
+    )
+    .await
+    .expect("the follower ends on its handler's error");
+    assert_eq!(result, Err(6));
+    assert_eq!(*seen.lock().unwrap(), vec![0, 1, 2, 3, 4, 5, 6]);
+    assert_eq!(*asked.lock().unwrap(), vec![None, Some(2), Some(4)]);
+    server.abort();
+}
+
+#[tokio::test]
+async fn a_follower_stops_when_told_while_its_peer_is_unreachable() {
+    // a port nothing listens on: bound, then released
+    let addr = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().to_string()
+    };
+    let (stop_tx, stop) = watch::channel(false);
+    let how = Follow::new("policy", addr.clone(), FAST);
+    let attempts = Arc::new(AtomicUsize::new(0));
+    let counted = attempts.clone();
+    let following = tokio::spawn(async move {
+        follow::follow(
+            &how,
+            Some(stop),
+            |have| {
+                counted.fetch_add(1, Ordering::SeqCst);
+                let addr = addr.clone();
+                async move { follow::open_policies(&addr, BearerToken::new(None).unwrap(), have).await }
+            },
+            |_: PolicySnapshot| std::future::ready(Ok::<(), ()>(())),
+        )
+        .await
+    });
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+    while attempts.load(Ordering::SeqCst) < 3 {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the follower stopped retrying"
+        );
+        tokio::task::yield_now().await;
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(!following.is_finished(), "it keeps retrying");
+    stop_tx.send_replace(true);
+    let r = tokio::time::timeout(Duration::from_secs(5), following)
+        .await
+        .expect("stops promptly")
+        .unwrap();
+    assert_eq!(r, Ok(()));
+}
