@@ -210,7 +210,8 @@ fn main() -> Result<()> {
         let stop = Arc::new(AtomicBool::new(false));
         {
             let stop = stop.clone();
-            ctrlc_handler(move || stop.store(true, Ordering::SeqCst))?;
+            stop_on_signal(move || stop.store(true, Ordering::SeqCst))
+                .context("cannot install signal handlers")?;
         }
         local::run(&cfg, cli.mode(), &stop, !cli.no_progress).context(what)?
     } else {
@@ -224,14 +225,17 @@ fn main() -> Result<()> {
             .worker_threads(2)
             .enable_all()
             .build()?;
+        let shutdown = runtime
+            .block_on(async { shutdown_signal() })
+            .context("cannot install signal handlers")?;
         runtime
             .block_on(async move {
                 if cfg.cluster.actors > 0 {
-                    supervisor::run(cfg, launch, shutdown_signal()).await
+                    supervisor::run(cfg, launch, shutdown).await
                 } else {
                     let listener =
                         mscv_proto::bind(Some(cfg.cluster.host), cfg.cluster.learner_port).await?;
-                    Ok(distributed::run(cfg, launch, listener, shutdown_signal()).await?)
+                    Ok(distributed::run(cfg, launch, listener, shutdown).await?)
                 }
             })
             .context(what)?
@@ -241,48 +245,40 @@ fn main() -> Result<()> {
 }
 
 /// The first SIGINT or SIGTERM resolves it (the run stops at the next iteration boundary,
-/// with a final checkpoint); a second SIGINT aborts.
-async fn shutdown_signal() {
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "cannot listen for sigterm");
-                std::future::pending::<()>().await;
-            }
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        () = term => {}
-    }
-    tracing::warn!("stopping after this iteration; press ctrl-c again to abort");
-    tokio::spawn(async {
-        let _ = tokio::signal::ctrl_c().await;
-        std::process::exit(130);
-    });
-}
-
-/// Ctrl-C ends the run at the next iteration boundary, with a final checkpoint; a second one
-/// aborts.
-fn ctrlc_handler(f: impl Fn() + Send + 'static) -> Result<()> {
-    std::thread::Builder::new()
-        .name("signals".into())
-        .spawn(move || {
-            let rt = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build();
-            if let Ok(rt) = rt {
-                rt.block_on(async {
-                    let _ = tokio::signal::ctrl_c().await;
-                    f();
-                    tracing::warn!("stopping after this iteration; press ctrl-c again to abort");
-                    let _ = tokio::signal::ctrl_c().await;
+/// with a final checkpoint); a second one aborts.
+fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()> + Send> {
+    let first = mscv_proto::shutdown_signal()?;
+    Ok(async move {
+        first.await;
+        tracing::warn!("stopping after this iteration; signal again to abort");
+        match mscv_proto::shutdown_signal() {
+            Ok(second) => {
+                tokio::spawn(async move {
+                    second.await;
                     std::process::exit(130);
                 });
             }
+            Err(e) => tracing::warn!(error = %e, "cannot listen for a second signal"),
+        }
+    })
+}
+
+/// The in-process run has no runtime of its own: the signals are awaited on a thread, and the
+/// first calls `f`.
+fn stop_on_signal(f: impl FnOnce() + Send + 'static) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    // installed here, before training starts
+    let signal = rt.block_on(async { shutdown_signal() })?;
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            rt.block_on(async move {
+                signal.await;
+                f();
+                std::future::pending::<()>().await
+            })
         })?;
     Ok(())
 }

@@ -1,8 +1,9 @@
 //! `model-trainer`: parses flags, sets up logging, binds the listener and calls
 //! [`mscv_model_trainer::run`] until SIGINT or SIGTERM.
 
+use anyhow::Context;
 use clap::Parser;
-use mscv_model_trainer::{Args, run, shutdown_signal};
+use mscv_model_trainer::{Args, run};
 use std::io::IsTerminal;
 use tracing_subscriber::EnvFilter;
 
@@ -10,6 +11,7 @@ use tracing_subscriber::EnvFilter;
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     mscv_proto::exit_on_panic();
+    let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
     // colored only on a terminal and without NO_COLOR, so that log files stay plain text
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
@@ -18,6 +20,6 @@ async fn main() -> anyhow::Result<()> {
         .init();
     let config = args.resolve()?;
     let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;
-    run(config, listener, shutdown_signal()).await?;
+    run(config, listener, shutdown).await?;
     Ok(())
 }

@@ -27,6 +27,7 @@ pub mod convert;
 pub mod error;
 pub mod follow;
 pub mod server;
+pub mod signal;
 
 pub use client::{BearerToken, Keepalive, connect, connect_with};
 
@@ -51,6 +52,7 @@ pub fn exit_on_panic() {
 pub use error::{Error, to_status};
 pub use prost::bytes::Bytes;
 pub use server::{Auth, Services, bind, listen, serve};
+pub use signal::shutdown_signal;
 
 /// Largest message a server or client of this crate encodes or decodes.
 ///

@@ -11,7 +11,7 @@ use tracing_subscriber::EnvFilter;
 async fn main() -> anyhow::Result<()> {
     let args = ServiceArgs::parse();
     mscv_proto::exit_on_panic();
-    let shutdown = shutdown_signal().context("cannot install signal handlers")?;
+    let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
     init_tracing(args.log_format);
     let config = args.resolve()?;
     let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;
@@ -31,18 +31,4 @@ fn init_tracing(format: LogFormat) {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
     }
-}
-
-/// Resolves on SIGINT or SIGTERM. The handlers are installed here, before anything else runs,
-/// so that a signal during start-up also shuts down cleanly instead of killing the process.
-fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()>> {
-    use tokio::signal::unix::{SignalKind, signal};
-    let mut term = signal(SignalKind::terminate())?;
-    let mut int = signal(SignalKind::interrupt())?;
-    Ok(async move {
-        tokio::select! {
-            _ = term.recv() => {}
-            _ = int.recv() => {}
-        }
-    })
 }
