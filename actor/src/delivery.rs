@@ -273,7 +273,7 @@ async fn insert(
 /// the expected echo of segments the failed call had already delivered.
 fn log_rejections(r: &InsertResponse, retried: bool) {
     for j in &r.rejections {
-        if retried && j.code == mscv_replay::RejectReason::Duplicate.as_str() {
+        if retried && j.code() == mscv_proto::v1::RejectCode::Duplicate {
             debug!(seq = j.seq, env = j.env_index, "segment already delivered");
         } else {
             warn!(

@@ -42,6 +42,21 @@ impl ReplayServer {
 
 /// A message turned into a segment without validating it, so that the table validates it and
 /// counts a refusal under its reason. `Err` for what the table cannot even look at.
+/// The wire's name for a reason: `RejectCode` names the same eight, in the same words.
+fn reject_code(r: RejectReason) -> v1::RejectCode {
+    use v1::RejectCode as C;
+    match r {
+        RejectReason::Malformed => C::Malformed,
+        RejectReason::DimMismatch => C::DimMismatch,
+        RejectReason::TooLong => C::TooLong,
+        RejectReason::FutureVersion => C::FutureVersion,
+        RejectReason::StaleVersion => C::StaleVersion,
+        RejectReason::Duplicate => C::Duplicate,
+        RejectReason::OutOfOrder => C::OutOfOrder,
+        RejectReason::Undecodable => C::Undecodable,
+    }
+}
+
 fn decode(m: v1::Segment) -> Result<Segment, WireError> {
     let header: mscv_types::SegmentHeader =
         m.header.ok_or(WireError::MissingField("header"))?.into();
@@ -136,7 +151,7 @@ impl ReplayService for ReplayServer {
                 env_index,
                 seq,
                 reason,
-                code: code.as_str().to_string(),
+                code: reject_code(code) as i32,
             };
             match decode(message) {
                 Err(e) => {
@@ -384,6 +399,14 @@ impl ReplayService for ReplayServer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_reject_code_is_named_as_its_stats_key() {
+        for r in RejectReason::ALL {
+            let wire = reject_code(r).as_str_name();
+            assert_eq!(wire, format!("REJECT_CODE_{}", r.as_str().to_uppercase()));
+        }
+    }
 
     #[test]
     fn grpc_timeouts_parse_in_every_unit() {

@@ -287,11 +287,16 @@ async fn bad_segments_sent_over_insert_are_rejected_with_their_reason_and_servin
     assert!(reasons[2].2.starts_with("dim_mismatch"), "{}", reasons[2].2);
     assert_eq!(reasons[3].0, 4);
     assert!(reasons[3].2.contains("missing field header"));
-    let codes: Vec<&str> = r.rejections.iter().map(|j| j.code.as_str()).collect();
+    use mscv_proto::v1::RejectCode;
+    let codes: Vec<RejectCode> = r.rejections.iter().map(|j| j.code()).collect();
     assert_eq!(
         codes,
-        ["malformed", "malformed", "dim_mismatch", "undecodable"],
-        "each code a key of rejected_by_reason"
+        [
+            RejectCode::Malformed,
+            RejectCode::Malformed,
+            RejectCode::DimMismatch,
+            RejectCode::Undecodable
+        ]
     );
 
     let s = stats(&mut c).await;

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from mscv_client._proto.mscv.v1 import trajectory_pb2 as mscv_dot_v1_dot_trajectory__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14mscv/v1/replay.proto\x12\x07mscv.v1\x1a\x18mscv/v1/trajectory.proto\"\\\n\x0eInsertResponse\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\r\x12\x10\n\x08rejected\x18\x02 \x01(\r\x12&\n\nrejections\x18\x03 \x03(\x0b\x32\x12.mscv.v1.Rejection\"j\n\tRejection\x12\r\n\x05index\x18\x01 \x01(\r\x12\x10\n\x08\x61\x63tor_id\x18\x02 \x01(\r\x12\x11\n\tenv_index\x18\x03 \x01(\r\x12\x0b\n\x03seq\x18\x04 \x01(\x04\x12\x0e\n\x06reason\x18\x05 \x01(\t\x12\x0c\n\x04\x63ode\x18\x06 \x01(\t\"`\n\x0fGetBatchRequest\x12\x16\n\x0epolicy_version\x18\x01 \x01(\x04\x12\r\n\x05steps\x18\x02 \x01(\r\x12\x17\n\ntimeout_ms\x18\x03 \x01(\rH\x00\x88\x01\x01\x42\r\n\x0b_timeout_ms\"\x84\x01\n\x14SampleWindowsRequest\x12\r\n\x05\x63ount\x18\x01 \x01(\r\x12\t\n\x01k\x18\x02 \x01(\r\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x12\x1f\n\x12min_policy_version\x18\x04 \x01(\x04H\x01\x88\x01\x01\x42\x07\n\x05_seedB\x15\n\x13_min_policy_version\"}\n\x18SampleTransitionsRequest\x12\r\n\x05\x63ount\x18\x01 \x01(\r\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x00\x88\x01\x01\x12\x1f\n\x12min_policy_version\x18\x03 \x01(\x04H\x01\x88\x01\x01\x42\x07\n\x05_seedB\x15\n\x13_min_policy_version\"\x14\n\x12ReplayStatsRequest\"\xae\x03\n\x0bReplayStats\x12\x10\n\x08segments\x18\x01 \x01(\x04\x12\r\n\x05steps\x18\x02 \x01(\x04\x12\x19\n\x11\x61\x63\x63\x65pted_segments\x18\x03 \x01(\x04\x12\x19\n\x11rejected_segments\x18\x04 \x01(\x04\x12\x46\n\x12rejected_by_reason\x18\x05 \x03(\x0b\x32*.mscv.v1.ReplayStats.RejectedByReasonEntry\x12\x15\n\rlost_segments\x18\x06 \x01(\x04\x12\x10\n\x08\x65pisodes\x18\x07 \x01(\x04\x12\'\n\x08versions\x18\x08 \x03(\x0b\x32\x15.mscv.v1.VersionSteps\x12\x11\n\tuptime_ms\x18\t \x01(\x04\x12\x17\n\x0fsamples_refused\x18\n \x01(\x04\x12\x1d\n\x15latest_policy_version\x18\x0b \x01(\x04\x12\x15\n\rheld_segments\x18\x0c \x01(\x04\x12\x13\n\x0b\x62\x61tch_waits\x18\r \x01(\x04\x1a\x37\n\x15RejectedByReasonEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x04:\x02\x38\x01\"G\n\x0cVersionSteps\x12\x16\n\x0epolicy_version\x18\x01 \x01(\x04\x12\x10\n\x08segments\x18\x02 \x01(\x04\x12\r\n\x05steps\x18\x03 \x01(\x04\x32\xd0\x02\n\rReplayService\x12\x35\n\x06Insert\x12\x10.mscv.v1.Segment\x1a\x17.mscv.v1.InsertResponse(\x01\x12\x34\n\x08GetBatch\x12\x18.mscv.v1.GetBatchRequest\x1a\x0e.mscv.v1.Batch\x12\x44\n\rSampleWindows\x12\x1d.mscv.v1.SampleWindowsRequest\x1a\x14.mscv.v1.WindowBatch\x12P\n\x11SampleTransitions\x12!.mscv.v1.SampleTransitionsRequest\x1a\x18.mscv.v1.TransitionBatch\x12:\n\x05Stats\x12\x1b.mscv.v1.ReplayStatsRequest\x1a\x14.mscv.v1.ReplayStatsb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14mscv/v1/replay.proto\x12\x07mscv.v1\x1a\x18mscv/v1/trajectory.proto\"\\\n\x0eInsertResponse\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\r\x12\x10\n\x08rejected\x18\x02 \x01(\r\x12&\n\nrejections\x18\x03 \x03(\x0b\x32\x12.mscv.v1.Rejection\"\x7f\n\tRejection\x12\r\n\x05index\x18\x01 \x01(\r\x12\x10\n\x08\x61\x63tor_id\x18\x02 \x01(\r\x12\x11\n\tenv_index\x18\x03 \x01(\r\x12\x0b\n\x03seq\x18\x04 \x01(\x04\x12\x0e\n\x06reason\x18\x05 \x01(\t\x12!\n\x04\x63ode\x18\x06 \x01(\x0e\x32\x13.mscv.v1.RejectCode\"`\n\x0fGetBatchRequest\x12\x16\n\x0epolicy_version\x18\x01 \x01(\x04\x12\r\n\x05steps\x18\x02 \x01(\r\x12\x17\n\ntimeout_ms\x18\x03 \x01(\rH\x00\x88\x01\x01\x42\r\n\x0b_timeout_ms\"\x84\x01\n\x14SampleWindowsRequest\x12\r\n\x05\x63ount\x18\x01 \x01(\r\x12\t\n\x01k\x18\x02 \x01(\r\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x12\x1f\n\x12min_policy_version\x18\x04 \x01(\x04H\x01\x88\x01\x01\x42\x07\n\x05_seedB\x15\n\x13_min_policy_version\"}\n\x18SampleTransitionsRequest\x12\r\n\x05\x63ount\x18\x01 \x01(\r\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x00\x88\x01\x01\x12\x1f\n\x12min_policy_version\x18\x03 \x01(\x04H\x01\x88\x01\x01\x42\x07\n\x05_seedB\x15\n\x13_min_policy_version\"\x14\n\x12ReplayStatsRequest\"\xae\x03\n\x0bReplayStats\x12\x10\n\x08segments\x18\x01 \x01(\x04\x12\r\n\x05steps\x18\x02 \x01(\x04\x12\x19\n\x11\x61\x63\x63\x65pted_segments\x18\x03 \x01(\x04\x12\x19\n\x11rejected_segments\x18\x04 \x01(\x04\x12\x46\n\x12rejected_by_reason\x18\x05 \x03(\x0b\x32*.mscv.v1.ReplayStats.RejectedByReasonEntry\x12\x15\n\rlost_segments\x18\x06 \x01(\x04\x12\x10\n\x08\x65pisodes\x18\x07 \x01(\x04\x12\'\n\x08versions\x18\x08 \x03(\x0b\x32\x15.mscv.v1.VersionSteps\x12\x11\n\tuptime_ms\x18\t \x01(\x04\x12\x17\n\x0fsamples_refused\x18\n \x01(\x04\x12\x1d\n\x15latest_policy_version\x18\x0b \x01(\x04\x12\x15\n\rheld_segments\x18\x0c \x01(\x04\x12\x13\n\x0b\x62\x61tch_waits\x18\r \x01(\x04\x1a\x37\n\x15RejectedByReasonEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x04:\x02\x38\x01\"G\n\x0cVersionSteps\x12\x16\n\x0epolicy_version\x18\x01 \x01(\x04\x12\x10\n\x08segments\x18\x02 \x01(\x04\x12\r\n\x05steps\x18\x03 \x01(\x04*\x91\x02\n\nRejectCode\x12\x1b\n\x17REJECT_CODE_UNSPECIFIED\x10\x00\x12\x19\n\x15REJECT_CODE_MALFORMED\x10\x01\x12\x1c\n\x18REJECT_CODE_DIM_MISMATCH\x10\x02\x12\x18\n\x14REJECT_CODE_TOO_LONG\x10\x03\x12\x1e\n\x1aREJECT_CODE_FUTURE_VERSION\x10\x04\x12\x1d\n\x19REJECT_CODE_STALE_VERSION\x10\x05\x12\x19\n\x15REJECT_CODE_DUPLICATE\x10\x06\x12\x1c\n\x18REJECT_CODE_OUT_OF_ORDER\x10\x07\x12\x1b\n\x17REJECT_CODE_UNDECODABLE\x10\x08\x32\xd0\x02\n\rReplayService\x12\x35\n\x06Insert\x12\x10.mscv.v1.Segment\x1a\x17.mscv.v1.InsertResponse(\x01\x12\x34\n\x08GetBatch\x12\x18.mscv.v1.GetBatchRequest\x1a\x0e.mscv.v1.Batch\x12\x44\n\rSampleWindows\x12\x1d.mscv.v1.SampleWindowsRequest\x1a\x14.mscv.v1.WindowBatch\x12P\n\x11SampleTransitions\x12!.mscv.v1.SampleTransitionsRequest\x1a\x18.mscv.v1.TransitionBatch\x12:\n\x05Stats\x12\x1b.mscv.v1.ReplayStatsRequest\x1a\x14.mscv.v1.ReplayStatsb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -34,24 +34,26 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_REPLAYSTATS_REJECTEDBYREASONENTRY']._loaded_options = None
   _globals['_REPLAYSTATS_REJECTEDBYREASONENTRY']._serialized_options = b'8\001'
+  _globals['_REJECTCODE']._serialized_start=1171
+  _globals['_REJECTCODE']._serialized_end=1444
   _globals['_INSERTRESPONSE']._serialized_start=59
   _globals['_INSERTRESPONSE']._serialized_end=151
   _globals['_REJECTION']._serialized_start=153
-  _globals['_REJECTION']._serialized_end=259
-  _globals['_GETBATCHREQUEST']._serialized_start=261
-  _globals['_GETBATCHREQUEST']._serialized_end=357
-  _globals['_SAMPLEWINDOWSREQUEST']._serialized_start=360
-  _globals['_SAMPLEWINDOWSREQUEST']._serialized_end=492
-  _globals['_SAMPLETRANSITIONSREQUEST']._serialized_start=494
-  _globals['_SAMPLETRANSITIONSREQUEST']._serialized_end=619
-  _globals['_REPLAYSTATSREQUEST']._serialized_start=621
-  _globals['_REPLAYSTATSREQUEST']._serialized_end=641
-  _globals['_REPLAYSTATS']._serialized_start=644
-  _globals['_REPLAYSTATS']._serialized_end=1074
-  _globals['_REPLAYSTATS_REJECTEDBYREASONENTRY']._serialized_start=1019
-  _globals['_REPLAYSTATS_REJECTEDBYREASONENTRY']._serialized_end=1074
-  _globals['_VERSIONSTEPS']._serialized_start=1076
-  _globals['_VERSIONSTEPS']._serialized_end=1147
-  _globals['_REPLAYSERVICE']._serialized_start=1150
-  _globals['_REPLAYSERVICE']._serialized_end=1486
+  _globals['_REJECTION']._serialized_end=280
+  _globals['_GETBATCHREQUEST']._serialized_start=282
+  _globals['_GETBATCHREQUEST']._serialized_end=378
+  _globals['_SAMPLEWINDOWSREQUEST']._serialized_start=381
+  _globals['_SAMPLEWINDOWSREQUEST']._serialized_end=513
+  _globals['_SAMPLETRANSITIONSREQUEST']._serialized_start=515
+  _globals['_SAMPLETRANSITIONSREQUEST']._serialized_end=640
+  _globals['_REPLAYSTATSREQUEST']._serialized_start=642
+  _globals['_REPLAYSTATSREQUEST']._serialized_end=662
+  _globals['_REPLAYSTATS']._serialized_start=665
+  _globals['_REPLAYSTATS']._serialized_end=1095
+  _globals['_REPLAYSTATS_REJECTEDBYREASONENTRY']._serialized_start=1040
+  _globals['_REPLAYSTATS_REJECTEDBYREASONENTRY']._serialized_end=1095
+  _globals['_VERSIONSTEPS']._serialized_start=1097
+  _globals['_VERSIONSTEPS']._serialized_end=1168
+  _globals['_REPLAYSERVICE']._serialized_start=1447
+  _globals['_REPLAYSERVICE']._serialized_end=1783
 # @@protoc_insertion_point(module_scope)
