@@ -52,6 +52,12 @@ pub struct ActorConfig {
     /// Stop after this many environment steps, all environments together (rounded up to a
     /// multiple of `num_envs`); 0 runs until shutdown.
     pub max_steps: u64,
+    /// Most environment steps with one policy version (rounded up to a multiple of
+    /// `num_envs`): then the open segments are delivered and the actor waits for the next
+    /// version instead of stepping on with a version whose batch is full. Set to the learner's
+    /// `batch_steps`, one actor alone can fill a batch (so a dead neighbour never stalls the
+    /// run) and N actors step at most N batches per iteration. 0: no limit.
+    pub max_steps_per_version: u64,
     /// Segments waiting for gRPC delivery; when full, stepping waits.
     pub insert_buffer: usize,
     /// Most segments per `Insert` call.
@@ -81,6 +87,7 @@ impl Default for ActorConfig {
             replay_addr: "127.0.0.1:50052".into(),
             token: None,
             max_steps: 0,
+            max_steps_per_version: 0,
             insert_buffer: 256,
             insert_batch: 32,
             drain_timeout_ms: 10_000,
@@ -202,6 +209,9 @@ pub struct ActorArgs {
     /// Environment steps before exiting; 0 runs until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_steps: Option<u64>,
+    /// Most steps with one policy version before waiting for the next; 0: no limit.
+    #[arg(long)]
+    pub max_steps_per_version: Option<u64>,
     #[arg(long)]
     pub drain_timeout_ms: Option<u64>,
     #[arg(long)]
@@ -251,6 +261,7 @@ impl ActorArgs {
             run,
             replay_addr,
             max_steps,
+            max_steps_per_version,
             drain_timeout_ms,
             log_interval_secs
         );

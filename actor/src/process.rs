@@ -12,7 +12,7 @@ use mscv_proto::client::BearerToken;
 use mscv_types::Segment;
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
-use tracing::{error, info, warn};
+use tracing::{debug, error, info, warn};
 
 use crate::config::{ActorConfig, Transport};
 use crate::delivery::{self, Delivery, InsertReport, InsertSettings, ShmSink, Sink, Stop};
@@ -122,6 +122,7 @@ pub async fn run(
         let stop = stop.clone();
         let settings = StepSettings {
             max_steps: config.max_steps,
+            max_steps_per_version: config.max_steps_per_version,
             log_every: Duration::from_secs(config.log_interval_secs),
         };
         tokio::task::spawn_blocking(move || {
@@ -167,6 +168,7 @@ pub async fn run(
 #[derive(Debug, Clone, Copy)]
 struct StepSettings {
     max_steps: u64,
+    max_steps_per_version: u64,
     log_every: Duration,
 }
 
@@ -262,12 +264,41 @@ fn step_loop(
     };
     let mut progress = Progress::new();
     let mut closed: Vec<Segment> = Vec::new();
+    let mut version_from = worker.total_steps();
+    let handle = tokio::runtime::Handle::current();
     while !stop.requested()
         && (settings.max_steps == 0 || worker.total_steps() < settings.max_steps)
     {
+        let cap = settings.max_steps_per_version;
+        let mut woken = false;
+        if cap > 0 && worker.total_steps() - version_from >= cap {
+            // this version's share is done: deliver its open segments, then idle (the cores
+            // go to the learner and the model trainer) until the next version
+            worker.flush(&mut |s| closed.push(s));
+            deliver(&mut closed, &mut report, &mut progress, &mut sink, stop)?;
+            debug!(
+                version = policy.version(),
+                steps = cap,
+                "version's steps done, waiting"
+            );
+            while !stop.requested() && !woken {
+                match handle.block_on(tokio::time::timeout(
+                    Duration::from_millis(100),
+                    updates.changed(),
+                )) {
+                    Ok(Ok(())) => woken = true,
+                    // the watcher is gone: nothing more will come, step on
+                    Ok(Err(_)) => break,
+                    Err(_) => {}
+                }
+            }
+            if stop.requested() {
+                break;
+            }
+        }
         // between steps only: a step is acted by one version, and the segment builders cut
         // every open segment at the change
-        if updates.has_changed().unwrap_or(false) {
+        if woken || updates.has_changed().unwrap_or(false) {
             let next = updates.borrow_and_update().clone();
             if let Some(next) = next
                 && next.version() != policy.version()
@@ -279,6 +310,7 @@ fn step_loop(
                 );
                 policy = next;
                 report.version = policy.version();
+                version_from = worker.total_steps();
             }
         }
         worker.step(&mut policy, &mut |s| closed.push(s))?;

@@ -357,6 +357,37 @@ async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_actor_steps_a_version_up_to_its_cap_delivers_it_all_and_waits_for_the_next() {
+    logs();
+    let (listener, learner_addr) = bind().await;
+    let learner = RunningLearner::start(listener);
+    let (replay_config, mut actor) = configs("cap", &learner_addr);
+    let replay = RunningReplay::start(replay_config).await;
+    actor.max_steps_per_version = 300;
+    let (stop, task) = spawn_actor(actor);
+    let mut c = replay.client().await;
+    // the open 1000-step segments are flushed at the cap: all 300 steps arrive
+    wait_until(&mut c, "version 0's 300 steps", |s| steps_of(s, 0) >= 300).await;
+    // an actor without the cap would step on (random Hopper falls every few dozen steps, and
+    // each fall delivers a segment): give it the time to
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    learner.publish(snapshot(1, 11, 3));
+    wait_until(&mut c, "version 1's 300 steps", |s| steps_of(s, 1) >= 300).await;
+    let _ = stop.send(());
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("the actor stops at shutdown, also while waiting")
+        .unwrap()
+        .unwrap();
+    let s = stats(&mut c).await;
+    assert_gapless(&s);
+    assert_eq!(steps_of(&s, 0), 300, "no version 0 step past the cap");
+    assert_eq!(steps_of(&s, 1), 300, "the next version gets its own 300");
+    replay.stop().await;
+    learner.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_snapshot_that_does_not_fit_the_environment_is_refused_and_the_old_policy_acts_on() {
     logs();
     let (listener, learner_addr) = bind().await;

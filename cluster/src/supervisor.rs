@@ -250,6 +250,10 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             run: run_name.clone(),
             replay_addr: c.local_addr(c.replay_port),
             token: None,
+            // a batch per actor and version at most: without it the actors step on with a
+            // version whose batch is full for as long as the update (and the model trainer's
+            // gate) takes, 10x the batch for MSCV, and take the model trainer's cores
+            max_steps_per_version: cfg.batch_steps as u64,
             ..Default::default()
         };
         let path = cluster_dir.join(format!("{name}.toml"));

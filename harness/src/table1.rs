@@ -290,7 +290,21 @@ fn fmt_opt(v: Option<f64>, digits: usize) -> String {
 }
 
 /// Writes `<out>/table1.md` and `<out>/<env>.png` from whatever runs exist; returns the table.
-pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> Result<String> {
+/// `actors`: the runs were `learner --actors N` local clusters, not in-process runs.
+pub fn report(
+    out: &Path,
+    keys: &[RunKey],
+    needs_eval: bool,
+    command: &str,
+    actors: Option<u64>,
+) -> Result<String> {
+    let wiring = match actors {
+        Some(n) => format!(
+            "a `learner --actors {n}` local cluster (replay, the model trainer and {n} actor \
+             processes; not deterministic per seed)"
+        ),
+        None => "`learner --in-process`".to_string(),
+    };
     let mut md = String::new();
     writeln!(
         md,
@@ -298,7 +312,7 @@ pub fn report(out: &Path, keys: &[RunKey], needs_eval: bool, command: &str) -> R
     )?;
     writeln!(
         md,
-        "Made by `{command}`. Each run is `learner --in-process` with the paper's settings \
+        "Made by `{command}`. Each run is {wiring} with the paper's settings \
          (ALGORITHM.md: batch 5000, Walker 25000; gamma 0.995; GAE lambda 0.97; k_max 2; \
          alpha 10; [64, 64]). \"Batch\" = first iteration whose batch's finished episodes have a \
          mean return at or above the threshold; \"eval\" = first iteration whose \

@@ -206,7 +206,10 @@ fn main() -> Result<()> {
     let needs_eval = cli.eval_every > 0;
     let command = command_line();
     if cli.report_only {
-        print!("{}", table1::report(&cli.out, &keys, needs_eval, &command)?);
+        print!(
+            "{}",
+            table1::report(&cli.out, &keys, needs_eval, &command, cli.actors)?
+        );
         return Ok(());
     }
     let learner = sibling_learner()?;
@@ -272,7 +275,7 @@ fn main() -> Result<()> {
                 });
                 failures.push(k.name());
             }
-            table1::report(&cli.out, &keys, needs_eval, &command)?;
+            table1::report(&cli.out, &keys, needs_eval, &command, cli.actors)?;
         }
         let mut msg = Vec::new();
         for (k, _) in &running {
@@ -283,7 +286,7 @@ fn main() -> Result<()> {
         bar.set_message(msg.join(" | "));
     }
     bar.finish_and_clear();
-    let table = table1::report(&cli.out, &keys, needs_eval, &command)?;
+    let table = table1::report(&cli.out, &keys, needs_eval, &command, cli.actors)?;
     print!("{table}");
     if !failures.is_empty() {
         bail!("{} runs failed: {}", failures.len(), failures.join(", "));
