@@ -221,12 +221,7 @@ pub struct ActorArgs {
     pub log_format: LogFormat,
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
-pub enum LogFormat {
-    #[default]
-    Text,
-    Json,
-}
+pub use mscv_proto::logging::LogFormat;
 
 impl ActorArgs {
     /// The file (or the defaults), then the flags, validated.

@@ -1,6 +1,5 @@
 //! `learner`: trains a policy with MSCV or TRPO. See `learner --help`.
 
-use std::io::IsTerminal;
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -12,7 +11,7 @@ use mscv_cluster::{local, supervisor};
 use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::distributed::{self, Launch};
 use mscv_learner::{AlgoKind, TrainConfig};
-use tracing_subscriber::EnvFilter;
+use mscv_proto::logging::LogFormat;
 
 /// Trains a policy on a Gymnasium MuJoCo v5 task with MSCV (TRPO with a multi-step model-based
 /// control variate) or plain TRPO.
@@ -102,22 +101,8 @@ struct Cli {
     #[arg(long)]
     no_progress: bool,
     /// Log format on stderr.
-    #[arg(long, default_value = "text", value_parser = ["text", "json"])]
-    log_format: String,
-}
-
-fn init_tracing(format: &str) {
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        // colored only on a terminal and without NO_COLOR, so that log files stay plain text
-        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none());
-    if format == "json" {
-        builder.json().init();
-    } else {
-        builder.init();
-    }
+    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
 }
 
 impl Cli {
@@ -201,7 +186,7 @@ fn parse_listen(s: &str) -> Result<(IpAddr, Option<u16>), String> {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    init_tracing(&cli.log_format);
+    mscv_proto::logging::init_tracing(cli.log_format);
     mscv_proto::exit_on_panic();
     let cfg = resolve(&cli)?;
     tracing::info!(config = %serde_json::to_string(&cfg)?, "resolved config");

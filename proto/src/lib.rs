@@ -26,6 +26,7 @@ pub mod codec;
 pub mod convert;
 pub mod error;
 pub mod follow;
+pub mod logging;
 pub mod server;
 pub mod signal;
 

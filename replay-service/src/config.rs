@@ -190,12 +190,7 @@ pub struct ServiceArgs {
     pub log_format: LogFormat,
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
-pub enum LogFormat {
-    #[default]
-    Text,
-    Json,
-}
+pub use mscv_proto::logging::LogFormat;
 
 impl ServiceArgs {
     /// The file (or the defaults), then the flags, validated.
