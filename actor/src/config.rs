@@ -56,7 +56,9 @@ pub struct ActorConfig {
     /// `num_envs`): then the open segments are delivered and the actor waits for the next
     /// version instead of stepping on with a version whose batch is full. Set to the learner's
     /// `batch_steps`, one actor alone can fill a batch (so a dead neighbour never stalls the
-    /// run) and N actors step at most N batches per iteration. 0: no limit.
+    /// run) and N actors step at most N batches per iteration. An actor that has waited 10 s
+    /// steps another share: the learner still waiting means those steps were lost (a
+    /// restarted replay). 0: no limit.
     pub max_steps_per_version: u64,
     /// Segments waiting for gRPC delivery; when full, stepping waits.
     pub insert_buffer: usize,

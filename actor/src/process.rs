@@ -249,6 +249,11 @@ fn deliver(
     Ok(())
 }
 
+/// How long an actor at its `max_steps_per_version` waits for the next version before it steps
+/// another share of the current one: longer than an update and the model trainer's gate take
+/// at the default sizes here, so that it steps on only when data was lost.
+const VERSION_WAIT: Duration = Duration::from_secs(10);
+
 /// The stepping thread: physics and policy forward passes, never on the async runtime.
 fn step_loop(
     mut worker: RolloutWorker,
@@ -281,7 +286,19 @@ fn step_loop(
                 steps = cap,
                 "version's steps done, waiting"
             );
+            let waiting = Instant::now();
             while !stop.requested() && !woken {
+                if waiting.elapsed() >= VERSION_WAIT {
+                    // the learner still waits for this version's batch: its steps were lost
+                    // (a restarted replay loses what it held), and only more of them help
+                    warn!(
+                        version = policy.version(),
+                        waited_s = VERSION_WAIT.as_secs(),
+                        "no next version yet, stepping another share of this one"
+                    );
+                    version_from = worker.total_steps();
+                    break;
+                }
                 match handle.block_on(tokio::time::timeout(
                     Duration::from_millis(100),
                     updates.changed(),
