@@ -304,8 +304,11 @@ fn step_loop(
                     updates.changed(),
                 )) {
                     Ok(Ok(())) => woken = true,
-                    // the watcher is gone: nothing more will come, step on
-                    Ok(Err(_)) => break,
+                    // the watcher is gone: nothing more will come, step another share
+                    Ok(Err(_)) => {
+                        version_from = worker.total_steps();
+                        break;
+                    }
                     Err(_) => {}
                 }
             }
