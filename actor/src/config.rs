@@ -228,46 +228,25 @@ pub use mscv_proto::logging::LogFormat;
 impl ActorArgs {
     /// The file (or the defaults), then the flags, validated.
     pub fn resolve(&self) -> Result<ActorConfig, ActorError> {
-        let mut c = match &self.config {
-            Some(path) => {
-                let text =
-                    std::fs::read_to_string(path).map_err(|source| ActorError::ReadConfig {
-                        path: path.clone(),
-                        source,
-                    })?;
-                toml::from_str(&text).map_err(|e| ActorError::ParseConfig {
-                    path: path.clone(),
-                    why: e.to_string(),
-                })?
-            }
-            None => ActorConfig::default(),
-        };
-        let a = self.clone();
-        macro_rules! set {
-            ($($f:ident),*) => { $( if let Some(v) = a.$f { c.$f = v; } )* };
-        }
-        set!(
-            actor_id,
-            env,
-            num_envs,
-            threads,
-            seed,
-            segment_len,
-            learner_addr,
-            transport,
-            run,
-            replay_addr,
-            max_steps,
-            max_steps_per_version,
-            drain_timeout_ms,
-            log_interval_secs
+        let mut c: ActorConfig = mscv_proto::config_file::file_or_default(self.config.as_deref())?;
+        mscv_proto::apply_flags!(c, self;
+            actor_id => actor_id,
+            env => env,
+            num_envs => num_envs,
+            threads => threads,
+            seed => seed,
+            segment_len => segment_len,
+            learner_addr => learner_addr,
+            transport => transport,
+            run => run,
+            replay_addr => replay_addr,
+            max_steps => max_steps,
+            max_steps_per_version => max_steps_per_version,
+            drain_timeout_ms => drain_timeout_ms,
+            log_interval_secs => log_interval_secs,
+            shm_prefix => shm_prefix,
+            token => token,
         );
-        if a.shm_prefix.is_some() {
-            c.shm_prefix = a.shm_prefix;
-        }
-        if a.token.is_some() {
-            c.token = a.token;
-        }
         c.validate()?;
         Ok(c)
     }

@@ -27,8 +27,6 @@ pub mod process;
 pub mod segments;
 pub mod worker;
 
-use std::path::PathBuf;
-
 pub use config::{ActorArgs, ActorConfig, LogFormat, Transport};
 pub use process::run;
 pub use segments::SegmentBuilder;
@@ -43,13 +41,8 @@ pub enum ActorError {
     /// A configuration value is out of range; raised once, at start.
     #[error("invalid config: {field} {why}")]
     InvalidConfig { field: &'static str, why: String },
-    #[error("cannot read config {path}: {source}")]
-    ReadConfig {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("cannot parse config {path}: {why}")]
-    ParseConfig { path: PathBuf, why: String },
+    #[error(transparent)]
+    ConfigFile(#[from] mscv_proto::config_file::ConfigFileError),
     /// A policy snapshot that does not fit this actor's environment, or does not decode. The
     /// watcher logs it and keeps the current policy.
     #[error("policy version {version} refused: {why}")]

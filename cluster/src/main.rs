@@ -120,34 +120,22 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
         Some(p) => TrainConfig::from_toml_file(p)?,
         None => TrainConfig::default(),
     };
-    macro_rules! set {
-        ($field:ident) => {
-            if let Some(v) = cli.$field.clone() {
-                cfg.$field = v;
-            }
-        };
-    }
-    set!(env);
-    set!(algo);
+    mscv_proto::apply_flags!(cfg, cli;
+        env => env,
+        algo => algo,
+        seed => seed,
+        iterations => iterations,
+        batch_steps => batch_steps,
+        checkpoint_every => checkpoint_every,
+        eval_every => eval_every,
+        target_return => target_return,
+        run_dir => run_dir,
+        num_envs => collect.num_envs,
+        threads => collect.threads,
+        token => cluster.token,
+    );
     if let Some(p) = cli.preset {
         cfg.algorithm.mscv.apply_preset(p);
-    }
-    set!(seed);
-    set!(iterations);
-    set!(batch_steps);
-    set!(checkpoint_every);
-    set!(eval_every);
-    if cli.target_return.is_some() {
-        cfg.target_return = cli.target_return;
-    }
-    if cli.run_dir.is_some() {
-        cfg.run_dir = cli.run_dir.clone();
-    }
-    if let Some(n) = cli.num_envs {
-        cfg.collect.num_envs = n;
-    }
-    if let Some(t) = cli.threads {
-        cfg.collect.threads = t;
     }
     if let Some(n) = cli.actors {
         cfg.cluster.actors = usize::try_from(n)?;
@@ -157,9 +145,6 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
         if let Some(p) = port {
             cfg.cluster.learner_port = p;
         }
-    }
-    if cli.token.is_some() {
-        cfg.cluster.token = cli.token.clone();
     }
     cfg.validate()?;
     Ok(cfg)
@@ -266,4 +251,52 @@ fn stop_on_signal(f: impl FnOnce() + Send + 'static) -> Result<()> {
             })
         })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_replace_the_files_values_and_the_file_the_defaults() {
+        let dir = std::env::temp_dir().join(format!("mscv-cluster-cli-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("learner.toml");
+        std::fs::write(
+            &file,
+            "env = \"Swimmer-v5\"\nseed = 3\nbatch_steps = 2000\n[collect]\nnum_envs = 4\n\
+             [algorithm.mscv]\npreset = \"gae\"\n",
+        )
+        .unwrap();
+        let cli = Cli::try_parse_from([
+            "learner",
+            "--config",
+            file.to_str().unwrap(),
+            "--seed",
+            "18446744073709551615",
+            "--threads",
+            "2",
+            "--preset",
+            "paper",
+            "--token",
+            "secret",
+        ])
+        .unwrap();
+        let cfg = resolve(&cli).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        let defaults = TrainConfig::default();
+        assert_eq!(cfg.env, "Swimmer-v5");
+        assert_eq!((cfg.seed, cfg.batch_steps), (u64::MAX, 2000));
+        assert_eq!((cfg.collect.num_envs, cfg.collect.threads), (4, 2));
+        assert_eq!(
+            cfg.algorithm.mscv.preset,
+            Some(mscv_algo::config::Preset::Paper)
+        );
+        assert_eq!(cfg.cluster.token.as_deref(), Some("secret"));
+        assert_eq!(cfg.iterations, defaults.iterations);
+        let bad = dir.with_extension("absent.toml");
+        let cli = Cli::try_parse_from(["learner", "--config", bad.to_str().unwrap()]).unwrap();
+        let e = format!("{:#}", resolve(&cli).unwrap_err());
+        assert!(e.contains("absent.toml"), "{e}");
+    }
 }

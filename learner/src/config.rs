@@ -322,13 +322,8 @@ impl Default for TrainConfig {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read config file {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("bad config file {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    #[error(transparent)]
+    File(#[from] mscv_proto::config_file::ConfigFileError),
     #[error("bad config: {field}: {reason}")]
     Invalid { field: String, reason: String },
 }
@@ -340,25 +335,25 @@ fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {
     }
 }
 
+/// `algorithm.mscv.preset` becomes the fields it stands for (the fields given beside it win).
+fn expand_presets(table: &mut toml::Table) {
+    if let Some(toml::Value::Table(a)) = table.get_mut("algorithm") {
+        mscv_algo::config::expand_algorithm_presets(a);
+    }
+}
+
 impl TrainConfig {
     /// Reads a TOML file; unknown keys are errors that name the key.
     pub fn from_toml_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.into(),
-            source,
-        })?;
-        Self::from_toml_str(&text).map_err(|message| ConfigError::Parse {
-            path: path.into(),
-            message,
-        })
+        let mut table = mscv_proto::config_file::read_table(path)?;
+        expand_presets(&mut table);
+        Ok(mscv_proto::config_file::from_table(path, table)?)
     }
 
     /// Parses TOML, expanding `algorithm.mscv.preset` first (the fields given beside it win).
     pub fn from_toml_str(text: &str) -> Result<Self, String> {
         let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| e.to_string())?;
-        if let Some(toml::Value::Table(a)) = table.get_mut("algorithm") {
-            mscv_algo::config::expand_algorithm_presets(a);
-        }
+        expand_presets(&mut table);
         table.try_into().map_err(|e: toml::de::Error| e.to_string())
     }
 

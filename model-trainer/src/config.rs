@@ -10,6 +10,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 use mscv_algo::{AlgoConfig, AlgoError};
+use mscv_proto::config_file;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Error;
@@ -131,43 +132,6 @@ pub fn env_dims(env: &str) -> Option<(usize, usize)> {
 /// The keys of the learner's config file that mean the same here.
 const SHARED_KEYS: &[&str] = &["env", "seed", "batch_steps", "algorithm"];
 
-fn read_text(path: &Path) -> Result<String, Error> {
-    std::fs::read_to_string(path).map_err(|source| Error::ReadConfig {
-        path: path.into(),
-        source,
-    })
-}
-
-fn parse_table(path: &Path, text: &str) -> Result<toml::Table, Error> {
-    text.parse::<toml::Table>().map_err(|e| Error::ParseConfig {
-        path: path.into(),
-        message: e.to_string(),
-    })
-}
-
-fn read_table(path: &Path) -> Result<toml::Table, Error> {
-    parse_table(path, &read_text(path)?)
-}
-
-fn parse(path: &Path, table: toml::Table) -> Result<Config, Error> {
-    Config::deserialize(table).map_err(|e| Error::ParseConfig {
-        path: path.into(),
-        message: e.to_string(),
-    })
-}
-
-/// `over`'s keys replace `base`'s, except that two tables merge recursively.
-fn merge(base: &mut toml::Table, over: toml::Table) {
-    for (k, v) in over {
-        match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-            (_, v) => {
-                base.insert(k, v);
-            }
-        }
-    }
-}
-
 fn algo_field(e: AlgoError) -> Error {
     match e {
         AlgoError::InvalidConfig { field, reason } => {
@@ -190,29 +154,25 @@ impl Config {
     pub fn from_files(learner: Option<&Path>, own: Option<&Path>) -> Result<Self, Error> {
         let mut merged = toml::Table::new();
         if let Some(path) = learner {
-            let mut table = read_table(path)?;
+            let mut table = config_file::read_table(path)?;
             let shared: toml::Table = SHARED_KEYS
                 .iter()
                 .filter_map(|&k| table.remove(k).map(|v| (k.to_string(), v)))
                 .collect();
             // checked on their own first, so that an error names the file it is in
-            parse(path, shared.clone())?;
+            config_file::from_table::<Config>(path, shared.clone())?;
             merged = shared;
         }
         if let Some(path) = own {
-            let text = read_text(path)?;
-            // parsed as a whole first: toml's errors then show the line and the key
-            let alone: Config = toml::from_str(&text).map_err(|e| Error::ParseConfig {
-                path: path.into(),
-                message: e.to_string(),
-            })?;
+            // typed as a whole first: the error then shows the line and the key
+            let alone: Config = config_file::read(path)?;
             if learner.is_none() {
                 return Ok(alone);
             }
-            merge(&mut merged, parse_table(path, &text)?);
+            config_file::merge_tables(&mut merged, config_file::read_table(path)?);
         }
         let path = own.or(learner).unwrap_or(Path::new("defaults"));
-        parse(path, merged)
+        Ok(config_file::from_table(path, merged)?)
     }
 
     /// `(obs_dim, act_dim)`: the explicit pair, or the one `env` implies.
@@ -381,39 +341,26 @@ impl Args {
             (None, None) => Config::default(),
             (learner, own) => Config::from_files(learner.as_deref(), own.as_deref())?,
         };
-        macro_rules! set {
-            ($($flag:ident => $field:expr),* $(,)?) => {
-                $(if let Some(v) = &self.$flag { $field = v.clone(); })*
-            };
-        }
-        set! {
-            listen => c.listen,
-            learner => c.learner,
-            replay => c.replay,
-            seed => c.seed,
-            env => c.env,
-            train_value => c.train_value,
-            value_steps_per_update => c.value_steps_per_update,
-            min_updates_per_batch => c.min_updates_per_batch,
-            batch_steps => c.batch_steps,
-            publish_every => c.publish_every,
-            min_replay_steps => c.min_replay_steps,
-            pretrain_steps => c.algorithm.model.pretrain_steps,
-            checkpoint_every => c.checkpoint_every,
-            log_every_secs => c.log_every_secs,
-        }
-        if self.token.is_some() {
-            c.token = self.token.clone();
-        }
-        if self.obs_dim.is_some() {
-            c.obs_dim = self.obs_dim;
-        }
-        if self.act_dim.is_some() {
-            c.act_dim = self.act_dim;
-        }
-        if self.checkpoint_dir.is_some() {
-            c.checkpoint_dir = self.checkpoint_dir.clone();
-        }
+        mscv_proto::apply_flags!(c, self;
+            listen => listen,
+            learner => learner,
+            replay => replay,
+            seed => seed,
+            env => env,
+            train_value => train_value,
+            value_steps_per_update => value_steps_per_update,
+            min_updates_per_batch => min_updates_per_batch,
+            batch_steps => batch_steps,
+            publish_every => publish_every,
+            min_replay_steps => min_replay_steps,
+            pretrain_steps => algorithm.model.pretrain_steps,
+            checkpoint_every => checkpoint_every,
+            log_every_secs => log_every_secs,
+            token => token,
+            obs_dim => obs_dim,
+            act_dim => act_dim,
+            checkpoint_dir => checkpoint_dir,
+        );
         c.validate()?;
         Ok(c)
     }

@@ -8,15 +8,10 @@ use mscv_algo::AlgoError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// The config file cannot be read.
-    #[error("cannot read config file {path}: {source}")]
-    ReadConfig {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    /// The config file is not valid TOML for [`crate::Config`]; the message names the key.
-    #[error("bad config file {path}: {message}")]
-    ParseConfig { path: PathBuf, message: String },
+    /// The config file cannot be read, or is not valid TOML for [`crate::Config`] (the
+    /// message names the key).
+    #[error(transparent)]
+    ConfigFile(#[from] mscv_proto::config_file::ConfigFileError),
     /// A config value is out of range; `field` is its dotted path.
     #[error("bad config: {field}: {reason}")]
     Config { field: String, reason: String },

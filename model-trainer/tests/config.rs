@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use clap::Parser;
 use mscv_model_trainer::config::env_dims;
 use mscv_model_trainer::{Args, Error};
+use mscv_proto::config_file::ConfigFileError;
 
 fn write(tag: &str, text: &str) -> PathBuf {
     let path = common::temp_dir(tag).join("model-trainer.toml");
@@ -38,12 +39,18 @@ fn a_bad_config_file_is_an_error_naming_the_field() {
         let msg = err.to_string();
         assert!(msg.contains(field), "{tag}: {msg}");
         assert!(
-            matches!(err, Error::ParseConfig { .. } | Error::Config { .. }),
+            matches!(
+                err,
+                Error::ConfigFile(ConfigFileError::Parse { .. }) | Error::Config { .. }
+            ),
             "{tag}: {err:?}"
         );
     }
     let missing = args(&["--config", "/nonexistent/model-trainer.toml"]);
-    assert!(matches!(missing.resolve(), Err(Error::ReadConfig { .. })));
+    assert!(matches!(
+        missing.resolve(),
+        Err(Error::ConfigFile(ConfigFileError::Read { .. }))
+    ));
 }
 
 #[test]

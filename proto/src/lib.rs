@@ -15,6 +15,8 @@
 //!   every process that dials a peer, and the error-chain formatting of their log lines.
 //! - [`convert`]: messages ⇄ `mscv-types` ([`mscv_types::Segment`], [`mscv_types::Batch`],
 //!   [`mscv_types::WindowBatch`], [`mscv_types::TransitionBatch`]), validating what comes in.
+//! - [`config_file`]: defaults, then a TOML file, then flags ([`apply_flags!`]), the layering
+//!   every binary's configuration goes through.
 //! - [`error`]: [`Error`], the one error type of the crate, and [`to_status`], the one mapping
 //!   to `tonic::Status`.
 //!
@@ -23,6 +25,7 @@
 pub mod backoff;
 pub mod client;
 pub mod codec;
+pub mod config_file;
 pub mod convert;
 pub mod error;
 pub mod follow;

@@ -195,41 +195,21 @@ pub use mscv_proto::logging::LogFormat;
 impl ServiceArgs {
     /// The file (or the defaults), then the flags, validated.
     pub fn resolve(&self) -> Result<ServiceConfig, ServiceError> {
-        let mut c = match &self.config {
-            Some(path) => {
-                let text =
-                    std::fs::read_to_string(path).map_err(|source| ServiceError::ReadConfig {
-                        path: path.clone(),
-                        source,
-                    })?;
-                toml::from_str(&text).map_err(|e| ServiceError::ParseConfig {
-                    path: path.clone(),
-                    why: e.to_string(),
-                })?
-            }
-            None => ServiceConfig::default(),
-        };
-        let a = self.clone();
-        macro_rules! set {
-            ($($f:ident),*) => { $( if let Some(v) = a.$f { c.$f = v; } )* };
-        }
-        set!(
-            listen,
-            run,
-            env,
-            capacity_steps,
-            max_staleness,
-            learner_addr,
-            future_hold_ms,
-            stats_interval_secs
+        let mut c: ServiceConfig =
+            mscv_proto::config_file::file_or_default(self.config.as_deref())?;
+        mscv_proto::apply_flags!(c, self;
+            listen => listen,
+            run => run,
+            env => env,
+            capacity_steps => capacity_steps,
+            max_staleness => max_staleness,
+            learner_addr => learner_addr,
+            future_hold_ms => future_hold_ms,
+            stats_interval_secs => stats_interval_secs,
+            shm_prefix => shm_prefix,
+            token => token,
         );
-        if a.shm_prefix.is_some() {
-            c.shm_prefix = a.shm_prefix;
-        }
-        if a.token.is_some() {
-            c.token = a.token;
-        }
-        if let Some(min_size) = a.sample_min_size {
+        if let Some(min_size) = self.sample_min_size {
             c.rate_limiter = RateLimiterConfig::MinSize { min_size };
         }
         c.validate()?;

@@ -1,7 +1,5 @@
 //! The crate's one error type and its one mapping to `tonic::Status`.
 
-use std::path::PathBuf;
-
 use mscv_replay::ReplayError;
 use tonic::Status;
 
@@ -11,13 +9,8 @@ pub enum ServiceError {
     /// A configuration value is out of range; raised once, at start.
     #[error("invalid config: {field} {why}")]
     InvalidConfig { field: &'static str, why: String },
-    #[error("cannot read config {path}: {source}")]
-    ReadConfig {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("cannot parse config {path}: {why}")]
-    ParseConfig { path: PathBuf, why: String },
+    #[error(transparent)]
+    ConfigFile(#[from] mscv_proto::config_file::ConfigFileError),
     /// The replay table, the rate limiter or the shared-memory channel refused or failed.
     #[error(transparent)]
     Replay(#[from] ReplayError),
