@@ -103,13 +103,19 @@ impl ActorConfig {
     /// The segment channel's config: the run and prefix, every other setting at the default
     /// that the replay service uses too (peers must agree on them).
     pub fn channel_config(&self) -> ChannelConfig {
-        let mut c = ChannelConfig::new(self.run.clone());
-        c.resource_prefix = self.shm_prefix.clone();
-        c
+        ChannelConfig::with_prefix(self.run.clone(), self.shm_prefix.clone())
     }
 
     pub fn drain_timeout(&self) -> Duration {
         Duration::from_millis(self.drain_timeout_ms)
+    }
+
+    /// A copy fit for the log: the token replaced.
+    pub fn redacted(&self) -> Self {
+        Self {
+            token: mscv_proto::config_file::redacted(&self.token),
+            ..self.clone()
+        }
     }
 
     /// Checks every field once, at start.
@@ -142,31 +148,10 @@ impl ActorConfig {
             .map_err(|why| ActorError::config("reconnect", why))?;
         Ok(())
     }
-
-    /// A copy fit for the log: the token replaced.
-    pub fn redacted(&self) -> Self {
-        let mut c = self.clone();
-        if c.token.is_some() {
-            c.token = Some("<redacted>".into());
-        }
-        c
-    }
 }
 
-/// `host:port` or an `http://` URI, as `mscv_proto::client::connect` takes it.
 fn check_addr(field: &'static str, addr: &str) -> Result<(), ActorError> {
-    let uri = if addr.contains("://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
-    match uri.parse::<tonic::transport::Uri>() {
-        Ok(u) if u.host().is_some() => Ok(()),
-        _ => Err(ActorError::config(
-            field,
-            format!("not an address: {addr:?}"),
-        )),
-    }
+    mscv_proto::client::check_address(addr).map_err(|e| ActorError::config(field, e.to_string()))
 }
 
 /// The command line. Every flag overrides the file's value.
@@ -218,12 +203,9 @@ pub struct ActorArgs {
     pub drain_timeout_ms: Option<u64>,
     #[arg(long)]
     pub log_interval_secs: Option<u64>,
-    /// Log format.
-    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
-    pub log_format: LogFormat,
+    #[command(flatten)]
+    pub log: mscv_proto::logging::LogArgs,
 }
-
-pub use mscv_proto::logging::LogFormat;
 
 impl ActorArgs {
     /// The file (or the defaults), then the flags, validated.
@@ -247,18 +229,20 @@ impl ActorArgs {
             shm_prefix => shm_prefix,
             token => token,
         );
-        c.validate()?;
-        Ok(c)
+        c.validate().map(|()| c)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::Parser;
+
+    fn resolve(argv: &[&str]) -> Result<ActorConfig, ActorError> {
+        <ActorArgs as clap::Parser>::parse_from(argv).resolve()
+    }
 
     #[test]
-    fn defaults_validate_and_follow_the_topology() {
+    fn the_defaults_are_valid_and_dial_the_loopback_learner() {
         let c = ActorConfig::default();
         c.validate().unwrap();
         assert_eq!(c.learner_addr, "127.0.0.1:50051");
@@ -278,7 +262,7 @@ mod tests {
 
     #[test]
     fn flags_override_and_bad_values_are_refused() {
-        let c = ActorArgs::parse_from([
+        let c = resolve(&[
             "actor",
             "--transport",
             "grpc",
@@ -287,29 +271,19 @@ mod tests {
             "--num-envs",
             "2",
         ])
-        .resolve()
         .unwrap();
         assert_eq!(c.transport, Transport::Grpc);
         assert_eq!((c.replay_addr.as_str(), c.num_envs), ("10.0.0.2:50052", 2));
-        for bad in [
-            vec!["actor", "--num-envs", "0"],
-            vec!["actor", "--run", "a/b"],
-            vec!["actor", "--learner-addr", "no such:address"],
-            vec!["actor", "--token", ""],
-        ] {
-            assert!(
-                ActorArgs::parse_from(bad.clone()).resolve().is_err(),
-                "{bad:?}"
-            );
-        }
+        assert!(resolve(&["actor", "--num-envs", "0"]).is_err());
+        assert!(resolve(&["actor", "--run", "a/b"]).is_err());
+        assert!(resolve(&["actor", "--learner-addr", "no such:address"]).is_err());
+        assert!(resolve(&["actor", "--token", ""]).is_err());
     }
 
     #[test]
     fn the_logged_config_hides_the_token() {
-        let c = ActorConfig {
-            token: Some("s3cret".into()),
-            ..Default::default()
-        };
+        let c = resolve(&["actor", "--token", "s3cret"]).unwrap();
+        assert_eq!(c.token.as_deref(), Some("s3cret"));
         assert!(!format!("{:?}", c.redacted()).contains("s3cret"));
     }
 }

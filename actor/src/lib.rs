@@ -27,7 +27,7 @@ pub mod process;
 pub mod segments;
 pub mod worker;
 
-pub use config::{ActorArgs, ActorConfig, LogFormat, Transport};
+pub use config::{ActorArgs, ActorConfig, Transport};
 pub use process::run;
 pub use segments::SegmentBuilder;
 pub use worker::{ActingPolicy, RolloutWorker};

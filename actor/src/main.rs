@@ -9,7 +9,7 @@ async fn main() -> anyhow::Result<()> {
     let args = ActorArgs::parse();
     mscv_proto::exit_on_panic();
     let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
-    mscv_proto::logging::init_tracing(args.log_format);
+    args.log.init();
     let config = args.resolve()?;
     mscv_actor::run(config, shutdown).await?;
     Ok(())

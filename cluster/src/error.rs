@@ -14,11 +14,6 @@ pub enum Error {
     ModelTrainer(#[from] mscv_model_trainer::Error),
     #[error("replay: {0}")]
     Replay(#[from] mscv_replay::ReplayError),
-    #[error("io on {path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
     /// A sibling binary the supervisor needs is not installed next to the learner.
     #[error(
         "`{name}` not found at {}: build every binary of the workspace with `cargo build --release` (or `cargo build` for a debug learner)",
@@ -50,9 +45,10 @@ pub enum Error {
 }
 
 impl Error {
+    /// An io error on `path`, for `map_err` (the learner's kind, which names the path).
     pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Error {
-        let path = path.into();
-        move |source| Error::Io { path, source }
+        let io = mscv_learner::Error::io(path);
+        move |source| Error::Learner(io(source))
     }
 }
 

@@ -11,7 +11,7 @@ use mscv_cluster::{local, supervisor};
 use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::distributed::{self, Launch};
 use mscv_learner::{AlgoKind, TrainConfig};
-use mscv_proto::logging::LogFormat;
+use mscv_proto::logging::LogArgs;
 
 /// Trains a policy on a Gymnasium MuJoCo v5 task with MSCV (TRPO with a multi-step model-based
 /// control variate) or plain TRPO.
@@ -100,9 +100,8 @@ struct Cli {
     /// No progress bar (log a line per iteration instead).
     #[arg(long)]
     no_progress: bool,
-    /// Log format on stderr.
-    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
-    log_format: LogFormat,
+    #[command(flatten)]
+    log: LogArgs,
 }
 
 impl Cli {
@@ -171,7 +170,7 @@ fn parse_listen(s: &str) -> Result<(IpAddr, Option<u16>), String> {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    mscv_proto::logging::init_tracing(cli.log_format);
+    cli.log.init();
     mscv_proto::exit_on_panic();
     let cfg = resolve(&cli)?;
     tracing::info!(config = %serde_json::to_string(&cfg)?, "resolved config");

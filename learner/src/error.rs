@@ -62,7 +62,8 @@ pub enum Error {
 }
 
 impl Error {
-    pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Error {
+    /// An io error on `path`, for `map_err`.
+    pub fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Error {
         let path = path.into();
         move |source| Error::Io { path, source }
     }
@@ -70,16 +71,12 @@ impl Error {
 
 /// The one mapping to `tonic::Status`: wire conditions keep the code `mscv-proto` gives them
 /// (INVALID_ARGUMENT, NOT_FOUND, ALREADY_EXISTS, ...); everything else is INTERNAL.
-pub fn to_status(err: &Error) -> Status {
-    match err {
-        Error::Wire(e) => mscv_proto::to_status(e),
-        other => Status::internal(other.to_string()),
-    }
-}
-
 impl From<Error> for Status {
     fn from(err: Error) -> Self {
-        to_status(&err)
+        match err {
+            Error::Wire(e) => e.into(),
+            other => Status::internal(other.to_string()),
+        }
     }
 }
 
@@ -94,7 +91,7 @@ mod tests {
             what: "policy",
             version: 3,
         });
-        assert_eq!(to_status(&e).code(), Code::NotFound);
+        assert_eq!(Status::from(e).code(), Code::NotFound);
         let e = Error::Internal("boom".into());
         assert_eq!(Status::from(e).code(), Code::Internal);
     }

@@ -278,9 +278,8 @@ pub struct Args {
     /// restarted child keeps its port and callers wait in the socket's backlog meanwhile).
     #[arg(long, value_name = "FD")]
     pub listen_fd: Option<i32>,
-    /// Log format on stderr.
-    #[arg(long, value_enum, default_value_t = mscv_proto::logging::LogFormat::Text)]
-    pub log_format: mscv_proto::logging::LogFormat,
+    #[command(flatten)]
+    pub log: mscv_proto::logging::LogArgs,
     /// The learner's PolicyService address.
     #[arg(long)]
     pub learner: Option<String>,

@@ -10,7 +10,7 @@ async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     mscv_proto::exit_on_panic();
     let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
-    mscv_proto::logging::init_tracing(args.log_format);
+    args.log.init();
     let config = args.resolve()?;
     let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;
     run(config, listener, shutdown).await?;

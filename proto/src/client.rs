@@ -150,13 +150,28 @@ pub fn connect_lazy(addr: &str, connect_timeout: Duration) -> Result<Channel, Er
         .connect_lazy())
 }
 
-fn endpoint(addr: &str, keepalive: Option<Keepalive>) -> Result<Endpoint, Error> {
-    let uri = if addr.contains("://") {
+/// Checks `addr` as [`connect`] takes it (`host:port` or a URI with a host) without dialing,
+/// so that a config can be refused at start.
+pub fn check_address(addr: &str) -> Result<(), Error> {
+    match with_scheme(addr).parse::<tonic::transport::Uri>() {
+        Ok(u) if u.host().is_some() => Ok(()),
+        _ => Err(Error::BadAddress {
+            addr: addr.to_string(),
+            reason: "not host:port or a URI with a host".into(),
+        }),
+    }
+}
+
+fn with_scheme(addr: &str) -> String {
+    if addr.contains("://") {
         addr.to_string()
     } else {
         format!("http://{addr}")
-    };
-    let endpoint = Endpoint::from_shared(uri).map_err(|e| Error::BadAddress {
+    }
+}
+
+fn endpoint(addr: &str, keepalive: Option<Keepalive>) -> Result<Endpoint, Error> {
+    let endpoint = Endpoint::from_shared(with_scheme(addr)).map_err(|e| Error::BadAddress {
         addr: addr.to_string(),
         reason: e.to_string(),
     })?;

@@ -87,6 +87,11 @@ pub fn merge_tables(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
+/// A secret as a config fit for the log shows it: `<redacted>` if set.
+pub fn redacted(secret: &Option<String>) -> Option<String> {
+    secret.as_ref().map(|_| "<redacted>".to_string())
+}
+
 /// Every flag the user gave replaces its config field: `apply_flags!(config, args; flag =>
 /// field.path, ...)`. A flag is an `Option`; its value goes in with `Into`, so an
 /// `Option<String>` field takes a `--token` given as `String`.

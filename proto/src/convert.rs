@@ -100,29 +100,36 @@ impl From<&Segment> for v1::Segment {
     }
 }
 
+/// The segment in a message, with only what [`Segment::validate`] does not check (the header is
+/// present, its episode return finite): for a receiver that validates it itself to count a
+/// refusal under its reason (replay's table).
+pub fn segment_unvalidated(m: v1::Segment) -> Result<Segment, Error> {
+    let header: SegmentHeader = m.header.ok_or(Error::MissingField("header"))?.into();
+    if !header.episode_return.is_finite() {
+        return Err(DataError::NonFinite {
+            field: "episode_return",
+            index: 0,
+        }
+        .into());
+    }
+    Ok(Segment {
+        header,
+        obs: m.obs,
+        noise: m.noise,
+        actions: m.actions,
+        logp: m.logp,
+        rewards: m.rewards,
+        next_obs: m.next_obs,
+    })
+}
+
 /// Checks the segment with [`Segment::validate`] (sizes, flags, finiteness) and the header's
 /// episode return for finiteness.
 impl TryFrom<v1::Segment> for Segment {
     type Error = Error;
 
     fn try_from(m: v1::Segment) -> Result<Self, Error> {
-        let header: SegmentHeader = m.header.ok_or(Error::MissingField("header"))?.into();
-        if !header.episode_return.is_finite() {
-            return Err(DataError::NonFinite {
-                field: "episode_return",
-                index: 0,
-            }
-            .into());
-        }
-        let segment = Segment {
-            header,
-            obs: m.obs,
-            noise: m.noise,
-            actions: m.actions,
-            logp: m.logp,
-            rewards: m.rewards,
-            next_obs: m.next_obs,
-        };
+        let segment = segment_unvalidated(m)?;
         segment.validate()?;
         Ok(segment)
     }
@@ -345,13 +352,18 @@ mod tests {
                 episode_len: 15,
                 episode_return: 2.5,
             },
-            obs: (0..len * n).map(|x| x as f32).collect(),
-            noise: vec![0.5; len * m],
-            actions: vec![0.25; len * m],
-            logp: vec![-1.0; len],
-            rewards: vec![1.0; len],
-            next_obs: vec![100.0, 101.0],
+            // every value distinct, so that a conversion that swaps or reorders fields fails
+            obs: ramp(len * n, 0.0),
+            noise: ramp(len * m, 1000.0),
+            actions: ramp(len * m, 2000.0),
+            logp: ramp(len, -3000.0),
+            rewards: ramp(len, 4000.0),
+            next_obs: ramp(n, 5000.0),
         }
+    }
+
+    fn ramp(len: usize, start: f32) -> Vec<f32> {
+        (0..len).map(|i| start + i as f32 * 0.5).collect()
     }
 
     fn batch() -> Batch {

@@ -14,6 +14,21 @@ pub enum LogFormat {
     Json,
 }
 
+/// The logging flags of every binary, for `#[command(flatten)]`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct LogArgs {
+    /// Log format on stderr (`RUST_LOG` sets the level; default info).
+    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+impl LogArgs {
+    /// [`init_tracing`] with these flags.
+    pub fn init(&self) {
+        init_tracing(self.log_format);
+    }
+}
+
 /// Installs the process's tracing subscriber; call once, first thing in `main`.
 pub fn init_tracing(format: LogFormat) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));

@@ -87,9 +87,7 @@ impl ServiceConfig {
     /// The segment channel's config: the run and prefix, every other setting at the default
     /// that actors use too (peers must agree on them).
     pub fn channel_config(&self) -> ChannelConfig {
-        let mut c = ChannelConfig::new(self.run.clone());
-        c.resource_prefix = self.shm_prefix.clone();
-        c
+        ChannelConfig::with_prefix(self.run.clone(), self.shm_prefix.clone())
     }
 
     pub fn future_hold(&self) -> Duration {
@@ -119,28 +117,15 @@ impl ServiceConfig {
 
     /// A copy fit for the log: the token replaced.
     pub fn redacted(&self) -> Self {
-        let mut c = self.clone();
-        if c.token.is_some() {
-            c.token = Some("<redacted>".into());
+        Self {
+            token: mscv_proto::config_file::redacted(&self.token),
+            ..self.clone()
         }
-        c
     }
 }
 
-/// `host:port` or an `http://` URI, as `mscv_proto::client::connect` takes it.
 fn check_addr(field: &'static str, addr: &str) -> Result<(), ServiceError> {
-    let uri = if addr.contains("://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
-    match uri.parse::<tonic::transport::Uri>() {
-        Ok(u) if u.host().is_some() => Ok(()),
-        _ => Err(ServiceError::config(
-            field,
-            format!("not an address: {addr:?}"),
-        )),
-    }
+    mscv_proto::client::check_address(addr).map_err(|e| ServiceError::config(field, e.to_string()))
 }
 
 /// The command line. Every flag overrides the file's value.
@@ -185,12 +170,9 @@ pub struct ServiceArgs {
     pub future_hold_ms: Option<u64>,
     #[arg(long)]
     pub stats_interval_secs: Option<u64>,
-    /// Log format.
-    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
-    pub log_format: LogFormat,
+    #[command(flatten)]
+    pub log: mscv_proto::logging::LogArgs,
 }
-
-pub use mscv_proto::logging::LogFormat;
 
 impl ServiceArgs {
     /// The file (or the defaults), then the flags, validated.

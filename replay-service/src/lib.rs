@@ -37,7 +37,7 @@ use mscv_replay::{RateLimiter, Replay};
 use tokio::net::TcpListener;
 use tracing::{info, warn};
 
-pub use config::{LogFormat, ServiceArgs, ServiceConfig};
+pub use config::{ServiceArgs, ServiceConfig};
 pub use error::ServiceError;
 
 use crate::service::ReplayServer;

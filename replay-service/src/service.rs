@@ -8,7 +8,6 @@ use mscv_proto::v1::replay_service_server::ReplayService;
 use mscv_proto::v1::{self, InsertResponse, Rejection};
 use mscv_proto::{Error as WireError, MAX_MESSAGE_BYTES};
 use mscv_replay::RejectReason;
-use mscv_types::{DataError, Segment};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::time::Instant;
@@ -40,8 +39,6 @@ impl ReplayServer {
     }
 }
 
-/// A message turned into a segment without validating it, so that the table validates it and
-/// counts a refusal under its reason. `Err` for what the table cannot even look at.
 /// The wire's name for a reason: `RejectCode` names the same eight, in the same words.
 fn reject_code(r: RejectReason) -> v1::RejectCode {
     use v1::RejectCode as C;
@@ -55,28 +52,6 @@ fn reject_code(r: RejectReason) -> v1::RejectCode {
         RejectReason::OutOfOrder => C::OutOfOrder,
         RejectReason::Undecodable => C::Undecodable,
     }
-}
-
-fn decode(m: v1::Segment) -> Result<Segment, WireError> {
-    let header: mscv_types::SegmentHeader =
-        m.header.ok_or(WireError::MissingField("header"))?.into();
-    // the one field `Segment::validate` does not check
-    if !header.episode_return.is_finite() {
-        return Err(DataError::NonFinite {
-            field: "episode_return",
-            index: 0,
-        }
-        .into());
-    }
-    Ok(Segment {
-        header,
-        obs: m.obs,
-        noise: m.noise,
-        actions: m.actions,
-        logp: m.logp,
-        rewards: m.rewards,
-        next_obs: m.next_obs,
-    })
 }
 
 /// The deadline a client set with `grpc-timeout` (`<digits><unit>`, gRPC over HTTP/2 spec).
@@ -153,7 +128,7 @@ impl ReplayService for ReplayServer {
                 reason,
                 code: reject_code(code) as i32,
             };
-            match decode(message) {
+            match mscv_proto::convert::segment_unvalidated(message) {
                 Err(e) => {
                     self.shared.table().replay.count_undecodable();
                     response
@@ -427,7 +402,7 @@ mod tests {
     #[test]
     fn a_segment_without_header_or_with_a_nan_return_is_undecodable() {
         assert!(matches!(
-            decode(v1::Segment::default()),
+            mscv_proto::convert::segment_unvalidated(v1::Segment::default()),
             Err(WireError::MissingField("header"))
         ));
         let m = v1::Segment {
@@ -437,6 +412,9 @@ mod tests {
             }),
             ..Default::default()
         };
-        assert!(matches!(decode(m), Err(WireError::Data(_))));
+        assert!(matches!(
+            mscv_proto::convert::segment_unvalidated(m),
+            Err(WireError::Data(_))
+        ));
     }
 }

@@ -78,31 +78,32 @@ pub const SEGMENT_MAGIC: u32 = u32::from_be_bytes(*b"MSCV");
 /// Version of [`WireHeader`] and of the payload order; bump it on any change of either.
 pub const LAYOUT_VERSION: u32 = 1;
 
-/// The user header of a segment sample: the fields of [`SegmentHeader`] (same names, same
-/// meaning) behind a magic number and a layout version. `#[repr(C)]` with no padding: 72 bytes.
+/// The user header of a segment sample: the [`SegmentHeader`] behind a magic number and a
+/// layout version. `#[repr(C)]` with no padding: 72 bytes, the header's fields at offsets 8 to
+/// 71 in their declared order.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("MscvSegmentHeader")]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct WireHeader {
     /// [`SEGMENT_MAGIC`].
     pub magic: u32,
     /// [`LAYOUT_VERSION`].
     pub layout_version: u32,
-    pub actor_id: u32,
-    pub env_index: u32,
-    pub episode: u64,
-    pub seq: u64,
-    pub policy_version: u64,
-    pub start_step: u32,
-    pub len: u32,
-    pub obs_dim: u32,
-    pub act_dim: u32,
-    pub flags: u32,
-    pub episode_len: u32,
-    pub episode_return: f64,
+    pub header: SegmentHeader,
 }
 
 const _: () = assert!(std::mem::size_of::<WireHeader>() == 72);
+const _: () = assert!(std::mem::offset_of!(WireHeader, header) == 8);
+
+// SAFETY: `WireHeader` is `#[repr(C)]`, holds no pointer or reference, and is made of integers
+// and floats only (`SegmentHeader` is `#[repr(C)]` with u32, u64 and f64 fields), so its bytes
+// mean the same in every process that maps them. The derive cannot be used because
+// `SegmentHeader` lives in a crate that does not depend on iceoryx2; the type name is the one
+// the derive gave before, so peers of earlier builds still match.
+unsafe impl ZeroCopySend for WireHeader {
+    unsafe fn type_name() -> &'static str {
+        "MscvSegmentHeader"
+    }
+}
 
 impl WireHeader {
     /// The header of this build for `h`.
@@ -110,18 +111,7 @@ impl WireHeader {
         WireHeader {
             magic: SEGMENT_MAGIC,
             layout_version: LAYOUT_VERSION,
-            actor_id: h.actor_id,
-            env_index: h.env_index,
-            episode: h.episode,
-            seq: h.seq,
-            policy_version: h.policy_version,
-            start_step: h.start_step,
-            len: h.len,
-            obs_dim: h.obs_dim,
-            act_dim: h.act_dim,
-            flags: h.flags,
-            episode_len: h.episode_len,
-            episode_return: h.episode_return,
+            header: *h,
         }
     }
 
@@ -135,20 +125,7 @@ impl WireHeader {
                 expected_layout: LAYOUT_VERSION,
             });
         }
-        Ok(SegmentHeader {
-            actor_id: self.actor_id,
-            env_index: self.env_index,
-            episode: self.episode,
-            seq: self.seq,
-            policy_version: self.policy_version,
-            start_step: self.start_step,
-            len: self.len,
-            obs_dim: self.obs_dim,
-            act_dim: self.act_dim,
-            flags: self.flags,
-            episode_len: self.episode_len,
-            episode_return: self.episode_return,
-        })
+        Ok(self.header)
     }
 }
 
@@ -223,6 +200,14 @@ impl ChannelConfig {
             send_timeout_ms: default_send_timeout_ms(),
             linger_ms: default_linger_ms(),
             resource_prefix: None,
+        }
+    }
+
+    /// The defaults for run `run`, with shared-memory names under `prefix` (None: iceoryx2's).
+    pub fn with_prefix(run: impl Into<String>, prefix: Option<String>) -> Self {
+        ChannelConfig {
+            resource_prefix: prefix,
+            ..Self::new(run)
         }
     }
 
