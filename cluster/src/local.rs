@@ -4,7 +4,8 @@
 //! order (Algorithm 1), so a seed gives the same learning curve every time.
 //!
 //! One iteration v:
-//! 1. the actor thread collects `batch_steps` steps with policy v (segments over a channel);
+//! 1. the actor thread collects `batch_steps` steps with policy v (segments over a channel),
+//!    and `collect.surplus_steps` more if set (for the model trainer only);
 //! 2. they go into replay;
 //! 3. MSCV only: the model-trainer thread trains the dynamics model and the off-policy value
 //!    function (pretraining the model first, once, on the initial policy's data);
@@ -283,7 +284,8 @@ pub fn run(
         0,
         cfg.collect.segment_len,
     )?;
-    let steps_per_env = cfg.batch_steps.div_ceil(cfg.collect.num_envs);
+    let steps_per_env =
+        (cfg.batch_steps + cfg.collect.surplus_steps).div_ceil(cfg.collect.num_envs);
     let (to_actor, from_actor) = spawn_actor(worker, steps_per_env);
     // MSCV: the value function is trained off-policy on the model-trainer thread, which owns
     // its trainer; TRPO: fitted on-policy by the core, after each update

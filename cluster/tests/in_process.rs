@@ -235,3 +235,25 @@ fn checkpoints_never_lose_history() {
     std::fs::remove_dir_all(&d).unwrap();
     std::fs::remove_dir_all(&aside[0]).unwrap();
 }
+
+#[test]
+fn surplus_steps_are_collected_and_counted_and_the_run_goes_on() {
+    let stop = AtomicBool::new(false);
+    let d = tempdir("surplus");
+    let mut c = tiny(AlgoKind::Mscv, &d);
+    c.iterations = 2;
+    c.eval_every = 0;
+    c.collect.surplus_steps = 300;
+    local::run(&c, RunDirMode::Fresh, &stop, false).unwrap();
+    let mut r = csv::Reader::from_path(d.join("metrics.csv")).unwrap();
+    let col = r
+        .headers()
+        .unwrap()
+        .iter()
+        .position(|h| h == "charts/env_steps")
+        .unwrap();
+    let steps: Vec<String> = r.records().map(|x| x.unwrap()[col].to_string()).collect();
+    // 3 envs x ceil((600 + 300) / 3) steps per iteration
+    assert_eq!(steps, vec!["900", "1800"]);
+    std::fs::remove_dir_all(&d).unwrap();
+}

@@ -43,6 +43,12 @@ pub struct CollectConfig {
     pub threads: usize,
     /// Longest segment an actor writes; shorter at episode ends and policy changes.
     pub segment_len: usize,
+    /// In process only: steps collected with each policy beyond `batch_steps`, inserted into
+    /// replay for the model trainer but left out of the learner's batch. That is what the
+    /// distributed wiring's actors do when they step past a full batch (up to
+    /// `max_steps_per_version` each), so setting it compares the wirings on equal data.
+    /// 0 (the default): Algorithm 1's batch and nothing more.
+    pub surplus_steps: usize,
 }
 
 impl Default for CollectConfig {
@@ -51,6 +57,7 @@ impl Default for CollectConfig {
             num_envs: 8,
             threads: 2,
             segment_len: 500,
+            surplus_steps: 0,
         }
     }
 }
