@@ -7,7 +7,9 @@
 # deploy/.env): MSCV_ENV (task, default Hopper-v5), MSCV_ALGO (mscv or trpo), MSCV_PORT (the
 # learner's port on the host's loopback, default 50051; 0 lets the engine pick a free one, which
 # `docker compose port learner 50051` prints), MSCV_TOKEN (guards PublishPolicy,
-# Insert and PublishModel), MSCV_IMAGE (default mscv:latest). More actors:
+# Insert and PublishModel), MSCV_IMAGE (default mscv:latest), MSCV_METRICS_PORT (the learner's
+# Prometheus /metrics on the host's loopback, default 9100). Every service serves /metrics on
+# port 9100 inside the compose network (prometheus.yml here scrapes them all). More actors:
 # `docker compose up --scale actor=4`.
 
 x-service: &service
@@ -40,10 +42,13 @@ services:
       # a restarted learner continues from its last checkpoint (a fresh volume starts fresh)
       - --resume
       - --no-progress
+      - --metrics-listen=0.0.0.0:9100
     # a finished run exits 0 and stays down; a crash is restarted and resumes
     restart: on-failure
     ports:
       - "127.0.0.1:${MSCV_PORT:-50051}:50051"
+      - "127.0.0.1:${MSCV_METRICS_PORT:-9100}:9100"
+    expose: ["9100"]
     volumes:
       - ${MSCV_CONFIG_DIR:-./config}:/etc/mscv:ro
       - state:/var/lib/mscv
@@ -57,7 +62,9 @@ services:
       - replay
       - --config=/etc/mscv/replay.toml
       - --env=${MSCV_ENV:-Hopper-v5}
+      - --metrics-listen=0.0.0.0:9100
     restart: unless-stopped
+    expose: ["9100"]
     # the actors join this IPC namespace, and with it this /dev/shm: iceoryx2's segments live
     # there (Docker's default 64 MB is too small for them)
     ipc: shareable
@@ -76,7 +83,9 @@ services:
       - --config=/etc/mscv/model-trainer.toml
       - --learner-config=/etc/mscv/learner.toml
       - --env=${MSCV_ENV:-Hopper-v5}
+      - --metrics-listen=0.0.0.0:9100
     restart: unless-stopped
+    expose: ["9100"]
     volumes:
       - ${MSCV_CONFIG_DIR:-./config}:/etc/mscv:ro
       - state:/var/lib/mscv
@@ -96,7 +105,9 @@ services:
     command:
       - --config=/etc/mscv/actor.toml
       - --env=${MSCV_ENV:-Hopper-v5}
+      - --metrics-listen=0.0.0.0:9100
     restart: unless-stopped
+    expose: ["9100"]
     scale: 2
     ipc: service:replay
     depends_on:

@@ -186,3 +186,94 @@ fn a_killed_learner_takes_its_children_down_and_resumes_from_its_checkpoint() {
     assert_eq!(latest_checkpoint(&dir), Some(5));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn every_process_serves_prometheus_metrics_that_move() {
+    let _one = one_cluster_at_a_time();
+    let dir = run_dir("metrics");
+    // far more iterations than it waits for: the learner is stopped once every number moved
+    let mut learner = start_learner(
+        &dir,
+        &tiny_config("mscv", 10_000, 0),
+        &["--actors", "1", "--metrics-listen", "127.0.0.1:0"],
+    );
+    let addr = |log: &str| {
+        let path = dir.join(log);
+        let mut found = None;
+        wait_until(
+            &format!("the metrics address in {log}"),
+            Duration::from_secs(90),
+            || {
+                found = metrics_addr(&path);
+                found.is_some()
+            },
+        );
+        found.unwrap()
+    };
+    let watched = [
+        (addr("learner.stderr"), "mscv_learner_iteration"),
+        (addr("learner.stderr"), "mscv_learner_env_steps_total"),
+        (
+            addr("logs/replay.log"),
+            "mscv_replay_segments_accepted_total",
+        ),
+        (addr("logs/replay.log"), "mscv_replay_stored_steps"),
+        (
+            addr("logs/model-trainer.log"),
+            "mscv_model_trainer_model_updates_total",
+        ),
+        (
+            addr("logs/model-trainer.log"),
+            "mscv_model_trainer_value_updates_total",
+        ),
+        (addr("logs/actor-0.log"), "mscv_actor_env_steps_total"),
+    ];
+    let value = |(addr, name): &(String, &str)| sample(&scrape(addr), name);
+    let mut first = Vec::new();
+    for w in &watched {
+        let mut v = None;
+        wait_until(
+            &format!("{} above 0", w.1),
+            Duration::from_secs(180),
+            || {
+                v = value(w).filter(|&x| x > 0.0);
+                v.is_some()
+            },
+        );
+        first.push(v.unwrap());
+    }
+    for (w, before) in watched.iter().zip(&first) {
+        wait_until(
+            &format!("{} to move on from {before}", w.1),
+            Duration::from_secs(120),
+            || value(w).is_some_and(|x| x > *before),
+        );
+    }
+    let learner_m = &watched[0].0;
+    let all = scrape(learner_m);
+    for name in [
+        "mscv_learner_charts_episode_return",
+        "mscv_learner_losses_policy_kl",
+        "mscv_learner_time_update_seconds",
+        "mscv_learner_mscv_var_ratio",
+    ] {
+        assert!(sample(&all, name).is_some(), "{name} missing: {all:?}");
+    }
+    let replay = scrape(&watched[2].0);
+    assert_eq!(
+        sample(
+            &replay,
+            "mscv_replay_segments_rejected_total{reason=\"duplicate\"}"
+        ),
+        Some(0.0),
+        "{replay:?}"
+    );
+    terminate(learner.id());
+    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    assert!(
+        status.success(),
+        "{status}: {}",
+        tail(&dir.join("learner.stderr"))
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

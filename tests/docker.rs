@@ -67,6 +67,7 @@ impl Cluster {
             .env("MSCV_CONFIG_DIR", &self.config_dir)
             // the engine picks a free host port when it publishes (no race); asked for below
             .env("MSCV_PORT", "0")
+            .env("MSCV_METRICS_PORT", "0")
             .env("MSCV_TOKEN", &self.token)
             .env("MSCV_ENV", "Hopper-v5")
             .env("MSCV_ALGO", "mscv");
@@ -83,15 +84,15 @@ impl Cluster {
         String::from_utf8_lossy(&out.stdout).into_owned()
     }
 
-    /// The host port the engine published the learner's 50051 on.
-    fn learner_port(&self) -> u16 {
-        let out = self.compose_ok(&["port", "learner", "50051"]);
+    /// The host port the engine published the learner's `port` on.
+    fn learner_port(&self, port: u16) -> u16 {
+        let out = self.compose_ok(&["port", "learner", &port.to_string()]);
         out.trim()
             .rsplit(':')
             .next()
             .and_then(|p| p.parse().ok())
             .filter(|&p| p != 0)
-            .unwrap_or_else(|| panic!("no published port for the learner's 50051: {out:?}"))
+            .unwrap_or_else(|| panic!("no published port for the learner's {port}: {out:?}"))
     }
 
     fn actor_containers(&self) -> Vec<String> {
@@ -296,7 +297,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     );
 
     cluster.compose_ok(&["up", "--detach"]);
-    let port = cluster.learner_port();
+    let port = cluster.learner_port(50051);
     let actors = cluster.actor_containers();
     assert_eq!(actors.len(), 2, "two actor containers: {actors:?}");
 
@@ -336,6 +337,27 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
             .expect_err("a wrong observation size is refused");
         assert_eq!(bad.code(), tonic::Code::InvalidArgument, "{bad:?}");
     });
+
+    // the learner's Prometheus metrics, through the port published on loopback: the two Act
+    // calls above are counted, and training is
+    let metrics = format!("127.0.0.1:{}", cluster.learner_port(9100));
+    let samples = scrape(&metrics);
+    let act = |outcome: &str| {
+        sample(
+            &samples,
+            &format!("mscv_policy_act_requests_total{{outcome=\"{outcome}\"}}"),
+        )
+    };
+    assert!(act("ok").is_some_and(|n| n >= 1.0), "{samples:?}");
+    assert!(act("error").is_some_and(|n| n >= 1.0), "{samples:?}");
+    assert!(
+        sample(&samples, "mscv_policy_act_seconds_count").is_some_and(|n| n >= 2.0),
+        "{samples:?}"
+    );
+    assert!(
+        sample(&samples, "mscv_learner_iteration").is_some_and(|n| n >= 3.0),
+        "{samples:?}"
+    );
 
     // one actor dies; the other keeps the batches coming
     let victim = &actors[0];

@@ -228,3 +228,50 @@ pub fn files_under(dir: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+/// SIGTERM: the learner stops at the next iteration boundary, with a final checkpoint.
+pub fn terminate(pid: u32) {
+    // SAFETY: kill(2) on a pid; no memory is involved.
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+/// The `/metrics` address a process logged in `log` ("serving Prometheus metrics"), once it has.
+pub fn metrics_addr(log: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(log).ok()?;
+    let line = text
+        .lines()
+        .find(|l| l.contains("serving Prometheus metrics"))?;
+    let start = line.find("http://")? + "http://".len();
+    let end = line[start..].find("/metrics")? + start;
+    Some(line[start..end].to_string())
+}
+
+/// GET http://addr/metrics: the text exposition's samples as (name with labels, value).
+pub fn scrape(addr: &str) -> Vec<(String, f64)> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).expect("metrics endpoint");
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).expect("metrics answer");
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    let body = &text[text.find("\r\n\r\n").map_or(0, |i| i + 4)..];
+    body.lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .filter_map(|l| {
+            let (name, value) = l.rsplit_once(' ')?;
+            Some((name.to_string(), value.parse().ok()?))
+        })
+        .collect()
+}
+
+/// The value of the sample named exactly `name` (labels included), if scraped.
+pub fn sample(samples: &[(String, f64)], name: &str) -> Option<f64> {
+    samples.iter().find(|(n, _)| n == name).map(|(_, v)| *v)
+}

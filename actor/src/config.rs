@@ -205,6 +205,8 @@ pub struct ActorArgs {
     pub log_interval_secs: Option<u64>,
     #[command(flatten)]
     pub log: mscv_proto::logging::LogArgs,
+    #[command(flatten)]
+    pub metrics: mscv_proto::telemetry::MetricsArgs,
 }
 
 impl ActorArgs {

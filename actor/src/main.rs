@@ -11,6 +11,7 @@ async fn main() -> anyhow::Result<()> {
     let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
     args.log.init();
     let config = args.resolve()?;
+    args.metrics.serve().await?;
     mscv_actor::run(config, shutdown).await?;
     Ok(())
 }

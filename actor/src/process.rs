@@ -202,10 +202,14 @@ impl Progress {
 
     fn record(&mut self, s: &Segment, report: &mut StepReport) {
         report.segments += 1;
+        metrics::counter!("mscv_actor_segments_total").increment(1);
+        metrics::counter!("mscv_actor_env_steps_total").increment(s.len() as u64);
         if s.header.episode_end() {
             report.episodes += 1;
             self.ended += 1;
             self.returns += s.header.episode_return;
+            metrics::counter!("mscv_actor_episodes_total").increment(1);
+            metrics::gauge!("mscv_actor_last_episode_return").set(s.header.episode_return);
         }
     }
 
@@ -330,6 +334,7 @@ fn step_loop(
                 );
                 policy = next;
                 report.version = policy.version();
+                metrics::gauge!("mscv_actor_policy_version").set(policy.version() as f64);
                 version_from = worker.total_steps();
             }
         }

@@ -102,6 +102,12 @@ struct Cli {
     no_progress: bool,
     #[command(flatten)]
     log: LogArgs,
+    /// Serve Prometheus metrics on GET http://HOST:PORT/metrics (`cluster.metrics_listen`; off
+    /// when not given). With --actors the children serve on the next ports (replay +1, model
+    /// trainer +2, actor i +3+i), or each on a free one when PORT is 0; every process logs
+    /// where. Read-only and unauthenticated: bind it where only your scraper reaches.
+    #[arg(long, value_name = "HOST:PORT")]
+    metrics_listen: Option<SocketAddr>,
 }
 
 impl Cli {
@@ -132,6 +138,7 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
         num_envs => collect.num_envs,
         threads => collect.threads,
         token => cluster.token,
+        metrics_listen => cluster.metrics_listen,
     );
     if let Some(p) = cli.preset {
         cfg.algorithm.mscv.apply_preset(p);
@@ -182,6 +189,9 @@ fn main() -> Result<()> {
             stop_on_signal(move || stop.store(true, Ordering::SeqCst))
                 .context("cannot install signal handlers")?;
         }
+        if let Some(addr) = cfg.cluster.metrics_listen {
+            serve_metrics_on_a_thread(addr)?;
+        }
         local::run(&cfg, cli.mode(), &stop, !cli.no_progress).context(what)?
     } else {
         let launch = Launch {
@@ -199,6 +209,9 @@ fn main() -> Result<()> {
             .context("cannot install signal handlers")?;
         runtime
             .block_on(async move {
+                if let Some(addr) = cfg.cluster.metrics_listen {
+                    mscv_proto::telemetry::serve(addr).await?;
+                }
                 if cfg.cluster.actors > 0 {
                     supervisor::run(cfg, launch, shutdown).await
                 } else {
@@ -230,6 +243,18 @@ fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()> + 
             Err(e) => tracing::warn!(error = %e, "cannot listen for a second signal"),
         }
     })
+}
+
+/// The in-process run has no runtime of its own: the metrics endpoint gets a thread with one.
+fn serve_metrics_on_a_thread(addr: SocketAddr) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(mscv_proto::telemetry::serve(addr))?;
+    std::thread::Builder::new()
+        .name("metrics".into())
+        .spawn(move || rt.block_on(std::future::pending::<()>()))?;
+    Ok(())
 }
 
 /// The in-process run has no runtime of its own: the signals are awaited on a thread, and the

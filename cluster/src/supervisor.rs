@@ -79,6 +79,8 @@ struct ChildSpec {
     nice: i32,
     /// The socket a serving child inherits as [`mscv_proto::server::INHERITED_LISTENER_FD`].
     listener: Option<Arc<std::net::TcpListener>>,
+    /// `--metrics-listen` of the child.
+    metrics: Option<SocketAddr>,
 }
 
 /// The binary `name` next to the running learner.
@@ -188,6 +190,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
         seed: None,
         nice: 0,
         listener: None,
+        metrics: c.child_metrics(1),
     });
 
     if cfg.algo == AlgoKind::Mscv {
@@ -228,6 +231,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             seed: None,
             nice: 0,
             listener: None,
+            metrics: c.child_metrics(2),
         });
     }
 
@@ -268,6 +272,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             seed: Some(base_seed),
             nice: c.actor_niceness,
             listener: None,
+            metrics: c.child_metrics(3u16.saturating_add(i as u16)),
         });
     }
     Ok(Plan {
@@ -306,6 +311,9 @@ fn spawn(spec: &ChildSpec, start: u64) -> Result<Child, Error> {
         use std::os::fd::AsRawFd;
         l.as_raw_fd()
     });
+    if let Some(m) = spec.metrics {
+        cmd.arg("--metrics-listen").arg(m.to_string());
+    }
     if inherit.is_some() {
         cmd.arg("--listen-fd")
             .arg(mscv_proto::server::INHERITED_LISTENER_FD.to_string());
@@ -474,6 +482,8 @@ async fn supervise(
         }
         crashes += 1;
         health.restarts.fetch_add(1, Ordering::Relaxed);
+        metrics::counter!("mscv_supervisor_restarts_total", "child" => spec.name.clone())
+            .increment(1);
         warn!(
             child = %spec.name,
             status = %status,
@@ -716,6 +726,7 @@ mod tests {
             seed: Some(1),
             nice: 0,
             listener: None,
+            metrics: None,
         };
         let policy = Policy {
             first_delay: Duration::from_millis(10),

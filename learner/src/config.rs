@@ -157,6 +157,20 @@ pub struct ClusterConfig {
     /// the first MSCV iteration on a 2-core machine comes while pretraining runs at full
     /// speed rather than beside two stepping actors. 0 gives them the learner's priority.
     pub actor_niceness: i32,
+    /// Serve Prometheus metrics (`GET /metrics`) here; off when absent. With `--actors` the
+    /// children serve on the next ports (replay +1, model trainer +2, actor i +3+i), or each on
+    /// a free port when the port is 0 (every process logs where).
+    pub metrics_listen: Option<std::net::SocketAddr>,
+}
+
+impl ClusterConfig {
+    /// Where the `index`-th process after the learner serves its metrics, if the learner does.
+    pub fn child_metrics(&self, index: u16) -> Option<std::net::SocketAddr> {
+        self.metrics_listen.map(|a| match a.port() {
+            0 => a,
+            p => std::net::SocketAddr::new(a.ip(), p.saturating_add(index)),
+        })
+    }
 }
 
 impl Default for ClusterConfig {
@@ -180,6 +194,7 @@ impl Default for ClusterConfig {
             max_fast_crashes: 5,
             stop_grace_secs: 10,
             actor_niceness: 10,
+            metrics_listen: None,
         }
     }
 }

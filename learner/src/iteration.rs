@@ -274,6 +274,7 @@ impl RunCore {
         let row = row.metrics();
         let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
         self.metrics.log(iteration, &refs)?;
+        export_gauges(iteration, state.env_steps, &refs);
         self.report
             .record(iteration, mean_return, eval, state.env_steps);
         let reached = self.cfg.target_reached(
@@ -310,5 +311,51 @@ impl RunCore {
         }
         self.report.finish(&self.metrics)?;
         Ok(self.report.clone())
+    }
+}
+
+/// Every column of the iteration's metrics.csv row as a Prometheus gauge
+/// `mscv_learner_<column>` (`charts/episode_return` -> `mscv_learner_charts_episode_return`,
+/// `time/collect_s` -> `mscv_learner_time_collect_seconds`), plus the iteration and the
+/// environment steps. A no-op unless the process serves metrics.
+fn export_gauges(iteration: u64, env_steps: u64, row: &[(&str, f64)]) {
+    metrics::gauge!("mscv_learner_iteration").set(iteration as f64);
+    metrics::counter!("mscv_learner_env_steps_total").absolute(env_steps);
+    for (key, value) in row {
+        metrics::gauge!(prometheus_name(key)).set(*value);
+    }
+}
+
+fn prometheus_name(key: &str) -> String {
+    let key = match key.strip_suffix("_s") {
+        Some(stem) if key.starts_with("time/") => format!("{stem}_seconds"),
+        _ => key.to_string(),
+    };
+    let body: String = key
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+    format!("mscv_learner_{body}")
+}
+
+#[cfg(test)]
+mod prometheus_tests {
+    use super::prometheus_name;
+
+    #[test]
+    fn columns_become_prometheus_names() {
+        assert_eq!(
+            prometheus_name("charts/episode_return"),
+            "mscv_learner_charts_episode_return"
+        );
+        assert_eq!(
+            prometheus_name("time/collect_s"),
+            "mscv_learner_time_collect_seconds"
+        );
+        assert_eq!(prometheus_name("mscv/k"), "mscv_learner_mscv_k");
+        assert_eq!(
+            prometheus_name("losses/value_s"),
+            "mscv_learner_losses_value_s"
+        );
     }
 }

@@ -478,6 +478,30 @@ impl PolicyService for PolicyServer {
         &self,
         request: Request<v1::ActRequest>,
     ) -> Result<Response<v1::ActResponse>, Status> {
+        let start = std::time::Instant::now();
+        let answer = self.act_inner(request).await;
+        let outcome = match &answer {
+            Ok(_) => "ok",
+            Err(_) => "error",
+        };
+        metrics::counter!("mscv_policy_act_requests_total", "outcome" => outcome).increment(1);
+        metrics::histogram!("mscv_policy_act_seconds").record(start.elapsed().as_secs_f64());
+        answer
+    }
+
+    async fn status(
+        &self,
+        _request: Request<v1::StatusRequest>,
+    ) -> Result<Response<v1::LearnerStatus>, Status> {
+        Ok(Response::new(self.state.status()))
+    }
+}
+
+impl PolicyServer {
+    async fn act_inner(
+        &self,
+        request: Request<v1::ActRequest>,
+    ) -> Result<Response<v1::ActResponse>, Status> {
         let r = request.into_inner();
         let p = self.state.get(r.version)?;
         let rows = check_act(&r, self.state.obs_dim).map_err(Error::from)?;
@@ -489,13 +513,6 @@ impl PolicyService for PolicyServer {
                 .map_err(|e| Error::Internal(e.to_string()))?
         };
         Ok(Response::new(response))
-    }
-
-    async fn status(
-        &self,
-        _request: Request<v1::StatusRequest>,
-    ) -> Result<Response<v1::LearnerStatus>, Status> {
-        Ok(Response::new(self.state.status()))
     }
 }
 

@@ -280,6 +280,8 @@ pub struct Args {
     pub listen_fd: Option<i32>,
     #[command(flatten)]
     pub log: mscv_proto::logging::LogArgs,
+    #[command(flatten)]
+    pub metrics: mscv_proto::telemetry::MetricsArgs,
     /// The learner's PolicyService address.
     #[arg(long)]
     pub learner: Option<String>,

@@ -12,6 +12,7 @@ async fn main() -> anyhow::Result<()> {
     let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
     args.log.init();
     let config = args.resolve()?;
+    args.metrics.serve().await?;
     let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;
     run(config, listener, shutdown).await?;
     Ok(())

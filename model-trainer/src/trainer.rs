@@ -441,9 +441,18 @@ impl Trainer {
             self.interval.updates += 1;
             self.interval.model_loss += s.loss;
             self.since_publish.model.add(s.loss);
+            metrics::counter!("mscv_model_trainer_model_updates_total").increment(1);
+            metrics::gauge!("mscv_model_trainer_model_loss").set(s.loss);
+        }
+        if out.value.steps > 0 {
+            metrics::counter!("mscv_model_trainer_value_updates_total").increment(out.value.steps);
+            metrics::gauge!("mscv_model_trainer_value_loss")
+                .set(out.value.loss / out.value.steps as f64);
         }
         for what in &out.refused {
             warn!(what, "update refused");
+            metrics::counter!("mscv_model_trainer_updates_refused_total", "what" => *what)
+                .increment(1);
         }
         let i = &mut self.interval;
         i.refused += out.refused.len() as u64;
@@ -530,6 +539,9 @@ impl Trainer {
             batch_steps_in_replay,
         });
         self.published_at = Some(self.fit.updates());
+        metrics::counter!("mscv_model_trainer_snapshots_published_total", "reason" => reason)
+            .increment(1);
+        metrics::gauge!("mscv_model_trainer_snapshot_version").set(version as f64);
         if ready {
             self.ready_published_for = Some(policy_version);
         }

@@ -17,6 +17,7 @@
 //!   [`mscv_types::WindowBatch`], [`mscv_types::TransitionBatch`]), validating what comes in.
 //! - [`config_file`]: defaults, then a TOML file, then flags ([`apply_flags!`]), the layering
 //!   every binary's configuration goes through.
+//! - [`telemetry`]: Prometheus metrics on `--metrics-listen` ([`telemetry::MetricsArgs`]).
 //! - [`error`]: [`Error`], the one error type of the crate, and [`to_status`], the one mapping
 //!   to `tonic::Status`.
 //!
@@ -32,6 +33,7 @@ pub mod follow;
 pub mod logging;
 pub mod server;
 pub mod signal;
+pub mod telemetry;
 
 pub use client::{BearerToken, Keepalive, connect, connect_with};
 

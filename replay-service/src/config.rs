@@ -172,6 +172,8 @@ pub struct ServiceArgs {
     pub stats_interval_secs: Option<u64>,
     #[command(flatten)]
     pub log: mscv_proto::logging::LogArgs,
+    #[command(flatten)]
+    pub metrics: mscv_proto::telemetry::MetricsArgs,
 }
 
 impl ServiceArgs {

@@ -105,6 +105,7 @@ pub async fn run(
         shared.clone(),
         Duration::from_secs(config.stats_interval_secs),
     ));
+    let exported = tokio::spawn(export_stats(shared.clone()));
 
     let services = Services::new()
         .auth(auth)
@@ -122,6 +123,7 @@ pub async fn run(
         w.abort();
     }
     stats.abort();
+    exported.abort();
     match tokio::task::spawn_blocking(move || ingest.join()).await {
         Ok(Ok(())) => {}
         _ => warn!("segment ingest thread panicked"),
@@ -140,6 +142,36 @@ pub async fn run(
 
 /// One line per interval: what replay holds and what it received, a warning when segments were
 /// refused or lost since the last line.
+/// The table's counters as Prometheus metrics, refreshed every second (a no-op unless the
+/// process serves metrics).
+async fn export_stats(shared: Arc<Shared>) {
+    let mut ticks = tokio::time::interval(Duration::from_secs(1));
+    loop {
+        ticks.tick().await;
+        let (s, refused, held) = {
+            let table = shared.table();
+            (
+                table.replay.stats(),
+                table.samples_refused,
+                table.held_segments,
+            )
+        };
+        metrics::gauge!("mscv_replay_stored_steps").set(s.steps as f64);
+        metrics::gauge!("mscv_replay_stored_segments").set(s.segments as f64);
+        metrics::gauge!("mscv_replay_stored_versions").set(s.versions.len() as f64);
+        metrics::gauge!("mscv_replay_latest_policy_version").set(s.latest_version as f64);
+        metrics::gauge!("mscv_replay_held_segments").set(held as f64);
+        metrics::counter!("mscv_replay_segments_accepted_total").absolute(s.inserts);
+        metrics::counter!("mscv_replay_segments_lost_total").absolute(s.lost_segments);
+        metrics::counter!("mscv_replay_batches_total").absolute(s.batches);
+        metrics::counter!("mscv_replay_samples_refused_total").absolute(refused);
+        for (reason, &n) in &s.rejects {
+            metrics::counter!("mscv_replay_segments_rejected_total", "reason" => reason.as_str())
+                .absolute(n);
+        }
+    }
+}
+
 async fn log_stats(shared: Arc<Shared>, every: Duration) {
     let mut ticks = tokio::time::interval(every);
     ticks.tick().await;
