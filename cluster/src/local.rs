@@ -95,6 +95,9 @@ struct TrainRequest {
     policy: PolicySnapshot,
     model_updates: usize,
     value_updates: usize,
+    /// Training with `policy` before its batch is collected
+    /// (`model_trainer.updates_before_batch`): its updates do not count for the batch.
+    before_batch: bool,
 }
 
 /// Snapshots and losses after a round of model and value training.
@@ -132,6 +135,11 @@ fn spawn_model_trainer(
                 let start = Instant::now();
                 let result = (|| -> Result<Trained> {
                     let k = a.model.window;
+                    if req.before_batch && !fit.pretrained() {
+                        return Err(Error::Internal(
+                            "training before a batch was asked before pretraining".into(),
+                        ));
+                    }
                     if !fit.pretrained() {
                         // every window the initial policy produced, once, to set statistics
                         let data = {
@@ -151,9 +159,11 @@ fn spawn_model_trainer(
                             "model pretrained"
                         );
                     }
-                    // the batch is in replay (the caller inserted it first): its count starts
                     fit.set_policy(&req.policy)?;
-                    fit.set_batch(req.policy.version);
+                    if !req.before_batch {
+                        // the batch is in replay (the caller inserted it first): its count starts
+                        fit.set_batch(req.policy.version);
+                    }
                     let mut model_loss = f64::NAN;
                     let mut value = mscv_algo::update::ValueSums::default();
                     // as the model-trainer process does it: updates of one model step and
@@ -176,7 +186,7 @@ fn spawn_model_trainer(
                                 .flatten();
                             (w, t)
                         };
-                        let out = fit.update(w.as_ref(), t.as_ref(), true)?;
+                        let out = fit.update(w.as_ref(), t.as_ref(), !req.before_batch)?;
                         if let Some(s) = out.model {
                             model_loss = s.loss;
                         }
@@ -185,7 +195,7 @@ fn spawn_model_trainer(
                         }
                         value.merge(&out.value);
                     }
-                    if !fit.ready() {
+                    if !req.before_batch && !fit.ready() {
                         // only refused model steps fall short: the snapshot is used anyway, as
                         // the model-trainer process's periodic ones can be
                         tracing::warn!(
@@ -305,10 +315,36 @@ pub fn run(
     let bar = progress
         .then(|| mscv_learner::report::progress_bar(cfg.iterations as u64, core.state.iteration));
 
+    let before_batch = cfg.model_trainer.updates_before_batch;
     while !core.done() && !stop.load(Ordering::SeqCst) {
         let v = core.learner.version();
         let started = Instant::now();
         let snapshot = core.learner.snapshot()?;
+        let mut model_s = 0.0;
+        if let Some((tx, rx)) = &trainer
+            && before_batch > 0
+            && core.state.iteration > 0
+        {
+            // what the distributed model trainer does while the actors collect batch v: it
+            // trains on with policy v's importance weights on the data already in replay
+            let per = cfg
+                .model_trainer
+                .value_updates_per_batch
+                .div_ceil(cfg.model_trainer.model_updates_per_batch.max(1));
+            tx.send(TrainRequest {
+                policy: snapshot.clone(),
+                model_updates: before_batch,
+                value_updates: before_batch * per,
+                before_batch: true,
+            })
+            .map_err(|_| Error::ThreadEnded("model-trainer"))?;
+            let (t, rng) = rx
+                .recv()
+                .map_err(|_| Error::ThreadEnded("model-trainer"))??;
+            core.state.rngs.retain(|r| r.0 != "trainer");
+            core.state.rngs.push(rng_state("trainer", &rng));
+            model_s += t.secs;
+        }
         replay.lock().map_err(poisoned)?.set_latest_version(v);
         to_actor
             .send(snapshot.clone())
@@ -337,6 +373,7 @@ pub fn run(
                     policy: snapshot,
                     model_updates: cfg.model_trainer.model_updates_per_batch,
                     value_updates: cfg.model_trainer.value_updates_per_batch,
+                    before_batch: false,
                 })
                 .map_err(|_| Error::ThreadEnded("model-trainer"))?;
                 let (t, rng) = rx
@@ -355,9 +392,9 @@ pub fn run(
                     value_loss: t.value_loss,
                     value_ess: t.ess,
                 };
-                (Some(inputs), t.secs)
+                (Some(inputs), model_s + t.secs)
             }
-            None => (None, 0.0),
+            None => (None, model_s),
         };
 
         let take_start = Instant::now();

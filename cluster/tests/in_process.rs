@@ -237,23 +237,52 @@ fn checkpoints_never_lose_history() {
 }
 
 #[test]
-fn surplus_steps_are_collected_and_counted_and_the_run_goes_on() {
+fn the_wiring_comparison_options_change_what_they_say() {
     let stop = AtomicBool::new(false);
-    let d = tempdir("surplus");
-    let mut c = tiny(AlgoKind::Mscv, &d);
-    c.iterations = 2;
+    let plain = tempdir("plain");
+    let mut c = tiny(AlgoKind::Mscv, &plain);
+    c.iterations = 3;
     c.eval_every = 0;
-    c.collect.surplus_steps = 300;
     local::run(&c, RunDirMode::Fresh, &stop, false).unwrap();
-    let mut r = csv::Reader::from_path(d.join("metrics.csv")).unwrap();
-    let col = r
-        .headers()
-        .unwrap()
-        .iter()
-        .position(|h| h == "charts/env_steps")
-        .unwrap();
-    let steps: Vec<String> = r.records().map(|x| x.unwrap()[col].to_string()).collect();
+
+    // surplus steps are collected and counted, but the learner's batch stays batch_steps
+    let surplus = tempdir("surplus");
+    let mut s = c.clone();
+    s.run_dir = Some(surplus.clone());
+    s.collect.surplus_steps = 300;
+    local::run(&s, RunDirMode::Fresh, &stop, false).unwrap();
     // 3 envs x ceil((600 + 300) / 3) steps per iteration
-    assert_eq!(steps, vec!["900", "1800"]);
-    std::fs::remove_dir_all(&d).unwrap();
+    assert_eq!(
+        column(&surplus, "charts/env_steps"),
+        vec!["900", "1800", "2700"]
+    );
+
+    // training with the new policy before its batch: the same collection, another model
+    let before = tempdir("before");
+    let mut b = c.clone();
+    b.run_dir = Some(before.clone());
+    b.model_trainer.updates_before_batch = 4;
+    local::run(&b, RunDirMode::Fresh, &stop, false).unwrap();
+    assert_eq!(
+        column(&before, "charts/env_steps"),
+        column(&plain, "charts/env_steps")
+    );
+    let (m0, m1) = (
+        column(&plain, "losses/model"),
+        column(&before, "losses/model"),
+    );
+    assert_eq!(
+        m0[0], m1[0],
+        "iteration 1 has no policy to train ahead with"
+    );
+    assert_ne!(m0[1..], m1[1..], "later iterations train ahead");
+    for d in [plain, surplus, before] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
+
+fn column(dir: &Path, name: &str) -> Vec<String> {
+    let mut r = csv::Reader::from_path(dir.join("metrics.csv")).unwrap();
+    let col = r.headers().unwrap().iter().position(|h| h == name).unwrap();
+    r.records().map(|x| x.unwrap()[col].to_string()).collect()
 }

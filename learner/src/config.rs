@@ -82,6 +82,12 @@ pub struct ModelTrainerConfig {
     pub replay_capacity: usize,
     /// Segments older than this many policy versions are refused by replay.
     pub max_staleness: u64,
+    /// In process only: model updates (each with its share of value steps) made with policy
+    /// v's importance weights on the data already in replay, before batch v is collected; they
+    /// do not count for batch v. The distributed model trainer trains on like this while the
+    /// actors collect; 0 (the default) trains between insertion and update only, as
+    /// Algorithm 1 does.
+    pub updates_before_batch: usize,
 }
 
 impl Default for ModelTrainerConfig {
@@ -91,6 +97,7 @@ impl Default for ModelTrainerConfig {
             value_updates_per_batch: 2000,
             replay_capacity: 200_000,
             max_staleness: 10,
+            updates_before_batch: 0,
         }
     }
 }
