@@ -22,6 +22,7 @@ pub mod config;
 pub mod distributed;
 pub mod error;
 pub mod eval;
+pub mod follower;
 pub mod iteration;
 pub mod report;
 pub mod service;

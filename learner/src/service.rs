@@ -93,6 +93,9 @@ pub struct PolicyState {
     /// What the training loop waits for, for Status.
     waiting: Mutex<String>,
     models_refused: std::sync::atomic::AtomicU64,
+    /// A serve-only replica's upstream (`policy-server`): it takes its versions from there
+    /// alone and refuses PublishPolicy.
+    follows: Mutex<Option<String>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -158,6 +161,7 @@ impl PolicyState {
             training: std::sync::atomic::AtomicBool::new(false),
             waiting: Mutex::new(String::new()),
             models_refused: std::sync::atomic::AtomicU64::new(0),
+            follows: Mutex::new(None),
         }))
     }
 
@@ -211,8 +215,31 @@ impl PolicyState {
             .store(training, std::sync::atomic::Ordering::SeqCst);
     }
 
+    /// Makes this state a serve-only replica of `upstream`: [`Self::publish_followed`] brings
+    /// its versions, and PublishPolicy is refused.
+    pub fn set_follows(&self, upstream: impl Into<String>) {
+        *lock(&self.follows) = Some(upstream.into());
+    }
+
+    /// Publishes a snapshot received from the upstream this replica follows, after the checks
+    /// PublishPolicy makes (task, sizes, weights, version order).
+    pub fn publish_followed(&self, m: v1::PolicySnapshot) -> Result<u64, Error> {
+        self.check_and_install(m)
+    }
+
     /// Publishes a snapshot that arrived over `PublishPolicy`, after checking it fits.
     fn publish_message(&self, m: v1::PolicySnapshot) -> Result<u64, Error> {
+        if let Some(upstream) = lock(&self.follows).as_ref() {
+            return Err(mscv_proto::Error::Precondition(format!(
+                "this policy server follows {upstream} and serves its versions only; \
+                 publish to the learner there"
+            ))
+            .into());
+        }
+        self.check_and_install(m)
+    }
+
+    fn check_and_install(&self, m: v1::PolicySnapshot) -> Result<u64, Error> {
         if self.training.load(std::sync::atomic::Ordering::SeqCst) {
             return Err(mscv_proto::Error::Precondition(
                 "this learner is training and publishes its own policies; PublishPolicy from \

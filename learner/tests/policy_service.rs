@@ -507,3 +507,100 @@ fn act_cost() {
     );
     assert!(best.is_finite() && inline_rows > 0);
 }
+
+/// A serve-only replica (`policy-server`) of the server at `upstream`.
+async fn replica(
+    upstream: SocketAddr,
+) -> (
+    SocketAddr,
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), mscv_learner::Error>>,
+) {
+    let listener = mscv_proto::bind(None, 0).await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let replica = mscv_learner::follower::Replica {
+        upstream: upstream.to_string(),
+        retain_versions: 4,
+        backoff: mscv_proto::backoff::BackoffConfig {
+            initial_ms: 20,
+            max_ms: 200,
+        },
+    };
+    let task = tokio::spawn(mscv_learner::follower::run(replica, listener, async move {
+        let _ = stopped.await;
+    }));
+    (addr, stop, task)
+}
+
+async fn version_of(c: &mut PolicyClient) -> u64 {
+    c.get_policy(v1::GetPolicyRequest { version: None })
+        .await
+        .unwrap()
+        .into_inner()
+        .version
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_server_replica_follows_its_upstream_answers_alike_and_refuses_publishing() {
+    let server = Server::start(Some("s3cret")).await;
+    let (addr, stop, task) = replica(server.addr).await;
+    let channel = client::connect_lazy(&addr.to_string(), Duration::from_secs(5)).unwrap();
+    let mut rc = client::policy_client(channel, BearerToken::default());
+    let mut uc = server.client(None).await;
+
+    // the upstream's version and its actions, bit for bit
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while rc
+        .get_policy(v1::GetPolicyRequest { version: None })
+        .await
+        .is_err()
+    {
+        assert!(Instant::now() < deadline, "the replica never served");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(version_of(&mut rc).await, 0);
+    let req = act(observations(3), 3, true, None);
+    let (a, b) = (
+        uc.act(req.clone()).await.unwrap().into_inner(),
+        rc.act(req).await.unwrap().into_inner(),
+    );
+    assert_eq!(a.actions, b.actions);
+
+    // a new upstream version reaches the replica
+    server.state.publish(&snapshot(1, 7)).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while version_of(&mut rc).await < 1 {
+        assert!(
+            Instant::now() < deadline,
+            "version 1 never reached the replica"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let req = act(observations(2), 2, true, None);
+    assert_eq!(
+        uc.act(req.clone()).await.unwrap().into_inner().actions,
+        rc.act(req).await.unwrap().into_inner().actions
+    );
+
+    // versions come from upstream only, token or not
+    let mut with_token = client::policy_client(
+        client::connect(&addr.to_string()).await.unwrap(),
+        BearerToken::new(Some("s3cret")).unwrap(),
+    );
+    let refused = with_token
+        .publish_policy(publish(&snapshot(5, 3), ENV))
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::FailedPrecondition, "{refused:?}");
+    assert!(refused.message().contains("follows"), "{refused:?}");
+    assert_eq!(version_of(&mut rc).await, 1);
+
+    stop.send(()).unwrap();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("the replica stops")
+        .unwrap()
+        .unwrap();
+    server.stop().await;
+}

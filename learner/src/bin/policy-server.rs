@@ -1,0 +1,57 @@
+//! `policy-server`: a serve-only `PolicyService` replica that follows a learner (or another
+//! replica) and answers Act, GetPolicy, WatchPolicy and Status. See `mscv_learner::follower`.
+
+use std::net::SocketAddr;
+
+use anyhow::Context;
+use clap::Parser;
+use mscv_learner::follower::{self, Replica};
+use mscv_proto::backoff::BackoffConfig;
+
+/// Serves the policy a learner trains, without training: follows the upstream's WatchPolicy
+/// and answers Act, GetPolicy, WatchPolicy and Status from the versions received. Stateless:
+/// run as many replicas as the load needs, behind any load balancer; a restarted one follows
+/// again. PublishPolicy is refused (versions come from upstream only).
+#[derive(Debug, Parser)]
+#[command(name = "policy-server", version)]
+struct Args {
+    /// The PolicyService to follow: the learner's, or another replica's (host:port or URI).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    upstream: String,
+    /// Where to serve (loopback unless told otherwise; port 0 picks a free one, logged).
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    listen: SocketAddr,
+    /// Serve on this inherited listening socket instead of binding `--listen`.
+    #[arg(long)]
+    listen_fd: Option<i32>,
+    /// Versions kept for GetPolicy and for Act calls pinned to a version.
+    #[arg(long, default_value_t = 4)]
+    retain_versions: usize,
+    #[command(flatten)]
+    log: mscv_proto::logging::LogArgs,
+    #[command(flatten)]
+    metrics: mscv_proto::telemetry::MetricsArgs,
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    mscv_proto::exit_on_panic();
+    let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
+    args.log.init();
+    anyhow::ensure!(
+        args.retain_versions > 0,
+        "--retain-versions must be positive"
+    );
+    mscv_proto::client::check_address(&args.upstream)?;
+    args.metrics.serve().await?;
+    let listener = mscv_proto::listen(args.listen, args.listen_fd).await?;
+    tracing::info!(upstream = %args.upstream, listen = ?listener.local_addr().ok(), "policy server starting");
+    let replica = Replica {
+        upstream: args.upstream,
+        retain_versions: args.retain_versions,
+        backoff: BackoffConfig::default(),
+    };
+    follower::run(replica, listener, shutdown).await?;
+    Ok(())
+}

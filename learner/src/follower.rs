@@ -1,0 +1,142 @@
+//! Serve-only policy replicas (`policy-server`): a `PolicyService` that follows another one's
+//! `WatchPolicy` (the training learner's, or another replica's) and answers `Act`, `GetPolicy`,
+//! `WatchPolicy` and `Status` from the versions it received. It holds nothing that is not
+//! upstream, so any number of replicas can run behind an orchestrator's load balancer, and a
+//! restarted one simply follows again. `PublishPolicy` is refused: versions come from upstream
+//! only.
+
+use std::sync::Arc;
+
+use mscv_algo::PolicySnapshot;
+use mscv_proto::backoff::BackoffConfig;
+use mscv_proto::follow::{Follow, follow, open_policies};
+use mscv_proto::{Auth, BearerToken, v1};
+use tokio::net::TcpListener;
+use tokio::sync::{OnceCell, watch};
+use tracing::{info, warn};
+
+use crate::error::Error;
+use crate::service::{self, PolicyState};
+
+/// What a replica follows and keeps.
+#[derive(Debug, Clone)]
+pub struct Replica {
+    /// The `PolicyService` to follow: `host:port` or a URI.
+    pub upstream: String,
+    /// Versions kept for `GetPolicy` and pinned `Act` calls.
+    pub retain_versions: usize,
+    pub backoff: BackoffConfig,
+}
+
+/// Follows `replica.upstream` and, from its first version on, serves on `listener` until
+/// `shutdown` resolves. Before the first version arrives nothing listens for calls (the
+/// socket's backlog holds early callers): there is nothing to answer with yet.
+pub async fn run(
+    replica: Replica,
+    listener: TcpListener,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), Error> {
+    let state: Arc<OnceCell<Arc<PolicyState>>> = Arc::new(OnceCell::new());
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let (first_tx, mut first_rx) = watch::channel(false);
+    let how = Follow::new("policy", replica.upstream.clone(), replica.backoff);
+    let upstream = replica.upstream.clone();
+    let follower = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            follow(
+                &how,
+                Some(stop_rx),
+                |have| open_policies(&upstream, BearerToken::default(), have),
+                |m: v1::PolicySnapshot| {
+                    let state = state.clone();
+                    let first_tx = first_tx.clone();
+                    let upstream = upstream.clone();
+                    async move {
+                        take(&state, m, &upstream, replica.retain_versions, &first_tx);
+                        Ok::<(), Error>(())
+                    }
+                },
+            )
+            .await
+        })
+    };
+    let mut shutdown = std::pin::pin!(shutdown);
+    let first = async move { first_rx.wait_for(|&f| f).await.is_ok() };
+    let arrived = tokio::select! {
+        ok = first => ok,
+        () = &mut shutdown => false,
+    };
+    if !arrived {
+        let _ = stop_tx.send(true);
+        let _ = follower.await;
+        return Ok(());
+    }
+    let state = state.get().expect("set before the first signal").clone();
+    let served = service::serve(state, Auth::open(), listener, shutdown).await;
+    let _ = stop_tx.send(true);
+    let _ = follower.await;
+    served
+}
+
+/// One received version: the first makes the state (its task and sizes are then fixed), later
+/// ones are checked against it; a refused one is logged and skipped.
+fn take(
+    state: &OnceCell<Arc<PolicyState>>,
+    m: v1::PolicySnapshot,
+    upstream: &str,
+    retain: usize,
+    first: &watch::Sender<bool>,
+) {
+    let version = m.version;
+    let result = match state.get() {
+        Some(s) => s.publish_followed(m).map(|_| ()),
+        None => first_state(&m, upstream, retain).map(|s| {
+            let _ = state.set(s);
+            first.send_replace(true);
+        }),
+    };
+    match result {
+        Ok(()) => {
+            metrics::gauge!("mscv_policy_server_version").set(version as f64);
+            info!(version, "policy version taken");
+        }
+        Err(e) => {
+            metrics::counter!("mscv_policy_server_refused_total").increment(1);
+            warn!(version, error = %e, "upstream policy version refused; keeping the current one");
+        }
+    }
+}
+
+fn first_state(
+    m: &v1::PolicySnapshot,
+    upstream: &str,
+    retain: usize,
+) -> Result<Arc<PolicyState>, Error> {
+    let snapshot =
+        PolicySnapshot::from_bytes(&m.weights).map_err(|e| mscv_proto::Error::Invalid {
+            field: "weights",
+            reason: e.to_string(),
+        })?;
+    if snapshot.version != m.version
+        || (snapshot.obs_dim(), snapshot.act_dim()) != (m.obs_dim as usize, m.act_dim as usize)
+    {
+        return Err(mscv_proto::Error::Invalid {
+            field: "weights",
+            reason: format!(
+                "the weights (version {}, obs {}, act {}) do not match the message (version {}, \
+                 obs {}, act {})",
+                snapshot.version,
+                snapshot.obs_dim(),
+                snapshot.act_dim(),
+                m.version,
+                m.obs_dim,
+                m.act_dim
+            ),
+        }
+        .into());
+    }
+    let state = PolicyState::new(&m.env_id, "follower", &snapshot, retain)?;
+    state.set_follows(upstream);
+    Ok(state)
+}
