@@ -63,6 +63,18 @@ struct Args {
     /// Worker threads of the server's runtime (the learner's is 2).
     #[arg(long, default_value_t = 2)]
     server_threads: usize,
+    /// Serving targets, one set of phases each: 0 is the learner's `PolicyService` itself, N
+    /// is N `policy-server` replicas following it, the client spreading its requests over
+    /// them round robin (e.g. `0,1,2`).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    replicas: Vec<usize>,
+    /// CPUs the server processes (learner and replicas) run on, as `taskset -c` takes them
+    /// (e.g. `0`); unset: wherever the scheduler puts them.
+    #[arg(long)]
+    server_cpus: Option<String>,
+    /// CPUs this client process runs on (e.g. `1`); unset: anywhere.
+    #[arg(long)]
+    client_cpus: Option<String>,
     /// The report to update (created if missing).
     #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/bench-act.md"))]
     out: String,
@@ -118,9 +130,21 @@ struct ServerProcess {
     addr: String,
 }
 
+/// `program`, under `taskset -c cpus` when given.
+fn pinned(program: &std::path::Path, cpus: &Option<String>) -> Command {
+    match cpus {
+        Some(c) => {
+            let mut cmd = Command::new("taskset");
+            cmd.arg("-c").arg(c).arg(program);
+            cmd
+        }
+        None => Command::new(program),
+    }
+}
+
 impl ServerProcess {
     fn start(args: &Args) -> Result<ServerProcess, Error> {
-        let mut child = Command::new(std::env::current_exe()?)
+        let mut child = pinned(&std::env::current_exe()?, &args.server_cpus)
             .args(["--role", "server", "--server-threads"])
             .arg(args.server_threads.to_string())
             .stdin(Stdio::piped())
@@ -143,6 +167,88 @@ impl ServerProcess {
         }
         Ok(())
     }
+}
+
+/// A `policy-server` replica (the binary next to this one) following `upstream`; its address
+/// read from its log line "serving addr=...".
+struct Replica {
+    child: std::process::Child,
+    addr: String,
+}
+
+impl Replica {
+    fn start(args: &Args, upstream: &str) -> Result<Replica, Error> {
+        let exe = std::env::current_exe()?;
+        let program = exe.with_file_name("policy-server");
+        if !program.is_file() {
+            return Err(format!(
+                "{} is missing: cargo build --release -p mscv-learner --bin policy-server",
+                program.display()
+            )
+            .into());
+        }
+        let mut child = pinned(&program, &args.server_cpus)
+            .args(["--upstream", upstream, "--listen", "127.0.0.1:0"])
+            .env("NO_COLOR", "1")
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()?;
+        let stderr = child.stderr.take().ok_or("no replica stderr")?;
+        let mut lines = BufReader::new(stderr).lines();
+        let addr = lines
+            .by_ref()
+            .map_while(Result::ok)
+            .find_map(|l| {
+                let i = l.find("serving addr=Some(")? + "serving addr=Some(".len();
+                Some(l[i..].split(')').next()?.to_string())
+            })
+            .ok_or("the replica printed no address")?;
+        // keep draining its log so that it never blocks on a full pipe
+        std::thread::spawn(move || for _ in lines {});
+        Ok(Replica { child, addr })
+    }
+
+    fn stop(mut self) -> Result<(), Error> {
+        // SAFETY: kill(2) on our own child's pid
+        unsafe {
+            libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
+        }
+        let status = self.child.wait()?;
+        if !status.success() {
+            return Err(format!("replica exited with {status}").into());
+        }
+        Ok(())
+    }
+}
+
+/// Pins this process (and the threads it starts afterwards) to `cpus` (`0`, `1-2`, `0,3`).
+fn pin_self(cpus: &str) -> Result<(), Error> {
+    // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET writes within it
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for part in cpus.split(',') {
+        let (a, b) = match part.split_once('-') {
+            Some((a, b)) => (a.trim().parse::<usize>()?, b.trim().parse::<usize>()?),
+            None => {
+                let c = part.trim().parse::<usize>()?;
+                (c, c)
+            }
+        };
+        for c in a..=b {
+            unsafe { libc::CPU_SET(c, &mut set) };
+        }
+    }
+    // SAFETY: the set lives across the call
+    let rc = unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) };
+    if rc != 0 {
+        return Err(format!(
+            "sched_setaffinity({cpus}): {}",
+            std::io::Error::last_os_error()
+        )
+        .into());
+    }
+    Ok(())
 }
 
 fn percentile(v: &mut [u64], q: f64) -> f64 {
@@ -212,21 +318,25 @@ struct Closed {
 /// `concurrency` tasks, each sending its next request when the last one answered, on one
 /// connection (as one client process would).
 async fn closed_loop(
-    addr: &str,
+    addrs: &[String],
     deterministic: bool,
     concurrency: usize,
     secs: f64,
 ) -> Result<Closed, Error> {
-    let c = connect(addr).await?;
-    // warm the connection and the server's first-call paths
-    for _ in 0..200 {
-        c.clone().act(request(deterministic)).await?;
+    let mut clients = Vec::new();
+    for addr in addrs {
+        let c = connect(addr).await?;
+        // warm the connection and the server's first-call paths
+        for _ in 0..200 {
+            c.clone().act(request(deterministic)).await?;
+        }
+        clients.push(c);
     }
     let start = Instant::now();
     let until = start + Duration::from_secs_f64(secs);
     let mut tasks = Vec::new();
-    for _ in 0..concurrency {
-        let mut c = c.clone();
+    for i in 0..concurrency {
+        let mut c = clients[i % clients.len()].clone();
         tasks.push(tokio::spawn(async move {
             let (mut ns, mut errors) = (Vec::new(), 0usize);
             while Instant::now() < until {
@@ -273,17 +383,21 @@ struct Open {
 /// sleeps to each due time and spawns the call onto the runtime.
 fn open_loop(
     rt: &tokio::runtime::Runtime,
-    addr: &str,
+    addrs: &[String],
     deterministic: bool,
     rate: f64,
     secs: f64,
 ) -> Result<Open, Error> {
-    let c = rt.block_on(async {
-        let c = connect(addr).await?;
-        for _ in 0..200 {
-            c.clone().act(request(deterministic)).await?;
+    let clients = rt.block_on(async {
+        let mut clients = Vec::new();
+        for addr in addrs {
+            let c = connect(addr).await?;
+            for _ in 0..200 {
+                c.clone().act(request(deterministic)).await?;
+            }
+            clients.push(c);
         }
-        Ok::<_, Error>(c)
+        Ok::<_, Error>(clients)
     })?;
     let (tx, mut rx) = mpsc::unbounded_channel::<(u64, u64, bool)>();
     let n = (rate * secs).round() as usize;
@@ -303,7 +417,7 @@ fn open_loop(
             }
             None => {}
         }
-        let (mut c, tx) = (c.clone(), tx.clone());
+        let (mut c, tx) = (clients[i % clients.len()].clone(), tx.clone());
         handle.spawn(async move {
             let sent = Instant::now();
             let ok = c.act(request(deterministic)).await.is_ok();
@@ -342,6 +456,14 @@ fn open_loop(
     })
 }
 
+fn target_name(replicas: usize) -> String {
+    match replicas {
+        0 => "learner".into(),
+        1 => "1 replica".into(),
+        n => format!("{n} replicas"),
+    }
+}
+
 fn loadavg() -> String {
     std::fs::read_to_string("/proc/loadavg")
         .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
@@ -375,6 +497,9 @@ fn main() -> Result<(), Error> {
     if args.role == Role::Server {
         return server_main(&args);
     }
+    if let Some(cpus) = &args.client_cpus {
+        pin_self(cpus)?;
+    }
     let load_before = loadavg();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(args.client_threads)
@@ -395,37 +520,51 @@ fn main() -> Result<(), Error> {
         reference.push((det, rate, q));
     }
     let mut closed = Vec::new();
-    for det in [true, false] {
-        for &conc in &args.concurrency {
-            let r = rt.block_on(closed_loop(&server.addr, det, conc, args.closed_secs))?;
-            println!(
-                "closed loop, {}, {conc} in flight: {:.0} req/s, p50 {:.1} us, p99 {:.1} us, {} errors",
-                mode(det),
-                r.rate,
-                r.q.p50,
-                r.q.p99,
-                r.errors
-            );
-            closed.push((det, conc, r));
-        }
-    }
     let mut open = Vec::new();
-    for &rate in &args.rate {
+    for &n in &args.replicas {
+        let replicas = (0..n)
+            .map(|_| Replica::start(&args, &server.addr))
+            .collect::<Result<Vec<_>, _>>()?;
+        let addrs: Vec<String> = if n == 0 {
+            vec![server.addr.clone()]
+        } else {
+            replicas.iter().map(|r| r.addr.clone()).collect()
+        };
+        let target = target_name(n);
         for det in [true, false] {
-            let r = open_loop(&rt, &server.addr, det, rate, args.open_secs)?;
-            println!(
-                "open loop, {}, {rate:.0}/s: achieved {:.0}/s, p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us, {} errors, {} late sends (worst {:.1} ms)",
-                mode(det),
-                r.achieved,
-                r.q.p50,
-                r.q.p99,
-                r.q.p999,
-                r.q.max,
-                r.errors,
-                r.late_sends,
-                r.max_late_us / 1e3
-            );
-            open.push((rate, det, r));
+            for &conc in &args.concurrency {
+                let r = rt.block_on(closed_loop(&addrs, det, conc, args.closed_secs))?;
+                println!(
+                    "{target}, closed loop, {}, {conc} in flight: {:.0} req/s, p50 {:.1} us, p99 {:.1} us, {} errors",
+                    mode(det),
+                    r.rate,
+                    r.q.p50,
+                    r.q.p99,
+                    r.errors
+                );
+                closed.push((n, det, conc, r));
+            }
+        }
+        for &rate in &args.rate {
+            for det in [true, false] {
+                let r = open_loop(&rt, &addrs, det, rate, args.open_secs)?;
+                println!(
+                    "{target}, open loop, {}, {rate:.0}/s: achieved {:.0}/s, p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us, {} errors, {} late sends (worst {:.1} ms)",
+                    mode(det),
+                    r.achieved,
+                    r.q.p50,
+                    r.q.p99,
+                    r.q.p999,
+                    r.q.max,
+                    r.errors,
+                    r.late_sends,
+                    r.max_late_us / 1e3
+                );
+                open.push((n, rate, det, r));
+            }
+        }
+        for r in replicas {
+            r.stop()?;
         }
     }
     let load_after = loadavg();
@@ -438,11 +577,13 @@ fn main() -> Result<(), Error> {
         "Written by the benchmark itself; edit outside the markers.\n\n\
          - command: `cargo run{} -p mscv-harness --bin act-bench -- --closed-secs {} \
          --concurrency {} --rate {} --open-secs {} --client-threads {} --server-threads {} \
-         --out docs/bench-act.md`\n\
+         --replicas {}{}{} --out docs/bench-act.md`\n\
          - machine: {}; load average {load_before} before, {load_after} after\n\
          - server: the learner's `PolicyService` (`service::serve`) in a second process, \
          {} runtime workers, a fresh {ENV} policy (64x64 tanh, obs {OBS}, act {ACT}); client: \
-         one HTTP/2 connection, {} runtime workers; both on 127.0.0.1 and on the same cores\n\
+         one HTTP/2 connection per target process, {} runtime workers, requests spread round \
+         robin; all on 127.0.0.1; servers on CPUs {}, client on CPUs {}; a replica is a \
+         `policy-server` process following the learner's WatchPolicy\n\
          - every request: batch of 1 observation, `seed` absent (fresh noise when sampled)\n\
          - reference: the server's per-call work in this process without gRPC (clone the \
          decoded policy, one forward pass or sample), measured in the same run\n",
@@ -466,9 +607,22 @@ fn main() -> Result<(), Error> {
         args.open_secs,
         args.client_threads,
         args.server_threads,
+        args.replicas
+            .iter()
+            .map(|r| r.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+        args.server_cpus
+            .as_ref()
+            .map_or(String::new(), |c| format!(" --server-cpus {c}")),
+        args.client_cpus
+            .as_ref()
+            .map_or(String::new(), |c| format!(" --client-cpus {c}")),
         machine(),
         args.server_threads,
         args.client_threads,
+        args.server_cpus.as_deref().unwrap_or("any"),
+        args.client_cpus.as_deref().unwrap_or("any"),
     );
     let _ = writeln!(
         s,
@@ -493,14 +647,15 @@ fn main() -> Result<(), Error> {
     let _ = writeln!(
         s,
         "\n### Closed loop ({} s per row; each task sends its next request on the last answer)\n\n\
-         | mode | in flight | requests | errors | req/s | p50 (us) | p99 (us) | p99.9 (us) | max (us) | p50 / reference p50 |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+         | target | mode | in flight | requests | errors | req/s | p50 (us) | p99 (us) | p99.9 (us) | max (us) | p50 / reference p50 |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         args.closed_secs
     );
-    for (det, conc, r) in &closed {
+    for (n, det, conc, r) in &closed {
         let _ = writeln!(
             s,
-            "| {} | {conc} | {} | {} | {:.0} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0}x |",
+            "| {} | {} | {conc} | {} | {} | {:.0} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0}x |",
+            target_name(*n),
             mode(*det),
             r.requests,
             r.errors,
@@ -518,14 +673,15 @@ fn main() -> Result<(), Error> {
          Latency from each request's scheduled send time (a late send counts against the \
          service); in brackets from its actual send. A late send is one more than one period \
          behind its schedule; the worst lateness is how long the client went without the CPU.\n\n\
-         | mode | rate (/s) | sent | answered | errors | achieved rate (/s) | late sends | worst lateness (ms) | p50 (us) | p99 (us) | p99.9 (us) | max (us) | p99 under 1 ms |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+         | target | mode | rate (/s) | sent | answered | errors | achieved rate (/s) | late sends | worst lateness (ms) | p50 (us) | p99 (us) | p99.9 (us) | max (us) | p99 under 1 ms |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
         args.open_secs
     );
-    for (rate, det, r) in &open {
+    for (n, rate, det, r) in &open {
         let _ = writeln!(
             s,
-            "| {} | {rate:.0} | {} | {} | {} | {:.0} | {} | {:.1} | {:.1} ({:.1}) | {:.1} ({:.1}) | {:.1} ({:.1}) | {:.1} ({:.1}) | {} |",
+            "| {} | {} | {rate:.0} | {} | {} | {} | {:.0} | {} | {:.1} | {:.1} ({:.1}) | {:.1} ({:.1}) | {:.1} ({:.1}) | {:.1} ({:.1}) | {} |",
+            target_name(*n),
             mode(*det),
             r.sent,
             r.answered,
