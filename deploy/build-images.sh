@@ -74,7 +74,7 @@ fi
 
 # 2. the binaries
 [[ -e "$root/.deps/mujoco/lib" ]] || die "MuJoCo is missing: run scripts/setup.sh first"
-bins=(learner replay model-trainer actor grpc-health)
+bins=(learner replay model-trainer actor policy-server grpc-health)
 if [[ -n "$bin_dir" ]]; then
     out="$bin_dir"
     for b in "${bins[@]}"; do
@@ -88,7 +88,7 @@ else
     esac
     say "building ${bins[*]} (profile $profile)"
     (cd "$root" && cargo build --locked --profile "$profile" \
-        -p mscv-cluster -p mscv-replay-service -p mscv-model-trainer -p mscv-actor -p mscv-proto --bins)
+        -p mscv-cluster -p mscv-learner -p mscv-replay-service -p mscv-model-trainer -p mscv-actor -p mscv-proto --bins)
 fi
 
 # 3. the image

@@ -1,4 +1,5 @@
-# The local cluster as containers: learner, replay, model-trainer and two actors.
+# The local cluster as containers: learner, replay, model-trainer, two actors, and a
+# serve-only policy-server replica.
 #
 #   deploy/build-images.sh          # once: base image, binaries, the mscv image, a token in .env
 #   cd deploy && docker compose up  # (Compose v1: docker-compose up)
@@ -116,6 +117,22 @@ services:
     volumes:
       - ${MSCV_CONFIG_DIR:-./config}:/etc/mscv:ro
       - iceoryx2:/tmp/iceoryx2
+
+  # serve-only replicas of the learner's policy (Act, GetPolicy, WatchPolicy, Status) for
+  # clients inside the network: `docker compose up --scale policy-server=3`
+  policy-server:
+    <<: *service
+    command:
+      - policy-server
+      - --upstream=learner:50051
+      - --listen=0.0.0.0:50061
+      - --metrics-listen=0.0.0.0:9100
+    restart: unless-stopped
+    scale: 1
+    expose: ["50061", "9100"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "grpc-health", "127.0.0.1:50061"]
 
 volumes:
   # the learner's run directory (metrics, checkpoints) and the model trainer's checkpoints

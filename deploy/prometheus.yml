@@ -8,6 +8,11 @@ scrape_configs:
   - job_name: mscv
     static_configs:
       - targets: ["learner:9100", "replay:9100", "model-trainer:9100"]
+  - job_name: mscv-policy-servers
+    dns_sd_configs:
+      - names: ["policy-server"]
+        type: A
+        port: 9100
   - job_name: mscv-actors
     dns_sd_configs:
       - names: ["actor"]

@@ -359,6 +359,24 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
         "{samples:?}"
     );
 
+    // the serve-only replica follows the learner and answers its health check inside the
+    // network once it holds a policy
+    wait_until(
+        "the policy-server replica to serve",
+        Duration::from_secs(60),
+        || {
+            run(cluster.compose().args([
+                "exec",
+                "-T",
+                "policy-server",
+                "grpc-health",
+                "127.0.0.1:50061",
+            ]))
+            .status
+            .success()
+        },
+    );
+
     // one actor dies; the other keeps the batches coming
     let victim = &actors[0];
     let killed = run(Command::new("docker").args(["kill", victim]));
