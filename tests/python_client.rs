@@ -71,5 +71,38 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
         tail(&stderr)
     );
     eprintln!("{}", String::from_utf8_lossy(&out.stdout).trim());
+
+    // the checkpoint the learner left, drawn on its task (headless, MuJoCo's EGL renderer)
+    let gif = dir.join("policy.gif");
+    let render = Command::new(&python)
+        .current_dir(root.join("clients/python"))
+        .env("PYTHONPATH", root.join("clients/python"))
+        .args(["-m", "mscv_client.render", "--checkpoint"])
+        .arg(dir.join("checkpoints"))
+        .args([
+            "--env",
+            "Hopper-v5",
+            "--max-steps",
+            "40",
+            "--every",
+            "4",
+            "--out",
+        ])
+        .arg(&gif)
+        .output()
+        .expect("python runs");
+    let said = format!(
+        "{}{}",
+        String::from_utf8_lossy(&render.stdout),
+        String::from_utf8_lossy(&render.stderr)
+    );
+    if !render.status.success() && (said.contains("EGL") || said.contains("OpenGL")) {
+        eprintln!("render skipped: no offscreen OpenGL here: {said}");
+    } else {
+        assert!(render.status.success(), "{said}");
+        let bytes = std::fs::read(&gif).expect("the GIF is written");
+        assert!(bytes.starts_with(b"GIF89a"), "not a GIF");
+        assert!(said.contains("frames"), "{said}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import struct
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
@@ -91,7 +92,9 @@ class Policy:
     def from_snapshot(cls, weights: bytes, version: int = 0, env_id: str = "") -> "Policy":
         """Decodes ``PolicySnapshot.weights``."""
         t, meta = read_safetensors(weights)
-        if meta.get("mscv.kind") != "policy":
+        # a learner checkpoint (checkpoints/iter-N/learner.safetensors) holds the same policy
+        # tensors beside the optimizer's state
+        if meta.get("mscv.kind") not in ("policy", "learner"):
             raise SnapshotError(f"kind {meta.get('mscv.kind')!r}, not a policy")
         if meta.get("mscv.format") != FORMAT:
             raise SnapshotError(f"format {meta.get('mscv.format')!r}; this client reads {FORMAT}")
@@ -128,6 +131,19 @@ class Policy:
             normalize=enabled,
             metadata=meta,
         )
+
+    @classmethod
+    def from_checkpoint(cls, path: str, env_id: str = "") -> "Policy":
+        """The policy of a learner checkpoint: a checkpoint directory (``checkpoints/iter-N``),
+        a run's ``checkpoints`` directory (its ``LATEST``), or a ``learner.safetensors`` file."""
+        p = Path(path)
+        if p.is_dir() and (p / "LATEST").is_file():
+            p = p / (p / "LATEST").read_text().strip()
+        if p.is_dir():
+            p = p / "learner.safetensors"
+        policy = cls.from_snapshot(p.read_bytes(), env_id=env_id)
+        policy.version = int(policy.metadata.get("version", "0"))
+        return policy
 
     def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float64)
