@@ -239,6 +239,24 @@ fn spawn_model_trainer(
     (tx_req, rx_out)
 }
 
+/// One round on the model-trainer thread; the state of its random stream goes into the
+/// checkpoint state, so that a resumed run draws on where this one was.
+fn train_round(
+    tx: &Sender<TrainRequest>,
+    rx: &Receiver<Result<(Trained, ChaCha8Rng)>>,
+    core: &mut RunCore,
+    req: TrainRequest,
+) -> Result<Trained> {
+    tx.send(req)
+        .map_err(|_| Error::ThreadEnded("model-trainer"))?;
+    let (t, rng) = rx
+        .recv()
+        .map_err(|_| Error::ThreadEnded("model-trainer"))??;
+    core.state.rngs.retain(|r| r.0 != "trainer");
+    core.state.rngs.push(rng_state("trainer", &rng));
+    Ok(t)
+}
+
 /// Runs a training job in process until `cfg.iterations`, the target return, or `stop`.
 pub fn run(
     cfg: &TrainConfig,
@@ -331,18 +349,17 @@ pub fn run(
                 .model_trainer
                 .value_updates_per_batch
                 .div_ceil(cfg.model_trainer.model_updates_per_batch.max(1));
-            tx.send(TrainRequest {
-                policy: snapshot.clone(),
-                model_updates: before_batch,
-                value_updates: before_batch * per,
-                before_batch: true,
-            })
-            .map_err(|_| Error::ThreadEnded("model-trainer"))?;
-            let (t, rng) = rx
-                .recv()
-                .map_err(|_| Error::ThreadEnded("model-trainer"))??;
-            core.state.rngs.retain(|r| r.0 != "trainer");
-            core.state.rngs.push(rng_state("trainer", &rng));
+            let t = train_round(
+                tx,
+                rx,
+                &mut core,
+                TrainRequest {
+                    policy: snapshot.clone(),
+                    model_updates: before_batch,
+                    value_updates: before_batch * per,
+                    before_batch: true,
+                },
+            )?;
             model_s += t.secs;
         }
         replay.lock().map_err(poisoned)?.set_latest_version(v);
@@ -369,18 +386,17 @@ pub fn run(
 
         let (inputs, model_s) = match &trainer {
             Some((tx, rx)) => {
-                tx.send(TrainRequest {
-                    policy: snapshot,
-                    model_updates: cfg.model_trainer.model_updates_per_batch,
-                    value_updates: cfg.model_trainer.value_updates_per_batch,
-                    before_batch: false,
-                })
-                .map_err(|_| Error::ThreadEnded("model-trainer"))?;
-                let (t, rng) = rx
-                    .recv()
-                    .map_err(|_| Error::ThreadEnded("model-trainer"))??;
-                core.state.rngs.retain(|r| r.0 != "trainer");
-                core.state.rngs.push(rng_state("trainer", &rng));
+                let t = train_round(
+                    tx,
+                    rx,
+                    &mut core,
+                    TrainRequest {
+                        policy: snapshot,
+                        model_updates: cfg.model_trainer.model_updates_per_batch,
+                        value_updates: cfg.model_trainer.value_updates_per_batch,
+                        before_batch: false,
+                    },
+                )?;
                 core.extra_files = vec![
                     ("value.safetensors", t.value_ckpt),
                     ("model.safetensors", t.model_ckpt),

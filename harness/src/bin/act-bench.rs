@@ -308,6 +308,20 @@ async fn connect(addr: &str) -> Result<PolicyClient, Error> {
     Ok(client::policy_client(channel, BearerToken::default()))
 }
 
+/// One connection per address, each warmed (the connection and the server's first-call
+/// paths) with 200 calls.
+async fn warm_clients(addrs: &[String], deterministic: bool) -> Result<Vec<PolicyClient>, Error> {
+    let mut clients = Vec::new();
+    for addr in addrs {
+        let c = connect(addr).await?;
+        for _ in 0..200 {
+            c.clone().act(request(deterministic)).await?;
+        }
+        clients.push(c);
+    }
+    Ok(clients)
+}
+
 struct Closed {
     requests: usize,
     errors: usize,
@@ -323,15 +337,7 @@ async fn closed_loop(
     concurrency: usize,
     secs: f64,
 ) -> Result<Closed, Error> {
-    let mut clients = Vec::new();
-    for addr in addrs {
-        let c = connect(addr).await?;
-        // warm the connection and the server's first-call paths
-        for _ in 0..200 {
-            c.clone().act(request(deterministic)).await?;
-        }
-        clients.push(c);
-    }
+    let clients = warm_clients(addrs, deterministic).await?;
     let start = Instant::now();
     let until = start + Duration::from_secs_f64(secs);
     let mut tasks = Vec::new();
@@ -388,17 +394,7 @@ fn open_loop(
     rate: f64,
     secs: f64,
 ) -> Result<Open, Error> {
-    let clients = rt.block_on(async {
-        let mut clients = Vec::new();
-        for addr in addrs {
-            let c = connect(addr).await?;
-            for _ in 0..200 {
-                c.clone().act(request(deterministic)).await?;
-            }
-            clients.push(c);
-        }
-        Ok::<_, Error>(clients)
-    })?;
+    let clients = rt.block_on(warm_clients(addrs, deterministic))?;
     let (tx, mut rx) = mpsc::unbounded_channel::<(u64, u64, bool)>();
     let n = (rate * secs).round() as usize;
     let period = Duration::from_secs_f64(1.0 / rate);

@@ -224,9 +224,7 @@ fn main() -> Result<()> {
                 .collect(),
         }
     };
-    let title = |what: &str| {
-        format!("{task}, iteration {}: {what}", state.iteration)
-    };
+    let title = |what: &str| format!("{task}, iteration {}: {what}", state.iteration);
     let figures = [
         (
             "state-norms",
