@@ -49,6 +49,10 @@ struct Cli {
     /// PublishModel).
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// Serve those rpcs without a token on a --listen host beyond loopback
+    /// (`cluster.allow_open`); without it such a setup is refused.
+    #[arg(long)]
+    allow_open: bool,
     /// Task, e.g. Hopper-v5, Walker2d-v5, Swimmer-v5, Reacher-v5, HalfCheetah-v5, Ant-v5.
     #[arg(long)]
     env: Option<String>,
@@ -143,6 +147,7 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
     if let Some(p) = cli.preset {
         cfg.algorithm.mscv.apply_preset(p);
     }
+    cfg.cluster.allow_open |= cli.allow_open;
     if let Some(n) = cli.actors {
         cfg.cluster.actors = usize::try_from(n)?;
     }

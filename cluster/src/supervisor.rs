@@ -176,6 +176,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
         rate_limiter: mscv_replay::RateLimiterConfig::MinSize {
             min_size: cfg.batch_steps.min(1000) as u64,
         },
+        allow_open: c.allow_open,
         ..Default::default()
     };
     let path = cluster_dir.join("replay.toml");
@@ -217,6 +218,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             min_replay_steps: cfg.batch_steps as u64,
             checkpoint_dir: Some(checkpoints),
             algorithm: cfg.algorithm.clone(),
+            allow_open: c.allow_open,
             ..Default::default()
         };
         let path = cluster_dir.join("model-trainer.toml");

@@ -168,6 +168,9 @@ pub struct ClusterConfig {
     /// children serve on the next ports (replay +1, model trainer +2, actor i +3+i), or each on
     /// a free port when the port is 0 (every process logs where).
     pub metrics_listen: Option<std::net::SocketAddr>,
+    /// Serve the state-changing rpcs (PublishPolicy, Insert, PublishModel) without a token on
+    /// a `host` beyond loopback; refused otherwise.
+    pub allow_open: bool,
 }
 
 impl ClusterConfig {
@@ -202,6 +205,7 @@ impl Default for ClusterConfig {
             stop_grace_secs: 10,
             actor_niceness: 10,
             metrics_listen: None,
+            allow_open: false,
         }
     }
 }
@@ -239,6 +243,8 @@ impl ClusterConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         mscv_proto::Auth::new(self.token.clone())
             .map_err(|e| invalid("cluster.token", e.to_string()))?;
+        mscv_proto::server::check_exposure(self.host, self.token.as_deref(), self.allow_open)
+            .map_err(|why| invalid("cluster.host", why))?;
         if let Some(name) = &self.run_name {
             mscv_replay::shm::ChannelConfig::new(name.clone())
                 .validate()

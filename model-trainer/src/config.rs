@@ -74,6 +74,8 @@ pub struct Config {
     pub checkpoint_every: u64,
     /// Seconds between progress logs.
     pub log_every_secs: f64,
+    /// Serve `PublishModel` without a token on an address beyond loopback (refused otherwise).
+    pub allow_open: bool,
     /// The algorithm's hyperparameters, the learner's `[algorithm]` table. Read here: `gamma`,
     /// `model` (networks, K = `window`, `minibatch`, Adam, `pretrain_steps`) and `value`
     /// (network, `minibatch`, Adam, `w_max`, `polyak`).
@@ -104,6 +106,7 @@ impl Default for Config {
             checkpoint_dir: None,
             checkpoint_every: 1000,
             log_every_secs: 10.0,
+            allow_open: false,
             algorithm: AlgoConfig::default(),
         }
     }
@@ -203,6 +206,12 @@ impl Config {
 
     /// Checks every field once, naming the first bad one.
     pub fn validate(&self) -> Result<(), Error> {
+        mscv_proto::server::check_exposure(
+            self.listen.ip(),
+            self.token.as_deref(),
+            self.allow_open,
+        )
+        .map_err(|why| Error::config("listen", why))?;
         let (n, m) = self.dims()?;
         if n == 0 || m == 0 {
             return Err(Error::config("obs_dim", "dimensions must be positive"));
@@ -291,6 +300,10 @@ pub struct Args {
     /// Bearer token for PublishModel and for calls to learner and replay.
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Serve PublishModel without a token on an address beyond loopback (`allow_open`);
+    /// without it such a config is refused.
+    #[arg(long)]
+    pub allow_open: bool,
     /// Gymnasium id of the task, e.g. Hopper-v5.
     #[arg(long)]
     pub env: Option<String>,
@@ -362,6 +375,7 @@ impl Args {
             act_dim => act_dim,
             checkpoint_dir => checkpoint_dir,
         );
+        c.allow_open |= self.allow_open;
         c.validate()?;
         Ok(c)
     }

@@ -59,6 +59,12 @@ fn flags_override_the_file_and_the_file_overrides_defaults() {
         "override",
         "seed = 3\npublish_every = 7\nlearner = \"10.0.0.1:50051\"\nlisten = \"0.0.0.0:6000\"\n[algorithm.model]\npretrain_steps = 11\n",
     );
+    // beyond loopback without a token: refused unless running open is asked for
+    let e = args(&["--config", path.to_str().unwrap()])
+        .resolve()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("listen") && e.contains("token"), "{e}");
     let c = args(&[
         "--config",
         path.to_str().unwrap(),
@@ -66,9 +72,11 @@ fn flags_override_the_file_and_the_file_overrides_defaults() {
         "9",
         "--train-value",
         "false",
+        "--allow-open",
     ])
     .resolve()
     .unwrap();
+    assert!(c.allow_open);
     assert_eq!(c.seed, 9);
     assert_eq!(c.publish_every, 7);
     assert_eq!(c.learner, "10.0.0.1:50051");

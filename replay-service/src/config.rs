@@ -52,6 +52,8 @@ pub struct ServiceConfig {
     pub stats_interval_secs: u64,
     /// Reconnecting to the learner.
     pub reconnect: BackoffConfig,
+    /// Serve `Insert` without a token on an address beyond loopback (refused otherwise).
+    pub allow_open: bool,
 }
 
 impl Default for ServiceConfig {
@@ -69,6 +71,7 @@ impl Default for ServiceConfig {
             future_hold_ms: 2000,
             stats_interval_secs: 10,
             reconnect: BackoffConfig::default(),
+            allow_open: false,
         }
     }
 }
@@ -100,6 +103,12 @@ impl ServiceConfig {
         self.channel_config().validate()?;
         RateLimiter::new(self.rate_limiter)?;
         mscv_proto::Auth::new(self.token.clone())?;
+        mscv_proto::server::check_exposure(
+            self.listen.ip(),
+            self.token.as_deref(),
+            self.allow_open,
+        )
+        .map_err(|why| ServiceError::config("listen", why))?;
         if !self.learner_addr.is_empty() {
             check_addr("learner_addr", &self.learner_addr)?;
         }
@@ -159,6 +168,10 @@ pub struct ServiceArgs {
     /// Bearer token required by Insert.
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Serve Insert without a token on an address beyond loopback (`allow_open`); without it
+    /// such a config is refused.
+    #[arg(long)]
+    pub allow_open: bool,
     /// The learner's PolicyService address; "" watches nothing.
     #[arg(long)]
     pub learner_addr: Option<String>,
@@ -193,6 +206,7 @@ impl ServiceArgs {
             shm_prefix => shm_prefix,
             token => token,
         );
+        c.allow_open |= self.allow_open;
         if let Some(min_size) = self.sample_min_size {
             c.rate_limiter = RateLimiterConfig::MinSize { min_size };
         }
