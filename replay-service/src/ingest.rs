@@ -119,7 +119,7 @@ fn insert(
                 held.push_back((at, s));
                 continue;
             }
-            match table.insert(s) {
+            match table.insert(s, crate::state::Via::Shm) {
                 Ok(()) => accepted += 1,
                 Err(r) => rejected.push((r.reason, r.detail)),
             }

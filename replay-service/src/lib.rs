@@ -61,6 +61,7 @@ pub async fn run(
         limiter: RateLimiter::new(config.rate_limiter)?,
         samples_refused: 0,
         held_segments: 0,
+        actors: Default::default(),
     };
     let shared = Arc::new(Shared::new(
         table,
@@ -148,14 +149,23 @@ async fn export_stats(shared: Arc<Shared>) {
     let mut ticks = tokio::time::interval(Duration::from_secs(1));
     loop {
         ticks.tick().await;
-        let (s, refused, held) = {
+        let (s, refused, held, actors) = {
             let table = shared.table();
             (
                 table.replay.stats(),
                 table.samples_refused,
                 table.held_segments,
+                table.actors.clone(),
             )
         };
+        for (actor, c) in &actors {
+            let labels = [
+                ("actor", actor.to_string()),
+                ("transport", c.via.as_str().to_string()),
+            ];
+            metrics::counter!("mscv_replay_actor_segments_total", &labels).absolute(c.segments);
+            metrics::counter!("mscv_replay_actor_steps_total", &labels).absolute(c.steps);
+        }
         metrics::gauge!("mscv_replay_stored_steps").set(s.steps as f64);
         metrics::gauge!("mscv_replay_stored_segments").set(s.segments as f64);
         metrics::gauge!("mscv_replay_stored_versions").set(s.versions.len() as f64);

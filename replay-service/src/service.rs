@@ -328,13 +328,14 @@ impl ReplayService for ReplayServer {
         &self,
         _: Request<v1::ReplayStatsRequest>,
     ) -> Result<Response<v1::ReplayStats>, Status> {
-        let (s, samples_refused, latest_policy_version, held_segments) = {
+        let (s, samples_refused, latest_policy_version, held_segments, actors) = {
             let table = self.shared.table();
             (
                 table.replay.stats(),
                 table.samples_refused,
                 table.replay.latest_version(),
                 table.held_segments,
+                table.actors.clone(),
             )
         };
         Ok(Response::new(v1::ReplayStats {
@@ -367,6 +368,16 @@ impl ReplayService for ReplayServer {
                 .shared
                 .batch_waits
                 .load(std::sync::atomic::Ordering::Relaxed),
+            actors: actors
+                .iter()
+                .map(|(&actor_id, c)| v1::ActorCounts {
+                    actor_id,
+                    transport: c.via.as_str().to_string(),
+                    segments: c.segments,
+                    steps: c.steps,
+                    last_insert_unix_ms: c.last_unix_ms,
+                })
+                .collect(),
         }))
     }
 }

@@ -5,6 +5,7 @@
 //! across an `.await`: inserts, batch assembly and sampling are memory copies of well under a
 //! millisecond, so a blocking lock costs less than an async one.
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
@@ -23,14 +24,59 @@ pub(crate) struct Table {
     pub samples_refused: u64,
     /// Segments the ingest holds back for a version replay has not heard of yet.
     pub held_segments: u64,
+    /// What each actor delivered, by the transport it came over.
+    pub actors: BTreeMap<u32, ActorCounts>,
+}
+
+/// How a segment reached replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Via {
+    /// iceoryx2 shared memory: a co-located actor.
+    Shm,
+    /// gRPC `Insert`: a remote actor (or a co-located one told to use it).
+    Grpc,
+}
+
+impl Via {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Via::Shm => "shm",
+            Via::Grpc => "grpc",
+        }
+    }
+}
+
+/// Segments and steps one actor delivered and replay accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct ActorCounts {
+    /// The transport of its latest segment.
+    pub via: Via,
+    pub segments: u64,
+    pub steps: u64,
+    pub last_unix_ms: u64,
 }
 
 impl Table {
-    /// Inserts and keeps the limiter's size equal to the table's (evictions included).
-    pub fn insert(&mut self, segment: Segment) -> Result<(), Reject> {
+    /// Inserts and keeps the limiter's size equal to the table's (evictions included); an
+    /// accepted segment counts for its actor under `via`.
+    pub fn insert(&mut self, segment: Segment, via: Via) -> Result<(), Reject> {
         let len = segment.len();
+        let actor = segment.header.actor_id;
         let before = self.replay.len();
         self.replay.insert(segment)?;
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
+        let c = self.actors.entry(actor).or_insert(ActorCounts {
+            via,
+            segments: 0,
+            steps: 0,
+            last_unix_ms: now,
+        });
+        c.via = via;
+        c.segments += 1;
+        c.steps += len as u64;
+        c.last_unix_ms = now;
         let removed = (before + len).saturating_sub(self.replay.len());
         self.limiter.record_insert(len as u64);
         self.limiter.record_removal(removed as u64);
@@ -117,7 +163,7 @@ impl Shared {
 
     /// Inserts one segment (gRPC path) and wakes batch waiters if it was stored.
     pub fn insert(&self, segment: Segment) -> Result<(), Reject> {
-        let r = self.table().insert(segment);
+        let r = self.table().insert(segment, Via::Grpc);
         if r.is_ok() {
             self.inserted.notify_waiters();
         }

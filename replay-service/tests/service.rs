@@ -226,6 +226,28 @@ async fn shm_segments_arrive_and_batches_hold_exactly_the_steps_asked_for() {
     assert!(b.terminated[19], "seq 2 terminated");
     let e = c.get_batch(get_batch(0, 1, Some(100))).await.unwrap_err();
     assert_eq!(e.code(), Code::Unavailable);
+
+    // a remote actor over Insert beside the co-located one over shared memory: each counted
+    // under its own id and transport
+    let mut remote = segment(0, 0, 25, 0);
+    remote.header.actor_id = 7;
+    let r = insert(&mut c, vec![v1::Segment::from(&remote)])
+        .await
+        .unwrap();
+    assert_eq!(r.accepted, 1, "{r:?}");
+    let actors: Vec<(u32, String, u64, u64)> = stats(&mut c)
+        .await
+        .actors
+        .into_iter()
+        .map(|a| (a.actor_id, a.transport, a.segments, a.steps))
+        .collect();
+    assert_eq!(
+        actors,
+        vec![
+            (1, "shm".to_string(), 8, 320),
+            (7, "grpc".to_string(), 1, 25)
+        ]
+    );
     drop(publisher);
     service.stop().await;
 }
