@@ -165,17 +165,28 @@ pub fn check_address(addr: &str) -> Result<(), Error> {
 fn with_scheme(addr: &str) -> String {
     if addr.contains("://") {
         addr.to_string()
+    } else if crate::tls::client_enabled() {
+        format!("https://{addr}")
     } else {
         format!("http://{addr}")
     }
 }
 
 fn endpoint(addr: &str, keepalive: Option<Keepalive>) -> Result<Endpoint, Error> {
-    let endpoint = Endpoint::from_shared(with_scheme(addr)).map_err(|e| Error::BadAddress {
+    let uri = with_scheme(addr);
+    let host = uri
+        .parse::<tonic::transport::Uri>()
+        .ok()
+        .and_then(|u| u.host().map(|h| h.trim_matches(['[', ']']).to_string()))
+        .unwrap_or_default();
+    let endpoint = Endpoint::from_shared(uri).map_err(|e| Error::BadAddress {
         addr: addr.to_string(),
         reason: e.to_string(),
     })?;
-    let endpoint = endpoint.tcp_nodelay(true);
+    let mut endpoint = endpoint.tcp_nodelay(true);
+    if let Some(tls) = crate::tls::client_config(&host)? {
+        endpoint = endpoint.tls_config(tls)?;
+    }
     Ok(match keepalive {
         Some(k) => endpoint
             .http2_keep_alive_interval(k.interval)

@@ -17,6 +17,8 @@
 //!   [`mscv_types::WindowBatch`], [`mscv_types::TransitionBatch`]), validating what comes in.
 //! - [`config_file`]: defaults, then a TOML file, then flags ([`apply_flags!`]), the layering
 //!   every binary's configuration goes through.
+//! - [`tls`]: TLS between hosts, from `MSCV_TLS_CERT`/`MSCV_TLS_KEY` (servers) and
+//!   `MSCV_TLS_CA` (clients).
 //! - [`telemetry`]: Prometheus metrics on `--metrics-listen` ([`telemetry::MetricsArgs`]).
 //! - [`error`]: [`Error`], the one error type of the crate, and [`to_status`], the one mapping
 //!   to `tonic::Status`.
@@ -34,6 +36,7 @@ pub mod logging;
 pub mod server;
 pub mod signal;
 pub mod telemetry;
+pub mod tls;
 
 pub use client::{BearerToken, Keepalive, connect, connect_with};
 

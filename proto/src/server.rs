@@ -558,7 +558,12 @@ pub async fn serve(
         set_health(&reporter, &names, ServingStatus::NotServing, true).await;
         let _ = stopping_tx.send(());
     };
-    let server = Server::builder().serve_with_incoming_shutdown(service, incoming, signal);
+    let mut builder = Server::builder();
+    if let Some(tls) = crate::tls::server_config()? {
+        builder = builder.tls_config(tls)?;
+        info!("serving TLS (MSCV_TLS_CERT)");
+    }
+    let server = builder.serve_with_incoming_shutdown(service, incoming, signal);
     tokio::pin!(server);
     let grace_over = async {
         match stopping_rx.await {

@@ -1,0 +1,66 @@
+//! TLS for traffic between hosts: tonic over rustls, with certificates from PEM files that
+//! every process finds through the same environment variables (as `MSCV_GRPC_KEEPALIVE_SECS`),
+//! so that a cluster turns it on in one place:
+//!
+//! - `MSCV_TLS_CERT` and `MSCV_TLS_KEY`: every gRPC server of the process serves TLS with this
+//!   certificate chain and private key (both or neither);
+//! - `MSCV_TLS_CA`: every client verifies the servers it dials against this CA certificate and
+//!   dials `https://` (an address given as `host:port`); `MSCV_TLS_DOMAIN` names the server
+//!   name to verify when it differs from the host dialed (e.g. a certificate for `replay`
+//!   reached at `10.0.0.5`).
+//!
+//! TLS encrypts and authenticates the server; the bearer token (`--token`, `MSCV_TOKEN`) still
+//! authorizes the state-changing rpcs. `scripts/make-test-ca.sh` makes a throwaway CA and a
+//! server certificate for tests and trials.
+
+use std::path::PathBuf;
+
+use tonic::transport::{Certificate, ClientTlsConfig, Identity, ServerTlsConfig};
+
+use crate::Error;
+
+fn var(name: &'static str) -> Option<String> {
+    std::env::var(name).ok().filter(|v| !v.is_empty())
+}
+
+fn read(name: &'static str, path: &str) -> Result<Vec<u8>, Error> {
+    std::fs::read(PathBuf::from(path)).map_err(|e| Error::BadSetting {
+        name,
+        reason: format!("cannot read {path}: {e}"),
+    })
+}
+
+/// The servers' TLS identity from `MSCV_TLS_CERT` and `MSCV_TLS_KEY`; `None` when neither is set.
+pub fn server_config() -> Result<Option<ServerTlsConfig>, Error> {
+    match (var("MSCV_TLS_CERT"), var("MSCV_TLS_KEY")) {
+        (None, None) => Ok(None),
+        (Some(cert), Some(key)) => {
+            let identity =
+                Identity::from_pem(read("MSCV_TLS_CERT", &cert)?, read("MSCV_TLS_KEY", &key)?);
+            Ok(Some(ServerTlsConfig::new().identity(identity)))
+        }
+        _ => Err(Error::BadSetting {
+            name: "MSCV_TLS_CERT",
+            reason: "MSCV_TLS_CERT and MSCV_TLS_KEY go together: set both or neither".into(),
+        }),
+    }
+}
+
+/// The clients' TLS settings from `MSCV_TLS_CA` (and `MSCV_TLS_DOMAIN`) for a server at
+/// `host`; `None` when `MSCV_TLS_CA` is not set.
+pub fn client_config(host: &str) -> Result<Option<ClientTlsConfig>, Error> {
+    let Some(ca) = var("MSCV_TLS_CA") else {
+        return Ok(None);
+    };
+    let domain = var("MSCV_TLS_DOMAIN").unwrap_or_else(|| host.to_string());
+    Ok(Some(
+        ClientTlsConfig::new()
+            .ca_certificate(Certificate::from_pem(read("MSCV_TLS_CA", &ca)?))
+            .domain_name(domain),
+    ))
+}
+
+/// Whether clients dial TLS (`MSCV_TLS_CA` is set).
+pub fn client_enabled() -> bool {
+    var("MSCV_TLS_CA").is_some()
+}

@@ -1,0 +1,113 @@
+//! TLS between hosts: a server with `MSCV_TLS_CERT`/`MSCV_TLS_KEY` answers a client that trusts
+//! its CA (`MSCV_TLS_CA`) and no other: not a client of another CA, not a plaintext one. The
+//! certificates come from `scripts/make-test-ca.sh`. One test in its own process, because the
+//! settings are environment variables every connection reads.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use mscv_proto::server::{self, HealthStatus, Services};
+
+fn set(name: &str, value: Option<&Path>) {
+    // SAFETY: set while no other thread of this test reads the environment (the server read
+    // its settings when it started; clients read theirs when they connect, after this)
+    unsafe {
+        match value {
+            Some(v) => std::env::set_var(name, v),
+            None => std::env::remove_var(name),
+        }
+    }
+}
+
+fn make_ca(dir: &Path) -> bool {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/make-test-ca.sh");
+    match Command::new(&script).arg(dir).output() {
+        Ok(out) if out.status.success() => true,
+        Ok(out) => panic!(
+            "make-test-ca.sh failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        ),
+        Err(e) => panic!("{}: {e}", script.display()),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tls_server_answers_clients_of_its_ca_and_no_others() {
+    if Command::new("openssl").arg("version").output().is_err() {
+        eprintln!("skipped: no openssl to make the test CA");
+        return;
+    }
+    let root = std::env::temp_dir().join(format!("mscv-tls-{}", std::process::id()));
+    let (ours, theirs): (PathBuf, PathBuf) = (root.join("ours"), root.join("theirs"));
+    assert!(make_ca(&ours) && make_ca(&theirs));
+    for v in [
+        "MSCV_TLS_CERT",
+        "MSCV_TLS_KEY",
+        "MSCV_TLS_CA",
+        "MSCV_TLS_DOMAIN",
+    ] {
+        set(v, None);
+    }
+
+    // half a server identity is refused, not served in plaintext
+    set("MSCV_TLS_CERT", Some(&ours.join("server.pem")));
+    let listener = mscv_proto::bind(None, 0).await.unwrap();
+    let e = server::serve(Services::new(), listener, std::future::pending())
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("MSCV_TLS_KEY"), "{e}");
+
+    set("MSCV_TLS_KEY", Some(&ours.join("server.key")));
+    let listener = mscv_proto::bind(None, 0).await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let served = tokio::spawn(server::serve(Services::new(), listener, async move {
+        let _ = stopped.await;
+    }));
+    // the server has read its settings once its health service answers TLS
+    set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        match server::health_status(&addr, "").await {
+            Ok(status) => {
+                assert_eq!(status, HealthStatus::Serving);
+                break;
+            }
+            Err(e) => {
+                assert!(Instant::now() < deadline, "no TLS answer: {e}");
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        }
+    }
+    set("MSCV_TLS_CERT", None);
+    set("MSCV_TLS_KEY", None);
+
+    // a CA the server's certificate is not signed by
+    set("MSCV_TLS_CA", Some(&theirs.join("ca.pem")));
+    let e = server::health_status(&addr, "").await.unwrap_err();
+    eprintln!("other CA: {e}");
+    // a name the certificate is not for
+    set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
+    set("MSCV_TLS_DOMAIN", Some(Path::new("elsewhere.example")));
+    assert!(server::health_status(&addr, "").await.is_err());
+    set("MSCV_TLS_DOMAIN", None);
+    // plaintext
+    set("MSCV_TLS_CA", None);
+    assert!(server::health_status(&addr, "").await.is_err());
+    // and the right CA again still works
+    set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
+    assert_eq!(
+        server::health_status(&addr, "").await.unwrap(),
+        HealthStatus::Serving
+    );
+    set("MSCV_TLS_CA", None);
+
+    stop.send(()).unwrap();
+    tokio::time::timeout(Duration::from_secs(10), served)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    std::fs::remove_dir_all(&root).unwrap();
+}
