@@ -1,16 +1,13 @@
 //! `model-trainer`: parses flags, sets up logging, binds the listener and calls
 //! [`mscv_model_trainer::run`] until SIGINT or SIGTERM.
 
-use anyhow::Context;
 use clap::Parser;
 use mscv_model_trainer::{Args, run};
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    mscv_proto::exit_on_panic();
-    let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
-    args.log.init();
+    let shutdown = mscv_proto::start_process(&args.log)?;
     let config = args.resolve()?;
     args.metrics.serve().await?;
     let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;

@@ -58,6 +58,20 @@ pub fn exit_on_panic() {
         std::process::exit(101);
     }));
 }
+/// The start every service binary shares: [`exit_on_panic`], the signal handlers (the future
+/// resolves on the first SIGINT or SIGTERM), and the tracing subscriber of `log`. Call first in
+/// `main`, inside the tokio runtime.
+pub fn start_process(
+    log: &logging::LogArgs,
+) -> Result<impl std::future::Future<Output = ()> + Send + 'static, Error> {
+    exit_on_panic();
+    let shutdown = shutdown_signal().map_err(|e| Error::BadSetting {
+        name: "signals",
+        reason: format!("cannot install signal handlers: {e}"),
+    })?;
+    log.init();
+    Ok(shutdown)
+}
 pub use error::{Error, to_status};
 pub use prost::bytes::Bytes;
 pub use server::{Auth, Services, bind, listen, serve};

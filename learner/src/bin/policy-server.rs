@@ -3,7 +3,6 @@
 
 use std::net::SocketAddr;
 
-use anyhow::Context;
 use clap::Parser;
 use mscv_learner::follower::{self, Replica};
 use mscv_proto::backoff::BackoffConfig;
@@ -36,9 +35,7 @@ struct Args {
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    mscv_proto::exit_on_panic();
-    let shutdown = mscv_proto::shutdown_signal().context("cannot install signal handlers")?;
-    args.log.init();
+    let shutdown = mscv_proto::start_process(&args.log)?;
     anyhow::ensure!(
         args.retain_versions > 0,
         "--retain-versions must be positive"
