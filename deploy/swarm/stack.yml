@@ -182,3 +182,5 @@ configs:
 secrets:
   mscv_token:
     external: true
+    # MSCV_SECRET names another secret (tests use one of their own)
+    name: ${MSCV_SECRET:-mscv_token}
