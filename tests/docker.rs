@@ -5,35 +5,14 @@
 //! containers' logs.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use mscv_proto::client::{self, PolicyClient};
-use mscv_proto::v1::{ActRequest, StatusRequest};
+use mscv_proto::v1::ActRequest;
 use mscv_tests::*;
 
 const HOPPER_OBS: usize = 11;
 const HOPPER_ACT: usize = 3;
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("the tests crate sits in the workspace root")
-        .to_path_buf()
-}
-
-fn run(cmd: &mut Command) -> Output {
-    cmd.output()
-        .unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"))
-}
-
-fn text(out: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
 
 /// `docker compose` (v2) where it exists, else the v1 `docker-compose`.
 fn compose_program() -> Vec<String> {
@@ -130,13 +109,6 @@ impl Drop for Cluster {
     }
 }
 
-fn docker_available() -> bool {
-    Command::new("docker")
-        .arg("info")
-        .output()
-        .is_ok_and(|o| o.status.success())
-}
-
 /// The compose files of `deploy/config`, shrunk so that iterations take seconds on two cores.
 fn write_test_config(dir: &Path) {
     std::fs::create_dir_all(dir).unwrap();
@@ -211,37 +183,11 @@ log_interval_secs = 1
     }
 }
 
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
-}
-
-async fn connect(port: u16) -> Option<PolicyClient> {
-    let channel = mscv_proto::connect(&format!("127.0.0.1:{port}"))
-        .await
-        .ok()?;
-    Some(client::policy_client(
-        channel,
-        mscv_proto::BearerToken::new(None).unwrap(),
-    ))
-}
-
-/// The learner's completed iterations, or `None` while it does not answer.
-fn iteration(rt: &tokio::runtime::Runtime, port: u16) -> Option<u64> {
-    rt.block_on(async {
-        let mut c = connect(port).await?;
-        let s = c.status(StatusRequest {}).await.ok()?.into_inner();
-        Some(s.iteration)
-    })
-}
-
 fn wait_for_iteration(rt: &tokio::runtime::Runtime, port: u16, at_least: u64, timeout: Duration) {
     let start = Instant::now();
     let mut last = None;
     while start.elapsed() < timeout {
-        last = iteration(rt, port);
+        last = learner_iteration(rt, port);
         if last.is_some_and(|i| i >= at_least) {
             return;
         }
@@ -264,12 +210,7 @@ fn container_logs(id: &str) -> String {
 #[test]
 #[ignore = "needs a Docker engine; scripts/test.sh runs it"]
 fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
-    if !docker_available() {
-        assert!(
-            std::env::var_os("MSCV_REQUIRE_DOCKER").is_none(),
-            "MSCV_REQUIRE_DOCKER is set but the Docker engine does not answer `docker info`"
-        );
-        eprintln!("skipped: no Docker engine answers `docker info`");
+    if !docker_engine_or_skip() {
         return;
     }
     let id = std::process::id();
@@ -284,17 +225,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     };
 
     // the images, from binaries this test run already built
-    let built = run(Command::new(repo_root().join("deploy/build-images.sh"))
-        .arg("--bin-dir")
-        .arg(bin_dir())
-        .arg("--tag")
-        .arg(&cluster.image)
-        .arg("--no-env-file"));
-    assert!(
-        built.status.success(),
-        "build-images.sh failed: {}",
-        text(&built)
-    );
+    build_image(&cluster.image);
 
     cluster.compose_ok(&["up", "--detach"]);
     let port = cluster.learner_port(50051);
@@ -306,7 +237,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
 
     // Act from the host, through the port published on loopback
     rt.block_on(async {
-        let mut c = connect(port).await.expect("learner reachable");
+        let mut c = learner_client(port).await.expect("learner reachable");
         let obs: Vec<f32> = (0..2 * HOPPER_OBS)
             .map(|i| (i as f32 * 0.37).sin())
             .collect();
@@ -381,7 +312,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     let victim = &actors[0];
     let killed = run(Command::new("docker").args(["kill", victim]));
     assert!(killed.status.success(), "docker kill: {}", text(&killed));
-    let at_kill = iteration(&rt, port).expect("learner answers");
+    let at_kill = learner_iteration(&rt, port).expect("learner answers");
     wait_for_iteration(&rt, port, at_kill + 2, Duration::from_secs(180));
     assert!(
         container_running(&actors[1]),
@@ -392,7 +323,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     // started again, it follows the newest policy and acts
     let started = run(Command::new("docker").args(["start", victim]));
     assert!(started.status.success(), "docker start: {}", text(&started));
-    let after_start = iteration(&rt, port).expect("learner answers");
+    let after_start = learner_iteration(&rt, port).expect("learner answers");
     wait_until(
         "the restarted actor to act again",
         Duration::from_secs(120),

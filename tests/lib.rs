@@ -275,3 +275,92 @@ pub fn scrape(addr: &str) -> Vec<(String, f64)> {
 pub fn sample(samples: &[(String, f64)], name: &str) -> Option<f64> {
     samples.iter().find(|(n, _)| n == name).map(|(_, v)| *v)
 }
+
+/// The workspace root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the tests crate sits in the workspace root")
+        .to_path_buf()
+}
+
+/// Runs `cmd` to completion, panicking only if it cannot be started.
+pub fn run(cmd: &mut Command) -> std::process::Output {
+    cmd.output()
+        .unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"))
+}
+
+/// A finished command's stdout and stderr, for failure messages.
+pub fn text(out: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// Whether a Docker engine answers; false (with a notice) means the test should return early.
+/// With `MSCV_REQUIRE_DOCKER` set (CI sets it) an absent engine is a failure, not a skip.
+pub fn docker_engine_or_skip() -> bool {
+    let up = Command::new("docker")
+        .arg("info")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !up {
+        assert!(
+            std::env::var_os("MSCV_REQUIRE_DOCKER").is_none(),
+            "MSCV_REQUIRE_DOCKER is set but the Docker engine does not answer `docker info`"
+        );
+        eprintln!("skipped: no Docker engine answers `docker info`");
+    }
+    up
+}
+
+/// The project's image tagged `tag`, from the binaries this test run built.
+pub fn build_image(tag: &str) {
+    let built = run(Command::new(repo_root().join("deploy/build-images.sh"))
+        .arg("--bin-dir")
+        .arg(bin_dir())
+        .arg("--tag")
+        .arg(tag)
+        .arg("--no-env-file"));
+    assert!(
+        built.status.success(),
+        "build-images.sh failed: {}",
+        text(&built)
+    );
+}
+
+/// A single-threaded runtime for a test's gRPC calls.
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// A client of the learner's PolicyService on 127.0.0.1:`port`, or `None` while it does not
+/// answer.
+pub async fn learner_client(port: u16) -> Option<mscv_proto::client::PolicyClient> {
+    let ch = mscv_proto::connect(&format!("127.0.0.1:{port}"))
+        .await
+        .ok()?;
+    Some(mscv_proto::client::policy_client(
+        ch,
+        mscv_proto::BearerToken::default(),
+    ))
+}
+
+/// The learner's completed iterations (its Status on 127.0.0.1:`port`), or `None` while it
+/// does not answer.
+pub fn learner_iteration(rt: &tokio::runtime::Runtime, port: u16) -> Option<u64> {
+    rt.block_on(async {
+        let mut c = learner_client(port).await?;
+        let s = c
+            .status(mscv_proto::v1::StatusRequest {})
+            .await
+            .ok()?
+            .into_inner();
+        Some(s.iteration)
+    })
+}

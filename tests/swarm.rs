@@ -5,26 +5,17 @@
 //! active, and left again afterwards. Needs a Docker engine: ignored by a plain `cargo test`;
 //! `scripts/test.sh` runs it when an engine answers (`cargo test swarm -- --ignored`).
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::PathBuf;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use mscv_proto::client;
-use mscv_proto::v1::{ReplayStatsRequest, StatusRequest};
+use mscv_proto::v1::ReplayStatsRequest;
 use mscv_tests::*;
-
-fn run(cmd: &mut Command) -> Output {
-    cmd.output().expect("docker runs")
-}
 
 fn ok(cmd: &mut Command) -> String {
     let out = run(cmd);
-    assert!(
-        out.status.success(),
-        "{cmd:?}: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{cmd:?}: {}", text(&out));
     String::from_utf8_lossy(&out.stdout).trim().to_string()
 }
 
@@ -32,10 +23,6 @@ fn docker(args: &[&str]) -> Command {
     let mut c = Command::new("docker");
     c.args(args);
     c
-}
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// A port nothing listens on now (the engine binds it when it publishes; a race with another
@@ -125,29 +112,6 @@ fn left_behind(stack: &str) -> Vec<String> {
     left
 }
 
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
-}
-
-fn iteration(rt: &tokio::runtime::Runtime, port: u16) -> Option<u64> {
-    rt.block_on(async {
-        let ch = mscv_proto::connect(&format!("127.0.0.1:{port}"))
-            .await
-            .ok()?;
-        let mut c = client::policy_client(ch, mscv_proto::BearerToken::default());
-        Some(
-            c.status(StatusRequest {})
-                .await
-                .ok()?
-                .into_inner()
-                .iteration,
-        )
-    })
-}
-
 /// Segments replay accepted per actor id (and its transport).
 fn actors(rt: &tokio::runtime::Runtime, port: u16) -> Vec<(u32, String, u64)> {
     rt.block_on(async {
@@ -174,12 +138,7 @@ fn segments_of(actors: &[(u32, String, u64)], id: u32) -> u64 {
 #[test]
 #[ignore = "needs a Docker engine; scripts/test.sh runs it"]
 fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
-    if !run(&mut docker(&["info"])).status.success() {
-        assert!(
-            std::env::var_os("MSCV_REQUIRE_DOCKER").is_none(),
-            "MSCV_REQUIRE_DOCKER is set but the Docker engine does not answer `docker info`"
-        );
-        eprintln!("skipped: no Docker engine answers `docker info`");
+    if !docker_engine_or_skip() {
         return;
     }
     let id = std::process::id();
@@ -237,22 +196,12 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
             .unwrap();
     }
     assert!(child.wait().unwrap().success(), "secret create");
-    let built = run(Command::new(repo().join("deploy/build-images.sh"))
-        .arg("--bin-dir")
-        .arg(bin_dir())
-        .arg("--tag")
-        .arg(&swarm.image)
-        .arg("--no-env-file"));
-    assert!(
-        built.status.success(),
-        "build-images.sh: {}",
-        String::from_utf8_lossy(&built.stderr)
-    );
+    build_image(&swarm.image);
 
     let (learner_port, replay_port) = (unused_port(), unused_port());
     ok(
         docker(&["stack", "deploy", "-c", "stack.yml", &swarm.stack])
-            .current_dir(repo().join("deploy/swarm"))
+            .current_dir(repo_root().join("deploy/swarm"))
             .env("MSCV_IMAGE", &swarm.image)
             .env("MSCV_SECRET", &swarm.secret)
             .env("MSCV_ALGO", "trpo")
@@ -263,7 +212,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
 
     let rt = runtime();
     wait_until("three iterations", Duration::from_secs(300), || {
-        iteration(&rt, learner_port).is_some_and(|i| i >= 3)
+        learner_iteration(&rt, learner_port).is_some_and(|i| i >= 3)
     });
     wait_until(
         "the first remote actor's segments",
@@ -304,7 +253,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     ]));
     assert!(!victim.is_empty(), "no container of slot 2");
     let before = segments_of(&actors(&rt, replay_port), 1002);
-    let at_kill = iteration(&rt, learner_port).unwrap_or(0);
+    let at_kill = learner_iteration(&rt, learner_port).unwrap_or(0);
     ok(&mut docker(&["kill", victim.lines().next().unwrap()]));
     wait_until("a new task in slot 2", Duration::from_secs(120), || {
         let now = ok(&mut docker(&[
@@ -321,7 +270,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         || segments_of(&actors(&rt, replay_port), 1002) > before,
     );
     wait_until("training to go on", Duration::from_secs(120), || {
-        iteration(&rt, learner_port).is_some_and(|i| i >= at_kill + 2)
+        learner_iteration(&rt, learner_port).is_some_and(|i| i >= at_kill + 2)
     });
 
     ok(&mut docker(&["stack", "rm", &swarm.stack]));
