@@ -364,3 +364,71 @@ pub fn learner_iteration(rt: &tokio::runtime::Runtime, port: u16) -> Option<u64>
         Some(s.iteration)
     })
 }
+
+/// What replay did with one actor's segments (its `Stats`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ActorCount {
+    pub id: u32,
+    pub transport: String,
+    /// Accepted.
+    pub segments: u64,
+    pub steps: u64,
+    /// Refused: stale, anything else; and copies of segments already held.
+    pub stale: u64,
+    pub refused: u64,
+    pub echoes: u64,
+}
+
+/// Replay's per-actor counters (`Stats` on 127.0.0.1:`port`); empty while it does not answer.
+pub fn replay_actor_counts(rt: &tokio::runtime::Runtime, port: u16) -> Vec<ActorCount> {
+    rt.block_on(async {
+        let Ok(ch) = mscv_proto::connect(&format!("127.0.0.1:{port}")).await else {
+            return Vec::new();
+        };
+        let mut c = mscv_proto::client::replay_client(ch, mscv_proto::BearerToken::default());
+        match c.stats(mscv_proto::v1::ReplayStatsRequest {}).await {
+            Ok(s) => s
+                .into_inner()
+                .actors
+                .into_iter()
+                .map(|a| ActorCount {
+                    id: a.actor_id,
+                    transport: a.transport,
+                    segments: a.segments,
+                    steps: a.steps,
+                    stale: a.stale_segments,
+                    refused: a.refused_segments,
+                    echoes: a.echoed_segments,
+                })
+                .collect(),
+            Err(_) => Vec::new(),
+        }
+    })
+}
+
+/// The segments replay counts as lost (sequence gaps), or `None` while it does not answer.
+pub fn replay_lost_segments(rt: &tokio::runtime::Runtime, port: u16) -> Option<u64> {
+    rt.block_on(async {
+        let ch = mscv_proto::connect(&format!("127.0.0.1:{port}"))
+            .await
+            .ok()?;
+        let mut c = mscv_proto::client::replay_client(ch, mscv_proto::BearerToken::default());
+        let s = c.stats(mscv_proto::v1::ReplayStatsRequest {}).await.ok()?;
+        Some(s.into_inner().lost_segments)
+    })
+}
+
+/// Segments replay accepted from actor `id` (0 before its first).
+pub fn segments_of(counts: &[ActorCount], id: u32) -> u64 {
+    counts.iter().find(|a| a.id == id).map_or(0, |a| a.segments)
+}
+
+/// A port nothing listens on now (a race with another process is possible but unlikely, and
+/// fails the start loudly).
+pub fn unused_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use mscv_envs::EnvId;
+use mscv_proto::client::Compression;
 use mscv_replay::shm::ChannelConfig;
 use serde::{Deserialize, Serialize};
 
@@ -64,6 +65,9 @@ pub struct ActorConfig {
     pub insert_buffer: usize,
     /// Most segments per `Insert` call.
     pub insert_batch: usize,
+    /// How `Insert` calls are compressed (grpc): none, gzip or zstd. Segments are float data
+    /// that shrink by 6-8 %, so only a link slower than the compressor gains from it.
+    pub insert_compression: Compression,
     /// On shutdown, how long to keep trying to deliver the last segments to a replay that does
     /// not take them; what is left after it is reported as lost.
     pub drain_timeout_ms: u64,
@@ -92,6 +96,7 @@ impl Default for ActorConfig {
             max_steps_per_version: 0,
             insert_buffer: 256,
             insert_batch: 32,
+            insert_compression: Compression::None,
             drain_timeout_ms: 10_000,
             log_interval_secs: 10,
             reconnect: BackoffConfig::default(),
@@ -199,6 +204,9 @@ pub struct ActorArgs {
     /// Most steps with one policy version before waiting for the next; 0: no limit.
     #[arg(long)]
     pub max_steps_per_version: Option<u64>,
+    /// Compression of the `Insert` calls (grpc): none, gzip, zstd.
+    #[arg(long, value_enum)]
+    pub insert_compression: Option<Compression>,
     #[arg(long)]
     pub drain_timeout_ms: Option<u64>,
     #[arg(long)]
@@ -227,6 +235,7 @@ impl ActorArgs {
             max_steps => max_steps,
             max_steps_per_version => max_steps_per_version,
             drain_timeout_ms => drain_timeout_ms,
+            insert_compression => insert_compression,
             log_interval_secs => log_interval_secs,
             shm_prefix => shm_prefix,
             token => token,
@@ -272,9 +281,13 @@ mod tests {
             "10.0.0.2:50052",
             "--num-envs",
             "2",
+            "--insert-compression",
+            "zstd",
         ])
         .unwrap();
         assert_eq!(c.transport, Transport::Grpc);
+        assert_eq!(c.insert_compression, Compression::Zstd);
+        assert!(resolve(&["actor", "--insert-compression", "lz4"]).is_err());
         assert_eq!((c.replay_addr.as_str(), c.num_envs), ("10.0.0.2:50052", 2));
         assert!(resolve(&["actor", "--num-envs", "0"]).is_err());
         assert!(resolve(&["actor", "--run", "a/b"]).is_err());

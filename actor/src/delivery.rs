@@ -159,6 +159,7 @@ pub(crate) struct InsertSettings {
     pub addr: String,
     pub token: BearerToken,
     pub batch: usize,
+    pub compression: client::Compression,
     pub reconnect: BackoffConfig,
 }
 
@@ -259,7 +260,11 @@ async fn insert(
             let channel = client::connect(&settings.addr)
                 .await
                 .map_err(|e| Status::unavailable(error_chain(&e)))?;
-            client.insert(client::replay_client(channel, settings.token.clone()))
+            let c = client::replay_client(channel, settings.token.clone());
+            client.insert(match settings.compression.encoding() {
+                Some(e) => c.send_compressed(e),
+                None => c,
+            })
         }
     };
     let messages: Vec<v1::Segment> = segments.iter().map(v1::Segment::from).collect();
@@ -269,11 +274,15 @@ async fn insert(
     }
 }
 
-/// Refusals are a bug or a misconfiguration on one side; duplicates after a retried call are
-/// the expected echo of segments the failed call had already delivered.
+/// Refusals are a bug or a misconfiguration on one side; duplicates and out-of-order segments
+/// after a retried call are the expected echo of segments the failed call had already delivered.
 fn log_rejections(r: &InsertResponse, retried: bool) {
     for j in &r.rejections {
-        if retried && j.code() == mscv_proto::v1::RejectCode::Duplicate {
+        let echo = matches!(
+            j.code(),
+            mscv_proto::v1::RejectCode::Duplicate | mscv_proto::v1::RejectCode::OutOfOrder
+        );
+        if retried && echo {
             debug!(seq = j.seq, env = j.env_index, "segment already delivered");
         } else {
             warn!(

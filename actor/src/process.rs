@@ -111,6 +111,7 @@ pub async fn run(
                 addr: config.replay_addr.clone(),
                 token,
                 batch: config.insert_batch,
+                compression: config.insert_compression,
                 reconnect: config.reconnect,
             };
             let task = tokio::spawn(delivery::insert_loop(settings, rx, stop.clone()));

@@ -210,6 +210,50 @@ pub fn policy_client(channel: Channel, token: BearerToken) -> PolicyClient {
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
+/// How a client compresses the bodies of its calls. The replay service accepts all three on
+/// `Insert`, so the choice is the sender's alone. A 1000-step Hopper segment is float data that
+/// shrinks by only 6-8 % (docs/bench-transport.md), so `none` is the default: compression pays
+/// only on links slower than the compressor.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    #[default]
+    None,
+    Gzip,
+    Zstd,
+}
+
+impl Compression {
+    /// tonic's encoding, `None` for no compression.
+    pub fn encoding(self) -> Option<tonic::codec::CompressionEncoding> {
+        match self {
+            Compression::None => None,
+            Compression::Gzip => Some(tonic::codec::CompressionEncoding::Gzip),
+            Compression::Zstd => Some(tonic::codec::CompressionEncoding::Zstd),
+        }
+    }
+}
+
+impl fmt::Display for Compression {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Compression::None => "none",
+            Compression::Gzip => "gzip",
+            Compression::Zstd => "zstd",
+        })
+    }
+}
+
 /// A `ReplayService` client on `channel` with the token and this crate's message size limits.
 pub fn replay_client(channel: Channel, token: BearerToken) -> ReplayClient {
     ReplayServiceClient::with_interceptor(channel, token)

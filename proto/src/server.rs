@@ -194,9 +194,13 @@ pub fn policy_service<T: PolicyService>(svc: T) -> PolicyServiceServer<T> {
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
-/// `ReplayServiceServer` with this crate's message size limits.
+/// `ReplayServiceServer` with this crate's message size limits (on the decompressed message),
+/// taking `Insert` bodies plain or compressed with gzip or zstd
+/// ([`crate::client::Compression`]).
 pub fn replay_service<T: ReplayService>(svc: T) -> ReplayServiceServer<T> {
     ReplayServiceServer::new(svc)
+        .accept_compressed(tonic::codec::CompressionEncoding::Gzip)
+        .accept_compressed(tonic::codec::CompressionEncoding::Zstd)
         .max_decoding_message_size(crate::REPLAY_REQUEST_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }

@@ -165,6 +165,11 @@ async fn export_stats(shared: Arc<Shared>) {
             ];
             metrics::counter!("mscv_replay_actor_segments_total", &labels).absolute(c.segments);
             metrics::counter!("mscv_replay_actor_steps_total", &labels).absolute(c.steps);
+            for (why, n) in [("stale", c.stale), ("echo", c.echoes), ("other", c.refused)] {
+                let mut labels = labels.to_vec();
+                labels.push(("reason", why.to_string()));
+                metrics::counter!("mscv_replay_actor_segments_refused_total", &labels).absolute(n);
+            }
         }
         metrics::gauge!("mscv_replay_stored_steps").set(s.steps as f64);
         metrics::gauge!("mscv_replay_stored_segments").set(s.segments as f64);

@@ -376,6 +376,9 @@ impl ReplayService for ReplayServer {
                     segments: c.segments,
                     steps: c.steps,
                     last_insert_unix_ms: c.last_unix_ms,
+                    stale_segments: c.stale,
+                    echoed_segments: c.echoes,
+                    refused_segments: c.refused,
                 })
                 .collect(),
         }))

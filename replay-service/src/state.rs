@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use mscv_replay::{RateLimiter, RateLimiterConfig, Reject, Replay};
+use mscv_replay::{RateLimiter, RateLimiterConfig, Reject, RejectReason, Replay};
 use mscv_types::Segment;
 use tokio::sync::{Notify, watch};
 use tracing::info;
@@ -46,13 +46,22 @@ impl Via {
     }
 }
 
-/// Segments and steps one actor delivered and replay accepted.
+/// What replay did with one actor's segments: accepted (segments and steps), or refused, by
+/// why. Every segment an actor makes ends up in exactly one of `segments`, `stale` and
+/// `refused`; `echoes` are copies of segments replay already had (a retried `Insert`), so an
+/// actor's own count of segments made checks that nothing was lost or stored twice.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct ActorCounts {
     /// The transport of its latest segment.
     pub via: Via,
     pub segments: u64,
     pub steps: u64,
+    /// Acted by a policy older than the staleness bound (late deliveries: a slow or cut link).
+    pub stale: u64,
+    /// Already held: the same or a lower sequence number than the stream's last.
+    pub echoes: u64,
+    /// Refused for anything else (malformed, wrong sizes, a future version, too long).
+    pub refused: u64,
     pub last_unix_ms: u64,
 }
 
@@ -63,20 +72,30 @@ impl Table {
         let len = segment.len();
         let actor = segment.header.actor_id;
         let before = self.replay.len();
-        self.replay.insert(segment)?;
-        let now = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_millis() as u64);
+        let result = self.replay.insert(segment);
         let c = self.actors.entry(actor).or_insert(ActorCounts {
             via,
             segments: 0,
             steps: 0,
-            last_unix_ms: now,
+            stale: 0,
+            echoes: 0,
+            refused: 0,
+            last_unix_ms: 0,
         });
         c.via = via;
+        if let Err(r) = result {
+            match r.reason {
+                RejectReason::StaleVersion => c.stale += 1,
+                RejectReason::Duplicate | RejectReason::OutOfOrder => c.echoes += 1,
+                _ => c.refused += 1,
+            }
+            return Err(r);
+        }
         c.segments += 1;
         c.steps += len as u64;
-        c.last_unix_ms = now;
+        c.last_unix_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
         let removed = (before + len).saturating_sub(self.replay.len());
         self.limiter.record_insert(len as u64);
         self.limiter.record_removal(removed as u64);

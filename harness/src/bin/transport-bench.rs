@@ -15,7 +15,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use clap::{Parser, ValueEnum};
 use iceoryx2::prelude::{LogLevel, set_log_level};
-use mscv_proto::client::{self, BearerToken};
+use mscv_proto::client::{self, BearerToken, Compression};
 use mscv_proto::v1;
 use mscv_replay::shm::{ChannelConfig, SegmentPublisher, SegmentSubscriber};
 use mscv_replay::{Replay, ReplayConfig};
@@ -69,6 +69,10 @@ struct Args {
     /// Segments per `Insert` call in the batched gRPC phase (the actor's `insert_batch`).
     #[arg(long, default_value_t = 32)]
     insert_batch: usize,
+    /// Segments per compression phase: `Insert` calls of `--insert-batch` real Hopper segments
+    /// (stepped by a Gaussian policy) plain, gzip and zstd; 0 skips them.
+    #[arg(long, default_value_t = 2_000)]
+    compression_segments: usize,
     /// The report to update.
     #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/bench-transport.md"))]
     out: String,
@@ -84,6 +88,11 @@ struct Args {
     addr: String,
     #[arg(long, default_value_t = 1, hide = true)]
     batch: usize,
+    #[arg(long, value_enum, default_value_t = Compression::None, hide = true)]
+    compression: Compression,
+    /// `wave` (a fixed pattern) or `hopper` (real segments).
+    #[arg(long, default_value = "wave", hide = true)]
+    content: String,
 }
 
 fn channel(args: &Args) -> ChannelConfig {
@@ -132,6 +141,122 @@ fn hopper_segment() -> Segment {
 
 /// Bytes of one segment in shared memory; also the unit of the gRPC MB/s, so that both count
 /// the same payload (the protobuf encoding is within 0.1 % of it).
+/// Real segments: Hopper stepped by a Gaussian policy (std 0.5 around 0), reset when an episode
+/// ends, so that the floats are what a compressor meets in practice (the wave above compresses
+/// far better than anything an actor sends).
+fn hopper_pool(k: usize) -> Result<Vec<Segment>, Error> {
+    use rand::{Rng, SeedableRng};
+    let mut env = mscv_envs::EnvBuilder::new(mscv_envs::EnvId::Hopper).build()?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut gauss = move || -> f32 {
+        // Box-Muller
+        let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random());
+        ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+    };
+    let mut obs: Vec<f32> = env.reset(Some(7)).iter().map(|&x| x as f32).collect();
+    let mut pool = Vec::with_capacity(k);
+    for _ in 0..k {
+        let mut s = hopper_segment();
+        s.obs.clear();
+        s.noise.clear();
+        s.actions.clear();
+        s.logp.clear();
+        s.rewards.clear();
+        for _ in 0..STEPS {
+            s.obs.extend_from_slice(&obs);
+            let noise: [f32; ACT] = std::array::from_fn(|_| gauss());
+            let action: Vec<f64> = noise.iter().map(|&n| 0.5 * n as f64).collect();
+            let logp = noise.iter().map(|n| -0.5 * n * n).sum::<f32>()
+                - ACT as f32 * (0.5f32.ln() + 0.5 * std::f32::consts::TAU.ln());
+            let out = env.step(&action)?;
+            s.noise.extend_from_slice(&noise);
+            s.actions.extend(action.iter().map(|&a| a as f32));
+            s.logp.push(logp);
+            s.rewards.push(out.reward as f32);
+            obs = if out.terminated || out.truncated {
+                env.reset(None).iter().map(|&x| x as f32).collect()
+            } else {
+                env.obs().iter().map(|&x| x as f32).collect()
+            };
+        }
+        s.next_obs = obs.clone();
+        pool.push(s);
+    }
+    Ok(pool)
+}
+
+/// One codec on the real segments, measured in this process: encoded bytes, and the time to
+/// compress and decompress one segment's message at the level tonic uses.
+struct Codec {
+    name: Compression,
+    bytes: f64,
+    compress_us: f64,
+    decompress_us: f64,
+}
+
+fn codec_costs(pool: &[Segment]) -> Result<Vec<Codec>, Error> {
+    use prost::Message;
+    use std::io::{Read, Write};
+    let messages: Vec<Vec<u8>> = pool
+        .iter()
+        .map(|s| v1::Segment::from(s).encode_to_vec())
+        .collect();
+    let plain = messages.iter().map(Vec::len).sum::<usize>() as f64 / messages.len() as f64;
+    let mut out = vec![Codec {
+        name: Compression::None,
+        bytes: plain,
+        compress_us: 0.0,
+        decompress_us: 0.0,
+    }];
+    for name in [Compression::Gzip, Compression::Zstd] {
+        let compress = |m: &[u8]| -> std::io::Result<Vec<u8>> {
+            match name {
+                // tonic's levels: gzip 6, zstd's default (3)
+                Compression::Gzip => {
+                    let mut e =
+                        flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::new(6));
+                    e.write_all(m)?;
+                    e.finish()
+                }
+                _ => zstd::encode_all(m, zstd::DEFAULT_COMPRESSION_LEVEL),
+            }
+        };
+        let decompress = |c: &[u8]| -> std::io::Result<Vec<u8>> {
+            match name {
+                Compression::Gzip => {
+                    let mut v = Vec::new();
+                    flate2::read::GzDecoder::new(c).read_to_end(&mut v)?;
+                    Ok(v)
+                }
+                _ => zstd::decode_all(c),
+            }
+        };
+        let (mut bytes, mut n, mut c_ns, mut d_ns) = (0usize, 0usize, 0u128, 0u128);
+        let start = Instant::now();
+        while n < messages.len() || start.elapsed() < Duration::from_millis(300) {
+            let m = &messages[n % messages.len()];
+            let t = Instant::now();
+            let c = compress(m)?;
+            c_ns += t.elapsed().as_nanos();
+            let t = Instant::now();
+            let d = decompress(&c)?;
+            d_ns += t.elapsed().as_nanos();
+            if d != *m {
+                return Err(format!("{name} did not round-trip").into());
+            }
+            bytes += c.len();
+            n += 1;
+        }
+        out.push(Codec {
+            name,
+            bytes: bytes as f64 / n as f64,
+            compress_us: c_ns as f64 / n as f64 / 1e3,
+            decompress_us: d_ns as f64 / n as f64 / 1e3,
+        });
+    }
+    Ok(out)
+}
+
 fn segment_bytes() -> usize {
     std::mem::size_of::<mscv_replay::shm::WireHeader>()
         + Segment::payload_len_for(STEPS, OBS, ACT) * std::mem::size_of::<f32>()
@@ -203,7 +328,13 @@ fn grpc_client_main(args: &Args) -> Result<(), Error> {
     rt.block_on(async {
         let channel = client::connect(&args.addr).await?;
         let mut replay = client::replay_client(channel, BearerToken::default());
-        let template = hopper_segment();
+        if let Some(e) = args.compression.encoding() {
+            replay = replay.send_compressed(e);
+        }
+        let pool = match args.content.as_str() {
+            "hopper" => hopper_pool(16)?,
+            _ => vec![hopper_segment()],
+        };
         let paced = args.phase == "latency";
         let batch = if paced { 1 } else { args.batch.max(1) };
         let period = Duration::from_secs_f64(1.0 / args.rate);
@@ -219,9 +350,9 @@ fn grpc_client_main(args: &Args) -> Result<(), Error> {
                     tokio::time::sleep(wait).await;
                 }
             }
-            let template = &template;
+            let pool = &pool;
             let messages = (seq..end).map(move |s| {
-                let mut m = v1::Segment::from(template);
+                let mut m = v1::Segment::from(&pool[s % pool.len()]);
                 if let Some(h) = m.header.as_mut() {
                     h.seq = s as u64;
                 }
@@ -563,23 +694,31 @@ fn grpc_run(
     phase: &str,
     segments: usize,
     batch: usize,
+    compression: Option<Compression>,
 ) -> Result<GrpcRun, Error> {
     let service = Service::start(rt, tag)?;
-    let child = spawn_self(
-        "grpc-client",
-        &[
-            "--addr".into(),
-            service.addr.clone(),
-            "--phase".into(),
-            phase.into(),
-            "--segments".into(),
-            segments.to_string(),
-            "--batch".into(),
-            batch.to_string(),
-            "--rate".into(),
-            args.rate.to_string(),
+    let mut extra: Vec<String> = match compression {
+        Some(c) => vec![
+            "--compression".into(),
+            c.to_string(),
+            "--content".into(),
+            "hopper".into(),
         ],
-    )?;
+        None => Vec::new(),
+    };
+    extra.extend([
+        "--addr".into(),
+        service.addr.clone(),
+        "--phase".into(),
+        phase.into(),
+        "--segments".into(),
+        segments.to_string(),
+        "--batch".into(),
+        batch.to_string(),
+        "--rate".into(),
+        args.rate.to_string(),
+    ]);
+    let child = spawn_self("grpc-client", &extra)?;
     let lines = finish_child(child)?;
     let (accepted, _) = service.accepted(rt)?;
     service.stop(rt)?;
@@ -625,8 +764,9 @@ fn grpc_throughput(
     tag: &str,
     segments: usize,
     batch: usize,
+    compression: Option<Compression>,
 ) -> Result<Throughput, Error> {
-    let r = grpc_run(args, rt, tag, "throughput", segments, batch)?;
+    let r = grpc_run(args, rt, tag, "throughput", segments, batch, compression)?;
     let us = |ns: u64| ns as f64 / 1e3;
     let sender = format!(
         "{} calls in {:.2} s; call p50 {:.1} us, p99 {:.1} us",
@@ -639,7 +779,7 @@ fn grpc_throughput(
 }
 
 fn grpc_latency(args: &Args, rt: &Runtime) -> Result<Latency, Error> {
-    let r = grpc_run(args, rt, "lat", "latency", args.latency_segments, 1)?;
+    let r = grpc_run(args, rt, "lat", "latency", args.latency_segments, 1, None)?;
     let us = |ns: u64| ns as f64 / 1e3;
     Ok(Latency {
         p50_us: us(r.p50_ns),
@@ -725,13 +865,15 @@ struct Results {
     grpc: Vec<(String, Throughput)>,
     shm_latency: Vec<(&'static str, Latency)>,
     grpc_latency: Latency,
+    /// Per codec: its sizes and costs, and `Insert` into the service with it.
+    compression: Vec<(Codec, Throughput)>,
 }
 
 fn command(args: &Args) -> String {
     format!(
         "cargo run{} -p mscv-harness --bin transport-bench -- --segments {} \
          --grpc-segments {} --latency-segments {} --rate {} --subscriber-buffer {} \
-         --insert-batch {}",
+         --insert-batch {} --compression-segments {}",
         // the dev profile is optimized too, so the report must say which one ran
         if cfg!(debug_assertions) {
             ""
@@ -743,7 +885,8 @@ fn command(args: &Args) -> String {
         args.latency_segments,
         args.rate,
         args.subscriber_buffer,
-        args.insert_batch
+        args.insert_batch,
+        args.compression_segments
     )
 }
 
@@ -867,6 +1010,41 @@ fn report(args: &Args, machine: &str, cpu: &str, r: &Results) -> String {
         "| gRPC `Insert` | replay service | one-segment call, round trip | {:.1} | {:.1} | {:.1} | {} |",
         l.p50_us, l.p99_us, l.max_us, l.sender
     );
+    if let Some((plain, _)) = r.compression.first() {
+        let _ = writeln!(
+            s,
+            "\n### Compression of `Insert` (real Hopper segments)\n\n\
+             {} segments per row in calls of {}, Hopper stepped by a Gaussian policy. Bytes and \
+             CPU times are per segment's protobuf message at tonic's levels (gzip 6, zstd 3), \
+             measured in this process; segments/s is `Insert` into the replay service on \
+             loopback with the actor's `insert_compression`. Break-even link: below this \
+             speed, the transmission time a segment saves exceeds what compressing and \
+             decompressing it costs, so a sender held back by the link gains from it.\n\n\
+             | compression | bytes per segment | of plain | compress (us) | decompress (us) | \
+             segments/s into the service | break-even link (Mbit/s) |\n\
+             |---|---:|---:|---:|---:|---:|---:|",
+            args.compression_segments, args.insert_batch
+        );
+        for (c, t) in &r.compression {
+            let saved_bits = (plain.bytes - c.bytes) * 8.0;
+            let cost_s = (c.compress_us + c.decompress_us) / 1e6;
+            let even = if c.name == Compression::None || cost_s <= 0.0 {
+                "-".to_string()
+            } else {
+                format!("{:.0}", saved_bits / cost_s / 1e6)
+            };
+            let _ = writeln!(
+                s,
+                "| {} | {:.0} | {:.1} % | {:.1} | {:.1} | {:.0} | {even} |",
+                c.name,
+                c.bytes,
+                100.0 * c.bytes / plain.bytes,
+                c.compress_us,
+                c.decompress_us,
+                t.segments_per_s
+            );
+        }
+    }
     let _ = write!(s, "{END}");
     s
 }
@@ -931,7 +1109,7 @@ fn main() -> Result<(), Error> {
         (format!("one call of all {n} segments"), "all", n, n),
         ("1 segment per call".to_string(), "one", (n / 5).max(1), 1),
     ] {
-        let t = grpc_throughput(&args, &rt, tag, segments, batch)?;
+        let t = grpc_throughput(&args, &rt, tag, segments, batch, None)?;
         println!(
             "gRPC throughput, {name}: {:.0} segments/s, {:.0} MB/s ({})",
             t.segments_per_s, t.mb_per_s, t.sender
@@ -956,6 +1134,27 @@ fn main() -> Result<(), Error> {
         "gRPC latency, one-segment Insert round trip: p50 {:.1} us, p99 {:.1} us, max {:.1} us ({})",
         grpc_latency.p50_us, grpc_latency.p99_us, grpc_latency.max_us, grpc_latency.sender
     );
+    let mut compression = Vec::new();
+    if args.compression_segments > 0 {
+        let pool = hopper_pool(16)?;
+        for codec in codec_costs(&pool)? {
+            let tag = format!("c{}", codec.name);
+            let t = grpc_throughput(
+                &args,
+                &rt,
+                &tag,
+                args.compression_segments,
+                args.insert_batch,
+                Some(codec.name),
+            )?;
+            println!(
+                "compression {}: {:.0} bytes per segment, compress {:.1} us, decompress {:.1} us; \
+                 Insert {:.0} segments/s",
+                codec.name, codec.bytes, codec.compress_us, codec.decompress_us, t.segments_per_s
+            );
+            compression.push((codec, t));
+        }
+    }
     remove_prefix_counter(&args.prefix);
     let cpu = cpu_during(before);
     println!("{cpu}");
@@ -965,6 +1164,7 @@ fn main() -> Result<(), Error> {
         grpc,
         shm_latency: shm_lat,
         grpc_latency,
+        compression,
     };
     mscv_metrics::replace_marked_block(
         std::path::Path::new(&args.out),
