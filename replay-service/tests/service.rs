@@ -344,6 +344,62 @@ async fn bad_segments_sent_over_insert_are_rejected_with_their_reason_and_servin
 }
 
 #[tokio::test]
+async fn compressed_inserts_are_taken_a_decompression_bomb_is_refused_and_each_actor_is_accounted()
+{
+    logs();
+    let service = Running::start(test_config("zip")).await;
+    for (i, c) in [client::Compression::Gzip, client::Compression::Zstd]
+        .into_iter()
+        .enumerate()
+    {
+        let mut z = service
+            .client(None)
+            .await
+            .send_compressed(c.encoding().unwrap());
+        let env = i as u32;
+        let r = insert(
+            &mut z,
+            vec![segment(env, 0, 10, 0).into(), segment(env, 1, 10, 0).into()],
+        )
+        .await
+        .unwrap();
+        assert_eq!((r.accepted, r.rejected), (2, 0), "{c}");
+        // a retried call: the same segments again are echoes, not stored twice
+        let r = insert(&mut z, vec![segment(env, 1, 10, 0).into()])
+            .await
+            .unwrap();
+        assert_eq!((r.accepted, r.rejected), (0, 1), "{c}");
+    }
+    // zeros compress ~1000:1: 40 MB of them travel as a few tens of kB, and the limit holds
+    // on what they decompress to
+    let mut bomb: v1::Segment = segment(9, 0, 10, 0).into();
+    bomb.obs = vec![0.0; 10 << 20];
+    let mut z = service
+        .client(None)
+        .await
+        .send_compressed(client::Compression::Zstd.encoding().unwrap());
+    let e = insert(&mut z, vec![bomb]).await.unwrap_err();
+    assert!(
+        matches!(e.code(), Code::OutOfRange | Code::ResourceExhausted),
+        "{e:?}"
+    );
+    let mut c = service.client(None).await;
+    let s = stats(&mut c).await;
+    assert_eq!(s.accepted_segments, 4);
+    let a: Vec<_> = s
+        .actors
+        .iter()
+        .map(|a| (a.actor_id, a.transport.as_str(), a.segments, a.echoed_segments))
+        .collect();
+    assert_eq!(a, [(1, "grpc", 4, 2)]);
+    let r = insert(&mut c, vec![segment(0, 2, 10, 0).into()])
+        .await
+        .unwrap();
+    assert_eq!((r.accepted, r.rejected), (1, 0), "still serving");
+    service.stop().await;
+}
+
+#[tokio::test]
 async fn insert_needs_the_token_when_one_is_configured() {
     logs();
     let config = ServiceConfig {
