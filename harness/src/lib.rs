@@ -10,6 +10,9 @@
 //!   stepping and Gymnasium (docs/bench-envs.md).
 //! - `src/bin/transport-bench.rs`: segments over iceoryx2 against gRPC `Insert` into the replay
 //!   service (docs/bench-transport.md).
+//! - `src/bin/scale-bench.rs`: N synthetic actors into one replay process over both transports
+//!   (and gRPC with TLS), then real actors over shared memory against gRPC with TLS
+//!   (docs/bench-scale.md).
 //! - `src/bin/learner-bench.rs`: the learner's and the model trainer's steps, the hand-written
 //!   kernels against candle's autograd (docs/bench-learner.md, docs/bench-kernels.md).
 
