@@ -389,7 +389,14 @@ async fn compressed_inserts_are_taken_a_decompression_bomb_is_refused_and_each_a
     let a: Vec<_> = s
         .actors
         .iter()
-        .map(|a| (a.actor_id, a.transport.as_str(), a.segments, a.echoed_segments))
+        .map(|a| {
+            (
+                a.actor_id,
+                a.transport.as_str(),
+                a.segments,
+                a.echoed_segments,
+            )
+        })
         .collect();
     assert_eq!(a, [(1, "grpc", 4, 2)]);
     let r = insert(&mut c, vec![segment(0, 2, 10, 0).into()])
