@@ -1,6 +1,6 @@
 # One image for every process of the cluster: learner, replay, model-trainer, actor,
-# policy-server, and the
-# grpc-health probe the health checks run. It holds binaries built on the host
+# policy-server, the grpc-health probe the health checks run, and table1 (one run of a grid
+# per container: swarm/grid.yml, k8s/grid). It holds binaries built on the host
 # (deploy/build-images.sh stages them, with the MuJoCo library and the model files, into the
 # build context), so building the image compiles nothing and needs no network.
 #

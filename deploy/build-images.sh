@@ -2,7 +2,8 @@
 # Builds the cluster's image with no container registry:
 #   1. a Debian bookworm base image, made with debootstrap from Debian's package archive and
 #      loaded with `docker import` (skipped when the image exists, or with --base IMAGE);
-#   2. the binaries, built here by cargo (scripts/setup.sh must have run);
+#   2. the binaries (the cluster's processes, the grpc-health probe and the table1 harness),
+#      built here by cargo (scripts/setup.sh must have run);
 #   3. the image: deploy/Dockerfile on a context staged in a temporary folder (binaries, the
 #      MuJoCo library, the model files);
 #   4. deploy/.env with a fresh random MSCV_TOKEN, unless the file exists.
@@ -30,7 +31,7 @@ while [[ $# -gt 0 ]]; do
         --bin-dir) bin_dir="$2"; shift 2 ;;
         --no-env-file) env_file_wanted=; shift ;;
         --tag) tag="$2"; shift 2 ;;
-        -h|--help) sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "build-images: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -74,7 +75,9 @@ fi
 
 # 2. the binaries
 [[ -e "$root/.deps/mujoco/lib" ]] || die "MuJoCo is missing: run scripts/setup.sh first"
-bins=(learner replay model-trainer actor policy-server grpc-health)
+# table1 runs one run of a grid per container (deploy/swarm/grid.yml, deploy/k8s/grid) and
+# starts `learner` beside itself
+bins=(learner replay model-trainer actor policy-server grpc-health table1)
 if [[ -n "$bin_dir" ]]; then
     out="$bin_dir"
     for b in "${bins[@]}"; do
@@ -87,8 +90,7 @@ else
         *) out="$target_dir/$profile" ;;
     esac
     say "building ${bins[*]} (profile $profile)"
-    (cd "$root" && cargo build --locked --profile "$profile" \
-        -p mscv-cluster -p mscv-learner -p mscv-replay-service -p mscv-model-trainer -p mscv-actor -p mscv-proto --bins)
+    (cd "$root" && cargo build --locked --profile "$profile" "${bins[@]/#/--bin=}")
 fi
 
 # 3. the image

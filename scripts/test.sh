@@ -22,9 +22,9 @@ if docker info >/dev/null 2>&1 || [[ -n "${MSCV_REQUIRE_DOCKER:-}" ]]; then
     echo "test: docker compose cluster"
     # --workspace: the same feature set as the run above, so nothing is rebuilt
     cargo test --workspace --locked --test docker -- --ignored --nocapture
-    # the swarm stack on a single-node swarm (tests/swarm.rs; it initializes one only if none
-    # is active, and leaves the engine as it found it)
-    echo "test: docker swarm stack"
+    # the swarm stack and a table1 grid as a swarm job on a single-node swarm (tests/swarm.rs;
+    # it initializes one only if none is active, and leaves the engine as it found it)
+    echo "test: docker swarm stack and grid"
     cargo test --workspace --locked --test swarm -- --ignored --nocapture
 else
     echo "test: SKIPPED the docker compose and swarm tests: no Docker engine answers 'docker info'"

@@ -2,7 +2,9 @@
 //! here. Every resource the kustomization lists parses; every object has the fields its kind
 //! requires; selectors select the pods they are meant to and Services point at ports the pods
 //! open; every referenced ConfigMap key, Secret and Service exists; and images, ports and
-//! config files agree with `deploy/docker-compose.yml` and `deploy/config/`.
+//! config files agree with `deploy/docker-compose.yml` and `deploy/config/`. The grid's Indexed
+//! Job (`deploy/k8s/grid/`, a kustomization of its own) is checked the same way, and its
+//! completions against `table1 --list` of its own arguments.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -44,9 +46,8 @@ fn labels(y: &Yaml) -> BTreeMap<String, String> {
         .unwrap_or_default()
 }
 
-/// Every object of the kustomization, with the file it is in.
-fn objects() -> (Yaml, Vec<(String, Yaml)>) {
-    let k8s = deploy().join("k8s");
+/// Every object of the kustomization in `k8s`, with the file it is in.
+fn objects(k8s: &Path) -> (Yaml, Vec<(String, Yaml)>) {
     let kustomization = load(&k8s.join("kustomization.yaml")).remove(0);
     assert_eq!(
         s(&kustomization["kind"], "kind"),
@@ -73,7 +74,7 @@ struct Workload<'a> {
 
 #[test]
 fn the_kubernetes_manifests_are_complete_consistent_and_match_compose() {
-    let (kustomization, objects) = objects();
+    let (kustomization, objects) = objects(&deploy().join("k8s"));
     let mut names = BTreeSet::new();
     let mut workloads = Vec::new();
     let mut services = Vec::new();
@@ -299,4 +300,186 @@ fn the_kubernetes_manifests_are_complete_consistent_and_match_compose() {
             "the ConfigMap's {file} differs from deploy/config/{file}"
         );
     }
+}
+
+/// The value of `--flag=value` in `args`.
+fn flag<'a>(args: &[&'a str], name: &str) -> Option<&'a str> {
+    args.iter()
+        .find_map(|a| a.strip_prefix(name).and_then(|v| v.strip_prefix('=')))
+}
+
+#[test]
+fn the_grid_job_is_indexed_over_the_whole_grid_and_shares_one_volume() {
+    let grid = deploy().join("k8s/grid");
+    let (kustomization, grid_objects) = objects(&grid);
+    // a deploy of its own: not among the cluster's resources, in a namespace of its own
+    let (cluster, _) = objects(&deploy().join("k8s"));
+    for r in list(&cluster["resources"], "resources") {
+        assert!(
+            !s(r, "resource").contains("grid"),
+            "deploy/k8s lists the grid"
+        );
+    }
+    let namespace = s(&kustomization["namespace"], "namespace");
+    assert_ne!(namespace, s(&cluster["namespace"], "namespace"));
+
+    let mut jobs = Vec::new();
+    let mut claims: BTreeMap<String, &Yaml> = BTreeMap::new();
+    let mut names = BTreeSet::new();
+    for (file, o) in &grid_objects {
+        let kind = s(&o["kind"], &format!("{file}: kind"));
+        let name = s(&o["metadata"]["name"], &format!("{file}: metadata.name"));
+        assert!(
+            names.insert((kind.to_string(), name.to_string())),
+            "{kind} {name} defined twice"
+        );
+        match kind {
+            "Job" => {
+                assert_eq!(s(&o["apiVersion"], "apiVersion"), "batch/v1", "{name}");
+                jobs.push(o);
+            }
+            "PersistentVolumeClaim" => {
+                assert_eq!(s(&o["apiVersion"], "apiVersion"), "v1", "{name}");
+                claims.insert(name.to_string(), o);
+            }
+            "Namespace" => assert_eq!(name, namespace, "{file}"),
+            other => panic!("{file}: a {other} the check does not know"),
+        }
+    }
+    assert_eq!(jobs.len(), 1, "one Job");
+    let job = jobs[0];
+    let name = s(&job["metadata"]["name"], "name");
+    let spec = &job["spec"];
+    assert_eq!(
+        s(&spec["completionMode"], "completionMode"),
+        "Indexed",
+        "{name}: JOB_COMPLETION_INDEX is set only in an Indexed Job"
+    );
+    let completions = spec["completions"].as_i64().expect("completions");
+    let parallelism = spec["parallelism"].as_i64().expect("parallelism");
+    assert!(
+        0 < parallelism && parallelism <= completions,
+        "{name}: parallelism {parallelism} of {completions}"
+    );
+    let pod = &spec["template"]["spec"];
+    let restart = s(&pod["restartPolicy"], "restartPolicy");
+    assert!(
+        ["Never", "OnFailure"].contains(&restart),
+        "{name}: {restart}"
+    );
+    if !spec["backoffLimitPerIndex"].is_badvalue() {
+        assert!(spec["backoffLimitPerIndex"].as_i64().is_some());
+        assert_eq!(
+            restart, "Never",
+            "backoffLimitPerIndex needs restartPolicy Never"
+        );
+    }
+    // the image's user, and a group that may write the volume
+    assert_eq!(pod["securityContext"]["runAsUser"].as_i64(), Some(10001));
+    assert_eq!(pod["securityContext"]["fsGroup"].as_i64(), Some(10001));
+
+    let volumes: BTreeMap<String, &Yaml> = list(&pod["volumes"], "volumes")
+        .iter()
+        .map(|v| (s(&v["name"], "volume name").to_string(), v))
+        .collect();
+    let containers = list(&pod["containers"], "containers");
+    assert_eq!(containers.len(), 1, "{name}: one container, the run");
+    let c = &containers[0];
+    let image = s(&c["image"], "image");
+    let compose = load(&deploy().join("docker-compose.yml")).remove(0);
+    assert_eq!(
+        format!("${{MSCV_IMAGE:-{image}}}"),
+        s(&compose["x-service"]["image"], "compose image"),
+        "{name}: image"
+    );
+    let args: Vec<&str> = list(&c["args"], "args")
+        .iter()
+        .map(|a| s(a, "arg"))
+        .collect();
+    assert_eq!(args.first(), Some(&"table1"), "{name}: runs table1");
+    assert!(
+        flag(&args, "--index").is_none()
+            && c["env"].as_vec().into_iter().flatten().all(|e| {
+                !["TABLE1_INDEX", "JOB_COMPLETION_INDEX", "TABLE1_SWARM_SLOT"]
+                    .contains(&s(&e["name"], "env name"))
+            }),
+        "{name}: the index must come from JOB_COMPLETION_INDEX"
+    );
+    let out = flag(&args, "--out").expect("--out");
+    // --out on the shared claim, which every pod of the Job mounts
+    let mount = list(&c["volumeMounts"], "volumeMounts")
+        .iter()
+        .find(|m| out.starts_with(s(&m["mountPath"], "mountPath")))
+        .unwrap_or_else(|| panic!("{name}: --out={out} is on no mounted volume"));
+    let volume = volumes
+        .get(s(&mount["name"], "mount name"))
+        .expect("the mount's volume");
+    let claim_name = s(&volume["persistentVolumeClaim"]["claimName"], "claimName");
+    let claim = claims
+        .get(claim_name)
+        .unwrap_or_else(|| panic!("no PersistentVolumeClaim {claim_name}"));
+    let modes: Vec<&str> = list(&claim["spec"]["accessModes"], "accessModes")
+        .iter()
+        .map(|m| s(m, "access mode"))
+        .collect();
+    assert_eq!(
+        modes,
+        ["ReadWriteMany"],
+        "{claim_name}: pods on several nodes share it"
+    );
+    assert!(
+        !s(
+            &claim["spec"]["resources"]["requests"]["storage"],
+            "storage"
+        )
+        .is_empty()
+    );
+    if let Some(config) = flag(&args, "--config") {
+        assert!(
+            config.starts_with(s(&mount["mountPath"], "mountPath")),
+            "{name}: --config={config} is on no volume the pod mounts"
+        );
+    }
+
+    // the report Job (applied once the grid is done): the grid's arguments and --report-only,
+    // over the same claim, as the same user
+    let report = load(&grid.join("report.yaml")).remove(0);
+    assert_eq!(s(&report["apiVersion"], "apiVersion"), "batch/v1");
+    assert_eq!(s(&report["kind"], "kind"), "Job");
+    assert_eq!(s(&report["metadata"]["namespace"], "namespace"), namespace);
+    let report_pod = &report["spec"]["template"]["spec"];
+    assert_eq!(s(&report_pod["restartPolicy"], "restartPolicy"), "Never");
+    assert_eq!(report_pod["securityContext"], pod["securityContext"]);
+    assert_eq!(
+        report_pod["volumes"], pod["volumes"],
+        "report.yaml: volumes"
+    );
+    let rc = &list(&report_pod["containers"], "containers")[0];
+    assert_eq!(s(&rc["image"], "image"), image, "report.yaml: image");
+    assert_eq!(rc["volumeMounts"], c["volumeMounts"], "report.yaml: mounts");
+    let report_args: Vec<&str> = list(&rc["args"], "args")
+        .iter()
+        .map(|a| s(a, "arg"))
+        .collect();
+    assert_eq!(
+        report_args,
+        [args.as_slice(), &["--report-only"]].concat(),
+        "report.yaml: the grid Job's arguments and --report-only"
+    );
+
+    // one completion per run of the grid its arguments describe
+    let listed = std::process::Command::new(mscv_tests::binary("table1"))
+        .args(&args[1..])
+        .arg("--list")
+        .env_remove("JOB_COMPLETION_INDEX")
+        .output()
+        .expect("table1 --list");
+    assert!(listed.status.success(), "table1 --list: {listed:?}");
+    let runs = String::from_utf8_lossy(&listed.stdout).lines().count();
+    assert_eq!(
+        completions as usize,
+        runs,
+        "{name}: completions {completions}, but table1 --list {} has {runs} runs",
+        args[1..].join(" ")
+    );
 }

@@ -1,12 +1,16 @@
-//! `docker stack deploy` of `deploy/swarm/stack.yml` on a real single-node swarm: training
+//! `docker stack deploy` on a real single-node swarm, of `deploy/swarm/stack.yml` (training
 //! runs, the remote actors scale 1 -> 3 and each contributes segments (replay's per-actor
-//! counters), a killed remote-actor task is replaced and training goes on, and removing the
-//! stack leaves no service, network, secret or volume. A swarm is initialized only if none is
-//! active, and left again afterwards. Needs a Docker engine: ignored by a plain `cargo test`;
-//! `scripts/test.sh` runs it when an engine answers (`cargo test swarm -- --ignored`).
+//! counters), a killed remote-actor task is replaced and training goes on) and of
+//! `deploy/swarm/grid.yml` (a small table1 grid as a replicated job, one task per run, every
+//! run directory on one volume, the table assembled from them); removing a stack leaves no
+//! service, container, network, secret or volume of it. A swarm is initialized only if none is
+//! active, and left again afterwards; the tests take turns (one swarm at a time in this
+//! process). Needs a Docker engine: ignored by a plain `cargo test`; `scripts/test.sh` runs it
+//! when an engine answers (`cargo test --test swarm -- --ignored`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use mscv_proto::client;
@@ -35,14 +39,90 @@ fn unused_port() -> u16 {
         .port()
 }
 
+/// This engine in a swarm for as long as it lives: initialized only if no swarm was active, and
+/// then left again (with the gateway bridge the swarm made, if there was none before). One at a
+/// time in this process, so that two tests never init or leave under each other.
+struct Membership {
+    node: String,
+    we_initialized: bool,
+    had_gwbridge: bool,
+    _turn: MutexGuard<'static, ()>,
+}
+
+fn join_swarm() -> Membership {
+    static TURN: Mutex<()> = Mutex::new(());
+    // a test that failed holding it poisons it; the next one may still run
+    let turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    let state = ok(&mut docker(&[
+        "info",
+        "--format",
+        "{{.Swarm.LocalNodeState}}",
+    ]));
+    let had_gwbridge = run(&mut docker(&["network", "inspect", "docker_gwbridge"]))
+        .status
+        .success();
+    let we_initialized = state != "active";
+    if we_initialized {
+        ok(&mut docker(&[
+            "swarm",
+            "init",
+            "--advertise-addr",
+            "127.0.0.1",
+        ]));
+    }
+    let node = ok(&mut docker(&["info", "--format", "{{.Swarm.NodeID}}"]));
+    Membership {
+        node,
+        we_initialized,
+        had_gwbridge,
+        _turn: turn,
+    }
+}
+
+impl Drop for Membership {
+    fn drop(&mut self) {
+        if self.we_initialized {
+            let _ = run(&mut docker(&["swarm", "leave", "--force"]));
+            if !self.had_gwbridge {
+                let _ = run(&mut docker(&["network", "rm", "docker_gwbridge"]));
+            }
+        }
+    }
+}
+
+/// Removes the stack and everything of it: services, then (once their tasks are gone) its
+/// containers, networks and the named volumes; returns what is still there after `timeout`.
+/// A replicated job's finished containers outlive `docker stack rm` (moby/moby#42789), so they
+/// are removed by the stack's label.
+fn remove_stack(stack: &str, volumes: &[&str], timeout: Duration) -> Vec<String> {
+    let _ = run(&mut docker(&["stack", "rm", stack]));
+    let deadline = Instant::now() + timeout;
+    loop {
+        let left = left_behind(stack);
+        if left.is_empty() || Instant::now() > deadline {
+            return left;
+        }
+        if !left.iter().any(|l| l.starts_with("service ")) {
+            let label = format!("label=com.docker.stack.namespace={stack}");
+            let ids = run(&mut docker(&["ps", "-aq", "--filter", &label]));
+            for id in String::from_utf8_lossy(&ids.stdout).split_whitespace() {
+                let _ = run(&mut docker(&["rm", "--force", id]));
+            }
+            for v in volumes {
+                let _ = run(&mut docker(&["volume", "rm", &format!("{stack}_{v}")]));
+            }
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    }
+}
+
 /// Everything the test made, undone in reverse when dropped (also after a failure).
 struct Swarm {
     stack: String,
     image: String,
     secret: String,
-    node: String,
     iox: PathBuf,
-    we_initialized: bool,
+    membership: Membership,
 }
 
 impl Drop for Swarm {
@@ -69,39 +149,33 @@ impl Drop for Swarm {
                 );
             }
         }
-        let _ = run(&mut docker(&["stack", "rm", &self.stack]));
-        // services go first; their networks and volumes can be removed once the tasks are gone
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while Instant::now() < deadline && !left_behind(&self.stack).is_empty() {
-            let _ = run(&mut docker(&[
-                "volume",
-                "rm",
-                &format!("{}_state", self.stack),
-            ]));
-            std::thread::sleep(Duration::from_millis(500));
-        }
+        remove_stack(&self.stack, &["state"], Duration::from_secs(60));
         let _ = run(&mut docker(&["secret", "rm", &self.secret]));
         let _ = run(&mut docker(&[
             "node",
             "update",
             "--label-rm",
             "mscv.role",
-            &self.node,
+            &self.membership.node,
         ]));
-        if self.we_initialized {
-            let _ = run(&mut docker(&["swarm", "leave", "--force"]));
-        }
         let _ = run(&mut docker(&["image", "rm", "--force", &self.image]));
         let _ = std::fs::remove_dir_all(&self.iox);
+        // the membership is dropped after this: the swarm is left last
     }
 }
 
-/// The stack's services, networks and volumes that still exist.
+/// The stack's services, containers, networks and volumes that still exist.
 fn left_behind(stack: &str) -> Vec<String> {
     let filter = format!("name={stack}_");
+    let label = format!("label=com.docker.stack.namespace={stack}");
     let mut left = Vec::new();
-    for what in ["service", "network", "volume"] {
-        let out = run(&mut docker(&[what, "ls", "-q", "--filter", &filter]));
+    for (what, list) in [
+        ("service", &["service", "ls", "-q", "--filter", &filter][..]),
+        ("container", &["ps", "-aq", "--filter", &label][..]),
+        ("network", &["network", "ls", "-q", "--filter", &filter][..]),
+        ("volume", &["volume", "ls", "-q", "--filter", &filter][..]),
+    ] {
+        let out = run(&mut docker(list));
         left.extend(
             String::from_utf8_lossy(&out.stdout)
                 .lines()
@@ -142,29 +216,14 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         return;
     }
     let id = std::process::id();
-    let state = ok(&mut docker(&[
-        "info",
-        "--format",
-        "{{.Swarm.LocalNodeState}}",
-    ]));
-    let we_initialized = state != "active";
-    if we_initialized {
-        ok(&mut docker(&[
-            "swarm",
-            "init",
-            "--advertise-addr",
-            "127.0.0.1",
-        ]));
-    }
-    let node = ok(&mut docker(&["info", "--format", "{{.Swarm.NodeID}}"]));
+    let membership = join_swarm();
     let iox = std::env::temp_dir().join(format!("mscv-swarm-iox-{id}"));
     let swarm = Swarm {
         stack: format!("mscvswarm{id}"),
         image: format!("mscv-swarm-test:{id}"),
         secret: format!("mscv_token_{id}"),
-        node,
         iox,
-        we_initialized,
+        membership,
     };
     std::fs::create_dir_all(&swarm.iox).unwrap();
     // the containers' user must own iceoryx2's folder
@@ -181,7 +240,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         "update",
         "--label-add",
         "mscv.role=main",
-        &swarm.node,
+        &swarm.membership.node,
     ]));
     let mut secret = docker(&["secret", "create", &swarm.secret, "-"]);
     secret.stdin(std::process::Stdio::piped());
@@ -273,19 +332,183 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         learner_iteration(&rt, learner_port).is_some_and(|i| i >= at_kill + 2)
     });
 
-    ok(&mut docker(&["stack", "rm", &swarm.stack]));
-    let deadline = Instant::now() + Duration::from_secs(90);
-    loop {
-        let _ = run(&mut docker(&[
-            "volume",
-            "rm",
-            &format!("{}_state", swarm.stack),
-        ]));
-        let left = left_behind(&swarm.stack);
-        if left.is_empty() {
-            break;
+    let left = remove_stack(&swarm.stack, &["state"], Duration::from_secs(90));
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+/// What the grid test made, undone when dropped (also after a failure).
+struct Grid {
+    stack: String,
+    image: String,
+    out: PathBuf,
+    // dropped last: the swarm is left after the stack is gone
+    membership: Membership,
+}
+
+impl Drop for Grid {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            let out = run(&mut docker(&[
+                "service",
+                "ps",
+                "--no-trunc",
+                &format!("{}_run", self.stack),
+            ]));
+            eprintln!("---- tasks ----\n{}", text(&out));
+            for log in files_under(&self.out)
+                .into_iter()
+                .filter(|p| p.ends_with("learner.log"))
+            {
+                eprintln!("---- {} ----\n{}", log.display(), tail(&log));
+            }
         }
-        assert!(Instant::now() < deadline, "left behind: {left:?}");
-        std::thread::sleep(Duration::from_millis(500));
+        remove_stack(&self.stack, &["runs"], Duration::from_secs(60));
+        let _ = run(&mut docker(&["image", "rm", "--force", &self.image]));
+        let _ = std::fs::remove_dir_all(&self.out);
     }
+}
+
+/// `(slot, current state)` of every task of `service`, retries included.
+fn tasks(service: &str) -> Vec<(String, String)> {
+    let out = run(&mut docker(&[
+        "service",
+        "ps",
+        "--no-trunc",
+        "--format",
+        "{{.Name}}|{{.CurrentState}}",
+        service,
+    ]));
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| {
+            let (name, state) = l.split_once('|')?;
+            // `<service>.<slot>` (or `\_ <service>.<slot>` for an earlier attempt)
+            let slot = name.rsplit('.').next()?.to_string();
+            Some((slot, state.to_string()))
+        })
+        .collect()
+}
+
+fn chown_to_containers(path: &Path) {
+    let c_path = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
+    // SAFETY: chown(2) on a path of our own
+    assert_eq!(
+        unsafe { libc::chown(c_path.as_ptr(), 10001, 10001) },
+        0,
+        "chown {}",
+        path.display()
+    );
+}
+
+#[test]
+#[ignore = "needs a Docker engine; scripts/test.sh runs it"]
+fn swarm_grid_runs_one_job_per_run_on_a_shared_volume_and_the_report_assembles_them() {
+    if !docker_engine_or_skip() {
+        return;
+    }
+    let id = std::process::id();
+    let membership = join_swarm();
+    // after the other swarm test's turn
+    let started = Instant::now();
+    let grid = Grid {
+        stack: format!("mscvgrid{id}"),
+        image: format!("mscv-grid-test:{id}"),
+        out: std::env::temp_dir().join(format!("mscv-swarm-grid-{id}")),
+        membership,
+    };
+    // the shared volume: on one node a folder of the host (the local driver's bind), owned by
+    // the containers' user; with the study's config file inside it
+    let _ = std::fs::remove_dir_all(&grid.out);
+    std::fs::create_dir_all(&grid.out).unwrap();
+    chown_to_containers(&grid.out);
+    let config = "[collect]\nnum_envs = 1\n\n[algorithm.model]\nhidden = [32, 32]\n\
+                  pretrain_steps = 50\nminibatch = 64\n\n[algorithm.value]\nminibatch = 64\n";
+    std::fs::write(grid.out.join("tiny.toml"), config).unwrap();
+    build_image(&grid.image);
+    let deployed = Instant::now();
+
+    // Swimmer, MSCV and TRPO, two seeds: four runs of two 1000-step iterations
+    let grid_args = "--tasks=Swimmer-v5 --algos=mscv,trpo --seeds=0,1 --budget=2 \
+                     --batch-steps=1000 --eval-every=0";
+    let listed = ok(Command::new(binary("table1"))
+        .args(grid_args.split_whitespace())
+        .arg("--list"));
+    let n = listed.lines().count();
+    assert_eq!(n, 4, "{listed}");
+    ok(docker(&["stack", "deploy", "-c", "grid.yml", &grid.stack])
+        .current_dir(repo_root().join("deploy/swarm"))
+        .env("MSCV_IMAGE", &grid.image)
+        .env(
+            "MSCV_GRID_ARGS",
+            format!("{grid_args} --config=/var/lib/mscv/tiny.toml"),
+        )
+        .env("MSCV_GRID_RUNS", n.to_string())
+        .env("MSCV_GRID_PER_NODE", "2")
+        .env("MSCV_GRID_VOLUME_TYPE", "none")
+        .env("MSCV_GRID_VOLUME_OPTS", "bind")
+        .env("MSCV_GRID_VOLUME_DEVICE", &grid.out));
+
+    let service = format!("{}_run", grid.stack);
+    wait_until(
+        "every task of the grid's job to complete",
+        Duration::from_secs(300),
+        || {
+            let t = tasks(&service);
+            let failed: Vec<_> = t
+                .iter()
+                .filter(|(_, s)| s.starts_with("Failed") || s.starts_with("Rejected"))
+                .collect();
+            assert!(failed.is_empty(), "failed tasks: {t:?}");
+            t.iter().filter(|(_, s)| s.starts_with("Complete")).count() == n
+        },
+    );
+    let done = tasks(&service);
+    assert_eq!(done.len(), n, "one task per run, none retried: {done:?}");
+    // slots 1.. by number, slot 0 by the node's ID
+    let mut slots: Vec<String> = done.into_iter().map(|(slot, _)| slot).collect();
+    slots.sort();
+    let node = grid.membership.node.clone();
+    assert_eq!(slots, ["1", "2", "3", node.as_str()], "task slots");
+    let ran = deployed.elapsed();
+
+    // each run's directory, written through the volume by its own task
+    let mut names = Vec::new();
+    for line in listed.lines() {
+        let name = line.split('\t').nth(4).unwrap().rsplit('/').next().unwrap();
+        let dir = grid.out.join("runs").join(name);
+        assert_eq!(metric_steps(&dir), [1, 2], "{}", dir.display());
+        let s = summary(&dir);
+        assert_eq!(s["iterations"], 2, "{}", dir.display());
+        names.push(name.to_string());
+    }
+    let mut on_disk: Vec<String> = std::fs::read_dir(grid.out.join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    on_disk.sort();
+    names.sort();
+    assert_eq!(on_disk, names, "exactly the grid's runs");
+
+    // the table, from the host, over the same folder
+    let report = ok(Command::new(binary("table1"))
+        .args(grid_args.split_whitespace())
+        .arg(format!("--config={}", grid.out.join("tiny.toml").display()))
+        .arg(format!("--out={}", grid.out.display()))
+        .arg("--report-only"));
+    for algo in ["mscv", "trpo"] {
+        let row = format!("| Swimmer-v5 | 90 | {algo} | 0, 1 |");
+        assert!(report.contains(&row), "no row {row:?} in\n{report}");
+    }
+    for name in &names {
+        assert!(report.contains(&format!("| {name} | 2 |")), "{report}");
+    }
+
+    let left = remove_stack(&grid.stack, &["runs"], Duration::from_secs(90));
+    assert!(left.is_empty(), "left behind: {left:?}");
+    eprintln!(
+        "swarm grid: {n} runs complete {:.0} s after the deploy; {:.0} s in all (swarm, image, \
+         report and clean-up included)",
+        ran.as_secs_f64(),
+        started.elapsed().as_secs_f64()
+    );
 }

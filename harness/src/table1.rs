@@ -143,6 +143,85 @@ pub fn grid(tasks: &[Task], algos: &[Row], seeds: &[u64]) -> Vec<RunKey> {
     keys
 }
 
+/// Which run of the grid a single-run invocation (`table1 --index`) is, from whichever source
+/// the orchestrator set, in this order:
+///
+/// - `index`: `--index` or `TABLE1_INDEX`;
+/// - `swarm_slot`: `TABLE1_SWARM_SLOT`, the task slot of a Docker Swarm replicated job as the
+///   `{{.Task.Slot}}` template renders it. A replicated job's slots are 0 to N-1, but the template
+///   renders slot 0 as the node's ID (swarmkit falls back to the node ID for a task whose slot is
+///   0), so a slot equal to `swarm_node` (`TABLE1_SWARM_NODE`, from `{{.Node.ID}}`) is slot 0;
+/// - `k8s`: `JOB_COMPLETION_INDEX`, which a Kubernetes Indexed Job sets (0-based).
+///
+/// `base` (`--index-base`, `TABLE1_INDEX_BASE`) is subtracted from any of them, for an
+/// orchestrator that counts from 1. `None`: no source is set, the whole grid runs.
+pub fn run_index(
+    index: Option<u64>,
+    base: u64,
+    swarm_slot: Option<&str>,
+    swarm_node: Option<&str>,
+    k8s: Option<&str>,
+) -> Result<Option<usize>> {
+    let (value, from) = if let Some(i) = index {
+        (i, "--index (TABLE1_INDEX)".to_string())
+    } else if let Some(slot) = swarm_slot {
+        let slot = slot.trim();
+        let value = match slot.parse::<u64>() {
+            Ok(v) => v,
+            Err(_) if swarm_node.is_some_and(|n| n.trim() == slot) => 0,
+            Err(_) => anyhow::bail!(
+                "TABLE1_SWARM_SLOT={slot:?} is not a task slot: expected a number, or this \
+                 node's ID (TABLE1_SWARM_NODE={:?}; the swarm renders slot 0 of a replicated job \
+                 as the node's ID). Set TABLE1_SWARM_SLOT to \"{{{{.Task.Slot}}}}\" and \
+                 TABLE1_SWARM_NODE to \"{{{{.Node.ID}}}}\" in the service's environment",
+                swarm_node.unwrap_or("")
+            ),
+        };
+        (value, format!("TABLE1_SWARM_SLOT={slot:?}"))
+    } else if let Some(v) = k8s {
+        let v = v.trim();
+        let value = v.parse::<u64>().with_context(|| {
+            format!("JOB_COMPLETION_INDEX={v:?} is not a number (a Kubernetes Indexed Job sets it)")
+        })?;
+        (value, format!("JOB_COMPLETION_INDEX={v}"))
+    } else {
+        return Ok(None);
+    };
+    let index = value.checked_sub(base).with_context(|| {
+        format!("{from} is {value}, below --index-base (TABLE1_INDEX_BASE) {base}")
+    })?;
+    Ok(Some(usize::try_from(index)?))
+}
+
+/// The run at `index` of `keys`, or an error that says how many there are.
+pub fn run_at(keys: &[RunKey], index: usize) -> Result<&RunKey> {
+    keys.get(index).with_context(|| {
+        format!(
+            "run index {index} is out of range: this grid has {} runs, indices 0 to {} \
+             (`table1 --list` with the same --tasks, --algos and --seeds prints them)",
+            keys.len(),
+            keys.len().saturating_sub(1)
+        )
+    })
+}
+
+/// `table1 --list`: one line per run, `index<TAB>env<TAB>algo<TAB>seed<TAB>dir`, so that the
+/// number of lines is the grid's size.
+pub fn list(keys: &[RunKey], out: &Path) -> String {
+    let mut s = String::new();
+    for (i, k) in keys.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "{i}\t{}\t{}\t{}\t{}",
+            k.task.env,
+            k.algo.name(),
+            k.seed,
+            k.dir(out).display()
+        );
+    }
+    s
+}
+
 /// What a run's `metrics.csv` shows.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Outcome {
@@ -653,6 +732,53 @@ mod tests {
             cell(&[None], &[Some(12.0)], 100),
             "not reached in 100 (0/1; best 12)"
         );
+    }
+
+    #[test]
+    fn the_run_index_comes_from_the_flag_the_swarm_slot_or_the_job_index() {
+        // nothing set: the whole grid
+        assert_eq!(run_index(None, 0, None, None, None).unwrap(), None);
+        assert_eq!(
+            run_index(Some(3), 0, None, None, Some("5")).unwrap(),
+            Some(3)
+        );
+        assert_eq!(run_index(Some(3), 1, None, None, None).unwrap(), Some(2));
+        assert!(run_index(Some(0), 1, None, None, None).is_err());
+        // a replicated job's slots: numbers for 1.., the node's ID for slot 0
+        let node = "idse9j8rjqzz15mt8tg7xbxlh";
+        assert_eq!(
+            run_index(None, 0, Some("4"), Some(node), None).unwrap(),
+            Some(4)
+        );
+        assert_eq!(
+            run_index(None, 0, Some(node), Some(node), None).unwrap(),
+            Some(0)
+        );
+        let e = run_index(None, 0, Some("{{.Task.Slot}}"), Some(node), None).unwrap_err();
+        assert!(e.to_string().contains("TABLE1_SWARM_SLOT"), "{e}");
+        assert!(run_index(None, 0, Some(node), None, None).is_err());
+        // the swarm slot before the Kubernetes index
+        assert_eq!(
+            run_index(None, 0, Some("1"), None, Some("7")).unwrap(),
+            Some(1)
+        );
+        assert_eq!(run_index(None, 0, None, None, Some("7")).unwrap(), Some(7));
+        assert!(run_index(None, 0, None, None, Some("seven")).is_err());
+    }
+
+    #[test]
+    fn the_list_numbers_the_grid_and_an_index_past_it_is_refused() {
+        let g = grid(&TASKS[..1], &[Row::Mscv, Row::Trpo], &[0, 1]);
+        let l = list(&g, Path::new("out"));
+        let lines: Vec<&str> = l.lines().collect();
+        assert_eq!(lines.len(), 4);
+        assert_eq!(
+            lines[1],
+            "1\tSwimmer-v5\ttrpo\t0\tout/runs/Swimmer-v5-trpo-s0"
+        );
+        assert_eq!(run_at(&g, 3).unwrap().name(), "Swimmer-v5-trpo-s1");
+        let e = run_at(&g, 4).unwrap_err().to_string();
+        assert!(e.contains("out of range") && e.contains("4 runs"), "{e}");
     }
 
     #[test]

@@ -3,6 +3,7 @@
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
@@ -21,6 +22,21 @@ use mscv_learner::TrainConfig;
 /// the same arguments it skips the finished runs and resumes the others from their last
 /// checkpoint. The table is rewritten after every finished run, so a partial grid is reported
 /// as far as it got.
+///
+/// One run per orchestrator job: `--list` prints the grid, one line per run (`index env algo
+/// seed dir`; its line count is the number of jobs to ask for), and `--index I` runs only the
+/// run at position I (0-based, the order `--list` prints) in the foreground, with no other
+/// scheduling, then exits: 0 when that run is finished (also when it already was, which it
+/// skips), non-zero when it failed or stopped before its end (started again, it resumes from
+/// its checkpoint). It does not write the table: once the jobs are done, `table1
+/// --report-only` with the same grid arguments and `--out` (a volume every job shares)
+/// assembles it. Instead of `--index` an orchestrator can set the environment: `TABLE1_INDEX`;
+/// a Kubernetes Indexed Job's own `JOB_COMPLETION_INDEX` (0-based); or a Docker Swarm
+/// replicated job's `TABLE1_SWARM_SLOT="{{.Task.Slot}}"` with `TABLE1_SWARM_NODE="{{.Node.ID}}"`
+/// (its slots are 0 to N-1, and the swarm renders slot 0 as the node's ID), in that order of
+/// precedence; `--index-base` is subtracted from whichever is used, for an orchestrator that
+/// counts from 1. `--list`, `--report-only` and `--compare` ignore them. deploy/README.md has a
+/// swarm stack and a Kubernetes Job that do this.
 #[derive(Debug, Parser)]
 #[command(name = "table1", version)]
 struct Cli {
@@ -76,6 +92,35 @@ struct Cli {
     /// deterministic per seed: the model trainer's updates between batches depend on timing.
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     actors: Option<u64>,
+    /// Runs only the run at this position of the grid (0-based unless --index-base says
+    /// otherwise; `--list` prints the positions) in the foreground, and exits with its outcome.
+    /// Without it, TABLE1_SWARM_SLOT or JOB_COMPLETION_INDEX is used when set (see above).
+    #[arg(long, env = "TABLE1_INDEX", value_name = "I")]
+    index: Option<u64>,
+    /// Subtracted from the index, wherever it came from: 1 for an orchestrator that numbers its
+    /// jobs from 1.
+    #[arg(long, env = "TABLE1_INDEX_BASE", value_name = "B", default_value_t = 0)]
+    index_base: u64,
+    /// A Docker Swarm replicated job's task slot, as `{{.Task.Slot}}` renders it (0 to N-1;
+    /// slot 0 comes as the node's ID, which --swarm-node identifies).
+    #[arg(
+        long,
+        env = "TABLE1_SWARM_SLOT",
+        value_name = "SLOT",
+        hide_env_values = true
+    )]
+    swarm_slot: Option<String>,
+    /// The node's ID, as `{{.Node.ID}}` renders it: a --swarm-slot equal to it is slot 0.
+    #[arg(
+        long,
+        env = "TABLE1_SWARM_NODE",
+        value_name = "ID",
+        hide_env_values = true
+    )]
+    swarm_node: Option<String>,
+    /// Prints the grid, one run per line (`index env algo seed dir`, tab-separated), and exits.
+    #[arg(long)]
+    list: bool,
 }
 
 fn sibling_learner() -> Result<PathBuf> {
@@ -154,6 +199,96 @@ fn start(cli: &Cli, learner: &Path, key: &RunKey) -> Result<Child> {
         .with_context(|| format!("starting {}", learner.display()))
 }
 
+/// Done for good: its metrics say so (thresholds reached or budget spent) and the learner wrote
+/// its summary.
+fn finished(cli: &Cli, k: &RunKey, needs_eval: bool) -> Result<bool> {
+    let o = table1::outcome(&k.dir(&cli.out).join("metrics.csv"), k.task.threshold)?;
+    Ok(o.complete(k.task.budget, needs_eval) && k.dir(&cli.out).join("summary.json").exists())
+}
+
+/// The last SIGTERM or SIGINT not yet passed on to the learner child.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_stop(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// `--index`: one run in the foreground. A SIGTERM or SIGINT (an orchestrator stopping the job)
+/// is passed on to the learner, which stops at its next iteration boundary with a checkpoint;
+/// this then exits non-zero, the run unfinished.
+fn run_one(cli: &Cli, key: &RunKey, index: usize, total: usize, needs_eval: bool) -> Result<()> {
+    let dir = key.dir(&cli.out);
+    let name = key.name();
+    if finished(cli, key, needs_eval)? {
+        eprintln!(
+            "table1: run {index} of 0-{}, {name}: already finished in {}",
+            total - 1,
+            dir.display()
+        );
+        return Ok(());
+    }
+    let learner = sibling_learner()?;
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        let handler = on_stop as extern "C" fn(libc::c_int) as libc::sighandler_t;
+        libc::signal(libc::SIGTERM, handler);
+        libc::signal(libc::SIGINT, handler);
+    }
+    let resuming = dir.join("checkpoints").exists();
+    eprintln!(
+        "table1: run {index} of 0-{}, {name}, in {} ({}); its log: {}",
+        total - 1,
+        dir.display(),
+        if resuming {
+            "resuming from its checkpoint"
+        } else {
+            "starting"
+        },
+        dir.join("learner.log").display()
+    );
+    let mut child = start(cli, &learner, key)?;
+    let status = loop {
+        if let Some(status) = child.try_wait()? {
+            break status;
+        }
+        if STOP.swap(false, Ordering::SeqCst) {
+            eprintln!("table1: stopping {name} (it checkpoints at its next iteration boundary)");
+            // SAFETY: kill(2) on our own child's pid
+            unsafe {
+                libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let o = table1::outcome(&dir.join("metrics.csv"), key.task.threshold)?;
+    if status.success() && finished(cli, key, needs_eval)? {
+        eprintln!(
+            "table1: {name} finished: {} iterations, batch threshold {}",
+            o.iterations,
+            o.batch_reached.map_or("not reached".into(), |i| format!(
+                "reached at iteration {i}"
+            ))
+        );
+        return Ok(());
+    }
+    let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
+    let lines: Vec<&str> = log.lines().collect();
+    eprintln!(
+        "table1: the end of {}:\n{}",
+        dir.join("learner.log").display(),
+        lines[lines.len().saturating_sub(30)..].join("\n")
+    );
+    if status.success() {
+        bail!(
+            "{name} stopped after {} of {} iterations, unfinished; run the same index again to \
+             resume it",
+            o.iterations,
+            key.task.budget
+        );
+    }
+    bail!("{name} failed ({status}) after {} iterations", o.iterations)
+}
+
 fn command_line() -> String {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.is_empty() {
@@ -181,6 +316,13 @@ fn main() -> Result<()> {
     }
     if cli.seeds.is_empty() || cli.algos.is_empty() || cli.jobs == 0 {
         bail!("--seeds, --algos and --jobs must be non-empty / positive");
+    }
+    if cli.list {
+        print!(
+            "{}",
+            table1::list(&table1::grid(&tasks, &cli.algos, &cli.seeds), &cli.out)
+        );
+        return Ok(());
     }
     if let Some(p) = &cli.config {
         // refuse a bad base file before anything starts
@@ -212,12 +354,21 @@ fn main() -> Result<()> {
         );
         return Ok(());
     }
+    let k8s_index = std::env::var("JOB_COMPLETION_INDEX").ok();
+    let index = table1::run_index(
+        cli.index,
+        cli.index_base,
+        cli.swarm_slot.as_deref(),
+        cli.swarm_node.as_deref(),
+        k8s_index.as_deref(),
+    )?;
+    if let Some(i) = index {
+        let key = table1::run_at(&keys, i)?;
+        return run_one(&cli, key, i, keys.len(), needs_eval);
+    }
     let learner = sibling_learner()?;
 
-    let done = |k: &RunKey| -> Result<bool> {
-        let o = table1::outcome(&k.dir(&cli.out).join("metrics.csv"), k.task.threshold)?;
-        Ok(o.complete(k.task.budget, needs_eval) && k.dir(&cli.out).join("summary.json").exists())
-    };
+    let done = |k: &RunKey| finished(&cli, k, needs_eval);
     let mut todo = VecDeque::new();
     for k in &keys {
         if !done(k)? {
