@@ -287,7 +287,10 @@ mod tests {
         .unwrap();
         assert_eq!(c.transport, Transport::Grpc);
         assert_eq!(c.insert_compression, Compression::Zstd);
-        assert!(resolve(&["actor", "--insert-compression", "lz4"]).is_err());
+        assert!(
+            <ActorArgs as clap::Parser>::try_parse_from(["actor", "--insert-compression", "lz4"])
+                .is_err()
+        );
         assert_eq!((c.replay_addr.as_str(), c.num_envs), ("10.0.0.2:50052", 2));
         assert!(resolve(&["actor", "--num-envs", "0"]).is_err());
         assert!(resolve(&["actor", "--run", "a/b"]).is_err());
