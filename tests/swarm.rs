@@ -13,8 +13,6 @@ use std::process::Command;
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use mscv_proto::client;
-use mscv_proto::v1::ReplayStatsRequest;
 use mscv_tests::*;
 
 fn ok(cmd: &mut Command) -> String {
@@ -27,16 +25,6 @@ fn docker(args: &[&str]) -> Command {
     let mut c = Command::new("docker");
     c.args(args);
     c
-}
-
-/// A port nothing listens on now (the engine binds it when it publishes; a race with another
-/// process is possible but unlikely, and fails the deploy loudly).
-fn unused_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// This engine in a swarm for as long as it lives: initialized only if no swarm was active, and
@@ -186,29 +174,6 @@ fn left_behind(stack: &str) -> Vec<String> {
     left
 }
 
-/// Segments replay accepted per actor id (and its transport).
-fn actors(rt: &tokio::runtime::Runtime, port: u16) -> Vec<(u32, String, u64)> {
-    rt.block_on(async {
-        let Ok(ch) = mscv_proto::connect(&format!("127.0.0.1:{port}")).await else {
-            return Vec::new();
-        };
-        let mut c = client::replay_client(ch, mscv_proto::BearerToken::default());
-        match c.stats(ReplayStatsRequest {}).await {
-            Ok(s) => s
-                .into_inner()
-                .actors
-                .into_iter()
-                .map(|a| (a.actor_id, a.transport, a.segments))
-                .collect(),
-            Err(_) => Vec::new(),
-        }
-    })
-}
-
-fn segments_of(actors: &[(u32, String, u64)], id: u32) -> u64 {
-    actors.iter().find(|a| a.0 == id).map_or(0, |a| a.2)
-}
-
 #[test]
 #[ignore = "needs a Docker engine; scripts/test.sh runs it"]
 fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
@@ -277,7 +242,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         "the first remote actor's segments",
         Duration::from_secs(120),
         || {
-            let a = actors(&rt, replay_port);
+            let a = replay_actor_counts(&rt, replay_port);
             segments_of(&a, 1001) > 0 && segments_of(&a, 1) > 0
         },
     );
@@ -292,14 +257,14 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         "three remote actors contributing",
         Duration::from_secs(180),
         || {
-            let a = actors(&rt, replay_port);
+            let a = replay_actor_counts(&rt, replay_port);
             [1001, 1002, 1003].iter().all(|&i| segments_of(&a, i) > 0)
         },
     );
-    let remote: Vec<String> = actors(&rt, replay_port)
+    let remote: Vec<String> = replay_actor_counts(&rt, replay_port)
         .into_iter()
-        .filter(|a| a.0 >= 1000)
-        .map(|a| a.1)
+        .filter(|a| a.id >= 1000)
+        .map(|a| a.transport)
         .collect();
     assert!(remote.iter().all(|t| t == "grpc"), "{remote:?}");
 
@@ -311,7 +276,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         &format!("name={}_remote-actor.2.", swarm.stack),
     ]));
     assert!(!victim.is_empty(), "no container of slot 2");
-    let before = segments_of(&actors(&rt, replay_port), 1002);
+    let before = segments_of(&replay_actor_counts(&rt, replay_port), 1002);
     let at_kill = learner_iteration(&rt, learner_port).unwrap_or(0);
     ok(&mut docker(&["kill", victim.lines().next().unwrap()]));
     wait_until("a new task in slot 2", Duration::from_secs(120), || {
@@ -326,7 +291,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     wait_until(
         "the replacement to contribute",
         Duration::from_secs(120),
-        || segments_of(&actors(&rt, replay_port), 1002) > before,
+        || segments_of(&replay_actor_counts(&rt, replay_port), 1002) > before,
     );
     wait_until("training to go on", Duration::from_secs(120), || {
         learner_iteration(&rt, learner_port).is_some_and(|i| i >= at_kill + 2)
