@@ -1672,6 +1672,44 @@ const TEMPLATE: &str = "# Scale benchmark\n\n\
 How many actors one replay service takes in.\n\n\
 <!-- scale-bench:begin -->\n<!-- scale-bench:end -->\n";
 
+/// Refuses settings that would measure nothing or divide by zero, before anything starts.
+fn check_args(args: &Args) -> Result<(), Error> {
+    let positive = |name: &str, v: f64| -> Result<(), Error> {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(
+                format!("--{name} must be a positive number of seconds or segments/s, got {v}")
+                    .into(),
+            )
+        }
+    };
+    if args.n.is_empty() || args.n.contains(&0) {
+        return Err(format!("--n needs actor counts of at least 1, got {:?}", args.n).into());
+    }
+    positive("rate", args.rate)?;
+    positive("seconds", args.seconds)?;
+    if !(args.warmup.is_finite() && args.warmup >= 0.0) {
+        return Err(format!("--warmup must be 0 or more seconds, got {}", args.warmup).into());
+    }
+    if args.actors > 0 {
+        positive("actor-seconds", args.actor_seconds)?;
+    }
+    for (name, v) in [
+        ("insert-batch", args.insert_batch),
+        ("insert-buffer", args.insert_buffer),
+        ("load-threads", args.load_threads),
+        ("actor-threads", args.actor_threads),
+        ("actor-envs", args.actor_envs),
+        ("actor-segment-len", args.actor_segment_len),
+    ] {
+        if v == 0 {
+            return Err(format!("--{name} must be at least 1").into());
+        }
+    }
+    Ok(())
+}
+
 fn main() -> Result<(), Error> {
     set_log_level(LogLevel::Error);
     let mut args = Args::parse();
@@ -1685,6 +1723,7 @@ fn main() -> Result<(), Error> {
         Role::LoadShm => return load_shm_main(&args),
         Role::Main => {}
     }
+    check_args(&args)?;
     let needs_tls = args.transports.contains(&Transport::GrpcTls) || args.actors > 0;
     let tls = needs_tls.then(|| TlsFiles::get(&args)).transpose()?;
     if let Some(t) = &tls {
