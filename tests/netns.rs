@@ -356,6 +356,12 @@ fn remote_actors_in_namespaces_survive_a_cut_link_and_replay_loses_nothing() {
         reconnect <= RECONNECT_GOAL,
         "the cut-off actor took {reconnect:?} to reach replay again (goal {RECONNECT_GOAL:?})"
     );
+    // replay's stale refusals make the actor re-dial its stalled WatchPolicy stream at once
+    // instead of waiting for TCP to notice
+    assert!(
+        contributes <= RECONNECT_GOAL,
+        "the cut-off actor took {contributes:?} to be accepted again (goal {RECONNECT_GOAL:?})"
+    );
     // a little more training with both, then the remote actors stop and flush
     let more = iteration() + 2;
     wait_until("two more iterations", Duration::from_secs(120), || {

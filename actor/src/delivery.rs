@@ -161,7 +161,15 @@ pub(crate) struct InsertSettings {
     pub batch: usize,
     pub compression: client::Compression,
     pub reconnect: BackoffConfig,
+    /// Notified when replay refuses segments as stale: the policy this actor follows is behind
+    /// the learner's, most likely because its `WatchPolicy` stream stalled in a network outage
+    /// that the insert path has already recovered from (the stream breaks only once TCP's
+    /// retransmissions or the keepalive give up, seconds later).
+    pub policy_redial: std::sync::Arc<tokio::sync::Notify>,
 }
+
+/// At most one re-dial of the policy stream per this long, however many stale refusals come.
+const REDIAL_EVERY: Duration = Duration::from_secs(2);
 
 /// What the insert task did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -186,6 +194,7 @@ pub(crate) async fn insert_loop(
     let mut pending: Vec<Segment> = Vec::with_capacity(settings.batch);
     let mut backoff = Backoff::new(settings.reconnect);
     let mut report = InsertReport::default();
+    let mut redialed: Option<Instant> = None;
     loop {
         if pending.is_empty() {
             match rx.recv().await {
@@ -209,6 +218,19 @@ pub(crate) async fn insert_loop(
                 report.accepted += r.accepted as u64;
                 report.rejected += r.rejected as u64;
                 log_rejections(&r, retried);
+                let stale = r
+                    .rejections
+                    .iter()
+                    .filter(|j| j.code() == mscv_proto::v1::RejectCode::StaleVersion)
+                    .count();
+                if stale > 0 && redialed.is_none_or(|t| t.elapsed() >= REDIAL_EVERY) {
+                    info!(
+                        stale,
+                        "replay refuses segments as stale: asking the learner for its newest policy again"
+                    );
+                    settings.policy_redial.notify_waiters();
+                    redialed = Some(Instant::now());
+                }
                 pending.clear();
                 continue;
             }
@@ -275,15 +297,18 @@ async fn insert(
 }
 
 /// Refusals are a bug or a misconfiguration on one side; duplicates and out-of-order segments
-/// after a retried call are the expected echo of segments the failed call had already delivered.
+/// after a retried call are the expected echo of segments the failed call had already delivered;
+/// stale ones are what an actor cut off from the learner made meanwhile, one line per call.
 fn log_rejections(r: &InsertResponse, retried: bool) {
+    use mscv_proto::v1::RejectCode;
+    let mut stale = 0usize;
     for j in &r.rejections {
-        let echo = matches!(
-            j.code(),
-            mscv_proto::v1::RejectCode::Duplicate | mscv_proto::v1::RejectCode::OutOfOrder
-        );
+        let echo = matches!(j.code(), RejectCode::Duplicate | RejectCode::OutOfOrder);
         if retried && echo {
             debug!(seq = j.seq, env = j.env_index, "segment already delivered");
+        } else if j.code() == RejectCode::StaleVersion {
+            stale += 1;
+            debug!(seq = j.seq, env = j.env_index, reason = %j.reason, "segment refused as stale");
         } else {
             warn!(
                 actor = j.actor_id,
@@ -293,6 +318,13 @@ fn log_rejections(r: &InsertResponse, retried: bool) {
                 "replay refused segment"
             );
         }
+    }
+    if stale > 0 {
+        warn!(
+            stale,
+            "replay refused segments as stale: acted by a policy the learner has left behind by \
+             more than replay's staleness bound (a slow or cut link to the learner)"
+        );
     }
 }
 

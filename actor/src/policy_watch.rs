@@ -54,15 +54,17 @@ pub fn accept(m: &v1::PolicySnapshot, env: EnvId) -> Result<PolicyInference, Act
     PolicyInference::new(&s).map_err(|e| bad(e.to_string()))
 }
 
-/// Runs until aborted, sending every accepted policy to `tx`.
+/// Runs until aborted, sending every accepted policy to `tx`; opens the stream again whenever
+/// `redial` is notified.
 pub(crate) async fn watch(
     addr: String,
     token: BearerToken,
     reconnect: BackoffConfig,
     env: EnvId,
     tx: watch::Sender<Option<PolicyInference>>,
+    redial: std::sync::Arc<tokio::sync::Notify>,
 ) {
-    let how = Follow::new("policy", addr.clone(), reconnect);
+    let how = Follow::new("policy", addr.clone(), reconnect).with_redial(redial);
     let followed = follow::follow(
         &how,
         None,

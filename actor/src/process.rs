@@ -74,12 +74,15 @@ pub async fn run(
     };
 
     let (policy_tx, mut policy_rx) = watch::channel(None);
+    // the insert side asks the watcher to re-dial when replay refuses segments as stale
+    let redial = Arc::new(tokio::sync::Notify::new());
     let _watcher = AbortOnDrop(tokio::spawn(policy_watch::watch(
         config.learner_addr.clone(),
         token.clone(),
         config.reconnect,
         config.env,
         policy_tx,
+        redial.clone(),
     )));
 
     let mut shutdown = std::pin::pin!(shutdown);
@@ -112,6 +115,7 @@ pub async fn run(
                 token,
                 batch: config.insert_batch,
                 compression: config.insert_compression,
+                policy_redial: redial.clone(),
                 reconnect: config.reconnect,
             };
             let task = tokio::spawn(delivery::insert_loop(settings, rx, stop.clone()));

@@ -130,6 +130,9 @@ impl Keepalive {
     }
 }
 
+/// How long one connection attempt may take ([`connect_lazy`] takes its own).
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// Connects to `addr`, given as `host:port` (plain HTTP/2) or as a full `http://` URI, with
 /// the keepalive of [`Keepalive::from_env`].
 pub async fn connect(addr: &str) -> Result<Channel, Error> {
@@ -183,7 +186,9 @@ fn endpoint(addr: &str, keepalive: Option<Keepalive>) -> Result<Endpoint, Error>
         addr: addr.to_string(),
         reason: e.to_string(),
     })?;
-    let mut endpoint = endpoint.tcp_nodelay(true);
+    // a SYN into a dead link is retried by the kernel for minutes; a caller's own retries with
+    // backoff do better
+    let mut endpoint = endpoint.tcp_nodelay(true).connect_timeout(CONNECT_TIMEOUT);
     if let Some(tls) = crate::tls::client_config(&host)? {
         endpoint = endpoint.tls_config(tls)?;
     }

@@ -7,9 +7,10 @@
 //! resends nothing older, and a version the handler refused is not asked for again.
 
 use std::future::Future;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::watch;
+use tokio::sync::{Notify, watch};
 use tracing::{info, warn};
 
 use crate::backoff::{Backoff, BackoffConfig, status_chain};
@@ -42,6 +43,10 @@ pub struct Follow {
     pub backoff: BackoffConfig,
     /// Failed attempts in a row are logged at the first and then at most this often.
     pub log_every: Duration,
+    /// Notified when the follower has reason to think its open stream is dead although it has
+    /// not broken (a stalled TCP connection after a network outage only breaks once TCP's
+    /// retransmissions or the keepalive give up): the stream is dropped and opened again at once.
+    pub redial: Option<Arc<Notify>>,
 }
 
 impl Follow {
@@ -51,7 +56,22 @@ impl Follow {
             peer: peer.into(),
             backoff,
             log_every: Duration::from_secs(10),
+            redial: None,
         }
+    }
+
+    /// The same, re-dialing whenever `redial` is notified.
+    pub fn with_redial(mut self, redial: Arc<Notify>) -> Self {
+        self.redial = Some(redial);
+        self
+    }
+}
+
+/// Resolves when `redial` is notified; never without one.
+async fn redial_asked(redial: &Option<Arc<Notify>>) {
+    match redial {
+        Some(n) => n.notified().await,
+        None => std::future::pending::<()>().await,
     }
 }
 
@@ -99,10 +119,15 @@ where
             Err(why) => why,
             Ok(mut stream) => {
                 info!(what = how.what, peer = %how.peer, have_version = ?have, "following");
-                loop {
+                let mut redialed = false;
+                let why = loop {
                     let next = tokio::select! {
                         biased;
                         () = stopped(&mut stop) => return Ok(()),
+                        () = redial_asked(&how.redial) => {
+                            redialed = true;
+                            break String::new();
+                        }
                         m = stream.message() => m,
                     };
                     match next {
@@ -119,7 +144,12 @@ where
                         Ok(None) => break "stream ended".to_string(),
                         Err(status) => break status_chain(&status),
                     }
+                };
+                if redialed {
+                    info!(what = how.what, peer = %how.peer, "opening the stream again, as asked");
+                    continue;
                 }
+                why
             }
         };
         let delay = backoff.next_delay();

@@ -1,6 +1,6 @@
 //! `follow`, the one loop every process follows a snapshot stream with: it reconnects from the
-//! newest version it has seen, never hands a version twice, ends on the handler's error, and
-//! stops when told, also while its peer is unreachable.
+//! newest version it has seen, never hands a version twice, ends on the handler's error, stops
+//! when told, also while its peer is unreachable, and drops a silent stream when asked to.
 
 use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -160,4 +160,108 @@ async fn a_follower_stops_when_told_while_its_peer_is_unreachable() {
         .expect("stops promptly")
         .unwrap();
     assert_eq!(r, Ok(()));
+}
+
+/// Each WatchPolicy sends the version after the caller's, then stays open and silent: a stream
+/// whose connection stalled.
+#[derive(Default)]
+struct Stalling {
+    asked: Arc<Mutex<Vec<Option<u64>>>>,
+}
+
+#[tonic::async_trait]
+impl PolicyService for Stalling {
+    type WatchPolicyStream = SnapshotStream;
+
+    async fn watch_policy(
+        &self,
+        request: Request<WatchPolicyRequest>,
+    ) -> Result<Response<SnapshotStream>, Status> {
+        use tokio_stream::StreamExt;
+        let have = request.into_inner().have_version;
+        self.asked.lock().unwrap().push(have);
+        let next = have.map_or(0, |h| h + 1);
+        let items = tokio_stream::iter([Ok(snapshot(next))]).chain(tokio_stream::pending());
+        Ok(Response::new(Box::pin(items)))
+    }
+
+    async fn get_policy(
+        &self,
+        _: Request<GetPolicyRequest>,
+    ) -> Result<Response<PolicySnapshot>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+
+    async fn publish_policy(
+        &self,
+        _: Request<PublishPolicyRequest>,
+    ) -> Result<Response<PublishPolicyResponse>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+
+    async fn act(&self, _: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+
+    async fn status(&self, _: Request<StatusRequest>) -> Result<Response<LearnerStatus>, Status> {
+        Err(Status::unimplemented("not in this test"))
+    }
+}
+
+async fn first(seen: &mut tokio::sync::mpsc::UnboundedReceiver<u64>) -> u64 {
+    tokio::time::timeout(Duration::from_secs(10), seen.recv())
+        .await
+        .expect("a version arrives")
+        .expect("the follower runs")
+}
+
+#[tokio::test]
+async fn a_follower_asked_to_redial_drops_a_silent_stream_and_opens_it_again_from_what_it_has() {
+    let asked = Arc::new(Mutex::new(Vec::new()));
+    let listener = server::bind(None, 0).await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let services = Services::new().add_service(server::policy_service(Stalling {
+        asked: asked.clone(),
+    }));
+    let server = tokio::spawn(server::serve(services, listener, std::future::pending()));
+
+    let redial = Arc::new(tokio::sync::Notify::new());
+    let how = Follow::new("policy", addr.clone(), FAST).with_redial(redial.clone());
+    let (seen_tx, mut seen) = tokio::sync::mpsc::unbounded_channel();
+    let following = tokio::spawn(async move {
+        follow::follow(
+            &how,
+            None,
+            |have| follow::open_policies(&addr, BearerToken::new(None).unwrap(), have),
+            |m: PolicySnapshot| {
+                let _ = seen_tx.send(m.version);
+                std::future::ready(Ok::<(), ()>(()))
+            },
+        )
+        .await
+    });
+    assert_eq!(first(&mut seen).await, 0);
+    // the stream stays silent: nothing comes without a redial
+    assert!(
+        tokio::time::timeout(Duration::from_millis(300), seen.recv())
+            .await
+            .is_err()
+    );
+    for want in 1..=2 {
+        // a notification finds the follower waiting, or (while it hands a message over) is
+        // missed, as the actor's repeated requests allow: ask until it is heard
+        let mut got = None;
+        for _ in 0..50 {
+            redial.notify_waiters();
+            if let Ok(v) = tokio::time::timeout(Duration::from_millis(200), seen.recv()).await {
+                got = v;
+                break;
+            }
+        }
+        assert_eq!(got, Some(want), "redial {want}");
+    }
+    let asked = asked.lock().unwrap().clone();
+    assert_eq!(asked[..3], [None, Some(0), Some(1)], "{asked:?}");
+    following.abort();
+    server.abort();
 }
