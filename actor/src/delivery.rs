@@ -217,12 +217,7 @@ pub(crate) async fn insert_loop(
                 backoff.reset();
                 report.accepted += r.accepted as u64;
                 report.rejected += r.rejected as u64;
-                log_rejections(&r, retried);
-                let stale = r
-                    .rejections
-                    .iter()
-                    .filter(|j| j.code() == mscv_proto::v1::RejectCode::StaleVersion)
-                    .count();
+                let stale = log_rejections(&r, retried);
                 if stale > 0 && redialed.is_none_or(|t| t.elapsed() >= REDIAL_EVERY) {
                     info!(
                         stale,
@@ -299,7 +294,8 @@ async fn insert(
 /// Refusals are a bug or a misconfiguration on one side; duplicates and out-of-order segments
 /// after a retried call are the expected echo of segments the failed call had already delivered;
 /// stale ones are what an actor cut off from the learner made meanwhile, one line per call.
-fn log_rejections(r: &InsertResponse, retried: bool) {
+/// Returns how many were stale.
+fn log_rejections(r: &InsertResponse, retried: bool) -> usize {
     use mscv_proto::v1::RejectCode;
     let mut stale = 0usize;
     for j in &r.rejections {
@@ -326,6 +322,7 @@ fn log_rejections(r: &InsertResponse, retried: bool) {
              more than replay's staleness bound (a slow or cut link to the learner)"
         );
     }
+    stale
 }
 
 #[cfg(test)]

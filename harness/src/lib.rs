@@ -13,8 +13,10 @@
 //! - `src/bin/scale-bench.rs`: N synthetic actors into one replay process over both transports
 //!   (and gRPC with TLS), then real actors over shared memory against gRPC with TLS
 //!   (docs/bench-scale.md).
+//! - [`segment_bench`]: the segments and the machine report those two share.
 //! - `src/bin/learner-bench.rs`: the learner's and the model trainer's steps, the hand-written
 //!   kernels against candle's autograd (docs/bench-learner.md, docs/bench-kernels.md).
 
 pub mod env_bench;
+pub mod segment_bench;
 pub mod table1;

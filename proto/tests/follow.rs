@@ -32,10 +32,12 @@ fn snapshot(version: u64) -> PolicySnapshot {
 }
 
 /// Each WatchPolicy resends the newest version the caller says it has (or 0), then the next
-/// two, then ends the stream, as a restarting learner would.
+/// two, then ends the stream, as a restarting learner would; or, `stalling`, sends the version
+/// after the caller's and then stays open and silent, as a stream whose connection stalled.
 #[derive(Default)]
 struct Restarting {
     asked: Arc<Mutex<Vec<Option<u64>>>>,
+    stalling: bool,
 }
 
 type SnapshotStream = Pin<Box<dyn Stream<Item = Result<PolicySnapshot, Status>> + Send>>;
@@ -48,8 +50,14 @@ impl PolicyService for Restarting {
         &self,
         request: Request<WatchPolicyRequest>,
     ) -> Result<Response<SnapshotStream>, Status> {
+        use tokio_stream::StreamExt;
         let have = request.into_inner().have_version;
         self.asked.lock().unwrap().push(have);
+        if self.stalling {
+            let next = have.map_or(0, |h| h + 1);
+            let items = tokio_stream::iter([Ok(snapshot(next))]).chain(tokio_stream::pending());
+            return Ok(Response::new(Box::pin(items)));
+        }
         let from = have.unwrap_or(0);
         let items: Vec<_> = (from..=from + 2).map(|v| Ok(snapshot(v))).collect();
         Ok(Response::new(Box::pin(tokio_stream::iter(items))))
@@ -91,6 +99,7 @@ async fn a_follower_reconnects_from_what_it_has_sees_each_version_once_and_ends_
     let addr = listener.local_addr().unwrap().to_string();
     let services = Services::new().add_service(server::policy_service(Restarting {
         asked: asked.clone(),
+        stalling: false,
     }));
     let server = tokio::spawn(server::serve(services, listener, std::future::pending()));
 
@@ -162,52 +171,6 @@ async fn a_follower_stops_when_told_while_its_peer_is_unreachable() {
     assert_eq!(r, Ok(()));
 }
 
-/// Each WatchPolicy sends the version after the caller's, then stays open and silent: a stream
-/// whose connection stalled.
-#[derive(Default)]
-struct Stalling {
-    asked: Arc<Mutex<Vec<Option<u64>>>>,
-}
-
-#[tonic::async_trait]
-impl PolicyService for Stalling {
-    type WatchPolicyStream = SnapshotStream;
-
-    async fn watch_policy(
-        &self,
-        request: Request<WatchPolicyRequest>,
-    ) -> Result<Response<SnapshotStream>, Status> {
-        use tokio_stream::StreamExt;
-        let have = request.into_inner().have_version;
-        self.asked.lock().unwrap().push(have);
-        let next = have.map_or(0, |h| h + 1);
-        let items = tokio_stream::iter([Ok(snapshot(next))]).chain(tokio_stream::pending());
-        Ok(Response::new(Box::pin(items)))
-    }
-
-    async fn get_policy(
-        &self,
-        _: Request<GetPolicyRequest>,
-    ) -> Result<Response<PolicySnapshot>, Status> {
-        Err(Status::unimplemented("not in this test"))
-    }
-
-    async fn publish_policy(
-        &self,
-        _: Request<PublishPolicyRequest>,
-    ) -> Result<Response<PublishPolicyResponse>, Status> {
-        Err(Status::unimplemented("not in this test"))
-    }
-
-    async fn act(&self, _: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
-        Err(Status::unimplemented("not in this test"))
-    }
-
-    async fn status(&self, _: Request<StatusRequest>) -> Result<Response<LearnerStatus>, Status> {
-        Err(Status::unimplemented("not in this test"))
-    }
-}
-
 async fn first(seen: &mut tokio::sync::mpsc::UnboundedReceiver<u64>) -> u64 {
     tokio::time::timeout(Duration::from_secs(10), seen.recv())
         .await
@@ -220,8 +183,9 @@ async fn a_follower_asked_to_redial_drops_a_silent_stream_and_opens_it_again_fro
     let asked = Arc::new(Mutex::new(Vec::new()));
     let listener = server::bind(None, 0).await.unwrap();
     let addr = listener.local_addr().unwrap().to_string();
-    let services = Services::new().add_service(server::policy_service(Stalling {
+    let services = Services::new().add_service(server::policy_service(Restarting {
         asked: asked.clone(),
+        stalling: true,
     }));
     let server = tokio::spawn(server::serve(services, listener, std::future::pending()));
 

@@ -20,19 +20,19 @@ use clap::{Parser, ValueEnum};
 use iceoryx2::prelude::{LogLevel, set_log_level};
 use mscv_actor::ActorConfig;
 use mscv_algo::{AlgoConfig, Learner};
+use mscv_harness::segment_bench::{
+    ACT, OBS, STEPS, cpu_during, cpu_jiffies, hopper_segment, machine, percentile,
+    remove_prefix_counter, segment_bytes,
+};
 use mscv_learner::service::{self, PolicyState};
 use mscv_proto::client::{self, BearerToken, ReplayClient};
 use mscv_proto::v1;
 use mscv_replay::shm::{ChannelConfig, SegmentPublisher};
 use mscv_replay_service::ServiceConfig;
-use mscv_types::{Segment, SegmentHeader, flags};
+use mscv_types::Segment;
 use serde_json::{Value, json};
 use tokio::runtime::Runtime;
 
-/// Hopper-shaped segments: 1000 steps, obs 11, act 3.
-const STEPS: usize = 1000;
-const OBS: usize = 11;
-const ACT: usize = 3;
 const ENV: &str = "Hopper-v5";
 
 const BEGIN: &str = "<!-- scale-bench:begin -->";
@@ -213,49 +213,6 @@ fn bearer(args: &Args) -> Result<BearerToken, Error> {
     Ok(BearerToken::new(
         (!args.token.is_empty()).then_some(args.token.as_str()),
     )?)
-}
-
-fn hopper_segment(actor_id: u32) -> Segment {
-    // values of the right magnitude; the content does not matter to the transport
-    let wave = |k: usize, scale: f32| -> Vec<f32> {
-        (0..k).map(|i| (i as f32 * 0.37).sin() * scale).collect()
-    };
-    Segment {
-        header: SegmentHeader {
-            actor_id,
-            env_index: 0,
-            episode: 0,
-            seq: 0,
-            policy_version: 0,
-            start_step: 0,
-            len: STEPS as u32,
-            obs_dim: OBS as u32,
-            act_dim: ACT as u32,
-            flags: flags::EPISODE_START,
-            episode_len: 0,
-            episode_return: 0.0,
-        },
-        obs: wave(STEPS * OBS, 3.0),
-        noise: wave(STEPS * ACT, 1.0),
-        actions: wave(STEPS * ACT, 1.0),
-        logp: wave(STEPS, 2.0),
-        rewards: wave(STEPS, 1.0),
-        next_obs: wave(OBS, 3.0),
-    }
-}
-
-/// Bytes of one segment in shared memory (the protobuf encoding is within 0.1 % of it).
-fn segment_bytes() -> usize {
-    std::mem::size_of::<mscv_replay::shm::WireHeader>()
-        + Segment::payload_len_for(STEPS, OBS, ACT) * std::mem::size_of::<f32>()
-}
-
-fn percentile(v: &mut [u64], q: f64) -> u64 {
-    if v.is_empty() {
-        return 0;
-    }
-    v.sort_unstable();
-    v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
 /// Lets a process hold one socket per stream.
@@ -1345,76 +1302,6 @@ fn actor_run(ctx: &Ctx, transport: Transport, idx: usize) -> Result<ActorRun, Er
 // ---------------------------------------------------------------------------------------------
 // Machine, report
 // ---------------------------------------------------------------------------------------------
-
-fn read_first(path: &str, key: &str) -> Option<String> {
-    let text = std::fs::read_to_string(path).ok()?;
-    text.lines()
-        .find(|l| l.starts_with(key))
-        .and_then(|l| l.split_once(':'))
-        .map(|(_, v)| v.trim().to_string())
-}
-
-/// (busy, steal, total) jiffies over all CPUs, from the first line of /proc/stat.
-fn cpu_jiffies() -> Option<(u64, u64, u64)> {
-    let stat = std::fs::read_to_string("/proc/stat").ok()?;
-    let v: Vec<u64> = stat
-        .lines()
-        .next()?
-        .split_whitespace()
-        .skip(1)
-        .filter_map(|x| x.parse().ok())
-        .collect();
-    // user nice system idle iowait irq softirq steal ...
-    let total: u64 = v.iter().take(8).sum();
-    let idle = v.get(3)? + v.get(4)?;
-    let steal = *v.get(7)?;
-    Some((total - idle - steal, steal, total))
-}
-
-/// How busy the machine was while the benchmark ran, all processes together.
-fn cpu_during(before: Option<(u64, u64, u64)>) -> String {
-    match (before, cpu_jiffies()) {
-        (Some((b0, s0, t0)), Some((b1, s1, t1))) if t1 > t0 => {
-            let total = (t1 - t0) as f64;
-            format!(
-                "CPU during the run (all processes): {:.0} % busy, {:.0} % stolen by the hypervisor",
-                100.0 * (b1 - b0) as f64 / total,
-                100.0 * (s1 - s0) as f64 / total
-            )
-        }
-        _ => "CPU during the run: unknown".into(),
-    }
-}
-
-fn machine() -> String {
-    let cpu = read_first("/proc/cpuinfo", "model name").unwrap_or_else(|| "unknown cpu".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let mem = read_first("/proc/meminfo", "MemTotal")
-        .and_then(|v| v.split_whitespace().next()?.parse::<u64>().ok())
-        .map_or("unknown".into(), |kb| {
-            format!("{:.0} GiB", kb as f64 / 1024.0 / 1024.0)
-        });
-    let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease")
-        .map(|s| s.trim().to_string())
-        .unwrap_or_else(|_| "unknown".into());
-    let load = std::fs::read_to_string("/proc/loadavg")
-        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_else(|_| "unknown".into());
-    format!("{cpu}, {cores} cores, {mem} RAM, Linux {kernel}; load average before the run {load}")
-}
-
-/// Removes what the benchmark's own resource prefix left: iceoryx2 keeps one small node counter
-/// per prefix on purpose.
-fn remove_prefix_counter(prefix: &str) {
-    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
-        for entry in entries.flatten() {
-            let name = entry.file_name().to_string_lossy().to_string();
-            if name.starts_with(prefix) && name.ends_with(".global_mgmt") {
-                let _ = std::fs::remove_file(entry.path());
-            }
-        }
-    }
-}
 
 fn command(a: &Args) -> String {
     let list = |v: &[usize]| v.iter().map(usize::to_string).collect::<Vec<_>>().join(",");
