@@ -1,8 +1,8 @@
 //! `docker compose up` with the real images: build them with no registry, start the cluster,
 //! wait for training, call `Act` from the host, kill an actor and start it again, take it all
-//! down. Needs a Docker engine, so it is ignored by a plain `cargo test`; `scripts/test.sh`
-//! runs it when an engine answers (and `.ci/run` requires one). Any failing step panics with the
-//! containers' logs.
+//! down. Needs a Docker engine: where none answers it says so and passes, unless
+//! `MSCV_REQUIRE_DOCKER` is set (`.ci/run` sets it); `MSCV_SKIP_DOCKER=1` skips it on purpose.
+//! Any failing step panics with the containers' logs.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -208,7 +208,6 @@ fn container_logs(id: &str) -> String {
 }
 
 #[test]
-#[ignore = "needs a Docker engine; scripts/test.sh runs it"]
 fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
     if !docker_engine_or_skip() {
         return;

@@ -301,14 +301,22 @@ pub fn text(out: &std::process::Output) -> String {
 
 /// Whether a Docker engine answers; false (with a notice) means the test should return early.
 /// With `MSCV_REQUIRE_DOCKER` set (CI sets it) an absent engine is a failure, not a skip.
+/// `MSCV_SKIP_DOCKER=1` skips them where an engine answers (a quicker `cargo test`), unless
+/// `MSCV_REQUIRE_DOCKER` is also set.
 pub fn docker_engine_or_skip() -> bool {
+    let required = std::env::var_os("MSCV_REQUIRE_DOCKER").is_some();
+    if !required && std::env::var_os("MSCV_SKIP_DOCKER").is_some_and(|v| v != "0" && !v.is_empty())
+    {
+        eprintln!("skipped: MSCV_SKIP_DOCKER is set");
+        return false;
+    }
     let up = Command::new("docker")
         .arg("info")
         .output()
         .is_ok_and(|o| o.status.success());
     if !up {
         assert!(
-            std::env::var_os("MSCV_REQUIRE_DOCKER").is_none(),
+            !required,
             "MSCV_REQUIRE_DOCKER is set but the Docker engine does not answer `docker info`"
         );
         eprintln!("skipped: no Docker engine answers `docker info`");

@@ -37,7 +37,7 @@ fn tc(args: &[&str]) -> std::process::Output {
 }
 
 /// One simulated host: a namespace, and the veth pair to it (`host_if` on the host side,
-/// `peer_if` inside), on 10.213.`subnet`.0/24.
+/// `peer_if` inside), on a 10.`subnet`.0.0/24 of its own.
 struct Host {
     ns: String,
     host_if: String,
@@ -91,17 +91,39 @@ fn netem_available(dev: &str, ns: &str) -> bool {
     ok
 }
 
+/// Second octets `s` of 10.s.0.0/24 networks that no address or route on this host mentions,
+/// highest first, so the test's links never shadow a network the machine already uses (a VPN, a
+/// container bridge, another run of this test).
+fn free_subnets(n: usize) -> Result<Vec<u8>, String> {
+    let used = format!(
+        "{}{}",
+        text(&ip(&["-4", "-o", "addr", "show"])),
+        text(&ip(&["-4", "route", "show", "table", "all"]))
+    );
+    let free: Vec<u8> = (100..=250u8)
+        .rev()
+        .filter(|s| !used.contains(&format!("10.{s}.")))
+        .take(n)
+        .collect();
+    if free.len() < n {
+        return Err(format!(
+            "fewer than {n} of 10.100-250.0.0/24 are unused on this host"
+        ));
+    }
+    Ok(free)
+}
+
 /// `n` namespaces with limited links, or `None` (and why) where they cannot be made.
 fn make_hosts(n: usize) -> Result<Hosts, String> {
     remove_stale_namespaces();
     let pid = std::process::id();
+    let subnets = free_subnets(n)?;
     let mut hosts = Hosts(Vec::new());
-    for i in 0..n {
+    for (i, subnet) in subnets.into_iter().enumerate() {
         let ns = format!("mscv-it-{pid}-{i}");
         // interface names have at most 15 bytes
         let tag = format!("{}{i}", pid % 1_000_000);
         let (host_if, peer_if) = (format!("mvh{tag}"), format!("mvn{tag}"));
-        let subnet = 213 - i; // 10.213.0.0/24, 10.212.0.0/24, ...
         let host_addr = format!("10.{subnet}.0.1");
         let peer_addr = format!("10.{subnet}.0.2");
         let out = ip(&["netns", "add", &ns]);

@@ -5,8 +5,9 @@
 //! run directory on one volume, the table assembled from them); removing a stack leaves no
 //! service, container, network, secret or volume of it. A swarm is initialized only if none is
 //! active, and left again afterwards; the tests take turns (one swarm at a time in this
-//! process). Needs a Docker engine: ignored by a plain `cargo test`; `scripts/test.sh` runs it
-//! when an engine answers (`cargo test --test swarm -- --ignored`).
+//! process). Needs a Docker engine: where none answers `docker info` the tests say so and pass,
+//! unless `MSCV_REQUIRE_DOCKER` is set (CI sets it); `MSCV_SKIP_DOCKER=1` skips them on purpose.
+//! `cargo test swarm` runs just these.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -175,7 +176,6 @@ fn left_behind(stack: &str) -> Vec<String> {
 }
 
 #[test]
-#[ignore = "needs a Docker engine; scripts/test.sh runs it"]
 fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     if !docker_engine_or_skip() {
         return;
@@ -366,7 +366,6 @@ fn chown_to_containers(path: &Path) {
 }
 
 #[test]
-#[ignore = "needs a Docker engine; scripts/test.sh runs it"]
 fn swarm_grid_runs_one_job_per_run_on_a_shared_volume_and_the_report_assembles_them() {
     if !docker_engine_or_skip() {
         return;
