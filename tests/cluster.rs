@@ -277,3 +277,49 @@ fn every_process_serves_prometheus_metrics_that_move() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Every child of `learner --actors` inherits the same environment, so TLS set up on one end
+/// only (servers with a certificate, clients without the CA, or the reverse) can never work:
+/// it is refused before anything starts, naming the variable that is missing, instead of the
+/// first call failing with an HTTP/2 frame error.
+#[test]
+fn a_cluster_with_tls_on_one_end_only_is_refused_naming_what_is_missing() {
+    let cases: [(&[(&str, &str)], &str); 2] = [
+        (
+            &[
+                ("MSCV_TLS_CERT", "/nonexistent/server.pem"),
+                ("MSCV_TLS_KEY", "/nonexistent/server.key"),
+            ],
+            "set MSCV_TLS_CA",
+        ),
+        (&[("MSCV_TLS_CA", "/nonexistent/ca.pem")], "MSCV_TLS_CERT"),
+    ];
+    for (i, (vars, missing)) in cases.into_iter().enumerate() {
+        let dir = run_dir(&format!("tls-half-{i}"));
+        let stderr = std::fs::File::create(dir.join("learner.stderr")).unwrap();
+        let mut cmd = std::process::Command::new(binary("learner"));
+        cmd.args(["--actors", "1", "--algo", "trpo", "--no-progress"])
+            .arg("--run-dir")
+            .arg(&dir)
+            .env("NO_COLOR", "1")
+            .env_remove("MSCV_TLS_CERT")
+            .env_remove("MSCV_TLS_KEY")
+            .env_remove("MSCV_TLS_CA")
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .stderr(stderr);
+        for (k, v) in vars {
+            cmd.env(k, v);
+        }
+        let mut learner = cmd.spawn().expect("learner starts");
+        let status = wait_exit(&mut learner, &dir, Duration::from_secs(60));
+        let said = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
+        assert!(!status.success(), "{vars:?}: started anyway: {said}");
+        assert!(said.contains(missing), "{vars:?}: {said}");
+        assert!(
+            !said.contains("started child"),
+            "{vars:?}: children started before the refusal: {said}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -519,6 +519,8 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<RunReport, Error> {
     cfg.validate()?;
+    // every child inherits this environment, so they all serve and dial alike
+    mscv_proto::tls::check_same_on_both_ends()?;
     if cfg.cluster.actors == 0 {
         return Err(mscv_learner::config::ConfigError::Invalid {
             field: "cluster.actors".into(),

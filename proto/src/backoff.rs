@@ -82,9 +82,14 @@ impl Backoff {
     }
 }
 
-/// An error and its sources, `a: b: c`. tonic's transport errors say what went wrong (refused,
+/// An error and its sources, `a: b: c`, and a hint where they look like one end dialing TLS and
+/// the other not ([`tls_mismatch_hint`]). tonic's transport errors say what went wrong (refused,
 /// reset, timed out) only in their sources.
 pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    with_hint(chain(e))
+}
+
+fn chain(e: &(dyn std::error::Error + 'static)) -> String {
     let mut out = e.to_string();
     let mut source = e.source();
     while let Some(s) = source {
@@ -98,17 +103,71 @@ pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
     out
 }
 
-/// A status's message and the sources behind it.
+/// A status's message and the sources behind it, with [`error_chain`]'s hint.
 pub fn status_chain(status: &tonic::Status) -> String {
-    match std::error::Error::source(status) {
-        Some(s) => format!("{}: {}", status.message(), error_chain(s)),
+    with_hint(match std::error::Error::source(status) {
+        Some(s) => format!("{}: {}", status.message(), chain(s)),
         None => status.message().to_string(),
+    })
+}
+
+fn with_hint(text: String) -> String {
+    match tls_mismatch_hint(&text, crate::tls::client_enabled()) {
+        Some(hint) => format!("{text} ({hint})"),
+        None => text,
     }
+}
+
+/// What to do about an error that looks like TLS on one end only, from the error's text and
+/// whether this client dials TLS (`MSCV_TLS_CA` set). Neither side says so itself: a TLS client
+/// of a plaintext server gets rustls's "corrupt message of type InvalidContentType", and a
+/// plaintext client of a TLS server gets h2's "frame with invalid size" or a broken pipe.
+pub fn tls_mismatch_hint(error: &str, client_tls: bool) -> Option<&'static str> {
+    if client_tls {
+        if error.contains("InvalidContentType") {
+            return Some(
+                "this client dials TLS (MSCV_TLS_CA is set) and the server answered in \
+                 plaintext: serve TLS there (MSCV_TLS_CERT, MSCV_TLS_KEY) or unset MSCV_TLS_CA",
+            );
+        }
+        if error.contains("invalid peer certificate") {
+            return Some(
+                "the server's certificate is not one MSCV_TLS_CA vouches for under the name \
+                 dialed: check MSCV_TLS_CA, and MSCV_TLS_DOMAIN when the certificate is for \
+                 another name than the address",
+            );
+        }
+    } else if error.contains("frame with invalid size") || error.contains("broken pipe") {
+        return Some(
+            "if the server serves TLS, this plaintext client cannot talk to it: set MSCV_TLS_CA \
+             to the certificate of the CA that signed the server's",
+        );
+    }
+    None
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tls_on_one_end_only_gets_a_hint_and_other_errors_none() {
+        let tls_to_plain = "transport error: received corrupt message of type InvalidContentType";
+        assert!(tls_mismatch_hint(tls_to_plain, true).is_some_and(|h| h.contains("plaintext")));
+        assert!(tls_mismatch_hint(tls_to_plain, false).is_none());
+        let plain_to_tls = "h2 protocol error: connection error detected: frame with invalid size";
+        assert!(tls_mismatch_hint(plain_to_tls, false).is_some_and(|h| h.contains("MSCV_TLS_CA")));
+        assert!(tls_mismatch_hint(plain_to_tls, true).is_none());
+        let other_ca = "transport error: invalid peer certificate: BadSignature";
+        assert!(tls_mismatch_hint(other_ca, true).is_some_and(|h| h.contains("MSCV_TLS_DOMAIN")));
+        for other in [
+            "tcp connect error: Connection refused (os error 111)",
+            "stream ended",
+        ] {
+            assert_eq!(tls_mismatch_hint(other, true), None);
+            assert_eq!(tls_mismatch_hint(other, false), None);
+        }
+    }
 
     #[test]
     fn delays_double_up_to_the_cap_and_stay_in_the_upper_half() {

@@ -182,7 +182,13 @@ pub async fn health_status(addr: &str, service: &str) -> Result<HealthStatus, Er
             service: service.to_string(),
         })
         .await
-        .map_err(|s| Error::NotReady(format!("health check: {}: {}", s.code(), s.message())))?;
+        .map_err(|s| {
+            Error::NotReady(format!(
+                "health check: {}: {}",
+                s.code(),
+                crate::backoff::status_chain(&s)
+            ))
+        })?;
     Ok(reply.into_inner().status())
 }
 

@@ -60,6 +60,32 @@ pub fn client_config(host: &str) -> Result<Option<ClientTlsConfig>, Error> {
     ))
 }
 
+/// For processes that talk only to one another with the same environment (`learner --actors`
+/// and its children): TLS on both ends or on neither. Servers with a certificate and clients
+/// without a CA (or the other way round) cannot reach each other, and would fail later with
+/// transport errors that do not say why.
+pub fn check_same_on_both_ends() -> Result<(), Error> {
+    let serves = var("MSCV_TLS_CERT").is_some() || var("MSCV_TLS_KEY").is_some();
+    match (serves, client_enabled()) {
+        (true, false) => Err(Error::BadSetting {
+            name: "MSCV_TLS_CA",
+            reason:
+                "MSCV_TLS_CERT/MSCV_TLS_KEY make this cluster's servers serve TLS, but without \
+                     MSCV_TLS_CA its own processes would dial them in plaintext: set MSCV_TLS_CA \
+                     to the certificate of the CA that signed MSCV_TLS_CERT"
+                    .into(),
+        }),
+        (false, true) => Err(Error::BadSetting {
+            name: "MSCV_TLS_CERT",
+            reason: "MSCV_TLS_CA makes this cluster's processes dial TLS, but without \
+                     MSCV_TLS_CERT and MSCV_TLS_KEY its servers answer in plaintext: set both, \
+                     or unset MSCV_TLS_CA"
+                .into(),
+        }),
+        _ => Ok(()),
+    }
+}
+
 /// Whether clients dial TLS (`MSCV_TLS_CA` is set).
 pub fn client_enabled() -> bool {
     var("MSCV_TLS_CA").is_some()

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use mscv_proto::backoff::error_chain;
 use mscv_proto::server::{self, HealthStatus, Services};
 
 fn set(name: &str, value: Option<&Path>) {
@@ -86,15 +87,39 @@ async fn a_tls_server_answers_clients_of_its_ca_and_no_others() {
     // a CA the server's certificate is not signed by
     set("MSCV_TLS_CA", Some(&theirs.join("ca.pem")));
     let e = server::health_status(&addr, "").await.unwrap_err();
-    eprintln!("other CA: {e}");
+    let said = error_chain(&e);
+    assert!(said.contains("MSCV_TLS_DOMAIN"), "other CA: {said}");
     // a name the certificate is not for
     set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
     set("MSCV_TLS_DOMAIN", Some(Path::new("elsewhere.example")));
     assert!(server::health_status(&addr, "").await.is_err());
     set("MSCV_TLS_DOMAIN", None);
-    // plaintext
+    // plaintext, told what to do about it
     set("MSCV_TLS_CA", None);
-    assert!(server::health_status(&addr, "").await.is_err());
+    let e = server::health_status(&addr, "").await.unwrap_err();
+    let said = error_chain(&e);
+    assert!(said.contains("set MSCV_TLS_CA"), "plaintext client: {said}");
+    // a TLS client of a plaintext server, told so too
+    let listener = mscv_proto::bind(None, 0).await.unwrap();
+    let plain_addr = listener.local_addr().unwrap().to_string();
+    let (stop_plain, stopped) = tokio::sync::oneshot::channel::<()>();
+    let served_plain = tokio::spawn(server::serve(Services::new(), listener, async move {
+        let _ = stopped.await;
+    }));
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while let Err(e) = server::health_status(&plain_addr, "").await {
+        assert!(Instant::now() < deadline, "no plaintext answer: {e}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
+    let e = server::health_status(&plain_addr, "").await.unwrap_err();
+    let said = error_chain(&e);
+    assert!(
+        said.contains("unset MSCV_TLS_CA"),
+        "TLS client of plaintext: {said}"
+    );
+    stop_plain.send(()).unwrap();
+    served_plain.await.unwrap().unwrap();
     // and the right CA again still works
     set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
     assert_eq!(
