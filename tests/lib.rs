@@ -88,6 +88,16 @@ restart_backoff_ms = 200
 /// Starts `learner --config <dir>/config.in.toml --run-dir <dir> --no-progress ARGS`, its
 /// stderr in `<dir>/learner.stderr`.
 pub fn start_learner(dir: &Path, config: &str, args: &[&str]) -> Child {
+    start_learner_with_env(dir, config, args, &[])
+}
+
+/// As [`start_learner`], with these environment variables set for it (and its children).
+pub fn start_learner_with_env(
+    dir: &Path,
+    config: &str,
+    args: &[&str],
+    env: &[(&str, &std::ffi::OsStr)],
+) -> Child {
     let cfg = dir.join("config.in.toml");
     std::fs::write(&cfg, config).expect("config");
     let stderr = std::fs::OpenOptions::new()
@@ -104,6 +114,7 @@ pub fn start_learner(dir: &Path, config: &str, args: &[&str]) -> Child {
         .args(args)
         .env("NO_COLOR", "1")
         .env_remove("MSCV_TOKEN")
+        .envs(env.iter().copied())
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(stderr)

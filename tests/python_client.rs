@@ -46,7 +46,32 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
 
     let _one = one_cluster_at_a_time();
     let dir = run_dir("python-client");
-    let mut learner = start_learner(&dir, &tiny_config("trpo", 100_000, 0), &["--actors", "1"]);
+    // over TLS, as a client on another host would reach it
+    let ca = dir.join("tls");
+    let made = Command::new(root.join("scripts/make-test-ca.sh"))
+        .arg(&ca)
+        .output()
+        .expect("make-test-ca.sh runs");
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let (cert, key, ca_pem) = (
+        ca.join("server.pem"),
+        ca.join("server.key"),
+        ca.join("ca.pem"),
+    );
+    let mut learner = start_learner_with_env(
+        &dir,
+        &tiny_config("trpo", 100_000, 0),
+        &["--actors", "1"],
+        &[
+            ("MSCV_TLS_CERT", cert.as_os_str()),
+            ("MSCV_TLS_KEY", key.as_os_str()),
+            ("MSCV_TLS_CA", ca_pem.as_os_str()),
+        ],
+    );
     let stderr = dir.join("learner.stderr");
     wait_until("the first update", Duration::from_secs(120), || {
         !metric_steps(&dir).is_empty()
@@ -56,6 +81,10 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
         .arg(root.join("clients/python/tests/check_server.py"))
         .arg("--address")
         .arg(&addr)
+        .arg("--ca")
+        .arg(&ca_pem)
+        .env_remove("MSCV_TLS_CA")
+        .env_remove("MSCV_TLS_DOMAIN")
         .output()
         .expect("python runs");
     // SAFETY: kill(2) on our own child's pid; no memory is involved.

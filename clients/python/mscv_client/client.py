@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Iterator, Optional
 
@@ -46,18 +47,49 @@ def _call(f, *args, **kwargs):
         raise MscvError(e.code(), e.details() or "") from None
 
 
+def _env(name: str) -> Optional[str]:
+    v = os.environ.get(name, "")
+    return v or None
+
+
 class Client:
     """A connection to a learner (or any server of ``mscv.v1.PolicyService``).
 
     ``token`` is sent as ``authorization: Bearer <token>``; reading needs none. ``timeout`` (s)
     bounds each unary call. Use as a context manager, or call ``close()``.
+
+    TLS: ``ca`` is the PEM file of the CA that signed the server's certificate (default: the
+    ``MSCV_TLS_CA`` every process of the project reads); with it the client dials TLS and
+    verifies the server, else it dials plaintext. ``server_name`` is the name to verify when the
+    certificate is for another name than the address's host (default ``MSCV_TLS_DOMAIN``).
     """
 
-    def __init__(self, address: str, token: Optional[str] = None, timeout: float = 10.0):
+    def __init__(
+        self,
+        address: str,
+        token: Optional[str] = None,
+        timeout: float = 10.0,
+        ca: Optional[str] = None,
+        server_name: Optional[str] = None,
+    ):
         self.address = address
         self.timeout = timeout
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self._channel = grpc.insecure_channel(address)
+        ca = ca or _env("MSCV_TLS_CA")
+        server_name = server_name or _env("MSCV_TLS_DOMAIN")
+        self.tls = ca is not None
+        if ca is not None:
+            try:
+                with open(ca, "rb") as f:
+                    roots = f.read()
+            except OSError as e:
+                raise ValueError(f"cannot read the CA certificate {ca!r} (ca / MSCV_TLS_CA): {e}") from None
+            options = [("grpc.ssl_target_name_override", server_name)] if server_name else []
+            self._channel = grpc.secure_channel(
+                address, grpc.ssl_channel_credentials(root_certificates=roots), options=options
+            )
+        else:
+            self._channel = grpc.insecure_channel(address)
         self._stub = policy_pb2_grpc.PolicyServiceStub(self._channel)
 
     def close(self) -> None:

@@ -25,13 +25,15 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode's reset")
     p.add_argument("--local", action="store_true", help="act with the fetched weights, here")
     p.add_argument("--token", default=None)
+    p.add_argument("--ca", default=None, help="CA certificate (PEM) of a TLS server (default: MSCV_TLS_CA)")
+    p.add_argument("--server-name", default=None, help="name on the server's certificate, when not the address's host (default: MSCV_TLS_DOMAIN)")
     args = p.parse_args(argv)
     try:
         import gymnasium as gym
     except ImportError:
         print("evaluate needs gymnasium[mujoco]: pip install './clients/python[evaluate]'", file=sys.stderr)
         return 2
-    with Client(args.address, token=args.token) as client:
+    with Client(args.address, token=args.token, ca=args.ca, server_name=args.server_name) as client:
         policy = client.get_policy()
         env_id = args.env or policy.env_id
         env = gym.make(env_id)

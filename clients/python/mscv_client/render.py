@@ -35,6 +35,8 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--token", default=None)
+    p.add_argument("--ca", default=None, help="CA certificate (PEM) of a TLS server (default: MSCV_TLS_CA)")
+    p.add_argument("--server-name", default=None, help="name on the server's certificate, when not the address's host (default: MSCV_TLS_DOMAIN)")
     args = p.parse_args(argv)
     if args.every < 1 or args.max_steps < 1:
         p.error("--every and --max-steps must be positive")
@@ -53,7 +55,7 @@ def main(argv=None) -> int:
     else:
         from mscv_client.client import Client
 
-        with Client(args.address, token=args.token) as client:
+        with Client(args.address, token=args.token, ca=args.ca, server_name=args.server_name) as client:
             policy = client.get_policy()
     env_id = args.env or policy.env_id
     env = gym.make(env_id, render_mode="rgb_array", width=args.width, height=args.height)

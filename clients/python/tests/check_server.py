@@ -1,6 +1,9 @@
 """The client against a running learner (tests/python_client.rs starts one):
 
-    python clients/python/tests/check_server.py --address 127.0.0.1:PORT
+    python clients/python/tests/check_server.py --address 127.0.0.1:PORT [--ca ca.pem]
+
+With ``--ca`` the learner serves TLS: the client verifies it with that CA, and a plaintext
+client is refused.
 
 Fails (exit 1, an AssertionError naming what) unless every check holds."""
 
@@ -18,8 +21,18 @@ import mscv_client
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--address", required=True)
+    p.add_argument("--ca", default=None)
     args = p.parse_args()
-    with mscv_client.Client(args.address) as c:
+    if args.ca:
+        with mscv_client.Client(args.address, timeout=5.0) as plain:
+            try:
+                plain.status()
+            except mscv_client.MscvError as e:
+                assert e.code == grpc.StatusCode.UNAVAILABLE, e
+            else:
+                raise AssertionError("a plaintext client was answered by a TLS server")
+    with mscv_client.Client(args.address, ca=args.ca) as c:
+        assert c.tls == bool(args.ca)
         st = c.status()
         assert st.env_id == "Hopper-v5" and st.policy_version >= 1, st
 
@@ -63,7 +76,8 @@ def main() -> None:
 
     # the evaluate command, in Gymnasium's own Hopper
     out = subprocess.run(
-        [sys.executable, "-m", "mscv_client.evaluate", "--address", args.address, "--episodes", "1"],
+        [sys.executable, "-m", "mscv_client.evaluate", "--address", args.address, "--episodes", "1"]
+        + (["--ca", args.ca] if args.ca else []),
         capture_output=True,
         text=True,
         check=True,
