@@ -305,7 +305,7 @@ async fn next_batch(
             info!(
                 version = v,
                 waited_s = start.elapsed().as_secs(),
-                replay = status.message(),
+                replay = %status_chain(&status),
                 "waiting for batch"
             );
             logged = Instant::now();

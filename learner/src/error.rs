@@ -24,8 +24,9 @@ pub enum Error {
     /// A wire-level condition: bad request, unknown version, bind failure, bad token.
     #[error(transparent)]
     Wire(#[from] mscv_proto::Error),
-    /// Another service answered a call with an error retrying cannot fix.
-    #[error("{service} refused {call}: {status}")]
+    /// Another service answered a call with an error retrying cannot fix. Shown as the status's
+    /// code, message and sources (a transport error says what happened only in its sources).
+    #[error("{service} refused {call}: {}: {}", .status.code(), mscv_proto::backoff::status_chain(.status))]
     Refused {
         service: &'static str,
         call: &'static str,

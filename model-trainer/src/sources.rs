@@ -17,7 +17,7 @@ use std::time::Duration;
 
 use mscv_algo::policy::PolicySnapshot;
 use mscv_proto::BearerToken;
-use mscv_proto::backoff::{Backoff, BackoffConfig, error_chain};
+use mscv_proto::backoff::{Backoff, BackoffConfig, error_chain, status_chain};
 use mscv_proto::client::{self, ReplayClient};
 use mscv_proto::follow::{self, Follow};
 use mscv_proto::v1::{self, ReplayStatsRequest, SampleTransitionsRequest, SampleWindowsRequest};
@@ -195,7 +195,7 @@ pub(crate) async fn wait_for_replay(
             }
             Err(status) => {
                 if backoff.attempt() == 0 {
-                    warn!(code = ?status.code(), reason = status.message(), "replay stats failed, retrying");
+                    warn!(code = ?status.code(), reason = %status_chain(&status), "replay stats failed, retrying");
                 }
             }
         }
@@ -302,7 +302,7 @@ pub(crate) async fn watch_batches(
             }
             Err(status) => {
                 if backoff.attempt() == 0 {
-                    warn!(code = ?status.code(), reason = status.message(), "replay stats failed, retrying");
+                    warn!(code = ?status.code(), reason = %status_chain(&status), "replay stats failed, retrying");
                 }
                 if !backoff.wait(&mut stop).await {
                     return Ok(());
@@ -384,14 +384,14 @@ pub(crate) async fn prefetch(
                 if backoff.attempt() == 0 {
                     info!(
                         what,
-                        reason = status.message(),
+                        reason = %status_chain(&status),
                         "replay not ready, backing off"
                     );
                 }
             }
             Err(status) => {
                 if backoff.attempt() == 0 {
-                    warn!(what, code = ?status.code(), reason = status.message(), "sampling failed, backing off");
+                    warn!(what, code = ?status.code(), reason = %status_chain(&status), "sampling failed, backing off");
                 }
             }
         }
