@@ -86,6 +86,26 @@ impl PolicyService for Restarting {
     }
 }
 
+/// A [`Restarting`] service on a free loopback port: its address, the versions its callers
+/// asked for, and the serving task (abort it to stop).
+async fn serve_restarting(
+    stalling: bool,
+) -> (
+    String,
+    Arc<Mutex<Vec<Option<u64>>>>,
+    tokio::task::JoinHandle<Result<(), mscv_proto::Error>>,
+) {
+    let asked = Arc::new(Mutex::new(Vec::new()));
+    let listener = server::bind(None, 0).await.unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let services = Services::new().add_service(server::policy_service(Restarting {
+        asked: asked.clone(),
+        stalling,
+    }));
+    let server = tokio::spawn(server::serve(services, listener, std::future::pending()));
+    (addr, asked, server)
+}
+
 const FAST: BackoffConfig = BackoffConfig {
     initial_ms: 5,
     max_ms: 20,
@@ -94,14 +114,7 @@ const FAST: BackoffConfig = BackoffConfig {
 #[tokio::test]
 async fn a_follower_reconnects_from_what_it_has_sees_each_version_once_and_ends_on_its_handlers_error()
  {
-    let asked = Arc::new(Mutex::new(Vec::new()));
-    let listener = server::bind(None, 0).await.unwrap();
-    let addr = listener.local_addr().unwrap().to_string();
-    let services = Services::new().add_service(server::policy_service(Restarting {
-        asked: asked.clone(),
-        stalling: false,
-    }));
-    let server = tokio::spawn(server::serve(services, listener, std::future::pending()));
+    let (addr, asked, server) = serve_restarting(false).await;
 
     let seen = Mutex::new(Vec::new());
     let how = Follow::new("policy", addr.clone(), FAST);
@@ -180,14 +193,7 @@ async fn first(seen: &mut tokio::sync::mpsc::UnboundedReceiver<u64>) -> u64 {
 
 #[tokio::test]
 async fn a_follower_asked_to_redial_drops_a_silent_stream_and_opens_it_again_from_what_it_has() {
-    let asked = Arc::new(Mutex::new(Vec::new()));
-    let listener = server::bind(None, 0).await.unwrap();
-    let addr = listener.local_addr().unwrap().to_string();
-    let services = Services::new().add_service(server::policy_service(Restarting {
-        asked: asked.clone(),
-        stalling: true,
-    }));
-    let server = tokio::spawn(server::serve(services, listener, std::future::pending()));
+    let (addr, asked, server) = serve_restarting(true).await;
 
     let redial = Arc::new(tokio::sync::Notify::new());
     let how = Follow::new("policy", addr.clone(), FAST).with_redial(redial.clone());
