@@ -238,6 +238,51 @@ pub enum RolloutNoise {
     Fresh,
 }
 
+/// What Q-bar does where the real trajectory *terminated* within k steps of t (ALGORITHM.md
+/// step 2 and its correction). Time-limit truncation and batch cuts depend only on t, not on
+/// a_t, so every variant stops there at k' = min(k, steps left) and bootstraps with V.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EpisodeEnd {
+    /// The spec's first reading: the rollout stops at the real termination (k' = steps left)
+    /// with no bootstrap. Whether the real episode terminates after a_t is a function of a_t,
+    /// so this Q-bar jumps at the termination boundary; G2 never sees the jump that G1
+    /// subtracts, and G1 + G2 is biased on the last k rows of every terminated episode (the
+    /// terminating toys of algo/tests/linear_quadratic.rs measure it). Kept for comparison.
+    Realized,
+    /// Imagine all k steps past a real termination, with fresh noise where no recorded eps
+    /// exists, and always bootstrap at the imagined state: Q-bar depends on (s_t, a_t, noise)
+    /// only, and the noise is independent of a_t, so eq. 5's identity holds.
+    Imagine,
+    /// As `imagine`, with each imagined step weighted by a differentiable continuation:
+    /// Q-bar = r'_0 + gamma c(s'_1) (r'_1 + gamma c(s'_2) V(s'_2)), c the task's own
+    /// termination rule smoothed ([`Continuation`]; a task that never terminates has c = 1).
+    /// The pathwise gradient then carries the "don't fall" signal through c.
+    Continuation,
+}
+
+/// One bound of a task's healthy region, in observation coordinates: the episode continues
+/// while `lo < obs[index] < hi` for every bound.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HealthyBound {
+    pub index: usize,
+    pub lo: Option<f64>,
+    pub hi: Option<f64>,
+    /// The width of the smoothed edge, in the coordinate's own units: c falls from 0.73 to
+    /// 0.27 across two widths around the bound (a logistic sigmoid of distance / width).
+    pub width: f64,
+}
+
+/// The task's termination rule as [`EpisodeEnd::Continuation`] smooths it:
+/// c(s) = prod over bounds of sigmoid((s_i - lo) / width) sigmoid((hi - s_i) / width).
+/// Empty: c = 1 (a task that never terminates, or one whose rule is not known).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Continuation {
+    pub bounds: Vec<HealthyBound>,
+}
+
 /// How eta, the control variate's coefficient, is chosen (ALGORITHM.md step 3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -377,6 +422,11 @@ pub struct MscvConfig {
     /// The control variate's form (paper: Q-bar^(k)).
     pub cv_form: CvForm,
     pub noise: RolloutNoise,
+    /// What Q-bar does where the real episode terminated within k steps ([`EpisodeEnd`]).
+    pub episode_end: EpisodeEnd,
+    /// The smoothed termination rule of `episode_end = "continuation"`. Left empty, the
+    /// learner fills it from the task (mscv_envs' healthy bounds); set it to override them.
+    pub continuation: Continuation,
     /// M, the number of fresh draws when `noise = "fresh"`.
     pub draws: usize,
     /// Subtract the batch mean of A^ - eta A-bar (a constant baseline: no bias).
@@ -421,6 +471,8 @@ impl Default for MscvConfig {
             eta_rule: EtaRule::Optimal,
             cv_form: CvForm::Qbar,
             noise: RolloutNoise::Recorded,
+            episode_end: EpisodeEnd::Realized,
+            continuation: Continuation::default(),
             draws: 1,
             center_advantages: true,
             control_variate: true,
@@ -561,6 +613,13 @@ impl AlgoConfig {
             "must be in 1..=k_max",
         )?;
         check(s.draws >= 1, "mscv.draws", "must be at least 1")?;
+        check(
+            s.continuation.bounds.iter().all(|b| {
+                b.width > 0.0 && b.width.is_finite() && (b.lo.is_some() || b.hi.is_some())
+            }),
+            "mscv.continuation",
+            "every bound needs lo or hi and a positive, finite width",
+        )?;
 
         let t = &self.trpo;
         check(t.max_kl > 0.0, "trpo.max_kl", "must be positive")?;

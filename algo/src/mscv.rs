@@ -5,8 +5,11 @@
 //! 1. the learning signal A^_t from the real trajectory ([`Signal`]);
 //! 2. the embedding: s'_t = s_t, a'_t = a_t, s'_{i+1} = s'_i + D(s'_i, a'_i),
 //!    a'_{i+1} = mu_theta(s'_{i+1}) + exp(log_std) eps_{i+1} with the recorded eps, and
-//!    Q-bar^(k)_t = sum_{j<k'} gamma^j r'_{t+j} + gamma^k' (1 - term) V(s'_{t+k'}),
-//!    k' = min(k, steps left in the trajectory), no bootstrap where it terminated;
+//!    Q-bar^(k)_t = sum_{j<k'} gamma^j r'_{t+j} + gamma^k' V(s'_{t+k'}), k' = min(k, steps
+//!    left) where the trajectory was truncated or cut; where it *terminated*, as
+//!    `mscv.episode_end` says ([`EpisodeEnd`]): the spec's first reading stops there without
+//!    a bootstrap (biased), `imagine` rolls on past the end with fresh noise, `continuation`
+//!    also weights each imagined step by the task's smoothed termination rule c(s');
 //! 3. the dynamic rollout: the largest k <= k_max with Cov(A^, A-bar^(k)) > 0, eta = 1; none:
 //!    eta = 0;
 //! 4. G1 = (1/N) sum_t grad log pi(a_t|s_t) (A^_t - eta A-bar_t);
@@ -28,7 +31,7 @@ use mscv_types::{Batch, StepEnd};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use crate::config::{AlgoConfig, CvForm, EtaRule, RolloutNoise, Signal};
+use crate::config::{AlgoConfig, CvForm, EpisodeEnd, EtaRule, HealthyBound, RolloutNoise, Signal};
 use crate::error::{AlgoError, Result, ensure_all_finite};
 use crate::gae::{self, StepValues};
 use crate::model::{DynamicsModel, ModelGraph};
@@ -133,23 +136,33 @@ impl Prepared {
         }
     }
 
-    /// eps_{t+j} for every t, zero where t+j is past the end of t's trajectory (never used
-    /// there: the coefficients of those steps are zero).
-    fn noise_ahead(&self, j: usize) -> Result<Tensor> {
+    /// The rollout runs on past t's real end: it terminated and `end` imagines beyond it.
+    fn imagines_past_end(&self, t: usize, end: EpisodeEnd) -> bool {
+        end != EpisodeEnd::Realized && self.ends_in_termination[t]
+    }
+
+    /// eps_{t+j} for every t: the recorded one while t+j is in t's trajectory; past a
+    /// termination that `end` imagines beyond, a fresh draw (no eps was recorded there, and a
+    /// fresh one is, like the recorded ones, independent of a_t); zero past any other end
+    /// (never used there: the coefficients of those steps are zero).
+    fn noise_ahead(&self, j: usize, end: EpisodeEnd, rng: &mut impl Rng) -> Result<Tensor> {
         let m = self.act_dim;
         let mut v = vec![0f32; self.len * m];
         for t in 0..self.len {
+            let row = &mut v[t * m..(t + 1) * m];
             if j < self.steps_left[t] {
-                v[t * m..(t + 1) * m]
-                    .copy_from_slice(&self.noise_host[(t + j) * m..(t + j + 1) * m]);
+                row.copy_from_slice(&self.noise_host[(t + j) * m..(t + j + 1) * m]);
+            } else if self.imagines_past_end(t, end) {
+                row.iter_mut().for_each(|x| *x = rng.sample(StandardNormal));
             }
         }
         Ok(Tensor::from_vec(v, (self.len, m), &DEVICE)?.to_dtype(self.dtype)?)
     }
 
     /// Coefficients of Q-bar^(k): Q-bar^(k)_t = sum_j cr_j[t] r'_{t+j} + cv_j[t] V(s'_{t+j+1}),
-    /// with cr_j = gamma^j for j < k' and cv_j = gamma^k' at j = k' - 1 unless t's trajectory
-    /// terminated there.
+    /// with cr_j = gamma^j for j < k' and cv_j = gamma^k' at j = k' - 1, except where t's
+    /// trajectory terminated at k' and `end` is the spec's first reading (no bootstrap). Rows
+    /// that `end` imagines past a termination have k' = k.
     ///
     /// With `lambda` (the lambda-matched form, [`CvForm::Lambda`]) the same sum is
     /// V(s_t) + sum_{j<k'} (gamma lambda)^j delta'_{t+j}: rewards weighted (gamma lambda)^j and
@@ -160,10 +173,22 @@ impl Prepared {
         k: usize,
         gamma: f64,
         lambda: f64,
+        end: EpisodeEnd,
     ) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
         let mut cr = vec![vec![0.0; self.len]; k];
         let mut cv = vec![vec![0.0; self.len]; k];
         for t in 0..self.len {
+            if self.imagines_past_end(t, end) {
+                for j in 0..k {
+                    cr[j][t] = (gamma * lambda).powi(j as i32);
+                    if j + 1 < k {
+                        cv[j][t] =
+                            gamma.powi(j as i32 + 1) * lambda.powi(j as i32) * (1.0 - lambda);
+                    }
+                }
+                cv[k - 1][t] = gamma.powi(k as i32) * lambda.powi(k as i32 - 1);
+                continue;
+            }
             let kk = k.min(self.steps_left[t]);
             for (j, c) in cr.iter_mut().enumerate().take(kk) {
                 c[t] = (gamma * lambda).powi(j as i32);
@@ -211,6 +236,49 @@ fn scale_by(g: &Tensor, d: &Option<Tensor>) -> candle_core::Result<Tensor> {
     }
 }
 
+/// log sigmoid(u) and 1 - sigmoid(u) (its derivative), stable for large |u|.
+fn log_sigmoid(u: f64) -> (f64, f64) {
+    if u > 0.0 {
+        let e = (-u).exp();
+        (-e.ln_1p(), e / (1.0 + e))
+    } else {
+        let e = u.exp();
+        (u - e.ln_1p(), 1.0 / (1.0 + e))
+    }
+}
+
+/// The smoothed healthy region at raw states `s` (`[R, n]`): c(s) `[R]` and d log c / d s
+/// `[R, n]`, c = prod sigmoid((s_i - lo) / w) sigmoid((hi - s_i) / w). Evaluated on the host:
+/// a few bounds per row cost less than the tensor plumbing.
+fn soft_alive(bounds: &[HealthyBound], s: &Tensor) -> Result<(Tensor, Tensor)> {
+    let (rows, n) = s.dims2()?;
+    let dtype = s.dtype();
+    let host = to_host(&s.flatten_all()?)?;
+    let mut c = vec![0.0; rows];
+    let mut d = vec![0.0; rows * n];
+    for r in 0..rows {
+        let mut log_c = 0.0;
+        for b in bounds {
+            let x = host[r * n + b.index];
+            if let Some(lo) = b.lo {
+                let (l, dl) = log_sigmoid((x - lo) / b.width);
+                log_c += l;
+                d[r * n + b.index] += dl / b.width;
+            }
+            if let Some(hi) = b.hi {
+                let (l, dl) = log_sigmoid((hi - x) / b.width);
+                log_c += l;
+                d[r * n + b.index] -= dl / b.width;
+            }
+        }
+        c[r] = log_c.exp();
+    }
+    Ok((
+        tensor(c, dtype)?,
+        Tensor::from_vec(d, (rows, n), &DEVICE)?.to_dtype(dtype)?,
+    ))
+}
+
 /// What the adjoint pass needs from imagined step j.
 struct StepCache {
     /// D and R on `[norm(s'_j), a'_j]` and `[norm(s'_j), a'_j, norm(s'_{j+1})]`.
@@ -235,6 +303,8 @@ pub(crate) struct Rollout {
     /// s'_{t+j+1} in the model's normalized units, `[R, n]` each: what the model error
     /// along the real trajectory is measured on.
     states_n: Vec<Tensor>,
+    /// With a continuation: c(s'_{t+j+1}) `[R]` and d log c / d s' `[R, n]` there.
+    alive: Vec<(Tensor, Tensor)>,
 }
 
 /// Everything frozen that an imagined rollout needs, built once per iteration so that the
@@ -256,6 +326,8 @@ pub struct Imagination {
     eps_ahead: Vec<Tensor>,
     /// (cr_j, cv_j) of Q-bar^(k) for k = 1..=k_max, each `[N * draws]`.
     coefficients: Vec<Vec<(Tensor, Tensor)>>,
+    /// The smoothed termination rule weighting each imagined step (`continuation`; empty: c = 1).
+    continuation: Vec<HealthyBound>,
     draws: usize,
     len: usize,
     obs_dim: usize,
@@ -287,6 +359,18 @@ impl Imagination {
             )));
         }
         let k_max = cfg.mscv.k_max;
+        let end = cfg.mscv.episode_end;
+        let continuation = match end {
+            EpisodeEnd::Continuation => cfg.mscv.continuation.bounds.clone(),
+            _ => Vec::new(),
+        };
+        if let Some(b) = continuation.iter().find(|b| b.index >= policy.obs_dim()) {
+            return Err(AlgoError::BadShape {
+                what: "mscv.continuation bound index",
+                got: b.index,
+                expected: policy.obs_dim(),
+            });
+        }
         let draws = match cfg.mscv.noise {
             RolloutNoise::Recorded => 1,
             RolloutNoise::Fresh => cfg.mscv.draws,
@@ -296,7 +380,7 @@ impl Imagination {
         let mut eps_ahead = Vec::with_capacity(k_max.saturating_sub(1));
         for j in 1..k_max {
             eps_ahead.push(match cfg.mscv.noise {
-                RolloutNoise::Recorded => p.noise_ahead(j)?,
+                RolloutNoise::Recorded => p.noise_ahead(j, end, rng)?,
                 RolloutNoise::Fresh => {
                     let v: Vec<f64> = (0..rows * m).map(|_| rng.sample(StandardNormal)).collect();
                     Tensor::from_vec(v, (rows, m), &DEVICE)?.to_dtype(p.dtype)?
@@ -309,7 +393,7 @@ impl Imagination {
                 CvForm::Qbar => 1.0,
                 CvForm::Lambda => cfg.gae_lambda,
             };
-            let (cr, cv) = p.qbar_coefficients(k, cfg.gamma, lambda);
+            let (cr, cv) = p.qbar_coefficients(k, cfg.gamma, lambda, end);
             let rep = |v: &Vec<f64>| tensor(v.repeat(draws), p.dtype);
             coefficients.push(
                 cr.iter()
@@ -333,6 +417,7 @@ impl Imagination {
             value: value.frozen()?,
             eps_ahead,
             coefficients,
+            continuation,
             draws,
             len: p.len,
             obs_dim: policy.obs_dim(),
@@ -365,6 +450,7 @@ impl Imagination {
             steps: Vec::with_capacity(k),
             model_norm: vec![sn_d.clone()],
             states_n: Vec::with_capacity(k),
+            alive: Vec::new(),
         };
         for j in 0..k {
             let start = Instant::now();
@@ -419,6 +505,9 @@ impl Imagination {
                 out.model_norm.push(sn_next_d.clone());
             }
             out.states_n.push(sn_next.clone());
+            if !self.continuation.is_empty() {
+                out.alive.push(soft_alive(&self.continuation, &s_next)?);
+            }
             s = s_next;
             sn = sn_next;
             sn_d = sn_next_d;
@@ -435,7 +524,8 @@ impl Imagination {
         for kk in 1..=k {
             let mut q: Option<Tensor> = None;
             for (j, (cr, cv)) in self.coefficients[kk - 1].iter().enumerate() {
-                let term = ro.rewards[j].mul(cr)?.add(&ro.values[j].mul(cv)?)?;
+                let (wr, wv) = ro.continued(j, cr, cv)?;
+                let term = ro.rewards[j].mul(&wr)?.add(&ro.values[j].mul(&wv)?)?;
                 q = Some(match q {
                     None => term,
                     Some(q) => q.add(&term)?,
@@ -465,11 +555,31 @@ impl Imagination {
         let (n, m) = (self.obs_dim, self.act_dim);
         let g = &self.model;
         let coef = &self.coefficients[k - 1];
+        let weights = (0..k)
+            .map(|j| ro.continued(j, &coef[j].0, &coef[j].1))
+            .collect::<Result<Vec<_>>>()?;
+        // with a continuation, c(s'_{j+1}) scales every term from r'_{j+1} and V(s'_{j+1}) on:
+        // d Q-bar / d s'_{j+1} gains (that tail of Q-bar) * d log c / d s'_{j+1}
+        let mut tails = vec![None; k];
+        if !ro.alive.is_empty() {
+            let mut tail: Option<Tensor> = None;
+            for j in (0..k).rev() {
+                let (wr, wv) = &weights[j];
+                let v_term = ro.values[j].mul(wv)?;
+                tail = Some(match tail {
+                    None => v_term,
+                    Some(t) => t.add(&v_term)?,
+                });
+                tails[j] = tail.clone();
+                let r_term = ro.rewards[j].mul(wr)?;
+                tail = Some(tail.expect("set above").add(&r_term)?);
+            }
+        }
         // contributions to the adjoint of s'_{j+1} from step j+1 (its D, R and policy)
         let mut carry: Option<Tensor> = None;
         for j in (0..k).rev() {
             let st = &ro.steps[j];
-            let (cr, cv) = &coef[j];
+            let (cr, cv) = &weights[j];
             // V(s'_{j+1}) = scale * net + shift with weight cv_j
             let g_v = cv.affine(weight * self.value.scale, 0.0)?.unsqueeze(1)?;
             let g_vn = scale_by(&self.value.params.backward_input(&st.v, &g_v)?, &st.v_norm)?;
@@ -480,6 +590,12 @@ impl Imagination {
             let g_a_r = g_y.narrow(1, n, m)?;
             let g_snn = g_y.narrow(1, n + m, n)?;
             let mut g_s1 = g_vn.add(&scale_by(&g_snn, &ro.model_norm[j + 1])?)?;
+            if let Some(tail) = &tails[j] {
+                let g_c = ro.alive[j]
+                    .1
+                    .broadcast_mul(&tail.affine(weight, 0.0)?.unsqueeze(1)?)?;
+                g_s1 = g_s1.add(&g_c)?;
+            }
             if let Some(c) = carry.take() {
                 g_s1 = g_s1.add(&c)?;
             }
@@ -580,6 +696,26 @@ pub struct ModelStepError {
 }
 
 impl Rollout {
+    /// The weights of r'_{t+j} and V(s'_{t+j+1}) in Q-bar: (cr_j, cv_j), times the
+    /// continuation C_j = prod_{i=1..j} c(s'_{t+i}) for the reward and C_{j+1} for the value
+    /// when there is one.
+    fn continued(&self, j: usize, cr: &Tensor, cv: &Tensor) -> Result<(Tensor, Tensor)> {
+        if self.alive.is_empty() {
+            return Ok((cr.clone(), cv.clone()));
+        }
+        let mut c = self.alive[0].0.clone();
+        for a in &self.alive[1..j.max(1)] {
+            c = c.mul(&a.0)?;
+        }
+        // c = C_j for j >= 1 (C_0 = 1); C_{j+1} = C_j c(s'_{t+j+1})
+        let (wr, c_next) = if j == 0 {
+            (cr.clone(), c)
+        } else {
+            (cr.mul(&c)?, c.mul(&self.alive[j].0)?)
+        };
+        Ok((wr, cv.mul(&c_next)?))
+    }
+
     /// The error of each imagined step against the real trajectory, where the embedding
     /// reproduces it exactly under an exact model: every step with recorded noise, only the
     /// first with fresh noise (its action is the real one; later ones are not, by design).

@@ -10,7 +10,7 @@ mod common;
 
 use candle_core::DType;
 use common::*;
-use mscv_algo::config::{AlgoConfig, EtaRule, Signal};
+use mscv_algo::config::{AlgoConfig, EpisodeEnd, EtaRule, HealthyBound, Signal};
 use mscv_algo::model::DynamicsModel;
 use mscv_algo::mscv::{self, ControlVariate};
 use mscv_algo::nets::{Activation, Mlp};
@@ -203,6 +203,106 @@ fn g1_matches_finite_differences_of_the_log_density_weighted_by_the_corrected_si
     let err = max_rel_err(est.g1.as_ref().unwrap(), &fd);
     println!("G1 vs finite differences: max rel err {err:.2e}");
     assert!(err < 1e-5, "G1 off by {err}");
+}
+
+/// A healthy region on two of the toy's coordinates, tight enough that c(s') varies over the
+/// imagined states (the toy's states are in [-1, 1] and drift by ~0.4 per step).
+fn bounds() -> Vec<HealthyBound> {
+    vec![
+        HealthyBound {
+            index: 0,
+            lo: Some(-0.3),
+            hi: Some(1.2),
+            width: 0.4,
+        },
+        HealthyBound {
+            index: 2,
+            lo: None,
+            hi: Some(0.5),
+            width: 0.3,
+        },
+    ]
+}
+
+#[test]
+fn g2_matches_finite_differences_for_every_episode_end() {
+    // one imagined step: every variant is a plain function of theta at step t (no later
+    // noise), so its gradient can be checked against the definition, terminal rows included
+    for end in [
+        EpisodeEnd::Realized,
+        EpisodeEnd::Imagine,
+        EpisodeEnd::Continuation,
+    ] {
+        let mut s = setup(1);
+        s.cfg.mscv.episode_end = end;
+        s.cfg.mscv.continuation.bounds = bounds();
+        let est = estimate(&s);
+        let theta = s.policy.flat().unwrap();
+        let model = PlainModel::new(&s.model);
+        let value = PlainValue::new(&s.value);
+        let (nb, gamma, b) = (s.batch.len(), s.cfg.gamma, bounds());
+        let mut at_t = |th: &[f64]| {
+            let first = PlainPolicy::new(&s.policy, th);
+            (0..nb)
+                .map(|t| qbar1_reference(&s.batch, t, gamma, end, &b, &first, &model, &value))
+                .sum::<f64>()
+                / nb as f64
+        };
+        let fd = gradient_fd(&mut at_t, &theta, 1e-6);
+        let err = max_rel_err(est.g2.as_ref().unwrap(), &fd);
+        println!("{end:?}: G2 vs finite differences: max rel err {err:.2e}");
+        assert!(err < 1e-6, "{end:?}: G2 off by {err}");
+        let old = PlainPolicy::new(&s.policy, &theta);
+        for t in 0..nb {
+            let q = qbar1_reference(&s.batch, t, gamma, end, &b, &old, &model, &value);
+            let abar = q - value.v(&row(&s.batch.obs, t, 3));
+            assert!(
+                (est.a_bar[t] - abar).abs() < 1e-6,
+                "{end:?}, t = {t}: {} vs {abar}",
+                est.a_bar[t]
+            );
+        }
+    }
+}
+
+#[test]
+fn the_surrogate_gradient_at_theta_old_is_g_for_every_episode_end() {
+    // k = 3 rolls on past the toy's terminations (fresh noise there): the hand-written
+    // adjoint, the continuation's d log c / d s' included, must match the objective's
+    // forward pass that the line search evaluates
+    for end in [EpisodeEnd::Imagine, EpisodeEnd::Continuation] {
+        let mut s = setup(3);
+        s.cfg.mscv.episode_end = end;
+        s.cfg.mscv.continuation.bounds = bounds();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (est, obj) = mscv::estimate(
+            &s.cfg,
+            &s.policy,
+            &s.batch,
+            ControlVariate::Model(&s.model),
+            &s.value,
+            &mut rng,
+            true,
+        )
+        .unwrap();
+        let theta = s.policy.flat().unwrap();
+        let mut l = |th: &[f64]| {
+            s.policy.set_flat(th).unwrap();
+            obj.surrogate(&s.policy.detached().unwrap()).unwrap()
+        };
+        let fd = gradient_fd(&mut l, &theta, 1e-6);
+        s.policy.set_flat(&theta).unwrap();
+        let err = max_rel_err(&est.g, &fd);
+        println!("{end:?}, k = 3: grad L(theta_old) vs g: max rel err {err:.2e}");
+        assert!(err < 1e-5, "{end:?}: grad L differs from g by {err}");
+        // the continuation changes G2 (the check above can see it)
+        if end == EpisodeEnd::Continuation {
+            let mut plain = setup(3);
+            plain.cfg.mscv.episode_end = EpisodeEnd::Imagine;
+            let g2 = estimate(&plain).g2.unwrap();
+            assert!(max_rel_err(est.g2.as_ref().unwrap(), &g2) > 1e-2);
+        }
+    }
 }
 
 #[test]

@@ -15,7 +15,9 @@
 mod common;
 
 use candle_core::DType;
-use mscv_algo::config::{AlgoConfig, CvForm, EtaRule, RolloutNoise, Signal};
+use mscv_algo::config::{
+    AlgoConfig, CvForm, EpisodeEnd, EtaRule, HealthyBound, RolloutNoise, Signal,
+};
 use mscv_algo::model::DynamicsModel;
 use mscv_algo::mscv::{self, ControlVariate};
 use mscv_algo::nets::{Activation, MlpWeights};
@@ -185,6 +187,79 @@ fn simulate_with(lq: &Lq, th: &[f64], episodes: usize, rng: &mut ChaCha8Rng) -> 
     batch
 }
 
+/// How the toy's episodes end.
+#[derive(Clone, Copy, Debug)]
+enum Ending {
+    /// Terminated when |s_0| leaves `bound` after a step (a state-dependent condition, like
+    /// a hopper's height), truncated by the time limit at `max_len` otherwise.
+    Fall { bound: f64, max_len: usize },
+    /// Truncated (not terminated) at a length drawn uniformly from `1..=max_len` before
+    /// the episode starts: a time limit of varying length, independent of the actions.
+    Truncate { max_len: usize },
+}
+
+/// Episodes under `ending` until the batch holds exactly `steps` steps (the last one cut
+/// there, as the real batches are), with a reward of `alive` per step on top of the quadratic
+/// cost (what an episode's end takes away, as a hopper's healthy reward). A fixed number of
+/// steps matters: the estimator averages over the batch's N steps, and an N that falls with
+/// the episodes' falls would correlate 1/N with every row's actions.
+fn simulate_ending(
+    lq: &Lq,
+    steps: usize,
+    ending: Ending,
+    alive: f64,
+    rng: &mut ChaCha8Rng,
+) -> (Batch, usize) {
+    let th = theta0();
+    let (k, b, sd) = policy_parts(&th);
+    let mut batch = Batch::new(0, N, M);
+    let mut falls = 0;
+    while batch.len() < steps {
+        let max_len = match ending {
+            Ending::Fall { max_len, .. } => max_len,
+            Ending::Truncate { max_len } => rng.random_range(1..=max_len),
+        };
+        let mut s: [f64; N] =
+            std::array::from_fn(|i| lq.m0[i] + lq.s0_std * rng.sample::<f64, _>(StandardNormal));
+        for t in 0..max_len {
+            let eps: [f64; M] = std::array::from_fn(|_| rng.sample(StandardNormal));
+            let a: [f64; M] = std::array::from_fn(|j| {
+                b[j] + (0..N).map(|i| k[j][i] * s[i]).sum::<f64>() + sd[j] * eps[j]
+            });
+            let rew = alive
+                - (0..N).map(|i| lq.p[i] * s[i] * s[i]).sum::<f64>()
+                - (0..M).map(|j| lq.q[j] * a[j] * a[j]).sum::<f64>();
+            let logp: f64 = (0..M)
+                .map(|j| {
+                    -0.5 * eps[j] * eps[j] - th[6 + j] - 0.5 * (2.0 * std::f64::consts::PI).ln()
+                })
+                .sum();
+            batch.obs.extend(s.iter().map(|&x| x as f32));
+            batch.noise.extend(eps.iter().map(|&x| x as f32));
+            batch.actions.extend(a.iter().map(|&x| x as f32));
+            batch.logp.push(logp as f32);
+            batch.rewards.push(rew as f32);
+            s = std::array::from_fn(|i| {
+                (0..N).map(|i2| lq.a[i][i2] * s[i2]).sum::<f64>()
+                    + (0..M).map(|j| lq.b[i][j] * a[j]).sum::<f64>()
+                    + lq.w_std * rng.sample::<f64, _>(StandardNormal)
+            });
+            let fell = matches!(ending, Ending::Fall { bound, .. } if s[0].abs() > bound);
+            let last = fell || t + 1 == max_len || batch.len() == steps;
+            falls += fell as usize;
+            batch.ends.push(StepEnd {
+                boundary: last,
+                terminated: fell,
+            });
+            if last {
+                batch.bootstrap_obs.extend(s.iter().map(|&x| x as f32));
+                break;
+            }
+        }
+    }
+    (batch, falls)
+}
+
 /// A linear model s' = s + (A - I) s + B a with a square-activation reward head computing
 /// -(p . s^2 + q . a^2) + bias: exact for (a, b, p, q) of the problem, wrong otherwise.
 fn linear_model(
@@ -305,8 +380,8 @@ fn fmt(v: &[f64]) -> String {
         .join(" ")
 }
 
-/// Wrong dynamics, wrong reward weights and a reward offset.
-fn wrong_model(lq: &Lq) -> DynamicsModel {
+/// Wrong dynamics and wrong reward weights, with the reward offset `bias`.
+fn wrong_model_with_bias(lq: &Lq, bias: f64) -> DynamicsModel {
     linear_model(
         [
             [lq.a[0][0] + 0.15, lq.a[0][1] - 0.1],
@@ -318,8 +393,13 @@ fn wrong_model(lq: &Lq) -> DynamicsModel {
         ],
         [lq.p[0] * 1.5, lq.p[1] * 0.6],
         [lq.q[0] * 0.5, lq.q[1] * 2.0],
-        0.3,
+        bias,
     )
+}
+
+/// Wrong dynamics, wrong reward weights and a reward offset.
+fn wrong_model(lq: &Lq) -> DynamicsModel {
+    wrong_model_with_bias(lq, 0.3)
 }
 
 #[test]
@@ -590,4 +670,131 @@ fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
     let first = errors(&fresh, &exact);
     assert_eq!(first.len(), 1, "{first:?}");
     assert!(first[0].state_nmse < 1e-8, "{first:?}");
+}
+
+#[test]
+fn where_episodes_end_by_their_state_only_a_qbar_that_imagines_past_the_end_is_unbiased() {
+    // an alive bonus of 3 per step: the realized end's jump is the bonus it stops counting
+    let alive = 3.0;
+    let batches = 2000;
+    // The likelihood-ratio estimator (eta = 0) is unbiased whatever ends the episodes, so
+    // MSCV is unbiased iff the per-batch difference d = g_MSCV - g_LR, the control variate's
+    // own contribution G2 - eta grad log pi A-bar, has mean zero. The paired z-score of d
+    // sees a bias far below either estimator's own noise.
+    let lq = problem(0.05);
+    let exact = linear_model(lq.a, lq.b, lq.p, lq.q, alive);
+    // the alive bonus that the model's reward head must learn, learnt wrong
+    let wrong = wrong_model_with_bias(&lq, 0.7 * alive);
+    let fall = Ending::Fall {
+        bound: 0.8,
+        max_len: 6,
+    };
+    let truncate = Ending::Truncate { max_len: 7 };
+    let rule = vec![HealthyBound {
+        index: 0,
+        lo: Some(-0.8),
+        hi: Some(0.8),
+        width: 0.1,
+    }];
+    let steps = 32;
+    // (name, ending, end, model, k, whether the test must see a bias)
+    let cases = [
+        (
+            "falls, exact model, k = 2, realized end",
+            fall,
+            EpisodeEnd::Realized,
+            &exact,
+            2,
+            true,
+        ),
+        (
+            "falls, wrong model, k = 3, realized end",
+            fall,
+            EpisodeEnd::Realized,
+            &wrong,
+            3,
+            true,
+        ),
+        (
+            "falls, exact model, k = 2, imagine",
+            fall,
+            EpisodeEnd::Imagine,
+            &exact,
+            2,
+            false,
+        ),
+        (
+            "falls, wrong model, k = 3, imagine",
+            fall,
+            EpisodeEnd::Imagine,
+            &wrong,
+            3,
+            false,
+        ),
+        (
+            "falls, wrong model, k = 3, continuation",
+            fall,
+            EpisodeEnd::Continuation,
+            &wrong,
+            3,
+            false,
+        ),
+        (
+            "truncated at varying lengths, wrong model, k = 3, realized end",
+            truncate,
+            EpisodeEnd::Realized,
+            &wrong,
+            3,
+            false,
+        ),
+        (
+            "truncated at varying lengths, wrong model, k = 3, imagine",
+            truncate,
+            EpisodeEnd::Imagine,
+            &wrong,
+            3,
+            false,
+        ),
+    ];
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    for (name, ending, end, model, k, biased) in cases {
+        let mut cfg = config(k);
+        cfg.mscv.episode_end = end;
+        cfg.mscv.continuation.bounds = rule.clone();
+        let (policy, value) = setup(&cfg);
+        let (mut d, mut lr) = (Moments::new(8), Moments::new(8));
+        let mut falls = 0;
+        for _ in 0..batches {
+            let (batch, f) = simulate_ending(&lq, steps, ending, alive, &mut rng);
+            falls += f;
+            let est = |cv| {
+                mscv::estimate(&cfg, &policy, &batch, cv, &value, &mut rng.clone(), false)
+                    .unwrap()
+                    .0
+            };
+            let (g, g_lr) = (
+                est(ControlVariate::Model(model)).g,
+                est(ControlVariate::None).g,
+            );
+            d.push(&g.iter().zip(&g_lr).map(|(a, b)| a - b).collect::<Vec<_>>());
+            lr.push(&g_lr);
+        }
+        let z = d.z(&[0.0; 8]);
+        let worst = z.iter().fold(0.0f64, |m, z| m.max(z.abs()));
+        println!(
+            "{name}: {batches} batches of {steps} steps, {:.2} falls per batch",
+            falls as f64 / batches as f64
+        );
+        println!("  mean g_LR             {}", fmt(&lr.mean()));
+        println!("  mean g_MSCV - g_LR    {}", fmt(&d.mean()));
+        println!("  z of the difference   {}  (max |z| {worst:.1})", fmt(&z));
+        if biased {
+            assert!(
+                worst > 6.0,
+                "{name}: the bias of the realized end is invisible: z = {z:?}"
+            );
+        } else {
+            assert!(worst < 3.5, "{name}: G1 + G2 biased: z = {z:?}");
+        }
+    }
 }

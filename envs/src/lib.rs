@@ -40,5 +40,5 @@ pub mod vec_env;
 pub use env::{Env, EnvBuilder, default_assets_dir, load_model, make, make_with_assets};
 pub use error::EnvError;
 pub use outcome::{NamedValues, StepOutcome};
-pub use spec::{EnvId, EnvSpec};
+pub use spec::{EnvId, EnvSpec, ObsBound};
 pub use vec_env::{VecEnv, env_rng};

@@ -31,6 +31,36 @@ pub enum EnvId {
     Ant,
 }
 
+/// One bound of a task's healthy region in observation coordinates: the task terminates when
+/// `obs[index]` leaves `(lo, hi)` (Hopper-v5's and Walker2d-v5's torso height and angle, Ant-v5's
+/// height). `reset` is the coordinate at the model file's initial pose, so that a smoothed rule
+/// can size its edge by how far the bound is from where episodes start.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ObsBound {
+    pub index: usize,
+    pub lo: Option<f64>,
+    pub hi: Option<f64>,
+    pub reset: f64,
+}
+
+impl ObsBound {
+    /// The distance from the initial pose to the nearer bound.
+    pub fn margin(&self) -> f64 {
+        let lo = self.lo.map_or(f64::INFINITY, |lo| self.reset - lo);
+        let hi = self.hi.map_or(f64::INFINITY, |hi| hi - self.reset);
+        lo.min(hi)
+    }
+}
+
+impl EnvId {
+    /// The observable part of the task's termination rule (empty for tasks that never
+    /// terminate). Hopper-v5's state range of +-100 on every other entry is left out: no
+    /// healthy motion comes near it, and its velocities are clipped to +-10 in the observation.
+    pub fn healthy_bounds(self) -> Vec<ObsBound> {
+        crate::tasks::healthy_bounds(self)
+    }
+}
+
 impl EnvId {
     /// Every task, in registry order.
     pub const ALL: [EnvId; 6] = [

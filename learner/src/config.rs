@@ -5,6 +5,8 @@ use std::net::{IpAddr, Ipv4Addr};
 use std::path::{Path, PathBuf};
 
 use mscv_algo::AlgoConfig;
+use mscv_algo::config::{EpisodeEnd, HealthyBound};
+use mscv_envs::EnvId;
 use serde::{Deserialize, Serialize};
 
 /// Which update rule: MSCV, or the TRPO baseline (eta forced to 0, value fitted on-policy).
@@ -502,4 +504,25 @@ mod tests {
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("gamma"), "{e}");
     }
+}
+
+/// With `episode_end = "continuation"` and no bounds given, the task's own termination rule
+/// (`EnvId::healthy_bounds`), each edge smoothed over a tenth of its bound's distance from the
+/// initial pose: sharp enough that c(s') is ~1 wherever healthy episodes spend their time, wide
+/// enough that an imagined step toward a fall feels it. Bounds given in the config are kept.
+pub fn fill_task_continuation(a: &mut AlgoConfig, env: EnvId) {
+    let c = &mut a.mscv.continuation;
+    if a.mscv.episode_end != EpisodeEnd::Continuation || !c.bounds.is_empty() {
+        return;
+    }
+    c.bounds = env
+        .healthy_bounds()
+        .into_iter()
+        .map(|b| HealthyBound {
+            index: b.index,
+            lo: b.lo,
+            hi: b.hi,
+            width: 0.1 * b.margin(),
+        })
+        .collect();
 }

@@ -98,6 +98,8 @@ impl RunCore {
     ) -> Result<(RunCore, Option<E>), Error> {
         cfg.validate()?;
         let env: EnvId = cfg.env.parse()?;
+        let mut cfg = cfg;
+        crate::config::fill_task_continuation(&mut cfg.algorithm, env);
         let builder = EnvBuilder::new(env);
         let (n, m) = (env.obs_dim(), env.act_dim());
         let algo: Algo = cfg.algo.into();

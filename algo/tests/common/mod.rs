@@ -238,6 +238,48 @@ pub fn row(v: &[f32], t: usize, d: usize) -> Vec<f64> {
     v[t * d..(t + 1) * d].iter().map(|&x| x as f64).collect()
 }
 
+/// c(s) of a smoothed termination rule, straight from its definition.
+pub fn soft_alive(bounds: &[mscv_algo::config::HealthyBound], s: &[f64]) -> f64 {
+    let sig = |u: f64| 1.0 / (1.0 + (-u).exp());
+    bounds
+        .iter()
+        .map(|b| {
+            let x = s[b.index];
+            b.lo.map_or(1.0, |lo| sig((x - lo) / b.width))
+                * b.hi.map_or(1.0, |hi| sig((hi - x) / b.width))
+        })
+        .product()
+}
+
+/// Q-bar^(1)_t as each `EpisodeEnd` defines it (one imagined step needs no later noise):
+/// r'_0 plus gamma V(s'_1), the bootstrap dropped where the spec's first reading says so
+/// and weighted by c(s'_1) for a continuation.
+#[allow(clippy::too_many_arguments)]
+pub fn qbar1_reference(
+    b: &Batch,
+    t: usize,
+    gamma: f64,
+    end: mscv_algo::config::EpisodeEnd,
+    bounds: &[mscv_algo::config::HealthyBound],
+    first: &PlainPolicy,
+    model: &PlainModel,
+    value: &PlainValue,
+) -> f64 {
+    use mscv_algo::config::EpisodeEnd;
+    let (n, m) = (b.obs_dim, b.act_dim);
+    let left = b.steps_left()[t];
+    let terminated = left == 1 && b.ends[t].terminated;
+    let s = row(&b.obs, t, n);
+    let a = first.action(&s, &row(&b.noise, t, m));
+    let (s2, r) = model.step(&s, &a);
+    let boot = gamma * value.v(&s2);
+    r + match end {
+        EpisodeEnd::Realized if terminated => 0.0,
+        EpisodeEnd::Continuation => soft_alive(bounds, &s2) * boot,
+        _ => boot,
+    }
+}
+
 /// Q-bar^(k)_t straight from ALGORITHM.md step 2: the first action from `first`, every
 /// later one from `later`, with the batch's recorded eps.
 #[allow(clippy::too_many_arguments)]

@@ -41,6 +41,16 @@ pub(super) fn observe(data: &Data, obs: &mut [f64]) {
     }
 }
 
+/// The torso height, obs[0] = qpos[2] (x and y are excluded); ant.xml starts it at 0.75.
+pub(super) fn healthy_bounds() -> Vec<crate::spec::ObsBound> {
+    vec![crate::spec::ObsBound {
+        index: 0,
+        lo: Some(HEALTHY_Z_RANGE.0),
+        hi: Some(HEALTHY_Z_RANGE.1),
+        reset: 0.75,
+    }]
+}
+
 /// `is_healthy`: the state is finite and the torso height is inside the range, bounds included.
 fn is_healthy(data: &Data) -> bool {
     let qpos = data.qpos();

@@ -40,6 +40,21 @@ fn is_healthy(data: &Data) -> bool {
     healthy_state && healthy_z && healthy_angle
 }
 
+/// The torso height (obs[0] = qpos[1]) and angle (obs[1] = qpos[2]) ranges; hopper.xml starts
+/// the torso at height 1.25, upright.
+pub(super) fn healthy_bounds() -> Vec<crate::spec::ObsBound> {
+    let bound = |index, (lo, hi): (f64, f64), reset| crate::spec::ObsBound {
+        index,
+        lo: lo.is_finite().then_some(lo),
+        hi: hi.is_finite().then_some(hi),
+        reset,
+    };
+    vec![
+        bound(0, HEALTHY_Z_RANGE, 1.25),
+        bound(1, HEALTHY_ANGLE_RANGE, 0.0),
+    ]
+}
+
 /// `step` and `_get_rew`.
 pub(super) fn evaluate(step: &StepInput<'_>) -> Evaluation {
     forward_and_survive(step, EnvId::Hopper, is_healthy(step.data))

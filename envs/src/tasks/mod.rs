@@ -176,3 +176,14 @@ fn normal_noise<R: Rng + ?Sized>(rng: &mut R, scale: f64, x: &mut [f64]) {
         *v += scale * z;
     }
 }
+
+/// [`crate::EnvId::healthy_bounds`], from each task's own constants.
+pub(crate) fn healthy_bounds(id: crate::EnvId) -> Vec<crate::spec::ObsBound> {
+    use crate::EnvId;
+    match id {
+        EnvId::Hopper => hopper::healthy_bounds(),
+        EnvId::Walker2d => walker2d::healthy_bounds(),
+        EnvId::Ant => ant::healthy_bounds(),
+        EnvId::Swimmer | EnvId::Reacher | EnvId::HalfCheetah => Vec::new(),
+    }
+}

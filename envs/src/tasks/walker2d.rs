@@ -10,6 +10,21 @@ use crate::EnvId;
 const HEALTHY_Z_RANGE: (f64, f64) = (0.8, 2.0);
 const HEALTHY_ANGLE_RANGE: (f64, f64) = (-1.0, 1.0);
 
+/// Hopper-v5's observation layout: height obs[0], angle obs[1]; walker2d_v5.xml starts the
+/// torso at height 1.25, upright.
+pub(super) fn healthy_bounds() -> Vec<crate::spec::ObsBound> {
+    let bound = |index, (lo, hi): (f64, f64), reset| crate::spec::ObsBound {
+        index,
+        lo: Some(lo),
+        hi: Some(hi),
+        reset,
+    };
+    vec![
+        bound(0, HEALTHY_Z_RANGE, 1.25),
+        bound(1, HEALTHY_ANGLE_RANGE, 0.0),
+    ]
+}
+
 /// `is_healthy`: torso height and angle strictly inside their ranges (no state range, unlike
 /// Hopper-v5).
 fn is_healthy(data: &Data) -> bool {

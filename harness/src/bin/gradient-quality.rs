@@ -81,6 +81,13 @@ struct Cli {
     /// Steps per reference batch (default: the largest of `--sizes`).
     #[arg(long)]
     reference_size: Option<usize>,
+    /// A variant every other one is paired with, batch by batch: the `cv_bias_*` columns
+    /// measure the mean of d = g(variant) - g(paired) on the same batches. With the paired one
+    /// the same estimator without the control variate (`nocv:control_variate=false`), d is the
+    /// control variate's own contribution G2 - eta grad log pi A-bar, whose mean is zero for an
+    /// unbiased control variate: that is a bias test far more sensitive than any cosine.
+    #[arg(long)]
+    paired: Option<String>,
     /// Seed of the environments' resets and the policy's noise for the collected batches.
     #[arg(long, default_value_t = 1_000_003)]
     seed: u64,
@@ -190,6 +197,33 @@ fn collect(
     Ok(out)
 }
 
+/// The mean of d_b = gs[b] - paired[b] over the batches b: (the mean over coordinates of
+/// (mean d_i / se_i)^2, |mean d| / |mean paired|, cos(mean d, reference)). The first is
+/// about (B - 1) / (B - 3) for B batches where E[d] = 0 (t-statistics squared), far above
+/// where d has a mean; the last says which way a bias points relative to the gradient.
+fn paired_bias(gs: &[Vec<f64>], paired: &[Vec<f64>], reference: &[f64]) -> (f64, f64, f64) {
+    let ds: Vec<Vec<f64>> = gs
+        .iter()
+        .zip(paired)
+        .map(|(g, p)| g.iter().zip(p).map(|(a, b)| a - b).collect())
+        .collect();
+    let (n, md) = (ds.len() as f64, mean(&ds));
+    let (mut z2, mut dims) = (0.0, 0usize);
+    for i in 0..md.len() {
+        let var = ds.iter().map(|d| (d[i] - md[i]).powi(2)).sum::<f64>() / (n - 1.0);
+        if var > 0.0 {
+            z2 += md[i] * md[i] / (var / n);
+            dims += 1;
+        }
+    }
+    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    (
+        z2 / dims.max(1) as f64,
+        norm(&md) / norm(&mean(paired)).max(1e-300),
+        cosine(&md, reference),
+    )
+}
+
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -211,8 +245,21 @@ fn main() -> Result<()> {
     };
     let variants: Vec<Variant> = specs
         .iter()
-        .map(|s| parse_variant(s, &base))
+        .map(|s| {
+            let mut v = parse_variant(s, &base)?;
+            mscv_learner::config::fill_task_continuation(&mut v.cfg, env_id);
+            Ok(v)
+        })
         .collect::<Result<_>>()?;
+    let paired_index = match &cli.paired {
+        Some(name) => Some(
+            variants
+                .iter()
+                .position(|v| &v.name == name)
+                .with_context(|| format!("--paired {name}: no variant of that name"))?,
+        ),
+        None => None,
+    };
     let checkpoints = Checkpoints::new(&cli.run_dir);
     let dirs: Vec<(u64, PathBuf)> = if cli.at.is_empty() {
         let (state, dir) = checkpoints.latest()?;
@@ -227,7 +274,7 @@ fn main() -> Result<()> {
         std::fs::create_dir_all(parent)?;
     }
     let mut csv = String::from(
-        "env,iteration,batch_steps,variant,batches,cos_g,cos_g_se,cos_x,cos_x_se,cos_mean_g_ref,cos_g_ref,cos_x_ref,rel_var_g,rel_var_x,k,eta,corr,var_ratio,value_explained_variance\n",
+        "env,iteration,batch_steps,variant,batches,cos_g,cos_g_se,cos_x,cos_x_se,cos_mean_g_ref,cos_g_ref,cos_x_ref,rel_var_g,rel_var_x,k,eta,corr,var_ratio,value_explained_variance,cv_bias_z2,cv_bias_rel,cv_bias_cos_ref,seconds_per_batch\n",
     );
     let mut points: Vec<(u64, String, usize, f64, f64)> = Vec::new();
     for (iteration, dir) in dirs {
@@ -280,7 +327,7 @@ fn main() -> Result<()> {
             // a mean of n estimates has 1/n of one estimate's noise-to-signal ratio
             let n = rgs.len() as f64;
             let line = format!(
-                "{},{iteration},{ref_size},reference:{},{},{:.5},{:.5},{:.5},{:.5},1,{:.5},{:.5},{:.4},{:.4},{:.3},{:.3},{:.4},{:.4},{:.4}\n",
+                "{},{iteration},{ref_size},reference:{},{},{:.5},{:.5},{:.5},{:.5},1,{:.5},{:.5},{:.4},{:.4},{:.3},{:.3},{:.4},{:.4},{:.4},,,,\n",
                 config.env,
                 variants[0].name,
                 rgs.len(),
@@ -303,8 +350,14 @@ fn main() -> Result<()> {
         }
         for &size in &cli.sizes {
             let batches = collect(&builder, &snapshot, size, cli.batches, cli.seed ^ iteration)?;
+            let mut measured = Vec::with_capacity(variants.len());
             for v in &variants {
-                let (gs, xs, diag) = measure(v, &batches)?;
+                let t0 = Instant::now();
+                let m = measure(v, &batches)?;
+                measured.push((m, t0.elapsed().as_secs_f64() / batches.len() as f64));
+            }
+            let paired = paired_index.map(|i| measured[i].0.0.clone());
+            for (v, ((gs, xs, diag), secs)) in variants.iter().zip(measured) {
                 let ag = agreement(&gs);
                 let ax = agreement(&xs);
                 let (cg, cg_se, rg) = (ag.loo_cos, ag.loo_cos_se, ag.noise_to_signal);
@@ -319,8 +372,15 @@ fn main() -> Result<()> {
                     (m, se)
                 };
                 let ((cg_ref, cg_ref_se), (cx_ref, _)) = (to_ref(&gs, &ref_g), to_ref(&xs, &ref_x));
+                let bias = match &paired {
+                    Some(p) => {
+                        let b = paired_bias(&gs, p, &ref_g);
+                        format!("{:.4},{:.5},{:.4}", b.0, b.1, b.2)
+                    }
+                    None => ",,".into(),
+                };
                 let line = format!(
-                    "{},{iteration},{size},{},{},{cg:.5},{cg_se:.5},{cx:.5},{cx_se:.5},{cos_mean:.5},{cg_ref:.5},{cx_ref:.5},{rg:.4},{rx:.4},{:.3},{:.3},{:.4},{:.4},{:.4}\n",
+                    "{},{iteration},{size},{},{},{cg:.5},{cg_se:.5},{cx:.5},{cx_se:.5},{cos_mean:.5},{cg_ref:.5},{cx_ref:.5},{rg:.4},{rx:.4},{:.3},{:.3},{:.4},{:.4},{:.4},{bias},{secs:.4}\n",
                     config.env,
                     v.name,
                     batches.len(),
