@@ -445,6 +445,27 @@ impl TrainConfig {
     }
 }
 
+/// With `episode_end = "continuation"` and no bounds given, the task's own termination rule
+/// (`EnvId::healthy_bounds`), each edge smoothed over a tenth of its bound's distance from the
+/// initial pose: sharp enough that c(s') is ~1 wherever healthy episodes spend their time, wide
+/// enough that an imagined step toward a fall feels it. Bounds given in the config are kept.
+pub fn fill_task_continuation(a: &mut AlgoConfig, env: EnvId) {
+    let c = &mut a.mscv.continuation;
+    if a.mscv.episode_end != EpisodeEnd::Continuation || !c.bounds.is_empty() {
+        return;
+    }
+    c.bounds = env
+        .healthy_bounds()
+        .into_iter()
+        .map(|b| HealthyBound {
+            index: b.index,
+            lo: b.lo,
+            hi: b.hi,
+            width: 0.1 * b.margin(),
+        })
+        .collect();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -504,25 +525,41 @@ mod tests {
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("gamma"), "{e}");
     }
-}
 
-/// With `episode_end = "continuation"` and no bounds given, the task's own termination rule
-/// (`EnvId::healthy_bounds`), each edge smoothed over a tenth of its bound's distance from the
-/// initial pose: sharp enough that c(s') is ~1 wherever healthy episodes spend their time, wide
-/// enough that an imagined step toward a fall feels it. Bounds given in the config are kept.
-pub fn fill_task_continuation(a: &mut AlgoConfig, env: EnvId) {
-    let c = &mut a.mscv.continuation;
-    if a.mscv.episode_end != EpisodeEnd::Continuation || !c.bounds.is_empty() {
-        return;
+    #[test]
+    fn a_continuation_gets_the_tasks_healthy_bounds_unless_the_config_gives_its_own() {
+        use mscv_algo::config::{EpisodeEnd, HealthyBound};
+        let mut a = AlgoConfig::default();
+        fill_task_continuation(&mut a, EnvId::Hopper);
+        assert!(
+            a.mscv.continuation.bounds.is_empty(),
+            "only for continuation"
+        );
+        a.mscv.episode_end = EpisodeEnd::Continuation;
+        fill_task_continuation(&mut a, EnvId::Hopper);
+        let b = &a.mscv.continuation.bounds;
+        // height above 0.7 (1.25 at reset), angle within +-0.2 (0 at reset)
+        assert_eq!(b.len(), 2, "{b:?}");
+        assert_eq!((b[0].index, b[0].lo, b[0].hi), (0, Some(0.7), None));
+        assert!((b[0].width - 0.055).abs() < 1e-12 && (b[1].width - 0.02).abs() < 1e-12);
+        a.validate().unwrap();
+        let mut s = AlgoConfig::default();
+        s.mscv.episode_end = EpisodeEnd::Continuation;
+        fill_task_continuation(&mut s, EnvId::Swimmer);
+        assert!(
+            s.mscv.continuation.bounds.is_empty(),
+            "Swimmer never terminates"
+        );
+        let own = vec![HealthyBound {
+            index: 3,
+            lo: Some(-1.0),
+            hi: None,
+            width: 0.5,
+        }];
+        let mut w = AlgoConfig::default();
+        w.mscv.episode_end = EpisodeEnd::Continuation;
+        w.mscv.continuation.bounds = own.clone();
+        fill_task_continuation(&mut w, EnvId::Walker2d);
+        assert_eq!(w.mscv.continuation.bounds, own);
     }
-    c.bounds = env
-        .healthy_bounds()
-        .into_iter()
-        .map(|b| HealthyBound {
-            index: b.index,
-            lo: b.lo,
-            hi: b.hi,
-            width: 0.1 * b.margin(),
-        })
-        .collect();
 }
