@@ -63,9 +63,9 @@ threads = 1
 segment_len = 100
 
 [model_trainer]
-model_updates_per_batch = 20
-value_updates_per_batch = 100
-replay_capacity = 20000
+model_updates_per_1k_steps = 20
+value_updates_per_1k_steps = 100
+replay_capacity_batches = 20
 
 [algorithm.model]
 hidden = [32, 32]

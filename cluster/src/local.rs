@@ -298,7 +298,7 @@ pub fn run(
     };
 
     let mut rcfg = ReplayConfig::new(n, m);
-    rcfg.capacity_steps = cfg.model_trainer.replay_capacity;
+    rcfg.capacity_steps = cfg.model_trainer.replay_capacity_steps(cfg.batch_steps);
     rcfg.max_staleness = cfg.model_trainer.max_staleness;
     let replay = Arc::new(Mutex::new(Replay::new(rcfg)?));
 
@@ -325,7 +325,7 @@ pub fn run(
             Some(value),
             a.value.minibatch,
             a.model.pretrain_steps as u64,
-            cfg.model_trainer.model_updates_per_batch as u64,
+            cfg.model_trainer.model_updates(cfg.batch_steps) as u64,
         )?;
         Ok::<_, Error>(spawn_model_trainer(cfg.clone(), fit, replay.clone(), rng))
     });
@@ -345,10 +345,7 @@ pub fn run(
         {
             // what the distributed model trainer does while the actors collect batch v: it
             // trains on with policy v's importance weights on the data already in replay
-            let per = cfg
-                .model_trainer
-                .value_updates_per_batch
-                .div_ceil(cfg.model_trainer.model_updates_per_batch.max(1));
+            let per = cfg.model_trainer.value_steps_per_model_step() as usize;
             let t = train_round(
                 tx,
                 rx,
@@ -392,8 +389,8 @@ pub fn run(
                     &mut core,
                     TrainRequest {
                         policy: snapshot,
-                        model_updates: cfg.model_trainer.model_updates_per_batch,
-                        value_updates: cfg.model_trainer.value_updates_per_batch,
+                        model_updates: cfg.model_trainer.model_updates(cfg.batch_steps),
+                        value_updates: cfg.model_trainer.value_updates(cfg.batch_steps),
                         before_batch: false,
                     },
                 )?;

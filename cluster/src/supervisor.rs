@@ -40,7 +40,7 @@ use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
 
 use crate::error::Error;
-use mscv_learner::config::{AlgoKind, ModelTrainerConfig, TrainConfig};
+use mscv_learner::config::{AlgoKind, TrainConfig};
 use mscv_learner::distributed::{self, ClusterHealth, Launch};
 use mscv_learner::report::RunReport;
 
@@ -126,15 +126,6 @@ fn derive_run_name(run_dir: &Path) -> String {
     format!("{base}-{}", std::process::id())
 }
 
-/// Value steps per model step that give the distributed model trainer the in-process budget
-/// of `value_updates_per_batch` value steps per `model_updates_per_batch` model steps (rounded
-/// up, at least 1).
-fn value_steps_per_model_step(c: &ModelTrainerConfig) -> u32 {
-    c.value_updates_per_batch
-        .div_ceil(c.model_updates_per_batch.max(1))
-        .clamp(1, u32::MAX as usize) as u32
-}
-
 fn write_config<T: serde::Serialize>(path: &Path, cfg: &T) -> Result<(), Error> {
     let text = toml::to_string_pretty(cfg).map_err(|e| Error::Internal(e.to_string()))?;
     mscv_metrics::write_atomic(path, text.as_bytes())?;
@@ -169,7 +160,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
         listen: replay_listen,
         run: run_name.clone(),
         env,
-        capacity_steps: cfg.model_trainer.replay_capacity,
+        capacity_steps: cfg.model_trainer.replay_capacity_steps(cfg.batch_steps),
         max_staleness: cfg.model_trainer.max_staleness,
         token: None,
         learner_addr: learner_addr.clone(),
@@ -210,7 +201,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             seed: cfg.seed.wrapping_add(MODEL_TRAINER_SEED),
             train_value: true,
             // the in-process trainer's ratio of value to model steps per batch
-            value_steps_per_update: value_steps_per_model_step(&cfg.model_trainer),
+            value_steps_per_update: cfg.model_trainer.value_steps_per_model_step(),
             min_updates_per_batch: min_updates,
             batch_steps: cfg.batch_steps as u64,
             publish_every: min_updates.max(1),
@@ -767,20 +758,6 @@ mod tests {
         let log = std::fs::read_to_string(dir.join("crasher.log")).unwrap();
         assert!(log.contains("--- crasher start 2 ---"), "{log}");
         std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    #[test]
-    fn value_steps_follow_the_in_process_budget() {
-        let mut c = ModelTrainerConfig::default();
-        assert_eq!(value_steps_per_model_step(&c), 20);
-        c.value_updates_per_batch = 50;
-        c.model_updates_per_batch = 20;
-        assert_eq!(value_steps_per_model_step(&c), 3);
-        c.value_updates_per_batch = 0;
-        assert_eq!(value_steps_per_model_step(&c), 1);
-        c.model_updates_per_batch = 0;
-        c.value_updates_per_batch = 7;
-        assert_eq!(value_steps_per_model_step(&c), 7);
     }
 
     #[test]

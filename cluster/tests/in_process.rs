@@ -23,9 +23,10 @@ fn tiny(algo: AlgoKind, dir: &Path) -> TrainConfig {
     c.collect.num_envs = 3;
     c.collect.threads = 2;
     c.collect.segment_len = 64;
-    c.model_trainer.model_updates_per_batch = 5;
-    c.model_trainer.value_updates_per_batch = 5;
-    c.model_trainer.replay_capacity = 10_000;
+    // 5 model and 5 value updates per 600-step batch
+    c.model_trainer.model_updates_per_1k_steps = 8.4;
+    c.model_trainer.value_updates_per_1k_steps = 8.4;
+    c.model_trainer.replay_capacity_batches = 17;
     c.algorithm.model.hidden = vec![32, 32];
     c.algorithm.model.pretrain_steps = 10;
     c.algorithm.model.minibatch = 64;

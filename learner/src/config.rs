@@ -65,23 +65,27 @@ impl Default for CollectConfig {
 }
 
 /// How much the dynamics model and the value function train per collected batch
-/// (Algorithm 1's inner "for n iterations" loop) and how much replay holds.
+/// (Algorithm 1's inner "for n iterations" loop) and how much replay holds, in proportion to
+/// the data: per 1000 environment steps and in batches, so that every batch size (Walker2d's
+/// 25,000 steps as Hopper's 5,000) gets the same updates per step it collects.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelTrainerConfig {
-    /// Model gradient steps per collected batch (the paper's n; it gives no number).
-    pub model_updates_per_batch: usize,
-    /// Off-policy value gradient steps per collected batch (neither the paper nor ALGORITHM.md
-    /// gives a number). TD(0) against a Polyak 0.995 target moves information one bootstrap
-    /// per ~200 steps, so at gamma 0.995 V needs thousands of steps per batch to keep up with
-    /// the policy: with 100, V explained none of Hopper's batch returns (explained variance
-    /// -0.1) and MSCV stalled below 400; with 2000 it explains ~0.75, about as much as TRPO's
-    /// on-policy fit (results/issue3). With `--actors N` the model trainer runs
-    /// `value_updates_per_batch / model_updates_per_batch` value steps per model step (its
-    /// `value_steps_per_update`), so a batch gets the same budget.
-    pub value_updates_per_batch: usize,
-    /// Replay capacity in steps (FIFO): the off-policy data the model and value see.
-    pub replay_capacity: usize,
+    /// Model gradient steps per 1000 collected environment steps (the paper's n per batch,
+    /// which it gives no number for, over the batch in thousands): 20 is 100 per 5000-step
+    /// batch, 500 per Walker2d's 25,000. Rounded to whole updates per batch.
+    pub model_updates_per_1k_steps: f64,
+    /// Off-policy value gradient steps per 1000 collected environment steps (neither the paper
+    /// nor ALGORITHM.md gives a number). TD(0) against a Polyak 0.995 target moves information
+    /// one bootstrap per ~200 steps, so at gamma 0.995 V needs thousands of steps per batch to
+    /// keep up with the policy: with 100 per 5000-step batch, V explained none of Hopper's
+    /// batch returns (explained variance -0.1) and MSCV stalled below 400; with 2000 (400 per
+    /// 1000 steps) it explains ~0.75, about as much as TRPO's on-policy fit (results/issue3).
+    /// With `--actors N` the model trainer runs `value / model` value steps per model step
+    /// (its `value_steps_per_update`), so a batch gets the same budget.
+    pub value_updates_per_1k_steps: f64,
+    /// Replay capacity in batches (FIFO): the off-policy data the model and value see.
+    pub replay_capacity_batches: usize,
     /// Segments older than this many policy versions are refused by replay.
     pub max_staleness: u64,
     /// In process only: model updates (each with its share of value steps) made with policy
@@ -90,18 +94,119 @@ pub struct ModelTrainerConfig {
     /// actors collect; 0 (the default) trains between insertion and update only, as
     /// Algorithm 1 does.
     pub updates_before_batch: usize,
+    /// Names this section had before the budget followed the data: refused by `validate`
+    /// with the name that replaced each.
+    #[serde(default, skip_serializing)]
+    pub model_updates_per_batch: Option<toml::Value>,
+    #[serde(default, skip_serializing)]
+    pub value_updates_per_batch: Option<toml::Value>,
+    #[serde(default, skip_serializing)]
+    pub replay_capacity: Option<toml::Value>,
 }
 
 impl Default for ModelTrainerConfig {
     fn default() -> Self {
         ModelTrainerConfig {
-            model_updates_per_batch: 100,
-            value_updates_per_batch: 2000,
-            replay_capacity: 200_000,
+            model_updates_per_1k_steps: 20.0,
+            value_updates_per_1k_steps: 400.0,
+            replay_capacity_batches: 40,
             max_staleness: 10,
             updates_before_batch: 0,
+            model_updates_per_batch: None,
+            value_updates_per_batch: None,
+            replay_capacity: None,
         }
     }
+}
+
+impl ModelTrainerConfig {
+    /// Model updates for one batch of `batch_steps` environment steps (at least 1 where the
+    /// rate is positive).
+    pub fn model_updates(&self, batch_steps: usize) -> usize {
+        per_batch(self.model_updates_per_1k_steps, batch_steps)
+    }
+
+    /// Value updates for one batch of `batch_steps` environment steps.
+    pub fn value_updates(&self, batch_steps: usize) -> usize {
+        per_batch(self.value_updates_per_1k_steps, batch_steps)
+    }
+
+    /// Value steps per model step: what the distributed model trainer interleaves so that a
+    /// batch gets `value_updates` in the time it makes `model_updates` (rounded up, at least 1).
+    pub fn value_steps_per_model_step(&self) -> u32 {
+        let ratio = self.value_updates_per_1k_steps / self.model_updates_per_1k_steps;
+        if ratio.is_finite() {
+            ratio.ceil().clamp(1.0, u32::MAX as f64) as u32
+        } else {
+            // no model updates: every value step comes with the one model step the trainer makes
+            self.value_updates(1000).clamp(1, u32::MAX as usize) as u32
+        }
+    }
+
+    /// Replay capacity in environment steps for batches of `batch_steps`.
+    pub fn replay_capacity_steps(&self, batch_steps: usize) -> usize {
+        self.replay_capacity_batches.saturating_mul(batch_steps)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (old, value, new) in [
+            (
+                "model_updates_per_batch",
+                &self.model_updates_per_batch,
+                "model_updates_per_1k_steps (updates per 1000 environment steps: the old number \
+                 times 1000 / batch_steps)",
+            ),
+            (
+                "value_updates_per_batch",
+                &self.value_updates_per_batch,
+                "value_updates_per_1k_steps (updates per 1000 environment steps: the old number \
+                 times 1000 / batch_steps)",
+            ),
+            (
+                "replay_capacity",
+                &self.replay_capacity,
+                "replay_capacity_batches (the old number of steps / batch_steps)",
+            ),
+        ] {
+            if value.is_some() {
+                return Err(invalid(
+                    &format!("model_trainer.{old}"),
+                    format!("was replaced by model_trainer.{new}"),
+                ));
+            }
+        }
+        for (name, v) in [
+            (
+                "model_updates_per_1k_steps",
+                self.model_updates_per_1k_steps,
+            ),
+            (
+                "value_updates_per_1k_steps",
+                self.value_updates_per_1k_steps,
+            ),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(
+                    &format!("model_trainer.{name}"),
+                    format!("must be a finite number >= 0, got {v}"),
+                ));
+            }
+        }
+        if self.replay_capacity_batches == 0 {
+            return Err(invalid(
+                "model_trainer.replay_capacity_batches",
+                "must hold at least one batch",
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn per_batch(per_1k: f64, batch_steps: usize) -> usize {
+    if per_1k <= 0.0 {
+        return 0;
+    }
+    ((per_1k * batch_steps as f64 / 1000.0).round() as usize).max(1)
 }
 
 /// The distributed wiring: where the processes listen, how the learner reaches them, and how
@@ -140,7 +245,7 @@ pub struct ClusterConfig {
     /// default: derived from the run directory and the learner's pid, unique per run.
     pub run_name: Option<String>,
     /// Model-trainer updates required after it saw policy version v before the learner uses
-    /// its snapshot for batch v (Algorithm 1's n). Default: `model_trainer.model_updates_per_batch`.
+    /// its snapshot for batch v (Algorithm 1's n). Default: the model updates `model_trainer` gives a batch.
     pub min_model_updates: Option<u64>,
     /// Longest a single `GetBatch` call waits in replay before it answers "not ready" and the
     /// learner asks again, in milliseconds.
@@ -407,12 +512,7 @@ impl TrainConfig {
         if self.collect.segment_len == 0 {
             return Err(invalid("collect.segment_len", "must be positive"));
         }
-        if self.model_trainer.replay_capacity < self.batch_steps {
-            return Err(invalid(
-                "model_trainer.replay_capacity",
-                format!("must hold at least one batch ({} steps)", self.batch_steps),
-            ));
-        }
+        self.model_trainer.validate()?;
         if self.eval_every > 0 && self.eval_episodes == 0 {
             return Err(invalid(
                 "eval_episodes",
@@ -435,7 +535,7 @@ impl TrainConfig {
     pub fn min_model_updates(&self) -> u64 {
         self.cluster
             .min_model_updates
-            .unwrap_or(self.model_trainer.model_updates_per_batch as u64)
+            .unwrap_or(self.model_trainer.model_updates(self.batch_steps) as u64)
     }
 
     pub fn run_dir(&self) -> PathBuf {
@@ -514,6 +614,72 @@ mod tests {
             assert!(e.contains(field), "{bad}: {e}");
         }
         assert!(toml::from_str::<TrainConfig>("[cluster]\nactor = 2").is_err());
+    }
+
+    #[test]
+    fn the_model_and_value_budget_follows_the_data_and_the_old_names_say_what_replaced_them() {
+        let mut c = TrainConfig::default();
+        let m = &c.model_trainer;
+        // Hopper's 5000-step batch as before; Walker2d's 25,000 five times as much
+        assert_eq!((m.model_updates(5000), m.value_updates(5000)), (100, 2000));
+        assert_eq!(
+            (m.model_updates(25_000), m.value_updates(25_000)),
+            (500, 10_000)
+        );
+        assert_eq!(m.replay_capacity_steps(5000), 200_000);
+        assert_eq!(m.replay_capacity_steps(25_000), 1_000_000);
+        assert_eq!(m.value_steps_per_model_step(), 20);
+        c.batch_steps = 25_000;
+        assert_eq!(c.min_model_updates(), 500);
+        // a small batch still trains
+        assert_eq!((m.model_updates(8), m.value_updates(8)), (1, 3));
+
+        let mut m = ModelTrainerConfig::default();
+        m.model_updates_per_1k_steps = 0.0;
+        assert_eq!(
+            (m.model_updates(5000), m.value_steps_per_model_step()),
+            (0, 400)
+        );
+        m.model_updates_per_1k_steps = 30.0;
+        m.value_updates_per_1k_steps = 100.0;
+        assert_eq!(m.value_steps_per_model_step(), 4, "rounded up");
+
+        for (bad, field, names) in [
+            (
+                "[model_trainer]\nmodel_updates_per_batch = 100",
+                "model_trainer.model_updates_per_batch",
+                "model_updates_per_1k_steps",
+            ),
+            (
+                "[model_trainer]\nvalue_updates_per_batch = 2000",
+                "model_trainer.value_updates_per_batch",
+                "value_updates_per_1k_steps",
+            ),
+            (
+                "[model_trainer]\nreplay_capacity = 200000",
+                "model_trainer.replay_capacity",
+                "replay_capacity_batches",
+            ),
+            (
+                "[model_trainer]\nmodel_updates_per_1k_steps = -1.0",
+                "model_trainer.model_updates_per_1k_steps",
+                ">= 0",
+            ),
+            (
+                "[model_trainer]\nreplay_capacity_batches = 0",
+                "model_trainer.replay_capacity_batches",
+                "one batch",
+            ),
+        ] {
+            let c: TrainConfig = toml::from_str(bad).unwrap();
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains(names), "{bad}: {e}");
+        }
+        let text = toml::to_string(&TrainConfig::default()).unwrap();
+        assert!(
+            !text.contains("per_batch"),
+            "the old names are never written: {text}"
+        );
     }
 
     #[test]

@@ -22,7 +22,14 @@
 //!   |mean|^2, the noise-to-signal ratio one batch carries; its inverse is how many batches one
 //!   needs for a unit signal-to-noise ratio;
 //! - the estimator's own diagnostics, averaged: k, eta, corr(A^, A-bar), Var(A^ - eta A-bar) /
-//!   Var(A^).
+//!   Var(A^);
+//! - with `--paired NAME`, the bias test of a control variate: `cv_bias_z2`, the mean over
+//!   coordinates of the squared t-statistic of mean(g(variant) - g(NAME)) over the batches
+//!   (about (B - 1) / (B - 3) for B batches where that difference has mean zero, as an unbiased
+//!   control variate's does against the same estimator without it), `cv_bias_rel`
+//!   |mean difference| / |mean g(NAME)|, and `cv_bias_cos_ref`, the difference's cosine to
+//!   the reference (which way a bias points);
+//! - `seconds_per_batch`: the variant's own gradient and direction time per batch.
 //!
 //! Every variant sees the same batches, model and value function, so differences between
 //! variants are the estimators', not the data's.

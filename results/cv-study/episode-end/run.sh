@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# Where episodes end: the numbers of results/cv-study/README.md, section 4.
+# Usage: results/cv-study/episode-end/run.sh [quality|curves|all]   (from the repository root,
+# after `cargo build --workspace --all-targets`; BIN=target/release to use a release build)
+# Checkpoints go to $STUDY (default /tmp/study); the CSVs and curves into this folder.
+set -euo pipefail
+BIN="${BIN:-target/debug}"
+STUDY="${STUDY:-/tmp/study}"
+OUT=results/cv-study/episode-end
+what="${1:-all}"
+
+checkpoint() { # task iterations
+  local dir="$STUDY/$1-i$2"
+  [ -d "$dir/checkpoints/$(printf "iter-%06d" "$2")" ] && return 0
+  "$BIN/learner" --in-process --env "$1" --algo mscv --seed 0 --iterations "$2" \
+    --checkpoint-every "$2" --eval-every 0 --no-progress --run-dir "$dir" >/dev/null
+}
+
+quality() { # task iteration
+  local task="$1" it="$2" dir="$STUDY/$1-i$2"
+  checkpoint "$task" "$it"
+  # The default family (refined: GAE signal, optimal eta, refined value), paired with itself
+  # without the control variate: cv_bias_z2 ~ 1.04 (50 batches) where the control variate is
+  # unbiased.
+  "$BIN/gradient-quality" --run-dir "$dir" --at "$it" --sizes 5000 --batches 50 \
+    --reference-batches 60 --paired nocv \
+    --variant mc:algo=trpo,gae_lambda=1 --variant trpo:algo=trpo \
+    --variant nocv:control_variate=false --variant realized \
+    --variant imagine:episode_end=imagine --variant continuation:episode_end=continuation \
+    --variant imagine-fresh1:episode_end=imagine,noise=fresh,draws=1 \
+    --variant imagine-fresh4:episode_end=imagine,noise=fresh,draws=4 \
+    --variant imagine-fresh16:episode_end=imagine,noise=fresh,draws=16 \
+    --out "$OUT/quality-$task-iter$it.csv"
+  # The paper's estimator (k-step signal, paper eta rule, value not refined), where the control
+  # variate carries most of the signal's variance.
+  local p="signal=kstep,eta_rule=paper,refine_value=false"
+  "$BIN/gradient-quality" --run-dir "$dir" --at "$it" --sizes 5000 --batches 50 \
+    --reference-batches 60 --paired paper-nocv \
+    --variant mc:algo=trpo,gae_lambda=1 --variant "paper-nocv:$p,control_variate=false" \
+    --variant "paper:$p" --variant "paper-imagine:$p,episode_end=imagine" \
+    --variant "paper-continuation:$p,episode_end=continuation" \
+    --out "$OUT/quality-$task-iter$it-paper.csv"
+}
+
+curves() { # config name
+  "$BIN/table1" --config "results/cv-study/configs/$1.toml" --algos mscv --tasks Hopper-v5 \
+    --seeds 0,1,2 --jobs 1 --eval-every 0 --out "results/cv-study/curves/$1"
+}
+
+case "$what" in
+  quality|all)
+    quality Hopper-v5 3
+    quality Walker2d-v5 3
+    quality Reacher-v5 3
+    quality Hopper-v5 20 ;;&
+  curves|all)
+    curves refined-imagine
+    curves refined-continuation ;;
+  quality) ;;
+  *) echo "usage: $0 [quality|curves|all]" >&2; exit 2 ;;
+esac
