@@ -290,6 +290,20 @@ impl Env {
         Ok(&self.obs)
     }
 
+    /// Starts an episode from the state `obs` stands for (see the tasks' `state_from_obs`):
+    /// the environment as its own exact model, stepped from any observation it has produced.
+    /// Ant cannot ([`EnvError::NotFromObservation`]). On an error nothing changes.
+    pub fn reset_to_obs(&mut self, obs: &[f64]) -> Result<&[f64], EnvError> {
+        check_finite("observation", obs, self.spec.obs_dim)?;
+        let (mut qpos, mut qvel) = (self.reset_qpos.clone(), self.reset_qvel.clone());
+        if !self.task.state_from_obs(obs, &mut qpos, &mut qvel) {
+            return Err(EnvError::NotFromObservation {
+                id: self.spec.id.name(),
+            });
+        }
+        self.reset_to_state(&qpos, &qvel)
+    }
+
     /// `set_state`'s `mj_forward`, the first observation, and the TimeLimit counter.
     fn finish_reset(&mut self) {
         self.data.forward();

@@ -81,6 +81,17 @@ pub enum EnvError {
         source: Box<EnvError>,
     },
 
+    /// The task's next step depends on more than its observation, so it cannot be stepped
+    /// from one ([`Env::reset_to_obs`](crate::Env::reset_to_obs)).
+    #[error(
+        "{id}'s next step depends on more than its observation (its forward reward reads the \
+         previous MuJoCo step's body positions), so it cannot be its own model"
+    )]
+    NotFromObservation {
+        /// The task.
+        id: &'static str,
+    },
+
     /// A construction option is out of range.
     #[error("invalid option: {0}")]
     InvalidOption(String),

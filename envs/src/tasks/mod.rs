@@ -105,6 +105,35 @@ impl Task {
         }
     }
 
+    /// The simulation state an observation stands for, written into `qpos` and `qvel`: the
+    /// inverse of [`observe`](Self::observe) on every state the task can reach, with the
+    /// positions the observation leaves out (the x, or x and y, of a robot whose dynamics and
+    /// reward do not depend on them) set to 0, Reacher's angles from their cosines and sines
+    /// and its target at rest. Where `observe` clips (Hopper's and Walker2d's velocities at
+    /// +-10), the clipped value is what comes back. False for Ant, whose forward reward reads
+    /// the torso's position from the previous MuJoCo step's forward pass (Gymnasium's
+    /// `xpos` before `do_simulation`), which no observation holds.
+    pub fn state_from_obs(&self, obs: &[f64], qpos: &mut [f64], qvel: &mut [f64]) -> bool {
+        let (nq, nv) = (qpos.len(), qvel.len());
+        let skip = match self {
+            Task::Hopper | Task::Walker2d | Task::HalfCheetah => 1,
+            Task::Swimmer => 2,
+            Task::Ant => return false,
+            Task::Reacher(_) => {
+                qpos[0] = obs[2].atan2(obs[0]);
+                qpos[1] = obs[3].atan2(obs[1]);
+                qpos[2..4].copy_from_slice(&obs[4..6]);
+                qvel[..2].copy_from_slice(&obs[6..8]);
+                qvel[2..].fill(0.0);
+                return true;
+            }
+        };
+        qpos[..skip].fill(0.0);
+        qpos[skip..].copy_from_slice(&obs[..nq - skip]);
+        qvel.copy_from_slice(&obs[nq - skip..nq - skip + nv]);
+        true
+    }
+
     /// Scores a step (`step` after `do_simulation`: `_get_rew`, `is_healthy`, `info`).
     pub fn evaluate(&self, step: &StepInput<'_>) -> Evaluation {
         match self {
