@@ -261,6 +261,19 @@ pub enum EpisodeEnd {
     Continuation,
 }
 
+/// Where the imagined rollout's transitions and rewards come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelSource {
+    /// The learned multi-step dynamics model (ALGORITHM.md): the method.
+    Learned,
+    /// The simulator itself, stepped from each imagined observation, its derivatives from
+    /// forward differences of whole environment steps (`crate::exact`): what a perfect model
+    /// buys. The value function stays the learned one. Needs a task whose observation
+    /// determines its next step (every task but Ant).
+    Exact,
+}
+
 /// One bound of a task's healthy region, in observation coordinates: the episode continues
 /// while `lo < obs[index] < hi` for every bound.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -429,6 +442,10 @@ pub struct MscvConfig {
     pub continuation: Continuation,
     /// M, the number of fresh draws when `noise = "fresh"`.
     pub draws: usize,
+    /// What the imagined rollout steps: the learned dynamics model (the method), or the task's
+    /// own simulator (`exact`: a perfect model, to measure what the control variate could buy
+    /// with no model error; several times slower).
+    pub model: ModelSource,
     /// Subtract the batch mean of A^ - eta A-bar (a constant baseline: no bias).
     pub center_advantages: bool,
     /// Ablation switch, not part of the method: `false` forces eta = 0 at every iteration
@@ -474,6 +491,7 @@ impl Default for MscvConfig {
             episode_end: EpisodeEnd::Realized,
             continuation: Continuation::default(),
             draws: 1,
+            model: ModelSource::Learned,
             center_advantages: true,
             control_variate: true,
             refine_value: true,

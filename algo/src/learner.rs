@@ -14,7 +14,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::config::{Algo, AlgoConfig};
+use crate::config::{Algo, AlgoConfig, ModelSource};
+use crate::exact::SharedExactModel;
 use crate::error::{AlgoError, Result};
 use crate::fisher::Fisher;
 use crate::model::DynamicsModel;
@@ -199,6 +200,8 @@ pub struct Learner {
     version: u64,
     /// Fresh rollout noise (`mscv.noise = "fresh"`) only.
     rng: ChaCha8Rng,
+    /// The simulator the imagined rollouts step with `mscv.model = "exact"`.
+    exact: Option<SharedExactModel>,
 }
 
 /// Evenly spaced rows: the Fisher subsample (`trpo.fisher_fraction`).
@@ -228,6 +231,7 @@ impl Learner {
             policy,
             version: 0,
             rng,
+            exact: None,
         })
     }
 
@@ -244,7 +248,14 @@ impl Learner {
             policy,
             version,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            exact: None,
         })
+    }
+
+    /// The simulator the imagined rollouts step with `mscv.model = "exact"` (a perfect model;
+    /// the learned one is then used for nothing but its normalizer). Required by that setting.
+    pub fn set_exact_model(&mut self, exact: SharedExactModel) {
+        self.exact = Some(exact);
     }
 
     pub fn config(&self) -> &AlgoConfig {
@@ -308,9 +319,18 @@ impl Learner {
         value: &ValueFunction,
         algo: Algo,
     ) -> Result<Estimated> {
-        let cv = match algo {
-            Algo::Mscv => ControlVariate::Model(model),
-            Algo::Trpo => ControlVariate::None,
+        let cv = match (algo, self.cfg.mscv.model, &self.exact) {
+            (Algo::Trpo, ..) => ControlVariate::None,
+            (Algo::Mscv, ModelSource::Learned, _) => ControlVariate::Model(model),
+            (Algo::Mscv, ModelSource::Exact, Some(exact)) => ControlVariate::Exact(model, exact),
+            (Algo::Mscv, ModelSource::Exact, None) => {
+                return Err(AlgoError::InvalidConfig {
+                    field: "mscv.model",
+                    reason: "\"exact\" needs the task's simulator, and this learner was given \
+                             none (Learner::set_exact_model)"
+                        .into(),
+                });
+            }
         };
         let (est, objective) = mscv::estimate(
             &self.cfg,
@@ -510,6 +530,7 @@ impl Learner {
             policy: GaussianPolicy::from_snapshot(&snap, dtype)?,
             version: snap.version,
             rng,
+            exact: None,
         })
     }
 

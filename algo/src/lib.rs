@@ -87,6 +87,7 @@ pub mod config;
 pub mod data;
 pub mod dense;
 pub mod error;
+pub mod exact;
 pub mod fisher;
 pub mod gae;
 pub mod learner;

@@ -31,8 +31,11 @@ use mscv_types::{Batch, StepEnd};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use crate::config::{AlgoConfig, CvForm, EpisodeEnd, EtaRule, HealthyBound, RolloutNoise, Signal};
+use crate::config::{
+    AlgoConfig, CvForm, EpisodeEnd, EtaRule, HealthyBound, RolloutNoise, Signal,
+};
 use crate::error::{AlgoError, Result, ensure_all_finite};
+use crate::exact::{self, SharedExactModel};
 use crate::gae::{self, StepValues};
 use crate::model::{DynamicsModel, ModelGraph};
 use crate::nets::{Cache, DEVICE};
@@ -281,14 +284,20 @@ fn soft_alive(bounds: &[HealthyBound], s: &Tensor) -> Result<(Tensor, Tensor)> {
 
 /// What the adjoint pass needs from imagined step j.
 struct StepCache {
-    /// D and R on `[norm(s'_j), a'_j]` and `[norm(s'_j), a'_j, norm(s'_{j+1})]`.
-    d: Cache,
-    r: Cache,
+    /// The learned model: D and R on `[norm(s'_j), a'_j]` and
+    /// `[norm(s'_j), a'_j, norm(s'_{j+1})]`; the exact one: d(s'_{j+1}, r'_j) / d(s'_j, a'_j)
+    /// per row.
+    model: StepModelCache,
     /// V on norm_v(s'_{j+1}) and norm_v's derivative there.
     v: Cache,
     v_norm: Option<Tensor>,
     /// The later policy on norm_pi(s'_{j+1}) (when there is an action a'_{j+1}).
     p: Option<(Cache, Option<Tensor>)>,
+}
+
+enum StepModelCache {
+    Learned { d: Cache, r: Cache },
+    Exact { jacobian: Vec<f64> },
 }
 
 /// An imagined rollout's outputs, and (when kept) what its adjoint pass needs.
@@ -321,6 +330,8 @@ pub struct Imagination {
     later: PolicyParams,
     later_std: Tensor,
     model: ModelGraph,
+    /// With `mscv.model = "exact"`: the simulator, which then replaces `model`'s D and R.
+    exact: Option<SharedExactModel>,
     value: FrozenValue,
     /// eps for steps t+1 .. t+k_max-1, one `[N * draws, m]` tensor each.
     eps_ahead: Vec<Tensor>,
@@ -339,10 +350,20 @@ impl Imagination {
         p: &Prepared,
         policy: &GaussianPolicy,
         model: &DynamicsModel,
+        exact: Option<&SharedExactModel>,
         value: &ValueFunction,
         cfg: &AlgoConfig,
         rng: &mut impl Rng,
     ) -> Result<Self> {
+        if let Some(e) = exact
+            && (e.obs_dim() != policy.obs_dim() || e.act_dim() != policy.act_dim())
+        {
+            return Err(AlgoError::BadShape {
+                what: "exact model obs_dim/act_dim",
+                got: e.obs_dim() * 1000 + e.act_dim(),
+                expected: policy.obs_dim() * 1000 + policy.act_dim(),
+            });
+        }
         if model.obs_dim() != policy.obs_dim() || model.act_dim() != policy.act_dim() {
             return Err(AlgoError::BadShape {
                 what: "model obs_dim/act_dim",
@@ -414,6 +435,7 @@ impl Imagination {
             later_std: later.log_std.exp()?,
             later,
             model: model.frozen()?,
+            exact: exact.cloned(),
             value: value.frozen()?,
             eps_ahead,
             coefficients,
@@ -454,30 +476,54 @@ impl Imagination {
         };
         for j in 0..k {
             let start = Instant::now();
-            let x = Tensor::cat(&[&sn, &a], 1)?;
-            let (d, dc) = if keep {
-                let (d, c) = g.d.forward_cached(&x)?;
-                (d, Some(c))
-            } else {
-                (g.d.forward_frozen(&x)?, None)
+            let (s_next, sn_next, sn_next_d, r, mc) = match &self.exact {
+                None => {
+                    let x = Tensor::cat(&[&sn, &a], 1)?;
+                    let (d, dc) = if keep {
+                        let (d, c) = g.d.forward_cached(&x)?;
+                        (d, Some(c))
+                    } else {
+                        (g.d.forward_frozen(&x)?, None)
+                    };
+                    let s_next = s.add(&g.delta.denormalize(&d)?)?;
+                    let (sn_next, sn_next_d) = g.obs.normalize_with_grad(&s_next)?;
+                    let y = Tensor::cat(&[&sn, &a, &sn_next], 1)?;
+                    let (r, rc) = if keep {
+                        let (r, rc) = g.r.forward_cached(&y)?;
+                        (r, Some(rc))
+                    } else {
+                        (g.r.forward_frozen(&y)?, None)
+                    };
+                    let mc = dc.zip(rc).map(|(d, r)| StepModelCache::Learned { d, r });
+                    (s_next, sn_next, sn_next_d, r.squeeze(1)?, mc)
+                }
+                Some(e) => {
+                    let (rows, n) = s.dims2()?;
+                    let st = exact::step(
+                        e.as_ref(),
+                        &to_host(&s.flatten_all()?)?,
+                        &to_host(&a.flatten_all()?)?,
+                        keep,
+                    )?;
+                    let s_next =
+                        Tensor::from_vec(st.next, (rows, n), &DEVICE)?.to_dtype(s.dtype())?;
+                    let mc = st
+                        .jacobian
+                        .map(|jacobian| StepModelCache::Exact { jacobian });
+                    // normalized as the learned model would, for the error along the real
+                    // trajectory (rounding, by construction)
+                    let (sn_next, sn_next_d) = g.obs.normalize_with_grad(&s_next)?;
+                    (s_next, sn_next, sn_next_d, tensor(st.reward, s.dtype())?, mc)
+                }
             };
-            let s_next = s.add(&g.delta.denormalize(&d)?)?;
-            let (sn_next, sn_next_d) = g.obs.normalize_with_grad(&s_next)?;
-            let y = Tensor::cat(&[&sn, &a, &sn_next], 1)?;
             let (vn, vn_d) = self.value.norm.normalize_with_grad(&s_next)?;
-            let (r, v, rc, vc) = if keep {
-                let (r, rc) = g.r.forward_cached(&y)?;
+            let (v, vc) = if keep {
                 let (v, vc) = self.value.params.forward_cached(&vn)?;
-                (r, v, Some(rc), Some(vc))
+                (v, Some(vc))
             } else {
-                (
-                    g.r.forward_frozen(&y)?,
-                    self.value.params.forward_frozen(&vn)?,
-                    None,
-                    None,
-                )
+                (self.value.params.forward_frozen(&vn)?, None)
             };
-            out.rewards.push(r.squeeze(1)?);
+            out.rewards.push(r);
             out.values
                 .push(v.squeeze(1)?.affine(self.value.scale, self.value.shift)?);
             let mut pc = None;
@@ -494,10 +540,9 @@ impl Imagination {
                 };
                 a = mu.add(&self.eps_ahead[j].broadcast_mul(&self.later_std)?)?;
             }
-            if let (Some(d), Some(r), Some(v)) = (dc, rc, vc) {
+            if let (Some(model), Some(v)) = (mc, vc) {
                 out.steps.push(StepCache {
-                    d,
-                    r,
+                    model,
                     v,
                     v_norm: vn_d,
                     p: pc,
@@ -583,35 +628,64 @@ impl Imagination {
             // V(s'_{j+1}) = scale * net + shift with weight cv_j
             let g_v = cv.affine(weight * self.value.scale, 0.0)?.unsqueeze(1)?;
             let g_vn = scale_by(&self.value.params.backward_input(&st.v, &g_v)?, &st.v_norm)?;
-            // r'_j = R(norm s'_j, a'_j, norm s'_{j+1}) with weight cr_j
-            let g_r = cr.affine(weight, 0.0)?.unsqueeze(1)?;
-            let g_y = g.r.backward_input(&st.r, &g_r)?;
-            let g_sn_r = g_y.narrow(1, 0, n)?;
-            let g_a_r = g_y.narrow(1, n, m)?;
-            let g_snn = g_y.narrow(1, n + m, n)?;
-            let mut g_s1 = g_vn.add(&scale_by(&g_snn, &ro.model_norm[j + 1])?)?;
-            if let Some(tail) = &tails[j] {
-                let g_c = ro.alive[j]
-                    .1
-                    .broadcast_mul(&tail.affine(weight, 0.0)?.unsqueeze(1)?)?;
-                g_s1 = g_s1.add(&g_c)?;
-            }
-            if let Some(c) = carry.take() {
-                g_s1 = g_s1.add(&c)?;
-            }
-            // s'_{j+1} = s'_j + denorm(D(norm s'_j, a'_j))
-            let g_d = if g.delta.enabled {
-                g_s1.broadcast_mul(&g.delta.std)?
-            } else {
-                g_s1.clone()
+            // the adjoint of s'_{j+1}: `g` (V's and R's parts), then the continuation's, then
+            // step j+1's
+            let mut downstream = |mut g: Tensor| -> Result<Tensor> {
+                if let Some(tail) = &tails[j] {
+                    let g_c = ro.alive[j]
+                        .1
+                        .broadcast_mul(&tail.affine(weight, 0.0)?.unsqueeze(1)?)?;
+                    g = g.add(&g_c)?;
+                }
+                if let Some(c) = carry.take() {
+                    g = g.add(&c)?;
+                }
+                Ok(g)
             };
-            let g_x = g.d.backward_input(&st.d, &g_d)?;
-            let g_a = g_a_r.add(&g_x.narrow(1, n, m)?)?;
-            if j == 0 {
-                return Ok(g_a);
-            }
-            let g_sn = g_sn_r.add(&g_x.narrow(1, 0, n)?)?;
-            let mut g_s = g_s1.add(&scale_by(&g_sn, &ro.model_norm[j])?)?;
+            let (g_a, g_s) = match &st.model {
+                StepModelCache::Learned { d, r } => {
+                    // r'_j = R(norm s'_j, a'_j, norm s'_{j+1}) with weight cr_j
+                    let g_r = cr.affine(weight, 0.0)?.unsqueeze(1)?;
+                    let g_y = g.r.backward_input(r, &g_r)?;
+                    let g_sn_r = g_y.narrow(1, 0, n)?;
+                    let g_a_r = g_y.narrow(1, n, m)?;
+                    let g_snn = g_y.narrow(1, n + m, n)?;
+                    let g_s1 = downstream(g_vn.add(&scale_by(&g_snn, &ro.model_norm[j + 1])?)?)?;
+                    // s'_{j+1} = s'_j + denorm(D(norm s'_j, a'_j))
+                    let g_d = if g.delta.enabled {
+                        g_s1.broadcast_mul(&g.delta.std)?
+                    } else {
+                        g_s1.clone()
+                    };
+                    let g_x = g.d.backward_input(d, &g_d)?;
+                    let g_a = g_a_r.add(&g_x.narrow(1, n, m)?)?;
+                    if j == 0 {
+                        return Ok(g_a);
+                    }
+                    let g_sn = g_sn_r.add(&g_x.narrow(1, 0, n)?)?;
+                    (g_a, g_s1.add(&scale_by(&g_sn, &ro.model_norm[j])?)?)
+                }
+                StepModelCache::Exact { jacobian } => {
+                    // (s'_{j+1}, r'_j) = step(s'_j, a'_j): one transposed Jacobian product
+                    let g_s1 = downstream(g_vn)?;
+                    let (rows, dtype) = (g_s1.dim(0)?, g_s1.dtype());
+                    let g_r = to_host(&cr.affine(weight, 0.0)?)?;
+                    let g_in = exact::transpose_product(
+                        jacobian,
+                        &to_host(&g_s1.flatten_all()?)?,
+                        &g_r,
+                        n,
+                        m,
+                    );
+                    let g_in = Tensor::from_vec(g_in, (rows, n + m), &DEVICE)?.to_dtype(dtype)?;
+                    let g_a = g_in.narrow(1, n, m)?.contiguous()?;
+                    if j == 0 {
+                        return Ok(g_a);
+                    }
+                    (g_a, g_in.narrow(1, 0, n)?.contiguous()?)
+                }
+            };
+            let mut g_s = g_s;
             // a'_j = mu_old(norm_pi s'_j) + sigma_old eps: the policy is constant in theta
             // here, only its input carries the gradient
             let (pc, pn_d) = ro.steps[j - 1].p.as_ref().expect("an action after step 0");
@@ -892,6 +966,9 @@ pub struct GradientEstimate {
 #[derive(Debug, Clone, Copy)]
 pub enum ControlVariate<'a> {
     Model(&'a DynamicsModel),
+    /// The simulator steps the imagined rollout (`mscv.model = "exact"`); the learned model
+    /// only lends its normalizer to the model-error diagnostics.
+    Exact(&'a DynamicsModel, &'a SharedExactModel),
     None,
 }
 
@@ -913,7 +990,9 @@ pub fn estimate(
     split: bool,
 ) -> Result<(GradientEstimate, Objective)> {
     match estimate_with(cfg, policy, batch, cv, value, rng, split) {
-        Err(AlgoError::NonFinite { what }) if matches!(cv, ControlVariate::Model(_)) => {
+        Err(AlgoError::NonFinite { what })
+            if matches!(cv, ControlVariate::Model(_) | ControlVariate::Exact(..)) =>
+        {
             tracing::warn!(
                 what,
                 "non-finite {what} with the model's control variate: this iteration falls back to eta = 0"
@@ -978,8 +1057,13 @@ fn estimate_with(
     let mut rollout = None;
     let mut model_error = Vec::new();
     let (imagination, selection, a_bar) = match cv {
-        ControlVariate::Model(model) => {
-            let im = Imagination::new(&p, policy, model, value, cfg, rng)?;
+        ControlVariate::Model(_) | ControlVariate::Exact(..) => {
+            let (model, exact) = match cv {
+                ControlVariate::Exact(model, exact) => (model, Some(exact)),
+                ControlVariate::Model(model) => (model, None),
+                ControlVariate::None => unreachable!("matched above"),
+            };
+            let im = Imagination::new(&p, policy, model, exact, value, cfg, rng)?;
             // a'_t = mu_theta(s_t) + exp(log_std) eps_t, numerically a_t
             let a0 = mu.add(&p.noise.broadcast_mul(&std)?)?;
             let ro = im.rollout(&a0, k_max, true, &mut tm.embedding_steps)?;

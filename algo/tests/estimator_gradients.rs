@@ -365,3 +365,102 @@ fn without_the_control_variate_the_estimate_is_trpos_with_the_same_value_functio
     assert_eq!(ablated.surrogate_old, plain.surrogate_old);
     assert!(ablated.value_explained_variance.is_finite());
 }
+
+/// The learned model's own f64 re-implementation, stepped as a simulator would be: the exact
+/// path (host steps, forward-difference Jacobians) must give what the learned path gives.
+#[derive(Debug)]
+struct Simulated(PlainModel);
+
+impl mscv_algo::exact::ExactModel for Simulated {
+    fn obs_dim(&self) -> usize {
+        3
+    }
+    fn act_dim(&self) -> usize {
+        2
+    }
+    fn step(&self, s: &[f64], a: &[f64]) -> mscv_algo::Result<(Vec<f64>, Vec<f64>)> {
+        let (mut next, mut r) = (Vec::new(), Vec::new());
+        for (s, a) in s.chunks(3).zip(a.chunks(2)) {
+            let (s2, rr) = self.0.step(s, a);
+            next.extend(s2);
+            r.push(rr);
+        }
+        Ok((next, r))
+    }
+}
+
+#[test]
+fn the_exact_model_path_gives_the_learned_paths_gradient_when_the_simulator_is_the_model() {
+    for end in [EpisodeEnd::Realized, EpisodeEnd::Imagine, EpisodeEnd::Continuation] {
+        let mut s = setup(3);
+        s.cfg.mscv.episode_end = end;
+        s.cfg.mscv.continuation.bounds = bounds();
+        let learned = estimate(&s);
+        let sim: mscv_algo::exact::SharedExactModel =
+            std::sync::Arc::new(Simulated(PlainModel::new(&s.model)));
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (est, obj) = mscv::estimate(
+            &s.cfg,
+            &s.policy,
+            &s.batch,
+            ControlVariate::Exact(&s.model, &sim),
+            &s.value,
+            &mut rng,
+            true,
+        )
+        .unwrap();
+        let a_err = est
+            .a_bar
+            .iter()
+            .zip(&learned.a_bar)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(a_err < 1e-9, "{end:?}: A-bar differs by {a_err}");
+        // G2 through forward-difference Jacobians against the hand-written adjoint
+        let g2_err = max_rel_err(est.g2.as_ref().unwrap(), learned.g2.as_ref().unwrap());
+        println!("{end:?}: exact-path G2 vs learned-path G2: max rel err {g2_err:.2e}");
+        assert!(g2_err < 1e-4, "{end:?}: G2 differs by {g2_err}");
+        // and the objective the line search evaluates agrees with g on the exact path too
+        let theta = s.policy.flat().unwrap();
+        let mut l = |th: &[f64]| {
+            s.policy.set_flat(th).unwrap();
+            obj.surrogate(&s.policy.detached().unwrap()).unwrap()
+        };
+        let fd = gradient_fd(&mut l, &theta, 1e-6);
+        s.policy.set_flat(&theta).unwrap();
+        let err = max_rel_err(&est.g, &fd);
+        assert!(err < 1e-4, "{end:?}: grad L differs from g by {err}");
+    }
+}
+
+#[test]
+fn an_exact_model_of_the_wrong_size_is_refused() {
+    #[derive(Debug)]
+    struct Wrong;
+    impl mscv_algo::exact::ExactModel for Wrong {
+        fn obs_dim(&self) -> usize {
+            4
+        }
+        fn act_dim(&self) -> usize {
+            2
+        }
+        fn step(&self, _: &[f64], _: &[f64]) -> mscv_algo::Result<(Vec<f64>, Vec<f64>)> {
+            unreachable!("refused before any step")
+        }
+    }
+    let s = setup(2);
+    let wrong: mscv_algo::exact::SharedExactModel = std::sync::Arc::new(Wrong);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let e = mscv::estimate(
+        &s.cfg,
+        &s.policy,
+        &s.batch,
+        ControlVariate::Exact(&s.model, &wrong),
+        &s.value,
+        &mut rng,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("exact model"), "{e}");
+}
