@@ -30,6 +30,9 @@ pub enum AlgoError {
     /// A loss, gradient or step came out NaN or infinite; the update was refused.
     #[error("non-finite {what}: update refused")]
     NonFinite { what: &'static str },
+    /// The exact model (`mscv.model = "exact"`, the task's simulator) could not step.
+    #[error("exact model: {0}")]
+    Simulator(String),
     /// Bytes that are not a readable snapshot: truncated, bit-flipped, not safetensors.
     #[error("corrupt snapshot: {0}")]
     CorruptSnapshot(String),

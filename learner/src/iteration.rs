@@ -166,6 +166,11 @@ impl RunCore {
                 None => info!("no checkpoint to resume from; starting fresh"),
             }
         }
+        if algo == Algo::Mscv && a.mscv.model == mscv_algo::config::ModelSource::Exact {
+            let sim = crate::simulator::Simulator::new(&builder, cfg.collect.threads)?;
+            learner.set_exact_model(std::sync::Arc::new(sim));
+            info!("mscv.model = exact: the imagined rollouts step the task's own simulator");
+        }
         // a resume, from a checkpoint or from zero, keeps each logged step once
         let metrics = if mode == RunDirMode::Resume {
             MetricsLog::resume(&run_dir, state.iteration)?

@@ -26,6 +26,7 @@ pub mod follower;
 pub mod iteration;
 pub mod report;
 pub mod service;
+pub mod simulator;
 
 pub use config::{AlgoKind, ClusterConfig, TrainConfig};
 pub use error::Error;
