@@ -40,7 +40,12 @@ pub(crate) struct ExactStep {
     pub jacobian: Option<Vec<f64>>,
 }
 
-pub(crate) fn step(model: &dyn ExactModel, s: &[f64], a: &[f64], jacobian: bool) -> Result<ExactStep> {
+pub(crate) fn step(
+    model: &dyn ExactModel,
+    s: &[f64],
+    a: &[f64],
+    jacobian: bool,
+) -> Result<ExactStep> {
     let (n, m) = (model.obs_dim(), model.act_dim());
     let rows = s.len() / n.max(1);
     if s.len() != rows * n || a.len() != rows * m {
@@ -117,7 +122,11 @@ pub(crate) fn transpose_product(
     for r in 0..rows {
         let o_row = &mut out[r * width..(r + 1) * width];
         for o in 0..=n {
-            let g = if o < n { g_next[r * n + o] } else { g_reward[r] };
+            let g = if o < n {
+                g_next[r * n + o]
+            } else {
+                g_reward[r]
+            };
             if g == 0.0 {
                 continue;
             }
@@ -177,7 +186,11 @@ mod tests {
         }
         let g = transpose_product(&jac, &[1.0, 2.0, 0.0, 0.0], &[0.5, 1.0], 2, 1);
         let s0 = s[0];
-        let want0 = [0.9 + 2.0 * s0 + 2.0 * -0.2 + 0.5 * 2.0, 0.1 + 2.0 - 0.5, 0.5 - 2.0 + 0.5 * (0.3 + 0.2)];
+        let want0 = [
+            0.9 + 2.0 * s0 + 2.0 * -0.2 + 0.5 * 2.0,
+            0.1 + 2.0 - 0.5,
+            0.5 - 2.0 + 0.5 * (0.3 + 0.2),
+        ];
         for (got, w) in g[..3].iter().zip(want0) {
             assert!((got - w).abs() < 1e-5, "{got} vs {w}");
         }

@@ -15,8 +15,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::config::{Algo, AlgoConfig, ModelSource};
-use crate::exact::SharedExactModel;
 use crate::error::{AlgoError, Result};
+use crate::exact::SharedExactModel;
 use crate::fisher::Fisher;
 use crate::model::DynamicsModel;
 use crate::mscv::{self, ControlVariate, GradientEstimate, Objective};

@@ -31,9 +31,7 @@ use mscv_types::{Batch, StepEnd};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use crate::config::{
-    AlgoConfig, CvForm, EpisodeEnd, EtaRule, HealthyBound, RolloutNoise, Signal,
-};
+use crate::config::{AlgoConfig, CvForm, EpisodeEnd, EtaRule, HealthyBound, RolloutNoise, Signal};
 use crate::error::{AlgoError, Result, ensure_all_finite};
 use crate::exact::{self, SharedExactModel};
 use crate::gae::{self, StepValues};
@@ -513,7 +511,13 @@ impl Imagination {
                     // normalized as the learned model would, for the error along the real
                     // trajectory (rounding, by construction)
                     let (sn_next, sn_next_d) = g.obs.normalize_with_grad(&s_next)?;
-                    (s_next, sn_next, sn_next_d, tensor(st.reward, s.dtype())?, mc)
+                    (
+                        s_next,
+                        sn_next,
+                        sn_next_d,
+                        tensor(st.reward, s.dtype())?,
+                        mc,
+                    )
                 }
             };
             let (vn, vn_d) = self.value.norm.normalize_with_grad(&s_next)?;

@@ -391,7 +391,11 @@ impl mscv_algo::exact::ExactModel for Simulated {
 
 #[test]
 fn the_exact_model_path_gives_the_learned_paths_gradient_when_the_simulator_is_the_model() {
-    for end in [EpisodeEnd::Realized, EpisodeEnd::Imagine, EpisodeEnd::Continuation] {
+    for end in [
+        EpisodeEnd::Realized,
+        EpisodeEnd::Imagine,
+        EpisodeEnd::Continuation,
+    ] {
         let mut s = setup(3);
         s.cfg.mscv.episode_end = end;
         s.cfg.mscv.continuation.bounds = bounds();

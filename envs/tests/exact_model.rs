@@ -31,7 +31,10 @@ fn a_state_rebuilt_from_its_observation_steps_as_the_original_did() {
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f64::max);
             if !clipped {
-                worst = (worst.0.max(de), worst.1.max((real.reward - imagined.reward).abs()));
+                worst = (
+                    worst.0.max(de),
+                    worst.1.max((real.reward - imagined.reward).abs()),
+                );
                 assert_eq!(real.terminated, imagined.terminated, "{id:?} step {steps}");
                 compared += 1;
             }
@@ -58,5 +61,8 @@ fn an_observation_of_the_wrong_size_or_with_a_nan_is_refused() {
     let mut ant = make("Ant-v5").unwrap();
     let obs = ant.reset(Some(1)).to_vec();
     let e = ant.reset_to_obs(&obs).unwrap_err().to_string();
-    assert!(e.contains("Ant-v5") && e.contains("more than its observation"), "{e}");
+    assert!(
+        e.contains("Ant-v5") && e.contains("more than its observation"),
+        "{e}"
+    );
 }

@@ -634,8 +634,10 @@ mod tests {
         // a small batch still trains
         assert_eq!((m.model_updates(8), m.value_updates(8)), (1, 3));
 
-        let mut m = ModelTrainerConfig::default();
-        m.model_updates_per_1k_steps = 0.0;
+        let mut m = ModelTrainerConfig {
+            model_updates_per_1k_steps: 0.0,
+            ..Default::default()
+        };
         assert_eq!(
             (m.model_updates(5000), m.value_steps_per_model_step()),
             (0, 400)

@@ -43,7 +43,13 @@ impl Simulator {
     }
 }
 
-fn step_rows(env: &mut Env, s: &[f64], a: &[f64], next: &mut [f64], r: &mut [f64]) -> Result<(), EnvError> {
+fn step_rows(
+    env: &mut Env,
+    s: &[f64],
+    a: &[f64],
+    next: &mut [f64],
+    r: &mut [f64],
+) -> Result<(), EnvError> {
     let (n, m) = (env.spec().obs_dim, env.spec().act_dim);
     for (i, rr) in r.iter_mut().enumerate() {
         env.reset_to_obs(&s[i * n..(i + 1) * n])?;

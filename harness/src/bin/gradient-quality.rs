@@ -31,6 +31,9 @@
 //!   the reference (which way a bias points);
 //! - `seconds_per_batch`: the variant's own gradient and direction time per batch.
 //!
+//! A variant with `model=exact` steps its imagined rollouts with the task's own simulator (a
+//! perfect model; `algorithm.mscv.model`), against the same batches and value function.
+//!
 //! Every variant sees the same batches, model and value function, so differences between
 //! variants are the estimators', not the data's.
 //!
@@ -45,6 +48,8 @@ use anyhow::{Context, Result, bail};
 use candle_core::DType;
 use clap::Parser;
 use mscv_actor::RolloutWorker;
+use mscv_algo::config::ModelSource;
+use mscv_algo::exact::SharedExactModel;
 use mscv_algo::quality::{agreement, cosine, mean};
 use mscv_algo::{
     Algo, AlgoConfig, DynamicsModel, Learner, ModelTrainer, PolicyInference, ValueTrainer,
@@ -297,8 +302,17 @@ fn main() -> Result<()> {
         let snapshot =
             Learner::from_checkpoint(base.clone(), &learner_bytes, DType::F32)?.snapshot()?;
         let model: &DynamicsModel = model.model();
+        let simulator = variants
+            .iter()
+            .any(|v| v.cfg.mscv.model == ModelSource::Exact)
+            .then(|| mscv_learner::simulator::Simulator::new(&builder, 2))
+            .transpose()?
+            .map(|s| -> SharedExactModel { std::sync::Arc::new(s) });
         let measure = |v: &Variant, batches: &[Batch]| -> Result<Measured> {
             let mut learner = Learner::from_checkpoint(v.cfg.clone(), &learner_bytes, DType::F32)?;
+            if let Some(sim) = &simulator {
+                learner.set_exact_model(sim.clone());
+            }
             let (mut gs, mut xs, mut diag) = (Vec::new(), Vec::new(), [0.0f64; 5]);
             for b in batches {
                 let d = learner.direction(b, model, value.value(), v.algo)?;
