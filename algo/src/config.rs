@@ -488,7 +488,7 @@ impl Default for MscvConfig {
             eta_rule: EtaRule::Optimal,
             cv_form: CvForm::Qbar,
             noise: RolloutNoise::Recorded,
-            episode_end: EpisodeEnd::Realized,
+            episode_end: EpisodeEnd::Continuation,
             continuation: Continuation::default(),
             draws: 1,
             model: ModelSource::Learned,

@@ -103,7 +103,10 @@ fn estimate(s: &Setup) -> mscv::GradientEstimate {
 #[test]
 fn g2_matches_finite_differences_with_the_policy_perturbed_at_step_t_only() {
     for k in [1, 2, 3] {
-        let s = setup(k);
+        // qbar_reference is the realized reading, which stops at a real termination with no
+        // noise to draw; the other readings have their own checks below
+        let mut s = setup(k);
+        s.cfg.mscv.episode_end = EpisodeEnd::Realized;
         let est = estimate(&s);
         let theta = s.policy.flat().unwrap();
         let old = PlainPolicy::new(&s.policy, &theta);

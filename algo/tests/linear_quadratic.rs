@@ -499,6 +499,9 @@ fn with_an_exact_model_the_lambda_matched_control_variate_is_the_first_k_td_resi
         cfg.gae_lambda = 0.7;
         cfg.mscv.cv_form = CvForm::Lambda;
         cfg.mscv.signal = Signal::Gae;
+        // the toy ends every episode at its fixed horizon, a function of t alone: stopping
+        // there (the realized reading) is unbiased here, and only it reproduces the trajectory
+        cfg.mscv.episode_end = EpisodeEnd::Realized;
         let (policy, value) = setup(&cfg);
         let batch = simulate(&lq, 6, &mut rng);
         let (e, _) = mscv::estimate(
@@ -541,7 +544,9 @@ fn with_an_exact_model_the_variance_is_far_below_the_likelihood_ratio_estimators
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut ratios = Vec::new();
     for k in [2, H] {
-        let cfg = config(k);
+        let mut cfg = config(k);
+        // a fixed horizon (a function of t alone) ends every episode: see above
+        cfg.mscv.episode_end = EpisodeEnd::Realized;
         let (policy, value) = setup(&cfg);
         let (mut g, mut lr) = (Moments::new(8), Moments::new(8));
         for _ in 0..batches {
