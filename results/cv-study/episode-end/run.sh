@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Where episodes end: the numbers of results/cv-study/README.md, section 4.
-# Usage: results/cv-study/episode-end/run.sh [quality|curves|all]   (from the repository root,
+# Usage: results/cv-study/episode-end/run.sh [quality|exact|curves|budget|all]   (from the repository root,
 # after `cargo build --workspace --all-targets`; BIN=target/release to use a release build)
 # Checkpoints go to $STUDY (default /tmp/study); the CSVs and curves into this folder.
 set -euo pipefail
@@ -42,20 +42,60 @@ quality() { # task iteration
     --out "$OUT/quality-$task-iter$it-paper.csv"
 }
 
+exact() { # the perfect model at Hopper's iteration-3 checkpoint: 30 batches (a step of the
+  # simulator's forward differences costs ~25x the learned model's)
+  checkpoint Hopper-v5 3
+  local dir="$STUDY/Hopper-v5-i3"
+  "$BIN/gradient-quality" --run-dir "$dir" --at 3 --sizes 5000 --batches 30 \
+    --reference-batches 60 --paired nocv \
+    --variant mc:algo=trpo,gae_lambda=1 --variant nocv:control_variate=false \
+    --variant imagine:episode_end=imagine --variant continuation:episode_end=continuation \
+    --variant exact-imagine:episode_end=imagine,model=exact \
+    --variant exact-continuation:episode_end=continuation,model=exact \
+    --out "$OUT/quality-Hopper-v5-iter3-exact.csv"
+  local p="signal=kstep,eta_rule=paper,refine_value=false"
+  "$BIN/gradient-quality" --run-dir "$dir" --at 3 --sizes 5000 --batches 30 \
+    --reference-batches 60 --paired paper-nocv \
+    --variant mc:algo=trpo,gae_lambda=1 --variant "paper-nocv:$p,control_variate=false" \
+    --variant "paper-continuation:$p,episode_end=continuation" \
+    --variant "paper-exact-continuation:$p,episode_end=continuation,model=exact" \
+    --out "$OUT/quality-Hopper-v5-iter3-paper-exact.csv"
+}
+
+budget() { # Walker2d's model error and corr with the budget per step, and with its former one
+  for b in per-batch per-step; do
+    local cfg=()
+    [ "$b" = per-batch ] && cfg=(--config results/cv-study/configs/walker-budget-per-batch.toml)
+    "$BIN/learner" --in-process --env Walker2d-v5 --algo mscv --seed 0 --iterations 12 \
+      --batch-steps 25000 --eval-every 0 --no-progress --checkpoint-every 100 "${cfg[@]}" \
+      --run-dir "$OUT/walker-budget/$b" --restart >/dev/null
+  done
+}
+
 curves() { # config name
   "$BIN/table1" --config "results/cv-study/configs/$1.toml" --algos mscv --tasks Hopper-v5 \
     --seeds 0,1,2 --jobs 1 --eval-every 0 --out "results/cv-study/curves/$1"
 }
 
 case "$what" in
-  quality|all)
-    quality Hopper-v5 3
-    quality Walker2d-v5 3
-    quality Reacher-v5 3
-    quality Hopper-v5 20 ;;&
-  curves|all)
-    curves refined-imagine
-    curves refined-continuation ;;
-  quality) ;;
-  *) echo "usage: $0 [quality|curves|all]" >&2; exit 2 ;;
+  quality|exact|curves|budget|all) ;;
+  *) echo "usage: $0 [quality|exact|curves|budget|all]" >&2; exit 2 ;;
 esac
+if [ "$what" = quality ] || [ "$what" = all ]; then
+  quality Hopper-v5 3
+  quality Walker2d-v5 3
+  quality Reacher-v5 3
+  quality Hopper-v5 20
+fi
+if [ "$what" = exact ] || [ "$what" = all ]; then
+  exact
+fi
+if [ "$what" = curves ] || [ "$what" = all ]; then
+  for c in refined-imagine refined-continuation paper-imagine paper-continuation \
+    refined-continuation-exact; do
+    curves "$c"
+  done
+fi
+if [ "$what" = budget ] || [ "$what" = all ]; then
+  budget
+fi
