@@ -330,13 +330,17 @@ pub enum CvForm {
 #[serde(rename_all = "kebab-case")]
 pub enum Preset {
     /// The paper's estimator exactly: the k-step return as signal, Q-bar^(k), k_max 2, the
-    /// covariance test with eta = 1.
+    /// covariance test with eta = 1; past a real termination Q-bar imagines on (`imagine`:
+    /// the paper is silent there, and with eta = 1 the continuation's A-bar, which the k-step
+    /// signal does not carry, doubled the signal's variance on Hopper, results/cv-study 4.4).
     Paper,
     /// The first implementation's: GAE(gamma, lambda) as signal, the paper's Q-bar^(k),
-    /// k_max 2, the covariance test with eta = 1, the off-policy value function alone.
+    /// k_max 2, the covariance test with eta = 1, the off-policy value function alone;
+    /// `imagine` past a termination, as `paper` (the same eta rule).
     Gae,
     /// The default: `gae` with the variance-minimizing eta* and the off-policy value function
-    /// refined on each batch by the TRPO baseline's on-policy epochs.
+    /// refined on each batch by the TRPO baseline's on-policy epochs, and the continuation
+    /// Q-bar past a termination.
     Refined,
 }
 
@@ -364,21 +368,24 @@ impl Preset {
 k_max = 2
 eta_rule = "paper"
 cv_form = "qbar"
-refine_value = false"#
+refine_value = false
+episode_end = "imagine""#
             }
             Preset::Gae => {
                 r#"signal = "gae"
 k_max = 2
 eta_rule = "paper"
 cv_form = "qbar"
-refine_value = false"#
+refine_value = false
+episode_end = "imagine""#
             }
             Preset::Refined => {
                 r#"signal = "gae"
 k_max = 2
 eta_rule = "optimal"
 cv_form = "qbar"
-refine_value = true"#
+refine_value = true
+episode_end = "continuation""#
             }
         };
         text.parse().expect("preset fields are valid TOML")
@@ -474,6 +481,7 @@ impl MscvConfig {
         self.eta_rule = p.eta_rule;
         self.cv_form = p.cv_form;
         self.refine_value = p.refine_value;
+        self.episode_end = p.episode_end;
         self.fixed_k = None;
     }
 }
@@ -727,9 +735,10 @@ mod tests {
         let mut d = MscvConfig::default();
         d.apply_preset(Preset::Paper);
         assert_eq!(
-            (d.signal, d.k_max, d.preset),
-            (Signal::Kstep, 2, Some(Preset::Paper))
+            (d.signal, d.k_max, d.preset, d.episode_end),
+            (Signal::Kstep, 2, Some(Preset::Paper), EpisodeEnd::Imagine)
         );
+        assert_eq!(MscvConfig::default().episode_end, EpisodeEnd::Continuation);
         // an unknown name is left for deserialization to refuse
         let mut t: toml::Table = "preset = \"papr\"".parse().unwrap();
         expand_preset(&mut t);
