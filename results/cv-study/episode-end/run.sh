@@ -60,6 +60,18 @@ exact() { # the perfect model at Hopper's iteration-3 checkpoint: 30 batches (a 
     --variant "paper-continuation:$p,episode_end=continuation" \
     --variant "paper-exact-continuation:$p,episode_end=continuation,model=exact" \
     --out "$OUT/quality-Hopper-v5-iter3-paper-exact.csv"
+  # Reacher, the task that never terminates: both families in one run (paper rows paired with
+  # the default's eta = 0 only for the file's shape; their bias columns mean nothing)
+  checkpoint Reacher-v5 3
+  "$BIN/gradient-quality" --run-dir "$STUDY/Reacher-v5-i3" --at 3 --sizes 5000 --batches 30 \
+    --reference-batches 60 --paired nocv \
+    --variant mc:algo=trpo,gae_lambda=1 --variant nocv:control_variate=false \
+    --variant continuation:episode_end=continuation \
+    --variant exact-continuation:episode_end=continuation,model=exact \
+    --variant "paper-nocv:$p,control_variate=false" \
+    --variant "paper:$p,episode_end=imagine" \
+    --variant "paper-exact:$p,episode_end=imagine,model=exact" \
+    --out "$OUT/quality-Reacher-v5-iter3-exact.csv"
 }
 
 budget() { # Walker2d's model error and corr with the budget per step, and with its former one
