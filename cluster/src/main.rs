@@ -63,7 +63,9 @@ struct Cli {
     /// Q-bar, eta*, the off-policy value refined on each batch); `paper`, the paper's exact
     /// estimator (k-step signal, Q-bar, covariance test with eta = 1, off-policy value alone);
     /// `gae`, the first implementation's (GAE with the paper's Q-bar and eta rule). Sets the
-    /// signal, k_max, eta rule, control-variate form and value refinement.
+    /// signal, k_max, eta rule, control-variate form, value refinement and what Q-bar does past
+    /// a real termination (`refined`: the task's smoothed termination rule; the others imagine
+    /// on).
     #[arg(long, value_parser = parse_preset)]
     preset: Option<mscv_algo::config::Preset>,
     #[arg(long)]
