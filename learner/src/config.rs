@@ -698,12 +698,15 @@ mod tests {
     fn a_continuation_gets_the_tasks_healthy_bounds_unless_the_config_gives_its_own() {
         use mscv_algo::config::{EpisodeEnd, HealthyBound};
         let mut a = AlgoConfig::default();
+        a.mscv.episode_end = EpisodeEnd::Imagine;
         fill_task_continuation(&mut a, EnvId::Hopper);
         assert!(
             a.mscv.continuation.bounds.is_empty(),
             "only for continuation"
         );
+        // the default
         a.mscv.episode_end = EpisodeEnd::Continuation;
+        assert_eq!(AlgoConfig::default().mscv.episode_end, a.mscv.episode_end);
         fill_task_continuation(&mut a, EnvId::Hopper);
         let b = &a.mscv.continuation.bounds;
         // height above 0.7 (1.25 at reset), angle within +-0.2 (0 at reset)
