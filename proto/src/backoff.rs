@@ -121,7 +121,9 @@ fn with_hint(text: String) -> String {
 /// What to do about an error that looks like TLS on one end only, from the error's text and
 /// whether this client dials TLS (`MSCV_TLS_CA` set). Neither side says so itself: a TLS client
 /// of a plaintext server gets rustls's "corrupt message of type InvalidContentType", and a
-/// plaintext client of a TLS server gets h2's "frame with invalid size" or a broken pipe.
+/// plaintext client of a TLS server gets h2's "frame with invalid size", a broken pipe, or,
+/// when the server's TLS alert loses the race with its close (seen on a loaded machine),
+/// "connection closed".
 pub fn tls_mismatch_hint(error: &str, client_tls: bool) -> Option<&'static str> {
     if client_tls {
         if error.contains("InvalidContentType") {
@@ -137,7 +139,14 @@ pub fn tls_mismatch_hint(error: &str, client_tls: bool) -> Option<&'static str> 
                  another name than the address",
             );
         }
-    } else if error.contains("frame with invalid size") || error.contains("broken pipe") {
+    } else if [
+        "frame with invalid size",
+        "broken pipe",
+        "connection closed",
+    ]
+    .iter()
+    .any(|symptom| error.contains(symptom))
+    {
         return Some(
             "if the server serves TLS, this plaintext client cannot talk to it: set MSCV_TLS_CA \
              to the certificate of the CA that signed the server's",
@@ -158,6 +167,9 @@ mod tests {
         let plain_to_tls = "h2 protocol error: connection error detected: frame with invalid size";
         assert!(tls_mismatch_hint(plain_to_tls, false).is_some_and(|h| h.contains("MSCV_TLS_CA")));
         assert!(tls_mismatch_hint(plain_to_tls, true).is_none());
+        let closed = "transport error: operation was canceled: connection closed";
+        assert!(tls_mismatch_hint(closed, false).is_some_and(|h| h.contains("MSCV_TLS_CA")));
+        assert!(tls_mismatch_hint(closed, true).is_none());
         let other_ca = "transport error: invalid peer certificate: BadSignature";
         assert!(tls_mismatch_hint(other_ca, true).is_some_and(|h| h.contains("MSCV_TLS_DOMAIN")));
         for other in [
