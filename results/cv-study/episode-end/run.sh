@@ -108,6 +108,15 @@ if [ "$what" = curves ] || [ "$what" = all ]; then
     curves "$c"
   done
 fi
+if [ "$what" = curves ] || [ "$what" = all ]; then
+  # one build for the three rows that are compared in section 4.4's last table
+  curves refined-realized
+  "$BIN/table1" --config results/cv-study/configs/refined-continuation.toml --algos mscv \
+    --tasks Hopper-v5 --seeds 0,1,2 --jobs 1 --eval-every 0 \
+    --out results/cv-study/curves/refined-continuation-rebuild
+  "$BIN/table1" --algos trpo --tasks Hopper-v5 --seeds 0,1,2 --jobs 1 --eval-every 0 \
+    --out results/cv-study/curves/trpo-episode-end-build
+fi
 if [ "$what" = budget ] || [ "$what" = all ]; then
   budget
 fi
