@@ -100,6 +100,20 @@ fn estimate(s: &Setup) -> mscv::GradientEstimate {
     .0
 }
 
+/// Max relative error between `g` and the finite-difference gradient of the objective's
+/// surrogate at the policy's current theta. It moves the policy itself, as the line search
+/// does: the objective's theta_old (later steps, KL reference) must not move with it.
+fn surrogate_gradient_error(s: &mut Setup, obj: &mscv::Objective, g: &[f64]) -> f64 {
+    let theta = s.policy.flat().unwrap();
+    let mut l = |th: &[f64]| {
+        s.policy.set_flat(th).unwrap();
+        obj.surrogate(&s.policy.detached().unwrap()).unwrap()
+    };
+    let fd = gradient_fd(&mut l, &theta, 1e-6);
+    s.policy.set_flat(&theta).unwrap();
+    max_rel_err(g, &fd)
+}
+
 #[test]
 fn g2_matches_finite_differences_with_the_policy_perturbed_at_step_t_only() {
     for k in [1, 2, 3] {
@@ -288,14 +302,7 @@ fn the_surrogate_gradient_at_theta_old_is_g_for_every_episode_end() {
             true,
         )
         .unwrap();
-        let theta = s.policy.flat().unwrap();
-        let mut l = |th: &[f64]| {
-            s.policy.set_flat(th).unwrap();
-            obj.surrogate(&s.policy.detached().unwrap()).unwrap()
-        };
-        let fd = gradient_fd(&mut l, &theta, 1e-6);
-        s.policy.set_flat(&theta).unwrap();
-        let err = max_rel_err(&est.g, &fd);
+        let err = surrogate_gradient_error(&mut s, &obj, &est.g);
         println!("{end:?}, k = 3: grad L(theta_old) vs g: max rel err {err:.2e}");
         assert!(err < 1e-5, "{end:?}: grad L differs from g by {err}");
         // the continuation changes G2 (the check above can see it)
@@ -323,16 +330,7 @@ fn the_surrogate_gradient_at_theta_old_is_g() {
         };
         let (est, obj) =
             mscv::estimate(&s.cfg, &s.policy, &s.batch, cv, &s.value, &mut rng, false).unwrap();
-        let theta = s.policy.flat().unwrap();
-        // moving the policy itself, as the line search does: the objective's theta_old
-        // (later steps, KL reference) must not move with it
-        let mut l = |th: &[f64]| {
-            s.policy.set_flat(th).unwrap();
-            obj.surrogate(&s.policy.detached().unwrap()).unwrap()
-        };
-        let fd = gradient_fd(&mut l, &theta, 1e-6);
-        s.policy.set_flat(&theta).unwrap();
-        let err = max_rel_err(&est.g, &fd);
+        let err = surrogate_gradient_error(&mut s, &obj, &est.g);
         println!(
             "k = {k}, eta = {}: grad L(theta_old) vs g: max rel err {err:.2e}",
             est.selection.eta
@@ -428,14 +426,7 @@ fn the_exact_model_path_gives_the_learned_paths_gradient_when_the_simulator_is_t
         println!("{end:?}: exact-path G2 vs learned-path G2: max rel err {g2_err:.2e}");
         assert!(g2_err < 1e-4, "{end:?}: G2 differs by {g2_err}");
         // and the objective the line search evaluates agrees with g on the exact path too
-        let theta = s.policy.flat().unwrap();
-        let mut l = |th: &[f64]| {
-            s.policy.set_flat(th).unwrap();
-            obj.surrogate(&s.policy.detached().unwrap()).unwrap()
-        };
-        let fd = gradient_fd(&mut l, &theta, 1e-6);
-        s.policy.set_flat(&theta).unwrap();
-        let err = max_rel_err(&est.g, &fd);
+        let err = surrogate_gradient_error(&mut s, &obj, &est.g);
         assert!(err < 1e-4, "{end:?}: grad L differs from g by {err}");
     }
 }
