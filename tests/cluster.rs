@@ -53,7 +53,9 @@ fn the_whole_pipeline_trains_and_stops_its_children() {
 fn a_killed_actor_is_restarted_and_training_goes_on() {
     let _one = one_cluster_at_a_time();
     let dir = run_dir("actor-kill");
-    let mut learner = start_learner(&dir, &tiny_config("trpo", 5, 0), &["--actors", "2"]);
+    // more iterations than the test waits for: with a fixed few, the other actor could finish
+    // the run inside the restart backoff, and no restart would ever be seen
+    let mut learner = start_learner(&dir, &tiny_config("trpo", 1000, 0), &["--actors", "2"]);
     let pid = learner.id();
     wait_until("the first iteration", Duration::from_secs(90), || {
         !metric_steps(&dir).is_empty()
@@ -63,25 +65,42 @@ fn a_killed_actor_is_restarted_and_training_goes_on() {
         .find(|(_, comm)| comm == "actor")
         .expect("an actor child");
     kill9(actor);
+    let actor_logs = || -> String {
+        ["actor-0", "actor-1"]
+            .iter()
+            .map(|n| std::fs::read_to_string(dir.join(format!("logs/{n}.log"))).unwrap_or_default())
+            .collect()
+    };
+    wait_until("the actor's restart", Duration::from_secs(60), || {
+        actor_logs().contains(" start 1 ---")
+    });
+    let at_restart = metric_steps(&dir).len();
+    wait_until(
+        "two iterations after the restart",
+        Duration::from_secs(120),
+        || metric_steps(&dir).len() >= at_restart + 2,
+    );
+    assert_eq!(
+        children_of(pid)
+            .iter()
+            .filter(|(_, c)| c == "actor")
+            .count(),
+        2,
+        "both actors run again"
+    );
+    terminate(pid);
     let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
     assert!(
         status.success(),
         "{status}: {}",
         tail(&dir.join("learner.stderr"))
     );
-    assert_eq!(summary(&dir)["iterations"], 5);
+    let done = summary(&dir)["iterations"].as_u64().unwrap() as usize;
+    assert!(done >= at_restart + 2, "{done} iterations");
     let stderr = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
     assert!(
         stderr.contains("child exited") && stderr.contains("signal 9"),
         "{stderr}"
-    );
-    let logs: String = ["actor-0", "actor-1"]
-        .iter()
-        .map(|n| std::fs::read_to_string(dir.join(format!("logs/{n}.log"))).unwrap_or_default())
-        .collect();
-    assert!(
-        logs.contains(" start 1 ---"),
-        "no restart in the actor logs"
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -321,5 +340,87 @@ fn a_cluster_with_tls_on_one_end_only_is_refused_naming_what_is_missing() {
             "{vars:?}: children started before the refusal: {said}"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+/// `<dir>/metrics.csv` as its header and rows, by column name.
+fn metrics_table(dir: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .map(str::to_string)
+        .collect();
+    let rows = lines
+        .map(|l| {
+            l.split(',')
+                .map(|x| x.parse::<f64>().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    (header, rows)
+}
+
+#[test]
+fn both_wirings_fill_every_shared_column_with_the_same_meaning() {
+    let _one = one_cluster_at_a_time();
+    let iterations = 3;
+    let mut tables = Vec::new();
+    for (name, args) in [
+        ("wiring-in-process", &["--in-process"][..]),
+        ("wiring-distributed", &["--actors", "1"][..]),
+    ] {
+        let dir = run_dir(name);
+        let mut learner = start_learner(&dir, &tiny_config("mscv", iterations, 0), args);
+        let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+        assert!(
+            status.success(),
+            "{name}: {status}: {}",
+            tail(&dir.join("learner.stderr"))
+        );
+        tables.push((name, metrics_table(&dir)));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+    let (_, (in_process_header, _)) = &tables[0];
+    // tiny_config: batches of 1000 steps; the gate is model_updates_per_1k_steps = 20 per 1000
+    let (batch, gate) = (1000.0, 20.0);
+    for (name, (header, rows)) in &tables {
+        assert_eq!(header, in_process_header, "{name}: the columns differ");
+        assert_eq!(rows.len(), iterations, "{name}");
+        let col = |c: &str| header.iter().position(|h| h == c).unwrap();
+        for (i, row) in rows.iter().enumerate() {
+            let at = |c: &str| row[col(c)];
+            // the x-axis: the steps of the learner's batches, nothing else
+            assert_eq!(
+                at("charts/env_steps"),
+                batch * (i + 1) as f64,
+                "{name} row {i}"
+            );
+            // the gate: every update used a model trained at least the configured count on
+            // data sampled after its batch was in replay
+            let age = at("model/updates_since_batch");
+            assert!(age >= gate, "{name} row {i}: model age {age} < {gate}");
+            // the model trainer's means over those updates, in both
+            let loss = at("losses/model");
+            assert!(
+                loss.is_finite() && loss > 0.0,
+                "{name} row {i}: model loss {loss}"
+            );
+            let value = at("losses/value");
+            assert!(
+                value.is_finite() && value >= 0.0,
+                "{name} row {i}: value loss {value}"
+            );
+            let ess = at("losses/value_ess");
+            assert!(
+                ess > 0.0 && ess <= 1.0 + 1e-9,
+                "{name} row {i}: value ESS fraction {ess}"
+            );
+            for c in ["time/collect_s", "time/model_value_s", "time/update_s"] {
+                assert!(at(c) >= 0.0, "{name} row {i}: {c} = {}", at(c));
+            }
+        }
     }
 }

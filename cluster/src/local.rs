@@ -13,31 +13,34 @@
 //!    (TRPO then fits its value function on-policy, as standard TRPO does);
 //! 5. metrics, evaluation, checkpoint; policy v + 1 goes to the actor.
 //!
-//! Steps 4 and 5 are the module `iteration`'s, shared with the distributed wiring; this module
-//! brings the batch and the model trainer's networks.
+//! The loop itself is `mscv_learner::driver`'s, the same as the distributed wiring's; this
+//! module is its [`Wiring`]: it brings the batch and the model trainer's networks. Like the
+//! distributed learner, it waits for the update gate: a round of model training whose model
+//! steps were refused (non-finite) is followed by more rounds until the configured count is
+//! reached, or `cluster.stall_timeout_secs` passes.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use candle_core::DType;
 use mscv_actor::RolloutWorker;
 use mscv_algo::{
-    Algo, DynamicsModel, ModelSnapshot, ModelTrainer, PolicyInference, PolicySnapshot,
-    ValueFunction, ValueSnapshot, ValueTrainer,
+    Algo, ModelSnapshot, ModelTrainer, PolicyInference, PolicySnapshot, ValueSnapshot, ValueTrainer,
 };
 use mscv_envs::{EnvBuilder, EnvId};
-use mscv_model_trainer::fit::Fit;
+use mscv_model_trainer::fit::{BatchLosses, Fit};
 use mscv_replay::{Replay, ReplayConfig};
-use mscv_types::Segment;
+use mscv_types::{Batch, Segment};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tracing::info;
+use tokio_util::sync::CancellationToken;
+use tracing::{info, warn};
 
 use mscv_learner::checkpoint::{Checkpoints, RunDirMode, restore_rng, rng_state};
 use mscv_learner::config::TrainConfig;
-use mscv_learner::iteration::{Gathered, ModelInputs, RunCore};
+use mscv_learner::driver::{BatchIn, Display, Wiring};
+use mscv_learner::iteration::{FitReport, ModelInputs, RunCore};
 use mscv_learner::report::RunReport;
 
 use crate::error::Error;
@@ -53,7 +56,6 @@ fn poisoned<T>(_: T) -> Error {
 /// What the actor thread sends back for one batch.
 struct Collected {
     segments: Vec<Segment>,
-    secs: f64,
 }
 
 /// The actor thread: collects `steps_per_env` steps per environment with each policy it gets.
@@ -67,7 +69,6 @@ fn spawn_actor(
         .name("actor".into())
         .spawn(move || {
             for snapshot in rx_policy {
-                let start = Instant::now();
                 let result = (|| -> Result<Collected> {
                     let mut policy = PolicyInference::new(&snapshot)?;
                     let mut segments = Vec::new();
@@ -76,10 +77,7 @@ fn spawn_actor(
                     }
                     // the batch ends here: cut open segments so that they carry this version
                     worker.flush(&mut |s| segments.push(s));
-                    Ok(Collected {
-                        segments,
-                        secs: start.elapsed().as_secs_f64(),
-                    })
+                    Ok(Collected { segments })
                 })();
                 if tx_out.send(result).is_err() {
                     break;
@@ -90,23 +88,34 @@ fn spawn_actor(
     (tx_policy, rx_out)
 }
 
+/// Where a round of model training stands to the batch of its policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Before the batch is collected (`model_trainer.updates_before_batch`): its updates do
+    /// not count for the batch.
+    BeforeBatch,
+    /// The batch has just gone into replay: the gate's count starts.
+    Batch,
+    /// More updates toward the same batch, after a round fell short of the gate.
+    More,
+}
+
 /// A request to the model-trainer thread.
 struct TrainRequest {
     policy: PolicySnapshot,
     model_updates: usize,
     value_updates: usize,
-    /// Training with `policy` before its batch is collected
-    /// (`model_trainer.updates_before_batch`): its updates do not count for the batch.
-    before_batch: bool,
+    phase: Phase,
 }
 
-/// Snapshots and losses after a round of model and value training.
+/// Snapshots and what the fit measured after a round of model and value training.
 struct Trained {
     model: ModelSnapshot,
     value: ValueSnapshot,
-    model_loss: f64,
-    value_loss: f64,
-    ess: f64,
+    /// The gate is open for the batch: enough updates counted since it was in replay.
+    ready: bool,
+    updates_since_batch: u64,
+    losses: BatchLosses,
     secs: f64,
     /// Checkpoint bytes of the two trainers, to save with the learner's.
     model_ckpt: Vec<u8>,
@@ -135,17 +144,18 @@ fn spawn_model_trainer(
                 let start = Instant::now();
                 let result = (|| -> Result<Trained> {
                     let k = a.model.window;
-                    if req.before_batch && !fit.pretrained() {
+                    let before_batch = req.phase == Phase::BeforeBatch;
+                    if req.phase != Phase::Batch && !fit.pretrained() {
                         return Err(Error::Internal(
                             "training before a batch was asked before pretraining".into(),
                         ));
                     }
                     if !fit.pretrained() {
-                        // every window the initial policy produced, once, to set statistics
+                        // as many windows as the initial policy's batch has steps, once, to set
+                        // statistics (the model-trainer process's `min_replay_steps`)
                         let data = {
                             let mut r = replay.lock().map_err(poisoned)?;
-                            let windows = r.stats().steps;
-                            r.sample_windows(k, windows, &mut rng)
+                            r.sample_windows(k, cfg.batch_steps, &mut rng)
                         }
                         .ok_or_else(|| {
                             Error::InProcess("no model windows in replay for pretraining".into())
@@ -160,12 +170,10 @@ fn spawn_model_trainer(
                         );
                     }
                     fit.set_policy(&req.policy)?;
-                    if !req.before_batch {
+                    if req.phase == Phase::Batch {
                         // the batch is in replay (the caller inserted it first): its count starts
                         fit.set_batch(req.policy.version);
                     }
-                    let mut model_loss = f64::NAN;
-                    let mut value = mscv_algo::update::ValueSums::default();
                     // as the model-trainer process does it: updates of one model step and
                     // its share of the value steps, the two on two threads
                     let per = req.value_updates.div_ceil(req.model_updates.max(1));
@@ -186,31 +194,11 @@ fn spawn_model_trainer(
                                 .flatten();
                             (w, t)
                         };
-                        let out = fit.update(w.as_ref(), t.as_ref(), !req.before_batch)?;
-                        if let Some(s) = out.model {
-                            model_loss = s.loss;
-                        }
+                        let out = fit.update(w.as_ref(), t.as_ref(), !before_batch)?;
                         for what in &out.refused {
-                            tracing::warn!(what, "update refused");
+                            warn!(what, "update refused");
                         }
-                        value.merge(&out.value);
                     }
-                    if !req.before_batch && !fit.ready() {
-                        // only refused model steps fall short: the snapshot is used anyway, as
-                        // the model-trainer process's periodic ones can be
-                        tracing::warn!(
-                            updates = fit.updates_since(req.policy.version),
-                            "fewer counted model updates than configured for this batch"
-                        );
-                    }
-                    let (value_loss, ess) = if value.steps > 0 {
-                        (
-                            value.loss / value.steps as f64,
-                            value.ess / value.steps as f64,
-                        )
-                    } else {
-                        (f64::NAN, f64::NAN)
-                    };
                     let (model, value_trainer) = (
                         fit.model(),
                         fit.value().ok_or_else(|| {
@@ -222,9 +210,9 @@ fn spawn_model_trainer(
                     Ok(Trained {
                         model: model.model().snapshot(req.policy.version)?,
                         value: value_trainer.value().snapshot(req.policy.version)?,
-                        model_loss,
-                        value_loss,
-                        ess,
+                        ready: fit.ready(),
+                        updates_since_batch: fit.updates_since(req.policy.version).unwrap_or(0),
+                        losses: fit.batch_losses(),
                         secs: start.elapsed().as_secs_f64(),
                         model_ckpt: model.checkpoint_bytes()?,
                         value_ckpt: value_trainer.checkpoint_bytes()?,
@@ -257,11 +245,180 @@ fn train_round(
     Ok(t)
 }
 
+/// The in-process [`Wiring`]: the actor and model-trainer threads and the in-memory replay.
+struct InProcess {
+    cfg: TrainConfig,
+    dims: (usize, usize),
+    replay: Arc<Mutex<Replay>>,
+    to_actor: Sender<PolicySnapshot>,
+    from_actor: Receiver<Result<Collected>>,
+    trainer: Option<(
+        Sender<TrainRequest>,
+        Receiver<Result<(Trained, ChaCha8Rng)>>,
+    )>,
+}
+
+impl InProcess {
+    fn trainer(
+        &self,
+    ) -> Result<&(
+        Sender<TrainRequest>,
+        Receiver<Result<(Trained, ChaCha8Rng)>>,
+    )> {
+        self.trainer
+            .as_ref()
+            .ok_or_else(|| Error::Internal("an mscv update without the model trainer".into()))
+    }
+}
+
+impl Wiring for InProcess {
+    type Error = Error;
+
+    fn batch(&mut self, core: &mut RunCore, policy: &PolicySnapshot) -> Result<Option<BatchIn>> {
+        let cfg = &self.cfg;
+        let v = policy.version;
+        let mut model_s = 0.0;
+        let before_batch = cfg.model_trainer.updates_before_batch;
+        if let Some((tx, rx)) = &self.trainer
+            && before_batch > 0
+            && core.state.iteration > 0
+        {
+            // what the distributed model trainer does while the actors collect batch v: it
+            // trains on with policy v's importance weights on the data already in replay
+            let per = cfg.model_trainer.value_steps_per_model_step() as usize;
+            let t = train_round(
+                tx,
+                rx,
+                core,
+                TrainRequest {
+                    policy: policy.clone(),
+                    model_updates: before_batch,
+                    value_updates: before_batch * per,
+                    phase: Phase::BeforeBatch,
+                },
+            )?;
+            model_s += t.secs;
+        }
+        self.replay.lock().map_err(poisoned)?.set_latest_version(v);
+        self.to_actor
+            .send(policy.clone())
+            .map_err(|_| Error::ThreadEnded("actor"))?;
+        let collected = self
+            .from_actor
+            .recv()
+            .map_err(|_| Error::ThreadEnded("actor"))??;
+        let replay_start = Instant::now();
+        let batch: Batch = {
+            let mut r = self.replay.lock().map_err(poisoned)?;
+            for s in collected.segments {
+                if let Err(rej) = r.insert(s) {
+                    return Err(Error::InProcess(format!(
+                        "replay refused a segment from the in-process actor: {rej}"
+                    )));
+                }
+            }
+            r.take_batch(v, cfg.batch_steps).ok_or_else(|| {
+                Error::InProcess(format!("replay could not assemble a batch of version {v}"))
+            })?
+        };
+        Ok(Some(BatchIn {
+            batch,
+            replay_s: replay_start.elapsed().as_secs_f64(),
+            model_s,
+        }))
+    }
+
+    fn model(
+        &mut self,
+        core: &mut RunCore,
+        policy: &PolicySnapshot,
+    ) -> Result<Option<ModelInputs>> {
+        let cfg = &self.cfg;
+        let (tx, rx) = self.trainer()?;
+        let mut t = train_round(
+            tx,
+            rx,
+            core,
+            TrainRequest {
+                policy: policy.clone(),
+                model_updates: cfg.model_trainer.model_updates(cfg.batch_steps),
+                value_updates: cfg.model_trainer.value_updates(cfg.batch_steps),
+                phase: Phase::Batch,
+            },
+        )?;
+        // the gate, as the distributed learner waits for it: refused model steps do not count,
+        // so more updates follow until enough have
+        let stall = cfg.cluster.stall_timeout_secs;
+        let started = Instant::now();
+        let mut warned = false;
+        while !t.ready {
+            if !warned {
+                warn!(
+                    version = policy.version,
+                    updates = t.updates_since_batch,
+                    needed = cfg.min_model_updates(),
+                    "model steps were refused: training on until the gate opens"
+                );
+                warned = true;
+            }
+            if stall > 0 && started.elapsed() >= Duration::from_secs(stall) {
+                return Err(mscv_learner::Error::Stalled {
+                    what: "model snapshot",
+                    secs: stall,
+                    detail: format!(
+                        "{} of {} model updates counted for policy {}",
+                        t.updates_since_batch,
+                        cfg.min_model_updates(),
+                        policy.version
+                    ),
+                }
+                .into());
+            }
+            t = train_round(
+                tx,
+                rx,
+                core,
+                TrainRequest {
+                    policy: policy.clone(),
+                    model_updates: 1,
+                    value_updates: cfg.model_trainer.value_steps_per_model_step() as usize,
+                    phase: Phase::More,
+                },
+            )?;
+        }
+        core.extra_files = vec![
+            ("value.safetensors", std::mem::take(&mut t.value_ckpt)),
+            ("model.safetensors", std::mem::take(&mut t.model_ckpt)),
+        ];
+        let fit = FitReport {
+            updates_since_batch: t.updates_since_batch,
+            model_loss: t.losses.model_loss().unwrap_or(f64::NAN),
+            value_loss: t.losses.value_loss().unwrap_or(f64::NAN),
+            value_ess_fraction: t.losses.value_ess_fraction().unwrap_or(f64::NAN),
+        };
+        // the one acceptance path of model snapshots; a refusal here is the run's own
+        // trainer's, and fatal
+        ModelInputs::check(&t.model, Some(&t.value), self.dims).map_err(|reason| {
+            mscv_learner::Error::Unusable {
+                service: "in-process model trainer",
+                what: "model snapshot",
+                reason,
+            }
+        })?;
+        Ok(Some(ModelInputs::build(&t.model, &t.value, fit)?))
+    }
+
+    fn publish(&mut self, _: &RunCore, _: &PolicySnapshot, _: &Batch) -> Result<()> {
+        // the actor thread gets policy v + 1 with the next batch's request
+        Ok(())
+    }
+}
+
 /// Runs a training job in process until `cfg.iterations`, the target return, or `stop`.
 pub fn run(
     cfg: &TrainConfig,
     mode: RunDirMode,
-    stop: &AtomicBool,
+    stop: &CancellationToken,
     progress: bool,
 ) -> Result<RunReport> {
     let env_id: EnvId = cfg.env.parse()?;
@@ -325,123 +482,27 @@ pub fn run(
             Some(value),
             a.value.minibatch,
             a.model.pretrain_steps as u64,
-            cfg.model_trainer.model_updates(cfg.batch_steps) as u64,
+            cfg.min_model_updates(),
         )?;
         Ok::<_, Error>(spawn_model_trainer(cfg.clone(), fit, replay.clone(), rng))
     });
     let trainer = trainer.transpose()?;
-    let bar = progress
-        .then(|| mscv_learner::report::progress_bar(cfg.iterations as u64, core.state.iteration));
-
-    let before_batch = cfg.model_trainer.updates_before_batch;
-    while !core.done() && !stop.load(Ordering::SeqCst) {
-        let v = core.learner.version();
-        let started = Instant::now();
-        let snapshot = core.learner.snapshot()?;
-        let mut model_s = 0.0;
-        if let Some((tx, rx)) = &trainer
-            && before_batch > 0
-            && core.state.iteration > 0
-        {
-            // what the distributed model trainer does while the actors collect batch v: it
-            // trains on with policy v's importance weights on the data already in replay
-            let per = cfg.model_trainer.value_steps_per_model_step() as usize;
-            let t = train_round(
-                tx,
-                rx,
-                &mut core,
-                TrainRequest {
-                    policy: snapshot.clone(),
-                    model_updates: before_batch,
-                    value_updates: before_batch * per,
-                    before_batch: true,
-                },
-            )?;
-            model_s += t.secs;
-        }
-        replay.lock().map_err(poisoned)?.set_latest_version(v);
-        to_actor
-            .send(snapshot.clone())
-            .map_err(|_| Error::ThreadEnded("actor"))?;
-        let collected = from_actor
-            .recv()
-            .map_err(|_| Error::ThreadEnded("actor"))??;
-        let mut steps = 0usize;
-        let replay_start = Instant::now();
-        {
-            let mut r = replay.lock().map_err(poisoned)?;
-            for s in collected.segments {
-                steps += s.len();
-                if let Err(rej) = r.insert(s) {
-                    return Err(Error::InProcess(format!(
-                        "replay refused a segment from the in-process actor: {rej}"
-                    )));
-                }
-            }
-        }
-        let mut replay_s = replay_start.elapsed().as_secs_f64();
-
-        let (inputs, model_s) = match &trainer {
-            Some((tx, rx)) => {
-                let t = train_round(
-                    tx,
-                    rx,
-                    &mut core,
-                    TrainRequest {
-                        policy: snapshot,
-                        model_updates: cfg.model_trainer.model_updates(cfg.batch_steps),
-                        value_updates: cfg.model_trainer.value_updates(cfg.batch_steps),
-                        before_batch: false,
-                    },
-                )?;
-                core.extra_files = vec![
-                    ("value.safetensors", t.value_ckpt),
-                    ("model.safetensors", t.model_ckpt),
-                ];
-                let inputs = ModelInputs {
-                    model: DynamicsModel::from_snapshot(&t.model, DType::F32)?,
-                    value: ValueFunction::from_snapshot(&t.value, DType::F32)?,
-                    model_loss: t.model_loss,
-                    value_loss: t.value_loss,
-                    value_ess: t.ess,
-                };
-                (Some(inputs), model_s + t.secs)
-            }
-            None => (None, model_s),
-        };
-
-        let take_start = Instant::now();
-        let batch = replay
-            .lock()
-            .map_err(poisoned)?
-            .take_batch(v, cfg.batch_steps)
-            .ok_or_else(|| {
-                Error::InProcess(format!("replay could not assemble a batch of version {v}"))
-            })?;
-        replay_s += take_start.elapsed().as_secs_f64();
-        let updated = core.update(&batch, inputs.as_ref())?;
-        let gathered = Gathered {
-            env_steps: steps as u64,
-            collect_s: collected.secs,
-            replay_s,
-            model_s,
-            started,
-        };
-        let recorded = core.record(&batch, &updated, gathered)?;
-        match &bar {
-            Some(b) => {
-                b.set_position(recorded.iteration);
-                b.set_message(recorded.message);
-            }
-            None => info!(iteration = recorded.iteration, "{}", recorded.message),
-        }
-        if recorded.reached {
-            info!(iteration = recorded.iteration, "target return reached");
-            break;
-        }
+    let mut wiring = InProcess {
+        cfg: cfg.clone(),
+        dims: (n, m),
+        replay,
+        to_actor,
+        from_actor,
+        trainer,
+    };
+    let display = Display::new(progress, cfg.iterations as u64, core.state.iteration, None);
+    let outcome = mscv_learner::driver::drive(&mut core, &mut wiring, &display, stop);
+    display.finish();
+    if let Err(e) = &outcome {
+        tracing::error!(error = %e, "training stopped");
     }
-    if let Some(b) = &bar {
-        b.finish();
-    }
-    Ok(core.finish()?)
+    // the report and the final checkpoint, also after an error
+    let finished = core.finish();
+    outcome?;
+    Ok(finished?)
 }

@@ -2,8 +2,6 @@
 
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::Parser;
@@ -190,11 +188,10 @@ fn main() -> Result<()> {
     tracing::info!(config = %serde_json::to_string(&cfg)?, "resolved config");
     let what = format!("training {} with {}", cfg.env, cfg.algo.name());
     let report = if cli.in_process {
-        let stop = Arc::new(AtomicBool::new(false));
+        let stop = tokio_util::sync::CancellationToken::new();
         {
             let stop = stop.clone();
-            stop_on_signal(move || stop.store(true, Ordering::SeqCst))
-                .context("cannot install signal handlers")?;
+            stop_on_signal(move || stop.cancel()).context("cannot install signal handlers")?;
         }
         if let Some(addr) = cfg.cluster.metrics_listen {
             serve_metrics_on_a_thread(addr)?;

@@ -1,7 +1,7 @@
 //! The in-process trainer, run for real with a tiny budget.
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
+use tokio_util::sync::CancellationToken;
 
 use mscv_cluster::local;
 use mscv_learner::checkpoint::RunDirMode;
@@ -58,7 +58,7 @@ fn curve(dir: &Path) -> Vec<Vec<String>> {
 
 #[test]
 fn the_same_seed_gives_the_same_learning_curve() {
-    let stop = AtomicBool::new(false);
+    let stop = CancellationToken::new();
     let (a, b) = (tempdir("det-a"), tempdir("det-b"));
     local::run(&tiny(AlgoKind::Mscv, &a), RunDirMode::Fresh, &stop, false).unwrap();
     local::run(&tiny(AlgoKind::Mscv, &b), RunDirMode::Fresh, &stop, false).unwrap();
@@ -88,7 +88,7 @@ fn the_same_seed_gives_the_same_learning_curve() {
 
 #[test]
 fn a_resumed_run_continues_from_the_checkpoints_iteration() {
-    let stop = AtomicBool::new(false);
+    let stop = CancellationToken::new();
     let d = tempdir("resume");
     let mut c = tiny(AlgoKind::Trpo, &d);
     c.iterations = 2;
@@ -118,7 +118,7 @@ fn a_resumed_run_continues_from_the_checkpoints_iteration() {
 
 #[test]
 fn a_bad_config_is_refused_with_the_field_named() {
-    let stop = AtomicBool::new(false);
+    let stop = CancellationToken::new();
     let mut c = tiny(AlgoKind::Mscv, &tempdir("bad"));
     c.batch_steps = 0;
     let e = local::run(&c, RunDirMode::Fresh, &stop, false)
@@ -152,7 +152,7 @@ fn event_steps(d: &Path) -> Vec<i64> {
 
 #[test]
 fn checkpoints_never_lose_history() {
-    let stop = AtomicBool::new(false);
+    let stop = CancellationToken::new();
     let d = tempdir("history");
     let mut c = tiny(AlgoKind::Trpo, &d);
     c.eval_every = 0;
@@ -239,23 +239,28 @@ fn checkpoints_never_lose_history() {
 
 #[test]
 fn the_wiring_comparison_options_change_what_they_say() {
-    let stop = AtomicBool::new(false);
+    let stop = CancellationToken::new();
     let plain = tempdir("plain");
     let mut c = tiny(AlgoKind::Mscv, &plain);
     c.iterations = 3;
     c.eval_every = 0;
     local::run(&c, RunDirMode::Fresh, &stop, false).unwrap();
 
-    // surplus steps are collected and counted, but the learner's batch stays batch_steps
+    // surplus steps are collected for the model trainer only: the learner's batch, and the
+    // env_steps column that counts the batches' steps in both wirings, stay batch_steps
     let surplus = tempdir("surplus");
     let mut s = c.clone();
     s.run_dir = Some(surplus.clone());
     s.collect.surplus_steps = 300;
     local::run(&s, RunDirMode::Fresh, &stop, false).unwrap();
-    // 3 envs x ceil((600 + 300) / 3) steps per iteration
     assert_eq!(
         column(&surplus, "charts/env_steps"),
-        vec!["900", "1800", "2700"]
+        vec!["600", "1200", "1800"]
+    );
+    assert_ne!(
+        column(&surplus, "losses/model"),
+        column(&plain, "losses/model"),
+        "the model trains on the surplus too"
     );
 
     // training with the new policy before its batch: the same collection, another model

@@ -1,5 +1,6 @@
-//! The distributed learner: the same iteration as the in-process wiring (`mscv_cluster::local`), with the actors, replay and
-//! the model trainer in other processes.
+//! The distributed wiring of the learner's loop ([`crate::driver`], the same loop as the
+//! in-process wiring `mscv_cluster::local`), with the actors, replay and the model trainer in
+//! other processes.
 //!
 //! One iteration v (Algorithm 1, one pass of the outer loop):
 //! 1. policy v is published on this process's `PolicyService`; actors switch to it and their
@@ -14,8 +15,8 @@
 //!    iterations" after adding the batch); a snapshot that has not seen batch v is not used
 //!    for it. TRPO needs no model trainer: it fits its value function on the batch, on-policy,
 //!    after the update, exactly as the in-process trainer;
-//! 4. the update (module `iteration`, shared with the in-process wiring) on a blocking
-//!    thread, never on the async runtime;
+//! 4. the update; the whole loop runs on a blocking thread, never on the async runtime, and
+//!    blocks on the runtime for its waits;
 //! 5. policy v + 1 is published; then evaluation, the metrics row, the checkpoint (module
 //!    `iteration` again) and the progress bar.
 //!
@@ -25,12 +26,9 @@
 
 use std::future::Future;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-use candle_core::DType;
-use indicatif::ProgressBar;
-use mscv_algo::{Algo, DynamicsModel, ModelSnapshot, ValueFunction, ValueSnapshot};
+use mscv_algo::{Algo, ModelSnapshot, PolicySnapshot, ValueSnapshot};
 use mscv_proto::backoff::{Backoff, BackoffConfig, status_chain};
 use mscv_proto::client::{self, BearerToken, ModelClient, ReplayClient};
 use mscv_proto::follow::{self, Follow};
@@ -38,14 +36,16 @@ use mscv_proto::v1;
 use mscv_types::Batch;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
 use tonic::transport::Channel;
 use tonic::{Code, Request};
 use tracing::{debug, error, info, warn};
 
 use crate::checkpoint::RunDirMode;
 use crate::config::TrainConfig;
+use crate::driver::{BatchIn, Display, Wiring};
 use crate::error::Error;
-use crate::iteration::{Gathered, ModelInputs, RunCore};
+use crate::iteration::{FitReport, ModelInputs, RunCore};
 use crate::report::RunReport;
 use crate::service::{self, PolicyState, Progress};
 
@@ -83,28 +83,7 @@ pub struct Linger {
     pub release: tokio::sync::oneshot::Receiver<()>,
 }
 
-/// What the supervisor tells the progress bar.
-#[derive(Debug, Default)]
-pub struct ClusterHealth {
-    pub actors: usize,
-    pub actors_alive: AtomicUsize,
-    pub restarts: AtomicU64,
-}
-
-impl ClusterHealth {
-    fn describe(&self) -> String {
-        let restarts = self.restarts.load(Ordering::Relaxed);
-        let mut s = format!(
-            "actors {}/{}",
-            self.actors_alive.load(Ordering::Relaxed),
-            self.actors
-        );
-        if restarts > 0 {
-            s.push_str(&format!(" restarts {restarts}"));
-        }
-        s
-    }
-}
+pub use crate::driver::ClusterHealth;
 
 async fn blocking<T: Send + 'static>(
     what: &'static str,
@@ -134,112 +113,65 @@ fn retryable(code: Code) -> bool {
     )
 }
 
-fn lost() -> Error {
-    Error::Internal("the run state was lost to a panicked blocking task".into())
+/// A model trainer's snapshot, decoded once and checked ([`ModelInputs::check`]).
+#[derive(Debug)]
+struct AcceptedModel {
+    version: u64,
+    policy_version_trained_against: u64,
+    updates_since_batch: u64,
+    batch_steps_in_replay: u64,
+    model: ModelSnapshot,
+    value: ValueSnapshot,
+    fit: FitReport,
 }
 
-/// Runs `f` on the run's [`RunCore`] on a blocking thread, moving it there and back.
-async fn with_core<T: Send + 'static>(
-    slot: &mut Option<RunCore>,
-    what: &'static str,
-    f: impl FnOnce(&mut RunCore) -> T + Send + 'static,
-) -> Result<T, Error> {
-    let mut core = slot.take().ok_or_else(lost)?;
-    let (core, out) = blocking(what, move || {
-        let out = f(&mut core);
-        (core, out)
-    })
-    .await?;
-    *slot = Some(core);
-    Ok(out)
-}
-
-/// The model trainer's snapshot, checked and decoded for the update.
-fn decode_model(m: &v1::ModelSnapshot, n: usize, k: usize) -> Result<ModelInputs, Error> {
+/// Decodes and checks the model trainer's snapshot: the one way in for a model.
+fn accept_model(m: &v1::ModelSnapshot, dims: (usize, usize)) -> Result<AcceptedModel, Error> {
     let unusable = |reason: String| Error::Unusable {
         service: "model trainer",
         what: "model snapshot",
         reason: format!("version {}: {reason}", m.version),
     };
-    if (m.obs_dim as usize, m.act_dim as usize) != (n, k) {
+    if (m.obs_dim as usize, m.act_dim as usize) != dims {
         return Err(unusable(format!(
-            "obs {}/act {}, this run has {n}/{k}",
-            m.obs_dim, m.act_dim
+            "obs {}/act {}, this run has {}/{}",
+            m.obs_dim, m.act_dim, dims.0, dims.1
         )));
     }
-    if m.value.is_empty() {
-        return Err(unusable(
-            "no value function (the model trainer runs with train_value = false)".into(),
-        ));
-    }
     let model = ModelSnapshot::from_bytes(&m.model).map_err(|e| unusable(e.to_string()))?;
-    let value = ValueSnapshot::from_bytes(&m.value).map_err(|e| unusable(e.to_string()))?;
-    if model.delta.input_dim() != n + k || model.delta.output_dim() != n {
-        return Err(unusable("model network does not fit the task".into()));
-    }
-    if value.net.input_dim() != n {
-        return Err(unusable("value network does not fit the task".into()));
-    }
-    model.validate().map_err(&unusable)?;
-    value.validate().map_err(&unusable)?;
-    Ok(ModelInputs {
-        model: DynamicsModel::from_snapshot(&model, DType::F32)?,
-        value: ValueFunction::from_snapshot(&value, DType::F32)?,
-        model_loss: m.model_loss.unwrap_or(f64::NAN),
-        value_loss: m.value_loss.unwrap_or(f64::NAN),
-        value_ess: f64::NAN,
+    let value = (!m.value.is_empty())
+        .then(|| ValueSnapshot::from_bytes(&m.value))
+        .transpose()
+        .map_err(|e| unusable(e.to_string()))?;
+    ModelInputs::check(&model, value.as_ref(), dims).map_err(&unusable)?;
+    let value = value.ok_or_else(|| unusable("no value function".into()))?;
+    Ok(AcceptedModel {
+        version: m.version,
+        policy_version_trained_against: m.policy_version_trained_against,
+        updates_since_batch: m.updates_since_batch,
+        batch_steps_in_replay: m.batch_steps_in_replay,
+        model,
+        value,
+        fit: FitReport {
+            updates_since_batch: m.updates_since_batch,
+            model_loss: m.model_loss.unwrap_or(f64::NAN),
+            value_loss: m.value_loss.unwrap_or(f64::NAN),
+            value_ess_fraction: m.value_ess_fraction.unwrap_or(f64::NAN),
+        },
     })
 }
 
-/// The progress bar (its cluster part refreshed every second), or a log line per iteration.
-#[derive(Clone)]
-struct Display {
-    bar: Option<ProgressBar>,
-    health: Option<Arc<ClusterHealth>>,
-    message: Arc<std::sync::Mutex<String>>,
-}
-
-impl Display {
-    fn show(&self, iteration: u64, message: String) {
-        match &self.bar {
-            Some(b) => {
-                b.set_position(iteration);
-                *self.message.lock().unwrap_or_else(|e| e.into_inner()) = message;
-                self.refresh();
-            }
-            None => {
-                let cluster = self.health.as_ref().map(|h| h.describe());
-                info!(iteration, cluster = cluster.as_deref(), "{message}");
-            }
+/// Keeps the bar's clock and the cluster's state current between iterations.
+fn ticker(display: &Display) -> Option<AbortOnDrop<()>> {
+    let bar = display.bar()?;
+    bar.enable_steady_tick(Duration::from_secs(1));
+    let display = display.clone();
+    Some(AbortOnDrop(tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            display.refresh();
         }
-    }
-
-    fn refresh(&self) {
-        if let Some(b) = &self.bar {
-            let message = self
-                .message
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .clone();
-            match &self.health {
-                Some(h) => b.set_message(format!("{message} | {}", h.describe())),
-                None => b.set_message(message),
-            }
-        }
-    }
-
-    /// Keeps the bar's clock and the cluster's state current between iterations.
-    fn ticker(&self) -> Option<AbortOnDrop<()>> {
-        let bar = self.bar.as_ref()?;
-        bar.enable_steady_tick(Duration::from_secs(1));
-        let display = self.clone();
-        Some(AbortOnDrop(tokio::spawn(async move {
-            loop {
-                tokio::time::sleep(Duration::from_secs(1)).await;
-                display.refresh();
-            }
-        })))
-    }
+    })))
 }
 
 /// Asks replay for the batch of version `v` until it has one; `None` when stopped.
@@ -247,7 +179,7 @@ async fn next_batch(
     replay: &mut ReplayClient,
     cfg: &TrainConfig,
     v: u64,
-    stop: &mut watch::Receiver<bool>,
+    stop: &CancellationToken,
 ) -> Result<Option<Batch>, Error> {
     let poll = cfg.cluster.batch_poll_ms;
     let stall = cfg.cluster.stall_timeout_secs;
@@ -255,7 +187,7 @@ async fn next_batch(
     let mut logged = Instant::now();
     let mut backoff = Backoff::new(RETRY);
     loop {
-        if *stop.borrow() {
+        if stop.is_cancelled() {
             return Ok(None);
         }
         let mut request = Request::new(v1::GetBatchRequest {
@@ -268,7 +200,7 @@ async fn next_batch(
         let asked = Instant::now();
         let result = tokio::select! {
             r = replay.get_batch(request) => r,
-            _ = stop.changed() => return Ok(None),
+            () = stop.cancelled() => return Ok(None),
         };
         let status = match result {
             Ok(response) => {
@@ -319,8 +251,9 @@ async fn next_batch(
         }
         // a quick failure is an unreachable replay; a slow one was replay's own wait
         if asked.elapsed() < Duration::from_millis(200) {
-            if !backoff.wait(stop).await {
-                return Ok(None);
+            tokio::select! {
+                () = tokio::time::sleep(backoff.next_delay()) => {}
+                () = stop.cancelled() => return Ok(None),
             }
         } else {
             backoff.reset();
@@ -328,17 +261,18 @@ async fn next_batch(
     }
 }
 
-type NewestModel = watch::Receiver<Option<Arc<v1::ModelSnapshot>>>;
+type NewestModel = watch::Receiver<Option<Arc<AcceptedModel>>>;
 
 /// Follows the model trainer's `WatchModel` stream into `tx`, reconnecting for as long as the
 /// run lasts (the model trainer may start later, or restart).
 ///
-/// A snapshot that does not decode or fails validation by effect is skipped with a warning:
-/// the previous one stays current, so a bad publication never reaches an update.
+/// Each snapshot is decoded and checked once, here ([`accept_model`]); one that fails is
+/// skipped with a warning and the previous one stays current, so a bad publication never
+/// reaches an update.
 async fn watch_models(
     client: ModelClient,
     dims: (usize, usize),
-    tx: watch::Sender<Option<Arc<v1::ModelSnapshot>>>,
+    tx: watch::Sender<Option<Arc<AcceptedModel>>>,
     state: Arc<PolicyState>,
 ) {
     let mut how = Follow::new("model", "the model trainer", RETRY);
@@ -365,25 +299,21 @@ async fn watch_models(
                     updates_since_batch = m.updates_since_batch,
                     "model snapshot"
                 );
-                let m = Arc::new(m);
-                let check = m.clone();
-                let checked = tokio::task::spawn_blocking(move || {
-                    decode_model(&check, dims.0, dims.1).map(|_| ())
-                })
-                .await;
+                let version = m.version;
+                let checked = tokio::task::spawn_blocking(move || accept_model(&m, dims)).await;
                 match checked {
-                    Ok(Ok(())) => {
-                        tx.send_replace(Some(m));
+                    Ok(Ok(accepted)) => {
+                        tx.send_replace(Some(Arc::new(accepted)));
                     }
                     Ok(Err(e)) => {
                         state.count_refused_model();
                         warn!(
-                            version = m.version,
+                            version,
                             error = %e,
                             "unusable model snapshot skipped; the previous one stays"
                         )
                     }
-                    Err(e) => warn!(version = m.version, error = %e, "model check failed"),
+                    Err(e) => warn!(version, error = %e, "model check failed"),
                 }
                 Ok::<(), std::convert::Infallible>(())
             }
@@ -399,14 +329,14 @@ async fn model_for(
     models: &mut NewestModel,
     cfg: &TrainConfig,
     v: u64,
-    stop: &mut watch::Receiver<bool>,
+    stop: &CancellationToken,
     state: &PolicyState,
-) -> Result<Option<Arc<v1::ModelSnapshot>>, Error> {
+) -> Result<Option<Arc<AcceptedModel>>, Error> {
     let min_updates = cfg.min_model_updates();
     let stall = cfg.cluster.stall_timeout_secs;
     let start = Instant::now();
     loop {
-        if *stop.borrow() {
+        if stop.is_cancelled() {
             return Ok(None);
         }
         let newest = models.borrow_and_update().clone();
@@ -442,7 +372,7 @@ async fn model_for(
                     return Err(Error::Internal("model watcher ended".into()));
                 }
             }
-            _ = stop.changed() => return Ok(None),
+            () = stop.cancelled() => return Ok(None),
             () = tokio::time::sleep(WAIT_LOG_EVERY) => {
                 if newest.as_ref().is_some_and(|m| m.policy_version_trained_against > v) {
                     warn!(version = v, %seen, "the model trainer follows a newer policy than this learner's; restart it");
@@ -466,6 +396,102 @@ impl<T> Drop for AbortOnDrop<T> {
     }
 }
 
+/// The distributed [`Wiring`]: batches from replay, model snapshots from the model trainer's
+/// stream, policies out through this process's `PolicyService`. Its methods run on the loop's
+/// blocking thread and block on the runtime for their waits.
+struct Remote {
+    handle: tokio::runtime::Handle,
+    cfg: TrainConfig,
+    replay: ReplayClient,
+    models: NewestModel,
+    state: Arc<PolicyState>,
+    stop: CancellationToken,
+    env_steps: u64,
+}
+
+impl Wiring for Remote {
+    type Error = Error;
+
+    fn batch(
+        &mut self,
+        _: &mut RunCore,
+        policy: &PolicySnapshot,
+    ) -> Result<Option<BatchIn>, Error> {
+        let v = policy.version;
+        self.state.set_waiting(format!(
+            "a batch of {} steps of policy {v} from replay",
+            self.cfg.batch_steps
+        ));
+        let batch = self
+            .handle
+            .block_on(next_batch(&mut self.replay, &self.cfg, v, &self.stop))?;
+        Ok(batch.map(|batch| BatchIn {
+            batch,
+            replay_s: 0.0,
+            model_s: 0.0,
+        }))
+    }
+
+    fn model(
+        &mut self,
+        _: &mut RunCore,
+        policy: &PolicySnapshot,
+    ) -> Result<Option<ModelInputs>, Error> {
+        let v = policy.version;
+        let m = self.handle.block_on(model_for(
+            &mut self.models,
+            &self.cfg,
+            v,
+            &self.stop,
+            &self.state,
+        ))?;
+        self.state.set_waiting("");
+        let Some(m) = m else { return Ok(None) };
+        debug!(
+            version = v,
+            model = m.version,
+            updates = m.updates_since_batch,
+            "updating"
+        );
+        ModelInputs::build(&m.model, &m.value, m.fit).map(Some)
+    }
+
+    fn publish(
+        &mut self,
+        _: &RunCore,
+        snapshot: &PolicySnapshot,
+        batch: &Batch,
+    ) -> Result<(), Error> {
+        self.state.set_waiting("");
+        match self.state.publish(snapshot) {
+            Ok(_) => {}
+            // someone published over PublishPolicy meanwhile: this learner's versions
+            // would no longer name one policy each
+            Err(Error::Wire(
+                mscv_proto::Error::VersionExists { version, .. }
+                | mscv_proto::Error::Stale {
+                    newest: version, ..
+                },
+            )) => {
+                return Err(Error::Superseded {
+                    version,
+                    ours: snapshot.version,
+                });
+            }
+            Err(e) => return Err(e),
+        }
+        // Status agrees with the version it reports
+        self.env_steps += batch.len() as u64;
+        self.state.set_progress(Progress {
+            iteration: snapshot.version,
+            env_steps: self.env_steps,
+            recent_return: batch.mean_episode_return(),
+            recent_episodes: batch.episode_returns.len() as u32,
+        });
+        Ok(())
+    }
+}
+
 /// Trains until `cfg.iterations`, the target return, `shutdown`, or an error, serving the
 /// policy on `listener` meanwhile. Ends with a final checkpoint, `summary.json` and
 /// `learning_curve.png` (also after an error, when the state is still consistent), then stops
@@ -476,7 +502,7 @@ pub async fn run(
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<RunReport, Error> {
-    let core = {
+    let mut core = {
         let cfg = cfg.clone();
         blocking("opening the run", move || {
             RunCore::open(cfg, launch.mode, |_| Ok(())).map(|(core, _)| core)
@@ -512,17 +538,17 @@ pub async fn run(
         "policy service listening"
     );
 
-    let (stop_tx, mut stop) = watch::channel(false);
-    let _signal = AbortOnDrop(tokio::spawn(async move {
-        shutdown.await;
-        info!("stopping at the next iteration boundary");
-        stop_tx.send_replace(true);
-        // keep the sender, so that `stop` never reads as closed
-        std::future::pending::<()>().await;
-    }));
-    let mut replay =
-        client::replay_client(lazy_channel(&cfg.cluster.replay_addr())?, token.clone());
-    let (models_tx, mut models) = watch::channel(None);
+    let stop = CancellationToken::new();
+    let _signal = {
+        let stop = stop.clone();
+        AbortOnDrop(tokio::spawn(async move {
+            shutdown.await;
+            info!("stopping at the next iteration boundary");
+            stop.cancel();
+        }))
+    };
+    let replay = client::replay_client(lazy_channel(&cfg.cluster.replay_addr())?, token.clone());
+    let (models_tx, models) = watch::channel(None);
     let _watcher = if core.algo == Algo::Mscv {
         let model = client::model_client(lazy_channel(&cfg.cluster.model_addr())?, token);
         let dims = (core.env.obs_dim(), core.env.act_dim());
@@ -536,125 +562,40 @@ pub async fn run(
         None
     };
 
-    let display = Display {
-        bar: launch
-            .progress
-            .then(|| crate::report::progress_bar(cfg.iterations as u64, core.state.iteration)),
-        health: launch.cluster.clone(),
-        message: Arc::new(std::sync::Mutex::new("waiting for the first batch".into())),
+    let display = Display::new(
+        launch.progress,
+        cfg.iterations as u64,
+        core.state.iteration,
+        launch.cluster.clone(),
+    );
+    let ticker = ticker(&display);
+    let mut wiring = Remote {
+        handle: tokio::runtime::Handle::current(),
+        cfg: cfg.clone(),
+        replay,
+        models,
+        state: state.clone(),
+        stop: stop.clone(),
+        env_steps: core.state.env_steps,
     };
-    display.refresh();
-    let ticker = display.ticker();
-
-    let algo = core.algo;
-    let mut env_steps = core.state.env_steps;
-    let mut slot = Some(core);
     state.set_training(true);
-    let outcome: Result<(), Error> = async {
-        loop {
-            let (done, v) = match &slot {
-                Some(c) => (c.done(), c.learner.version()),
-                None => return Err(lost()),
-            };
-            if done {
-                break;
+    let (finished, outcome) = {
+        let display = display.clone();
+        blocking("training", move || {
+            let outcome = crate::driver::drive(&mut core, &mut wiring, &display, &stop);
+            // from here on this learner only serves: external publishers may take over
+            wiring.state.set_training(false);
+            wiring.state.set_waiting("");
+            if let Err(e) = &outcome {
+                error!(error = %e, "training stopped");
             }
-            let started = Instant::now();
-            state.set_waiting(format!(
-                "a batch of {} steps of policy {v} from replay",
-                cfg.batch_steps
-            ));
-            let Some(batch) = next_batch(&mut replay, &cfg, v, &mut stop).await? else {
-                break;
-            };
-            let collect_s = started.elapsed().as_secs_f64();
-            let waited = Instant::now();
-            let model = match algo {
-                Algo::Mscv => match model_for(&mut models, &cfg, v, &mut stop, &state).await? {
-                    Some(m) => Some(m),
-                    None => break,
-                },
-                Algo::Trpo => None,
-            };
-            let model_s = waited.elapsed().as_secs_f64();
-            state.set_waiting("");
-            if let Some(m) = &model {
-                debug!(
-                    version = v,
-                    model = m.version,
-                    updates = m.updates_since_batch,
-                    "updating"
-                );
-            }
-            let batch = Arc::new(batch);
-            let updated = {
-                let batch = batch.clone();
-                with_core(&mut slot, "policy update", move |c| {
-                    let (n, k) = (c.env.obs_dim(), c.env.act_dim());
-                    let inputs = model.map(|m| decode_model(&m, n, k)).transpose()?;
-                    c.update(&batch, inputs.as_ref())
-                })
-                .await??
-            };
-            match state.publish(&updated.snapshot) {
-                Ok(_) => {}
-                // someone published over PublishPolicy meanwhile: this learner's versions
-                // would no longer name one policy each
-                Err(Error::Wire(
-                    mscv_proto::Error::VersionExists { version, .. }
-                    | mscv_proto::Error::Stale {
-                        newest: version, ..
-                    },
-                )) => {
-                    return Err(Error::Superseded {
-                        version,
-                        ours: v + 1,
-                    });
-                }
-                Err(e) => return Err(e),
-            }
-            // Status agrees with the version it reports
-            env_steps += batch.len() as u64;
-            state.set_progress(Progress {
-                iteration: v + 1,
-                env_steps,
-                recent_return: batch.mean_episode_return(),
-                recent_episodes: batch.episode_returns.len() as u32,
-            });
-            let r = with_core(&mut slot, "recording the iteration", move |c| {
-                let gathered = Gathered {
-                    env_steps: batch.len() as u64,
-                    collect_s,
-                    replay_s: 0.0,
-                    model_s,
-                    started,
-                };
-                c.record(&batch, &updated, gathered)
-            })
-            .await??;
-            display.show(r.iteration, r.message);
-            if r.reached {
-                info!(iteration = r.iteration, "target return reached");
-                break;
-            }
-            if *stop.borrow() {
-                break;
-            }
-        }
-        Ok(())
-    }
-    .await;
-    // from here on this learner only serves: external publishers may take over
-    state.set_training(false);
-    state.set_waiting("");
-    if let Err(e) = &outcome {
-        error!(error = %e, "training stopped");
-    }
-    let finished = with_core(&mut slot, "finishing the run", |c| c.finish()).await;
+            let finished = core.finish();
+            (finished, outcome)
+        })
+        .await?
+    };
     drop(ticker);
-    if let Some(b) = &display.bar {
-        b.finish();
-    }
+    display.finish();
     if let Some(linger) = launch.linger {
         let _ = linger.finished.send(());
         let _ = linger.release.await;
@@ -666,5 +607,5 @@ pub async fn run(
         Err(e) => warn!(error = %e, "policy service task failed"),
     }
     outcome?;
-    finished?
+    finished
 }

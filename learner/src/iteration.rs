@@ -1,15 +1,16 @@
-//! One iteration's bookkeeping, written once for both wirings: opening the run directory and
+//! One iteration's work, written once for both wirings: opening the run directory and
 //! resuming from its newest usable checkpoint, the policy update, evaluation, the metrics row,
-//! the report and checkpoints. `mscv_cluster::local` and [`crate::distributed`] differ only in where
-//! a batch and the model trainer's networks come from (threads and an in-memory replay, or
-//! replay and the model trainer over gRPC) and hand both to [`RunCore`].
+//! the report and checkpoints. The loop over iterations is [`crate::driver`]'s; the wirings
+//! (`mscv_cluster::local`, [`crate::distributed`]) differ only in where a batch and the model
+//! trainer's networks come from and hand both to [`RunCore`] through it.
 
 use std::path::Path;
 use std::time::Instant;
 
 use candle_core::DType;
 use mscv_algo::{
-    Algo, DynamicsModel, IterationStats, Learner, PolicySnapshot, ValueFunction, ValueTrainer,
+    Algo, DynamicsModel, IterationStats, Learner, ModelSnapshot, PolicySnapshot, ValueFunction,
+    ValueSnapshot, ValueTrainer,
 };
 use mscv_envs::{EnvBuilder, EnvId};
 use mscv_metrics::MetricsLog;
@@ -45,34 +46,90 @@ pub struct RunCore {
     pub extra_files: Vec<(&'static str, Vec<u8>)>,
 }
 
-/// The model trainer's networks as the update reads them, and their training losses.
+/// The model trainer's networks as the update reads them, and what their training measured.
 pub struct ModelInputs {
     pub model: DynamicsModel,
     pub value: ValueFunction,
-    /// Mean losses of the model's and the value function's updates behind these networks.
+    pub fit: FitReport,
+}
+
+/// What the model trainer says of the updates behind a snapshot: those counted toward the
+/// batch it is used for (since that batch was in replay), the same in both wirings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitReport {
+    /// Updates counted since the batch was in replay: the model's age at the update.
+    pub updates_since_batch: u64,
+    /// Mean losses of those updates' model and value steps (NaN: none).
     pub model_loss: f64,
     pub value_loss: f64,
-    /// Effective sample size of the value fit's importance weights, as a fraction (NaN: not
-    /// measured).
-    pub value_ess: f64,
+    /// Mean effective sample size of their value steps' importance weights, as a fraction of
+    /// the rows (NaN: none).
+    pub value_ess_fraction: f64,
+}
+
+/// Why a model snapshot is not used.
+pub type Refusal = String;
+
+impl ModelInputs {
+    /// The one acceptance check for the model trainer's networks, in both wirings: a value
+    /// function is there, the networks fit the task (`n` observations, `k` actions), and both
+    /// pass validation by effect. Each caller decides what a refusal means (the in-process
+    /// wiring stops, the distributed one skips the snapshot and keeps the previous one).
+    pub fn check(
+        model: &ModelSnapshot,
+        value: Option<&ValueSnapshot>,
+        (n, k): (usize, usize),
+    ) -> Result<(), Refusal> {
+        let value = value.ok_or_else(|| {
+            "no value function (a model trainer with train_value = false cannot serve MSCV)"
+                .to_string()
+        })?;
+        if model.delta.input_dim() != n + k || model.delta.output_dim() != n {
+            return Err(format!(
+                "model network maps {} inputs to {}, this run has {n} observations and {k} \
+                 actions",
+                model.delta.input_dim(),
+                model.delta.output_dim()
+            ));
+        }
+        if value.net.input_dim() != n {
+            return Err(format!(
+                "value network reads {} inputs, this run has {n} observations",
+                value.net.input_dim()
+            ));
+        }
+        model.validate()?;
+        value.validate()
+    }
+
+    /// The networks of snapshots that passed [`ModelInputs::check`], as the update reads them.
+    pub fn build(
+        model: &ModelSnapshot,
+        value: &ValueSnapshot,
+        fit: FitReport,
+    ) -> Result<ModelInputs, Error> {
+        Ok(ModelInputs {
+            model: DynamicsModel::from_snapshot(model, DType::F32)?,
+            value: ValueFunction::from_snapshot(value, DType::F32)?,
+            fit,
+        })
+    }
 }
 
 /// The result of one update, before its bookkeeping.
 pub struct Updated {
     pub stats: IterationStats,
-    /// The model trainer's; NaN without one (TRPO).
-    model_loss: f64,
+    /// The model trainer's report on the networks used; `None` for TRPO.
+    fit: Option<FitReport>,
+    /// The value function's loss: the model trainer's (MSCV) or the on-policy fit's (TRPO).
     value_loss: f64,
-    value_ess: f64,
     /// TRPO's on-policy value fit.
     value_fit_s: f64,
     pub snapshot: PolicySnapshot,
 }
 
-/// How the wiring got the iteration's batch: its timings and the steps it collected.
+/// How long the wiring took to get the iteration's batch and model.
 pub struct Gathered {
-    /// Environment steps collected for the batch (at least its length).
-    pub env_steps: u64,
     pub collect_s: f64,
     pub replay_s: f64,
     pub model_s: f64,
@@ -228,13 +285,12 @@ impl RunCore {
         let value_loss = match &mut self.onpolicy_value {
             Some(t) => t.fit_on_policy(batch)?.loss,
             // MSCV's value function is the model trainer's off-policy fit
-            None => model.map_or(f64::NAN, |d| d.value_loss),
+            None => model.map_or(f64::NAN, |d| d.fit.value_loss),
         };
         Ok(Updated {
             stats,
-            model_loss: model.map_or(f64::NAN, |d| d.model_loss),
+            fit: model.map(|d| d.fit),
             value_loss,
-            value_ess: model.map_or(f64::NAN, |d| d.value_ess),
             value_fit_s: fit_start.elapsed().as_secs_f64(),
             snapshot: self.learner.snapshot()?,
         })
@@ -244,7 +300,8 @@ impl RunCore {
     pub fn record(&mut self, batch: &Batch, u: &Updated, g: Gathered) -> Result<Recorded, Error> {
         let state = &mut self.state;
         state.iteration += 1;
-        state.env_steps += g.env_steps;
+        // the batches' steps, in both wirings: what the updates consumed
+        state.env_steps += batch.len() as u64;
         state.episodes += batch.episode_returns.len() as u64;
         let iteration = state.iteration;
         let eval_start = Instant::now();
@@ -266,9 +323,10 @@ impl RunCore {
             stats: &u.stats,
             env_steps: state.env_steps,
             eval,
-            model_loss: u.model_loss,
+            model_loss: u.fit.map_or(f64::NAN, |f| f.model_loss),
             value_loss: u.value_loss,
-            value_ess: u.value_ess,
+            value_ess: u.fit.map_or(f64::NAN, |f| f.value_ess_fraction),
+            model_age: u.fit.map_or(f64::NAN, |f| f.updates_since_batch as f64),
             collect_s: g.collect_s,
             replay_s: g.replay_s,
             model_value_s: g.model_s,

@@ -6,6 +6,8 @@
 //! # Layout
 //! - [`config`]: [`TrainConfig`], the run's one configuration struct, with its `[cluster]`
 //!   section ([`config::ClusterConfig`]) for the distributed wiring.
+//! - [`driver`]: Algorithm 1's outer loop for both wirings, over a [`driver::Wiring`] (where the
+//!   batch and the model come from, where the policy goes), and the progress display.
 //! - [`iteration`]: one iteration for both wirings ([`iteration::RunCore`]: resume, update,
 //!   evaluation, metrics, checkpoints); a wiring brings the batch and the model inputs.
 //! - [`distributed`]: the wiring against the replay and model-trainer processes: batches and
@@ -20,6 +22,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod distributed;
+pub mod driver;
 pub mod error;
 pub mod eval;
 pub mod follower;

@@ -29,18 +29,27 @@ pub struct IterationRow<'a> {
     pub stats: &'a IterationStats,
     pub env_steps: u64,
     pub eval: Option<f64>,
-    /// In process, the last model update's loss; distributed, the mean loss the model trainer
-    /// reported with the snapshot the update used; NaN for TRPO.
+    /// Every column means the same in both wirings (ARCHITECTURE.md, "Metrics"). The model
+    /// trainer's means over the updates counted toward this batch (those behind the gate): the
+    /// model's loss, the value function's loss (TRPO: its on-policy fit's), and the mean
+    /// effective sample size of the value steps' importance weights as a fraction of their
+    /// rows; NaN for TRPO where there is no model trainer.
     pub model_loss: f64,
     pub value_loss: f64,
     pub value_ess: f64,
-    /// Collecting (in process) or waiting for the batch (distributed).
+    /// The model's age at the update: updates counted since the batch was in replay (NaN for
+    /// TRPO).
+    pub model_age: f64,
+    /// From the start of the iteration until the batch was in hand, less `replay_s` and
+    /// `model_value_s`'s part of it: collecting (in process) or waiting for the actors and
+    /// replay (distributed).
     pub collect_s: f64,
     /// In process: inserting the batch into replay and assembling it back (0 distributed,
     /// where it is part of the wait for the batch).
     pub replay_s: f64,
-    /// MSCV: training model and value (in process) or waiting for the model snapshot
-    /// (distributed); 0 for TRPO.
+    /// MSCV: the loop waiting for the model trainer: training model and value in process
+    /// (also before the batch, with `updates_before_batch`), waiting for the gate-passing
+    /// snapshot distributed; 0 for TRPO.
     pub model_value_s: f64,
     /// TRPO: the on-policy value fit after the update; 0 for MSCV.
     pub value_fit_s: f64,
@@ -69,6 +78,7 @@ impl IterationRow<'_> {
             ("losses/model".into(), self.model_loss),
             ("losses/value".into(), self.value_loss),
             ("losses/value_ess".into(), self.value_ess),
+            ("model/updates_since_batch".into(), self.model_age),
             ("time/collect_s".into(), self.collect_s),
             ("time/replay_s".into(), self.replay_s),
             ("time/model_value_s".into(), self.model_value_s),

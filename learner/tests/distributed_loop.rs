@@ -143,6 +143,7 @@ fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelS
         model_loss: Some(snapshot_loss(version, 0)),
         value_loss: Some(snapshot_loss(version, 1)),
         batch_steps_in_replay: STEPS as u64,
+        value_ess_fraction: Some(0.5),
     }
 }
 

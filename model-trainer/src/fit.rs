@@ -7,7 +7,7 @@
 
 use mscv_algo::model::ModelTrainer;
 use mscv_algo::policy::{PolicyDensity, PolicySnapshot};
-use mscv_algo::update::{UpdateOutcome, ValueWork};
+use mscv_algo::update::{UpdateOutcome, ValueSums, ValueWork};
 use mscv_algo::value::ValueTrainer;
 use mscv_replay::{UpdateGate, UpdateGateConfig};
 use mscv_types::{TransitionBatch, WindowBatch};
@@ -27,6 +27,36 @@ pub struct Fit {
     policy: Option<(u64, PolicyDensity)>,
     /// The newest learner batch in replay.
     batch: Option<u64>,
+    /// What the updates counted toward that batch measured.
+    since_batch: BatchLosses,
+}
+
+/// Means over the updates counted toward the newest batch (those since it was in replay):
+/// what a snapshot used for that batch reports, the same in both wirings. `None` where there
+/// was no such step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BatchLosses {
+    model_loss_sum: f64,
+    model_steps: u64,
+    value: ValueSums,
+}
+
+impl BatchLosses {
+    /// Mean multi-step prediction loss of the counted model steps.
+    pub fn model_loss(&self) -> Option<f64> {
+        (self.model_steps > 0).then(|| self.model_loss_sum / self.model_steps as f64)
+    }
+
+    /// Mean importance-weighted loss of the counted value steps.
+    pub fn value_loss(&self) -> Option<f64> {
+        (self.value.steps > 0).then(|| self.value.loss / self.value.steps as f64)
+    }
+
+    /// Mean effective sample size of the value steps' importance weights, as a fraction of
+    /// their rows (1: on-policy data).
+    pub fn value_ess_fraction(&self) -> Option<f64> {
+        (self.value.steps > 0).then(|| self.value.ess_fraction / self.value.steps as f64)
+    }
 }
 
 impl Fit {
@@ -53,6 +83,7 @@ impl Fit {
             gate,
             policy: None,
             batch: None,
+            since_batch: BatchLosses::default(),
         })
     }
 
@@ -120,9 +151,16 @@ impl Fit {
         if self.batch.is_some_and(|have| have > version) {
             return false;
         }
+        // the gate's count restarts here, so do the losses behind it
+        self.since_batch = BatchLosses::default();
         self.batch = Some(version);
         self.gate.record_batch(version);
         true
+    }
+
+    /// The losses of the updates counted toward the newest batch.
+    pub fn batch_losses(&self) -> BatchLosses {
+        self.since_batch
     }
 
     pub fn batch(&self) -> Option<u64> {
@@ -163,8 +201,13 @@ impl Fit {
             Some(w) => mscv_algo::update::update(&mut self.model, w, value)?,
             None => mscv_algo::update::update_value(value)?,
         };
-        if out.model.is_some() && counts {
-            self.gate.record_update();
+        if counts {
+            if let Some(m) = &out.model {
+                self.gate.record_update();
+                self.since_batch.model_loss_sum += m.loss;
+                self.since_batch.model_steps += 1;
+            }
+            self.since_batch.value.merge(&out.value);
         }
         Ok(out)
     }

@@ -77,37 +77,6 @@ impl Interval {
     }
 }
 
-/// A running mean that restarts at each publication.
-#[derive(Debug, Default)]
-struct MeanSince {
-    sum: f64,
-    n: u64,
-}
-
-impl MeanSince {
-    fn add(&mut self, x: f64) {
-        self.add_sum(x, 1);
-    }
-
-    fn add_sum(&mut self, sum: f64, n: u64) {
-        self.sum += sum;
-        self.n += n;
-    }
-
-    /// The mean so far (`None` without values), and a fresh start.
-    fn take(&mut self) -> Option<f64> {
-        let m = std::mem::take(self);
-        (m.n > 0).then(|| m.sum / m.n as f64)
-    }
-}
-
-/// The losses a snapshot reports: those of the updates between two publications.
-#[derive(Debug, Default)]
-struct LossesSincePublish {
-    model: MeanSince,
-    value: MeanSince,
-}
-
 pub(crate) struct Trainer {
     obs_dim: usize,
     act_dim: usize,
@@ -128,7 +97,6 @@ pub(crate) struct Trainer {
     ready_published_for: Option<u64>,
     checkpointed_at: u64,
     interval: Interval,
-    since_publish: LossesSincePublish,
 }
 
 /// The trainers as configured, or as the checkpoint directory left them.
@@ -255,7 +223,6 @@ impl Trainer {
             published_at: None,
             ready_published_for: None,
             interval: Interval::new(),
-            since_publish: LossesSincePublish::default(),
         })
     }
 
@@ -369,9 +336,6 @@ impl Trainer {
             }
             // in chunks, so that stop stays responsive
             let losses = self.fit.pretrain(&data, 50, self.model_minibatch)?;
-            self.since_publish
-                .model
-                .add_sum(losses.iter().sum(), losses.len() as u64);
             interval.1 += losses.iter().sum::<f64>();
             interval.2 += losses.len() as u64;
             if interval.0.elapsed() >= self.log_every {
@@ -440,7 +404,6 @@ impl Trainer {
         if let Some(s) = &out.model {
             self.interval.updates += 1;
             self.interval.model_loss += s.loss;
-            self.since_publish.model.add(s.loss);
             metrics::counter!("mscv_model_trainer_model_updates_total").increment(1);
             metrics::gauge!("mscv_model_trainer_model_loss").set(s.loss);
         }
@@ -457,9 +420,6 @@ impl Trainer {
         let i = &mut self.interval;
         i.refused += out.refused.len() as u64;
         i.value.merge(&out.value);
-        self.since_publish
-            .value
-            .add_sum(out.value.loss, out.value.steps);
         Ok(())
     }
 
@@ -521,6 +481,11 @@ impl Trainer {
             None => Vec::new(),
         };
         let since = self.fit.updates_since(policy_version).unwrap_or(0);
+        // the losses behind the count, or none when the count is not this batch's
+        let losses = match self.fit.batch() {
+            Some(b) if b == policy_version => self.fit.batch_losses(),
+            _ => Default::default(),
+        };
         let batch_steps_in_replay = self
             .batch
             .filter(|b| b.version == policy_version)
@@ -534,8 +499,9 @@ impl Trainer {
             obs_dim: self.obs_dim as u32,
             act_dim: self.act_dim as u32,
             created_unix_ms: now_unix_ms(),
-            model_loss: self.since_publish.model.take(),
-            value_loss: self.since_publish.value.take(),
+            model_loss: losses.model_loss(),
+            value_loss: losses.value_loss(),
+            value_ess_fraction: losses.value_ess_fraction(),
             batch_steps_in_replay,
         });
         self.published_at = Some(self.fit.updates());

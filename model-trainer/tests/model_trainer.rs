@@ -291,6 +291,7 @@ fn valid_snapshot(version: u64) -> ModelSnapshot {
         model_loss: None,
         value_loss: None,
         batch_steps_in_replay: 0,
+        value_ess_fraction: None,
     }
 }
 
