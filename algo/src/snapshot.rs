@@ -338,11 +338,7 @@ fn check_hidden(
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
-    // write then rename, so a reader never sees half a file
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
+    Ok(mscv_types::durable::write_atomic(path, bytes)?)
 }
 
 fn policy_into(a: &mut Archive, s: &PolicySnapshot) {

@@ -252,19 +252,17 @@ struct InProcess {
     replay: Arc<Mutex<Replay>>,
     to_actor: Sender<PolicySnapshot>,
     from_actor: Receiver<Result<Collected>>,
-    trainer: Option<(
-        Sender<TrainRequest>,
-        Receiver<Result<(Trained, ChaCha8Rng)>>,
-    )>,
+    trainer: Option<TrainerChannels>,
 }
 
+/// Requests to the model-trainer thread, and its answers with its random stream's state.
+type TrainerChannels = (
+    Sender<TrainRequest>,
+    Receiver<Result<(Trained, ChaCha8Rng)>>,
+);
+
 impl InProcess {
-    fn trainer(
-        &self,
-    ) -> Result<&(
-        Sender<TrainRequest>,
-        Receiver<Result<(Trained, ChaCha8Rng)>>,
-    )> {
+    fn trainer(&self) -> Result<&TrainerChannels> {
         self.trainer
             .as_ref()
             .ok_or_else(|| Error::Internal("an mscv update without the model trainer".into()))

@@ -199,9 +199,7 @@ pub struct Checkpoints {
 }
 
 fn fsync_dir(path: &Path) -> Result<(), CheckpointError> {
-    File::open(path)
-        .and_then(|f| f.sync_all())
-        .map_err(io(path))
+    mscv_types::durable::sync_dir(path).map_err(io(path))
 }
 
 impl Checkpoints {

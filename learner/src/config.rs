@@ -82,7 +82,7 @@ pub struct ModelTrainerConfig {
     /// batch returns (explained variance -0.1) and MSCV stalled below 400; with 2000 (400 per
     /// 1000 steps) it explains ~0.75, about as much as TRPO's on-policy fit (results/issue3).
     /// With `--actors N` the model trainer runs `value / model` value steps per model step
-    /// (its `value_steps_per_update`), so a batch gets the same budget.
+    /// (its `value_steps_per_model_step`), so a batch gets the same budget.
     pub value_updates_per_1k_steps: f64,
     /// Replay capacity in batches (FIFO): the off-policy data the model and value see.
     pub replay_capacity_batches: usize,

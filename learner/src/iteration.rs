@@ -166,7 +166,8 @@ impl RunCore {
         let config_toml =
             toml::to_string_pretty(&cfg).map_err(|e| Error::Internal(e.to_string()))?;
         let config_path = run_dir.join("config.toml");
-        std::fs::write(&config_path, &config_toml).map_err(Error::io(&config_path))?;
+        mscv_types::durable::write_atomic(&config_path, config_toml.as_bytes())
+            .map_err(Error::io(&config_path))?;
         let checkpoints = Checkpoints::new(&run_dir);
         let seed = cfg.seed;
         let mut learner = Learner::new(a.clone(), n, m, seed)?;

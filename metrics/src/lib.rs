@@ -11,7 +11,6 @@ pub mod plot;
 pub mod tfevents;
 
 use std::fs::File;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
@@ -208,22 +207,9 @@ pub fn read_csv(path: &Path) -> Result<(Vec<String>, Vec<Vec<f64>>), MetricsErro
     Ok((header, rows))
 }
 
-/// Writes `contents` to `path` atomically: a temporary file in the same folder, fsync, rename.
-/// A reader (or a process killed mid-write) never sees a half-written file.
+/// Writes `contents` to `path` atomically and durably ([`mscv_types::durable::write_atomic`]).
 pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), MetricsError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
-        std::process::id()
-    ));
-    let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
-    f.write_all(contents).map_err(io_err(&tmp))?;
-    f.sync_all().map_err(io_err(&tmp))?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(io_err(path))?;
-    Ok(())
+    mscv_types::durable::write_atomic(path, contents).map_err(io_err(path))
 }
 
 /// Rewrites the part of a generated document between two marker lines: the text from `begin`

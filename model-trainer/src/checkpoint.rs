@@ -14,8 +14,6 @@
 //! between them the value may be one checkpoint older than the model. They are independent
 //! fits, so that costs at most `checkpoint_every` value updates.
 
-use std::fs::File;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use candle_core::DType;
@@ -52,24 +50,9 @@ pub struct CheckpointDir {
     dir: PathBuf,
 }
 
-/// Writes `bytes` to `path` so that readers (and a crash) see the old file or the whole new one.
+/// Writes `bytes` to `path` atomically and durably ([`mscv_types::durable::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp"));
-    let write = || -> std::io::Result<()> {
-        let mut f = File::create(&tmp)?;
-        f.write_all(bytes)?;
-        // the data must be on disk before the rename makes it the file
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        // and the rename itself must survive a crash
-        File::open(dir)?.sync_all()
-    };
-    write().map_err(|e| Error::io(path, e))
+    mscv_types::durable::write_atomic(path, bytes).map_err(|e| Error::io(path, e))
 }
 
 fn read_if_present(path: &Path) -> Result<Option<Vec<u8>>, Error> {

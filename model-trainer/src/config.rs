@@ -47,13 +47,16 @@ pub struct Config {
     pub train_value: bool,
     /// Value steps per model update, each on its own minibatch of `algorithm.value.minibatch`
     /// transitions (one sampling call brings all of them). TD(0) against a Polyak target needs
-    /// far more steps than the model: `learner --actors N` sets this to the in-process
-    /// trainer's `value_updates_per_batch / model_updates_per_batch` (2000 / 100), so that both
-    /// topologies fit V equally hard (results/issue3 shows what too few steps cost).
-    pub value_steps_per_update: u32,
+    /// far more steps than the model: `learner --actors N` sets this to the learner's
+    /// `[model_trainer] value_updates_per_1k_steps / model_updates_per_1k_steps` (400 / 20), the
+    /// split its in-process trainer uses, so that both wirings fit V equally hard
+    /// (results/issue3 shows what too few steps cost).
+    pub value_steps_per_model_step: u32,
     /// The update gate: updates needed after batch v is in replay before a snapshot counts as
-    /// trained for batch v. A snapshot is published the moment the gate opens.
-    pub min_updates_per_batch: u64,
+    /// trained for batch v. A snapshot is published the moment the gate opens. The learner's
+    /// `cluster.min_model_updates` (by default its `model_updates_per_1k_steps` for one batch),
+    /// which `learner --actors N` passes on.
+    pub min_model_updates: u64,
     /// Steps of one learner batch (the learner's `batch_steps`, read from `--learner-config`
     /// when given). Batch v is in replay once replay holds this many steps of policy v; the gate
     /// counts batch v's updates from then, on data sampled after it (Algorithm 1's order).
@@ -76,6 +79,12 @@ pub struct Config {
     pub log_every_secs: f64,
     /// Serve `PublishModel` without a token on an address beyond loopback (refused otherwise).
     pub allow_open: bool,
+    /// Names this file used to have, refused by [`Config::validate`] with the name that
+    /// replaced each (the learner's names for the same numbers).
+    #[serde(default, skip_serializing)]
+    pub value_steps_per_update: Option<toml::Value>,
+    #[serde(default, skip_serializing)]
+    pub min_updates_per_batch: Option<toml::Value>,
     /// The algorithm's hyperparameters, the learner's `[algorithm]` table. Read here: `gamma`,
     /// `model` (networks, K = `window`, `minibatch`, Adam, `pretrain_steps`) and `value`
     /// (network, `minibatch`, Adam, `w_max`, `polyak`).
@@ -94,8 +103,8 @@ impl Default for Config {
             act_dim: None,
             seed: 0,
             train_value: true,
-            value_steps_per_update: 20,
-            min_updates_per_batch: 100,
+            value_steps_per_model_step: 20,
+            min_model_updates: 100,
             batch_steps: 5000,
             publish_every: 100,
             // one on-policy batch of the paper (section 6): pretraining sees a full batch of
@@ -107,6 +116,8 @@ impl Default for Config {
             checkpoint_every: 1000,
             log_every_secs: 10.0,
             allow_open: false,
+            value_steps_per_update: None,
+            min_updates_per_batch: None,
             algorithm: AlgoConfig::default(),
         }
     }
@@ -206,6 +217,25 @@ impl Config {
 
     /// Checks every field once, naming the first bad one.
     pub fn validate(&self) -> Result<(), Error> {
+        for (old, value, new) in [
+            (
+                "value_steps_per_update",
+                &self.value_steps_per_update,
+                "value_steps_per_model_step",
+            ),
+            (
+                "min_updates_per_batch",
+                &self.min_updates_per_batch,
+                "min_model_updates",
+            ),
+        ] {
+            if value.is_some() {
+                return Err(Error::config(
+                    old,
+                    format!("was renamed: use {new} (the learner's name for the same number)"),
+                ));
+            }
+        }
         mscv_proto::server::check_exposure(
             self.listen.ip(),
             self.token.as_deref(),
@@ -229,7 +259,10 @@ impl Config {
             ("publish_every", self.publish_every),
             ("batch_steps", self.batch_steps),
             ("prefetch", self.prefetch as u64),
-            ("value_steps_per_update", self.value_steps_per_update as u64),
+            (
+                "value_steps_per_model_step",
+                self.value_steps_per_model_step as u64,
+            ),
             ("retain_snapshots", self.retain_snapshots as u64),
         ];
         for (field, value) in positive {
@@ -248,8 +281,8 @@ impl Config {
             ("algorithm.model.minibatch", model.minibatch),
             ("algorithm.value.minibatch", value.minibatch),
             (
-                "value_steps_per_update",
-                value.minibatch * self.value_steps_per_update as usize,
+                "value_steps_per_model_step",
+                value.minibatch * self.value_steps_per_model_step as usize,
             ),
         ] {
             if v > u32::MAX as usize {
@@ -321,10 +354,10 @@ pub struct Args {
     pub train_value: Option<bool>,
     /// Value steps per model update, each on its own minibatch.
     #[arg(long)]
-    pub value_steps_per_update: Option<u32>,
+    pub value_steps_per_model_step: Option<u32>,
     /// Updates after batch v is in replay before a snapshot counts as trained for it.
     #[arg(long)]
-    pub min_updates_per_batch: Option<u64>,
+    pub min_model_updates: Option<u64>,
     /// Steps of one learner batch (the learner's batch_steps).
     #[arg(long)]
     pub batch_steps: Option<u64>,
@@ -362,8 +395,8 @@ impl Args {
             seed => seed,
             env => env,
             train_value => train_value,
-            value_steps_per_update => value_steps_per_update,
-            min_updates_per_batch => min_updates_per_batch,
+            value_steps_per_model_step => value_steps_per_model_step,
+            min_model_updates => min_model_updates,
             batch_steps => batch_steps,
             publish_every => publish_every,
             min_replay_steps => min_replay_steps,
@@ -394,6 +427,18 @@ mod tests {
     }
 
     #[test]
+    fn the_old_schedule_names_are_refused_naming_the_new_ones() {
+        for (old, new) in [
+            ("value_steps_per_update = 20", "value_steps_per_model_step"),
+            ("min_updates_per_batch = 100", "min_model_updates"),
+        ] {
+            let c: Config = toml::from_str(old).unwrap();
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(new), "{old}: {e}");
+        }
+    }
+
+    #[test]
     fn unknown_and_mistyped_keys_name_the_key() {
         let e = toml::from_str::<Config>("publish_evry = 3")
             .unwrap_err()
@@ -403,10 +448,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("windoww"), "{e}");
-        let e = toml::from_str::<Config>("min_updates_per_batch = \"many\"")
+        let e = toml::from_str::<Config>("min_model_updates = \"many\"")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("min_updates_per_batch"), "{e}");
+        assert!(e.contains("min_model_updates"), "{e}");
     }
 
     #[test]

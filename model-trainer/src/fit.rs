@@ -60,20 +60,20 @@ impl BatchLosses {
 }
 
 impl Fit {
-    /// `min_updates_per_batch`: updates after a batch is in replay before a snapshot may be used
+    /// `min_model_updates`: updates after a batch is in replay before a snapshot may be used
     /// for it. A resumed model trainer's updates count as done: pretraining is not repeated.
     pub fn new(
         model: ModelTrainer,
         value: Option<ValueTrainer>,
         value_minibatch: usize,
         pretrain_steps: u64,
-        min_updates_per_batch: u64,
+        min_model_updates: u64,
     ) -> Result<Self, Error> {
         let mut gate = UpdateGate::new(UpdateGateConfig {
-            min_updates_per_batch,
+            min_model_updates,
             min_pretrain_updates: pretrain_steps,
         })
-        .map_err(|e| Error::config("min_updates_per_batch", e.to_string()))?;
+        .map_err(|e| Error::config("min_model_updates", e.to_string()))?;
         gate.record_updates(model.updates);
         Ok(Fit {
             model,

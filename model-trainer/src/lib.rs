@@ -177,7 +177,7 @@ pub async fn run(
                     client,
                     // one call for all of an update's value minibatches
                     Kind::Transitions {
-                        count: (c.algorithm.value.minibatch * c.value_steps_per_update as usize)
+                        count: (c.algorithm.value.minibatch * c.value_steps_per_model_step as usize)
                             as u32,
                     },
                     Seeds::new(c.seed, 2),

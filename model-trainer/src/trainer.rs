@@ -204,7 +204,7 @@ impl Trainer {
             built.value,
             config.algorithm.value.minibatch,
             config.algorithm.model.pretrain_steps as u64,
-            config.min_updates_per_batch,
+            config.min_model_updates,
         )?;
         Ok(Trainer {
             obs_dim,

@@ -102,14 +102,21 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
         assert_eq!((s.obs_dim, s.act_dim), (OBS as u32, ACT as u32));
         assert_eq!(s.policy_version_trained_against, 0);
         assert!(s.created_unix_ms > 0);
-        // every publication follows model updates: pretraining, then periodic or gated ones
-        assert!(
-            s.model_loss.is_some_and(|l| l.is_finite() && l > 0.0),
-            "version {}: model loss {:?}",
+        // the losses are those of the updates counted toward the batch: none before any
+        assert_eq!(
+            s.model_loss.is_some(),
+            s.updates_since_batch > 0,
+            "version {}: model loss {:?} after {} counted updates",
             s.version,
-            s.model_loss
+            s.model_loss,
+            s.updates_since_batch
         );
+        assert!(s.model_loss.is_none_or(|l| l.is_finite() && l > 0.0));
         assert!(s.value_loss.is_none_or(f64::is_finite));
+        assert!(
+            s.value_ess_fraction
+                .is_none_or(|f| f > 0.0 && f <= 1.0 + 1e-9)
+        );
         let v = ValueWeights::from_bytes(&s.value).unwrap();
         assert_eq!(v.net.input_dim(), OBS);
     }
@@ -176,9 +183,9 @@ async fn the_gate_counts_from_the_new_batch_in_replay_not_from_the_new_policy() 
         serve_replay(replay.clone()).await,
     );
     let mut config = tiny_config(&l.addr, &r.addr);
-    config.min_updates_per_batch = 60;
+    config.min_model_updates = 60;
     config.publish_every = 50;
-    let min = config.min_updates_per_batch;
+    let min = config.min_model_updates;
     let trainer = start_trainer(config).await;
     let mut client = trainer.client(None).await;
 
@@ -472,13 +479,13 @@ async fn restarting_resumes_from_its_checkpoint() {
         serde_json::from_slice(&std::fs::read(dir.join("state.json")).unwrap()).unwrap();
     let last1 = run1.last().unwrap();
     // pretraining trains the model alone; every later update came with
-    // value_steps_per_update value steps
+    // value_steps_per_model_step value steps
     let saved = mscv_model_trainer::checkpoint::CheckpointDir::open(&dir)
         .unwrap()
         .load(&config.algorithm, DType::F32)
         .unwrap();
     let (model_steps, value_steps) = (saved.model.unwrap().updates, saved.value.unwrap().updates);
-    let per = config.value_steps_per_update as u64;
+    let per = config.value_steps_per_model_step as u64;
     let after = model_steps - config.algorithm.model.pretrain_steps as u64;
     assert_eq!(
         value_steps,

@@ -199,7 +199,7 @@ pub struct UpdateGateConfig {
     /// Model-trainer updates required after a batch's data arrived before the learner may use a
     /// snapshot for that batch. 0 never holds the learner back.
     #[serde(default)]
-    pub min_updates_per_batch: u64,
+    pub min_model_updates: u64,
     /// Updates required before any snapshot is usable: the pretraining on the initial policy's
     /// data (ALGORITHM.md, "Model training", Algorithm 1).
     #[serde(default)]
@@ -271,7 +271,7 @@ impl UpdateGate {
     /// batch has not been recorded.
     pub fn updates_missing(&self, version: u64) -> Option<u64> {
         let since = self.updates_since(version)?;
-        let batch = self.config.min_updates_per_batch.saturating_sub(since);
+        let batch = self.config.min_model_updates.saturating_sub(since);
         let pretrain = self
             .config
             .min_pretrain_updates
@@ -414,7 +414,7 @@ mod tests {
     #[test]
     fn holds_the_learner_until_enough_updates_since_the_batch() {
         let mut gate = UpdateGate::new(UpdateGateConfig {
-            min_updates_per_batch: 3,
+            min_model_updates: 3,
             min_pretrain_updates: 0,
         })
         .unwrap();
@@ -436,7 +436,7 @@ mod tests {
     #[test]
     fn holds_every_snapshot_until_pretraining_is_done() {
         let mut gate = UpdateGate::new(UpdateGateConfig {
-            min_updates_per_batch: 1,
+            min_model_updates: 1,
             min_pretrain_updates: 5,
         })
         .unwrap();
@@ -450,7 +450,7 @@ mod tests {
     #[test]
     fn a_zero_minimum_never_holds_the_learner() {
         let mut gate = UpdateGate::new(UpdateGateConfig {
-            min_updates_per_batch: 0,
+            min_model_updates: 0,
             min_pretrain_updates: 0,
         })
         .unwrap();
@@ -461,7 +461,7 @@ mod tests {
     #[test]
     fn forgets_the_oldest_batches_beyond_its_history() {
         let mut gate = UpdateGate::new(UpdateGateConfig {
-            min_updates_per_batch: 1,
+            min_model_updates: 1,
             min_pretrain_updates: 0,
         })
         .unwrap();

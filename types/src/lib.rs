@@ -6,12 +6,16 @@
 //! - [`Batch`]: segments of one policy version laid end to end in trajectory order, the input of
 //!   one policy update (ALGORITHM.md, "The policy update, one iteration").
 //!
+//! - [`durable`]: the one atomic, durable file write every component uses.
+//!
 //! Every step records what ALGORITHM.md asks for: s_t, eps_t, a_t, log pi_old(a_t|s_t), r_t, the
 //! flags, the acting policy version, and the observation after the segment's last step (the true
 //! final observation on termination or truncation, needed to bootstrap).
 //!
 //! Observations here are raw (unnormalized) and `f32`: the environments compute in `f64`, the
 //! networks in `f32`, and the conversion happens once, in the actor.
+
+pub mod durable;
 
 use serde::{Deserialize, Serialize};
 

@@ -54,9 +54,9 @@ pub fn tiny_config(learner: &str, replay: &str) -> Config {
         replay: replay.into(),
         min_replay_steps: 500,
         batch_steps: 500,
-        min_updates_per_batch: 20,
+        min_model_updates: 20,
         // a few, so that the split of a sampled batch into value steps is exercised
-        value_steps_per_update: 3,
+        value_steps_per_model_step: 3,
         publish_every: 25,
         retain_snapshots: 64,
         log_every_secs: 1.0,
