@@ -5,6 +5,12 @@
 //! mean 0, variance 1 with a pseudo-count of 1e-4 (as gym's `RunningMeanStd`), so a fresh
 //! normalizer is the identity up to the clip.
 //!
+//! Robust to one extreme value: once `ROBUST_AFTER` rows are in, each incoming value is
+//! clamped to `ROBUST_SIGMAS` standard deviations (at least 1 in the data's own units) of the
+//! mean before it is folded in, so a single absurd observation, reward or return moves the
+//! statistics by at most a bounded factor instead of by orders of magnitude. Real data sits far
+//! inside that band (an expanding component widens it by up to 100x per update).
+//!
 //! Who owns which statistics:
 //! - the **policy** owns one; it is frozen within an iteration (the learner folds in the
 //!   batch's observations only after the update) and ships inside every policy snapshot, so
@@ -20,6 +26,10 @@ use crate::nets::DEVICE;
 
 pub(crate) const VAR_EPS: f64 = 1e-8;
 const INITIAL_COUNT: f64 = 1e-4;
+/// Rows folded in before incoming values are clamped.
+const ROBUST_AFTER: f64 = 100.0;
+/// The clamp: this many standard deviations (at least 1 unit) either side of the mean.
+const ROBUST_SIGMAS: f64 = 100.0;
 
 #[derive(Debug, PartialEq)]
 pub struct RunningNorm {
@@ -133,22 +143,23 @@ impl RunningNorm {
         }
         let n = (rows.len() / d) as f64;
         let total = self.count + n;
+        let robust = self.count >= ROBUST_AFTER;
         // column by column, so that an update allocates nothing
         for i in 0..d {
-            let bmean = rows
-                .iter()
-                .skip(i)
-                .step_by(d)
-                .map(|&x| x as f64)
-                .sum::<f64>()
-                / n;
-            let bvar = rows
-                .iter()
-                .skip(i)
-                .step_by(d)
-                .map(|&x| (x as f64 - bmean).powi(2))
-                .sum::<f64>()
-                / n;
+            let (lo, hi) = if robust {
+                let band = ROBUST_SIGMAS * self.std_at(i).max(1.0);
+                (self.mean[i] - band, self.mean[i] + band)
+            } else {
+                (f64::NEG_INFINITY, f64::INFINITY)
+            };
+            let column = || {
+                rows.iter()
+                    .skip(i)
+                    .step_by(d)
+                    .map(|&x| (x as f64).clamp(lo, hi))
+            };
+            let bmean = column().sum::<f64>() / n;
+            let bvar = column().map(|x| (x - bmean).powi(2)).sum::<f64>() / n;
             let delta = bmean - self.mean[i];
             self.mean[i] += delta * n / total;
             let m2 = self.var[i] * self.count + bvar * n + delta * delta * self.count * n / total;
@@ -250,6 +261,28 @@ impl FrozenNorm {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_absurd_value_cannot_move_the_statistics_by_orders_of_magnitude() {
+        let mut n = RunningNorm::new(1, true, 10.0);
+        let data: Vec<f32> = (0..5000).map(|i| ((i % 7) as f32 - 3.0) * 0.5).collect();
+        n.update(&data).unwrap();
+        let (mean, std) = (n.mean()[0], n.std_at(0));
+        let mut batch = data[..4999].to_vec();
+        batch.push(1e30);
+        n.update(&batch).unwrap();
+        assert!(
+            (n.mean()[0] - mean).abs() < 0.05,
+            "mean {} -> {}",
+            mean,
+            n.mean()[0]
+        );
+        assert!(n.std_at(0) < 2.0 * std, "std {std} -> {}", n.std_at(0));
+        // a real shift still moves them: the data widening tenfold
+        let wide: Vec<f32> = data.iter().map(|x| x * 10.0 + 5.0).collect();
+        n.update(&wide).unwrap();
+        assert!(n.std_at(0) > 3.0 * std, "std {std} -> {}", n.std_at(0));
+    }
 
     #[test]
     fn running_stats_match_the_whole_data_at_once() {

@@ -197,3 +197,106 @@ impl ModelSnapshot {
         Ok(())
     }
 }
+
+/// How many times the data's own scale an imagined state, reward or value may reach before the
+/// networks are judged to have left the data: three orders of magnitude, so that a model or
+/// value function that merely generalizes badly passes, and one whose outputs are absurd (a
+/// reward-head bias of 1e38, a value bias of 1e15) does not.
+pub const PLAUSIBLE_FACTOR: f64 = 1000.0;
+
+/// `|x|` over `bound`, or not a number.
+fn beyond(x: f64, bound: f64) -> bool {
+    x.is_nan() || x.abs() > bound
+}
+
+/// The model's one-step predictions on a batch's real steps and the value function's values of
+/// its states, against the batch itself: every imagined state component within
+/// [`PLAUSIBLE_FACTOR`] times the largest |value| of that component in the batch (at least 1),
+/// every imagined reward within that factor of the largest |reward| (at least 1), and every
+/// value within that factor of the largest |reward| times the horizon `1 / (1 - gamma)`. The
+/// first output that is not, with by how much; validation by effect (finite outputs) comes
+/// first, elsewhere.
+pub fn judge_against_batch(
+    model: &DynamicsModel,
+    value: &ValueFunction,
+    batch: &mscv_types::Batch,
+    gamma: f64,
+) -> Result<(), String> {
+    let (n, m, rows) = (batch.obs_dim, batch.act_dim, batch.len());
+    if rows == 0 {
+        return Ok(());
+    }
+    let fail = |e: candle_core::Error| format!("judging the model on the batch: {e}");
+    let s = Tensor::from_slice(&batch.obs, (rows, n), &DEVICE).map_err(fail)?;
+    let a = Tensor::from_slice(&batch.actions, (rows, m), &DEVICE).map_err(fail)?;
+    let graph = model.frozen().map_err(|e| e.to_string())?;
+    let dt = model.dtype();
+    let (s2, r) = graph
+        .step(
+            &s.to_dtype(dt).map_err(fail)?,
+            &a.to_dtype(dt).map_err(fail)?,
+        )
+        .map_err(fail)?;
+    let s2: Vec<f32> = s2
+        .to_dtype(DType::F32)
+        .and_then(|t| t.flatten_all())
+        .and_then(|t| t.to_vec1())
+        .map_err(fail)?;
+    let r: Vec<f32> = r
+        .to_dtype(DType::F32)
+        .and_then(|t| t.to_vec1())
+        .map_err(fail)?;
+    let largest = |xs: &mut dyn Iterator<Item = f32>| {
+        xs.fold(0f64, |w, x| w.max(f64::from(x).abs())).max(1.0)
+    };
+    for i in 0..n {
+        let scale = largest(&mut batch.obs.iter().skip(i).step_by(n).copied());
+        let (t, x) = s2
+            .iter()
+            .skip(i)
+            .step_by(n)
+            .enumerate()
+            .map(|(t, &x)| (t, f64::from(x)))
+            .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            .unwrap_or((0, 0.0));
+        if beyond(x, PLAUSIBLE_FACTOR * scale) {
+            return Err(format!(
+                "the model imagines state component {i} = {x:.3e} at step {t}, {:.1e} times the \
+                 batch's largest |s_{i}| of {scale:.3}",
+                x.abs() / scale
+            ));
+        }
+    }
+    let reward_scale = largest(&mut batch.rewards.iter().copied());
+    let (t, x) = r
+        .iter()
+        .enumerate()
+        .map(|(t, &x)| (t, f64::from(x)))
+        .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+        .unwrap_or((0, 0.0));
+    if beyond(x, PLAUSIBLE_FACTOR * reward_scale) {
+        return Err(format!(
+            "the model imagines reward {x:.3e} at step {t}, {:.1e} times the batch's largest \
+             |reward| of {reward_scale:.3}",
+            x.abs() / reward_scale
+        ));
+    }
+    let horizon = 1.0 / (1.0 - gamma).max(1e-6);
+    let value_scale = reward_scale * horizon;
+    let v = value.predict(&batch.obs).map_err(|e| e.to_string())?;
+    let (t, x) = v
+        .iter()
+        .enumerate()
+        .map(|(t, &x)| (t, f64::from(x)))
+        .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+        .unwrap_or((0, 0.0));
+    if beyond(x, PLAUSIBLE_FACTOR * value_scale) {
+        return Err(format!(
+            "the value function says V = {x:.3e} at step {t}, {:.1e} times the largest return \
+             the batch's rewards allow ({value_scale:.1} = largest |reward| {reward_scale:.3} x \
+             horizon {horizon:.0})",
+            x.abs() / value_scale
+        ));
+    }
+    Ok(())
+}

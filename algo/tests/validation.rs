@@ -152,3 +152,33 @@ fn poisoned_models_and_values_are_refused_by_effect() {
         refused(s.validate(), what, words);
     }
 }
+
+#[test]
+fn finite_but_absurd_models_and_values_are_refused_against_the_data() {
+    use mscv_algo::probe::judge_against_batch;
+    use mscv_algo::{DynamicsModel, ValueFunction};
+    let c = cfg();
+    let (p, m, v) = trained();
+    let policy = mscv_algo::GaussianPolicy::from_snapshot(&p, DType::F32).unwrap();
+    let batch = synthetic_batch(&policy, 0, 300, 9).unwrap();
+    let judge = |m: &ModelSnapshot, v: &ValueSnapshot| {
+        judge_against_batch(
+            &DynamicsModel::from_snapshot(m, DType::F32).unwrap(),
+            &ValueFunction::from_snapshot(v, DType::F32).unwrap(),
+            &batch,
+            c.gamma,
+        )
+    };
+    judge(&m, &v).unwrap();
+    // the reward head's output bias at 1e38: finite, passes validation by effect, and imagines
+    // rewards of ~1e38
+    let mut absurd = m.clone();
+    absurd.reward.biases.last_mut().unwrap()[0] = 1e38;
+    refused(judge(&absurd, &v), "reward bias 1e38", "imagines reward");
+    let mut absurd = m.clone();
+    absurd.delta.biases.last_mut().unwrap()[1] = 1e12;
+    refused(judge(&absurd, &v), "delta bias 1e12", "state component 1");
+    let mut absurd = v.clone();
+    absurd.net.biases.last_mut().unwrap()[0] = 1e15;
+    refused(judge(&m, &absurd), "value bias 1e15", "value function says");
+}

@@ -406,6 +406,12 @@ impl Wiring for InProcess {
         Ok(Some(ModelInputs::build(&t.model, &t.value, fit)?))
     }
 
+    fn refuse_model(&mut self, why: String) -> Result<()> {
+        Err(Error::InProcess(format!(
+            "the in-process model trainer's networks left the range of the data: {why}"
+        )))
+    }
+
     fn publish(&mut self, _: &RunCore, _: &PolicySnapshot, _: &Batch) -> Result<()> {
         // the actor thread gets policy v + 1 with the next batch's request
         Ok(())

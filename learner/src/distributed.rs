@@ -329,6 +329,7 @@ async fn model_for(
     models: &mut NewestModel,
     cfg: &TrainConfig,
     v: u64,
+    refused: Option<u64>,
     stop: &CancellationToken,
     state: &PolicyState,
 ) -> Result<Option<Arc<AcceptedModel>>, Error> {
@@ -345,11 +346,16 @@ async fn model_for(
             && m.policy_version_trained_against == v
             && m.batch_steps_in_replay >= batch
             && m.updates_since_batch >= min_updates
+            && refused.is_none_or(|r| m.version > r)
         {
             return Ok(Some(m.clone()));
         }
         let seen = match &newest {
             None => "no snapshot yet (pretraining, or not reachable)".to_string(),
+            Some(m) if refused.is_some_and(|r| m.version <= r) => format!(
+                "newest is version {}, refused against the batch; waiting for a newer one",
+                m.version
+            ),
             Some(m) if m.policy_version_trained_against == v && m.batch_steps_in_replay < batch => {
                 format!(
                     "newest is version {} for policy {v}, counted from {} of its steps in replay, \
@@ -407,6 +413,10 @@ struct Remote {
     state: Arc<PolicyState>,
     stop: CancellationToken,
     env_steps: u64,
+    /// The version of the snapshot last handed to the loop, and the newest one it refused:
+    /// only a newer snapshot than that is used.
+    handed: Option<u64>,
+    refused: Option<u64>,
 }
 
 impl Wiring for Remote {
@@ -442,11 +452,13 @@ impl Wiring for Remote {
             &mut self.models,
             &self.cfg,
             v,
+            self.refused,
             &self.stop,
             &self.state,
         ))?;
         self.state.set_waiting("");
         let Some(m) = m else { return Ok(None) };
+        self.handed = Some(m.version);
         debug!(
             version = v,
             model = m.version,
@@ -454,6 +466,17 @@ impl Wiring for Remote {
             "updating"
         );
         ModelInputs::build(&m.model, &m.value, m.fit).map(Some)
+    }
+
+    fn refuse_model(&mut self, why: String) -> Result<(), Error> {
+        self.state.count_refused_model();
+        warn!(
+            version = self.handed,
+            reason = %why,
+            "model snapshot refused against the batch; waiting for a newer one"
+        );
+        self.refused = self.handed;
+        Ok(())
     }
 
     fn publish(
@@ -577,6 +600,8 @@ pub async fn run(
         state: state.clone(),
         stop: stop.clone(),
         env_steps: core.state.env_steps,
+        handed: None,
+        refused: None,
     };
     state.set_training(true);
     let (finished, outcome) = {

@@ -63,6 +63,12 @@ pub trait Wiring {
         policy: &PolicySnapshot,
     ) -> Result<Option<ModelInputs>, Self::Error>;
 
+    /// The networks [`Wiring::model`] returned left the range of the batch's data
+    /// ([`RunCore::judge`]): `why` says which output and by how much. The distributed wiring
+    /// skips that snapshot and waits for a newer one; the in-process wiring stops, since the
+    /// networks are its own trainer's.
+    fn refuse_model(&mut self, why: String) -> Result<(), Self::Error>;
+
     /// Policy v + 1 (`snapshot`), updated on `batch`, leaves the learner.
     fn publish(
         &mut self,
@@ -89,7 +95,7 @@ pub fn drive<W: Wiring>(
         let collect_s = (started.elapsed().as_secs_f64() - got.replay_s - got.model_s).max(0.0);
         let waited = Instant::now();
         let inputs = match core.algo {
-            Algo::Mscv => match wiring.model(core, &policy)? {
+            Algo::Mscv => match judged_model(core, wiring, &policy, &got.batch)? {
                 Some(m) => Some(m),
                 None => break,
             },
@@ -113,6 +119,24 @@ pub fn drive<W: Wiring>(
         }
     }
     Ok(())
+}
+
+/// The wiring's networks for the batch, once they are plausible on it; `None` when stopped.
+fn judged_model<W: Wiring>(
+    core: &mut RunCore,
+    wiring: &mut W,
+    policy: &PolicySnapshot,
+    batch: &Batch,
+) -> Result<Option<ModelInputs>, W::Error> {
+    loop {
+        let Some(m) = wiring.model(core, policy)? else {
+            return Ok(None);
+        };
+        match core.judge(&m, batch) {
+            Ok(()) => return Ok(Some(m)),
+            Err(why) => wiring.refuse_model(why)?,
+        }
+    }
 }
 
 /// What the supervisor tells the progress bar.

@@ -265,6 +265,13 @@ impl RunCore {
         Ok((core, resumed))
     }
 
+    /// The model trainer's networks against the batch they are to be used on: imagined states
+    /// and rewards, and values, within orders of magnitude of the data
+    /// ([`mscv_algo::probe::judge_against_batch`]). Why not, otherwise.
+    pub fn judge(&self, m: &ModelInputs, batch: &Batch) -> Result<(), Refusal> {
+        mscv_algo::probe::judge_against_batch(&m.model, &m.value, batch, self.cfg.algorithm.gamma)
+    }
+
     pub fn done(&self) -> bool {
         self.state.iteration as usize >= self.cfg.iterations
     }

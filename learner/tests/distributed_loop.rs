@@ -497,3 +497,39 @@ async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
         .unwrap();
     assert_eq!(report.iterations, 1);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_finite_but_absurd_model_is_refused_against_the_batch_and_a_newer_one_used() {
+    let dir = temp_dir("absurd");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 1);
+    let mut c = Cluster::start(&mut cfg).await;
+    let listener = c.listener.take().unwrap();
+    let run = tokio::spawn(distributed::run(
+        cfg.clone(),
+        Launch::default(),
+        listener,
+        std::future::pending(),
+    ));
+    // every number finite, so it passes validation by effect; its imagined rewards are ~1e38
+    let a = AlgoConfig::default();
+    let mut m = ModelTrainer::new(&a, OBS, ACT, DType::F32, 3)
+        .unwrap()
+        .model()
+        .snapshot(1)
+        .unwrap();
+    m.reward.biases.last_mut().unwrap()[0] = 1e38;
+    let mut absurd = model_snapshot(1, 0, 100);
+    absurd.model = m.to_bytes().into();
+    c.models.send_replace(Some(absurd));
+    let s = wait_for_waiting(&c, "refused against the batch").await;
+    assert_eq!(s.models_refused, 1, "{s:?}");
+    assert_eq!(s.policy_version, 0, "the absurd model is not used");
+    c.models.send_replace(Some(model_snapshot(2, 0, 100)));
+    let report = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.iterations, 1);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -92,12 +92,15 @@ pub async fn run(
             .await
             .map_err(|_| Error::Panicked { what: "loading" })??
     };
-    let store = Arc::new(SnapshotStore::new(
-        obs_dim,
-        act_dim,
-        config.retain_snapshots,
-        built.published_version,
-    ));
+    let store = Arc::new(
+        SnapshotStore::new(
+            obs_dim,
+            act_dim,
+            config.retain_snapshots,
+            built.published_version,
+        )
+        .requiring_value(config.train_value),
+    );
     let trainer = trainer::Trainer::new(&config, built, store.clone())?;
     let expected = Expected {
         env: config.env.clone(),

@@ -27,6 +27,9 @@ pub struct SnapshotStore {
     obs_dim: usize,
     act_dim: usize,
     retain: usize,
+    /// The trainer fits a value function, and snapshots from outside must carry one too: the
+    /// learners it serves (MSCV) cannot use a model without it.
+    value_required: bool,
     inner: Mutex<Inner>,
     newest: watch::Sender<Option<ModelSnapshot>>,
 }
@@ -47,12 +50,19 @@ impl SnapshotStore {
             obs_dim,
             act_dim,
             retain: retain.max(1),
+            value_required: false,
             inner: Mutex::new(Inner {
                 retained: VecDeque::new(),
                 newest_version: floor,
             }),
             newest: watch::channel(None).0,
         }
+    }
+
+    /// Snapshots from outside must carry a value function.
+    pub fn requiring_value(mut self, required: bool) -> Self {
+        self.value_required = required;
+        self
     }
 
     fn lock(&self) -> MutexGuard<'_, Inner> {
@@ -159,6 +169,14 @@ impl SnapshotStore {
             field: "model",
             reason,
         })?;
+        if s.value.is_empty() && self.value_required {
+            return Err(WireError::Invalid {
+                field: "value",
+                reason: "empty: this model trainer fits a value function, and the MSCV \
+                         learner it serves cannot use a snapshot without one"
+                    .into(),
+            });
+        }
         if !s.value.is_empty() {
             let value = ValueWeights::from_bytes(&s.value).map_err(|e| WireError::Invalid {
                 field: "value",

@@ -286,12 +286,13 @@ async fn follows_the_learner_across_a_learner_restart() {
 
 fn valid_snapshot(version: u64) -> ModelSnapshot {
     let t = ModelTrainer::new(&tiny_algo(), OBS, ACT, DType::F32, 5).unwrap();
+    let v = mscv_algo::ValueTrainer::new(&tiny_algo(), OBS, DType::F32, 6).unwrap();
     ModelSnapshot {
         version,
         policy_version_trained_against: 0,
         updates_since_batch: 0,
         model: Bytes::from(t.model().snapshot(0).unwrap().to_bytes()),
-        value: Bytes::new(),
+        value: Bytes::from(v.value().snapshot(0).unwrap().to_bytes()),
         obs_dim: OBS as u32,
         act_dim: ACT as u32,
         created_unix_ms: 1,
@@ -382,6 +383,17 @@ async fn publish_model_needs_the_token_and_reading_does_not() {
         .unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
     assert!(err.message().contains("value"), "{err:?}");
+    // a trainer that fits a value function takes no snapshot without one
+    let mut no_value = valid_snapshot(7);
+    no_value.value = Bytes::new();
+    let err = authed
+        .publish_model(PublishModelRequest {
+            snapshot: Some(no_value),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("empty"), "{err:?}");
 
     let mut stream = open
         .watch_model(WatchModelRequest { have_version: None })

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use mscv_envs::EnvId;
 use mscv_replay::shm::ChannelConfig;
-use mscv_replay::{RateLimiter, RateLimiterConfig, ReplayConfig};
+use mscv_replay::{DataBounds, RateLimiter, RateLimiterConfig, ReplayConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::backoff::BackoffConfig;
@@ -54,6 +54,8 @@ pub struct ServiceConfig {
     pub reconnect: BackoffConfig,
     /// Serve `Insert` without a token on an address beyond loopback (refused otherwise).
     pub allow_open: bool,
+    /// What data that can be real looks like; beyond it a segment is refused (`out_of_bounds`).
+    pub bounds: DataBounds,
 }
 
 impl Default for ServiceConfig {
@@ -72,6 +74,7 @@ impl Default for ServiceConfig {
             stats_interval_secs: 10,
             reconnect: BackoffConfig::default(),
             allow_open: false,
+            bounds: DataBounds::default(),
         }
     }
 }
@@ -84,6 +87,7 @@ impl ServiceConfig {
             act_dim: self.env.act_dim(),
             capacity_steps: self.capacity_steps,
             max_staleness: self.max_staleness,
+            bounds: self.bounds,
         }
     }
 

@@ -39,7 +39,7 @@ impl ReplayServer {
     }
 }
 
-/// The wire's name for a reason: `RejectCode` names the same eight, in the same words.
+/// The wire's name for a reason: `RejectCode` names the same nine, in the same words.
 fn reject_code(r: RejectReason) -> v1::RejectCode {
     use v1::RejectCode as C;
     match r {
@@ -51,6 +51,7 @@ fn reject_code(r: RejectReason) -> v1::RejectCode {
         RejectReason::Duplicate => C::Duplicate,
         RejectReason::OutOfOrder => C::OutOfOrder,
         RejectReason::Undecodable => C::Undecodable,
+        RejectReason::OutOfBounds => C::OutOfBounds,
     }
 }
 

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use crate::ReplayError;
 
 /// Configuration of a [`crate::Replay`]: validated once, by [`crate::Replay::new`].
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReplayConfig {
     /// Observation size every segment must have.
@@ -21,6 +21,75 @@ pub struct ReplayConfig {
     /// Stored data never expires by age, only by capacity.
     #[serde(default = "default_max_staleness")]
     pub max_staleness: u64,
+    /// What data that can be real looks like: a segment with a value beyond these is refused
+    /// (`out_of_bounds`), so that one bad actor cannot poison what the model and the value
+    /// function learn from.
+    #[serde(default)]
+    pub bounds: DataBounds,
+}
+
+/// Bounds on the values of accepted segments: absolute ones, and one against the running
+/// statistics of what was accepted so far. The defaults are orders of magnitude beyond what any
+/// of the v5 tasks produces (docs/FAULTS.md, "Finite but absurd"), so they refuse only data no
+/// simulator and no Gaussian policy with `log_std <= 2` makes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataBounds {
+    /// Largest |reward| of one step. The tasks' per-step rewards stay within a few thousand
+    /// even under the widest Gaussian policy (Ant's control cost, 0.5 |a|^2 on the unclipped
+    /// action, is the largest term); with a sane policy within ~±50.
+    pub max_abs_reward: f64,
+    /// Largest |component| of an observation. MuJoCo's velocities in these tasks stay within
+    /// a few hundred; Hopper's and Walker2d's are clipped at 10.
+    pub max_abs_obs: f64,
+    /// Largest |component| of an action as acted (before the task clips it to its range).
+    pub max_abs_action: f64,
+    /// A reward or observation component farther than this many standard deviations (at
+    /// least 1 each: a component that has not moved yet may move by this much) from the mean
+    /// of the steps accepted so far is refused, once `outlier_min_steps` were accepted.
+    /// 0 turns the check off.
+    pub outlier_sigmas: f64,
+    pub outlier_min_steps: u64,
+}
+
+impl Default for DataBounds {
+    fn default() -> Self {
+        DataBounds {
+            max_abs_reward: 1e6,
+            max_abs_obs: 1e6,
+            max_abs_action: 1e4,
+            outlier_sigmas: 1000.0,
+            outlier_min_steps: 1000,
+        }
+    }
+}
+
+impl DataBounds {
+    /// Checks every field, naming the first bad one.
+    pub fn validate(&self) -> Result<(), ReplayError> {
+        for (field, v) in [
+            ("bounds.max_abs_reward", self.max_abs_reward),
+            ("bounds.max_abs_obs", self.max_abs_obs),
+            ("bounds.max_abs_action", self.max_abs_action),
+        ] {
+            if v.is_nan() || v <= 0.0 {
+                return Err(ReplayError::config(
+                    field,
+                    format!("must be positive, got {v}"),
+                ));
+            }
+        }
+        if !(self.outlier_sigmas >= 0.0 && self.outlier_sigmas.is_finite()) {
+            return Err(ReplayError::config(
+                "bounds.outlier_sigmas",
+                format!(
+                    "must be finite and >= 0 (0: off), got {}",
+                    self.outlier_sigmas
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 fn default_capacity_steps() -> usize {
@@ -39,6 +108,7 @@ impl ReplayConfig {
             act_dim,
             capacity_steps: default_capacity_steps(),
             max_staleness: default_max_staleness(),
+            bounds: DataBounds::default(),
         }
     }
 
@@ -56,7 +126,7 @@ impl ReplayConfig {
         if self.capacity_steps == 0 {
             return Err(ReplayError::config("capacity_steps", "must be positive"));
         }
-        Ok(())
+        self.bounds.validate()
     }
 }
 

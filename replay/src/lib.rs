@@ -26,7 +26,7 @@ pub mod rate_limiter;
 pub mod replay;
 pub mod shm;
 
-pub use config::ReplayConfig;
+pub use config::{DataBounds, ReplayConfig};
 pub use error::ReplayError;
 pub use rate_limiter::{RateLimiter, RateLimiterConfig, UpdateGate, UpdateGateConfig};
 pub use replay::{Reject, RejectReason, Replay, ReplayStats, VersionStats};

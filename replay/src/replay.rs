@@ -83,10 +83,13 @@ pub enum RejectReason {
     /// Never reached [`Replay::insert`]: the transport could not decode it (counted with
     /// [`Replay::count_undecodable`]).
     Undecodable,
+    /// A reward, observation or action beyond [`crate::DataBounds`]: finite, but not data a
+    /// task and a policy can make.
+    OutOfBounds,
 }
 
 impl RejectReason {
-    pub const ALL: [RejectReason; 8] = [
+    pub const ALL: [RejectReason; 9] = [
         RejectReason::Malformed,
         RejectReason::DimMismatch,
         RejectReason::TooLong,
@@ -95,6 +98,7 @@ impl RejectReason {
         RejectReason::Duplicate,
         RejectReason::OutOfOrder,
         RejectReason::Undecodable,
+        RejectReason::OutOfBounds,
     ];
 
     /// Short snake-case name, for metric labels.
@@ -108,6 +112,7 @@ impl RejectReason {
             RejectReason::Duplicate => "duplicate",
             RejectReason::OutOfOrder => "out_of_order",
             RejectReason::Undecodable => "undecodable",
+            RejectReason::OutOfBounds => "out_of_bounds",
         }
     }
 }
@@ -241,12 +246,56 @@ pub struct Replay {
     latest_version: u64,
     rejects: [u64; RejectReason::ALL.len()],
     stats: ReplayStats,
+    /// Running statistics of the accepted rewards and observations, for the outlier bound.
+    accepted: RunningStats,
+}
+
+/// Welford's running mean and variance, per observation component and of the reward.
+#[derive(Debug, Clone)]
+struct RunningStats {
+    steps: u64,
+    reward: (f64, f64),
+    obs: Vec<(f64, f64)>,
+}
+
+impl RunningStats {
+    fn new(obs_dim: usize) -> Self {
+        RunningStats {
+            steps: 0,
+            reward: (0.0, 0.0),
+            obs: vec![(0.0, 0.0); obs_dim],
+        }
+    }
+
+    fn push(mean_m2: &mut (f64, f64), n: u64, x: f64) {
+        let d = x - mean_m2.0;
+        mean_m2.0 += d / n as f64;
+        mean_m2.1 += d * (x - mean_m2.0);
+    }
+
+    fn add(&mut self, s: &Segment) {
+        let n = self.obs.len();
+        for (t, &r) in s.rewards.iter().enumerate() {
+            self.steps += 1;
+            Self::push(&mut self.reward, self.steps, f64::from(r));
+            for (i, &x) in s.obs[t * n..(t + 1) * n].iter().enumerate() {
+                Self::push(&mut self.obs[i], self.steps, f64::from(x));
+            }
+        }
+    }
+
+    /// How far `x` is from the mean, in standard deviations of at least 1.
+    fn sigmas(&self, mean_m2: (f64, f64), x: f64) -> f64 {
+        let std = (mean_m2.1 / self.steps.max(1) as f64).sqrt();
+        (x - mean_m2.0).abs() / std.max(1.0)
+    }
 }
 
 impl Replay {
     /// Empty replay. The latest announced policy version starts at 0, the initial policy.
     pub fn new(config: ReplayConfig) -> Result<Self, ReplayError> {
         config.validate()?;
+        let accepted = RunningStats::new(config.obs_dim);
         Ok(Replay {
             stats: ReplayStats {
                 capacity_steps: config.capacity_steps,
@@ -262,6 +311,7 @@ impl Replay {
             streams: HashMap::new(),
             latest_version: 0,
             rejects: [0; RejectReason::ALL.len()],
+            accepted,
         })
     }
 
@@ -416,6 +466,67 @@ impl Replay {
                 ),
             ));
         }
+        self.within_bounds(segment)
+            .map_err(|why| Reject::new(RejectReason::OutOfBounds, format!("{}: {why}", name(h))))
+    }
+
+    /// The segment's values against [`crate::DataBounds`]: the absolute bounds, then the
+    /// outlier bound against what was accepted so far. Says which value and by how much.
+    fn within_bounds(&self, s: &Segment) -> Result<(), String> {
+        let b = &self.config.bounds;
+        let n = self.config.obs_dim;
+        let worst = |xs: &[f32]| {
+            xs.iter()
+                .enumerate()
+                .map(|(i, x)| (i, f64::from(*x)))
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+        };
+        for (what, values, bound) in [
+            ("reward", &s.rewards[..], b.max_abs_reward),
+            ("action component", &s.actions[..], b.max_abs_action),
+            ("observation component", &s.obs[..], b.max_abs_obs),
+            (
+                "final observation component",
+                &s.next_obs[..],
+                b.max_abs_obs,
+            ),
+        ] {
+            if let Some((i, x)) = worst(values)
+                && x.abs() > bound
+            {
+                return Err(format!(
+                    "{what} {x:.3e} at index {i} is beyond the bound {bound:e} by a factor of \
+                     {:.1e}",
+                    x.abs() / bound
+                ));
+            }
+        }
+        let st = &self.accepted;
+        if b.outlier_sigmas == 0.0 || st.steps < b.outlier_min_steps {
+            return Ok(());
+        }
+        for (t, &r) in s.rewards.iter().enumerate() {
+            let z = st.sigmas(st.reward, f64::from(r));
+            if z > b.outlier_sigmas {
+                return Err(format!(
+                    "reward {r:.3e} at step {t} is {z:.0} standard deviations from the mean {:.3} \
+                     of the {} steps accepted so far (bound {})",
+                    st.reward.0, st.steps, b.outlier_sigmas
+                ));
+            }
+            for i in 0..n {
+                let x = f64::from(s.obs[t * n + i]);
+                let z = st.sigmas(st.obs[i], x);
+                if z > b.outlier_sigmas {
+                    return Err(format!(
+                        "observation component {i} = {x:.3e} at step {t} is {z:.0} standard \
+                         deviations from the mean {:.3} of the {} steps accepted so far \
+                         (bound {})",
+                        st.obs[i].0, st.steps, b.outlier_sigmas
+                    ));
+                }
+            }
+        }
         Ok(())
     }
 
@@ -442,6 +553,8 @@ impl Replay {
             consumed: 0,
         });
         self.stored_steps += len;
+        self.accepted
+            .add(&self.segments.back().expect("just pushed").segment);
         self.stats.inserts += 1;
         self.stats.inserted_steps += len as u64;
     }
@@ -863,6 +976,67 @@ mod tests {
         r.insert(seg(0, 1, 3, 2, 0, 0)).unwrap();
         r.insert(seg(0, 2, 5, 2, 0, 0)).unwrap();
         assert_eq!(r.stats().rejected(RejectReason::StaleVersion), 1);
+    }
+
+    #[test]
+    fn refuses_finite_but_absurd_values_naming_which_and_by_how_much() {
+        let mut r = replay(100_000);
+        let mut poisoned = seg(0, 0, 0, 8, flags::EPISODE_START, 0);
+        poisoned.rewards[3] = 1e30;
+        let e = r.insert(poisoned).unwrap_err();
+        assert_eq!(e.reason, RejectReason::OutOfBounds);
+        assert!(e.detail.contains("reward 1.000e30"), "{}", e.detail);
+        for (seq, field, value) in [(1, "action", 2e4f32), (2, "observation", -3e6)] {
+            let mut s = seg(0, seq, 0, 8, 0, 0);
+            match field {
+                "action" => s.actions[5] = value,
+                _ => s.obs[2] = value,
+            }
+            let e = r.insert(s).unwrap_err();
+            assert_eq!(e.reason, RejectReason::OutOfBounds);
+            assert!(e.detail.contains(field), "{}", e.detail);
+        }
+        // a refused segment still advances its stream: the next one is no loss
+        r.insert(seg(0, 3, 0, 8, 0, 0)).unwrap();
+        let st = r.stats();
+        assert_eq!(
+            (st.lost_segments, st.rejected(RejectReason::OutOfBounds)),
+            (0, 3)
+        );
+        assert_eq!(st.steps, 8);
+    }
+
+    #[test]
+    fn refuses_values_far_outside_what_was_accepted_once_there_is_enough() {
+        let mut r = replay(100_000);
+        // rewards 0..8 (std ~2.3), observations t and -1: a reward of 5000 is finite and within
+        // the absolute bound, but thousands of standard deviations out
+        let far = |seq| {
+            let mut s = seg(1, seq, 0, 8, 0, 0);
+            s.rewards[0] = 5000.0;
+            s
+        };
+        // too few steps accepted yet to judge by their spread
+        let mut young = replay(100_000);
+        young
+            .insert(seg(1, 0, 0, 8, flags::EPISODE_START, 0))
+            .unwrap();
+        young.insert(far(1)).unwrap();
+        r.insert(seg(1, 0, 0, 8, flags::EPISODE_START, 0)).unwrap();
+        for seq in 1..200 {
+            r.insert(seg(1, seq, 0, 8, 0, 0)).unwrap();
+        }
+        let e = r.insert(far(200)).unwrap_err();
+        assert_eq!(e.reason, RejectReason::OutOfBounds);
+        assert!(e.detail.contains("standard deviations"), "{}", e.detail);
+        // a reward the data has room for passes
+        let mut near = seg(1, 201, 0, 8, 0, 0);
+        near.rewards[0] = 40.0;
+        r.insert(near).unwrap();
+        // and so does a component that has not moved yet, moving within the floor of 1
+        let mut moved = seg(1, 202, 0, 8, 0, 0);
+        moved.obs[1] = 500.0;
+        r.insert(moved).unwrap();
     }
 
     #[test]
