@@ -23,3 +23,14 @@ if ! docker info >/dev/null 2>&1 && [[ -z "${MSCV_REQUIRE_DOCKER:-}" ]]; then
 fi
 echo "test: cargo test"
 cargo test --workspace --locked
+
+# iceoryx2 leaves a management file per resource prefix in /dev/shm, and a killed process its
+# segments: the tests' own prefixes (iox2_<family><pid>...) go once their process is gone
+for f in /dev/shm/iox2_{rs,mt,ac,bs}[0-9]*; do
+    [[ -e "$f" ]] || continue
+    pid="${f#/dev/shm/iox2_??}"
+    pid="${pid%%[!0-9]*}"
+    if [[ -n "$pid" && ! -e "/proc/$pid" ]]; then rm -f "$f"; fi
+done
+left=$(ls /dev/shm 2>/dev/null | grep -cE '^iox2_(rs|mt|ac|bs)[0-9]' || true)
+echo "test: iceoryx2 files of test prefixes left in /dev/shm: $left"

@@ -424,3 +424,89 @@ fn both_wirings_fill_every_shared_column_with_the_same_meaning() {
         }
     }
 }
+
+/// An 8-step Hopper segment of policy `version`, well formed and finite, whose rewards are
+/// 1e30: what one broken or hostile actor sends.
+fn poisoned_segment(version: u64) -> mscv_types::Segment {
+    let (n, m, len) = (11usize, 3usize, 8usize);
+    mscv_types::Segment {
+        header: mscv_types::SegmentHeader {
+            actor_id: 999,
+            env_index: 0,
+            episode: 0,
+            seq: 0,
+            policy_version: version,
+            start_step: 0,
+            len: len as u32,
+            obs_dim: n as u32,
+            act_dim: m as u32,
+            flags: mscv_types::flags::EPISODE_START,
+            episode_len: 0,
+            episode_return: 0.0,
+        },
+        obs: vec![0.1; len * n],
+        noise: vec![0.0; len * m],
+        actions: vec![0.0; len * m],
+        logp: vec![-2.0; len],
+        rewards: vec![1e30; len],
+        next_obs: vec![0.1; n],
+    }
+}
+
+#[test]
+fn a_segment_of_absurd_rewards_inserted_into_a_training_cluster_is_refused_and_nothing_collapses() {
+    let _one = one_cluster_at_a_time();
+    let dir = run_dir("poisoned");
+    let token = "poison-s3cret";
+    let (learner_port, replay_port) = (unused_port(), unused_port());
+    let config = tiny_config("mscv", 6, learner_port)
+        .replace("replay_port = 0", &format!("replay_port = {replay_port}"));
+    let mut learner = start_learner(&dir, &config, &["--actors", "2", "--token", token]);
+    let rt = runtime();
+    wait_until("the first iteration", Duration::from_secs(120), || {
+        !metric_steps(&dir).is_empty()
+    });
+    let version = learner_iteration(&rt, learner_port).expect("the learner answers Status");
+    let response = rt.block_on(async {
+        let ch = mscv_proto::connect(&format!("127.0.0.1:{replay_port}"))
+            .await
+            .unwrap();
+        let mut c = mscv_proto::client::replay_client(
+            ch,
+            mscv_proto::BearerToken::new(Some(token)).unwrap(),
+        );
+        let segment = mscv_proto::v1::Segment::from(&poisoned_segment(version));
+        let r = c
+            .insert(tokio_stream::iter(vec![segment]))
+            .await
+            .unwrap()
+            .into_inner();
+        let stats = c
+            .stats(mscv_proto::v1::ReplayStatsRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        (r, stats)
+    });
+    let (inserted, stats) = response;
+    assert_eq!(inserted.accepted, 0, "{inserted:?}");
+    assert_eq!(
+        stats.rejected_by_reason.get("out_of_bounds"),
+        Some(&1),
+        "{stats:?}"
+    );
+    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    assert!(
+        status.success(),
+        "{status}: {}",
+        tail(&dir.join("learner.stderr"))
+    );
+    let (header, rows) = metrics_table(&dir);
+    let col = |c: &str| header.iter().position(|h| h == c).unwrap();
+    for row in &rows {
+        assert_eq!(row[col("health/collapsed")], 0.0, "{row:?}");
+        assert!(row[col("health/trainer_value_ev")] > -10.0, "{row:?}");
+    }
+    assert_eq!(rows.len(), 6);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

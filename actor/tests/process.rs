@@ -178,6 +178,7 @@ impl RunningReplay {
 
 /// Matching replay and actor configs of one run no other test uses.
 fn configs(tag: &str, learner_addr: &str) -> (ServiceConfig, ActorConfig) {
+    mscv_replay::shm::remove_dead_prefix_files("ac");
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     let pid = std::process::id();
     let (run, prefix) = (

@@ -151,6 +151,22 @@ impl ValueFunction {
         self.frozen_with(&self.target)
     }
 
+    /// How much of the batch's discounted returns (bootstrapped with V itself where a segment
+    /// is cut) V predicts: `1 - Var(G - V) / Var(G)`. 1 is perfect, 0 no better than a
+    /// constant; far below 0, V has collapsed.
+    pub fn explained_variance(&self, b: &Batch, gamma: f64) -> Result<f64> {
+        let sv = self.step_values(b)?;
+        let g = crate::gae::discounted_returns(&b.rewards, &b.ends, &sv, gamma);
+        let var = |x: &mut dyn Iterator<Item = f64>, n: usize| {
+            let xs: Vec<f64> = x.collect();
+            let mean = xs.iter().sum::<f64>() / n.max(1) as f64;
+            xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n.max(1) as f64
+        };
+        let n = g.len();
+        let residual = var(&mut g.iter().zip(&sv.v).map(|(g, v)| g - v), n);
+        Ok(1.0 - residual / var(&mut g.iter().copied(), n).max(1e-300))
+    }
+
     /// V(s_t) and V(s_{t+1}) for every step of `b` (0 after a termination): one forward over
     /// the batch's observations and its bootstrap observations.
     pub fn step_values(&self, b: &Batch) -> Result<StepValues> {

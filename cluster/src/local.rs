@@ -89,7 +89,7 @@ fn spawn_actor(
 }
 
 /// Where a round of model training stands to the batch of its policy.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 enum Phase {
     /// Before the batch is collected (`model_trainer.updates_before_batch`): its updates do
     /// not count for the batch.
@@ -98,6 +98,9 @@ enum Phase {
     Batch,
     /// More updates toward the same batch, after a round fell short of the gate.
     More,
+    /// The trainers restored from checkpoint bytes (value, model), after a collapse: the
+    /// networks of the last healthy iteration.
+    Restore(Vec<u8>, Vec<u8>),
 }
 
 /// A request to the model-trainer thread.
@@ -143,6 +146,15 @@ fn spawn_model_trainer(
             for req in rx_req {
                 let start = Instant::now();
                 let result = (|| -> Result<Trained> {
+                    if let Phase::Restore(value, model) = &req.phase {
+                        fit = Fit::new(
+                            ModelTrainer::from_checkpoint(a, model, DType::F32)?,
+                            Some(ValueTrainer::from_checkpoint(a, value, DType::F32)?),
+                            a.value.minibatch,
+                            a.model.pretrain_steps as u64,
+                            cfg.min_model_updates(),
+                        )?;
+                    }
                     let k = a.model.window;
                     let before_batch = req.phase == Phase::BeforeBatch;
                     if req.phase != Phase::Batch && !fit.pretrained() {
@@ -253,6 +265,10 @@ struct InProcess {
     to_actor: Sender<PolicySnapshot>,
     from_actor: Receiver<Result<Collected>>,
     trainer: Option<TrainerChannels>,
+    /// Checkpoint bytes (value, model) of the networks this iteration used, and of those of
+    /// the last iteration that was healthy: what a collapse rolls back to.
+    used: Option<(Vec<u8>, Vec<u8>)>,
+    good: Option<(Vec<u8>, Vec<u8>)>,
 }
 
 /// Requests to the model-trainer thread, and its answers with its random stream's state.
@@ -385,9 +401,13 @@ impl Wiring for InProcess {
             )?;
         }
         core.extra_files = vec![
-            ("value.safetensors", std::mem::take(&mut t.value_ckpt)),
-            ("model.safetensors", std::mem::take(&mut t.model_ckpt)),
+            ("value.safetensors", t.value_ckpt.clone()),
+            ("model.safetensors", t.model_ckpt.clone()),
         ];
+        self.used = Some((
+            std::mem::take(&mut t.value_ckpt),
+            std::mem::take(&mut t.model_ckpt),
+        ));
         let fit = FitReport {
             updates_since_batch: t.updates_since_batch,
             model_loss: t.losses.model_loss().unwrap_or(f64::NAN),
@@ -404,6 +424,39 @@ impl Wiring for InProcess {
             }
         })?;
         Ok(Some(ModelInputs::build(&t.model, &t.value, fit)?))
+    }
+
+    fn health(&mut self, core: &mut RunCore, collapse: Option<&str>) -> Result<()> {
+        let Some(why) = collapse else {
+            if self.used.is_some() {
+                self.good = self.used.take();
+            }
+            return Ok(());
+        };
+        let Some((value, model)) = self.good.clone() else {
+            warn!("{why}; no healthy iteration yet to roll the model trainer back to");
+            return Ok(());
+        };
+        let (tx, rx) = self.trainer()?;
+        let policy = core.learner.snapshot()?;
+        train_round(
+            tx,
+            rx,
+            core,
+            TrainRequest {
+                policy,
+                model_updates: 0,
+                value_updates: 0,
+                phase: Phase::Restore(value.clone(), model.clone()),
+            },
+        )?;
+        // the next checkpoint holds the networks rolled back to, never the collapsed ones
+        core.extra_files = vec![("value.safetensors", value), ("model.safetensors", model)];
+        warn!(
+            iteration = core.state.iteration,
+            "{why}: the model and value function are rolled back to the last healthy iteration's"
+        );
+        Ok(())
     }
 
     fn refuse_model(&mut self, why: String) -> Result<()> {
@@ -498,6 +551,8 @@ pub fn run(
         to_actor,
         from_actor,
         trainer,
+        used: None,
+        good: None,
     };
     let display = Display::new(progress, cfg.iterations as u64, core.state.iteration, None);
     let outcome = mscv_learner::driver::drive(&mut core, &mut wiring, &display, stop);

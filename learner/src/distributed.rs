@@ -468,6 +468,13 @@ impl Wiring for Remote {
         ModelInputs::build(&m.model, &m.value, m.fit).map(Some)
     }
 
+    fn health(&mut self, _: &mut RunCore, collapse: Option<&str>) -> Result<(), Error> {
+        // the model trainer is another process with its own checkpoints: the learner says so,
+        // loudly, and a newer snapshot from it is judged again
+        self.state.set_health(collapse.unwrap_or_default());
+        Ok(())
+    }
+
     fn refuse_model(&mut self, why: String) -> Result<(), Error> {
         self.state.count_refused_model();
         warn!(

@@ -13,7 +13,9 @@
 //!    on-policy, after the update;
 //! 3. the update ([`RunCore::update`]);
 //! 4. [`Wiring::publish`]: policy v + 1 leaves the learner;
-//! 5. evaluation, the metrics row, the checkpoint ([`RunCore::record`]) and the progress line.
+//! 5. evaluation, the metrics row, the checkpoint ([`RunCore::record`]) and the progress line;
+//! 6. collapse detection on the fresh batch ([`crate::health`]): a collapse is logged as an
+//!    error, flagged in `health/collapsed`, and handed to [`Wiring::health`].
 //!
 //! The loop is synchronous: it runs on the caller's thread in process and on a blocking thread
 //! of the runtime distributed, where the wiring blocks on the runtime for its waits.
@@ -26,7 +28,7 @@ use indicatif::ProgressBar;
 use mscv_algo::{Algo, PolicySnapshot};
 use mscv_types::Batch;
 use tokio_util::sync::CancellationToken;
-use tracing::info;
+use tracing::{error, info};
 
 use crate::error::Error;
 use crate::iteration::{Gathered, ModelInputs, RunCore};
@@ -68,6 +70,11 @@ pub trait Wiring {
     /// skips that snapshot and waits for a newer one; the in-process wiring stops, since the
     /// networks are its own trainer's.
     fn refuse_model(&mut self, why: String) -> Result<(), Self::Error>;
+
+    /// After every iteration: `collapse` says what collapsed on its fresh batch, or `None` when
+    /// it was healthy. The in-process wiring rolls its model trainer back to the networks of
+    /// the last healthy iteration; the distributed one reports it in `Status.health`.
+    fn health(&mut self, core: &mut RunCore, collapse: Option<&str>) -> Result<(), Self::Error>;
 
     /// Policy v + 1 (`snapshot`), updated on `batch`, leaves the learner.
     fn publish(
@@ -112,6 +119,10 @@ pub fn drive<W: Wiring>(
             started,
         };
         let recorded = core.record(&batch, &updated, gathered)?;
+        if let Some(why) = &recorded.collapse {
+            error!(iteration = recorded.iteration, "{why}");
+        }
+        wiring.health(core, recorded.collapse.as_deref())?;
         display.show(recorded.iteration, recorded.message);
         if recorded.reached {
             info!(iteration = recorded.iteration, "target return reached");

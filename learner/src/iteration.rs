@@ -121,6 +121,9 @@ pub struct Updated {
     pub stats: IterationStats,
     /// The model trainer's report on the networks used; `None` for TRPO.
     fit: Option<FitReport>,
+    /// Explained variance of the model trainer's value function on the fresh batch, before
+    /// the learner refines its copy (NaN for TRPO): what collapses when bad data got in.
+    trainer_value_ev: f64,
     /// The value function's loss: the model trainer's (MSCV) or the on-policy fit's (TRPO).
     value_loss: f64,
     /// TRPO's on-policy value fit.
@@ -141,6 +144,8 @@ pub struct Recorded {
     pub iteration: u64,
     pub message: String,
     pub reached: bool,
+    /// What collapsed on this iteration's fresh batch ([`crate::health::collapse`]).
+    pub collapse: Option<String>,
 }
 
 impl RunCore {
@@ -288,6 +293,13 @@ impl RunCore {
                 ));
             }
         };
+        let trainer_value_ev = match model {
+            Some(d) => d
+                .value
+                .explained_variance(batch, self.cfg.algorithm.gamma)
+                .unwrap_or(f64::NAN),
+            None => f64::NAN,
+        };
         let stats = self.learner.update(batch, net, value, self.algo)?;
         let fit_start = Instant::now();
         let value_loss = match &mut self.onpolicy_value {
@@ -298,6 +310,7 @@ impl RunCore {
         Ok(Updated {
             stats,
             fit: model.map(|d| d.fit),
+            trainer_value_ev,
             value_loss,
             value_fit_s: fit_start.elapsed().as_secs_f64(),
             snapshot: self.learner.snapshot()?,
@@ -344,7 +357,13 @@ impl RunCore {
             k_max: self.cfg.algorithm.mscv.k_max,
         };
         let message = row.message();
-        let row = row.metrics();
+        let collapse = crate::health::collapse(&u.stats, u.trainer_value_ev);
+        let mut row = row.metrics();
+        row.push(("health/trainer_value_ev".into(), u.trainer_value_ev));
+        row.push((
+            "health/collapsed".into(),
+            if collapse.is_some() { 1.0 } else { 0.0 },
+        ));
         let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
         self.metrics.log(iteration, &refs)?;
         export_gauges(iteration, state.env_steps, &refs);
@@ -362,6 +381,7 @@ impl RunCore {
             iteration,
             message,
             reached,
+            collapse,
         })
     }
 

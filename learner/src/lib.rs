@@ -8,6 +8,7 @@
 //!   section ([`config::ClusterConfig`]) for the distributed wiring.
 //! - [`driver`]: Algorithm 1's outer loop for both wirings, over a [`driver::Wiring`] (where the
 //!   batch and the model come from, where the policy goes), and the progress display.
+//! - [`health`]: collapse detection on every fresh batch (bounds no healthy run crosses).
 //! - [`iteration`]: one iteration for both wirings ([`iteration::RunCore`]: resume, update,
 //!   evaluation, metrics, checkpoints); a wiring brings the batch and the model inputs.
 //! - [`distributed`]: the wiring against the replay and model-trainer processes: batches and
@@ -26,6 +27,7 @@ pub mod driver;
 pub mod error;
 pub mod eval;
 pub mod follower;
+pub mod health;
 pub mod iteration;
 pub mod report;
 pub mod service;

@@ -92,6 +92,8 @@ pub struct PolicyState {
     training: std::sync::atomic::AtomicBool,
     /// What the training loop waits for, for Status.
     waiting: Mutex<String>,
+    /// What collapsed on the newest fresh batch; empty while healthy.
+    health: Mutex<String>,
     models_refused: std::sync::atomic::AtomicU64,
     /// A serve-only replica's upstream (`policy-server`): it takes its versions from there
     /// alone and refuses PublishPolicy.
@@ -160,6 +162,7 @@ impl PolicyState {
             closing,
             training: std::sync::atomic::AtomicBool::new(false),
             waiting: Mutex::new(String::new()),
+            health: Mutex::new(String::new()),
             models_refused: std::sync::atomic::AtomicU64::new(0),
             follows: Mutex::new(None),
         }))
@@ -332,6 +335,11 @@ impl PolicyState {
         *lock(&self.waiting) = what.into();
     }
 
+    /// What collapsed on the newest fresh batch ("" when healthy), as Status reports it.
+    pub fn set_health(&self, what: impl Into<String>) {
+        *lock(&self.health) = what.into();
+    }
+
     /// A model snapshot failed validation and was skipped.
     pub fn count_refused_model(&self) {
         self.models_refused
@@ -355,6 +363,7 @@ impl PolicyState {
             recent_episodes: p.recent_episodes,
             env_steps: p.env_steps,
             waiting_for: lock(&self.waiting).clone(),
+            health: lock(&self.health).clone(),
             models_refused: self
                 .models_refused
                 .load(std::sync::atomic::Ordering::Relaxed),

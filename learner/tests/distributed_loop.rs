@@ -533,3 +533,47 @@ async fn a_finite_but_absurd_model_is_refused_against_the_batch_and_a_newer_one_
     assert_eq!(report.iterations, 1);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
+    let dir = temp_dir("collapse");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 2);
+    let mut c = Cluster::start(&mut cfg).await;
+    let listener = c.listener.take().unwrap();
+    let learner = c.learner.clone();
+    let run = tokio::spawn(distributed::run(
+        cfg.clone(),
+        Launch::default(),
+        listener,
+        std::future::pending(),
+    ));
+    // a value function whose outputs swing wildly from state to state, yet stay within the
+    // data's range: it passes every check at the door, and explains nothing of the returns
+    let a = AlgoConfig::default();
+    let mut v = ValueTrainer::new(&a, OBS, DType::F32, 4)
+        .unwrap()
+        .value()
+        .snapshot(1)
+        .unwrap();
+    for w in v.net.weights.last_mut().unwrap() {
+        *w *= 1e4;
+    }
+    let mut collapsed = model_snapshot(1, 0, 100);
+    collapsed.value = v.to_bytes().into();
+    c.models.send_replace(Some(collapsed));
+    let s = until_status(&learner, "the collapse reported", |s| !s.health.is_empty()).await;
+    assert!(s.health.contains("value function collapsed"), "{s:?}");
+    // a healthy snapshot for the next batch clears it
+    c.models.send_replace(Some(model_snapshot(2, 1, 100)));
+    let report = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.iterations, 2);
+    let (header, rows) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
+    let col = header.iter().position(|h| h == "health/collapsed").unwrap();
+    let flags: Vec<f64> = rows.iter().map(|r| r[col]).collect();
+    assert_eq!(flags, [1.0, 0.0]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

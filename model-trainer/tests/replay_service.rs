@@ -20,6 +20,8 @@ async fn trains_from_the_replay_service_and_follows_new_policies() {
     let l = serve_learner(learner.clone()).await;
 
     let pid = std::process::id();
+    // declared first, dropped last: after the replay service is gone, even on a panic
+    let _cleanup = mscv_replay::shm::PrefixCleanup(format!("iox2_mt{pid}_"));
     let replay_config = ServiceConfig {
         run: format!("test-mt-{pid}"),
         shm_prefix: Some(format!("iox2_mt{pid}_")),

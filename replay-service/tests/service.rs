@@ -37,6 +37,9 @@ fn logs() {
 /// A config of its own: run name and iceoryx2 prefix no other test (or test process) uses; no
 /// learner; a small sampling minimum.
 fn test_config(tag: &str) -> ServiceConfig {
+    // what earlier test processes of this file left in /dev/shm (killed, or ended before
+    // their services' files could go)
+    mscv_replay::shm::remove_dead_prefix_files("rs");
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     let pid = std::process::id();
     ServiceConfig {

@@ -803,3 +803,52 @@ mod tests {
         send_sync::<SegmentSubscriber>();
     }
 }
+
+/// Where iceoryx2 keeps its shared-memory files.
+const SHM_DIR: &str = "/dev/shm";
+
+/// Removes every shared-memory file of resource prefix `prefix` (e.g. `iox2_rs123x0_`),
+/// returning how many. Only for a prefix no live process uses any more: iceoryx2 leaves a
+/// management file per prefix behind even after a clean shutdown, and a process killed with
+/// SIGKILL leaves its segments too. Tests and tools with prefixes of their own call this when
+/// they are done ([`PrefixCleanup`]).
+pub fn remove_prefix_files(prefix: &str) -> usize {
+    let Ok(dir) = std::fs::read_dir(SHM_DIR) else {
+        return 0;
+    };
+    dir.filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .filter(|e| std::fs::remove_file(e.path()).is_ok())
+        .count()
+}
+
+/// Removes the shared-memory files of every prefix of the form `iox2_<family><pid>...` whose
+/// process `<pid>` is gone: what test processes that were killed, or that ended without
+/// cleaning up, left behind. Returns how many files went.
+pub fn remove_dead_prefix_files(family: &str) -> usize {
+    let head = format!("iox2_{family}");
+    let Ok(dir) = std::fs::read_dir(SHM_DIR) else {
+        return 0;
+    };
+    dir.filter_map(|e| e.ok())
+        .filter(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let Some(rest) = name.strip_prefix(&head) else {
+                return false;
+            };
+            let pid: String = rest.chars().take_while(char::is_ascii_digit).collect();
+            !pid.is_empty() && !std::path::Path::new(&format!("/proc/{pid}")).exists()
+        })
+        .filter(|e| std::fs::remove_file(e.path()).is_ok())
+        .count()
+}
+
+/// Removes a prefix's shared-memory files when dropped (also when a test panics).
+#[derive(Debug)]
+pub struct PrefixCleanup(pub String);
+
+impl Drop for PrefixCleanup {
+    fn drop(&mut self) {
+        remove_prefix_files(&self.0);
+    }
+}
