@@ -19,15 +19,6 @@ use crate::delivery::{self, Delivery, InsertReport, InsertSettings, ShmSink, Sin
 use crate::worker::RolloutWorker;
 use crate::{ActorError, policy_watch};
 
-/// Aborts a task when dropped, so that no return path leaves the watcher running.
-struct AbortOnDrop<T>(JoinHandle<T>);
-
-impl<T> Drop for AbortOnDrop<T> {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
 /// Waits for the task if there is one, forever if not.
 async fn join_some<T>(task: &mut Option<JoinHandle<T>>) -> Result<T, tokio::task::JoinError> {
     match task {
@@ -76,7 +67,8 @@ pub async fn run(
     let (policy_tx, mut policy_rx) = watch::channel(None);
     // the insert side asks the watcher to re-dial when replay refuses segments as stale
     let redial = Arc::new(tokio::sync::Notify::new());
-    let _watcher = AbortOnDrop(tokio::spawn(policy_watch::watch(
+    // aborted on every return path, so that none leaves the watcher running
+    let _watcher = tokio_util::task::AbortOnDropHandle::new(tokio::spawn(policy_watch::watch(
         config.learner_addr.clone(),
         token.clone(),
         config.reconnect,

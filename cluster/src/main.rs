@@ -187,45 +187,52 @@ fn main() -> Result<()> {
     let cfg = resolve(&cli)?;
     tracing::info!(config = %serde_json::to_string(&cfg)?, "resolved config");
     let what = format!("training {} with {}", cfg.env, cfg.algo.name());
-    let report = if cli.in_process {
-        let stop = tokio_util::sync::CancellationToken::new();
-        {
-            let stop = stop.clone();
-            stop_on_signal(move || stop.cancel()).context("cannot install signal handlers")?;
-        }
-        if let Some(addr) = cfg.cluster.metrics_listen {
-            serve_metrics_on_a_thread(addr)?;
-        }
-        local::run(&cfg, cli.mode(), &stop, !cli.no_progress).context(what)?
-    } else {
-        let launch = Launch {
-            mode: cli.mode(),
-            progress: !cli.no_progress,
-            cluster: None,
-            linger: None,
-        };
-        let runtime = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build()?;
-        let shutdown = runtime
-            .block_on(async { shutdown_signal() })
-            .context("cannot install signal handlers")?;
-        runtime
-            .block_on(async move {
-                if let Some(addr) = cfg.cluster.metrics_listen {
-                    mscv_proto::telemetry::serve(addr).await?;
-                }
-                if cfg.cluster.actors > 0 {
-                    supervisor::run(cfg, launch, shutdown).await
-                } else {
-                    let listener =
-                        mscv_proto::bind(Some(cfg.cluster.host), cfg.cluster.learner_port).await?;
-                    Ok(distributed::run(cfg, launch, listener, shutdown).await?)
-                }
-            })
-            .context(what)?
-    };
+    // one runtime for either wiring: the in-process run trains on a blocking thread of it,
+    // beside the signal handler and the metrics endpoint
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let shutdown = runtime
+        .block_on(async { shutdown_signal() })
+        .context("cannot install signal handlers")?;
+    let mode = cli.mode();
+    let progress = !cli.no_progress;
+    let in_process = cli.in_process;
+    let report = runtime
+        .block_on(async move {
+            if let Some(addr) = cfg.cluster.metrics_listen {
+                mscv_proto::telemetry::serve(addr).await?;
+            }
+            if in_process {
+                let stop = tokio_util::sync::CancellationToken::new();
+                let on_signal = stop.clone();
+                tokio::spawn(async move {
+                    shutdown.await;
+                    on_signal.cancel();
+                });
+                return tokio::task::spawn_blocking(move || {
+                    local::run(&cfg, mode, &stop, progress)
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("the in-process run panicked: {e}"))?
+                .map_err(anyhow::Error::from);
+            }
+            let launch = Launch {
+                mode,
+                progress,
+                cluster: None,
+                linger: None,
+            };
+            if cfg.cluster.actors > 0 {
+                Ok(supervisor::run(cfg, launch, shutdown).await?)
+            } else {
+                let listener =
+                    mscv_proto::bind(Some(cfg.cluster.host), cfg.cluster.learner_port).await?;
+                Ok(distributed::run(cfg, launch, listener, shutdown).await?)
+            }
+        })
+        .context(what)?;
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
@@ -247,38 +254,6 @@ fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()> + 
             Err(e) => tracing::warn!(error = %e, "cannot listen for a second signal"),
         }
     })
-}
-
-/// The in-process run has no runtime of its own: the metrics endpoint gets a thread with one.
-fn serve_metrics_on_a_thread(addr: SocketAddr) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    rt.block_on(mscv_proto::telemetry::serve(addr))?;
-    std::thread::Builder::new()
-        .name("metrics".into())
-        .spawn(move || rt.block_on(std::future::pending::<()>()))?;
-    Ok(())
-}
-
-/// The in-process run has no runtime of its own: the signals are awaited on a thread, and the
-/// first calls `f`.
-fn stop_on_signal(f: impl FnOnce() + Send + 'static) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    // installed here, before training starts
-    let signal = rt.block_on(async { shutdown_signal() })?;
-    std::thread::Builder::new()
-        .name("signals".into())
-        .spawn(move || {
-            rt.block_on(async move {
-                signal.await;
-                f();
-                std::future::pending::<()>().await
-            })
-        })?;
-    Ok(())
 }
 
 #[cfg(test)]

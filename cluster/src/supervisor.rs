@@ -37,6 +37,7 @@ use std::time::{Duration, Instant};
 use mscv_envs::EnvId;
 use tokio::process::{Child, Command};
 use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
 use crate::error::Error;
@@ -400,21 +401,21 @@ async fn supervise(
     spec: ChildSpec,
     policy: Policy,
     mut start_after: watch::Receiver<bool>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
     health: Arc<ClusterHealth>,
     failed: mpsc::UnboundedSender<Error>,
     ready: Option<(SocketAddr, watch::Sender<bool>)>,
 ) {
     tokio::select! {
         _ = start_after.wait_for(|s| *s) => {}
-        _ = stop.wait_for(|s| *s) => return,
+        () = stop.cancelled() => return,
     }
     let actor = spec.role == Role::Actor;
     let mut crashes = 0u32;
     let mut delay = policy.first_delay;
     let mut ready = ready;
     for start in 0u64.. {
-        if *stop.borrow() {
+        if stop.is_cancelled() {
             return;
         }
         let mut child = match spawn(&spec, start) {
@@ -430,21 +431,21 @@ async fn supervise(
             health.actors_alive.fetch_add(1, Ordering::Relaxed);
         }
         if let Some((addr, tx)) = ready.take() {
-            let mut stop = stop.clone();
+            let stop = stop.clone();
             tokio::spawn(async move {
                 let deadline = Instant::now() + READY_TIMEOUT;
                 // a connect alone proves nothing: the learner holds the socket and the kernel
                 // accepts into its backlog before the child serves; the health service answers
                 // only once it does
                 let addr = addr.to_string();
-                while Instant::now() < deadline && !*stop.borrow() {
+                while Instant::now() < deadline && !stop.is_cancelled() {
                     let status = mscv_proto::server::health_status(&addr, "").await;
                     if matches!(status, Ok(mscv_proto::server::HealthStatus::Serving)) {
                         break;
                     }
                     tokio::select! {
                         () = tokio::time::sleep(Duration::from_millis(100)) => {}
-                        _ = stop.changed() => break,
+                        () = stop.cancelled() => break,
                     }
                 }
                 tx.send_replace(true);
@@ -452,7 +453,7 @@ async fn supervise(
         }
         let status = tokio::select! {
             s = child.wait() => Some(s),
-            _ = stop.wait_for(|s| *s) => None,
+            () = stop.cancelled() => None,
         };
         if actor {
             health.actors_alive.fetch_sub(1, Ordering::Relaxed);
@@ -465,7 +466,7 @@ async fn supervise(
             Some(Ok(s)) => describe(s),
             Some(Err(e)) => format!("wait failed: {e}"),
         };
-        if *stop.borrow() {
+        if stop.is_cancelled() {
             return;
         }
         let ran = began.elapsed();
@@ -497,7 +498,7 @@ async fn supervise(
         }
         tokio::select! {
             () = tokio::time::sleep(delay) => {}
-            _ = stop.wait_for(|s| *s) => return,
+            () = stop.cancelled() => return,
         }
         delay = (delay * 2).min(MAX_RESTART_DELAY);
     }
@@ -597,11 +598,11 @@ pub async fn run(
     let (failed_tx, mut failed_rx) = mpsc::unbounded_channel();
     let (now_tx, now) = watch::channel(true);
     let (replay_ready_tx, replay_ready) = watch::channel(false);
-    let mut stops: Vec<(Role, watch::Sender<bool>)> = Vec::new();
+    let mut stops: Vec<(Role, CancellationToken)> = Vec::new();
     let mut tasks = Vec::new();
     let mut replay_ready_tx = Some(replay_ready_tx);
     for spec in plan.children {
-        let (stop_tx, stop_rx) = watch::channel(false);
+        let stop = CancellationToken::new();
         let (start_after, ready) = match spec.role {
             Role::Replay => (
                 now.clone(),
@@ -609,14 +610,14 @@ pub async fn run(
             ),
             _ => (replay_ready.clone(), None),
         };
-        stops.push((spec.role, stop_tx));
+        stops.push((spec.role, stop.clone()));
         tasks.push((
             spec.role,
             tokio::spawn(supervise(
                 spec,
                 policy,
                 start_after,
-                stop_rx,
+                stop,
                 health.clone(),
                 failed_tx.clone(),
                 ready,
@@ -627,8 +628,9 @@ pub async fn run(
     drop(now_tx);
 
     // training stops on the caller's shutdown or when a child is given up on
-    let (train_stop_tx, mut train_stop) = watch::channel(false);
+    let train_stop = CancellationToken::new();
     let (failure_tx, failure_rx) = tokio::sync::oneshot::channel::<Error>();
+    let train_stop_tx = train_stop.clone();
     let watchdog = tokio::spawn(async move {
         tokio::select! {
             () = shutdown => {}
@@ -637,8 +639,7 @@ pub async fn run(
                 let _ = failure_tx.send(e);
             }
         }
-        train_stop_tx.send_replace(true);
-        std::future::pending::<()>().await;
+        train_stop_tx.cancel();
     });
     let (finished_tx, finished) = tokio::sync::oneshot::channel();
     let (release, release_rx) = tokio::sync::oneshot::channel();
@@ -647,7 +648,7 @@ pub async fn run(
         release: release_rx,
     });
     let mut training = tokio::spawn(distributed::run(cfg, launch, listener, async move {
-        let _ = train_stop.wait_for(|s| *s).await;
+        train_stop.cancelled().await;
     }));
     // the children stop while the policy service still answers them
     let early = tokio::select! {
@@ -657,9 +658,9 @@ pub async fn run(
 
     info!("stopping the cluster");
     for role in [Role::Actor, Role::ModelTrainer, Role::Replay] {
-        for (r, tx) in &stops {
+        for (r, stop) in &stops {
             if *r == role {
-                tx.send_replace(true);
+                stop.cancel();
             }
         }
         for (r, task) in tasks.iter_mut() {
@@ -730,7 +731,7 @@ mod tests {
             grace: Duration::from_secs(1),
         };
         let (_go, start_after) = watch::channel(true);
-        let (_stop, stop) = watch::channel(false);
+        let stop = CancellationToken::new();
         let health = Arc::new(ClusterHealth::default());
         let (failed, mut failures) = mpsc::unbounded_channel();
         tokio::time::timeout(

@@ -37,6 +37,7 @@ use mscv_types::Batch;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
+use tokio_util::task::AbortOnDropHandle;
 use tonic::transport::Channel;
 use tonic::{Code, Request};
 use tracing::{debug, error, info, warn};
@@ -162,11 +163,11 @@ fn accept_model(m: &v1::ModelSnapshot, dims: (usize, usize)) -> Result<AcceptedM
 }
 
 /// Keeps the bar's clock and the cluster's state current between iterations.
-fn ticker(display: &Display) -> Option<AbortOnDrop<()>> {
+fn ticker(display: &Display) -> Option<AbortOnDropHandle<()>> {
     let bar = display.bar()?;
     bar.enable_steady_tick(Duration::from_secs(1));
     let display = display.clone();
-    Some(AbortOnDrop(tokio::spawn(async move {
+    Some(AbortOnDropHandle::new(tokio::spawn(async move {
         loop {
             tokio::time::sleep(Duration::from_secs(1)).await;
             display.refresh();
@@ -393,15 +394,6 @@ async fn model_for(
     }
 }
 
-/// Aborts a task when dropped.
-struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
-
-impl<T> Drop for AbortOnDrop<T> {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
 /// The distributed [`Wiring`]: batches from replay, model snapshots from the model trainer's
 /// stream, policies out through this process's `PolicyService`. Its methods run on the loop's
 /// blocking thread and block on the runtime for their waits.
@@ -571,7 +563,7 @@ pub async fn run(
     let stop = CancellationToken::new();
     let _signal = {
         let stop = stop.clone();
-        AbortOnDrop(tokio::spawn(async move {
+        AbortOnDropHandle::new(tokio::spawn(async move {
             shutdown.await;
             info!("stopping at the next iteration boundary");
             stop.cancel();
@@ -582,7 +574,7 @@ pub async fn run(
     let _watcher = if core.algo == Algo::Mscv {
         let model = client::model_client(lazy_channel(&cfg.cluster.model_addr())?, token);
         let dims = (core.env.obs_dim(), core.env.act_dim());
-        Some(AbortOnDrop(tokio::spawn(watch_models(
+        Some(AbortOnDropHandle::new(tokio::spawn(watch_models(
             model,
             dims,
             models_tx,
