@@ -478,6 +478,21 @@ pub fn run(
     stop: &CancellationToken,
     progress: bool,
 ) -> Result<RunReport> {
+    let (mut core, mut wiring) = open(cfg, mode)?;
+    let display = Display::new(progress, cfg.iterations as u64, core.state.iteration, None);
+    let outcome = mscv_learner::driver::drive(&mut core, &mut wiring, &display, stop);
+    display.finish();
+    if let Err(e) = &outcome {
+        tracing::error!(error = %e, "training stopped");
+    }
+    // the report and the final checkpoint, also after an error
+    let finished = core.finish();
+    outcome?;
+    Ok(finished?)
+}
+
+/// The run's core (resumed as `mode` says) and its in-process wiring, threads started.
+fn open(cfg: &TrainConfig, mode: RunDirMode) -> Result<(RunCore, InProcess)> {
     let env_id: EnvId = cfg.env.parse()?;
     let builder = EnvBuilder::new(env_id);
     let (n, m) = (env_id.obs_dim(), env_id.act_dim());
@@ -486,7 +501,7 @@ pub fn run(
     let mscv = Algo::from(cfg.algo) == Algo::Mscv;
     // MSCV: the model-trainer thread's networks are part of every checkpoint, and a resume
     // loads them with the learner's (an MSCV checkpoint without them is broken)
-    let (mut core, resumed) = RunCore::open(cfg.clone(), mode, |dir| {
+    let (core, resumed) = RunCore::open(cfg.clone(), mode, |dir| {
         if !mscv {
             return Ok(None);
         }
@@ -544,7 +559,7 @@ pub fn run(
         Ok::<_, Error>(spawn_model_trainer(cfg.clone(), fit, replay.clone(), rng))
     });
     let trainer = trainer.transpose()?;
-    let mut wiring = InProcess {
+    let wiring = InProcess {
         cfg: cfg.clone(),
         dims: (n, m),
         replay,
@@ -554,14 +569,93 @@ pub fn run(
         used: None,
         good: None,
     };
-    let display = Display::new(progress, cfg.iterations as u64, core.state.iteration, None);
-    let outcome = mscv_learner::driver::drive(&mut core, &mut wiring, &display, stop);
-    display.finish();
-    if let Err(e) = &outcome {
-        tracing::error!(error = %e, "training stopped");
+    Ok((core, wiring))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mscv_learner::AlgoKind;
+
+    fn tiny(dir: &std::path::Path) -> TrainConfig {
+        let mut c = TrainConfig {
+            env: "Hopper-v5".into(),
+            algo: AlgoKind::Mscv,
+            seed: 5,
+            iterations: 10,
+            batch_steps: 300,
+            run_dir: Some(dir.to_path_buf()),
+            checkpoint_every: 0,
+            eval_every: 0,
+            ..TrainConfig::default()
+        };
+        c.collect.num_envs = 3;
+        c.collect.segment_len = 50;
+        c.algorithm.model.hidden = vec![16, 16];
+        c.algorithm.model.pretrain_steps = 10;
+        c.algorithm.model.minibatch = 32;
+        c.algorithm.value.minibatch = 32;
+        c
     }
-    // the report and the final checkpoint, also after an error
-    let finished = core.finish();
-    outcome?;
-    Ok(finished?)
+
+    /// One iteration's batch and model, as the loop gets them.
+    fn gather(core: &mut RunCore, w: &mut InProcess) -> ModelInputs {
+        let policy = core.learner.snapshot().unwrap();
+        w.batch(core, &policy).unwrap().unwrap();
+        w.model(core, &policy).unwrap().unwrap()
+    }
+
+    #[test]
+    fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_iterations_networks() {
+        let dir = std::env::temp_dir().join(format!("mscv-rollback-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (mut core, mut w) = open(&tiny(&dir), RunDirMode::Fresh).unwrap();
+        gather(&mut core, &mut w);
+        w.health(&mut core, None).unwrap();
+        let healthy = w
+            .good
+            .clone()
+            .expect("the healthy iteration's networks are kept");
+        gather(&mut core, &mut w);
+        let trained_on = w.used.clone().unwrap();
+        assert_ne!(trained_on, healthy, "a second round trains the networks on");
+        w.health(&mut core, Some("value function collapsed (a test)"))
+            .unwrap();
+        // the next checkpoint holds the healthy networks, and so does the trainer: a round of
+        // no updates hands back exactly them
+        let files: Vec<&Vec<u8>> = core.extra_files.iter().map(|(_, b)| b).collect();
+        assert!(
+            files == [&healthy.0, &healthy.1],
+            "the checkpoint files are not the healthy ones"
+        );
+        let (tx, rx) = w.trainer().unwrap();
+        let policy = core.learner.snapshot().unwrap();
+        let v = policy.version;
+        let t = train_round(
+            tx,
+            rx,
+            &mut core,
+            TrainRequest {
+                policy,
+                model_updates: 0,
+                value_updates: 0,
+                phase: Phase::More,
+            },
+        )
+        .unwrap();
+        let a = &core.cfg.algorithm;
+        let model = ModelTrainer::from_checkpoint(a, &healthy.1, DType::F32).unwrap();
+        let value = ValueTrainer::from_checkpoint(a, &healthy.0, DType::F32).unwrap();
+        assert!(
+            t.model == model.model().snapshot(v).unwrap(),
+            "the trainer's model is not the healthy one"
+        );
+        assert!(
+            t.value == value.value().snapshot(v).unwrap(),
+            "the trainer's value function is not the healthy one"
+        );
+        let collapsed = ModelTrainer::from_checkpoint(a, &trained_on.1, DType::F32).unwrap();
+        assert!(t.model != collapsed.model().snapshot(v).unwrap());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
