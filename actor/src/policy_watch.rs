@@ -6,7 +6,8 @@
 //! with the policy it has. A snapshot that does not fit the environment is refused with an error
 //! and the current policy stays.
 
-use mscv_algo::policy::{PolicyInference, PolicySnapshot};
+use mscv_algo::policy::PolicyInference;
+use mscv_algo::probe::{WirePolicy, accept_policy};
 use mscv_envs::EnvId;
 use mscv_proto::client::BearerToken;
 use mscv_proto::follow::{self, Follow};
@@ -17,40 +18,25 @@ use tracing::{error, info};
 use crate::ActorError;
 use crate::backoff::BackoffConfig;
 
-/// Checks a snapshot message against the environment and decodes it.
+/// Checks a snapshot message against the environment ([`accept_policy`], the one acceptance
+/// path) and decodes it for acting. A refusal of any kind keeps the current policy.
 pub fn accept(m: &v1::PolicySnapshot, env: EnvId) -> Result<PolicyInference, ActorError> {
     let bad = |why: String| ActorError::BadSnapshot {
         version: m.version,
         why,
     };
-    if !m.env_id.is_empty() && m.env_id != env.name() {
-        return Err(bad(format!(
-            "policy is for {}, this actor runs {env}",
-            m.env_id
-        )));
-    }
-    let want = (env.obs_dim(), env.act_dim());
-    if (m.obs_dim as usize, m.act_dim as usize) != want {
-        return Err(bad(format!(
-            "policy has obs {}/act {}, {env} has {}/{}",
-            m.obs_dim, m.act_dim, want.0, want.1
-        )));
-    }
-    let s = PolicySnapshot::from_bytes(&m.weights).map_err(|e| bad(e.to_string()))?;
-    if (s.obs_dim(), s.act_dim()) != want {
-        return Err(bad(format!(
-            "weights have obs {}/act {}, {env} has {}/{}",
-            s.obs_dim(),
-            s.act_dim(),
-            want.0,
-            want.1
-        )));
-    }
-    if s.version != m.version {
-        return Err(bad(format!("weights carry version {}", s.version)));
-    }
-    // finite but absurd numbers (log_std 1e30) would end the actor at its first action
-    s.validate().map_err(bad)?;
+    let s = accept_policy(
+        WirePolicy {
+            version: m.version,
+            env_id: &m.env_id,
+            obs_dim: m.obs_dim as usize,
+            act_dim: m.act_dim as usize,
+            weights: &m.weights,
+        },
+        Some(env.name()),
+        Some((env.obs_dim(), env.act_dim())),
+    )
+    .map_err(|r| bad(r.to_string()))?;
     PolicyInference::new(&s).map_err(|e| bad(e.to_string()))
 }
 
@@ -137,7 +123,7 @@ mod tests {
         // declared sizes that lie about the weights
         let mut m = message(17, 6, 1);
         (m.obs_dim, m.act_dim) = (11, 3);
-        assert!(refused(&m).contains("weights have obs 17/act 6"));
+        assert!(refused(&m).contains("weights (obs 17, act 6)"));
         let mut m = message(11, 3, 1);
         m.version = 2;
         assert!(refused(&m).contains("version 1"));

@@ -300,3 +300,114 @@ pub fn judge_against_batch(
     }
     Ok(())
 }
+
+/// A policy as it arrives from another process: the message's own fields beside its weights.
+#[derive(Debug, Clone, Copy)]
+pub struct WirePolicy<'a> {
+    pub version: u64,
+    /// The task it was trained for; empty when the sender does not say.
+    pub env_id: &'a str,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub weights: &'a [u8],
+}
+
+/// Why an incoming policy is not used, by kind, so that each receiver can choose what a kind
+/// means to it (skip it and keep the current policy, answer INVALID_ARGUMENT, or stop).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PolicyRefusal {
+    /// Labelled for another task than the receiver's.
+    OtherTask { got: String, expected: String },
+    /// Dimensions, in the message or in the weights, other than the receiver's.
+    OtherDims {
+        what: &'static str,
+        got: (usize, usize),
+        expected: (usize, usize),
+    },
+    /// The weights do not decode.
+    Undecodable(String),
+    /// The message and its weights disagree (version, dimensions).
+    Inconsistent(String),
+    /// Decodes and agrees, but fails validation by effect.
+    Invalid(String),
+}
+
+impl std::fmt::Display for PolicyRefusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PolicyRefusal::OtherTask { got, expected } => {
+                write!(f, "policy is for {got}, this receiver runs {expected}")
+            }
+            PolicyRefusal::OtherDims {
+                what,
+                got,
+                expected,
+            } => write!(
+                f,
+                "{what} have obs {}/act {}, expected {}/{}",
+                got.0, got.1, expected.0, expected.1
+            ),
+            PolicyRefusal::Undecodable(e) => write!(f, "weights do not decode: {e}"),
+            PolicyRefusal::Inconsistent(e) | PolicyRefusal::Invalid(e) => f.write_str(e),
+        }
+    }
+}
+
+impl PolicyRefusal {
+    /// The message field a status names for it.
+    pub fn field(&self) -> &'static str {
+        match self {
+            PolicyRefusal::OtherTask { .. } => "env_id",
+            PolicyRefusal::OtherDims { what, .. } if *what == "message dims" => "obs_dim",
+            _ => "weights",
+        }
+    }
+}
+
+/// The one acceptance path for a policy from another process, in every receiver (actor, model
+/// trainer, learner service, serve-only replica): the task label when both sides have one, the
+/// message's and the weights' dimensions against `dims` (when the receiver has its own), the
+/// weights' version against the message's, and validation by effect.
+pub fn accept_policy(
+    wire: WirePolicy<'_>,
+    env: Option<&str>,
+    dims: Option<(usize, usize)>,
+) -> Result<PolicySnapshot, PolicyRefusal> {
+    if let Some(expected) = env
+        && !wire.env_id.is_empty()
+        && wire.env_id != expected
+    {
+        return Err(PolicyRefusal::OtherTask {
+            got: wire.env_id.to_string(),
+            expected: expected.to_string(),
+        });
+    }
+    let said = (wire.obs_dim, wire.act_dim);
+    if let Some(expected) = dims
+        && said != expected
+    {
+        return Err(PolicyRefusal::OtherDims {
+            what: "message dims",
+            got: said,
+            expected,
+        });
+    }
+    let s = PolicySnapshot::from_bytes(wire.weights)
+        .map_err(|e| PolicyRefusal::Undecodable(e.to_string()))?;
+    let have = (s.obs_dim(), s.act_dim());
+    if have != said {
+        return Err(PolicyRefusal::Inconsistent(format!(
+            "the weights (obs {}, act {}) do not match the message (obs {}, act {})",
+            have.0, have.1, said.0, said.1
+        )));
+    }
+    if s.version != wire.version {
+        return Err(PolicyRefusal::Inconsistent(format!(
+            "weights carry version {}, the message {}",
+            s.version, wire.version
+        )));
+    }
+    // finite but absurd numbers (log_std 1e30) would end a receiver at its first action
+    s.validate().map_err(PolicyRefusal::Invalid)?;
+    Ok(s)
+}

@@ -7,7 +7,7 @@
 
 use std::sync::Arc;
 
-use mscv_algo::PolicySnapshot;
+use mscv_algo::probe::{WirePolicy, accept_policy};
 use mscv_proto::backoff::BackoffConfig;
 use mscv_proto::follow::{Follow, follow, open_policies};
 use mscv_proto::{Auth, BearerToken, v1};
@@ -113,29 +113,23 @@ fn first_state(
     upstream: &str,
     retain: usize,
 ) -> Result<Arc<PolicyState>, Error> {
-    let snapshot =
-        PolicySnapshot::from_bytes(&m.weights).map_err(|e| mscv_proto::Error::Invalid {
-            field: "weights",
-            reason: e.to_string(),
-        })?;
-    if snapshot.version != m.version
-        || (snapshot.obs_dim(), snapshot.act_dim()) != (m.obs_dim as usize, m.act_dim as usize)
-    {
-        return Err(mscv_proto::Error::Invalid {
-            field: "weights",
-            reason: format!(
-                "the weights (version {}, obs {}, act {}) do not match the message (version {}, \
-                 obs {}, act {})",
-                snapshot.version,
-                snapshot.obs_dim(),
-                snapshot.act_dim(),
-                m.version,
-                m.obs_dim,
-                m.act_dim
-            ),
-        }
-        .into());
-    }
+    // the one acceptance path of incoming policies: a replica takes its task and sizes from
+    // its upstream's first snapshot, so only consistency and validation apply here
+    let snapshot = accept_policy(
+        WirePolicy {
+            version: m.version,
+            env_id: &m.env_id,
+            obs_dim: m.obs_dim as usize,
+            act_dim: m.act_dim as usize,
+            weights: &m.weights,
+        },
+        None,
+        None,
+    )
+    .map_err(|r| mscv_proto::Error::Invalid {
+        field: r.field(),
+        reason: r.to_string(),
+    })?;
     let state = PolicyState::new(&m.env_id, "follower", &snapshot, retain)?;
     state.set_follows(upstream);
     Ok(state)

@@ -14,6 +14,7 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
+use mscv_algo::probe::{WirePolicy, accept_policy};
 use mscv_algo::{PolicyInference, PolicySnapshot};
 use mscv_proto::server::{self, Auth, Services};
 use mscv_proto::v1::policy_service_server::PolicyService;
@@ -251,6 +252,8 @@ impl PolicyState {
             )
             .into());
         }
+        // the one acceptance path of incoming policies; here every refusal is an
+        // INVALID_ARGUMENT naming its field, and an unlabelled snapshot must be labelled
         if m.env_id != self.env_id {
             return Err(invalid(
                 "env_id",
@@ -258,38 +261,18 @@ impl PolicyState {
             )
             .into());
         }
-        if (m.obs_dim as usize, m.act_dim as usize) != (self.obs_dim, self.act_dim) {
-            return Err(invalid(
-                "obs_dim",
-                format!(
-                    "obs {}/act {}, expected {}/{}",
-                    m.obs_dim, m.act_dim, self.obs_dim, self.act_dim
-                ),
-            )
-            .into());
-        }
-        let s = PolicySnapshot::from_bytes(&m.weights)
-            .map_err(|e| invalid("weights", e.to_string()))?;
-        if (s.obs_dim(), s.act_dim()) != (self.obs_dim, self.act_dim) {
-            return Err(invalid(
-                "weights",
-                format!(
-                    "network has obs {}/act {}, expected {}/{}",
-                    s.obs_dim(),
-                    s.act_dim(),
-                    self.obs_dim,
-                    self.act_dim
-                ),
-            )
-            .into());
-        }
-        if s.version != m.version {
-            return Err(invalid(
-                "weights",
-                format!("weights carry version {}, message {}", s.version, m.version),
-            )
-            .into());
-        }
+        let s = accept_policy(
+            WirePolicy {
+                version: m.version,
+                env_id: &m.env_id,
+                obs_dim: m.obs_dim as usize,
+                act_dim: m.act_dim as usize,
+                weights: &m.weights,
+            },
+            Some(&self.env_id),
+            Some((self.obs_dim, self.act_dim)),
+        )
+        .map_err(|r| Error::from(invalid(r.field(), r.to_string())))?;
         let published = decode(&s, m).map_err(|e| match e {
             Error::Algo(a) => invalid("weights", a.to_string()).into(),
             other => other,

@@ -131,34 +131,49 @@ pub(crate) async fn watch_policies(
     .await
 }
 
-/// Checks a streamed policy against the task: `None` (skipped, with a warning) if it does not
-/// decode or validate, an error if it is for another task or other dimensions.
+/// Checks a streamed policy through the one acceptance path
+/// ([`mscv_algo::probe::accept_policy`]); what a refusal means is this receiver's choice: `None`
+/// (skipped, with a warning) if it does not decode, disagrees with its message or fails
+/// validation, an error if it is for another task or other dimensions (no reconnect fixes
+/// that).
 fn accept_policy(
     p: v1::PolicySnapshot,
     expected: &Expected,
 ) -> Result<Option<PolicySnapshot>, Error> {
-    expected.dims("policy", p.obs_dim as usize, p.act_dim as usize)?;
-    if !p.env_id.is_empty() && p.env_id != expected.env {
-        return Err(Error::EnvMismatch {
-            got: p.env_id,
-            expected: expected.env.clone(),
-        });
-    }
-    let mut snapshot = match PolicySnapshot::from_bytes(&p.weights) {
-        Ok(s) => s,
-        Err(e) => {
-            warn!(version = p.version, error = %e, "undecodable policy, skipped");
-            return Ok(None);
+    use mscv_algo::probe::{PolicyRefusal, WirePolicy};
+    let accepted = mscv_algo::probe::accept_policy(
+        WirePolicy {
+            version: p.version,
+            env_id: &p.env_id,
+            obs_dim: p.obs_dim as usize,
+            act_dim: p.act_dim as usize,
+            weights: &p.weights,
+        },
+        Some(&expected.env),
+        Some((expected.obs_dim, expected.act_dim)),
+    );
+    match accepted {
+        Ok(s) => Ok(Some(s)),
+        Err(PolicyRefusal::OtherTask { got, expected }) => {
+            Err(Error::EnvMismatch { got, expected })
         }
-    };
-    if let Err(why) = snapshot.validate() {
-        warn!(version = p.version, %why, "unusable policy, skipped");
-        return Ok(None);
+        Err(PolicyRefusal::OtherDims { what, got, .. }) => {
+            expected.dims(
+                if what == "message dims" {
+                    "policy"
+                } else {
+                    what
+                },
+                got.0,
+                got.1,
+            )?;
+            Ok(None)
+        }
+        Err(why) => {
+            warn!(version = p.version, %why, "unusable policy, skipped");
+            Ok(None)
+        }
     }
-    expected.dims("policy weights", snapshot.obs_dim(), snapshot.act_dim())?;
-    // the message's version names it on the wire
-    snapshot.version = p.version;
-    Ok(Some(snapshot))
 }
 
 /// Returns once replay holds at least `min_steps` steps: `true`, or `false` if stopped first.

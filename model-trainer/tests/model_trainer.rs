@@ -434,7 +434,9 @@ async fn publish_model_needs_the_token_and_reading_does_not() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_policy_of_other_dimensions_stops_it_with_an_error() {
     let learner = TestLearner::new();
-    let mut walker = wire_policy(&policy(0, 3), "Walker2d-v5");
+    // unlabelled, so that the sizes are what refuses it (a Walker2d label would be refused as
+    // another task first)
+    let mut walker = wire_policy(&policy(0, 3), "");
     walker.obs_dim = 17;
     walker.act_dim = 6;
     learner.publish(walker);
