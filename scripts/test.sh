@@ -21,6 +21,9 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 if ! docker info >/dev/null 2>&1 && [[ -z "${MSCV_REQUIRE_DOCKER:-}" ]]; then
     echo "test: no Docker engine answers 'docker info': the docker compose and swarm tests will skip"
 fi
+# iceoryx2's management files of the default prefix that exist before the tests are someone
+# else's (a cluster running here): only those the tests create are removed afterwards
+globals_before="$(ls /dev/shm/iox2_*global_mgmt 2>/dev/null || true)"
 echo "test: cargo test"
 cargo test --workspace --locked
 
@@ -32,5 +35,9 @@ for f in /dev/shm/iox2_{rs,mt,ac,bs}[0-9]*; do
     pid="${pid%%[!0-9]*}"
     if [[ -n "$pid" && ! -e "/proc/$pid" ]]; then rm -f "$f"; fi
 done
-left=$(ls /dev/shm 2>/dev/null | grep -cE '^iox2_(rs|mt|ac|bs)[0-9]' || true)
-echo "test: iceoryx2 files of test prefixes left in /dev/shm: $left"
+for f in /dev/shm/iox2_*global_mgmt; do
+    [[ -e "$f" ]] || continue
+    if ! grep -qxF "$f" <<<"$globals_before"; then rm -f "$f"; fi
+done
+left=$(ls /dev/shm 2>/dev/null | grep -cE '^iox2_(rs|mt|ac|bs)[0-9]|global_mgmt$' || true)
+echo "test: iceoryx2 files of test prefixes and management files in /dev/shm now: $left"

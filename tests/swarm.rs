@@ -111,6 +111,10 @@ struct Swarm {
     image: String,
     secret: String,
     iox: PathBuf,
+    /// The node folder bound as the containers' /dev/shm: one of the test's own, so that the
+    /// segments of actors that `docker stack rm` kills go with it instead of staying in the
+    /// host's /dev/shm.
+    shm: PathBuf,
     membership: Membership,
 }
 
@@ -149,6 +153,7 @@ impl Drop for Swarm {
         ]));
         let _ = run(&mut docker(&["image", "rm", "--force", &self.image]));
         let _ = std::fs::remove_dir_all(&self.iox);
+        let _ = std::fs::remove_dir_all(&self.shm);
         // the membership is dropped after this: the swarm is left last
     }
 }
@@ -188,17 +193,22 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         image: format!("mscv-swarm-test:{id}"),
         secret: format!("mscv_token_{id}"),
         iox,
+        // on the host's tmpfs, as /dev/shm itself is
+        shm: PathBuf::from(format!("/dev/shm/mscv-swarm-{id}")),
         membership,
     };
-    std::fs::create_dir_all(&swarm.iox).unwrap();
-    // the containers' user must own iceoryx2's folder
-    // SAFETY: chown(2) on a path of our own
-    let c_path = std::ffi::CString::new(swarm.iox.to_str().unwrap()).unwrap();
-    assert_eq!(
-        unsafe { libc::chown(c_path.as_ptr(), 10001, 10001) },
-        0,
-        "chown"
-    );
+    for dir in [&swarm.iox, &swarm.shm] {
+        std::fs::create_dir_all(dir).unwrap();
+        // the containers' user must own iceoryx2's folders
+        // SAFETY: chown(2) on a path of our own
+        let c_path = std::ffi::CString::new(dir.to_str().unwrap()).unwrap();
+        assert_eq!(
+            unsafe { libc::chown(c_path.as_ptr(), 10001, 10001) },
+            0,
+            "chown {}",
+            dir.display()
+        );
+    }
 
     ok(&mut docker(&[
         "node",
@@ -222,6 +232,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     assert!(child.wait().unwrap().success(), "secret create");
     build_image(&swarm.image);
 
+    let host_shm_before = iceoryx2_files("/dev/shm");
     let (learner_port, replay_port) = (unused_port(), unused_port());
     ok(
         docker(&["stack", "deploy", "-c", "stack.yml", &swarm.stack])
@@ -231,7 +242,8 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
             .env("MSCV_ALGO", "trpo")
             .env("MSCV_PORT", learner_port.to_string())
             .env("MSCV_REPLAY_PORT", replay_port.to_string())
-            .env("MSCV_IOX_DIR", &swarm.iox),
+            .env("MSCV_IOX_DIR", &swarm.iox)
+            .env("MSCV_SHM_DIR", &swarm.shm),
     );
 
     let rt = runtime();
@@ -297,8 +309,30 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         learner_iteration(&rt, learner_port).is_some_and(|i| i >= at_kill + 2)
     });
 
+    assert!(
+        !iceoryx2_files(swarm.shm.to_str().unwrap()).is_empty(),
+        "replay and its actors did not use the stack's /dev/shm folder"
+    );
     let left = remove_stack(&swarm.stack, &["state"], Duration::from_secs(90));
     assert!(left.is_empty(), "left behind: {left:?}");
+    // the actors were killed, not stopped: their segments stayed in the folder, not the host's
+    let new: Vec<String> = iceoryx2_files("/dev/shm")
+        .into_iter()
+        .filter(|f| !host_shm_before.contains(f))
+        .collect();
+    assert!(new.is_empty(), "left in the host's /dev/shm: {new:?}");
+}
+
+/// The iceoryx2 files directly in `dir`.
+fn iceoryx2_files(dir: &str) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("iox2_"))
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 /// What the grid test made, undone when dropped (also after a failure).
