@@ -18,14 +18,7 @@ fn widest_policy(env: EnvId, seed: u64) -> PolicyInference {
 
 #[test]
 fn the_default_bounds_refuse_nothing_that_a_task_and_a_policy_make() {
-    for env in [
-        EnvId::Hopper,
-        EnvId::Walker2d,
-        EnvId::Swimmer,
-        EnvId::Reacher,
-        EnvId::HalfCheetah,
-        EnvId::Ant,
-    ] {
+    for env in EnvId::ALL {
         let mut replay = Replay::new(ReplayConfig {
             capacity_steps: 1_000_000,
             ..ReplayConfig::new(env.obs_dim(), env.act_dim())
