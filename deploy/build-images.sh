@@ -90,7 +90,7 @@ else
         *) out="$target_dir/$profile" ;;
     esac
     say "building ${bins[*]} (profile $profile)"
-    (cd "$root" && cargo build --locked --profile "$profile" "${bins[@]/#/--bin=}")
+    (cd "$root" && cargo build --locked --workspace --profile "$profile" "${bins[@]/#/--bin=}")
 fi
 
 # 3. the image

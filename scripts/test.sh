@@ -10,8 +10,9 @@ scripts/setup.sh
 echo "test: cargo fmt --check"
 cargo fmt --all -- --check
 
-echo "test: cargo clippy"
-cargo clippy --workspace --all-targets --locked -- -D warnings
+# in the release profile too: it reuses that build's build-script outputs and proc macros
+echo "test: cargo clippy --release"
+cargo clippy --release --workspace --all-targets --locked -- -D warnings
 
 # Every test, the Docker ones included: the compose cluster in real containers (tests/docker.rs)
 # and the swarm stack and a table1 grid as a swarm job on a single-node swarm (tests/swarm.rs; it
@@ -24,8 +25,10 @@ fi
 # iceoryx2's management files of the default prefix that exist before the tests are someone
 # else's (a cluster running here): only those the tests create are removed afterwards
 globals_before="$(ls /dev/shm/iox2_*global_mgmt 2>/dev/null || true)"
-echo "test: cargo test"
-cargo test --workspace --locked
+# The release profile, the one the README's run command builds: after that command only the
+# tests themselves compile (docs/BUILD.md)
+echo "test: cargo test --release"
+cargo test --workspace --locked --release
 
 # iceoryx2 leaves a management file per resource prefix in /dev/shm, and a killed process its
 # segments: the tests' own prefixes (iox2_<family><pid>...) go once their process is gone

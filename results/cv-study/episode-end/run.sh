@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Where episodes end: the numbers of results/cv-study/README.md, section 4.
 # Usage: results/cv-study/episode-end/run.sh [quality|exact|curves|budget|all]   (from the repository root,
-# after `cargo build --workspace --all-targets`; BIN=target/release to use a release build)
+# after `cargo build --release --workspace`; BIN=target/debug for a dev build)
 # Checkpoints go to $STUDY (default /tmp/study); the CSVs and curves into this folder.
 set -euo pipefail
-BIN="${BIN:-target/debug}"
+BIN="${BIN:-target/release}"
 STUDY="${STUDY:-/tmp/study}"
 OUT=results/cv-study/episode-end
 what="${1:-all}"
