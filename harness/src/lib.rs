@@ -8,9 +8,9 @@
 //!   in a second process (docs/bench-act.md).
 //! - [`env_bench`] and `src/bin/env-bench.rs`: environment steps per second against raw MuJoCo
 //!   stepping and Gymnasium (docs/bench-envs.md).
-//! - `src/bin/transport-bench.rs`: segments over iceoryx2 against gRPC `Insert` into the replay
+//! - `src/bin/transport-bench/`: segments over iceoryx2 against gRPC `Insert` into the replay
 //!   service (docs/bench-transport.md).
-//! - `src/bin/scale-bench.rs`: N synthetic actors into one replay process over both transports
+//! - `src/bin/scale-bench/`: N synthetic actors into one replay process over both transports
 //!   (and gRPC with TLS), then real actors over shared memory against gRPC with TLS
 //!   (docs/bench-scale.md).
 //! - [`segment_bench`]: the segments and the machine report those two share.

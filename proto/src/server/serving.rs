@@ -1,0 +1,255 @@
+//! Serving: [`Services`], the builder of one server's services, and [`serve`], which adds
+//! health and reflection, puts the token check in front, and runs until shutdown with a
+//! bounded grace period.
+//!
+//! The lifecycle of a server, from its first SERVING to its last open call; the pieces it
+//! assembles (auth, health, limits, the listener) live beside it.
+
+use std::convert::Infallible;
+use std::fmt;
+use std::future::Future;
+use std::pin::Pin;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tonic::body::Body;
+use tonic::codegen::Service;
+use tonic::codegen::http;
+use tonic::server::NamedService;
+use tonic::service::RoutesBuilder;
+use tonic::transport::Server;
+use tonic::transport::server::TcpIncoming;
+use tonic_health::ServingStatus;
+use tracing::{info, warn};
+
+use super::auth::{Auth, RequireToken};
+use super::health::set_health;
+use crate::error::Error;
+use crate::v1;
+
+/// How long [`serve`] waits after shutdown for open calls to finish, by default.
+pub const DEFAULT_GRACE: Duration = Duration::from_secs(5);
+
+/// The services one server serves, and how: the builder [`serve`] takes.
+pub struct Services {
+    routes: RoutesBuilder,
+    names: Vec<&'static str>,
+    descriptors: Vec<&'static [u8]>,
+    auth: Auth,
+    grace: Duration,
+    ready: Option<Pin<Box<dyn Future<Output = ()> + Send>>>,
+}
+
+impl Default for Services {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl fmt::Debug for Services {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Services")
+            .field("names", &self.names)
+            .field("auth", &self.auth)
+            .field("grace", &self.grace)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Services {
+    /// No services yet, no token, [`DEFAULT_GRACE`].
+    pub fn new() -> Self {
+        Services {
+            routes: RoutesBuilder::default(),
+            names: Vec::new(),
+            descriptors: vec![
+                v1::FILE_DESCRIPTOR_SET,
+                tonic_health::pb::FILE_DESCRIPTOR_SET,
+            ],
+            auth: Auth::open(),
+            grace: DEFAULT_GRACE,
+            ready: None,
+        }
+    }
+
+    /// Health reports the services NOT_SERVING until `ready` resolves, then SERVING: for a
+    /// server that listens before it can do its job (a model trainer pretraining), so that an
+    /// orchestrator's readiness probe does not route to it early.
+    pub fn ready_after(mut self, ready: impl Future<Output = ()> + Send + 'static) -> Self {
+        self.ready = Some(Box::pin(ready));
+        self
+    }
+
+    /// Adds a generated server (e.g. [`policy_service`](super::policy_service)`(impl)`); health
+    /// reports it SERVING and reflection lists it.
+    pub fn add_service<S>(mut self, svc: S) -> Self
+    where
+        S: Service<http::Request<Body>, Response = http::Response<Body>, Error = Infallible>
+            + NamedService
+            + Clone
+            + Send
+            + Sync
+            + 'static,
+        S::Future: Send + 'static,
+    {
+        self.routes.add_service(svc);
+        self.names.push(S::NAME);
+        self
+    }
+
+    /// The token check for the state-changing rpcs; applies to every service of the server.
+    pub fn auth(mut self, auth: Auth) -> Self {
+        self.auth = auth;
+        self
+    }
+
+    /// How long [`serve`] lets open calls (typically watch streams) run after shutdown before it
+    /// returns anyway.
+    pub fn grace(mut self, grace: Duration) -> Self {
+        self.grace = grace;
+        self
+    }
+
+    /// Registers the encoded `FileDescriptorSet` of services defined outside this crate, so that
+    /// reflection can describe them.
+    pub fn file_descriptor_set(mut self, encoded: &'static [u8]) -> Self {
+        self.descriptors.push(encoded);
+        self
+    }
+
+    /// The names of the added services, as health and reflection know them.
+    pub fn names(&self) -> &[&'static str] {
+        &self.names
+    }
+}
+
+fn name_of<S: NamedService>(_: &S) -> &'static str {
+    S::NAME
+}
+
+/// Serves `services` on `listener` until `shutdown` resolves.
+///
+/// Every server also gets the gRPC health service (`grpc.health.v1.Health`: the server, named
+/// "", and each added service SERVING; NOT_SERVING once shutdown begins) and reflection (v1 and
+/// v1alpha, listing the added services, health and reflection). State-changing rpcs go through
+/// the services' [`Auth`].
+///
+/// On shutdown the server stops accepting, lets open calls finish for the grace period
+/// ([`Services::grace`]), and returns. Watch streams never finish by themselves: services should
+/// end them on shutdown; the grace period bounds the wait when they do not.
+pub async fn serve(
+    services: Services,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), Error> {
+    let Services {
+        mut routes,
+        names,
+        descriptors,
+        auth,
+        grace,
+        ready,
+    } = services;
+
+    let (reporter, health) = tonic_health::server::health_reporter();
+    let ready_task: Option<tokio::task::JoinHandle<()>> = match ready {
+        // tonic-health reports the whole server ("") SERVING from the start
+        None => {
+            set_health(&reporter, &names, ServingStatus::Serving, false).await;
+            None
+        }
+        Some(ready) => {
+            set_health(&reporter, &names, ServingStatus::NotServing, true).await;
+            let (reporter, names) = (reporter.clone(), names.clone());
+            Some(tokio::spawn(async move {
+                ready.await;
+                info!("ready: health reports SERVING");
+                set_health(&reporter, &names, ServingStatus::Serving, true).await;
+            }))
+        }
+    };
+    // never SERVING after shutdown began, nor a task left waiting after serve returns
+    struct AbortGuard(Option<tokio::task::AbortHandle>);
+    impl Drop for AbortGuard {
+        fn drop(&mut self) {
+            if let Some(h) = &self.0 {
+                h.abort();
+            }
+        }
+    }
+    let ready_abort = ready_task.as_ref().map(|t| t.abort_handle());
+    let _ready_guard = AbortGuard(ready_abort.clone());
+
+    let mut v1_builder = tonic_reflection::server::Builder::configure();
+    let mut v1alpha_builder = tonic_reflection::server::Builder::configure();
+    for encoded in &descriptors {
+        v1_builder = v1_builder.register_encoded_file_descriptor_set(encoded);
+        v1alpha_builder = v1alpha_builder.register_encoded_file_descriptor_set(encoded);
+    }
+    // List what this server serves, not every service the descriptors happen to define.
+    let health_name = name_of(&health);
+    let (v1_name, v1alpha_name) = (
+        "grpc.reflection.v1.ServerReflection",
+        "grpc.reflection.v1alpha.ServerReflection",
+    );
+    for name in names
+        .iter()
+        .copied()
+        .chain([health_name, v1_name, v1alpha_name])
+    {
+        v1_builder = v1_builder.with_service_name(name);
+        v1alpha_builder = v1alpha_builder.with_service_name(name);
+    }
+    let reflection_v1 = v1_builder.build_v1()?;
+    let reflection_v1alpha = v1alpha_builder.build_v1alpha()?;
+    debug_assert_eq!(name_of(&reflection_v1), v1_name);
+    debug_assert_eq!(name_of(&reflection_v1alpha), v1alpha_name);
+    routes
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha);
+
+    let local = listener.local_addr().ok();
+    info!(
+        addr = ?local,
+        services = ?names,
+        auth = auth.is_enabled(),
+        "serving"
+    );
+    let service = RequireToken::new(routes.routes(), auth);
+    // Small messages (Act, status) must not wait for Nagle's algorithm.
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+
+    let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
+    let signal = async move {
+        shutdown.await;
+        info!("shutting down");
+        if let Some(h) = &ready_abort {
+            h.abort();
+        }
+        // Health watchers and load balancers learn first, while connections still drain.
+        set_health(&reporter, &names, ServingStatus::NotServing, true).await;
+        let _ = stopping_tx.send(());
+    };
+    let mut builder = Server::builder();
+    if let Some(tls) = crate::tls::server_config()? {
+        builder = builder.tls_config(tls)?;
+        info!("serving TLS (MSCV_TLS_CERT)");
+    }
+    let server = builder.serve_with_incoming_shutdown(service, incoming, signal);
+    tokio::pin!(server);
+    let grace_over = async {
+        match stopping_rx.await {
+            Ok(()) => tokio::time::sleep(grace).await,
+            // The server ended without a shutdown; the other branch has its result.
+            Err(_) => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        result = &mut server => result.map_err(Error::from),
+        () = grace_over => {
+            warn!(grace_ms = grace.as_millis() as u64, "calls still open after the grace period, returning");
+            Ok(())
+        }
+    }
+}
