@@ -8,7 +8,7 @@
 # deploy/.env): MSCV_ENV (task, default Hopper-v5), MSCV_ALGO (mscv or trpo), MSCV_PORT (the
 # learner's port on the host's loopback, default 50051; 0 lets the engine pick a free one, which
 # `docker compose port learner 50051` prints), MSCV_TOKEN (guards PublishPolicy,
-# Insert and PublishModel), MSCV_IMAGE (default mscv:latest), MSCV_METRICS_PORT (the learner's
+# Insert, PublishModel and RollBack), MSCV_IMAGE (default mscv:latest), MSCV_METRICS_PORT (the learner's
 # Prometheus /metrics on the host's loopback, default 9100). Every service serves /metrics on
 # port 9100 inside the compose network (prometheus.yml here scrapes them all). More actors:
 # `docker compose up --scale actor=4`.

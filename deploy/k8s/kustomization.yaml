@@ -15,7 +15,7 @@ resources:
   - model-trainer.yaml
   - remote-actors.yaml
   - policy-server.yaml
-# The bearer token every service requires for PublishPolicy, Insert and PublishModel. Make it
+# The bearer token every service requires for PublishPolicy, Insert, PublishModel and RollBack. Make it
 # once, outside git: echo "token=$(openssl rand -hex 24)" > deploy/k8s/token.env
 secretGenerator:
   - name: mscv-token

@@ -233,9 +233,9 @@ pub struct ClusterConfig {
     /// Where the learner reaches the model trainer; default `host:model_port`.
     pub model_addr: Option<String>,
     /// Bearer token required by the state-changing rpcs of every service (PublishPolicy,
-    /// Insert, PublishModel) and sent by every client; absent leaves them open. Prefer the
-    /// `MSCV_TOKEN` environment variable to a file. Never written to disk or logs: children get
-    /// it through their environment.
+    /// Insert, PublishModel, RollBack) and sent by every client; absent leaves them open.
+    /// Prefer the `MSCV_TOKEN` environment variable to a file. Never written to disk or logs:
+    /// children get it through their environment.
     #[serde(skip_serializing)]
     pub token: Option<String>,
     /// Actor processes `learner` starts and supervises; 0 starts none (the learner then only
@@ -275,8 +275,8 @@ pub struct ClusterConfig {
     /// children serve on the next ports (replay +1, model trainer +2, actor i +3+i), or each on
     /// a free port when the port is 0 (every process logs where).
     pub metrics_listen: Option<std::net::SocketAddr>,
-    /// Serve the state-changing rpcs (PublishPolicy, Insert, PublishModel) without a token on
-    /// a `host` beyond loopback; refused otherwise.
+    /// Serve the state-changing rpcs (PublishPolicy, Insert, PublishModel, RollBack) without a
+    /// token on a `host` beyond loopback; refused otherwise.
     pub allow_open: bool,
 }
 

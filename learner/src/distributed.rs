@@ -117,6 +117,8 @@ fn retryable(code: Code) -> bool {
 /// A model trainer's snapshot, decoded once and checked ([`ModelInputs::check`]).
 #[derive(Debug)]
 struct AcceptedModel {
+    /// As received: sent back by `RollBack` when this snapshot was the last healthy one.
+    raw: v1::ModelSnapshot,
     version: u64,
     policy_version_trained_against: u64,
     updates_since_batch: u64,
@@ -147,6 +149,7 @@ fn accept_model(m: &v1::ModelSnapshot, dims: (usize, usize)) -> Result<AcceptedM
     ModelInputs::check(&model, value.as_ref(), dims).map_err(&unusable)?;
     let value = value.ok_or_else(|| unusable("no value function".into()))?;
     Ok(AcceptedModel {
+        raw: m.clone(),
         version: m.version,
         policy_version_trained_against: m.policy_version_trained_against,
         updates_since_batch: m.updates_since_batch,
@@ -354,7 +357,7 @@ async fn model_for(
         let seen = match &newest {
             None => "no snapshot yet (pretraining, or not reachable)".to_string(),
             Some(m) if refused.is_some_and(|r| m.version <= r) => format!(
-                "newest is version {}, refused against the batch; waiting for a newer one",
+                "newest is version {}, refused against the batch or replaced by a rollback; waiting for a newer one",
                 m.version
             ),
             Some(m) if m.policy_version_trained_against == v && m.batch_steps_in_replay < batch => {
@@ -409,6 +412,40 @@ struct Remote {
     /// only a newer snapshot than that is used.
     handed: Option<u64>,
     refused: Option<u64>,
+    /// The model trainer's `RollBack`, for MSCV.
+    trainer: Option<ModelClient>,
+    /// The snapshot handed to the loop for the current iteration, and the one of the last
+    /// iteration that was healthy: what the model trainer is rolled back to.
+    used: Option<Arc<AcceptedModel>>,
+    good: Option<Arc<AcceptedModel>>,
+}
+
+impl Remote {
+    /// Sends the last healthy snapshot back to the model trainer to train on from; the
+    /// version it was published under. Only snapshots from then on are used.
+    fn roll_back(&mut self, why: &str) -> Result<Option<(u64, u64)>, String> {
+        let (Some(trainer), Some(good)) = (&self.trainer, &self.good) else {
+            return Ok(None);
+        };
+        let mut trainer = trainer.clone();
+        let request = v1::RollBackRequest {
+            snapshot: Some(good.raw.clone()),
+            reason: why.to_string(),
+        };
+        let answer = self.handle.block_on(async move {
+            let mut request = Request::new(request);
+            request.set_timeout(Duration::from_secs(60));
+            trainer.roll_back(request).await
+        });
+        match answer {
+            Ok(r) => {
+                let version = r.into_inner().version;
+                self.refused = self.refused.max(Some(version.saturating_sub(1)));
+                Ok(Some((good.version, version)))
+            }
+            Err(status) => Err(status_chain(&status)),
+        }
+    }
 }
 
 impl Wiring for Remote {
@@ -451,6 +488,7 @@ impl Wiring for Remote {
         self.state.set_waiting("");
         let Some(m) = m else { return Ok(None) };
         self.handed = Some(m.version);
+        self.used = Some(m.clone());
         debug!(
             version = v,
             model = m.version,
@@ -460,10 +498,40 @@ impl Wiring for Remote {
         ModelInputs::build(&m.model, &m.value, m.fit).map(Some)
     }
 
-    fn health(&mut self, _: &mut RunCore, collapse: Option<&str>) -> Result<(), Error> {
-        // the model trainer is another process with its own checkpoints: the learner says so,
-        // loudly, and a newer snapshot from it is judged again
-        self.state.set_health(collapse.unwrap_or_default());
+    fn health(&mut self, core: &mut RunCore, collapse: Option<&str>) -> Result<(), Error> {
+        let Some(why) = collapse else {
+            if let Some(used) = self.used.take() {
+                self.good = Some(used);
+            }
+            self.state.set_health("");
+            return Ok(());
+        };
+        // the model trainer is another process with its own checkpoints: it is sent the last
+        // healthy snapshot to train on from, and what it publishes next is judged again
+        let said = match self.roll_back(why) {
+            Ok(Some((good, published))) => {
+                warn!(
+                    iteration = core.state.iteration,
+                    good,
+                    published,
+                    "{why}: the model trainer was rolled back to the networks of model version \
+                     {good}, published again as version {published}"
+                );
+                format!(
+                    "{why}; the model trainer was rolled back to model version {good}'s networks (now version {published})"
+                )
+            }
+            Ok(None) => {
+                warn!("{why}; no healthy iteration yet to roll the model trainer back to");
+                format!("{why}; no healthy iteration yet to roll back to")
+            }
+            Err(e) => {
+                error!(error = %e, "{why}; the model trainer could not be rolled back");
+                format!("{why}; rolling the model trainer back failed: {e}")
+            }
+        };
+        self.used = None;
+        self.state.set_health(said);
         Ok(())
     }
 
@@ -571,18 +639,19 @@ pub async fn run(
     };
     let replay = client::replay_client(lazy_channel(&cfg.cluster.replay_addr())?, token.clone());
     let (models_tx, models) = watch::channel(None);
-    let _watcher = if core.algo == Algo::Mscv {
-        let model = client::model_client(lazy_channel(&cfg.cluster.model_addr())?, token);
+    let trainer = (core.algo == Algo::Mscv)
+        .then(|| lazy_channel(&cfg.cluster.model_addr()))
+        .transpose()?
+        .map(|channel| client::model_client(channel, token));
+    let _watcher = trainer.clone().map(|model| {
         let dims = (core.env.obs_dim(), core.env.act_dim());
-        Some(AbortOnDropHandle::new(tokio::spawn(watch_models(
+        AbortOnDropHandle::new(tokio::spawn(watch_models(
             model,
             dims,
             models_tx,
             state.clone(),
-        ))))
-    } else {
-        None
-    };
+        )))
+    });
 
     let display = Display::new(
         launch.progress,
@@ -601,6 +670,9 @@ pub async fn run(
         env_steps: core.state.env_steps,
         handed: None,
         refused: None,
+        trainer,
+        used: None,
+        good: None,
     };
     state.set_training(true);
     let (finished, outcome) = {

@@ -5,6 +5,10 @@
 //! (`model/state_nmse_j1`) never above 0.23. A value function fitted to one poisoned segment
 //! (rewards of 1e30) showed -22,364 the iteration after, and stayed between -10 and -1.2
 //! million.
+//!
+//! The return is not a signal: healthy runs' batch returns fall below their best by up to 0.82
+//! (Hopper) and 3.46 (Swimmer) of the progress made, more than the poisoned run's 0.2-0.45
+//! (`results/faults/return-drops.py`, docs/FAULTS.md).
 
 use mscv_algo::IterationStats;
 

@@ -92,11 +92,16 @@ impl ReplayService for FakeReplay {
     }
 }
 
-/// Model-trainer stand-in: streams whatever the test publishes.
+/// Model-trainer stand-in: streams whatever the test publishes, and records rollbacks,
+/// answering each with [`ROLLED_BACK_AS`].
 #[derive(Clone)]
 struct FakeModels {
     newest: watch::Receiver<Option<v1::ModelSnapshot>>,
+    rollbacks: Arc<Mutex<Vec<v1::RollBackRequest>>>,
 }
+
+/// The version the stand-in says a rollback was published under.
+const ROLLED_BACK_AS: u64 = 10;
 
 type ModelStream = std::pin::Pin<Box<dyn Stream<Item = Result<v1::ModelSnapshot, Status>> + Send>>;
 
@@ -124,6 +129,16 @@ impl ModelService for FakeModels {
         _: Request<v1::PublishModelRequest>,
     ) -> Result<Response<v1::PublishModelResponse>, Status> {
         Err(Status::unimplemented("publish_model"))
+    }
+
+    async fn roll_back(
+        &self,
+        request: Request<v1::RollBackRequest>,
+    ) -> Result<Response<v1::RollBackResponse>, Status> {
+        self.rollbacks.lock().unwrap().push(request.into_inner());
+        Ok(Response::new(v1::RollBackResponse {
+            version: ROLLED_BACK_AS,
+        }))
     }
 }
 
@@ -157,6 +172,7 @@ struct Cluster {
     listener: Option<tokio::net::TcpListener>,
     replay: FakeReplay,
     models: watch::Sender<Option<v1::ModelSnapshot>>,
+    rollbacks: Arc<Mutex<Vec<v1::RollBackRequest>>>,
     stops: Vec<oneshot::Sender<()>>,
 }
 
@@ -169,10 +185,14 @@ impl Cluster {
             asked: Arc::default(),
         };
         let (models, newest) = watch::channel(None);
+        let rollbacks = Arc::<Mutex<Vec<v1::RollBackRequest>>>::default();
         let mut stops = vec![];
         for services in [
             Services::new().add_service(server::replay_service(replay.clone())),
-            Services::new().add_service(server::model_service(FakeModels { newest })),
+            Services::new().add_service(server::model_service(FakeModels {
+                newest,
+                rollbacks: rollbacks.clone(),
+            })),
         ] {
             let l = mscv_proto::bind(None, 0).await.unwrap();
             let addr = l.local_addr().unwrap().to_string();
@@ -196,6 +216,7 @@ impl Cluster {
             listener: Some(listener),
             replay,
             models,
+            rollbacks,
             stops,
         }
     }
@@ -563,6 +584,8 @@ async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
     c.models.send_replace(Some(collapsed));
     let s = until_status(&learner, "the collapse reported", |s| !s.health.is_empty()).await;
     assert!(s.health.contains("value function collapsed"), "{s:?}");
+    assert!(s.health.contains("no healthy iteration yet"), "{s:?}");
+    assert!(c.rollbacks.lock().unwrap().is_empty());
     // a healthy snapshot for the next batch clears it
     c.models.send_replace(Some(model_snapshot(2, 1, 100)));
     let report = tokio::time::timeout(Duration::from_secs(60), run)
@@ -575,5 +598,76 @@ async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
     let col = header.iter().position(|h| h == "health/collapsed").unwrap();
     let flags: Vec<f64> = rows.iter().map(|r| r[col]).collect();
     assert_eq!(flags, [1.0, 0.0]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_snapshot() {
+    let dir = temp_dir("rollback");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 3);
+    let mut c = Cluster::start(&mut cfg).await;
+    let listener = c.listener.take().unwrap();
+    let learner = c.learner.clone();
+    let run = tokio::spawn(distributed::run(
+        cfg.clone(),
+        Launch::default(),
+        listener,
+        std::future::pending(),
+    ));
+    let healthy = model_snapshot(1, 0, 100);
+    c.models.send_replace(Some(healthy.clone()));
+    wait_for_version(&c, 1).await;
+    // iteration 2's snapshot explains nothing (as in the test above)
+    let a = AlgoConfig::default();
+    let mut v = ValueTrainer::new(&a, OBS, DType::F32, 4)
+        .unwrap()
+        .value()
+        .snapshot(2)
+        .unwrap();
+    for w in v.net.weights.last_mut().unwrap() {
+        *w *= 1e4;
+    }
+    let mut collapsed = model_snapshot(2, 1, 100);
+    collapsed.value = v.to_bytes().into();
+    c.models.send_replace(Some(collapsed));
+    let s = until_status(&learner, "the rollback reported", |s| {
+        s.health.contains("rolled back")
+    })
+    .await;
+    assert!(s.health.contains("value function collapsed"), "{s:?}");
+    assert!(s.health.contains("model version 1"), "{s:?}");
+    {
+        let sent = c.rollbacks.lock().unwrap();
+        assert_eq!(sent.len(), 1);
+        assert_eq!(
+            sent[0].snapshot.as_ref(),
+            Some(&healthy),
+            "the last healthy snapshot is sent back as it was received"
+        );
+        assert!(sent[0].reason.contains("value function collapsed"));
+    }
+    // what the model trainer published before the rollback is not used, even when it is for
+    // the right batch
+    c.models
+        .send_replace(Some(model_snapshot(ROLLED_BACK_AS - 1, 2, 100)));
+    let s = wait_for_waiting(&c, "replaced by a rollback").await;
+    assert_eq!(s.policy_version, 2, "{s:?}");
+    c.models
+        .send_replace(Some(model_snapshot(ROLLED_BACK_AS, 2, 100)));
+    let report = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.iterations, 3);
+    let (header, rows) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
+    let col = header.iter().position(|h| h == "health/collapsed").unwrap();
+    let flags: Vec<f64> = rows.iter().map(|r| r[col]).collect();
+    assert_eq!(flags, [0.0, 1.0, 0.0]);
+    assert_eq!(
+        c.rollbacks.lock().unwrap().len(),
+        1,
+        "one collapse, one rollback"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

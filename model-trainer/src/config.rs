@@ -29,8 +29,9 @@ pub struct Config {
     pub learner: String,
     /// The replay's `ReplayService`.
     pub replay: String,
-    /// Bearer token. When set, `PublishModel` requires it, and it is sent on every call to the
-    /// learner and replay. Never logged; prefer the `MSCV_TOKEN` environment variable to a file.
+    /// Bearer token. When set, `PublishModel` and `RollBack` require it, and it is sent on every
+    /// call to the learner and replay. Never logged; prefer the `MSCV_TOKEN` environment
+    /// variable to a file.
     #[serde(skip_serializing)]
     pub token: Option<String>,
     /// Gymnasium id of the task, e.g. "Hopper-v5": gives the dimensions unless `obs_dim` and
@@ -77,7 +78,8 @@ pub struct Config {
     pub checkpoint_every: u64,
     /// Seconds between progress logs.
     pub log_every_secs: f64,
-    /// Serve `PublishModel` without a token on an address beyond loopback (refused otherwise).
+    /// Serve `PublishModel` and `RollBack` without a token on an address beyond loopback
+    /// (refused otherwise).
     pub allow_open: bool,
     /// Names this file used to have, refused by [`Config::validate`] with the name that
     /// replaced each (the learner's names for the same numbers).
@@ -330,11 +332,11 @@ pub struct Args {
     /// The replay's ReplayService address.
     #[arg(long)]
     pub replay: Option<String>,
-    /// Bearer token for PublishModel and for calls to learner and replay.
+    /// Bearer token for PublishModel and RollBack, and for calls to learner and replay.
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
-    /// Serve PublishModel without a token on an address beyond loopback (`allow_open`);
-    /// without it such a config is refused.
+    /// Serve PublishModel and RollBack without a token on an address beyond loopback
+    /// (`allow_open`); without it such a config is refused.
     #[arg(long)]
     pub allow_open: bool,
     /// Gymnasium id of the task, e.g. Hopper-v5.

@@ -91,6 +91,22 @@ impl Fit {
         &self.model
     }
 
+    /// Trains on from other networks (a rollback after a collapse). The update counts go on,
+    /// so versions never go back; the newest batch's count restarts, since the updates it
+    /// counted were the replaced networks'. `value` replaces the value trainer only where one
+    /// is fitted.
+    pub fn replace_networks(&mut self, mut model: ModelTrainer, value: Option<ValueTrainer>) {
+        model.updates = self.model.updates;
+        self.model = model;
+        if let (Some(have), Some(mut new)) = (&mut self.value, value) {
+            new.updates = have.updates;
+            *have = new;
+        }
+        if let Some(b) = self.batch {
+            self.set_batch(b);
+        }
+    }
+
     pub fn value(&self) -> Option<&ValueTrainer> {
         self.value.as_ref()
     }

@@ -13,7 +13,7 @@
 //! - `sources` (private): the async side that feeds it: the learner's policy stream, replay
 //!   readiness, and prefetching of sampled batches, all with reconnects and backoff.
 //! - [`service`]: [`service::SnapshotStore`] and the `ModelService` implementation (WatchModel,
-//!   GetModel, PublishModel).
+//!   GetModel, PublishModel, RollBack).
 //! - [`checkpoint`]: the checkpoint directory, written atomically, resumed from at start.
 //! - [`Error`]: the crate's one error type.
 //!
@@ -109,14 +109,14 @@ pub async fn run(
     };
 
     let mut tasks: JoinSet<Result<(), Error>> = JoinSet::new();
+    let (rollbacks_tx, rollbacks_rx) = mpsc::channel(1);
     // NOT_SERVING until there is a model to serve (after pretraining, or one resumed)
     let mut first = store.subscribe();
     let services = Services::new()
         .auth(auth)
-        .add_service(server::model_service(ModelServer::new(
-            store.clone(),
-            stop_rx.clone(),
-        )))
+        .add_service(server::model_service(
+            ModelServer::new(store.clone(), stop_rx.clone()).rolling_back_to(rollbacks_tx),
+        ))
         .ready_after(async move {
             let _ = first.wait_for(|s| s.is_some()).await;
         });
@@ -203,6 +203,7 @@ pub async fn run(
         transitions: config.train_value.then_some(transitions_rx),
         policies: policy_rx,
         batches: batches_rx,
+        rollbacks: rollbacks_rx,
         stop: stop_rx.clone(),
     };
     let (done_tx, done_rx) = oneshot::channel();

@@ -3,23 +3,49 @@
 //! [`SnapshotStore`] holds the newest snapshot in a `watch` channel (every watcher reads the
 //! newest; a slow one skips versions) and the last few in a ring for `GetModel` by version.
 //! Versions are assigned under one lock, so they only grow, whoever publishes.
+//!
+//! `RollBack` hands networks to the training thread ([`RollBack`], over a channel) and answers
+//! with the version the thread published them under.
 
 use std::collections::VecDeque;
 use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
 
 use mscv_algo::model::ModelSnapshot as ModelWeights;
 use mscv_algo::value::ValueSnapshot as ValueWeights;
 use mscv_proto::Error as WireError;
 use mscv_proto::v1::model_service_server::ModelService;
 use mscv_proto::v1::{
-    GetModelRequest, ModelSnapshot, PublishModelRequest, PublishModelResponse, WatchModelRequest,
+    GetModelRequest, ModelSnapshot, PublishModelRequest, PublishModelResponse, RollBackRequest,
+    RollBackResponse, WatchModelRequest,
 };
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
-use tracing::{debug, info};
+use tracing::{debug, info, warn};
+
+/// How long `RollBack` waits for the training thread to take the networks: one update, unless
+/// it is blocked waiting for replay.
+const ROLLBACK_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// A snapshot's networks, decoded and checked by [`SnapshotStore::check_external`].
+#[derive(Debug)]
+pub struct Networks {
+    pub model: ModelWeights,
+    /// `None` only where the trainer fits no value function.
+    pub value: Option<ValueWeights>,
+}
+
+/// Networks for the training thread to train on from, and where its answer goes: the version
+/// it published them under, or why it could not take them.
+#[derive(Debug)]
+pub struct RollBack {
+    pub networks: Networks,
+    pub reason: String,
+    pub reply: oneshot::Sender<Result<u64, WireError>>,
+}
 
 /// The published snapshots.
 #[derive(Debug)]
@@ -141,9 +167,9 @@ impl SnapshotStore {
     }
 
     /// Checks that a snapshot from outside fits this trainer: dimensions, and model and value
-    /// bytes that decode to networks of those dimensions. Decoding is CPU work; call it off the
-    /// async threads.
-    pub fn check_external(&self, s: &ModelSnapshot) -> Result<(), WireError> {
+    /// bytes that decode to networks of those dimensions and pass validation by effect; the
+    /// decoded networks. Decoding is CPU work; call it off the async threads.
+    pub fn check_external(&self, s: &ModelSnapshot) -> Result<Networks, WireError> {
         let (n, m) = (self.obs_dim, self.act_dim);
         if (s.obs_dim as usize, s.act_dim as usize) != (n, m) {
             return Err(WireError::Invalid {
@@ -177,6 +203,7 @@ impl SnapshotStore {
                     .into(),
             });
         }
+        let mut checked = None;
         if !s.value.is_empty() {
             let value = ValueWeights::from_bytes(&s.value).map_err(|e| WireError::Invalid {
                 field: "value",
@@ -192,8 +219,12 @@ impl SnapshotStore {
                 field: "value",
                 reason,
             })?;
+            checked = Some(value);
         }
-        Ok(())
+        Ok(Networks {
+            model,
+            value: checked,
+        })
     }
 }
 
@@ -203,11 +234,23 @@ pub struct ModelServer {
     store: Arc<SnapshotStore>,
     /// Turns true at shutdown: watch streams end then, so that the server can drain.
     stop: watch::Receiver<bool>,
+    /// The training thread, for `RollBack`; `None`: nothing trains behind this store.
+    trainer: Option<mpsc::Sender<RollBack>>,
 }
 
 impl ModelServer {
     pub fn new(store: Arc<SnapshotStore>, stop: watch::Receiver<bool>) -> Self {
-        ModelServer { store, stop }
+        ModelServer {
+            store,
+            stop,
+            trainer: None,
+        }
+    }
+
+    /// `RollBack` hands networks to `trainer`.
+    pub fn rolling_back_to(mut self, trainer: mpsc::Sender<RollBack>) -> Self {
+        self.trainer = Some(trainer);
+        self
     }
 }
 
@@ -283,6 +326,52 @@ impl ModelService for ModelServer {
         .map_err(|_| Status::internal("snapshot check panicked"))??;
         info!(version, "model published from outside");
         Ok(Response::new(PublishModelResponse { version }))
+    }
+
+    /// The token check is `serve`'s (RollBack is a state-changing rpc).
+    async fn roll_back(
+        &self,
+        request: Request<RollBackRequest>,
+    ) -> Result<Response<RollBackResponse>, Status> {
+        let RollBackRequest { snapshot, reason } = request.into_inner();
+        let snapshot = snapshot.ok_or(WireError::MissingField("snapshot"))?;
+        let Some(trainer) = self.trainer.clone() else {
+            return Err(
+                WireError::Precondition("no training thread behind this service".into()).into(),
+            );
+        };
+        if self.store.newest_version() == 0 {
+            return Err(WireError::Precondition(
+                "nothing published yet (still pretraining): nothing to roll back".into(),
+            )
+            .into());
+        }
+        let store = self.store.clone();
+        let networks = tokio::task::spawn_blocking(move || store.check_external(&snapshot))
+            .await
+            .map_err(|_| Status::internal("snapshot check panicked"))??;
+        let (reply, answer) = oneshot::channel();
+        trainer
+            .send(RollBack {
+                networks,
+                reason: reason.clone(),
+                reply,
+            })
+            .await
+            .map_err(|_| WireError::ShuttingDown)?;
+        let version = match tokio::time::timeout(ROLLBACK_TIMEOUT, answer).await {
+            Ok(Ok(r)) => r?,
+            Ok(Err(_)) => return Err(WireError::ShuttingDown.into()),
+            Err(_) => {
+                return Err(WireError::NotReady(format!(
+                    "the training thread did not take the networks within {} s",
+                    ROLLBACK_TIMEOUT.as_secs()
+                ))
+                .into());
+            }
+        };
+        warn!(version, reason = %reason, "rolled back by request");
+        Ok(Response::new(RollBackResponse { version }))
     }
 }
 

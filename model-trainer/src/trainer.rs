@@ -18,10 +18,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use candle_core::DType;
-use mscv_algo::model::ModelTrainer;
+use mscv_algo::AlgoConfig;
+use mscv_algo::model::{DynamicsModel, ModelTrainer};
 use mscv_algo::policy::PolicySnapshot;
 use mscv_algo::update::ValueSums;
-use mscv_algo::value::ValueTrainer;
+use mscv_algo::value::{ValueFunction, ValueTrainer};
+use mscv_proto::Error as WireError;
 use mscv_proto::v1;
 use mscv_types::{TransitionBatch, WindowBatch};
 use tokio::sync::{mpsc, watch};
@@ -31,7 +33,7 @@ use crate::checkpoint::{CheckpointDir, State};
 use crate::config::Config;
 use crate::error::Error;
 use crate::fit::Fit;
-use crate::service::SnapshotStore;
+use crate::service::{Networks, RollBack, SnapshotStore};
 use crate::sources::{BatchIn, Sampled};
 
 /// Networks train in f32: the precision snapshots ship in, and twice the speed of f64.
@@ -50,6 +52,8 @@ pub(crate) struct Inputs {
     pub policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
     /// The newest learner batch in replay ([`crate::sources::watch_batches`]).
     pub batches: watch::Receiver<Option<BatchIn>>,
+    /// Networks to train on from, sent by `RollBack`.
+    pub rollbacks: mpsc::Receiver<RollBack>,
     pub stop: watch::Receiver<bool>,
 }
 
@@ -80,6 +84,9 @@ impl Interval {
 pub(crate) struct Trainer {
     obs_dim: usize,
     act_dim: usize,
+    /// For the trainers a rollback builds around the networks it is given.
+    algo: AlgoConfig,
+    seed: u64,
     /// Windows sampled from replay to pretrain on.
     pretrain_windows: usize,
     model_minibatch: usize,
@@ -195,6 +202,15 @@ fn next_batch(
     })
 }
 
+/// Answers rollbacks that arrive before pretraining is done.
+fn refuse_rollbacks(rx: &mut mpsc::Receiver<RollBack>) {
+    while let Ok(r) = rx.try_recv() {
+        let _ = r
+            .reply
+            .send(Err(WireError::Precondition("still pretraining".into())));
+    }
+}
+
 impl Trainer {
     pub fn new(config: &Config, built: Built, store: Arc<SnapshotStore>) -> Result<Self, Error> {
         let (obs_dim, act_dim) = config.dims()?;
@@ -209,6 +225,8 @@ impl Trainer {
         Ok(Trainer {
             obs_dim,
             act_dim,
+            algo: config.algorithm.clone(),
+            seed: config.seed,
             pretrain_windows: (config.min_replay_steps as usize)
                 .max(config.algorithm.model.minibatch),
             model_minibatch: config.algorithm.model.minibatch,
@@ -260,6 +278,10 @@ impl Trainer {
         }
         self.interval = Interval::new();
         loop {
+            while let Ok(r) = inputs.rollbacks.try_recv() {
+                let answer = self.roll_back(r.networks, &r.reason);
+                let _ = r.reply.send(answer);
+            }
             if inputs.policies.has_changed().unwrap_or(false) {
                 let p = inputs.policies.borrow_and_update().clone();
                 if let Some(p) = p {
@@ -334,6 +356,7 @@ impl Trainer {
             if *inputs.stop.borrow() {
                 return Ok(false);
             }
+            refuse_rollbacks(&mut inputs.rollbacks);
             // in chunks, so that stop stays responsive
             let losses = self.fit.pretrain(&data, 50, self.model_minibatch)?;
             interval.1 += losses.iter().sum::<f64>();
@@ -363,6 +386,58 @@ impl Trainer {
         }
         self.maybe_publish()?;
         Ok(true)
+    }
+
+    /// Trains on from `networks` (a learner's last healthy snapshot after a collapse, sent by
+    /// `RollBack`) with fresh optimizer moments, publishes them as the next version and
+    /// checkpoints, so that a restarted trainer does not resume the collapsed networks.
+    fn roll_back(&mut self, networks: Networks, reason: &str) -> Result<u64, WireError> {
+        if !self.fit.pretrained() {
+            return Err(WireError::Precondition("still pretraining".into()));
+        }
+        let invalid = |field: &'static str| {
+            move |e: mscv_algo::AlgoError| WireError::Invalid {
+                field,
+                reason: e.to_string(),
+            }
+        };
+        let model = DynamicsModel::from_snapshot(&networks.model, DTYPE)
+            .and_then(|m| ModelTrainer::from_model(&self.algo, m, self.seed))
+            .map_err(invalid("model"))?;
+        let value = match (&networks.value, self.fit.value().is_some()) {
+            (Some(v), true) => Some(
+                ValueFunction::from_snapshot(v, DTYPE)
+                    .and_then(|f| ValueTrainer::from_value(&self.algo, f, self.seed ^ VALUE_SEED))
+                    .map_err(invalid("value"))?,
+            ),
+            (None, true) => {
+                return Err(WireError::Invalid {
+                    field: "value",
+                    reason: "empty: this model trainer fits a value function".into(),
+                });
+            }
+            (_, false) => None,
+        };
+        self.fit.replace_networks(model, value);
+        // the gate's count restarted: the restored networks earn their own gate publication
+        self.ready_published_for = None;
+        let Some(v) = self.batch.map(|b| b.version).or(self.fit.policy_version()) else {
+            return Err(WireError::Precondition("no policy known yet".into()));
+        };
+        let ready = self.fit.ready();
+        self.publish(v, ready, "rollback")
+            .map_err(|e| WireError::Precondition(e.to_string()))?;
+        let version = self.store.newest_version();
+        warn!(
+            version,
+            updates = self.fit.updates(),
+            reason,
+            "networks rolled back by request"
+        );
+        if let Err(e) = self.checkpoint("rollback") {
+            error!(error = %e, "checkpoint failed");
+        }
+        Ok(version)
     }
 
     fn set_policy(&mut self, snapshot: &PolicySnapshot) -> Result<(), Error> {

@@ -11,7 +11,9 @@ use mscv_algo::model::{DynamicsModel, ModelSnapshot as ModelWeights, ModelTraine
 use mscv_algo::value::ValueSnapshot as ValueWeights;
 use mscv_model_trainer::Error;
 use mscv_proto::Bytes;
-use mscv_proto::v1::{GetModelRequest, ModelSnapshot, PublishModelRequest, WatchModelRequest};
+use mscv_proto::v1::{
+    GetModelRequest, ModelSnapshot, PublishModelRequest, RollBackRequest, WatchModelRequest,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tonic::Code;
@@ -425,6 +427,141 @@ async fn publish_model_needs_the_token_and_reading_does_not() {
     assert_eq!(err.code(), Code::AlreadyExists);
     let err = authed.publish_model(publish(3)).await.unwrap_err();
     assert_eq!(err.code(), Code::FailedPrecondition);
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rollback_trains_on_from_the_given_networks_and_needs_the_token() {
+    let learner = TestLearner::new();
+    let p0 = policy(0, 1);
+    learner.publish(wire_policy(&p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    let (l, r) = (
+        serve_learner(learner.clone()).await,
+        serve_replay(replay.clone()).await,
+    );
+    let mut config = tiny_config(&l.addr, &r.addr);
+    config.token = Some("s3cret".into());
+    let trainer = start_trainer(config).await;
+    let mut open = trainer.client(None).await;
+    let mut authed = trainer.client(Some("s3cret")).await;
+    let roll_back = |s: ModelSnapshot| RollBackRequest {
+        snapshot: Some(s),
+        reason: "a test".into(),
+    };
+
+    let err = open
+        .roll_back(roll_back(valid_snapshot(0)))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated, "{err:?}");
+    // nothing published yet: nothing trains that could be rolled back
+    let err = authed
+        .roll_back(roll_back(valid_snapshot(0)))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+
+    replay.insert(0, rollouts(&p0, 3000, 7, 0));
+    let before = watch_until(&mut open, Duration::from_secs(40), |got| {
+        got.last().is_some_and(|s| model_updates(s) >= 200)
+    })
+    .await;
+    let before = before.last().unwrap().clone();
+
+    // what PublishModel refuses, RollBack refuses too, and the trainer trains on
+    let mut garbage = valid_snapshot(0);
+    garbage.model = Bytes::from_static(b"not safetensors");
+    let mut no_value = valid_snapshot(0);
+    no_value.value = Bytes::new();
+    let mut other_dims = valid_snapshot(0);
+    other_dims.obs_dim = 17;
+    for (what, bad) in [
+        ("garbage", garbage),
+        ("no value", no_value),
+        ("other dims", other_dims),
+    ] {
+        let err = authed.roll_back(roll_back(bad)).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{what}: {err:?}");
+    }
+
+    // networks unlike the trainer's own: published as they are, under the next version
+    let good = valid_snapshot(0);
+    let version = authed
+        .roll_back(roll_back(good.clone()))
+        .await
+        .unwrap()
+        .into_inner()
+        .version;
+    assert!(
+        version > before.version,
+        "{version} after {}",
+        before.version
+    );
+    let restored = open
+        .get_model(GetModelRequest {
+            version: Some(version),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let (sent_m, got_m) = (
+        ModelWeights::from_bytes(&good.model).unwrap(),
+        ModelWeights::from_bytes(&restored.model).unwrap(),
+    );
+    assert_eq!(
+        (
+            &sent_m.delta,
+            &sent_m.reward,
+            &sent_m.obs_norm,
+            &sent_m.delta_norm
+        ),
+        (
+            &got_m.delta,
+            &got_m.reward,
+            &got_m.obs_norm,
+            &got_m.delta_norm
+        ),
+        "the published model is the one sent"
+    );
+    let (sent_v, got_v) = (
+        ValueWeights::from_bytes(&good.value).unwrap(),
+        ValueWeights::from_bytes(&restored.value).unwrap(),
+    );
+    assert_eq!(
+        (
+            &sent_v.net,
+            &sent_v.target,
+            &sent_v.obs_norm,
+            &sent_v.ret_norm
+        ),
+        (&got_v.net, &got_v.target, &got_v.obs_norm, &got_v.ret_norm),
+        "the published value function is the one sent"
+    );
+    // the update count goes on, the batch's count restarts with the restored networks
+    assert!(model_updates(&restored) >= model_updates(&before));
+    assert!(
+        restored.updates_since_batch < before.updates_since_batch.max(1),
+        "{} counted after the rollback, {} before",
+        restored.updates_since_batch,
+        before.updates_since_batch
+    );
+    // and training goes on from them
+    let after = watch_until(&mut open, Duration::from_secs(40), |got| {
+        got.last()
+            .is_some_and(|s| model_updates(s) >= model_updates(&restored) + 100)
+    })
+    .await;
+    let after = after.last().unwrap();
+    assert!(after.version > version);
+    assert_ne!(
+        ModelWeights::from_bytes(&after.model).unwrap().delta,
+        sent_m.delta,
+        "trained on from the restored networks"
+    );
     trainer
         .shut_down_within(Duration::from_secs(10))
         .await

@@ -49,6 +49,11 @@ class ModelServiceStub:
                 request_serializer=mscv_dot_v1_dot_model__pb2.PublishModelRequest.SerializeToString,
                 response_deserializer=mscv_dot_v1_dot_model__pb2.PublishModelResponse.FromString,
                 _registered_method=True)
+        self.RollBack = channel.unary_unary(
+                '/mscv.v1.ModelService/RollBack',
+                request_serializer=mscv_dot_v1_dot_model__pb2.RollBackRequest.SerializeToString,
+                response_deserializer=mscv_dot_v1_dot_model__pb2.RollBackResponse.FromString,
+                _registered_method=True)
 
 
 class ModelServiceServicer:
@@ -87,6 +92,21 @@ class ModelServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def RollBack(self, request, context):
+        """Replaces the networks the model trainer trains with the snapshot's (the learner sends the
+        last snapshot it judged healthy after its value function or model collapsed on a fresh
+        batch), and publishes them as the next version. The optimizers' moments start afresh; the
+        update count goes on, and the newest batch's updates_since_batch restarts from 0 (the
+        updates it counted were the replaced networks'). State-changing:
+        requires the bearer token when one is configured. INVALID_ARGUMENT for a snapshot that
+        PublishModel would refuse (and for one without the value function this trainer fits);
+        FAILED_PRECONDITION while the model trainer is still pretraining; UNAVAILABLE when it is
+        shutting down.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ModelServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -104,6 +124,11 @@ def add_ModelServiceServicer_to_server(servicer, server):
                     servicer.PublishModel,
                     request_deserializer=mscv_dot_v1_dot_model__pb2.PublishModelRequest.FromString,
                     response_serializer=mscv_dot_v1_dot_model__pb2.PublishModelResponse.SerializeToString,
+            ),
+            'RollBack': grpc.unary_unary_rpc_method_handler(
+                    servicer.RollBack,
+                    request_deserializer=mscv_dot_v1_dot_model__pb2.RollBackRequest.FromString,
+                    response_serializer=mscv_dot_v1_dot_model__pb2.RollBackResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -187,6 +212,33 @@ class ModelService:
             '/mscv.v1.ModelService/PublishModel',
             mscv_dot_v1_dot_model__pb2.PublishModelRequest.SerializeToString,
             mscv_dot_v1_dot_model__pb2.PublishModelResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def RollBack(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/mscv.v1.ModelService/RollBack',
+            mscv_dot_v1_dot_model__pb2.RollBackRequest.SerializeToString,
+            mscv_dot_v1_dot_model__pb2.RollBackResponse.FromString,
             options,
             channel_credentials,
             insecure,
