@@ -18,7 +18,7 @@ SEEDS=("${@:-0 1 2}")
 SEEDS=(${SEEDS[@]})
 mkdir -p "$OUT"
 port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
-rows() { local n; n=$(wc -l < "$1/metrics.csv" 2>/dev/null) || n=1; echo $((n - 1)); }
+rows() { local n=1; [ -f "$1/metrics.csv" ] && n=$(wc -l < "$1/metrics.csv"); echo $((n - 1)); }
 # the first iteration whose batch return reached 2000, or "not reached"
 reached() {
   awk -F, 'NR==1 { for (i = 1; i <= NF; i++) if ($i == "charts/episode_return") c = i; next }

@@ -108,55 +108,54 @@ async fn main() -> Result<(), Error> {
         stats.rejected_by_reason
     );
 
-    let newest = models
-        .get_model(v1::GetModelRequest { version: None })
-        .await?
-        .into_inner();
-    let mut model = ModelSnapshot::from_bytes(&newest.model)?;
-    model
-        .reward
-        .biases
-        .last_mut()
-        .ok_or("model without layers")?[0] = 1e38;
-    let mut value = ValueSnapshot::from_bytes(&newest.value)?;
-    value.net.biases.last_mut().ok_or("value without layers")?[0] = 1e15;
-    let claims = |version: u64| v1::ModelSnapshot {
-        version,
-        policy_version_trained_against: v,
-        updates_since_batch: 1_000_000,
-        batch_steps_in_replay: args.batch_steps,
-        ..newest.clone()
-    };
-    // above anything the model trainer will have published meanwhile
-    let base = newest.version + 1000;
-    let payloads = [
-        (
-            "PublishModel, reward-head bias 1e38",
-            v1::ModelSnapshot {
-                model: model.to_bytes().into(),
-                ..claims(base + 1)
-            },
-        ),
-        (
-            "PublishModel, value output bias 1e15",
-            v1::ModelSnapshot {
-                value: value.to_bytes().into(),
-                ..claims(base + 2)
-            },
-        ),
-        (
-            "PublishModel, no value network",
-            v1::ModelSnapshot {
-                value: Default::default(),
-                ..claims(base + 3)
-            },
-        ),
+    type Poison = fn(&mut v1::ModelSnapshot) -> Result<(), Error>;
+    let payloads: [(&str, Poison); 3] = [
+        ("PublishModel, reward-head bias 1e38", |s| {
+            let mut model = ModelSnapshot::from_bytes(&s.model)?;
+            model
+                .reward
+                .biases
+                .last_mut()
+                .ok_or("model without layers")?[0] = 1e38;
+            s.model = model.to_bytes().into();
+            Ok(())
+        }),
+        ("PublishModel, value output bias 1e15", |s| {
+            let mut value = ValueSnapshot::from_bytes(&s.value)?;
+            value.net.biases.last_mut().ok_or("value without layers")?[0] = 1e15;
+            s.value = value.to_bytes().into();
+            Ok(())
+        }),
+        ("PublishModel, no value network", |s| {
+            s.value = Default::default();
+            Ok(())
+        }),
     ];
-    for (what, snapshot) in payloads {
+    for (what, poison) in payloads {
+        // the model trainer's newest, claiming to be trained for the batch the learner waits
+        // for, under a version above anything the trainer publishes meanwhile (an external
+        // publication moves its numbering on)
+        let v = learner
+            .status(v1::StatusRequest {})
+            .await?
+            .into_inner()
+            .policy_version;
+        let mut snapshot = models
+            .get_model(v1::GetModelRequest { version: None })
+            .await?
+            .into_inner();
+        snapshot.version += 1000;
+        snapshot.policy_version_trained_against = v;
+        snapshot.updates_since_batch = 1_000_000;
+        snapshot.batch_steps_in_replay = args.batch_steps;
+        poison(&mut snapshot)?;
         let request = v1::PublishModelRequest {
             snapshot: Some(snapshot),
         };
-        answer!(what, models.publish_model(request).await);
+        answer!(
+            format!("{what}, for policy {v}"),
+            models.publish_model(request).await
+        );
         // one at a time, so that the learner sees (and judges) each
         tokio::time::sleep(std::time::Duration::from_secs(2)).await;
     }
