@@ -11,10 +11,11 @@ const RUN_TIMEOUT: Duration = Duration::from_secs(240);
 #[test]
 fn the_whole_pipeline_trains_and_stops_its_children() {
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("pipeline");
+    let run = run_dir("pipeline");
+    let dir = run.path();
     let token = "pipeline-s3cret";
     let mut learner = start_learner(
-        &dir,
+        dir,
         &tiny_config("mscv", 3, 0),
         &["--actors", "2", "--token", token],
     );
@@ -23,16 +24,16 @@ fn the_whole_pipeline_trains_and_stops_its_children() {
         children_of(pid).len() == 4
     });
     let children = children_of(pid);
-    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    let status = wait_exit(&mut learner, dir, RUN_TIMEOUT);
     assert!(
         status.success(),
         "{status}: {}",
         tail(&dir.join("learner.stderr"))
     );
-    let s = summary(&dir);
+    let s = summary(dir);
     assert_eq!(s["iterations"], 3, "{s}");
-    assert_eq!(metric_steps(&dir), vec![1, 2, 3]);
-    assert_eq!(latest_checkpoint(&dir), Some(3));
+    assert_eq!(metric_steps(dir), vec![1, 2, 3]);
+    assert_eq!(latest_checkpoint(dir), Some(3));
     for name in ["replay", "model-trainer", "actor-0", "actor-1"] {
         assert!(dir.join(format!("logs/{name}.log")).exists(), "{name}");
         assert!(dir.join(format!("cluster/{name}.toml")).exists(), "{name}");
@@ -41,24 +42,24 @@ fn the_whole_pipeline_trains_and_stops_its_children() {
         assert!(!alive(child), "{name} ({child}) outlived the learner");
     }
     // the token reaches the children through their environment, never through a file
-    for file in files_under(&dir) {
+    for file in files_under(dir) {
         let bytes = std::fs::read(&file).unwrap();
         let found = bytes.windows(token.len()).any(|w| w == token.as_bytes());
         assert!(!found, "the token is in {}", file.display());
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn a_killed_actor_is_restarted_and_training_goes_on() {
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("actor-kill");
+    let run = run_dir("actor-kill");
+    let dir = run.path();
     // more iterations than the test waits for: with a fixed few, the other actor could finish
     // the run inside the restart backoff, and no restart would ever be seen
-    let mut learner = start_learner(&dir, &tiny_config("trpo", 1000, 0), &["--actors", "2"]);
+    let mut learner = start_learner(dir, &tiny_config("trpo", 1000, 0), &["--actors", "2"]);
     let pid = learner.id();
     wait_until("the first iteration", Duration::from_secs(90), || {
-        !metric_steps(&dir).is_empty()
+        !metric_steps(dir).is_empty()
     });
     let (actor, _) = children_of(pid)
         .into_iter()
@@ -74,11 +75,11 @@ fn a_killed_actor_is_restarted_and_training_goes_on() {
     wait_until("the actor's restart", Duration::from_secs(60), || {
         actor_logs().contains(" start 1 ---")
     });
-    let at_restart = metric_steps(&dir).len();
+    let at_restart = metric_steps(dir).len();
     wait_until(
         "two iterations after the restart",
         Duration::from_secs(120),
-        || metric_steps(&dir).len() >= at_restart + 2,
+        || metric_steps(dir).len() >= at_restart + 2,
     );
     assert_eq!(
         children_of(pid)
@@ -89,20 +90,19 @@ fn a_killed_actor_is_restarted_and_training_goes_on() {
         "both actors run again"
     );
     terminate(pid);
-    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    let status = wait_exit(&mut learner, dir, RUN_TIMEOUT);
     assert!(
         status.success(),
         "{status}: {}",
         tail(&dir.join("learner.stderr"))
     );
-    let done = summary(&dir)["iterations"].as_u64().unwrap() as usize;
+    let done = summary(dir)["iterations"].as_u64().unwrap() as usize;
     assert!(done >= at_restart + 2, "{done} iterations");
     let stderr = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
     assert!(
         stderr.contains("child exited") && stderr.contains("signal 9"),
         "{stderr}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The child of `pid` named `comm`, waiting for it to be there.
@@ -121,11 +121,12 @@ fn child_named(pid: u32, comm: &str) -> u32 {
 #[test]
 fn a_killed_model_trainer_resumes_without_pretraining_and_a_killed_replay_keeps_its_port() {
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("service-kill");
-    let mut learner = start_learner(&dir, &tiny_config("mscv", 6, 0), &["--actors", "1"]);
+    let run = run_dir("service-kill");
+    let dir = run.path();
+    let mut learner = start_learner(dir, &tiny_config("mscv", 6, 0), &["--actors", "1"]);
     let pid = learner.id();
     wait_until("the first iteration", Duration::from_secs(120), || {
-        !metric_steps(&dir).is_empty()
+        !metric_steps(dir).is_empty()
     });
     kill9(child_named(pid, "model-trainer"));
     let log = dir.join("logs/model-trainer.log");
@@ -139,16 +140,16 @@ fn a_killed_model_trainer_resumes_without_pretraining_and_a_killed_replay_keeps_
         Duration::from_secs(60),
         || second_start().is_some_and(|t| t.contains("resumed from checkpoint")),
     );
-    let at_replay_kill = metric_steps(&dir).len();
+    let at_replay_kill = metric_steps(dir).len();
     kill9(child_named(pid, "replay"));
-    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    let status = wait_exit(&mut learner, dir, RUN_TIMEOUT);
     assert!(
         status.success(),
         "{status}: {}",
         tail(&dir.join("learner.stderr"))
     );
     assert!(at_replay_kill < 6, "the run ended before replay was killed");
-    assert_eq!(metric_steps(&dir), vec![1, 2, 3, 4, 5, 6]);
+    assert_eq!(metric_steps(dir), vec![1, 2, 3, 4, 5, 6]);
     let text = std::fs::read_to_string(&log).unwrap();
     let (first, restarted) = text.split_once(" start 1 ---").unwrap();
     assert!(first.contains("trainer: pretraining "), "{first}");
@@ -166,31 +167,31 @@ fn a_killed_model_trainer_resumes_without_pretraining_and_a_killed_replay_keeps_
         .collect();
     assert_eq!(addrs.len(), 2, "replay was not restarted:\n{replay_log}");
     assert_eq!(addrs[0], addrs[1], "{replay_log}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn a_killed_learner_takes_its_children_down_and_resumes_from_its_checkpoint() {
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("learner-kill");
+    let run = run_dir("learner-kill");
+    let dir = run.path();
     let config = tiny_config("mscv", 5, 0);
-    let mut learner = start_learner(&dir, &config, &["--actors", "1"]);
+    let mut learner = start_learner(dir, &config, &["--actors", "1"]);
     let pid = learner.id();
     wait_until("checkpoint 2", Duration::from_secs(150), || {
-        latest_checkpoint(&dir).is_some_and(|i| i >= 2)
+        latest_checkpoint(dir).is_some_and(|i| i >= 2)
     });
     let children = children_of(pid);
     assert_eq!(children.len(), 3, "{children:?}");
     kill9(pid);
     let _ = learner.wait();
-    let saved = latest_checkpoint(&dir).unwrap();
+    let saved = latest_checkpoint(dir).unwrap();
     // the kernel's parent-death signal stops the children
     wait_until("the children to exit", Duration::from_secs(30), || {
         children.iter().all(|(c, _)| !alive(*c))
     });
 
-    let mut resumed = start_learner(&dir, &config, &["--actors", "1", "--resume"]);
-    let status = wait_exit(&mut resumed, &dir, RUN_TIMEOUT);
+    let mut resumed = start_learner(dir, &config, &["--actors", "1", "--resume"]);
+    let status = wait_exit(&mut resumed, dir, RUN_TIMEOUT);
     assert!(
         status.success(),
         "{status}: {}",
@@ -199,20 +200,20 @@ fn a_killed_learner_takes_its_children_down_and_resumes_from_its_checkpoint() {
     let stderr = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
     assert!(stderr.contains("resumed from checkpoint"), "{stderr}");
     assert!(saved < 5, "the first run finished before it was killed");
-    assert_eq!(summary(&dir)["iterations"], 5);
+    assert_eq!(summary(dir)["iterations"], 5);
     // one row per iteration, none repeated across the kill
-    assert_eq!(metric_steps(&dir), vec![1, 2, 3, 4, 5]);
-    assert_eq!(latest_checkpoint(&dir), Some(5));
-    std::fs::remove_dir_all(&dir).unwrap();
+    assert_eq!(metric_steps(dir), vec![1, 2, 3, 4, 5]);
+    assert_eq!(latest_checkpoint(dir), Some(5));
 }
 
 #[test]
 fn every_process_serves_prometheus_metrics_that_move() {
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("metrics");
+    let run = run_dir("metrics");
+    let dir = run.path();
     // far more iterations than it waits for: the learner is stopped once every number moved
     let mut learner = start_learner(
-        &dir,
+        dir,
         &tiny_config("mscv", 10_000, 0),
         &["--actors", "1", "--metrics-listen", "127.0.0.1:0"],
     );
@@ -288,13 +289,12 @@ fn every_process_serves_prometheus_metrics_that_move() {
         "{replay:?}"
     );
     terminate(learner.id());
-    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    let status = wait_exit(&mut learner, dir, RUN_TIMEOUT);
     assert!(
         status.success(),
         "{status}: {}",
         tail(&dir.join("learner.stderr"))
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Every child of `learner --actors` inherits the same environment, so TLS set up on one end
@@ -314,12 +314,13 @@ fn a_cluster_with_tls_on_one_end_only_is_refused_naming_what_is_missing() {
         (&[("MSCV_TLS_CA", "/nonexistent/ca.pem")], "MSCV_TLS_CERT"),
     ];
     for (i, (vars, missing)) in cases.into_iter().enumerate() {
-        let dir = run_dir(&format!("tls-half-{i}"));
+        let run = run_dir(&format!("tls-half-{i}"));
+        let dir = run.path();
         let stderr = std::fs::File::create(dir.join("learner.stderr")).unwrap();
         let mut cmd = std::process::Command::new(binary("learner"));
         cmd.args(["--actors", "1", "--algo", "trpo", "--no-progress"])
             .arg("--run-dir")
-            .arg(&dir)
+            .arg(dir)
             .env("NO_COLOR", "1")
             .env_remove("MSCV_TLS_CERT")
             .env_remove("MSCV_TLS_KEY")
@@ -331,7 +332,7 @@ fn a_cluster_with_tls_on_one_end_only_is_refused_naming_what_is_missing() {
             cmd.env(k, v);
         }
         let mut learner = cmd.spawn().expect("learner starts");
-        let status = wait_exit(&mut learner, &dir, Duration::from_secs(60));
+        let status = wait_exit(&mut learner, dir, Duration::from_secs(60));
         let said = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
         assert!(!status.success(), "{vars:?}: started anyway: {said}");
         assert!(said.contains(missing), "{vars:?}: {said}");
@@ -339,7 +340,6 @@ fn a_cluster_with_tls_on_one_end_only_is_refused_naming_what_is_missing() {
             !said.contains("started child"),
             "{vars:?}: children started before the refusal: {said}"
         );
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
 
@@ -372,16 +372,16 @@ fn both_wirings_fill_every_shared_column_with_the_same_meaning() {
         ("wiring-in-process", &["--in-process"][..]),
         ("wiring-distributed", &["--actors", "1"][..]),
     ] {
-        let dir = run_dir(name);
-        let mut learner = start_learner(&dir, &tiny_config("mscv", iterations, 0), args);
-        let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+        let run = run_dir(name);
+        let dir = run.path();
+        let mut learner = start_learner(dir, &tiny_config("mscv", iterations, 0), args);
+        let status = wait_exit(&mut learner, dir, RUN_TIMEOUT);
         assert!(
             status.success(),
             "{name}: {status}: {}",
             tail(&dir.join("learner.stderr"))
         );
-        tables.push((name, metrics_table(&dir)));
-        std::fs::remove_dir_all(&dir).unwrap();
+        tables.push((name, metrics_table(dir)));
     }
     let (_, (in_process_header, _)) = &tables[0];
     // tiny_config: batches of 1000 steps; the gate is model_updates_per_1k_steps = 20 per 1000
@@ -456,15 +456,16 @@ fn poisoned_segment(version: u64) -> mscv_types::Segment {
 #[test]
 fn a_segment_of_absurd_rewards_inserted_into_a_training_cluster_is_refused_and_nothing_collapses() {
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("poisoned");
+    let run = run_dir("poisoned");
+    let dir = run.path();
     let token = "poison-s3cret";
     let (learner_port, replay_port) = (unused_port(), unused_port());
     let config = tiny_config("mscv", 6, learner_port)
         .replace("replay_port = 0", &format!("replay_port = {replay_port}"));
-    let mut learner = start_learner(&dir, &config, &["--actors", "2", "--token", token]);
+    let mut learner = start_learner(dir, &config, &["--actors", "2", "--token", token]);
     let rt = runtime();
     wait_until("the first iteration", Duration::from_secs(120), || {
-        !metric_steps(&dir).is_empty()
+        !metric_steps(dir).is_empty()
     });
     let version = learner_iteration(&rt, learner_port).expect("the learner answers Status");
     let response = rt.block_on(async {
@@ -495,18 +496,17 @@ fn a_segment_of_absurd_rewards_inserted_into_a_training_cluster_is_refused_and_n
         Some(&1),
         "{stats:?}"
     );
-    let status = wait_exit(&mut learner, &dir, RUN_TIMEOUT);
+    let status = wait_exit(&mut learner, dir, RUN_TIMEOUT);
     assert!(
         status.success(),
         "{status}: {}",
         tail(&dir.join("learner.stderr"))
     );
-    let (header, rows) = metrics_table(&dir);
+    let (header, rows) = metrics_table(dir);
     let col = |c: &str| header.iter().position(|h| h == c).unwrap();
     for row in &rows {
         assert_eq!(row[col("health/collapsed")], 0.0, "{row:?}");
         assert!(row[col("health/trainer_value_ev")] > -10.0, "{row:?}");
     }
     assert_eq!(rows.len(), 6);
-    std::fs::remove_dir_all(&dir).unwrap();
 }

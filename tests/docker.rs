@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use mscv_proto::v1::ActRequest;
 use mscv_tests::*;
@@ -32,6 +32,8 @@ struct Cluster {
     image: String,
     config_dir: PathBuf,
     token: String,
+    /// The folder `config_dir` is in; dropped (removed) after the compose project is down.
+    _run: tempfile::TempDir,
 }
 
 impl Cluster {
@@ -105,7 +107,7 @@ impl Drop for Cluster {
             eprintln!("compose down failed: {}", text(&down));
         }
         let _ = run(Command::new("docker").args(["image", "rm", "--force", &self.image]));
-        let _ = std::fs::remove_dir_all(&self.config_dir);
+        // the config folder goes with `_run`, dropped after this
     }
 }
 
@@ -183,19 +185,18 @@ log_interval_secs = 1
     }
 }
 
+/// Waits until the learner on `port` has completed `at_least` iterations (the test kit's wait,
+/// with the last iteration seen in its failure message).
 fn wait_for_iteration(rt: &tokio::runtime::Runtime, port: u16, at_least: u64, timeout: Duration) {
-    let start = Instant::now();
-    let mut last = None;
-    while start.elapsed() < timeout {
-        last = learner_iteration(rt, port);
+    let what = format!("the learner to complete {at_least} iterations");
+    wait_for(&what, timeout, || {
+        let last = learner_iteration(rt, port);
         if last.is_some_and(|i| i >= at_least) {
-            return;
+            Ok(())
+        } else {
+            Err(last)
         }
-        std::thread::sleep(Duration::from_millis(500));
-    }
-    panic!(
-        "the learner did not complete {at_least} iterations in {timeout:?} (last seen: {last:?})"
-    );
+    });
 }
 
 fn container_running(id: &str) -> bool {
@@ -213,7 +214,8 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
         return;
     }
     let id = std::process::id();
-    let config_dir = run_dir("docker").join("config");
+    let config_run = run_dir("docker");
+    let config_dir = config_run.path().join("config");
     write_test_config(&config_dir);
     let cluster = Cluster {
         program: compose_program(),
@@ -221,6 +223,7 @@ fn compose_cluster_trains_serves_act_and_survives_a_killed_actor() {
         image: format!("mscv-test:{id}"),
         config_dir,
         token: format!("docker-test-{id}"),
+        _run: config_run,
     };
 
     // the images, from binaries this test run already built

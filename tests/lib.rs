@@ -9,6 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// The workspace's one poll-with-a-deadline (the `mscv-test-kit` crate), here for these tests.
+pub use mscv_test_kit::{wait_for, wait_until};
+
 /// `target/<profile>/`, where cargo puts the workspace's binaries.
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable");
@@ -30,12 +33,14 @@ pub fn binary(name: &str) -> PathBuf {
     p
 }
 
-/// A fresh directory under the system temp dir.
-pub fn run_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mscv-it-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("run dir");
-    d
+/// A fresh directory under the system temp dir, removed with everything in it when the guard
+/// drops, also when the test fails. The learner and its children write in it, and a restarted
+/// learner resumes from it: hold the guard for the whole test.
+pub fn run_dir(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("mscv-it-{name}-"))
+        .tempdir()
+        .expect("run dir")
 }
 
 /// One cluster at a time: a cluster is 4-5 processes, and several on two cores measure
@@ -120,15 +125,6 @@ pub fn start_learner_with_env(
         .stderr(stderr)
         .spawn()
         .expect("learner starts")
-}
-
-/// Polls `f` every 100 ms until it is true; panics with `what` after `timeout`.
-pub fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !f() {
-        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
 }
 
 /// Waits for `child` to exit; kills it and panics after `timeout`.

@@ -267,14 +267,15 @@ fn remote_actors_in_namespaces_survive_a_cut_link_and_replay_loses_nothing() {
         }
     };
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("netns");
+    let run = run_dir("netns");
+    let dir = run.path();
     let (learner_port, replay_port) = (unused_port(), unused_port());
     // runs until stopped: the test ends it once the actors have had their say
     let config = tiny_config("trpo", 100_000, learner_port)
         .replace("replay_port = 0", &format!("replay_port = {replay_port}"))
         .replace("checkpoint_every = 1", "checkpoint_every = 50");
     let learner = start_learner(
-        &dir,
+        dir,
         &config,
         &["--actors", "1", "--listen", "0.0.0.0", "--token", TOKEN],
     );
@@ -434,7 +435,7 @@ fn remote_actors_in_namespaces_survive_a_cut_link_and_replay_loses_nothing() {
     );
     let mut learner = procs.0.remove(0);
     terminate(learner.id());
-    let status = wait_exit(&mut learner, &dir, Duration::from_secs(60));
+    let status = wait_exit(&mut learner, dir, Duration::from_secs(60));
     assert!(
         status.success(),
         "{status}: {}",
@@ -442,5 +443,4 @@ fn remote_actors_in_namespaces_survive_a_cut_link_and_replay_loses_nothing() {
     );
     drop(procs);
     drop(hosts);
-    std::fs::remove_dir_all(&dir).unwrap();
 }

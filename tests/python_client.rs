@@ -45,7 +45,8 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
     );
 
     let _one = one_cluster_at_a_time();
-    let dir = run_dir("python-client");
+    let run = run_dir("python-client");
+    let dir = run.path();
     // over TLS, as a client on another host would reach it
     let ca = dir.join("tls");
     let made = Command::new(root.join("scripts/make-test-ca.sh"))
@@ -63,7 +64,7 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
         ca.join("ca.pem"),
     );
     let mut learner = start_learner_with_env(
-        &dir,
+        dir,
         &tiny_config("trpo", 100_000, 0),
         &["--actors", "1"],
         &[
@@ -74,7 +75,7 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
     );
     let stderr = dir.join("learner.stderr");
     wait_until("the first update", Duration::from_secs(120), || {
-        !metric_steps(&dir).is_empty()
+        !metric_steps(dir).is_empty()
     });
     let addr = policy_address(&stderr).expect("the learner logs where it serves");
     let out = Command::new(&python)
@@ -91,7 +92,7 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
     unsafe {
         libc::kill(learner.id() as libc::pid_t, libc::SIGTERM);
     }
-    let _ = wait_exit(&mut learner, &dir, Duration::from_secs(60));
+    let _ = wait_exit(&mut learner, dir, Duration::from_secs(60));
     assert!(
         out.status.success(),
         "{}{}\nlearner: {}",
@@ -133,5 +134,4 @@ fn the_python_client_acts_reads_the_policy_and_evaluates_in_gymnasium() {
         assert!(bytes.starts_with(b"GIF89a"), "not a GIF");
         assert!(said.contains("frames"), "{said}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -110,7 +110,8 @@ struct Swarm {
     stack: String,
     image: String,
     secret: String,
-    iox: PathBuf,
+    /// iceoryx2's folder for the containers; removed when this drops, after the stack is gone
+    iox: tempfile::TempDir,
     /// The node folder bound as the containers' /dev/shm: one of the test's own, so that the
     /// segments of actors that `docker stack rm` kills go with it instead of staying in the
     /// host's /dev/shm.
@@ -152,7 +153,7 @@ impl Drop for Swarm {
             &self.membership.node,
         ]));
         let _ = run(&mut docker(&["image", "rm", "--force", &self.image]));
-        let _ = std::fs::remove_dir_all(&self.iox);
+        // `iox` is removed with its guard, dropped after this
         let _ = std::fs::remove_dir_all(&self.shm);
         // the membership is dropped after this: the swarm is left last
     }
@@ -187,7 +188,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     }
     let id = std::process::id();
     let membership = join_swarm();
-    let iox = std::env::temp_dir().join(format!("mscv-swarm-iox-{id}"));
+    let iox = container_dir(&format!("mscv-swarm-iox-{id}-"));
     let swarm = Swarm {
         stack: format!("mscvswarm{id}"),
         image: format!("mscv-swarm-test:{id}"),
@@ -197,7 +198,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         shm: PathBuf::from(format!("/dev/shm/mscv-swarm-{id}")),
         membership,
     };
-    for dir in [&swarm.iox, &swarm.shm] {
+    for dir in [swarm.iox.path(), swarm.shm.as_path()] {
         std::fs::create_dir_all(dir).unwrap();
         // the containers' user must own iceoryx2's folders
         // SAFETY: chown(2) on a path of our own
@@ -242,7 +243,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
             .env("MSCV_ALGO", "trpo")
             .env("MSCV_PORT", learner_port.to_string())
             .env("MSCV_REPLAY_PORT", replay_port.to_string())
-            .env("MSCV_IOX_DIR", &swarm.iox)
+            .env("MSCV_IOX_DIR", swarm.iox.path())
             .env("MSCV_SHM_DIR", &swarm.shm),
     );
 
@@ -339,7 +340,8 @@ fn iceoryx2_files(dir: &str) -> Vec<String> {
 struct Grid {
     stack: String,
     image: String,
-    out: PathBuf,
+    /// The shared volume's folder; removed when this drops, after the stack is gone
+    out: tempfile::TempDir,
     // dropped last: the swarm is left after the stack is gone
     membership: Membership,
 }
@@ -354,7 +356,7 @@ impl Drop for Grid {
                 &format!("{}_run", self.stack),
             ]));
             eprintln!("---- tasks ----\n{}", text(&out));
-            for log in files_under(&self.out)
+            for log in files_under(self.out.path())
                 .into_iter()
                 .filter(|p| p.ends_with("learner.log"))
             {
@@ -363,7 +365,7 @@ impl Drop for Grid {
         }
         remove_stack(&self.stack, &["runs"], Duration::from_secs(60));
         let _ = run(&mut docker(&["image", "rm", "--force", &self.image]));
-        let _ = std::fs::remove_dir_all(&self.out);
+        // `out` is removed with its guard, dropped after this
     }
 }
 
@@ -386,6 +388,17 @@ fn tasks(service: &str) -> Vec<(String, String)> {
             Some((slot, state.to_string()))
         })
         .collect()
+}
+
+/// A folder of the test's own under the system temp dir for the containers to bind, removed when
+/// its guard drops; 0755 (as `create_dir_all` makes them) rather than tempfile's 0700.
+fn container_dir(prefix: &str) -> tempfile::TempDir {
+    use std::os::unix::fs::PermissionsExt;
+    tempfile::Builder::new()
+        .prefix(prefix)
+        .permissions(std::fs::Permissions::from_mode(0o755))
+        .tempdir()
+        .unwrap()
 }
 
 fn chown_to_containers(path: &Path) {
@@ -411,17 +424,15 @@ fn swarm_grid_runs_one_job_per_run_on_a_shared_volume_and_the_report_assembles_t
     let grid = Grid {
         stack: format!("mscvgrid{id}"),
         image: format!("mscv-grid-test:{id}"),
-        out: std::env::temp_dir().join(format!("mscv-swarm-grid-{id}")),
+        out: container_dir(&format!("mscv-swarm-grid-{id}-")),
         membership,
     };
     // the shared volume: on one node a folder of the host (the local driver's bind), owned by
     // the containers' user; with the study's config file inside it
-    let _ = std::fs::remove_dir_all(&grid.out);
-    std::fs::create_dir_all(&grid.out).unwrap();
-    chown_to_containers(&grid.out);
+    chown_to_containers(grid.out.path());
     let config = "[collect]\nnum_envs = 1\n\n[algorithm.model]\nhidden = [32, 32]\n\
                   pretrain_steps = 50\nminibatch = 64\n\n[algorithm.value]\nminibatch = 64\n";
-    std::fs::write(grid.out.join("tiny.toml"), config).unwrap();
+    std::fs::write(grid.out.path().join("tiny.toml"), config).unwrap();
     build_image(&grid.image);
     let deployed = Instant::now();
 
@@ -444,7 +455,7 @@ fn swarm_grid_runs_one_job_per_run_on_a_shared_volume_and_the_report_assembles_t
         .env("MSCV_GRID_PER_NODE", "2")
         .env("MSCV_GRID_VOLUME_TYPE", "none")
         .env("MSCV_GRID_VOLUME_OPTS", "bind")
-        .env("MSCV_GRID_VOLUME_DEVICE", &grid.out));
+        .env("MSCV_GRID_VOLUME_DEVICE", grid.out.path()));
 
     let service = format!("{}_run", grid.stack);
     wait_until(
@@ -473,13 +484,13 @@ fn swarm_grid_runs_one_job_per_run_on_a_shared_volume_and_the_report_assembles_t
     let mut names = Vec::new();
     for line in listed.lines() {
         let name = line.split('\t').nth(4).unwrap().rsplit('/').next().unwrap();
-        let dir = grid.out.join("runs").join(name);
+        let dir = grid.out.path().join("runs").join(name);
         assert_eq!(metric_steps(&dir), [1, 2], "{}", dir.display());
         let s = summary(&dir);
         assert_eq!(s["iterations"], 2, "{}", dir.display());
         names.push(name.to_string());
     }
-    let mut on_disk: Vec<String> = std::fs::read_dir(grid.out.join("runs"))
+    let mut on_disk: Vec<String> = std::fs::read_dir(grid.out.path().join("runs"))
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
@@ -490,8 +501,11 @@ fn swarm_grid_runs_one_job_per_run_on_a_shared_volume_and_the_report_assembles_t
     // the table, from the host, over the same folder
     let report = ok(Command::new(binary("table1"))
         .args(grid_args.split_whitespace())
-        .arg(format!("--config={}", grid.out.join("tiny.toml").display()))
-        .arg(format!("--out={}", grid.out.display()))
+        .arg(format!(
+            "--config={}",
+            grid.out.path().join("tiny.toml").display()
+        ))
+        .arg(format!("--out={}", grid.out.path().display()))
         .arg("--report-only"));
     for algo in ["mscv", "trpo"] {
         let row = format!("| Swimmer-v5 | 90 | {algo} | 0, 1 |");

@@ -4,7 +4,7 @@
 
 use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use candle_core::DType;
 use mscv_actor::backoff::BackoffConfig;
@@ -16,6 +16,7 @@ use mscv_proto::server::{self, Services};
 use mscv_proto::v1::policy_service_server::PolicyService;
 use mscv_proto::v1::{self, PolicySnapshot};
 use mscv_replay_service::ServiceConfig;
+use mscv_test_kit::wait_for_async;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::net::TcpListener;
@@ -245,21 +246,18 @@ fn steps_of(s: &v1::ReplayStats, version: u64) -> u64 {
         .map_or(0, |v| v.steps)
 }
 
-/// Polls replay's stats until `done` holds, for at most 15 s.
+/// Polls replay's stats until `done` holds, for at most 15 s (the test kit's wait, with the
+/// last stats in its failure message).
 async fn wait_until(
     c: &mut ReplayClient,
     what: &str,
     done: impl Fn(&v1::ReplayStats) -> bool,
 ) -> v1::ReplayStats {
-    let start = Instant::now();
-    loop {
+    wait_for_async(what, Duration::from_secs(15), async || {
         let s = stats(c).await;
-        if done(&s) {
-            return s;
-        }
-        assert!(start.elapsed() < Duration::from_secs(15), "{what}: {s:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+        if done(&s) { Ok(s) } else { Err(s) }
+    })
+    .await
 }
 
 /// No refusal, no gap, no duplicate: every segment the actor closed arrived, in order.

@@ -17,8 +17,12 @@ use mscv_algo::{
 const OBS: usize = 6;
 const ACT: usize = 2;
 
-fn tmp(name: &str) -> std::path::PathBuf {
-    std::env::temp_dir().join(format!("mscv-algo-test-{}-{name}", std::process::id()))
+/// A scratch folder of the test's own (removed when the guard drops, failed or not) and the
+/// path `name` in it.
+fn tmp(name: &str) -> (tempfile::TempDir, std::path::PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join(name);
+    (dir, path)
 }
 
 fn cfg() -> AlgoConfig {
@@ -46,7 +50,7 @@ fn a_policy_snapshot_round_trip_restores_identical_outputs() {
     let bytes = snap.to_bytes();
     let back = PolicySnapshot::from_bytes(&bytes).unwrap();
     assert_eq!(back, snap);
-    let path = tmp("policy.safetensors");
+    let (_dir, path) = tmp("policy.safetensors");
     snap.save(&path).unwrap();
     assert_eq!(PolicySnapshot::load(&path).unwrap(), snap);
     std::fs::remove_file(&path).unwrap();
@@ -87,7 +91,7 @@ fn a_learner_checkpoint_resumes_to_the_same_next_update() {
     let batch = synthetic_batch(a.policy(), 0, 300, 1).unwrap();
     a.update(&batch, models.model(), values.value(), Algo::Mscv)
         .unwrap();
-    let path = tmp("learner.safetensors");
+    let (_dir, path) = tmp("learner.safetensors");
     a.save(&path).unwrap();
     let mut b = Learner::load(c.clone(), &path, DType::F32).unwrap();
     std::fs::remove_file(&path).unwrap();
@@ -132,7 +136,7 @@ fn trainer_checkpoints_restore_weights_statistics_and_optimizer_state() {
     )
     .unwrap();
     v.fit_on_policy(&batch).unwrap();
-    let path = tmp("value.safetensors");
+    let (_dir, path) = tmp("value.safetensors");
     v.save(&path).unwrap();
     let mut v2 = ValueTrainer::load(&c, &path, DType::F32).unwrap();
     std::fs::remove_file(&path).unwrap();
@@ -203,7 +207,7 @@ fn corrupt_or_mismatched_bytes_are_clear_errors() {
     ));
     // a missing file is an io error
     assert!(matches!(
-        PolicySnapshot::load(tmp("does-not-exist")),
+        PolicySnapshot::load(tmp("does-not-exist").1),
         Err(AlgoError::Io(_))
     ));
 }

@@ -607,8 +607,8 @@ mod tests {
 
     #[test]
     fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_iterations_networks() {
-        let dir = std::env::temp_dir().join(format!("mscv-rollback-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("run");
         let (mut core, mut w) = open(&tiny(&dir), RunDirMode::Fresh).unwrap();
         gather(&mut core, &mut w);
         w.health(&mut core, None).unwrap();
@@ -656,6 +656,5 @@ mod tests {
         );
         let collapsed = ModelTrainer::from_checkpoint(a, &trained_on.1, DType::F32).unwrap();
         assert!(t.model != collapsed.model().snapshot(v).unwrap());
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

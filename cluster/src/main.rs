@@ -44,7 +44,7 @@ struct Cli {
     #[arg(long, value_name = "HOST[:PORT]", value_parser = parse_listen)]
     listen: Option<(IpAddr, Option<u16>)>,
     /// Bearer token for the state-changing rpcs of every service (PublishPolicy, Insert,
-    /// PublishModel).
+    /// PublishModel, RollBack).
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     token: Option<String>,
     /// Serve those rpcs without a token on a --listen host beyond loopback
@@ -262,8 +262,8 @@ mod tests {
 
     #[test]
     fn flags_replace_the_files_values_and_the_file_the_defaults() {
-        let dir = std::env::temp_dir().join(format!("mscv-cluster-cli-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let file = dir.join("learner.toml");
         std::fs::write(
             &file,
@@ -286,7 +286,6 @@ mod tests {
         ])
         .unwrap();
         let cfg = resolve(&cli).unwrap();
-        std::fs::remove_dir_all(&dir).unwrap();
         let defaults = TrainConfig::default();
         assert_eq!(cfg.env, "Swimmer-v5");
         assert_eq!((cfg.seed, cfg.batch_steps), (u64::MAX, 2000));
@@ -297,7 +296,7 @@ mod tests {
         );
         assert_eq!(cfg.cluster.token.as_deref(), Some("secret"));
         assert_eq!(cfg.iterations, defaults.iterations);
-        let bad = dir.with_extension("absent.toml");
+        let bad = dir.join("absent.toml");
         let cli = Cli::try_parse_from(["learner", "--config", bad.to_str().unwrap()]).unwrap();
         let e = format!("{:#}", resolve(&cli).unwrap_err());
         assert!(e.contains("absent.toml"), "{e}");

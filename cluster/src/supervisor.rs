@@ -710,8 +710,8 @@ mod tests {
     // is private to this module
     #[tokio::test]
     async fn a_child_that_keeps_crashing_at_start_is_given_up_on() {
-        let dir = std::env::temp_dir().join(format!("mscv-supervise-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let spec = ChildSpec {
             name: "crasher".into(),
             role: Role::Actor,
@@ -758,7 +758,6 @@ mod tests {
         assert_eq!(health.actors_alive.load(Ordering::Relaxed), 0);
         let log = std::fs::read_to_string(dir.join("crasher.log")).unwrap();
         assert!(log.contains("--- crasher start 2 ---"), "{log}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

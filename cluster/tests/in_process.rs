@@ -34,10 +34,12 @@ fn tiny(algo: AlgoKind, dir: &Path) -> TrainConfig {
     c
 }
 
-fn tempdir(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("mscv-inproc-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+/// A folder of the test's own (removed with everything in it when the guard drops, also when
+/// the test fails) and the run directory `name` in it, not yet created.
+fn tempdir(name: &str) -> (tempfile::TempDir, std::path::PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join(name);
+    (tmp, d)
 }
 
 /// Every column but the wall-clock timings.
@@ -59,7 +61,7 @@ fn curve(dir: &Path) -> Vec<Vec<String>> {
 #[test]
 fn the_same_seed_gives_the_same_learning_curve() {
     let stop = CancellationToken::new();
-    let (a, b) = (tempdir("det-a"), tempdir("det-b"));
+    let ((_ta, a), (_tb, b)) = (tempdir("det-a"), tempdir("det-b"));
     local::run(&tiny(AlgoKind::Mscv, &a), RunDirMode::Fresh, &stop, false).unwrap();
     local::run(&tiny(AlgoKind::Mscv, &b), RunDirMode::Fresh, &stop, false).unwrap();
     let (ca, cb) = (curve(&a), curve(&b));
@@ -73,7 +75,8 @@ fn the_same_seed_gives_the_same_learning_curve() {
     ] {
         assert!(a.join(f).exists(), "{f} missing");
     }
-    let mut other = tiny(AlgoKind::Mscv, &tempdir("det-c"));
+    let (_tc, c) = tempdir("det-c");
+    let mut other = tiny(AlgoKind::Mscv, &c);
     other.seed = 12;
     local::run(&other, RunDirMode::Fresh, &stop, false).unwrap();
     assert_ne!(
@@ -81,15 +84,12 @@ fn the_same_seed_gives_the_same_learning_curve() {
         ca,
         "another seed, another curve"
     );
-    for d in [a, b, other.run_dir.unwrap()] {
-        std::fs::remove_dir_all(d).unwrap();
-    }
 }
 
 #[test]
 fn a_resumed_run_continues_from_the_checkpoints_iteration() {
     let stop = CancellationToken::new();
-    let d = tempdir("resume");
+    let (_tmp, d) = tempdir("resume");
     let mut c = tiny(AlgoKind::Trpo, &d);
     c.iterations = 2;
     local::run(&c, RunDirMode::Fresh, &stop, false).unwrap();
@@ -113,13 +113,13 @@ fn a_resumed_run_continues_from_the_checkpoints_iteration() {
     local::run(&c, RunDirMode::Resume, &stop, false).unwrap();
     let steps: Vec<String> = curve(&d).iter().map(|r| r[0].clone()).collect();
     assert_eq!(steps, vec!["1", "2", "3", "4"], "each iteration once");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]
 fn a_bad_config_is_refused_with_the_field_named() {
     let stop = CancellationToken::new();
-    let mut c = tiny(AlgoKind::Mscv, &tempdir("bad"));
+    let (_tmp, d) = tempdir("bad");
+    let mut c = tiny(AlgoKind::Mscv, &d);
     c.batch_steps = 0;
     let e = local::run(&c, RunDirMode::Fresh, &stop, false)
         .unwrap_err()
@@ -153,7 +153,7 @@ fn event_steps(d: &Path) -> Vec<i64> {
 #[test]
 fn checkpoints_never_lose_history() {
     let stop = CancellationToken::new();
-    let d = tempdir("history");
+    let (_tmp, d) = tempdir("history");
     let mut c = tiny(AlgoKind::Trpo, &d);
     c.eval_every = 0;
     local::run(&c, RunDirMode::Fresh, &stop, false).unwrap();
@@ -233,14 +233,12 @@ fn checkpoints_never_lose_history() {
         ["1", "2", "3", "4"],
         "the old run is intact"
     );
-    std::fs::remove_dir_all(&d).unwrap();
-    std::fs::remove_dir_all(&aside[0]).unwrap();
 }
 
 #[test]
 fn the_wiring_comparison_options_change_what_they_say() {
     let stop = CancellationToken::new();
-    let plain = tempdir("plain");
+    let (_tp, plain) = tempdir("plain");
     let mut c = tiny(AlgoKind::Mscv, &plain);
     c.iterations = 3;
     c.eval_every = 0;
@@ -248,7 +246,7 @@ fn the_wiring_comparison_options_change_what_they_say() {
 
     // surplus steps are collected for the model trainer only: the learner's batch, and the
     // env_steps column that counts the batches' steps in both wirings, stay batch_steps
-    let surplus = tempdir("surplus");
+    let (_ts, surplus) = tempdir("surplus");
     let mut s = c.clone();
     s.run_dir = Some(surplus.clone());
     s.collect.surplus_steps = 300;
@@ -264,7 +262,7 @@ fn the_wiring_comparison_options_change_what_they_say() {
     );
 
     // training with the new policy before its batch: the same collection, another model
-    let before = tempdir("before");
+    let (_tb, before) = tempdir("before");
     let mut b = c.clone();
     b.run_dir = Some(before.clone());
     b.model_trainer.updates_before_batch = 4;
@@ -282,9 +280,6 @@ fn the_wiring_comparison_options_change_what_they_say() {
         "iteration 1 has no policy to train ahead with"
     );
     assert_ne!(m0[1..], m1[1..], "later iterations train ahead");
-    for d in [plain, surplus, before] {
-        std::fs::remove_dir_all(d).unwrap();
-    }
 }
 
 fn column(dir: &Path, name: &str) -> Vec<String> {

@@ -1,15 +1,10 @@
 //! Bad input gets a clear error and leaves the environment as it was.
 
-use std::path::PathBuf;
-
 use mscv_envs::{EnvBuilder, EnvError, EnvId, VecEnv, make, make_with_assets};
 
-/// A fresh, empty folder for one test.
-fn scratch_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("mscv-envs-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A fresh, empty folder for one test, removed when it drops (also when the test fails).
+fn scratch_dir() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
 }
 
 /// Everything a failed call must not change.
@@ -177,8 +172,9 @@ fn unknown_id_error_lists_the_known_ids() {
 
 #[test]
 fn missing_model_file_names_the_path_and_the_fix() {
-    let dir = scratch_dir("missing");
-    let err = make_with_assets("Walker2d-v5", &dir).unwrap_err();
+    let scratch = scratch_dir();
+    let dir = scratch.path();
+    let err = make_with_assets("Walker2d-v5", dir).unwrap_err();
     match &err {
         EnvError::ModelNotFound { path } => assert_eq!(path, &dir.join("walker2d_v5.xml")),
         other => panic!("expected ModelNotFound, got {other}"),
@@ -188,13 +184,14 @@ fn missing_model_file_names_the_path_and_the_fix() {
 
 #[test]
 fn corrupt_model_file_reports_mujocos_parse_error() {
-    let dir = scratch_dir("corrupt");
+    let scratch = scratch_dir();
+    let dir = scratch.path();
     std::fs::write(
         dir.join("hopper.xml"),
         "<mujoco><worldbody><body name='torso'>",
     )
     .unwrap();
-    let err = make_with_assets("Hopper-v5", &dir).unwrap_err();
+    let err = make_with_assets("Hopper-v5", dir).unwrap_err();
     let EnvError::ModelLoad { path, message } = &err else {
         panic!("expected ModelLoad, got {err}");
     };

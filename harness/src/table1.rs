@@ -690,9 +690,9 @@ mod tests {
 
     #[test]
     fn first_iterations_at_the_threshold_are_found_in_the_csv() {
-        let dir = std::env::temp_dir().join(format!("mscv-table1-{}", std::process::id()));
+        let dir = tempfile::tempdir().unwrap();
         let p = write_csv(
-            &dir,
+            dir.path(),
             &[
                 (1, 10.0, f64::NAN),
                 (2, 95.0, 50.0),
@@ -715,7 +715,6 @@ mod tests {
         assert_eq!(not_yet.batch_reached, None);
         assert!(!not_yet.complete(100, true));
         assert!(not_yet.complete(4, true));
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -8,7 +8,9 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use mscv_test_kit::wait_until;
 
 fn table1() -> Command {
     let exe = PathBuf::from(env!("CARGO_BIN_EXE_table1"));
@@ -33,10 +35,11 @@ fn table1() -> Command {
 }
 
 /// A fresh output folder with a config small enough for two cores (a tiny model, one env, so
-/// that each 1000-step batch finishes an episode of Swimmer).
-fn out_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mscv-table1-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+/// that each 1000-step batch finishes an episode of Swimmer); removed when the guard drops, also
+/// when the test fails. It outlives the table1 processes each test starts and restarts in it.
+fn out_dir(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join(name);
     std::fs::create_dir_all(&d).unwrap();
     std::fs::write(
         d.join("tiny.toml"),
@@ -44,7 +47,7 @@ fn out_dir(name: &str) -> PathBuf {
          minibatch = 64\n\n[algorithm.value]\nminibatch = 64\n",
     )
     .unwrap();
-    d
+    (tmp, d)
 }
 
 /// The grid arguments of every call: Swimmer, MSCV and TRPO, seeds 0 and 1.
@@ -91,7 +94,7 @@ fn steps(dir: &Path) -> Vec<u64> {
 
 #[test]
 fn list_numbers_the_grid_and_index_runs_exactly_that_run() {
-    let out = out_dir("index");
+    let (_tmp, out) = out_dir("index");
     let args = grid_args(&out, 2);
 
     let list = output(table1().args(&args).arg("--list"));
@@ -171,12 +174,11 @@ fn list_numbers_the_grid_and_index_runs_exactly_that_run() {
         "{table}"
     );
     assert!(out.join("table1.md").is_file());
-    std::fs::remove_dir_all(&out).unwrap();
 }
 
 #[test]
 fn a_stopped_run_exits_non_zero_and_resumes_when_started_again() {
-    let out = out_dir("resume");
+    let (_tmp, out) = out_dir("resume");
     let args = grid_args(&out, 400);
     let dir = out.join("runs/Swimmer-v5-trpo-s0");
     let mut child = table1()
@@ -186,15 +188,14 @@ fn a_stopped_run_exits_non_zero_and_resumes_when_started_again() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let start = Instant::now();
-    while steps(&dir).len() < 2 {
+    wait_until("a second iteration", Duration::from_secs(120), || {
+        let done = steps(&dir).len() >= 2;
         assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "no second iteration in 120 s"
+            done || child.try_wait().unwrap().is_none(),
+            "table1 ended early"
         );
-        assert!(child.try_wait().unwrap().is_none(), "table1 ended early");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+        done
+    });
     // SAFETY: kill(2) on our own child's pid
     unsafe {
         libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
@@ -222,5 +223,4 @@ fn a_stopped_run_exits_non_zero_and_resumes_when_started_again() {
     );
     let all = steps(&dir);
     assert_eq!(all, (1..=last + 2).collect::<Vec<_>>());
-    std::fs::remove_dir_all(&out).unwrap();
 }

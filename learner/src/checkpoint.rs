@@ -434,8 +434,8 @@ mod tests {
 
     #[test]
     fn latest_names_the_newest_complete_checkpoint_and_old_ones_are_pruned() {
-        let d = std::env::temp_dir().join(format!("mscv-ckpt-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
+        let tmp = tempfile::tempdir().unwrap();
+        let d = tmp.path().join("run");
         let c = Checkpoints::new(&d);
         assert!(matches!(c.latest(), Err(CheckpointError::None(_))));
         for i in 1..=5 {
@@ -470,7 +470,6 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        std::fs::remove_dir_all(&d).unwrap();
     }
 
     #[test]

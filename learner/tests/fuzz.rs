@@ -55,16 +55,15 @@ proptest! {
         latest in prop::collection::vec(any::<u8>(), 0..40),
         name in "iter-[0-9]{1,8}|iter-x|[a-z]{1,6}",
     ) {
-        let run = std::env::temp_dir().join(format!("mscv-fuzz-ckpt-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&run);
+        let tmp = tempfile::tempdir().unwrap();
+        let run = tmp.path();
         let dir = run.join("checkpoints").join(&name);
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("state.json"), &state).unwrap();
         std::fs::write(run.join("checkpoints/LATEST"), &latest).unwrap();
-        match Checkpoints::new(&run).latest() {
+        match Checkpoints::new(run).latest() {
             Ok(_) | Err(CheckpointError::None(_)) | Err(CheckpointError::NoneUsable { .. }) => {}
             Err(e) => prop_assert!(false, "unexpected error kind: {e}"),
         }
-        std::fs::remove_dir_all(&run).unwrap();
     }
 }

@@ -8,6 +8,7 @@ use mscv_algo::{AlgoConfig, Learner, PolicyInference, PolicySnapshot};
 use mscv_learner::service::{self, INLINE_ACT_WORK, MAX_ACT_BATCH, PolicyState, Progress};
 use mscv_proto::client::{self, BearerToken, PolicyClient};
 use mscv_proto::v1;
+use mscv_test_kit::wait_until_async;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::sync::oneshot;
@@ -550,15 +551,16 @@ async fn a_policy_server_replica_follows_its_upstream_answers_alike_and_refuses_
     let mut uc = server.client(None).await;
 
     // the upstream's version and its actions, bit for bit
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while rc
-        .get_policy(v1::GetPolicyRequest { version: None })
-        .await
-        .is_err()
-    {
-        assert!(Instant::now() < deadline, "the replica never served");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_until_async(
+        "the replica to serve",
+        Duration::from_secs(20),
+        async || {
+            rc.get_policy(v1::GetPolicyRequest { version: None })
+                .await
+                .is_ok()
+        },
+    )
+    .await;
     assert_eq!(version_of(&mut rc).await, 0);
     let req = act(observations(3), 3, true, None);
     let (a, b) = (
@@ -569,14 +571,12 @@ async fn a_policy_server_replica_follows_its_upstream_answers_alike_and_refuses_
 
     // a new upstream version reaches the replica
     server.state.publish(&snapshot(1, 7)).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while version_of(&mut rc).await < 1 {
-        assert!(
-            Instant::now() < deadline,
-            "version 1 never reached the replica"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_until_async(
+        "version 1 to reach the replica",
+        Duration::from_secs(20),
+        async || version_of(&mut rc).await >= 1,
+    )
+    .await;
     let req = act(observations(2), 2, true, None);
     assert_eq!(
         uc.act(req.clone()).await.unwrap().into_inner().actions,

@@ -244,7 +244,7 @@ mod tests {
 
     #[test]
     fn a_marked_block_is_replaced_in_place_and_the_rest_kept() {
-        let d = tempdir("marked");
+        let (_tmp, d) = tempdir("marked");
         let p = d.join("doc.md");
         let (b, e) = ("<!-- x:begin -->", "<!-- x:end -->");
         let block = |n: u32| format!("{b}\nrun {n}\n{e}");
@@ -260,18 +260,19 @@ mod tests {
             std::fs::read_to_string(&p).unwrap(),
             format!("# Doc\nintro\n{}\nhand-written tail\n", block(2))
         );
-        let _ = std::fs::remove_dir_all(&d);
     }
 
-    fn tempdir(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("mscv-metrics-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        d
+    /// A folder of the test's own (removed when the guard drops, failed or not) and the path
+    /// `name` in it, not yet created.
+    fn tempdir(name: &str) -> (tempfile::TempDir, PathBuf) {
+        let tmp = tempfile::tempdir().unwrap();
+        let d = tmp.path().join(name);
+        (tmp, d)
     }
 
     #[test]
     fn csv_rows_follow_the_first_rows_columns() {
-        let d = tempdir("csv");
+        let (_tmp, d) = tempdir("csv");
         let mut log = MetricsLog::create(&d, false).unwrap();
         log.log(0, &[("a", 1.0), ("b", 2.0)]).unwrap();
         log.log(1, &[("b", 3.0), ("a", f64::NAN)]).unwrap();
@@ -307,7 +308,6 @@ mod tests {
         assert_eq!(steps, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
         assert!(rows[3][3].is_nan());
         assert_eq!(rows[5][3], 3.5);
-        std::fs::remove_dir_all(&d).unwrap();
     }
 
     /// Every scalar step across the directory's event files, sorted.
@@ -335,7 +335,7 @@ mod tests {
 
     #[test]
     fn a_resume_leaves_each_step_once_in_the_event_files() {
-        let d = tempdir("events");
+        let (_tmp, d) = tempdir("events");
         let mut log = MetricsLog::create(&d, false).unwrap();
         for s in 1..=5 {
             log.log(s, &[("a", s as f64)]).unwrap();
@@ -356,17 +356,15 @@ mod tests {
         }
         drop(log);
         assert_eq!(event_steps(&d), vec![1, 2, 3, 4, 5, 6]);
-        std::fs::remove_dir_all(&d).unwrap();
     }
 
     #[test]
     fn atomic_write_replaces_the_whole_file() {
-        let d = tempdir("atomic");
+        let (_tmp, d) = tempdir("atomic");
         let p = d.join("x.bin");
         write_atomic(&p, b"first").unwrap();
         write_atomic(&p, b"second").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"second");
         assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1);
-        std::fs::remove_dir_all(&d).unwrap();
     }
 }

@@ -189,7 +189,8 @@ mod tests {
 
     #[test]
     fn draws_a_png_with_a_band_and_a_threshold() {
-        let p = std::env::temp_dir().join(format!("mscv-plot-{}.png", std::process::id()));
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("plot.png");
         let fig = Figure {
             title: "Hopper-v5".into(),
             x_label: "iteration".into(),

@@ -230,9 +230,8 @@ mod tests {
 
     #[test]
     fn event_file_reads_back_with_valid_crcs() {
-        let d = std::env::temp_dir().join(format!("mscv-tfevents-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        let mut w = EventWriter::create(&d).unwrap();
+        let d = tempfile::tempdir().unwrap();
+        let mut w = EventWriter::create(d.path()).unwrap();
         w.scalars(3, &[("charts/episode_return", 12.5), ("x", f64::NAN)])
             .unwrap();
         let path = w.path.clone();
@@ -245,6 +244,5 @@ mod tests {
         assert_eq!(s.value.len(), 1);
         assert_eq!(s.value[0].tag, "charts/episode_return");
         assert_eq!(s.value[0].simple_value, Some(12.5));
-        std::fs::remove_dir_all(&d).unwrap();
     }
 }

@@ -16,6 +16,7 @@ use mscv_proto::v1::{
     PublishPolicyResponse, StatusRequest, WatchPolicyRequest,
 };
 use mscv_proto::{BearerToken, Bytes};
+use mscv_test_kit::wait_until_async;
 use tokio::sync::watch;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
@@ -166,15 +167,12 @@ async fn a_follower_stops_when_told_while_its_peer_is_unreachable() {
         )
         .await
     });
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
-    while attempts.load(Ordering::SeqCst) < 3 {
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "the follower stopped retrying"
-        );
-        tokio::task::yield_now().await;
-        tokio::time::sleep(Duration::from_millis(5)).await;
-    }
+    wait_until_async(
+        "the follower to keep retrying (3 attempts)",
+        Duration::from_secs(10),
+        async || attempts.load(Ordering::SeqCst) >= 3,
+    )
+    .await;
     assert!(!following.is_finished(), "it keeps retrying");
     stop_tx.send_replace(true);
     let r = tokio::time::timeout(Duration::from_secs(5), following)

@@ -5,10 +5,11 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use mscv_proto::backoff::error_chain;
 use mscv_proto::server::{self, HealthStatus, Services};
+use mscv_test_kit::wait_for_async;
 
 fn set(name: &str, value: Option<&Path>) {
     // SAFETY: set while no other thread of this test reads the environment (the server read
@@ -39,8 +40,8 @@ async fn a_tls_server_answers_clients_of_its_ca_and_no_others() {
         eprintln!("skipped: no openssl to make the test CA");
         return;
     }
-    let root = std::env::temp_dir().join(format!("mscv-tls-{}", std::process::id()));
-    let (ours, theirs): (PathBuf, PathBuf) = (root.join("ours"), root.join("theirs"));
+    let root = tempfile::tempdir().unwrap();
+    let (ours, theirs): (PathBuf, PathBuf) = (root.path().join("ours"), root.path().join("theirs"));
     assert!(make_ca(&ours) && make_ca(&theirs));
     for v in [
         "MSCV_TLS_CERT",
@@ -68,19 +69,11 @@ async fn a_tls_server_answers_clients_of_its_ca_and_no_others() {
     }));
     // the server has read its settings once its health service answers TLS
     set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        match server::health_status(&addr, "").await {
-            Ok(status) => {
-                assert_eq!(status, HealthStatus::Serving);
-                break;
-            }
-            Err(e) => {
-                assert!(Instant::now() < deadline, "no TLS answer: {e}");
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
-        }
-    }
+    let status = wait_for_async("a TLS answer", Duration::from_secs(10), async || {
+        server::health_status(&addr, "").await
+    })
+    .await;
+    assert_eq!(status, HealthStatus::Serving);
     set("MSCV_TLS_CERT", None);
     set("MSCV_TLS_KEY", None);
 
@@ -106,11 +99,10 @@ async fn a_tls_server_answers_clients_of_its_ca_and_no_others() {
     let served_plain = tokio::spawn(server::serve(Services::new(), listener, async move {
         let _ = stopped.await;
     }));
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while let Err(e) = server::health_status(&plain_addr, "").await {
-        assert!(Instant::now() < deadline, "no plaintext answer: {e}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_for_async("a plaintext answer", Duration::from_secs(10), async || {
+        server::health_status(&plain_addr, "").await
+    })
+    .await;
     set("MSCV_TLS_CA", Some(&ours.join("ca.pem")));
     let e = server::health_status(&plain_addr, "").await.unwrap_err();
     let said = error_chain(&e);
@@ -134,5 +126,4 @@ async fn a_tls_server_answers_clients_of_its_ca_and_no_others() {
         .unwrap()
         .unwrap()
         .unwrap();
-    std::fs::remove_dir_all(&root).unwrap();
 }

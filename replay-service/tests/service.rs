@@ -11,6 +11,7 @@ use mscv_proto::v1::policy_service_server::PolicyService;
 use mscv_proto::v1::{self, PolicySnapshot};
 use mscv_replay::shm::{ChannelConfig, SegmentPublisher};
 use mscv_replay_service::ServiceConfig;
+use mscv_test_kit::wait_for_async;
 use mscv_types::{Segment, SegmentHeader, flags};
 use tokio::sync::{oneshot, watch};
 use tokio::task::JoinHandle;
@@ -135,24 +136,18 @@ async fn stats(c: &mut ReplayClient) -> v1::ReplayStats {
         .into_inner()
 }
 
-/// Polls Stats until `cond` holds, failing after 10 s with `what`.
+/// Polls Stats until `cond` holds, failing after 10 s with `what` and the last stats (the test
+/// kit's wait).
 async fn wait_until_stats(
     c: &mut ReplayClient,
     what: &str,
     cond: impl Fn(&v1::ReplayStats) -> bool,
 ) -> v1::ReplayStats {
-    let start = Instant::now();
-    loop {
+    wait_for_async(what, Duration::from_secs(10), async || {
         let s = stats(c).await;
-        if cond(&s) {
-            return s;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "timed out waiting for {what}: {s:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+        if cond(&s) { Ok(s) } else { Err(s) }
+    })
+    .await
 }
 
 async fn wait_for_steps(c: &mut ReplayClient, steps: u64) -> v1::ReplayStats {

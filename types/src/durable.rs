@@ -49,9 +49,8 @@ mod tests {
 
     #[test]
     fn a_rewrite_replaces_the_whole_file_and_leaves_no_temporary() {
-        let dir = std::env::temp_dir().join(format!("mscv-durable-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let p = dir.join("nested").join("f.json");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("nested").join("f.json");
         write_atomic(&p, b"first, longer").unwrap();
         write_atomic(&p, b"second").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"second");
@@ -60,14 +59,12 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn a_failed_write_leaves_the_old_file() {
-        let dir = std::env::temp_dir().join(format!("mscv-durable-fail-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let p = dir.join("f");
         write_atomic(&p, b"old").unwrap();
         // a folder where the file should go: the rename fails
@@ -76,13 +73,12 @@ mod tests {
         assert!(write_atomic(&blocked, b"new").is_err());
         assert_eq!(std::fs::read(&p).unwrap(), b"old");
         assert!(
-            std::fs::read_dir(&dir).unwrap().all(|e| !e
+            std::fs::read_dir(dir).unwrap().all(|e| !e
                 .unwrap()
                 .file_name()
                 .to_string_lossy()
                 .contains(".tmp")),
             "a temporary file was left"
         );
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
