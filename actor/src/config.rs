@@ -118,7 +118,7 @@ impl ActorConfig {
     /// A copy fit for the log: the token replaced.
     pub fn redacted(&self) -> Self {
         Self {
-            token: mscv_proto::config_file::redacted(&self.token),
+            token: mscv_runtime::config_file::redacted(&self.token),
             ..self.clone()
         }
     }
@@ -212,16 +212,17 @@ pub struct ActorArgs {
     #[arg(long)]
     pub log_interval_secs: Option<u64>,
     #[command(flatten)]
-    pub log: mscv_proto::logging::LogArgs,
+    pub log: mscv_runtime::logging::LogArgs,
     #[command(flatten)]
-    pub metrics: mscv_proto::telemetry::MetricsArgs,
+    pub metrics: mscv_runtime::telemetry::MetricsArgs,
 }
 
 impl ActorArgs {
     /// The file (or the defaults), then the flags, validated.
     pub fn resolve(&self) -> Result<ActorConfig, ActorError> {
-        let mut c: ActorConfig = mscv_proto::config_file::file_or_default(self.config.as_deref())?;
-        mscv_proto::apply_flags!(c, self;
+        let mut c: ActorConfig =
+            mscv_runtime::config_file::file_or_default(self.config.as_deref())?;
+        mscv_runtime::apply_flags!(c, self;
             actor_id => actor_id,
             env => env,
             num_envs => num_envs,

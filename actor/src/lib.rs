@@ -18,7 +18,7 @@
 //! - [`backoff`]: exponential backoff with jitter.
 //! - [`ActorError`]: the crate's one error type.
 
-pub use mscv_proto::backoff;
+pub use mscv_runtime::backoff;
 pub mod config;
 mod delivery;
 mod inference;
@@ -42,7 +42,7 @@ pub enum ActorError {
     #[error("invalid config: {field} {why}")]
     InvalidConfig { field: &'static str, why: String },
     #[error(transparent)]
-    ConfigFile(#[from] mscv_proto::config_file::ConfigFileError),
+    ConfigFile(#[from] mscv_runtime::config_file::ConfigFileError),
     /// A policy snapshot that does not fit this actor's environment, or does not decode. The
     /// watcher logs it and keeps the current policy.
     #[error("policy version {version} refused: {why}")]

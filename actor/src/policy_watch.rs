@@ -9,9 +9,9 @@
 use mscv_algo::policy::PolicyInference;
 use mscv_algo::probe::{WirePolicy, accept_policy};
 use mscv_envs::EnvId;
-use mscv_proto::client::BearerToken;
-use mscv_proto::follow::{self, Follow};
+use mscv_proto::client::{self, BearerToken};
 use mscv_proto::v1;
+use mscv_runtime::follow::{self, Follow};
 use tokio::sync::watch;
 use tracing::{error, info};
 
@@ -54,7 +54,7 @@ pub(crate) async fn watch(
     let followed = follow::follow(
         &how,
         None,
-        |have| follow::open_policies(&addr, token.clone(), have),
+        |have| client::open_policies(&addr, token.clone(), have),
         |m: v1::PolicySnapshot| {
             let tx = &tx;
             async move {

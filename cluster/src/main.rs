@@ -9,7 +9,7 @@ use mscv_cluster::{local, supervisor};
 use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::distributed::{self, Launch};
 use mscv_learner::{AlgoKind, TrainConfig};
-use mscv_proto::logging::LogArgs;
+use mscv_runtime::logging::LogArgs;
 
 /// Trains a policy on a Gymnasium MuJoCo v5 task with MSCV (TRPO with a multi-step model-based
 /// control variate) or plain TRPO.
@@ -129,7 +129,7 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
         Some(p) => TrainConfig::from_toml_file(p)?,
         None => TrainConfig::default(),
     };
-    mscv_proto::apply_flags!(cfg, cli;
+    mscv_runtime::apply_flags!(cfg, cli;
         env => env,
         algo => algo,
         seed => seed,
@@ -183,7 +183,7 @@ fn parse_listen(s: &str) -> Result<(IpAddr, Option<u16>), String> {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     cli.log.init();
-    mscv_proto::exit_on_panic();
+    mscv_runtime::exit_on_panic();
     let cfg = resolve(&cli)?;
     tracing::info!(config = %serde_json::to_string(&cfg)?, "resolved config");
     let what = format!("training {} with {}", cfg.env, cfg.algo.name());
@@ -202,7 +202,7 @@ fn main() -> Result<()> {
     let report = runtime
         .block_on(async move {
             if let Some(addr) = cfg.cluster.metrics_listen {
-                mscv_proto::telemetry::serve(addr).await?;
+                mscv_runtime::telemetry::serve(addr).await?;
             }
             if in_process {
                 let stop = tokio_util::sync::CancellationToken::new();
@@ -240,11 +240,11 @@ fn main() -> Result<()> {
 /// The first SIGINT or SIGTERM resolves it (the run stops at the next iteration boundary,
 /// with a final checkpoint); a second one aborts.
 fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()> + Send> {
-    let first = mscv_proto::shutdown_signal()?;
+    let first = mscv_runtime::shutdown_signal()?;
     Ok(async move {
         first.await;
         tracing::warn!("stopping after this iteration; signal again to abort");
-        match mscv_proto::shutdown_signal() {
+        match mscv_runtime::shutdown_signal() {
             Ok(second) => {
                 tokio::spawn(async move {
                     second.await;

@@ -36,8 +36,8 @@ use std::time::{Duration, Instant};
 
 use mscv_envs::EnvId;
 use tokio::process::{Child, Command};
-use tokio::sync::{mpsc, watch};
-use tokio_util::sync::CancellationToken;
+use tokio::sync::mpsc;
+use tokio_util::sync::{CancellationToken, DropGuard};
 use tracing::{info, warn};
 
 use crate::error::Error;
@@ -396,18 +396,21 @@ struct Policy {
     grace: Duration,
 }
 
-/// Keeps one child running until `stop`; reports a give-up on `failed`.
+/// Keeps one child running until `stop`; reports a give-up on `failed`. The child starts once
+/// `start_after` is cancelled (a one-shot "go"). With `ready`, the child's address is polled
+/// until it serves and then the guard is dropped, which cancels the token others start after;
+/// the guard also drops, and so lets them start, if this child never gets that far.
 async fn supervise(
     spec: ChildSpec,
     policy: Policy,
-    mut start_after: watch::Receiver<bool>,
+    start_after: CancellationToken,
     stop: CancellationToken,
     health: Arc<ClusterHealth>,
     failed: mpsc::UnboundedSender<Error>,
-    ready: Option<(SocketAddr, watch::Sender<bool>)>,
+    ready: Option<(SocketAddr, DropGuard)>,
 ) {
     tokio::select! {
-        _ = start_after.wait_for(|s| *s) => {}
+        () = start_after.cancelled() => {}
         () = stop.cancelled() => return,
     }
     let actor = spec.role == Role::Actor;
@@ -430,7 +433,7 @@ async fn supervise(
         if actor {
             health.actors_alive.fetch_add(1, Ordering::Relaxed);
         }
-        if let Some((addr, tx)) = ready.take() {
+        if let Some((addr, go)) = ready.take() {
             let stop = stop.clone();
             tokio::spawn(async move {
                 let deadline = Instant::now() + READY_TIMEOUT;
@@ -448,7 +451,7 @@ async fn supervise(
                         () = stop.cancelled() => break,
                     }
                 }
-                tx.send_replace(true);
+                drop(go);
             });
         }
         let status = tokio::select! {
@@ -512,7 +515,7 @@ pub async fn run(
 ) -> Result<RunReport, Error> {
     cfg.validate()?;
     // every child inherits this environment, so they all serve and dial alike
-    mscv_proto::tls::check_same_on_both_ends()?;
+    mscv_runtime::tls::check_same_on_both_ends().map_err(mscv_proto::Error::from)?;
     if cfg.cluster.actors == 0 {
         return Err(mscv_learner::config::ConfigError::Invalid {
             field: "cluster.actors".into(),
@@ -596,17 +599,18 @@ pub async fn run(
         grace: Duration::from_secs(cfg.cluster.stop_grace_secs),
     };
     let (failed_tx, mut failed_rx) = mpsc::unbounded_channel();
-    let (now_tx, now) = watch::channel(true);
-    let (replay_ready_tx, replay_ready) = watch::channel(false);
+    let now = CancellationToken::new();
+    now.cancel();
+    let replay_ready = CancellationToken::new();
     let mut stops: Vec<(Role, CancellationToken)> = Vec::new();
     let mut tasks = Vec::new();
-    let mut replay_ready_tx = Some(replay_ready_tx);
+    let mut replay_ready_guard = Some(replay_ready.clone().drop_guard());
     for spec in plan.children {
         let stop = CancellationToken::new();
         let (start_after, ready) = match spec.role {
             Role::Replay => (
                 now.clone(),
-                replay_ready_tx.take().map(|tx| (plan.replay, tx)),
+                replay_ready_guard.take().map(|guard| (plan.replay, guard)),
             ),
             _ => (replay_ready.clone(), None),
         };
@@ -625,7 +629,6 @@ pub async fn run(
         ));
     }
     drop(failed_tx);
-    drop(now_tx);
 
     // training stops on the caller's shutdown or when a child is given up on
     let train_stop = CancellationToken::new();
@@ -730,7 +733,8 @@ mod tests {
             max_fast_crashes: 3,
             grace: Duration::from_secs(1),
         };
-        let (_go, start_after) = watch::channel(true);
+        let start_after = CancellationToken::new();
+        start_after.cancel();
         let stop = CancellationToken::new();
         let health = Arc::new(ClusterHealth::default());
         let (failed, mut failures) = mpsc::unbounded_channel();

@@ -465,7 +465,7 @@ impl Default for TrainConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error(transparent)]
-    File(#[from] mscv_proto::config_file::ConfigFileError),
+    File(#[from] mscv_runtime::config_file::ConfigFileError),
     #[error("bad config: {field}: {reason}")]
     Invalid { field: String, reason: String },
 }
@@ -487,9 +487,9 @@ fn expand_presets(table: &mut toml::Table) {
 impl TrainConfig {
     /// Reads a TOML file; unknown keys are errors that name the key.
     pub fn from_toml_file(path: &Path) -> Result<Self, ConfigError> {
-        let mut table = mscv_proto::config_file::read_table(path)?;
+        let mut table = mscv_runtime::config_file::read_table(path)?;
         expand_presets(&mut table);
-        Ok(mscv_proto::config_file::from_table(path, table)?)
+        Ok(mscv_runtime::config_file::from_table(path, table)?)
     }
 
     /// Parses TOML, expanding `algorithm.mscv.preset` first (the fields given beside it win).

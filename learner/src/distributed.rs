@@ -29,10 +29,10 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use mscv_algo::{Algo, ModelSnapshot, PolicySnapshot, ValueSnapshot};
-use mscv_proto::backoff::{Backoff, BackoffConfig, status_chain};
 use mscv_proto::client::{self, BearerToken, ModelClient, ReplayClient};
-use mscv_proto::follow::{self, Follow};
 use mscv_proto::v1;
+use mscv_runtime::backoff::{Backoff, BackoffConfig, status_chain};
+use mscv_runtime::follow::{self, Follow};
 use mscv_types::Batch;
 use tokio::net::TcpListener;
 use tokio::sync::watch;

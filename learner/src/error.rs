@@ -26,7 +26,7 @@ pub enum Error {
     Wire(#[from] mscv_proto::Error),
     /// Another service answered a call with an error retrying cannot fix. Shown as the status's
     /// code, message and sources (a transport error says what happened only in its sources).
-    #[error("{service} refused {call}: {}: {}", .status.code(), mscv_proto::backoff::status_chain(.status))]
+    #[error("{service} refused {call}: {}: {}", .status.code(), mscv_runtime::backoff::status_chain(.status))]
     Refused {
         service: &'static str,
         call: &'static str,

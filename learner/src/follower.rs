@@ -8,11 +8,13 @@
 use std::sync::Arc;
 
 use mscv_algo::probe::{WirePolicy, accept_policy};
-use mscv_proto::backoff::BackoffConfig;
-use mscv_proto::follow::{Follow, follow, open_policies};
+use mscv_proto::client::open_policies;
 use mscv_proto::{Auth, BearerToken, v1};
+use mscv_runtime::backoff::BackoffConfig;
+use mscv_runtime::follow::{Follow, follow};
 use tokio::net::TcpListener;
-use tokio::sync::{OnceCell, watch};
+use tokio::sync::OnceCell;
+use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
 use crate::error::Error;
@@ -37,23 +39,26 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), Error> {
     let state: Arc<OnceCell<Arc<PolicyState>>> = Arc::new(OnceCell::new());
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let (first_tx, mut first_rx) = watch::channel(false);
+    let stop = CancellationToken::new();
+    // cancelled once the first version is taken: a one-shot event that any number of waiters see
+    let first = CancellationToken::new();
     let how = Follow::new("policy", replica.upstream.clone(), replica.backoff);
     let upstream = replica.upstream.clone();
-    let follower = {
+    let mut follower = {
         let state = state.clone();
+        let stop = stop.clone();
+        let first = first.clone();
         tokio::spawn(async move {
             follow(
                 &how,
-                Some(stop_rx),
+                Some(stop),
                 |have| open_policies(&upstream, BearerToken::default(), have),
                 |m: v1::PolicySnapshot| {
                     let state = state.clone();
-                    let first_tx = first_tx.clone();
+                    let first = first.clone();
                     let upstream = upstream.clone();
                     async move {
-                        take(&state, m, &upstream, replica.retain_versions, &first_tx);
+                        take(&state, m, &upstream, replica.retain_versions, &first);
                         Ok::<(), Error>(())
                     }
                 },
@@ -62,19 +67,22 @@ pub async fn run(
         })
     };
     let mut shutdown = std::pin::pin!(shutdown);
-    let first = async move { first_rx.wait_for(|&f| f).await.is_ok() };
     let arrived = tokio::select! {
-        ok = first => ok,
+        biased;
+        () = first.cancelled() => true,
         () = &mut shutdown => false,
+        // the follower ended (it only does when stopped, or by a panic) before any version came:
+        // there will be nothing to serve
+        _ = &mut follower => return Ok(()),
     };
     if !arrived {
-        let _ = stop_tx.send(true);
+        stop.cancel();
         let _ = follower.await;
         return Ok(());
     }
     let state = state.get().expect("set before the first signal").clone();
     let served = service::serve(state, Auth::open(), listener, shutdown).await;
-    let _ = stop_tx.send(true);
+    stop.cancel();
     let _ = follower.await;
     served
 }
@@ -86,14 +94,14 @@ fn take(
     m: v1::PolicySnapshot,
     upstream: &str,
     retain: usize,
-    first: &watch::Sender<bool>,
+    first: &CancellationToken,
 ) {
     let version = m.version;
     let result = match state.get() {
         Some(s) => s.publish_followed(m).map(|_| ()),
         None => first_state(&m, upstream, retain).map(|s| {
             let _ = state.set(s);
-            first.send_replace(true);
+            first.cancel();
         }),
     };
     match result {

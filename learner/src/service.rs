@@ -26,6 +26,7 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_stream::wrappers::WatchStream;
 use tokio_stream::{Stream, StreamExt};
+use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tracing::{debug, info};
 
@@ -87,7 +88,7 @@ pub struct PolicyState {
     retained: Mutex<VecDeque<Arc<Published>>>,
     retain: usize,
     progress: Mutex<Progress>,
-    closing: watch::Sender<bool>,
+    closing: CancellationToken,
     /// While a learner trains, it alone publishes: an external PublishPolicy would take the
     /// version its next update needs. Cleared when training ends (the learner then serves).
     training: std::sync::atomic::AtomicBool,
@@ -149,7 +150,7 @@ impl PolicyState {
         let first = decode(initial, Self::message(env_id, initial))?;
         let first = Arc::new(first);
         let (current, _) = watch::channel(first.clone());
-        let (closing, _) = watch::channel(false);
+        let closing = CancellationToken::new();
         Ok(Arc::new(PolicyState {
             env_id: env_id.to_string(),
             algo: algo.to_string(),
@@ -331,7 +332,7 @@ impl PolicyState {
 
     /// Ends every watch stream and refuses new ones; called when the server shuts down.
     pub fn close(&self) {
-        self.closing.send_replace(true);
+        self.closing.cancel();
     }
 
     fn status(&self) -> v1::LearnerStatus {
@@ -444,16 +445,18 @@ impl PolicyService for PolicyServer {
         &self,
         request: Request<v1::WatchPolicyRequest>,
     ) -> Result<Response<SnapshotStream>, Status> {
-        let closing = self.state.closing.subscribe();
-        if *closing.borrow() {
+        let closing = self.state.closing.clone();
+        if closing.is_cancelled() {
             return Err(Error::from(mscv_proto::Error::ShuttingDown).into());
         }
         let mut last = request.into_inner().have_version;
         debug!(have_version = ?last, "policy watcher joined");
-        // the current snapshot first, then the newest after each change; a `None` from the
-        // closing flag ends the stream
+        // the current snapshot first, then the newest after each change; the `None` that comes
+        // once closing is cancelled ends the stream
         let snapshots = WatchStream::new(self.state.current.subscribe()).map(Some);
-        let closed = WatchStream::from_changes(closing).map(|_| None);
+        let closed = tokio_stream::once(())
+            .then(move |()| closing.clone().cancelled_owned())
+            .map(|()| None);
         let stream = snapshots
             .merge(closed)
             .take_while(|p| p.is_some())

@@ -238,22 +238,20 @@ async fn status_of(addr: &str) -> Option<v1::LearnerStatus> {
     Some(s.into_inner())
 }
 
-/// Polls the learner's Status at `addr` every 50 ms until `cond` holds; fails after 30 s with
-/// `what` and the last Status.
+/// Polls the learner's Status at `addr` until `cond` holds; fails after 30 s with `what` and
+/// the last Status.
 async fn until_status(
     addr: &str,
     what: &str,
     cond: impl Fn(&v1::LearnerStatus) -> bool,
 ) -> v1::LearnerStatus {
-    let mut last = None;
-    for _ in 0..600 {
-        last = status_of(addr).await;
-        if let Some(s) = last.as_ref().filter(|s| cond(s)) {
-            return s.clone();
+    mscv_test_kit::wait_for_async(what, Duration::from_secs(30), async || {
+        match status_of(addr).await {
+            Some(s) if cond(&s) => Ok(s),
+            last => Err(last),
         }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("timed out waiting for {what}; last Status: {last:?}");
+    })
+    .await
 }
 
 fn config(dir: &Path, algo: AlgoKind, iterations: usize) -> TrainConfig {
@@ -271,10 +269,15 @@ fn config(dir: &Path, algo: AlgoKind, iterations: usize) -> TrainConfig {
     cfg
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mscv-loop-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+/// A scratch directory of the test's own, removed when the guard drops (keep it alive for the
+/// whole test), and the run directory `name` in it, which does not exist yet: the run makes it.
+fn run_dir(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let tmp = tempfile::Builder::new()
+        .prefix("mscv-loop-")
+        .tempdir()
+        .unwrap();
+    let dir = tmp.path().join(name);
+    (tmp, dir)
 }
 
 fn csv_rows(dir: &Path) -> (Vec<String>, usize) {
@@ -297,7 +300,7 @@ async fn wait_for_version(c: &Cluster, v: u64) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_version() {
-    let dir = temp_dir("mscv");
+    let (_tmp, dir) = run_dir("mscv");
     let mut cfg = config(&dir, AlgoKind::Mscv, 2);
     let mut c = Cluster::start(&mut cfg).await;
     let listener = c.listener.take().unwrap();
@@ -383,12 +386,11 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     for s in c.stops.drain(..) {
         let _ = s.send(());
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn trpo_needs_no_model_trainer_and_resume_continues_from_the_checkpoint() {
-    let dir = temp_dir("trpo");
+    let (_tmp, dir) = run_dir("trpo");
     let mut cfg = config(&dir, AlgoKind::Trpo, 2);
     cfg.cluster.model_addr = Some("127.0.0.1:1".into());
     let mut c = Cluster::start(&mut cfg).await;
@@ -447,12 +449,11 @@ async fn trpo_needs_no_model_trainer_and_resume_continues_from_the_checkpoint() 
     for s in c.stops.drain(..) {
         let _ = s.send(());
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_while_waiting_for_a_batch_ends_the_run_with_the_report() {
-    let dir = temp_dir("stop");
+    let (_tmp, dir) = run_dir("stop");
     let mut cfg = config(&dir, AlgoKind::Trpo, 5);
     // nothing listens there: the learner keeps retrying until told to stop
     cfg.cluster.replay_addr = Some("127.0.0.1:1".into());
@@ -475,12 +476,11 @@ async fn shutdown_while_waiting_for_a_batch_ends_the_run_with_the_report() {
         .unwrap();
     assert_eq!(report.iterations, 0);
     assert!(dir.join("summary.json").exists());
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
-    let dir = temp_dir("poison");
+    let (_tmp, dir) = run_dir("poison");
     let mut cfg = config(&dir, AlgoKind::Mscv, 1);
     let mut c = Cluster::start(&mut cfg).await;
     let listener = c.listener.take().unwrap();
@@ -521,7 +521,7 @@ async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_finite_but_absurd_model_is_refused_against_the_batch_and_a_newer_one_used() {
-    let dir = temp_dir("absurd");
+    let (_tmp, dir) = run_dir("absurd");
     let mut cfg = config(&dir, AlgoKind::Mscv, 1);
     let mut c = Cluster::start(&mut cfg).await;
     let listener = c.listener.take().unwrap();
@@ -552,12 +552,11 @@ async fn a_finite_but_absurd_model_is_refused_against_the_batch_and_a_newer_one_
         .unwrap()
         .unwrap();
     assert_eq!(report.iterations, 1);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
-    let dir = temp_dir("collapse");
+    let (_tmp, dir) = run_dir("collapse");
     let mut cfg = config(&dir, AlgoKind::Mscv, 2);
     let mut c = Cluster::start(&mut cfg).await;
     let listener = c.listener.take().unwrap();
@@ -598,12 +597,11 @@ async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
     let col = header.iter().position(|h| h == "health/collapsed").unwrap();
     let flags: Vec<f64> = rows.iter().map(|r| r[col]).collect();
     assert_eq!(flags, [1.0, 0.0]);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_snapshot() {
-    let dir = temp_dir("rollback");
+    let (_tmp, dir) = run_dir("rollback");
     let mut cfg = config(&dir, AlgoKind::Mscv, 3);
     let mut c = Cluster::start(&mut cfg).await;
     let listener = c.listener.take().unwrap();
@@ -669,5 +667,4 @@ async fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_snapshot() 
         1,
         "one collapse, one rollback"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }

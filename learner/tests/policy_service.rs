@@ -523,7 +523,7 @@ async fn replica(
     let replica = mscv_learner::follower::Replica {
         upstream: upstream.to_string(),
         retain_versions: 4,
-        backoff: mscv_proto::backoff::BackoffConfig {
+        backoff: mscv_runtime::backoff::BackoffConfig {
             initial_ms: 20,
             max_ms: 200,
         },

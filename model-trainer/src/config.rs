@@ -10,7 +10,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 use mscv_algo::{AlgoConfig, AlgoError};
-use mscv_proto::config_file;
+use mscv_runtime::config_file;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Error;
@@ -323,9 +323,9 @@ pub struct Args {
     #[arg(long, value_name = "FD")]
     pub listen_fd: Option<i32>,
     #[command(flatten)]
-    pub log: mscv_proto::logging::LogArgs,
+    pub log: mscv_runtime::logging::LogArgs,
     #[command(flatten)]
-    pub metrics: mscv_proto::telemetry::MetricsArgs,
+    pub metrics: mscv_runtime::telemetry::MetricsArgs,
     /// The learner's PolicyService address.
     #[arg(long)]
     pub learner: Option<String>,
@@ -390,7 +390,7 @@ impl Args {
             (None, None) => Config::default(),
             (learner, own) => Config::from_files(learner.as_deref(), own.as_deref())?,
         };
-        mscv_proto::apply_flags!(c, self;
+        mscv_runtime::apply_flags!(c, self;
             listen => listen,
             learner => learner,
             replay => replay,

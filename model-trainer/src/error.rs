@@ -11,7 +11,7 @@ pub enum Error {
     /// The config file cannot be read, or is not valid TOML for [`crate::Config`] (the
     /// message names the key).
     #[error(transparent)]
-    ConfigFile(#[from] mscv_proto::config_file::ConfigFileError),
+    ConfigFile(#[from] mscv_runtime::config_file::ConfigFileError),
     /// A config value is out of range; `field` is its dotted path.
     #[error("bad config: {field}: {reason}")]
     Config { field: String, reason: String },

@@ -37,6 +37,7 @@ use mscv_proto::server::{self, Auth, Services};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinSet;
+use tokio_util::sync::CancellationToken;
 use tracing::{error, info, warn};
 
 pub use config::{Args, Config};
@@ -44,16 +45,6 @@ pub use error::Error;
 
 use service::{ModelServer, SnapshotStore};
 use sources::{Expected, Kind, Seeds};
-
-/// Sets the stop flag when dropped, so that dropping [`run`]'s future stops its tasks and the
-/// training thread too.
-struct StopOnDrop(watch::Sender<bool>);
-
-impl Drop for StopOnDrop {
-    fn drop(&mut self) {
-        self.0.send_replace(true);
-    }
-}
 
 fn joined(r: Result<Result<(), Error>, tokio::task::JoinError>) -> Result<(), Error> {
     r.unwrap_or(Err(Error::Panicked { what: "a task" }))
@@ -82,8 +73,9 @@ pub async fn run(
     );
     let token = BearerToken::new(config.token.as_deref())?;
     let auth = Auth::new(config.token.clone())?;
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let stop = StopOnDrop(stop_tx);
+    let stop = CancellationToken::new();
+    // dropping `run`'s future stops its tasks and the training thread too
+    let _stop_on_drop = stop.clone().drop_guard();
     let config = Arc::new(config);
 
     let built = {
@@ -115,17 +107,14 @@ pub async fn run(
     let services = Services::new()
         .auth(auth)
         .add_service(server::model_service(
-            ModelServer::new(store.clone(), stop_rx.clone()).rolling_back_to(rollbacks_tx),
+            ModelServer::new(store.clone(), stop.clone()).rolling_back_to(rollbacks_tx),
         ))
         .ready_after(async move {
             let _ = first.wait_for(|s| s.is_some()).await;
         });
-    let mut server_stop = stop_rx.clone();
+    let server_stop = stop.clone();
     tasks.spawn(async move {
-        let stopped = async move {
-            let _ = server_stop.wait_for(|s| *s).await;
-        };
-        server::serve(services, listener, stopped)
+        server::serve(services, listener, server_stop.cancelled_owned())
             .await
             .map_err(Error::from)
     });
@@ -137,21 +126,21 @@ pub async fn run(
         token.clone(),
         expected.clone(),
         policy_tx,
-        stop_rx.clone(),
+        stop.clone(),
     ));
 
     let (windows_tx, windows_rx) = mpsc::channel(config.prefetch);
     let (transitions_tx, transitions_rx) = mpsc::channel(config.prefetch);
     {
         let c = config.clone();
-        let mut s = stop_rx.clone();
+        let s = stop.clone();
         let policies = policy_rx.clone();
         let batches = batches_rx.clone();
         tasks.spawn(async move {
-            let Some(mut client) = sources::replay_client(&c.replay, &token, &mut s).await else {
+            let Some(mut client) = sources::replay_client(&c.replay, &token, &s).await else {
                 return Ok(());
             };
-            if !sources::wait_for_replay(&mut client, c.min_replay_steps, &mut s).await {
+            if !sources::wait_for_replay(&mut client, c.min_replay_steps, &s).await {
                 return Ok(());
             }
             let model = &c.algorithm.model;
@@ -204,7 +193,7 @@ pub async fn run(
         policies: policy_rx,
         batches: batches_rx,
         rollbacks: rollbacks_rx,
-        stop: stop_rx.clone(),
+        stop: stop.clone(),
     };
     let (done_tx, done_rx) = oneshot::channel();
     std::thread::Builder::new()
@@ -238,7 +227,7 @@ pub async fn run(
             },
         }
     }
-    stop.0.send_replace(true);
+    stop.cancel();
     while let Some(r) = tasks.join_next().await {
         if let Err(e) = joined(r) {
             if failure.is_none() {

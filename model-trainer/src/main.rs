@@ -7,7 +7,7 @@ use mscv_model_trainer::{Args, run};
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let shutdown = mscv_proto::start_process(&args.log)?;
+    let shutdown = mscv_runtime::start_process(&args.log)?;
     let config = args.resolve()?;
     args.metrics.serve().await?;
     let listener = mscv_proto::listen(config.listen, args.listen_fd).await?;

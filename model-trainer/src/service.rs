@@ -23,6 +23,7 @@ use mscv_proto::v1::{
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tracing::{debug, info, warn};
 
@@ -232,14 +233,14 @@ impl SnapshotStore {
 #[derive(Debug, Clone)]
 pub struct ModelServer {
     store: Arc<SnapshotStore>,
-    /// Turns true at shutdown: watch streams end then, so that the server can drain.
-    stop: watch::Receiver<bool>,
+    /// Cancelled at shutdown: watch streams end then, so that the server can drain.
+    stop: CancellationToken,
     /// The training thread, for `RollBack`; `None`: nothing trains behind this store.
     trainer: Option<mpsc::Sender<RollBack>>,
 }
 
 impl ModelServer {
-    pub fn new(store: Arc<SnapshotStore>, stop: watch::Receiver<bool>) -> Self {
+    pub fn new(store: Arc<SnapshotStore>, stop: CancellationToken) -> Self {
         ModelServer {
             store,
             stop,
@@ -263,7 +264,7 @@ async fn forward(
     mut newest: watch::Receiver<Option<ModelSnapshot>>,
     mut have: Option<u64>,
     tx: mpsc::Sender<Result<ModelSnapshot, Status>>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) {
     loop {
         let current = newest.borrow_and_update().clone();
@@ -273,14 +274,14 @@ async fn forward(
             let v = s.version;
             tokio::select! {
                 sent = tx.send(Ok(s)) => if sent.is_err() { return },
-                _ = stop.wait_for(|s| *s) => return,
+                () = stop.cancelled() => return,
             }
             have = Some(v);
             continue;
         }
         tokio::select! {
             changed = newest.changed() => if changed.is_err() { return },
-            _ = stop.wait_for(|s| *s) => return,
+            () = stop.cancelled() => return,
             () = tx.closed() => return,
         }
     }

@@ -9,20 +9,21 @@
 //!   so that the training thread rarely waits on a round trip. UNAVAILABLE (replay has no
 //!   window or transition yet) and transport errors back off and retry.
 //!
-//! Every loop ends, with `Ok`, when the stop flag turns true. Errors returned are the ones that
-//! retrying cannot fix (wrong dimensions or task).
+//! Every loop ends, with `Ok`, when the stop token is cancelled. Errors returned are the ones
+//! that retrying cannot fix (wrong dimensions or task).
 
 use std::sync::Arc;
 use std::time::Duration;
 
 use mscv_algo::policy::PolicySnapshot;
 use mscv_proto::BearerToken;
-use mscv_proto::backoff::{Backoff, BackoffConfig, error_chain, status_chain};
 use mscv_proto::client::{self, ReplayClient};
-use mscv_proto::follow::{self, Follow};
 use mscv_proto::v1::{self, ReplayStatsRequest, SampleTransitionsRequest, SampleWindowsRequest};
+use mscv_runtime::backoff::{Backoff, BackoffConfig, error_chain, status_chain};
+use mscv_runtime::follow::{self, Follow};
 use mscv_types::{TransitionBatch, WindowBatch};
 use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
 use tonic::Code;
 use tonic::transport::Channel;
 use tracing::{debug, info, warn};
@@ -36,18 +37,9 @@ const RETRY: BackoffConfig = BackoffConfig {
     max_ms: 2000,
 };
 
-/// Whether the stop flag is set.
-pub(crate) fn stopped(stop: &watch::Receiver<bool>) -> bool {
-    *stop.borrow()
-}
-
 /// Connects to `addr`, retrying with backoff; `None` if stopped first. Once connected, the
 /// channel reconnects by itself.
-async fn connect(
-    what: &'static str,
-    addr: &str,
-    stop: &mut watch::Receiver<bool>,
-) -> Option<Channel> {
+async fn connect(what: &'static str, addr: &str, stop: &CancellationToken) -> Option<Channel> {
     let mut backoff = Backoff::new(RETRY);
     loop {
         match client::connect(addr).await {
@@ -73,7 +65,7 @@ async fn connect(
 pub(crate) async fn replay_client(
     addr: &str,
     token: &BearerToken,
-    stop: &mut watch::Receiver<bool>,
+    stop: &CancellationToken,
 ) -> Option<ReplayClient> {
     let ch = connect("replay", addr, stop).await?;
     Some(client::replay_client(ch, token.clone()))
@@ -111,13 +103,13 @@ pub(crate) async fn watch_policies(
     token: BearerToken,
     expected: Expected,
     out: watch::Sender<Option<Arc<PolicySnapshot>>>,
-    stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) -> Result<(), Error> {
     let how = Follow::new("policy", addr.clone(), RETRY);
     follow::follow(
         &how,
         Some(stop),
-        |have| follow::open_policies(&addr, token.clone(), have),
+        |have| client::open_policies(&addr, token.clone(), have),
         |p: v1::PolicySnapshot| {
             let result = accept_policy(p, &expected).map(|snapshot| {
                 if let Some(s) = snapshot {
@@ -180,7 +172,7 @@ fn accept_policy(
 pub(crate) async fn wait_for_replay(
     client: &mut ReplayClient,
     min_steps: u64,
-    stop: &mut watch::Receiver<bool>,
+    stop: &CancellationToken,
 ) -> bool {
     let mut backoff = Backoff::new(RETRY);
     let mut logged = false;
@@ -188,7 +180,7 @@ pub(crate) async fn wait_for_replay(
         let call = client.stats(ReplayStatsRequest {});
         let r = tokio::select! {
             r = call => r,
-            _ = stop.wait_for(|s| *s) => return false,
+            () = stop.cancelled() => return false,
         };
         match r {
             Ok(s) => {
@@ -205,7 +197,7 @@ pub(crate) async fn wait_for_replay(
                 backoff.reset();
                 tokio::select! {
                     () = tokio::time::sleep(Duration::from_millis(200)) => continue,
-                    _ = stop.wait_for(|s| *s) => return false,
+                    () = stop.cancelled() => return false,
                 }
             }
             Err(status) => {
@@ -276,11 +268,11 @@ pub(crate) async fn watch_batches(
     batch_steps: u64,
     mut policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
     tx: watch::Sender<Option<BatchIn>>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) -> Result<(), Error> {
     let mut backoff = Backoff::new(RETRY);
     loop {
-        if stopped(&stop) {
+        if stop.is_cancelled() {
             return Ok(());
         }
         let newest = policies.borrow_and_update().as_ref().map(|p| p.version);
@@ -288,13 +280,13 @@ pub(crate) async fn watch_batches(
         let Some(v) = newest.filter(|&v| have.is_none_or(|h| v > h)) else {
             tokio::select! {
                 r = policies.changed() => if r.is_err() { return Ok(()) },
-                _ = stop.wait_for(|s| *s) => return Ok(()),
+                () = stop.cancelled() => return Ok(()),
             }
             continue;
         };
         let r = tokio::select! {
             r = client.stats(ReplayStatsRequest {}) => r,
-            _ = stop.wait_for(|s| *s) => return Ok(()),
+            () = stop.cancelled() => return Ok(()),
         };
         match r {
             Ok(s) => {
@@ -312,14 +304,14 @@ pub(crate) async fn watch_batches(
                 }
                 tokio::select! {
                     () = tokio::time::sleep(BATCH_POLL) => {}
-                    _ = stop.wait_for(|s| *s) => return Ok(()),
+                    () = stop.cancelled() => return Ok(()),
                 }
             }
             Err(status) => {
                 if backoff.attempt() == 0 {
                     warn!(code = ?status.code(), reason = %status_chain(&status), "replay stats failed, retrying");
                 }
-                if !backoff.wait(&mut stop).await {
+                if !backoff.wait(&stop).await {
                     return Ok(());
                 }
             }
@@ -336,14 +328,14 @@ pub(crate) async fn prefetch(
     expected: Expected,
     batches: watch::Receiver<Option<BatchIn>>,
     out: mpsc::Sender<Sampled>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) -> Result<(), Error> {
     let mut backoff = Backoff::new(RETRY);
     let what = match kind {
         Kind::Windows { .. } => "windows",
         Kind::Transitions { .. } => "transitions",
     };
-    while !stopped(&stop) {
+    while !stop.is_cancelled() {
         let seed = Some(seeds.next());
         // read before the request leaves: what replay held when it sampled is at least this
         let after = batches.borrow().map(|b| b.version);
@@ -375,7 +367,7 @@ pub(crate) async fn prefetch(
         };
         let r = tokio::select! {
             r = call => r,
-            _ = stop.wait_for(|s| *s) => break,
+            () = stop.cancelled() => break,
         };
         match r {
             Ok(Ok(batch)) => {
@@ -390,7 +382,7 @@ pub(crate) async fn prefetch(
                 backoff.reset();
                 tokio::select! {
                     sent = out.send(batch) => if sent.is_err() { break },
-                    _ = stop.wait_for(|s| *s) => break,
+                    () = stop.cancelled() => break,
                 }
                 continue;
             }
@@ -410,7 +402,7 @@ pub(crate) async fn prefetch(
                 }
             }
         }
-        if !backoff.wait(&mut stop).await {
+        if !backoff.wait(&stop).await {
             break;
         }
     }

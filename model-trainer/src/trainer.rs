@@ -27,6 +27,7 @@ use mscv_proto::Error as WireError;
 use mscv_proto::v1;
 use mscv_types::{TransitionBatch, WindowBatch};
 use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
 use tracing::{debug, error, info, warn};
 
 use crate::checkpoint::{CheckpointDir, State};
@@ -54,7 +55,7 @@ pub(crate) struct Inputs {
     pub batches: watch::Receiver<Option<BatchIn>>,
     /// Networks to train on from, sent by `RollBack`.
     pub rollbacks: mpsc::Receiver<RollBack>,
-    pub stop: watch::Receiver<bool>,
+    pub stop: CancellationToken,
 }
 
 /// Sums over one logging interval.
@@ -191,12 +192,12 @@ fn now_unix_ms() -> u64 {
 fn next_batch(
     handle: &tokio::runtime::Handle,
     rx: &mut mpsc::Receiver<Sampled>,
-    stop: &mut watch::Receiver<bool>,
+    stop: &CancellationToken,
 ) -> Option<Sampled> {
     handle.block_on(async {
         tokio::select! {
             biased;
-            _ = stop.wait_for(|s| *s) => None,
+            () = stop.cancelled() => None,
             b = rx.recv() => b,
         }
     })
@@ -259,7 +260,7 @@ impl Trainer {
         let first = inputs.handle.block_on(async {
             tokio::select! {
                 biased;
-                _ = inputs.stop.wait_for(|s| *s) => None,
+                () = inputs.stop.cancelled() => None,
                 p = inputs.policies.wait_for(|p| p.is_some()) => p.ok().and_then(|p| p.clone()),
             }
         });
@@ -296,12 +297,12 @@ impl Trainer {
             }
             let waiting = Instant::now();
             let Some(Sampled::Windows(windows, windows_after)) =
-                next_batch(&inputs.handle, &mut inputs.windows, &mut inputs.stop)
+                next_batch(&inputs.handle, &mut inputs.windows, &inputs.stop)
             else {
                 return Ok(());
             };
             let (transitions, transitions_after) = match &mut inputs.transitions {
-                Some(rx) => match next_batch(&inputs.handle, rx, &mut inputs.stop) {
+                Some(rx) => match next_batch(&inputs.handle, rx, &inputs.stop) {
                     Some(Sampled::Transitions(t, after)) => (Some(t), after),
                     _ => return Ok(()),
                 },
@@ -334,7 +335,7 @@ impl Trainer {
         let mut data: Option<WindowBatch> = None;
         while data.as_ref().map_or(0, |d| d.count()) < self.pretrain_windows {
             let Some(Sampled::Windows(w, _)) =
-                next_batch(&inputs.handle, &mut inputs.windows, &mut inputs.stop)
+                next_batch(&inputs.handle, &mut inputs.windows, &inputs.stop)
             else {
                 return Ok(false);
             };
@@ -353,7 +354,7 @@ impl Trainer {
         let started = Instant::now();
         let mut interval = (Instant::now(), 0.0f64, 0u64);
         while !self.fit.pretrained() {
-            if *inputs.stop.borrow() {
+            if inputs.stop.is_cancelled() {
                 return Ok(false);
             }
             refuse_rollbacks(&mut inputs.rollbacks);

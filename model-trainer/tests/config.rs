@@ -7,12 +7,14 @@ use std::path::PathBuf;
 use clap::Parser;
 use mscv_model_trainer::config::env_dims;
 use mscv_model_trainer::{Args, Error};
-use mscv_proto::config_file::ConfigFileError;
+use mscv_runtime::config_file::ConfigFileError;
 
-fn write(tag: &str, text: &str) -> PathBuf {
-    let path = common::temp_dir(tag).join("model-trainer.toml");
+/// `text` in a file of a directory named after `tag`, removed when the guard drops.
+fn write(tag: &str, text: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = common::temp_dir(tag);
+    let path = dir.path().join("model-trainer.toml");
     std::fs::write(&path, text).unwrap();
-    path
+    (dir, path)
 }
 
 fn args(extra: &[&str]) -> Args {
@@ -33,7 +35,7 @@ fn a_bad_config_file_is_an_error_naming_the_field() {
         ("env", "env = \"Hopper-v9\"\n", "env"),
     ];
     for (tag, text, field) in cases {
-        let path = write(tag, text);
+        let (_dir, path) = write(tag, text);
         let a = args(&["--config", path.to_str().unwrap()]);
         let err = a.resolve().unwrap_err();
         let msg = err.to_string();
@@ -55,7 +57,7 @@ fn a_bad_config_file_is_an_error_naming_the_field() {
 
 #[test]
 fn flags_override_the_file_and_the_file_overrides_defaults() {
-    let path = write(
+    let (_dir, path) = write(
         "override",
         "seed = 3\npublish_every = 7\nlearner = \"10.0.0.1:50051\"\nlisten = \"0.0.0.0:6000\"\n[algorithm.model]\npretrain_steps = 11\n",
     );
@@ -115,12 +117,12 @@ fn the_dimension_table_matches_the_environments() {
 #[test]
 fn the_learners_file_configures_env_seed_and_algorithm() {
     // a learner file: its own keys (batch_steps, [collect], ...) are not this process's
-    let learner = write(
+    let (_learner_dir, learner) = write(
         "learner",
         "env = \"Walker2d-v5\"\nseed = 4\nbatch_steps = 25000\n[collect]\nnum_envs = 8\n\
          [algorithm]\ngamma = 0.99\n[algorithm.model]\nwindow = 3\nminibatch = 128\n",
     );
-    let own = write(
+    let (_own_dir, own) = write(
         "own",
         "publish_every = 9\n[algorithm.model]\nminibatch = 64\n",
     );
@@ -140,7 +142,7 @@ fn the_learners_file_configures_env_seed_and_algorithm() {
     assert_eq!(c.publish_every, 9);
     assert_eq!(c.dims().unwrap(), (17, 6));
 
-    let bad = write(
+    let (_bad_dir, bad) = write(
         "learner-bad",
         "batch_steps = 5\n[algorithm.trpo]\nmax_kll = 0.1\n",
     );

@@ -33,6 +33,23 @@ fn model_updates(s: &ModelSnapshot) -> u64 {
     ModelWeights::from_bytes(&s.model).unwrap().version
 }
 
+/// The thread ids of this process's training threads (named "model-trainer" by `run`), of
+/// every test running: a dropped `run` leaves its thread to stop by itself, and only the
+/// kernel's list of threads says when it has.
+fn training_threads() -> std::collections::HashSet<u32> {
+    std::fs::read_dir("/proc/self/task")
+        .unwrap()
+        .filter_map(|e| {
+            let e = e.ok()?;
+            let name = std::fs::read_to_string(e.path().join("comm")).ok()?;
+            if name.trim_end() != "model-trainer" {
+                return None;
+            }
+            e.file_name().to_str()?.parse().ok()
+        })
+        .collect()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapshots() {
     let learner = TestLearner::new();
@@ -268,7 +285,13 @@ async fn follows_the_learner_across_a_learner_restart() {
     let port: u16 = l.addr.rsplit(':').next().unwrap().parse().unwrap();
     first.close_streams();
     drop(l);
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // the first learner's server lets go of the port once it has shut down
+    mscv_test_kit::wait_until_async(
+        "the first learner's port to be free",
+        Duration::from_secs(10),
+        async || std::net::TcpListener::bind(("127.0.0.1", port)).is_ok(),
+    )
+    .await;
     let p1 = policy(1, 8);
     let second = TestLearner::new();
     second.publish(wire_policy(&p1, "Hopper-v5"));
@@ -601,7 +624,8 @@ async fn restarting_resumes_from_its_checkpoint() {
         serve_learner(learner.clone()).await,
         serve_replay(replay.clone()).await,
     );
-    let dir = temp_dir("resume");
+    let tmp = temp_dir("resume");
+    let dir = tmp.path().to_path_buf();
     let mut config = tiny_config(&l.addr, &r.addr);
     config.checkpoint_dir = Some(dir.clone());
     config.checkpoint_every = 50;
@@ -647,6 +671,7 @@ async fn restarting_resumes_from_its_checkpoint() {
 
     // second run: resumes, publishes the resumed model at once (a fresh start would first
     // pretrain 200 updates and publish at exactly 200), versions continue
+    let before = training_threads();
     let trainer = start_trainer(config.clone()).await;
     let mut client = trainer.client(None).await;
     let started = Instant::now();
@@ -668,10 +693,24 @@ async fn restarting_resumes_from_its_checkpoint() {
 
     // third run after the second is dropped mid-training, as a killed process would be
     let last2 = run2.last().unwrap().clone();
+    // the training threads that started with the second run: its own, and any another test
+    // started meanwhile (the set is only ever too large, which makes the wait longer)
+    let second: Vec<u32> = training_threads().difference(&before).copied().collect();
+    assert!(!second.is_empty(), "the second run's training thread runs");
     trainer.handle.abort();
     drop(client);
-    // the dropped run's training thread stops by itself; let it finish writing
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // the dropped run's training thread stops by itself and writes a final checkpoint: the next
+    // run must not start while it still writes the same files
+    mscv_test_kit::wait_until_async(
+        "the dropped run's training thread to end",
+        Duration::from_secs(60),
+        async || {
+            second
+                .iter()
+                .all(|tid| !std::path::Path::new(&format!("/proc/self/task/{tid}")).exists())
+        },
+    )
+    .await;
     let trainer = start_trainer(config).await;
     let mut client = trainer.client(None).await;
     let run3 = watch_until(&mut client, Duration::from_secs(30), |got| !got.is_empty()).await;
@@ -682,7 +721,6 @@ async fn restarting_resumes_from_its_checkpoint() {
         .shut_down_within(Duration::from_secs(10))
         .await
         .unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Updates per second with the paper's network sizes (model 2x200, value 64x64, minibatches of
@@ -711,6 +749,7 @@ async fn throughput_with_the_papers_networks() {
         let mut client = trainer.client(None).await;
         let warm = watch_until(&mut client, Duration::from_secs(60), |g| !g.is_empty()).await;
         let a = warm.last().unwrap().clone();
+        // not a wait for a condition: the interval the rate is measured over
         tokio::time::sleep(Duration::from_secs(10)).await;
         let b = client
             .get_model(GetModelRequest { version: None })

@@ -1,4 +1,5 @@
-//! The client side: connecting, and attaching the bearer token to every call.
+//! The client side: connecting, attaching the bearer token to every call, and opening the
+//! snapshot streams that `mscv_runtime::follow` follows.
 //!
 //! ```no_run
 //! # async fn example() -> Result<(), Box<dyn std::error::Error>> {
@@ -16,6 +17,8 @@
 use std::fmt;
 use std::time::Duration;
 
+use mscv_runtime::backoff::{error_chain, status_chain};
+use mscv_runtime::follow::Versioned;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
@@ -25,6 +28,7 @@ use tonic::{Request, Status};
 use crate::MAX_MESSAGE_BYTES;
 use crate::error::Error;
 use crate::server::validate_token;
+use crate::v1;
 use crate::v1::model_service_client::ModelServiceClient;
 use crate::v1::policy_service_client::PolicyServiceClient;
 use crate::v1::replay_service_client::ReplayServiceClient;
@@ -168,7 +172,7 @@ pub fn check_address(addr: &str) -> Result<(), Error> {
 fn with_scheme(addr: &str) -> String {
     if addr.contains("://") {
         addr.to_string()
-    } else if crate::tls::client_enabled() {
+    } else if mscv_runtime::tls::client_enabled() {
         format!("https://{addr}")
     } else {
         format!("http://{addr}")
@@ -189,7 +193,7 @@ fn endpoint(addr: &str, keepalive: Option<Keepalive>) -> Result<Endpoint, Error>
     // a SYN into a dead link is retried by the kernel for minutes; a caller's own retries with
     // backoff do better
     let mut endpoint = endpoint.tcp_nodelay(true).connect_timeout(CONNECT_TIMEOUT);
-    if let Some(tls) = crate::tls::client_config(&host)? {
+    if let Some(tls) = mscv_runtime::tls::client_config(&host)? {
         endpoint = endpoint.tls_config(tls)?;
     }
     Ok(match keepalive {
@@ -271,6 +275,33 @@ pub fn model_client(channel: Channel, token: BearerToken) -> ModelClient {
     ModelServiceClient::with_interceptor(channel, token)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+impl Versioned for v1::PolicySnapshot {
+    fn version(&self) -> u64 {
+        self.version
+    }
+}
+
+impl Versioned for v1::ModelSnapshot {
+    fn version(&self) -> u64 {
+        self.version
+    }
+}
+
+/// Opens the learner's `WatchPolicy` stream at `addr` from `have_version` on: the `open` of
+/// every policy follower ([`mscv_runtime::follow::follow`]).
+pub async fn open_policies(
+    addr: &str,
+    token: BearerToken,
+    have_version: Option<u64>,
+) -> Result<tonic::Streaming<v1::PolicySnapshot>, String> {
+    let channel = connect(addr).await.map_err(|e| error_chain(&e))?;
+    policy_client(channel, token)
+        .watch_policy(v1::WatchPolicyRequest { have_version })
+        .await
+        .map(|r| r.into_inner())
+        .map_err(|s| status_chain(&s))
 }
 
 #[cfg(test)]

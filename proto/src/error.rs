@@ -101,6 +101,17 @@ pub fn to_status(err: &Error) -> Status {
     Status::new(err.code(), err.to_string())
 }
 
+/// The runtime's errors (TLS files, signal handlers, the metrics listener) as this crate says
+/// the same conditions, so that they answer with the same message and code.
+impl From<mscv_runtime::Error> for Error {
+    fn from(err: mscv_runtime::Error) -> Self {
+        match err {
+            mscv_runtime::Error::BadSetting { name, reason } => Error::BadSetting { name, reason },
+            mscv_runtime::Error::Bind { addr, source } => Error::Bind { addr, source },
+        }
+    }
+}
+
 impl From<Error> for Status {
     fn from(err: Error) -> Self {
         to_status(&err)

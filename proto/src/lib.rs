@@ -9,73 +9,28 @@
 //! - [`server`]: [`serve`] a set of [`Services`] on a listener until a shutdown future resolves,
 //!   with health and reflection added; [`bind`] (loopback unless told otherwise); [`Auth`], the
 //!   bearer-token check in front of the state-changing rpcs.
-//! - [`client`]: [`connect`] (HTTP/2 keepalive: [`Keepalive`]) and clients that attach the
-//!   bearer token ([`BearerToken`]).
-//! - [`backoff`]: exponential backoff with jitter for reconnects and retried deliveries, shared by
-//!   every process that dials a peer, and the error-chain formatting of their log lines.
+//! - [`client`]: [`connect`] (HTTP/2 keepalive: [`Keepalive`]), clients that attach the bearer
+//!   token ([`BearerToken`]), and [`client::open_policies`], the stream policy followers open.
 //! - [`convert`]: messages ⇄ `mscv-types` ([`mscv_types::Segment`], [`mscv_types::Batch`],
 //!   [`mscv_types::WindowBatch`], [`mscv_types::TransitionBatch`]), validating what comes in.
-//! - [`config_file`]: defaults, then a TOML file, then flags ([`apply_flags!`]), the layering
-//!   every binary's configuration goes through.
-//! - [`tls`]: TLS between hosts, from `MSCV_TLS_CERT`/`MSCV_TLS_KEY` (servers) and
-//!   `MSCV_TLS_CA` (clients).
-//! - [`telemetry`]: Prometheus metrics on `--metrics-listen` ([`telemetry::MetricsArgs`]).
 //! - [`error`]: [`Error`], the one error type of the crate, and [`to_status`], the one mapping
 //!   to `tonic::Status`.
 //!
-//! No algorithm lives here: the learner, replay and model trainer implement the service traits.
+//! What a process runs on besides the wire (backoff, following a stream, TLS settings, config
+//! layering, logging, signals, metrics) is `mscv-runtime`'s; servers and clients here take
+//! their TLS settings from it. No algorithm lives here: the learner, replay and model trainer
+//! implement the service traits.
 
-pub mod backoff;
 pub mod client;
 pub mod codec;
-pub mod config_file;
 pub mod convert;
 pub mod error;
-pub mod follow;
-pub mod logging;
 pub mod server;
-pub mod signal;
-pub mod telemetry;
-pub mod tls;
 
 pub use client::{BearerToken, Keepalive, connect, connect_with};
-
-/// Makes a panic on any thread end the process (exit status 101) after the usual message.
-///
-/// A service thread that panics (replay's shared-memory ingest, a tokio task serving an rpc)
-/// would otherwise die alone and leave the process half alive: still answering health checks,
-/// no longer doing its job. Exiting lets the supervisor or the orchestrator restart it. Every
-/// binary calls this first thing in `main`.
-pub fn exit_on_panic() {
-    let default = std::panic::take_hook();
-    std::panic::set_hook(Box::new(move |info| {
-        default(info);
-        let thread = std::thread::current();
-        tracing::error!(
-            thread = thread.name().unwrap_or("unnamed"),
-            "a thread panicked; exiting so that the process is restarted whole"
-        );
-        std::process::exit(101);
-    }));
-}
-/// The start every service binary shares: [`exit_on_panic`], the signal handlers (the future
-/// resolves on the first SIGINT or SIGTERM), and the tracing subscriber of `log`. Call first in
-/// `main`, inside the tokio runtime.
-pub fn start_process(
-    log: &logging::LogArgs,
-) -> Result<impl std::future::Future<Output = ()> + Send + 'static, Error> {
-    exit_on_panic();
-    let shutdown = shutdown_signal().map_err(|e| Error::BadSetting {
-        name: "signals",
-        reason: format!("cannot install signal handlers: {e}"),
-    })?;
-    log.init();
-    Ok(shutdown)
-}
 pub use error::{Error, to_status};
 pub use prost::bytes::Bytes;
 pub use server::{Auth, Services, bind, listen, serve};
-pub use signal::shutdown_signal;
 
 /// Largest message a server or client of this crate encodes or decodes.
 ///

@@ -7,8 +7,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use mscv_proto::backoff::BackoffConfig;
-use mscv_proto::follow::{self, Follow};
+use mscv_proto::client;
 use mscv_proto::server::{self, Services};
 use mscv_proto::v1::policy_service_server::PolicyService;
 use mscv_proto::v1::{
@@ -16,9 +15,11 @@ use mscv_proto::v1::{
     PublishPolicyResponse, StatusRequest, WatchPolicyRequest,
 };
 use mscv_proto::{BearerToken, Bytes};
+use mscv_runtime::backoff::BackoffConfig;
+use mscv_runtime::follow::{self, Follow};
 use mscv_test_kit::wait_until_async;
-use tokio::sync::watch;
 use tokio_stream::Stream;
+use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
 fn snapshot(version: u64) -> PolicySnapshot {
@@ -124,7 +125,7 @@ async fn a_follower_reconnects_from_what_it_has_sees_each_version_once_and_ends_
         follow::follow(
             &how,
             None,
-            |have| follow::open_policies(&addr, BearerToken::new(None).unwrap(), have),
+            |have| client::open_policies(&addr, BearerToken::new(None).unwrap(), have),
             |m: PolicySnapshot| {
                 seen.lock().unwrap().push(m.version);
                 std::future::ready(if m.version == 6 {
@@ -150,18 +151,19 @@ async fn a_follower_stops_when_told_while_its_peer_is_unreachable() {
         let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         l.local_addr().unwrap().to_string()
     };
-    let (stop_tx, stop) = watch::channel(false);
+    let stop = CancellationToken::new();
     let how = Follow::new("policy", addr.clone(), FAST);
     let attempts = Arc::new(AtomicUsize::new(0));
     let counted = attempts.clone();
+    let stop_follower = stop.clone();
     let following = tokio::spawn(async move {
         follow::follow(
             &how,
-            Some(stop),
+            Some(stop_follower),
             |have| {
                 counted.fetch_add(1, Ordering::SeqCst);
                 let addr = addr.clone();
-                async move { follow::open_policies(&addr, BearerToken::new(None).unwrap(), have).await }
+                async move { client::open_policies(&addr, BearerToken::new(None).unwrap(), have).await }
             },
             |_: PolicySnapshot| std::future::ready(Ok::<(), ()>(())),
         )
@@ -174,7 +176,7 @@ async fn a_follower_stops_when_told_while_its_peer_is_unreachable() {
     )
     .await;
     assert!(!following.is_finished(), "it keeps retrying");
-    stop_tx.send_replace(true);
+    stop.cancel();
     let r = tokio::time::timeout(Duration::from_secs(5), following)
         .await
         .expect("stops promptly")
@@ -200,7 +202,7 @@ async fn a_follower_asked_to_redial_drops_a_silent_stream_and_opens_it_again_fro
         follow::follow(
             &how,
             None,
-            |have| follow::open_policies(&addr, BearerToken::new(None).unwrap(), have),
+            |have| client::open_policies(&addr, BearerToken::new(None).unwrap(), have),
             |m: PolicySnapshot| {
                 let _ = seen_tx.send(m.version);
                 std::future::ready(Ok::<(), ()>(()))

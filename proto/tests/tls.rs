@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use mscv_proto::backoff::error_chain;
 use mscv_proto::server::{self, HealthStatus, Services};
+use mscv_runtime::backoff::error_chain;
 use mscv_test_kit::wait_for_async;
 
 fn set(name: &str, value: Option<&Path>) {

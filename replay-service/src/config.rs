@@ -131,7 +131,7 @@ impl ServiceConfig {
     /// A copy fit for the log: the token replaced.
     pub fn redacted(&self) -> Self {
         Self {
-            token: mscv_proto::config_file::redacted(&self.token),
+            token: mscv_runtime::config_file::redacted(&self.token),
             ..self.clone()
         }
     }
@@ -188,17 +188,17 @@ pub struct ServiceArgs {
     #[arg(long)]
     pub stats_interval_secs: Option<u64>,
     #[command(flatten)]
-    pub log: mscv_proto::logging::LogArgs,
+    pub log: mscv_runtime::logging::LogArgs,
     #[command(flatten)]
-    pub metrics: mscv_proto::telemetry::MetricsArgs,
+    pub metrics: mscv_runtime::telemetry::MetricsArgs,
 }
 
 impl ServiceArgs {
     /// The file (or the defaults), then the flags, validated.
     pub fn resolve(&self) -> Result<ServiceConfig, ServiceError> {
         let mut c: ServiceConfig =
-            mscv_proto::config_file::file_or_default(self.config.as_deref())?;
-        mscv_proto::apply_flags!(c, self;
+            mscv_runtime::config_file::file_or_default(self.config.as_deref())?;
+        mscv_runtime::apply_flags!(c, self;
             listen => listen,
             run => run,
             env => env,

@@ -10,7 +10,7 @@ pub enum ServiceError {
     #[error("invalid config: {field} {why}")]
     InvalidConfig { field: &'static str, why: String },
     #[error(transparent)]
-    ConfigFile(#[from] mscv_proto::config_file::ConfigFileError),
+    ConfigFile(#[from] mscv_runtime::config_file::ConfigFileError),
     /// The replay table, the rate limiter or the shared-memory channel refused or failed.
     #[error(transparent)]
     Replay(#[from] ReplayError),

@@ -4,9 +4,9 @@
 
 use std::sync::Arc;
 
-use mscv_proto::client::BearerToken;
-use mscv_proto::follow::{self, Follow};
+use mscv_proto::client::{self, BearerToken};
 use mscv_proto::v1;
+use mscv_runtime::follow::{self, Follow};
 
 use crate::backoff::BackoffConfig;
 use crate::state::Shared;
@@ -21,7 +21,7 @@ pub(crate) async fn watch(
     let followed = follow::follow(
         &how,
         None,
-        |have| follow::open_policies(&addr, token.clone(), have),
+        |have| client::open_policies(&addr, token.clone(), have),
         |snapshot: v1::PolicySnapshot| {
             shared.announce(snapshot.version);
             std::future::ready(Ok::<(), std::convert::Infallible>(()))

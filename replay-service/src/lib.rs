@@ -18,7 +18,7 @@
 //! The transport benchmark (iceoryx2 against gRPC `Insert` into this service) is the harness
 //! crate's `transport-bench`.
 
-pub use mscv_proto::backoff;
+pub use mscv_runtime::backoff;
 pub mod config;
 mod error;
 mod ingest;

@@ -186,7 +186,7 @@ impl ReplayService for ReplayServer {
         };
         let deadline = wait.map(|w| Instant::now() + w);
         let (version, steps) = (r.policy_version, r.steps as usize);
-        let mut closing = self.shared.closing.subscribe();
+        let closing = &self.shared.closing;
         let mut announced = self.shared.version.subscribe();
         loop {
             // registered before looking, so an insert between the look and the wait still wakes us
@@ -209,7 +209,7 @@ impl ReplayService for ReplayServer {
                 }
                 table.replay.unused_steps(version)
             };
-            if *closing.borrow_and_update() {
+            if closing.is_cancelled() {
                 return Err(ServiceError::from(WireError::ShuttingDown).into());
             }
             let not_ready = || -> Status {
@@ -230,7 +230,7 @@ impl ReplayService for ReplayServer {
             tokio::select! {
                 () = inserted => {}
                 _ = announced.changed() => {}
-                _ = closing.changed() => {}
+                () = closing.cancelled() => {}
                 () = expired => return Err(not_ready()),
             }
         }

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use mscv_replay::{RateLimiter, RateLimiterConfig, Reject, RejectReason, Replay};
 use mscv_types::Segment;
 use tokio::sync::{Notify, watch};
+use tokio_util::sync::CancellationToken;
 use tracing::info;
 
 /// The table and the limiter that counts what goes in and out of it.
@@ -135,8 +136,8 @@ pub(crate) struct Shared {
     pub inserted: Notify,
     /// The newest announced policy version.
     pub version: watch::Sender<u64>,
-    /// Set once shutdown begins; waiting handlers return.
-    pub closing: watch::Sender<bool>,
+    /// Cancelled once shutdown begins; waiting handlers return.
+    pub closing: CancellationToken,
     /// Tells the ingest thread to stop.
     pub stop: AtomicBool,
     pub started: Instant,
@@ -153,7 +154,7 @@ impl Shared {
             table: Mutex::new(table),
             inserted: Notify::new(),
             version: watch::Sender::new(version),
-            closing: watch::Sender::new(false),
+            closing: CancellationToken::new(),
             stop: AtomicBool::new(false),
             started: Instant::now(),
             max_staleness,
@@ -190,7 +191,7 @@ impl Shared {
     }
 
     pub fn begin_close(&self) {
-        self.closing.send_replace(true);
+        self.closing.cancel();
         self.stop.store(true, Ordering::Relaxed);
     }
 

@@ -5,7 +5,7 @@ use std::net::SocketAddr;
 
 use clap::Parser;
 use mscv_learner::follower::{self, Replica};
-use mscv_proto::backoff::BackoffConfig;
+use mscv_runtime::backoff::BackoffConfig;
 
 /// Serves the policy a learner trains, without training: follows the upstream's WatchPolicy
 /// and answers Act, GetPolicy, WatchPolicy and Status from the versions received. Stateless:
@@ -27,15 +27,15 @@ struct Args {
     #[arg(long, default_value_t = 4)]
     retain_versions: usize,
     #[command(flatten)]
-    log: mscv_proto::logging::LogArgs,
+    log: mscv_runtime::logging::LogArgs,
     #[command(flatten)]
-    metrics: mscv_proto::telemetry::MetricsArgs,
+    metrics: mscv_runtime::telemetry::MetricsArgs,
 }
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let shutdown = mscv_proto::start_process(&args.log)?;
+    let shutdown = mscv_runtime::start_process(&args.log)?;
     anyhow::ensure!(
         args.retain_versions > 0,
         "--retain-versions must be positive"

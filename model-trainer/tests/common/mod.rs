@@ -4,7 +4,6 @@
 
 #![allow(dead_code)]
 
-use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -30,6 +29,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
 pub const OBS: usize = 11;
@@ -227,14 +227,14 @@ impl ReplayService for TestReplay {
 #[derive(Clone)]
 pub struct TestLearner {
     newest: Arc<watch::Sender<Option<v1::PolicySnapshot>>>,
-    closing: Arc<watch::Sender<bool>>,
+    closing: CancellationToken,
 }
 
 impl TestLearner {
     pub fn new() -> Self {
         TestLearner {
             newest: Arc::new(watch::channel(None).0),
-            closing: Arc::new(watch::channel(false).0),
+            closing: CancellationToken::new(),
         }
     }
 
@@ -244,7 +244,7 @@ impl TestLearner {
 
     /// Ends every watch stream, as a learner does when it shuts down.
     pub fn close_streams(&self) {
-        self.closing.send_replace(true);
+        self.closing.cancel();
     }
 }
 
@@ -260,7 +260,7 @@ impl PolicyService for TestLearner {
     ) -> Result<Response<PolicyStream>, Status> {
         let mut have = request.into_inner().have_version;
         let mut rx = self.newest.subscribe();
-        let mut closing = self.closing.subscribe();
+        let closing = self.closing.clone();
         let (tx, out) = mpsc::channel(1);
         tokio::spawn(async move {
             loop {
@@ -276,7 +276,7 @@ impl PolicyService for TestLearner {
                 }
                 tokio::select! {
                     changed = rx.changed() => if changed.is_err() { return },
-                    _ = closing.wait_for(|c| *c) => return,
+                    () = closing.cancelled() => return,
                 }
             }
         });
@@ -435,27 +435,16 @@ pub async fn watch_until(
     got
 }
 
-/// Polls `cond` every 20 ms until it holds, failing after `limit` with `what`.
+/// Polls `cond` until it holds, failing after `limit` with `what`.
 pub async fn until(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !cond() {
-        assert!(
-            start.elapsed() < limit,
-            "timed out after {limit:?} waiting for {what}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    mscv_test_kit::wait_until_async(what, limit, async || cond()).await;
 }
 
-/// A fresh directory under the system temp dir.
-pub fn temp_dir(tag: &str) -> PathBuf {
-    static N: AtomicUsize = AtomicUsize::new(0);
-    let d = std::env::temp_dir().join(format!(
-        "mscv-model-trainer-{tag}-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    ));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh directory of the test's own, named after `tag` (error messages that name the path
+/// then name the case), removed when the guard drops: keep it alive for the whole test.
+pub fn temp_dir(tag: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("mscv-model-trainer-{tag}-"))
+        .tempdir()
+        .unwrap()
 }

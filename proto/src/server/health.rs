@@ -26,7 +26,7 @@ pub async fn health_status(addr: &str, service: &str) -> Result<HealthStatus, Er
             Error::NotReady(format!(
                 "health check: {}: {}",
                 s.code(),
-                crate::backoff::status_chain(&s)
+                mscv_runtime::backoff::status_chain(&s)
             ))
         })?;
     Ok(reply.into_inner().status())

@@ -12,6 +12,7 @@ use std::pin::Pin;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
+use tokio_util::task::AbortOnDropHandle;
 use tonic::body::Body;
 use tonic::codegen::Service;
 use tonic::codegen::http;
@@ -152,7 +153,9 @@ pub async fn serve(
     } = services;
 
     let (reporter, health) = tonic_health::server::health_reporter();
-    let ready_task: Option<tokio::task::JoinHandle<()>> = match ready {
+    // aborted when shutdown begins and when serve returns: never SERVING after shutdown began,
+    // nor a task left waiting after serve returns
+    let ready_task: Option<AbortOnDropHandle<()>> = match ready {
         // tonic-health reports the whole server ("") SERVING from the start
         None => {
             set_health(&reporter, &names, ServingStatus::Serving, false).await;
@@ -161,24 +164,14 @@ pub async fn serve(
         Some(ready) => {
             set_health(&reporter, &names, ServingStatus::NotServing, true).await;
             let (reporter, names) = (reporter.clone(), names.clone());
-            Some(tokio::spawn(async move {
+            Some(AbortOnDropHandle::new(tokio::spawn(async move {
                 ready.await;
                 info!("ready: health reports SERVING");
                 set_health(&reporter, &names, ServingStatus::Serving, true).await;
-            }))
+            })))
         }
     };
-    // never SERVING after shutdown began, nor a task left waiting after serve returns
-    struct AbortGuard(Option<tokio::task::AbortHandle>);
-    impl Drop for AbortGuard {
-        fn drop(&mut self) {
-            if let Some(h) = &self.0 {
-                h.abort();
-            }
-        }
-    }
     let ready_abort = ready_task.as_ref().map(|t| t.abort_handle());
-    let _ready_guard = AbortGuard(ready_abort.clone());
 
     let mut v1_builder = tonic_reflection::server::Builder::configure();
     let mut v1alpha_builder = tonic_reflection::server::Builder::configure();
@@ -232,7 +225,7 @@ pub async fn serve(
         let _ = stopping_tx.send(());
     };
     let mut builder = Server::builder();
-    if let Some(tls) = crate::tls::server_config()? {
+    if let Some(tls) = mscv_runtime::tls::server_config()? {
         builder = builder.tls_config(tls)?;
         info!("serving TLS (MSCV_TLS_CERT)");
     }

@@ -17,7 +17,7 @@ use tokio::runtime::Runtime;
 
 use crate::{Args, Error};
 
-/// The TLS variables of `mscv_proto::tls`; every child gets exactly the ones it needs.
+/// The TLS variables of `mscv_runtime::tls`; every child gets exactly the ones it needs.
 const TLS_VARS: [&str; 4] = [
     "MSCV_TLS_CERT",
     "MSCV_TLS_KEY",

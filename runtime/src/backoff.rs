@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
+use tokio_util::sync::CancellationToken;
 
 /// The delays between attempts: `initial_ms`, doubling up to `max_ms`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -72,12 +73,12 @@ impl Backoff {
         self.attempt = 0;
     }
 
-    /// Sleeps the next delay; `false` if `stop` turned true first.
-    pub async fn wait(&mut self, stop: &mut tokio::sync::watch::Receiver<bool>) -> bool {
+    /// Sleeps the next delay; `false` if `stop` was cancelled first.
+    pub async fn wait(&mut self, stop: &CancellationToken) -> bool {
         let d = self.next_delay();
         tokio::select! {
             () = tokio::time::sleep(d) => true,
-            _ = stop.wait_for(|s| *s) => false,
+            () = stop.cancelled() => false,
         }
     }
 }

@@ -5,32 +5,23 @@
 //! The peer may start later than the follower, restart, or end its stream: the follower opens
 //! the stream again with the newest version it has seen (`have_version`), so the server
 //! resends nothing older, and a version the handler refused is not asked for again.
+//!
+//! Opening the stream is the caller's (`mscv_proto::client::open_policies` opens the
+//! learner's), so that this loop knows no schema.
 
 use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::{Notify, watch};
+use tokio::sync::Notify;
+use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
 use crate::backoff::{Backoff, BackoffConfig, status_chain};
-use crate::v1;
 
-/// A streamed message that names its version.
+/// A streamed message that names its version (`mscv-proto` implements it for its snapshots).
 pub trait Versioned {
     fn version(&self) -> u64;
-}
-
-impl Versioned for v1::PolicySnapshot {
-    fn version(&self) -> u64 {
-        self.version
-    }
-}
-
-impl Versioned for v1::ModelSnapshot {
-    fn version(&self) -> u64 {
-        self.version
-    }
 }
 
 /// How a follower names itself in logs and retries.
@@ -75,27 +66,23 @@ async fn redial_asked(redial: &Option<Arc<Notify>>) {
     }
 }
 
-/// Resolves when `stop` turns true; never without one (or once its sender is gone, since then
-/// nobody can stop the follower but by aborting it).
-async fn stopped(stop: &mut Option<watch::Receiver<bool>>) {
+/// Resolves when `stop` is cancelled; never without one (then nobody can stop the follower but
+/// by aborting it).
+async fn stopped(stop: &Option<CancellationToken>) {
     match stop {
-        Some(rx) => {
-            if rx.wait_for(|s| *s).await.is_err() {
-                std::future::pending::<()>().await
-            }
-        }
+        Some(token) => token.cancelled().await,
         None => std::future::pending::<()>().await,
     }
 }
 
 /// Follows the stream that `open(have_version)` opens, calling `on_message` with every message
-/// newer than the newest seen, in order, until `stop` turns true (`Ok`) or `on_message` fails
+/// newer than the newest seen, in order, until `stop` is cancelled (`Ok`) or `on_message` fails
 /// (that error: a condition no reconnect can fix). `open` fails with the reason it could not
 /// open the stream (peer not reachable, refused); a stream that ends or breaks is opened
 /// again after the backoff, which restarts once a message arrives.
 pub async fn follow<M, E, O, OF, H, HF>(
     how: &Follow,
-    mut stop: Option<watch::Receiver<bool>>,
+    stop: Option<CancellationToken>,
     mut open: O,
     mut on_message: H,
 ) -> Result<(), E>
@@ -112,7 +99,7 @@ where
     loop {
         let opened = tokio::select! {
             biased;
-            () = stopped(&mut stop) => return Ok(()),
+            () = stopped(&stop) => return Ok(()),
             r = open(have) => r,
         };
         let why = match opened {
@@ -123,7 +110,7 @@ where
                 let why = loop {
                     let next = tokio::select! {
                         biased;
-                        () = stopped(&mut stop) => return Ok(()),
+                        () = stopped(&stop) => return Ok(()),
                         () = redial_asked(&how.redial) => {
                             redialed = true;
                             break String::new();
@@ -166,25 +153,8 @@ where
         }
         tokio::select! {
             biased;
-            () = stopped(&mut stop) => return Ok(()),
+            () = stopped(&stop) => return Ok(()),
             () = tokio::time::sleep(delay) => {}
         }
     }
-}
-
-/// Opens the learner's `WatchPolicy` stream at `addr` from `have_version` on: the `open` of
-/// every policy follower.
-pub async fn open_policies(
-    addr: &str,
-    token: crate::BearerToken,
-    have_version: Option<u64>,
-) -> Result<tonic::Streaming<v1::PolicySnapshot>, String> {
-    let channel = crate::connect(addr)
-        .await
-        .map_err(|e| crate::backoff::error_chain(&e))?;
-    crate::client::policy_client(channel, token)
-        .watch_policy(v1::WatchPolicyRequest { have_version })
-        .await
-        .map(|r| r.into_inner())
-        .map_err(|s| status_chain(&s))
 }
