@@ -425,34 +425,6 @@ fn both_wirings_fill_every_shared_column_with_the_same_meaning() {
     }
 }
 
-/// An 8-step Hopper segment of policy `version`, well formed and finite, whose rewards are
-/// 1e30: what one broken or hostile actor sends.
-fn poisoned_segment(version: u64) -> mscv_types::Segment {
-    let (n, m, len) = (11usize, 3usize, 8usize);
-    mscv_types::Segment {
-        header: mscv_types::SegmentHeader {
-            actor_id: 999,
-            env_index: 0,
-            episode: 0,
-            seq: 0,
-            policy_version: version,
-            start_step: 0,
-            len: len as u32,
-            obs_dim: n as u32,
-            act_dim: m as u32,
-            flags: mscv_types::flags::EPISODE_START,
-            episode_len: 0,
-            episode_return: 0.0,
-        },
-        obs: vec![0.1; len * n],
-        noise: vec![0.0; len * m],
-        actions: vec![0.0; len * m],
-        logp: vec![-2.0; len],
-        rewards: vec![1e30; len],
-        next_obs: vec![0.1; n],
-    }
-}
-
 #[test]
 fn a_segment_of_absurd_rewards_inserted_into_a_training_cluster_is_refused_and_nothing_collapses() {
     let _one = one_cluster_at_a_time();
@@ -476,7 +448,10 @@ fn a_segment_of_absurd_rewards_inserted_into_a_training_cluster_is_refused_and_n
             ch,
             mscv_proto::BearerToken::new(Some(token)).unwrap(),
         );
-        let segment = mscv_proto::v1::Segment::from(&poisoned_segment(version));
+        // an 8-step Hopper segment of the current policy whose rewards are 1e30: what one broken
+        // or hostile actor sends
+        let segment =
+            mscv_proto::v1::Segment::from(&mscv_harness::poison::absurd_segment(version, 11, 3));
         let r = c
             .insert(tokio_stream::iter(vec![segment]))
             .await

@@ -7,7 +7,7 @@
 //! and the current policy stays.
 
 use mscv_algo::policy::PolicyInference;
-use mscv_algo::probe::{WirePolicy, accept_policy};
+use mscv_algo::probe::accept_policy;
 use mscv_envs::EnvId;
 use mscv_proto::client::{self, BearerToken};
 use mscv_proto::v1;
@@ -26,13 +26,7 @@ pub fn accept(m: &v1::PolicySnapshot, env: EnvId) -> Result<PolicyInference, Act
         why,
     };
     let s = accept_policy(
-        WirePolicy {
-            version: m.version,
-            env_id: &m.env_id,
-            obs_dim: m.obs_dim as usize,
-            act_dim: m.act_dim as usize,
-            weights: &m.weights,
-        },
+        m.wire(),
         Some(env.name()),
         Some((env.obs_dim(), env.act_dim())),
     )

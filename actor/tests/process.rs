@@ -149,6 +149,9 @@ struct RunningReplay {
     addr: String,
     stop: oneshot::Sender<()>,
     task: JoinHandle<Result<(), mscv_replay_service::ServiceError>>,
+    /// The run's iceoryx2 files (replay's and its actor's, one prefix) go with it, also when
+    /// the test fails.
+    _shm: Option<mscv_replay::shm::PrefixCleanup>,
 }
 
 impl RunningReplay {
@@ -156,10 +159,19 @@ impl RunningReplay {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap().to_string();
         let (stop, stopped) = oneshot::channel::<()>();
+        let shm = config
+            .shm_prefix
+            .clone()
+            .map(mscv_replay::shm::PrefixCleanup);
         let task = tokio::spawn(mscv_replay_service::run(config, listener, async {
             let _ = stopped.await;
         }));
-        RunningReplay { addr, stop, task }
+        RunningReplay {
+            addr,
+            stop,
+            task,
+            _shm: shm,
+        }
     }
 
     async fn client(&self) -> ReplayClient {

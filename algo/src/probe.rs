@@ -209,26 +209,77 @@ fn beyond(x: f64, bound: f64) -> bool {
     x.is_nan() || x.abs() > bound
 }
 
+/// Real steps to judge networks against: states, the actions taken in them and the rewards
+/// received, row by row.
+#[derive(Debug, Clone, Copy)]
+pub struct Steps<'a> {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub obs: &'a [f32],
+    pub actions: &'a [f32],
+    pub rewards: &'a [f32],
+}
+
+impl<'a> Steps<'a> {
+    /// A batch's steps.
+    pub fn of_batch(b: &'a mscv_types::Batch) -> Self {
+        Steps {
+            obs_dim: b.obs_dim,
+            act_dim: b.act_dim,
+            obs: &b.obs,
+            actions: &b.actions,
+            rewards: &b.rewards,
+        }
+    }
+
+    /// Sampled transitions' steps.
+    pub fn of_transitions(t: &'a mscv_types::TransitionBatch) -> Self {
+        Steps {
+            obs_dim: t.obs_dim,
+            act_dim: t.act_dim,
+            obs: &t.obs,
+            actions: &t.actions,
+            rewards: &t.rewards,
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.rewards.len()
+    }
+}
+
 /// The model's one-step predictions on a batch's real steps and the value function's values of
-/// its states, against the batch itself: every imagined state component within
-/// [`PLAUSIBLE_FACTOR`] times the largest |value| of that component in the batch (at least 1),
-/// every imagined reward within that factor of the largest |reward| (at least 1), and every
-/// value within that factor of the largest |reward| times the horizon `1 / (1 - gamma)`. The
-/// first output that is not, with by how much; validation by effect (finite outputs) comes
-/// first, elsewhere.
+/// its states, against the batch itself ([`judge_against_steps`]).
 pub fn judge_against_batch(
     model: &DynamicsModel,
     value: &ValueFunction,
     batch: &mscv_types::Batch,
     gamma: f64,
 ) -> Result<(), String> {
-    let (n, m, rows) = (batch.obs_dim, batch.act_dim, batch.len());
+    judge_against_steps(model, Some(value), Steps::of_batch(batch), gamma, "batch")
+}
+
+/// The model's one-step predictions on real steps and the value function's values of their
+/// states (when there is one), against those steps (`what` names them in the message): every
+/// imagined state component within [`PLAUSIBLE_FACTOR`] times the largest |value| of that
+/// component in the steps (at least 1), every imagined reward within that factor of the largest
+/// |reward| (at least 1), and every value within that factor of the largest |reward| times the
+/// horizon `1 / (1 - gamma)`. The first output that is not, with by how much; validation by
+/// effect (finite outputs) comes first, elsewhere.
+pub fn judge_against_steps(
+    model: &DynamicsModel,
+    value: Option<&ValueFunction>,
+    steps: Steps<'_>,
+    gamma: f64,
+    what: &str,
+) -> Result<(), String> {
+    let (n, m, rows) = (steps.obs_dim, steps.act_dim, steps.len());
     if rows == 0 {
         return Ok(());
     }
-    let fail = |e: candle_core::Error| format!("judging the model on the batch: {e}");
-    let s = Tensor::from_slice(&batch.obs, (rows, n), &DEVICE).map_err(fail)?;
-    let a = Tensor::from_slice(&batch.actions, (rows, m), &DEVICE).map_err(fail)?;
+    let fail = |e: candle_core::Error| format!("judging the model on the {what}: {e}");
+    let s = Tensor::from_slice(steps.obs, (rows, n), &DEVICE).map_err(fail)?;
+    let a = Tensor::from_slice(steps.actions, (rows, m), &DEVICE).map_err(fail)?;
     let graph = model.frozen().map_err(|e| e.to_string())?;
     let dt = model.dtype();
     let (s2, r) = graph
@@ -249,51 +300,43 @@ pub fn judge_against_batch(
     let largest = |xs: &mut dyn Iterator<Item = f32>| {
         xs.fold(0f64, |w, x| w.max(f64::from(x).abs())).max(1.0)
     };
-    for i in 0..n {
-        let scale = largest(&mut batch.obs.iter().skip(i).step_by(n).copied());
-        let (t, x) = s2
-            .iter()
-            .skip(i)
-            .step_by(n)
-            .enumerate()
-            .map(|(t, &x)| (t, f64::from(x)))
+    let most = |xs: &mut dyn Iterator<Item = f32>| {
+        xs.enumerate()
+            .map(|(t, x)| (t, f64::from(x)))
             .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
-            .unwrap_or((0, 0.0));
+            .unwrap_or((0, 0.0))
+    };
+    for i in 0..n {
+        let scale = largest(&mut steps.obs.iter().skip(i).step_by(n).copied());
+        let (t, x) = most(&mut s2.iter().skip(i).step_by(n).copied());
         if beyond(x, PLAUSIBLE_FACTOR * scale) {
             return Err(format!(
                 "the model imagines state component {i} = {x:.3e} at step {t}, {:.1e} times the \
-                 batch's largest |s_{i}| of {scale:.3}",
+                 {what}'s largest |s_{i}| of {scale:.3}",
                 x.abs() / scale
             ));
         }
     }
-    let reward_scale = largest(&mut batch.rewards.iter().copied());
-    let (t, x) = r
-        .iter()
-        .enumerate()
-        .map(|(t, &x)| (t, f64::from(x)))
-        .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
-        .unwrap_or((0, 0.0));
+    let reward_scale = largest(&mut steps.rewards.iter().copied());
+    let (t, x) = most(&mut r.iter().copied());
     if beyond(x, PLAUSIBLE_FACTOR * reward_scale) {
         return Err(format!(
-            "the model imagines reward {x:.3e} at step {t}, {:.1e} times the batch's largest \
+            "the model imagines reward {x:.3e} at step {t}, {:.1e} times the {what}'s largest \
              |reward| of {reward_scale:.3}",
             x.abs() / reward_scale
         ));
     }
+    let Some(value) = value else {
+        return Ok(());
+    };
     let horizon = 1.0 / (1.0 - gamma).max(1e-6);
     let value_scale = reward_scale * horizon;
-    let v = value.predict(&batch.obs).map_err(|e| e.to_string())?;
-    let (t, x) = v
-        .iter()
-        .enumerate()
-        .map(|(t, &x)| (t, f64::from(x)))
-        .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
-        .unwrap_or((0, 0.0));
+    let v = value.predict(steps.obs).map_err(|e| e.to_string())?;
+    let (t, x) = most(&mut v.iter().copied());
     if beyond(x, PLAUSIBLE_FACTOR * value_scale) {
         return Err(format!(
             "the value function says V = {x:.3e} at step {t}, {:.1e} times the largest return \
-             the batch's rewards allow ({value_scale:.1} = largest |reward| {reward_scale:.3} x \
+             the {what}'s rewards allow ({value_scale:.1} = largest |reward| {reward_scale:.3} x \
              horizon {horizon:.0})",
             x.abs() / value_scale
         ));
@@ -301,16 +344,7 @@ pub fn judge_against_batch(
     Ok(())
 }
 
-/// A policy as it arrives from another process: the message's own fields beside its weights.
-#[derive(Debug, Clone, Copy)]
-pub struct WirePolicy<'a> {
-    pub version: u64,
-    /// The task it was trained for; empty when the sender does not say.
-    pub env_id: &'a str,
-    pub obs_dim: usize,
-    pub act_dim: usize,
-    pub weights: &'a [u8],
-}
+pub use mscv_types::WirePolicy;
 
 /// Why an incoming policy is not used, by kind, so that each receiver can choose what a kind
 /// means to it (skip it and keep the current policy, answer INVALID_ARGUMENT, or stop).

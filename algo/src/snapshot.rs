@@ -360,25 +360,34 @@ fn policy_from(a: &Archive) -> Result<PolicySnapshot> {
     Ok(s)
 }
 
-impl PolicySnapshot {
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let mut a = Archive::new("policy");
-        policy_into(&mut a, self);
-        a.encode()
-    }
+/// The four ways in and out of a file for a snapshot kind: bytes (what crosses a process),
+/// and a file written atomically. One definition, since the kinds differ only in their
+/// archive's name and fields.
+macro_rules! snapshot_io {
+    ($name:ty, $kind:literal, $into:ident, $from:ident) => {
+        impl $name {
+            pub fn to_bytes(&self) -> Vec<u8> {
+                let mut a = Archive::new($kind);
+                $into(&mut a, self);
+                a.encode()
+            }
 
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        policy_from(&Archive::decode(bytes, "policy")?)
-    }
+            pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+                $from(&Archive::decode(bytes, $kind)?)
+            }
 
-    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        write(path.as_ref(), &self.to_bytes())
-    }
+            pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+                write(path.as_ref(), &self.to_bytes())
+            }
 
-    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        Self::from_bytes(&std::fs::read(path)?)
-    }
+            pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+                Self::from_bytes(&std::fs::read(path)?)
+            }
+        }
+    };
 }
+
+snapshot_io!(PolicySnapshot, "policy", policy_into, policy_from);
 
 fn value_into(a: &mut Archive, s: &ValueSnapshot) {
     a.set("version", s.version);
@@ -401,25 +410,7 @@ fn value_from(a: &Archive) -> Result<ValueSnapshot> {
     Ok(s)
 }
 
-impl ValueSnapshot {
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let mut a = Archive::new("value");
-        value_into(&mut a, self);
-        a.encode()
-    }
-
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        value_from(&Archive::decode(bytes, "value")?)
-    }
-
-    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        write(path.as_ref(), &self.to_bytes())
-    }
-
-    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        Self::from_bytes(&std::fs::read(path)?)
-    }
-}
+snapshot_io!(ValueSnapshot, "value", value_into, value_from);
 
 fn model_into(a: &mut Archive, s: &ModelSnapshot) {
     a.set("version", s.version);
@@ -443,25 +434,7 @@ fn model_from(a: &Archive) -> Result<ModelSnapshot> {
     Ok(s)
 }
 
-impl ModelSnapshot {
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let mut a = Archive::new("model");
-        model_into(&mut a, self);
-        a.encode()
-    }
-
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        model_from(&Archive::decode(bytes, "model")?)
-    }
-
-    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        write(path.as_ref(), &self.to_bytes())
-    }
-
-    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        Self::from_bytes(&std::fs::read(path)?)
-    }
-}
+snapshot_io!(ModelSnapshot, "model", model_into, model_from);
 
 impl ValueTrainer {
     /// Everything needed to resume: value net, target, statistics, Adam state, RNG.

@@ -18,5 +18,6 @@
 //!   kernels against candle's autograd (docs/bench-learner.md, docs/bench-kernels.md).
 
 pub mod env_bench;
+pub mod poison;
 pub mod segment_bench;
 pub mod table1;

@@ -7,7 +7,7 @@
 
 use std::sync::Arc;
 
-use mscv_algo::probe::{WirePolicy, accept_policy};
+use mscv_algo::probe::accept_policy;
 use mscv_proto::client::open_policies;
 use mscv_proto::{Auth, BearerToken, v1};
 use mscv_runtime::backoff::BackoffConfig;
@@ -123,18 +123,7 @@ fn first_state(
 ) -> Result<Arc<PolicyState>, Error> {
     // the one acceptance path of incoming policies: a replica takes its task and sizes from
     // its upstream's first snapshot, so only consistency and validation apply here
-    let snapshot = accept_policy(
-        WirePolicy {
-            version: m.version,
-            env_id: &m.env_id,
-            obs_dim: m.obs_dim as usize,
-            act_dim: m.act_dim as usize,
-            weights: &m.weights,
-        },
-        None,
-        None,
-    )
-    .map_err(|r| mscv_proto::Error::Invalid {
+    let snapshot = accept_policy(m.wire(), None, None).map_err(|r| mscv_proto::Error::Invalid {
         field: r.field(),
         reason: r.to_string(),
     })?;

@@ -14,7 +14,7 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
-use mscv_algo::probe::{WirePolicy, accept_policy};
+use mscv_algo::probe::accept_policy;
 use mscv_algo::{PolicyInference, PolicySnapshot};
 use mscv_proto::server::{self, Auth, Services};
 use mscv_proto::v1::policy_service_server::PolicyService;
@@ -263,13 +263,7 @@ impl PolicyState {
             .into());
         }
         let s = accept_policy(
-            WirePolicy {
-                version: m.version,
-                env_id: &m.env_id,
-                obs_dim: m.obs_dim as usize,
-                act_dim: m.act_dim as usize,
-                weights: &m.weights,
-            },
+            m.wire(),
             Some(&self.env_id),
             Some((self.obs_dim, self.act_dim)),
         )

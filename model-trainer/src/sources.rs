@@ -132,15 +132,9 @@ fn accept_policy(
     p: v1::PolicySnapshot,
     expected: &Expected,
 ) -> Result<Option<PolicySnapshot>, Error> {
-    use mscv_algo::probe::{PolicyRefusal, WirePolicy};
+    use mscv_algo::probe::PolicyRefusal;
     let accepted = mscv_algo::probe::accept_policy(
-        WirePolicy {
-            version: p.version,
-            env_id: &p.env_id,
-            obs_dim: p.obs_dim as usize,
-            act_dim: p.act_dim as usize,
-            weights: &p.weights,
-        },
+        p.wire(),
         Some(&expected.env),
         Some((expected.obs_dim, expected.act_dim)),
     );

@@ -21,6 +21,7 @@ use candle_core::DType;
 use mscv_algo::AlgoConfig;
 use mscv_algo::model::{DynamicsModel, ModelTrainer};
 use mscv_algo::policy::PolicySnapshot;
+use mscv_algo::probe::{Steps, judge_against_steps};
 use mscv_algo::update::ValueSums;
 use mscv_algo::value::{ValueFunction, ValueTrainer};
 use mscv_proto::Error as WireError;
@@ -105,6 +106,8 @@ pub(crate) struct Trainer {
     ready_published_for: Option<u64>,
     checkpointed_at: u64,
     interval: Interval,
+    /// The steps of the newest update, to judge networks from `RollBack` against.
+    last_steps: Option<TransitionBatch>,
 }
 
 /// The trainers as configured, or as the checkpoint directory left them.
@@ -203,6 +206,24 @@ fn next_batch(
     })
 }
 
+/// The first step of each window, as transitions: the steps a trainer that fits no value
+/// function judges rolled-back networks against.
+fn first_steps(w: &WindowBatch) -> TransitionBatch {
+    let (k, n, m) = (w.k, w.obs_dim, w.act_dim);
+    let count = w.count();
+    let mut t = TransitionBatch {
+        obs_dim: n,
+        act_dim: m,
+        ..Default::default()
+    };
+    for i in 0..count {
+        t.obs.extend_from_slice(&w.obs[i * (k + 1) * n..][..n]);
+        t.actions.extend_from_slice(&w.actions[i * k * m..][..m]);
+        t.rewards.push(w.rewards[i * k]);
+    }
+    t
+}
+
 /// Answers rollbacks that arrive before pretraining is done.
 fn refuse_rollbacks(rx: &mut mpsc::Receiver<RollBack>) {
     while let Ok(r) = rx.try_recv() {
@@ -242,6 +263,7 @@ impl Trainer {
             published_at: None,
             ready_published_for: None,
             interval: Interval::new(),
+            last_steps: None,
         })
     }
 
@@ -314,6 +336,10 @@ impl Trainer {
                 .batch
                 .is_some_and(|b| windows_after.min(transitions_after) >= Some(b.version));
             self.update(&windows, transitions.as_ref(), counts)?;
+            self.last_steps = Some(match transitions {
+                Some(t) => t,
+                None => first_steps(&windows),
+            });
             self.after_update()?;
         }
     }
@@ -402,15 +428,12 @@ impl Trainer {
                 reason: e.to_string(),
             }
         };
-        let model = DynamicsModel::from_snapshot(&networks.model, DTYPE)
-            .and_then(|m| ModelTrainer::from_model(&self.algo, m, self.seed))
-            .map_err(invalid("model"))?;
+        let model =
+            DynamicsModel::from_snapshot(&networks.model, DTYPE).map_err(invalid("model"))?;
         let value = match (&networks.value, self.fit.value().is_some()) {
-            (Some(v), true) => Some(
-                ValueFunction::from_snapshot(v, DTYPE)
-                    .and_then(|f| ValueTrainer::from_value(&self.algo, f, self.seed ^ VALUE_SEED))
-                    .map_err(invalid("value"))?,
-            ),
+            (Some(v), true) => {
+                Some(ValueFunction::from_snapshot(v, DTYPE).map_err(invalid("value"))?)
+            }
             (None, true) => {
                 return Err(WireError::Invalid {
                     field: "value",
@@ -419,6 +442,27 @@ impl Trainer {
             }
             (_, false) => None,
         };
+        // finite is not enough: networks whose outputs leave the replayed data by orders of
+        // magnitude would be trained on from, and every snapshot after them refused
+        if let Some(steps) = &self.last_steps {
+            judge_against_steps(
+                &model,
+                value.as_ref(),
+                Steps::of_transitions(steps),
+                self.algo.gamma,
+                "replayed data",
+            )
+            .map_err(|reason| WireError::Invalid {
+                field: "snapshot",
+                reason,
+            })?;
+        }
+        let model =
+            ModelTrainer::from_model(&self.algo, model, self.seed).map_err(invalid("model"))?;
+        let value = value
+            .map(|f| ValueTrainer::from_value(&self.algo, f, self.seed ^ VALUE_SEED))
+            .transpose()
+            .map_err(invalid("value"))?;
         self.fit.replace_networks(model, value);
         // the gate's count restarted: the restored networks earn their own gate publication
         self.ready_published_for = None;

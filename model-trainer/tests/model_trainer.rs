@@ -502,13 +502,21 @@ async fn a_rollback_trains_on_from_the_given_networks_and_needs_the_token() {
     no_value.value = Bytes::new();
     let mut other_dims = valid_snapshot(0);
     other_dims.obs_dim = 17;
-    for (what, bad) in [
-        ("garbage", garbage),
-        ("no value", no_value),
-        ("other dims", other_dims),
+    // finite, so it passes validation by effect, but it imagines rewards of ~1e38: judged
+    // against the data the trainer samples, as the learner judges against its batch
+    let mut absurd = valid_snapshot(0);
+    let mut m = ModelWeights::from_bytes(&absurd.model).unwrap();
+    m.reward.biases.last_mut().unwrap()[0] = 1e38;
+    absurd.model = Bytes::from(m.to_bytes());
+    for (what, bad, words) in [
+        ("garbage", garbage, "model"),
+        ("no value", no_value, "empty"),
+        ("other dims", other_dims, "obs_dim"),
+        ("reward bias 1e38", absurd, "imagines reward"),
     ] {
         let err = authed.roll_back(roll_back(bad)).await.unwrap_err();
         assert_eq!(err.code(), Code::InvalidArgument, "{what}: {err:?}");
+        assert!(err.message().contains(words), "{what}: {err:?}");
     }
 
     // networks unlike the trainer's own: published as they are, under the next version

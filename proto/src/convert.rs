@@ -6,10 +6,26 @@
 //! offending field in the error ([`Error::Data`] or [`Error::Invalid`]), which
 //! [`to_status`](crate::to_status) answers with INVALID_ARGUMENT.
 
-use mscv_types::{Batch, DataError, Segment, SegmentHeader, StepEnd, TransitionBatch, WindowBatch};
+use mscv_types::{
+    Batch, DataError, Segment, SegmentHeader, StepEnd, TransitionBatch, WindowBatch, WirePolicy,
+};
 
 use crate::error::Error;
 use crate::v1;
+
+impl v1::PolicySnapshot {
+    /// The message's fields beside its weights, for the one acceptance path of incoming
+    /// policies (`mscv_algo::probe::accept_policy`).
+    pub fn wire(&self) -> WirePolicy<'_> {
+        WirePolicy {
+            version: self.version,
+            env_id: &self.env_id,
+            obs_dim: self.obs_dim as usize,
+            act_dim: self.act_dim as usize,
+            weights: &self.weights,
+        }
+    }
+}
 
 /// A dimension on the wire. Saturates instead of wrapping: no real dimension comes near
 /// `u32::MAX`, and a saturated one fails the receiver's size checks instead of aliasing a small one.

@@ -61,6 +61,8 @@ struct Running {
     addr: String,
     stop: Option<oneshot::Sender<()>>,
     task: JoinHandle<Result<(), mscv_replay_service::ServiceError>>,
+    /// The test's iceoryx2 files go with it, also when it fails.
+    _shm: Option<mscv_replay::shm::PrefixCleanup>,
 }
 
 impl Running {
@@ -68,6 +70,10 @@ impl Running {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap().to_string();
         let (tx, rx) = oneshot::channel();
+        let shm = config
+            .shm_prefix
+            .clone()
+            .map(mscv_replay::shm::PrefixCleanup);
         let task = tokio::spawn(mscv_replay_service::run(config, listener, async {
             let _ = rx.await;
         }));
@@ -75,6 +81,7 @@ impl Running {
             addr,
             stop: Some(tx),
             task,
+            _shm: shm,
         }
     }
 

@@ -436,6 +436,18 @@ impl Batch {
     }
 }
 
+/// A policy as it arrives from another process: the message's own fields beside its weights,
+/// before anything has checked that they agree (`mscv_algo::probe::accept_policy` does).
+#[derive(Debug, Clone, Copy)]
+pub struct WirePolicy<'a> {
+    pub version: u64,
+    /// The task it was trained for; empty when the sender does not say.
+    pub env_id: &'a str,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub weights: &'a [u8],
+}
+
 /// Windows of K consecutive real steps for multi-step model training (ALGORITHM.md, "Model
 /// training"). A window never crosses an episode end; it may end with one.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]

@@ -15,6 +15,7 @@
 
 use clap::Parser;
 use mscv_algo::{ModelSnapshot, ValueSnapshot};
+use mscv_harness::poison::absurd_segment;
 use mscv_proto::client::{self, BearerToken};
 use mscv_proto::v1;
 
@@ -38,33 +39,6 @@ struct Args {
     /// Steps in the learner's batch (the model snapshots claim to have seen that many).
     #[arg(long, default_value_t = 5000)]
     batch_steps: u64,
-}
-
-/// An 8-step segment of policy `version`, well formed and finite, whose rewards are 1e30.
-fn absurd_segment(version: u64, n: usize, m: usize) -> mscv_types::Segment {
-    let len = 8usize;
-    mscv_types::Segment {
-        header: mscv_types::SegmentHeader {
-            actor_id: 999,
-            env_index: 0,
-            episode: 0,
-            seq: 0,
-            policy_version: version,
-            start_step: 0,
-            len: len as u32,
-            obs_dim: n as u32,
-            act_dim: m as u32,
-            flags: mscv_types::flags::EPISODE_START,
-            episode_len: 0,
-            episode_return: 0.0,
-        },
-        obs: vec![0.1; len * n],
-        noise: vec![0.0; len * m],
-        actions: vec![0.0; len * m],
-        logp: vec![-2.0; len],
-        rewards: vec![1e30; len],
-        next_obs: vec![0.1; n],
-    }
 }
 
 /// Prints a call's answer: what the server said, or the status it refused with.

@@ -99,7 +99,9 @@ class ModelServiceServicer:
         update count goes on, and the newest batch's updates_since_batch restarts from 0 (the
         updates it counted were the replaced networks'). State-changing:
         requires the bearer token when one is configured. INVALID_ARGUMENT for a snapshot that
-        PublishModel would refuse (and for one without the value function this trainer fits);
+        PublishModel would refuse (and for one without the value function this trainer fits), and
+        for networks whose imagined states, rewards or values on the replayed data reach 1000
+        times that data's own scale;
         FAILED_PRECONDITION while the model trainer is still pretraining; UNAVAILABLE when it is
         shutting down.
         """
