@@ -485,3 +485,81 @@ fn a_segment_of_absurd_rewards_inserted_into_a_training_cluster_is_refused_and_n
     }
     assert_eq!(rows.len(), 6);
 }
+
+#[test]
+fn a_model_trainer_whose_value_function_collapses_is_rolled_back_and_the_run_goes_on() {
+    let _one = one_cluster_at_a_time();
+    let run = run_dir("collapse");
+    let dir = run.path();
+    let token = "collapse-s3cret";
+    let (learner_port, model_port) = (unused_port(), unused_port());
+    let iterations = 8;
+    let config = tiny_config("mscv", iterations, learner_port)
+        .replace("model_port = 0", &format!("model_port = {model_port}"));
+    let mut learner = start_learner(dir, &config, &["--actors", "2", "--token", token]);
+    let rt = runtime();
+    wait_until("two healthy iterations", Duration::from_secs(120), || {
+        metric_steps(dir).len() >= 2
+    });
+    // the model trainer's own value function made to explain nothing: every number finite and
+    // its values within what the data allows, so it passes every check at the door; from here
+    // on every snapshot the trainer publishes carries it, until the learner rolls it back
+    rt.block_on(async {
+        let ch = mscv_proto::connect(&format!("127.0.0.1:{model_port}"))
+            .await
+            .unwrap();
+        let mut c = mscv_proto::client::model_client(
+            ch,
+            mscv_proto::BearerToken::new(Some(token)).unwrap(),
+        );
+        let mut s = c
+            .get_model(mscv_proto::v1::GetModelRequest { version: None })
+            .await
+            .unwrap()
+            .into_inner();
+        s.value = mscv_harness::poison::value_explaining_nothing(&s.value, 1e4)
+            .unwrap()
+            .into();
+        c.roll_back(mscv_proto::v1::RollBackRequest {
+            snapshot: Some(s),
+            reason: "a test: a value function that explains nothing".into(),
+        })
+        .await
+        .unwrap();
+    });
+    let status = wait_exit(&mut learner, dir, RUN_TIMEOUT);
+    let stderr = tail(&dir.join("learner.stderr"));
+    assert!(status.success(), "{status}: {stderr}");
+    let (header, rows) = metrics_table(dir);
+    assert_eq!(rows.len(), iterations, "the run went on to the end");
+    let col = header.iter().position(|h| h == "health/collapsed").unwrap();
+    let flags: Vec<f64> = rows.iter().map(|r| r[col]).collect();
+    let ev = header
+        .iter()
+        .position(|h| h == "health/trainer_value_ev")
+        .unwrap();
+    let evs: Vec<f64> = rows.iter().map(|r| r[ev]).collect();
+    assert!(
+        flags.contains(&1.0),
+        "the collapse is flagged: {flags:?}, trainer EV {evs:?}"
+    );
+    assert_eq!(
+        *flags.last().unwrap(),
+        0.0,
+        "healthy again: {flags:?}, trainer EV {evs:?}; {}",
+        stderr
+    );
+    let learner_log = std::fs::read_to_string(dir.join("learner.stderr")).unwrap();
+    assert!(
+        learner_log.contains("the model trainer was rolled back to the networks of model version"),
+        "{stderr}"
+    );
+    let trainer_log = std::fs::read_to_string(dir.join("logs/model-trainer.log")).unwrap();
+    assert!(
+        trainer_log
+            .matches("networks rolled back by request")
+            .count()
+            >= 2,
+        "the test's rollback and the learner's"
+    );
+}

@@ -27,3 +27,17 @@ pub fn absurd_segment(version: u64, n: usize, m: usize) -> mscv_types::Segment {
         next_obs: vec![0.1; n],
     }
 }
+
+/// A value snapshot's bytes with its output layer's weights scaled by `factor`: finite, and for
+/// factors up to about 1e4 its values stay within what the data's rewards allow (the judge's
+/// bound is 1000 times the largest return they allow), so it passes validation by effect and
+/// the judge against the data, yet it explains nothing of the returns. What a value function
+/// that collapsed looks like from outside. (A factor of 1000 gave explained variances of -1.6
+/// to -16 on a tiny Hopper run: not always past the collapse bound of -10.)
+pub fn value_explaining_nothing(value: &[u8], factor: f32) -> mscv_algo::Result<Vec<u8>> {
+    let mut v = mscv_algo::ValueSnapshot::from_bytes(value)?;
+    if let Some(w) = v.net.weights.last_mut() {
+        w.iter_mut().for_each(|x| *x *= factor);
+    }
+    Ok(v.to_bytes())
+}

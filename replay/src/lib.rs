@@ -25,6 +25,7 @@ mod index;
 pub mod rate_limiter;
 pub mod replay;
 pub mod shm;
+mod stats;
 
 pub use config::{DataBounds, ReplayConfig};
 pub use error::ReplayError;
