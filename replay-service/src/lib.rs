@@ -39,6 +39,7 @@ use tracing::{info, warn};
 
 pub use config::{ServiceArgs, ServiceConfig};
 pub use error::ServiceError;
+pub use service::version_steps;
 
 use crate::service::ReplayServer;
 use crate::state::{Shared, Table};

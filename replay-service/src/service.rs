@@ -39,6 +39,18 @@ impl ReplayServer {
     }
 }
 
+/// The table's steps per policy version, as `Stats` reports them.
+pub fn version_steps(s: &mscv_replay::ReplayStats) -> Vec<v1::VersionSteps> {
+    s.versions
+        .iter()
+        .map(|(&policy_version, v)| v1::VersionSteps {
+            policy_version,
+            segments: v.segments as u64,
+            steps: v.steps as u64,
+        })
+        .collect()
+}
+
 /// The wire's name for a reason: `RejectCode` names the same nine, in the same words.
 fn reject_code(r: RejectReason) -> v1::RejectCode {
     use v1::RejectCode as C;
@@ -352,15 +364,7 @@ impl ReplayService for ReplayServer {
             lost_segments: s.lost_segments,
             // the table does not count the episode ends it retains
             episodes: 0,
-            versions: s
-                .versions
-                .iter()
-                .map(|(&policy_version, v)| v1::VersionSteps {
-                    policy_version,
-                    segments: v.segments as u64,
-                    steps: v.steps as u64,
-                })
-                .collect(),
+            versions: version_steps(&s),
             uptime_ms: self.shared.started.elapsed().as_millis() as u64,
             samples_refused,
             latest_policy_version,

@@ -209,15 +209,7 @@ impl ReplayService for TestReplay {
             segments: s.segments as u64,
             steps: s.steps as u64,
             accepted_segments: s.inserts,
-            versions: s
-                .versions
-                .iter()
-                .map(|(&policy_version, v)| v1::VersionSteps {
-                    policy_version,
-                    segments: v.segments as u64,
-                    steps: v.steps as u64,
-                })
-                .collect(),
+            versions: mscv_replay_service::version_steps(&s),
             ..Default::default()
         }))
     }
