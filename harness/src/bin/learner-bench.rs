@@ -46,6 +46,43 @@ fn time_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     )
 }
 
+/// This core's f32 multiply-add peak, measured, in GMAC/s: twelve independent FMA chains on
+/// registers (more than the ports times the latency, so every port stays busy), no memory
+/// traffic, the fastest of five. The ceiling the training kernels' products are read against.
+fn fma_peak_gmacs() -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was detected above
+            return (0..5)
+                .map(|_| unsafe { fma_chains_avx512() })
+                .fold(0.0, f64::max);
+        }
+    }
+    f64::NAN
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn fma_chains_avx512() -> f64 {
+    use std::arch::x86_64::*;
+    const CHAINS: usize = 12;
+    const ITERS: u64 = 10_000_000;
+    let a = _mm512_set1_ps(0.999_999);
+    let b = _mm512_set1_ps(1e-7);
+    let mut acc = [_mm512_set1_ps(1.0); CHAINS];
+    let start = std::time::Instant::now();
+    for _ in 0..ITERS {
+        for x in acc.iter_mut() {
+            *x = _mm512_fmadd_ps(*x, a, b);
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let sum: f32 = acc.iter().map(|x| _mm512_reduce_add_ps(*x)).sum();
+    std::hint::black_box(sum);
+    (ITERS * CHAINS as u64 * 16) as f64 / secs / 1e9
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let mut reps = 15;
@@ -384,15 +421,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
          replayed back to back with the same gemm (recorded from the dense step). \
          Milliseconds per step.\n\n",
     );
-    md.push_str("| step | dense | candle | gemm bound | dense vs candle | dense / bound | GMAC/s (dense) |\n|---|---:|---:|---:|---:|---:|---:|\n");
+    let peak = fma_peak_gmacs();
+    md.push_str("| step | dense | candle | gemm bound | dense vs candle | dense / bound | GMAC/s (dense) | GMAC/s (products alone) | products / FMA peak |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for (name, d, c, b, macs) in &kernel_rows {
+        let alone = macs / (b * 1e-3) / 1e9;
         md.push_str(&format!(
-            "| {name} | {d:.3} | {c:.3} | {b:.3} | {:.1}x faster | {:.2} | {:.1} |\n",
+            "| {name} | {d:.3} | {c:.3} | {b:.3} | {:.1}x faster | {:.2} | {:.1} | {alone:.1} | {:.0} % |\n",
             c / d,
             d / b,
-            macs / (d * 1e-3) / 1e9
+            macs / (d * 1e-3) / 1e9,
+            100.0 * alone / peak
         ));
     }
+    md.push_str(&format!(
+        "\nThis core's f32 FMA peak, measured in the same run (twelve independent AVX-512 FMA \
+         chains on registers, fastest of five): {peak:.1} GMAC/s. \"products / FMA peak\" is \
+         what the step's matrix products reach of it, replayed alone.\n"
+    ));
     md.push_str(&format!(
         "\nLast MSCV iteration: k = {}, eta = {}, corr(A^, A-bar^(k)) = {:?}, Var(A^ - eta A-bar)/Var(A^) = {:.3}; \
          |g| = {:.3e}.\n",
