@@ -91,7 +91,8 @@ pub async fn run(
             config.retain_snapshots,
             built.published_version,
         )
-        .requiring_value(config.train_value),
+        .requiring_value(config.train_value)
+        .judging_with(config.algorithm.gamma),
     );
     let trainer = trainer::Trainer::new(&config, built, store.clone())?;
     let expected = Expected {

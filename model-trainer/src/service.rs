@@ -12,14 +12,18 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
+use candle_core::DType;
 use mscv_algo::model::ModelSnapshot as ModelWeights;
+use mscv_algo::probe::{Steps, judge_against_steps};
 use mscv_algo::value::ValueSnapshot as ValueWeights;
+use mscv_algo::{AlgoConfig, DynamicsModel, ValueFunction};
 use mscv_proto::Error as WireError;
 use mscv_proto::v1::model_service_server::ModelService;
 use mscv_proto::v1::{
     GetModelRequest, ModelSnapshot, PublishModelRequest, PublishModelResponse, RollBackRequest,
     RollBackResponse, WatchModelRequest,
 };
+use mscv_types::TransitionBatch;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
@@ -59,6 +63,10 @@ pub struct SnapshotStore {
     value_required: bool,
     inner: Mutex<Inner>,
     newest: watch::Sender<Option<ModelSnapshot>>,
+    /// The steps of the trainer's newest update and the discount: snapshots from outside are
+    /// judged against them (none before the first update).
+    data: Mutex<Option<Arc<TransitionBatch>>>,
+    gamma: f64,
 }
 
 #[derive(Debug)]
@@ -83,7 +91,21 @@ impl SnapshotStore {
                 newest_version: floor,
             }),
             newest: watch::channel(None).0,
+            data: Mutex::new(None),
+            gamma: AlgoConfig::default().gamma,
         }
+    }
+
+    /// Snapshots from outside are judged with this discount (the values' horizon).
+    pub fn judging_with(mut self, gamma: f64) -> Self {
+        self.gamma = gamma;
+        self
+    }
+
+    /// The steps of the trainer's newest update: what snapshots from outside are judged
+    /// against from now on.
+    pub fn set_data(&self, steps: Arc<TransitionBatch>) {
+        *self.data.lock().unwrap_or_else(|p| p.into_inner()) = Some(steps);
     }
 
     /// Snapshots from outside must carry a value function.
@@ -167,9 +189,11 @@ impl SnapshotStore {
         self.newest.subscribe()
     }
 
-    /// Checks that a snapshot from outside fits this trainer: dimensions, and model and value
-    /// bytes that decode to networks of those dimensions and pass validation by effect; the
-    /// decoded networks. Decoding is CPU work; call it off the async threads.
+    /// Checks that a snapshot from outside fits this trainer: dimensions, model and value bytes
+    /// that decode to networks of those dimensions and pass validation by effect, and, once the
+    /// trainer has trained on data, networks whose imagined states, rewards and values stay
+    /// within 1000x of that data's scale ([`judge_against_steps`]); the decoded networks.
+    /// Decoding and judging are CPU work; call it off the async threads.
     pub fn check_external(&self, s: &ModelSnapshot) -> Result<Networks, WireError> {
         let (n, m) = (self.obs_dim, self.act_dim);
         if (s.obs_dim as usize, s.act_dim as usize) != (n, m) {
@@ -221,6 +245,30 @@ impl SnapshotStore {
                 reason,
             })?;
             checked = Some(value);
+        }
+        let data = self.data.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        if let Some(steps) = data {
+            let judged = |e: mscv_algo::AlgoError| WireError::Invalid {
+                field: "snapshot",
+                reason: e.to_string(),
+            };
+            let m = DynamicsModel::from_snapshot(&model, DType::F32).map_err(judged)?;
+            let v = checked
+                .as_ref()
+                .map(|v| ValueFunction::from_snapshot(v, DType::F32))
+                .transpose()
+                .map_err(judged)?;
+            judge_against_steps(
+                &m,
+                v.as_ref(),
+                Steps::of_transitions(&steps),
+                self.gamma,
+                "replayed data",
+            )
+            .map_err(|reason| WireError::Invalid {
+                field: "snapshot",
+                reason,
+            })?;
         }
         Ok(Networks {
             model,

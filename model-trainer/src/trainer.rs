@@ -21,7 +21,6 @@ use candle_core::DType;
 use mscv_algo::AlgoConfig;
 use mscv_algo::model::{DynamicsModel, ModelTrainer};
 use mscv_algo::policy::PolicySnapshot;
-use mscv_algo::probe::{Steps, judge_against_steps};
 use mscv_algo::update::ValueSums;
 use mscv_algo::value::{ValueFunction, ValueTrainer};
 use mscv_proto::Error as WireError;
@@ -106,8 +105,6 @@ pub(crate) struct Trainer {
     ready_published_for: Option<u64>,
     checkpointed_at: u64,
     interval: Interval,
-    /// The steps of the newest update, to judge networks from `RollBack` against.
-    last_steps: Option<TransitionBatch>,
 }
 
 /// The trainers as configured, or as the checkpoint directory left them.
@@ -206,8 +203,8 @@ fn next_batch(
     })
 }
 
-/// The first step of each window, as transitions: the steps a trainer that fits no value
-/// function judges rolled-back networks against.
+/// The first step of each window, as transitions: the steps snapshots from outside are judged
+/// against where the trainer fits no value function.
 fn first_steps(w: &WindowBatch) -> TransitionBatch {
     let (k, n, m) = (w.k, w.obs_dim, w.act_dim);
     let count = w.count();
@@ -263,7 +260,6 @@ impl Trainer {
             published_at: None,
             ready_published_for: None,
             interval: Interval::new(),
-            last_steps: None,
         })
     }
 
@@ -336,10 +332,10 @@ impl Trainer {
                 .batch
                 .is_some_and(|b| windows_after.min(transitions_after) >= Some(b.version));
             self.update(&windows, transitions.as_ref(), counts)?;
-            self.last_steps = Some(match transitions {
+            self.store.set_data(Arc::new(match transitions {
                 Some(t) => t,
                 None => first_steps(&windows),
-            });
+            }));
             self.after_update()?;
         }
     }
@@ -442,21 +438,7 @@ impl Trainer {
             }
             (_, false) => None,
         };
-        // finite is not enough: networks whose outputs leave the replayed data by orders of
-        // magnitude would be trained on from, and every snapshot after them refused
-        if let Some(steps) = &self.last_steps {
-            judge_against_steps(
-                &model,
-                value.as_ref(),
-                Steps::of_transitions(steps),
-                self.algo.gamma,
-                "replayed data",
-            )
-            .map_err(|reason| WireError::Invalid {
-                field: "snapshot",
-                reason,
-            })?;
-        }
+        // judged against the replayed data already, by the store's check_external in the rpc
         let model =
             ModelTrainer::from_model(&self.algo, model, self.seed).map_err(invalid("model"))?;
         let value = value

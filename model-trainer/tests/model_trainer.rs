@@ -508,6 +508,7 @@ async fn a_rollback_trains_on_from_the_given_networks_and_needs_the_token() {
     let mut m = ModelWeights::from_bytes(&absurd.model).unwrap();
     m.reward.biases.last_mut().unwrap()[0] = 1e38;
     absurd.model = Bytes::from(m.to_bytes());
+    let absurd_for_publish = absurd.clone();
     for (what, bad, words) in [
         ("garbage", garbage, "model"),
         ("no value", no_value, "empty"),
@@ -518,6 +519,17 @@ async fn a_rollback_trains_on_from_the_given_networks_and_needs_the_token() {
         assert_eq!(err.code(), Code::InvalidArgument, "{what}: {err:?}");
         assert!(err.message().contains(words), "{what}: {err:?}");
     }
+    // PublishModel judges against the same data, once the trainer has trained on some
+    let mut published = absurd_for_publish;
+    published.version = before.version + 100;
+    let err = authed
+        .publish_model(PublishModelRequest {
+            snapshot: Some(published),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("imagines reward"), "{err:?}");
 
     // networks unlike the trainer's own: published as they are, under the next version
     let good = valid_snapshot(0);

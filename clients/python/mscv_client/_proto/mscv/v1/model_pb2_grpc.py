@@ -84,8 +84,10 @@ class ModelServiceServicer:
         configured. The version must be greater than the newest published version: ALREADY_EXISTS
         when it exists, FAILED_PRECONDITION when it is older. INVALID_ARGUMENT when the model or
         value does not fit the task or does not work: a non-finite number, or a non-finite imagined
-        state, reward or value on probe inputs across its normalizers' range (the message says
-        which). Requests decode up to 64 MiB; a request that does not parse is INVALID_ARGUMENT.
+        state, reward or value on probe inputs across its normalizers' range, or, once the model
+        trainer has trained on data, imagined states, rewards or values on that data's steps that
+        reach 1000 times its own scale (the message says which). Requests decode up to 64 MiB; a
+        request that does not parse is INVALID_ARGUMENT.
         Health reports the service NOT_SERVING until it has a model to serve.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
