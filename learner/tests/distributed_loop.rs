@@ -162,6 +162,24 @@ fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelS
     }
 }
 
+/// [`model_snapshot`] with a value function whose outputs swing wildly from state to state, yet
+/// stay within the data's range: it passes every check at the door, and explains nothing of
+/// the returns.
+fn collapsed_snapshot(version: u64, policy_version: u64) -> v1::ModelSnapshot {
+    let a = AlgoConfig::default();
+    let mut v = ValueTrainer::new(&a, OBS, DType::F32, 4)
+        .unwrap()
+        .value()
+        .snapshot(version)
+        .unwrap();
+    for w in v.net.weights.last_mut().unwrap() {
+        *w *= 1e4;
+    }
+    let mut collapsed = model_snapshot(version, policy_version, 100);
+    collapsed.value = v.to_bytes().into();
+    collapsed
+}
+
 /// Losses a test snapshot reports, distinct per version and per net.
 fn snapshot_loss(version: u64, net: u64) -> f64 {
     0.5 + version as f64 + 0.25 * net as f64
@@ -567,20 +585,7 @@ async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
         listener,
         std::future::pending(),
     ));
-    // a value function whose outputs swing wildly from state to state, yet stay within the
-    // data's range: it passes every check at the door, and explains nothing of the returns
-    let a = AlgoConfig::default();
-    let mut v = ValueTrainer::new(&a, OBS, DType::F32, 4)
-        .unwrap()
-        .value()
-        .snapshot(1)
-        .unwrap();
-    for w in v.net.weights.last_mut().unwrap() {
-        *w *= 1e4;
-    }
-    let mut collapsed = model_snapshot(1, 0, 100);
-    collapsed.value = v.to_bytes().into();
-    c.models.send_replace(Some(collapsed));
+    c.models.send_replace(Some(collapsed_snapshot(1, 0)));
     let s = until_status(&learner, "the collapse reported", |s| !s.health.is_empty()).await;
     assert!(s.health.contains("value function collapsed"), "{s:?}");
     assert!(s.health.contains("no healthy iteration yet"), "{s:?}");
@@ -615,19 +620,8 @@ async fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_snapshot() 
     let healthy = model_snapshot(1, 0, 100);
     c.models.send_replace(Some(healthy.clone()));
     wait_for_version(&c, 1).await;
-    // iteration 2's snapshot explains nothing (as in the test above)
-    let a = AlgoConfig::default();
-    let mut v = ValueTrainer::new(&a, OBS, DType::F32, 4)
-        .unwrap()
-        .value()
-        .snapshot(2)
-        .unwrap();
-    for w in v.net.weights.last_mut().unwrap() {
-        *w *= 1e4;
-    }
-    let mut collapsed = model_snapshot(2, 1, 100);
-    collapsed.value = v.to_bytes().into();
-    c.models.send_replace(Some(collapsed));
+    // iteration 2's snapshot explains nothing
+    c.models.send_replace(Some(collapsed_snapshot(2, 1)));
     let s = until_status(&learner, "the rollback reported", |s| {
         s.health.contains("rolled back")
     })

@@ -38,9 +38,9 @@ const ROLLBACK_TIMEOUT: Duration = Duration::from_secs(30);
 /// A snapshot's networks, decoded and checked by [`SnapshotStore::check_external`].
 #[derive(Debug)]
 pub struct Networks {
-    pub model: ModelWeights,
+    pub model: DynamicsModel,
     /// `None` only where the trainer fits no value function.
-    pub value: Option<ValueWeights>,
+    pub value: Option<ValueFunction>,
 }
 
 /// Networks for the training thread to train on from, and where its answer goes: the version
@@ -246,21 +246,21 @@ impl SnapshotStore {
             })?;
             checked = Some(value);
         }
+        let built = |e: mscv_algo::AlgoError| WireError::Invalid {
+            field: "snapshot",
+            reason: e.to_string(),
+        };
+        let model = DynamicsModel::from_snapshot(&model, DType::F32).map_err(built)?;
+        let value = checked
+            .as_ref()
+            .map(|v| ValueFunction::from_snapshot(v, DType::F32))
+            .transpose()
+            .map_err(built)?;
         let data = self.data.lock().unwrap_or_else(|p| p.into_inner()).clone();
         if let Some(steps) = data {
-            let judged = |e: mscv_algo::AlgoError| WireError::Invalid {
-                field: "snapshot",
-                reason: e.to_string(),
-            };
-            let m = DynamicsModel::from_snapshot(&model, DType::F32).map_err(judged)?;
-            let v = checked
-                .as_ref()
-                .map(|v| ValueFunction::from_snapshot(v, DType::F32))
-                .transpose()
-                .map_err(judged)?;
             judge_against_steps(
-                &m,
-                v.as_ref(),
+                &model,
+                value.as_ref(),
                 Steps::of_transitions(&steps),
                 self.gamma,
                 "replayed data",
@@ -270,10 +270,7 @@ impl SnapshotStore {
                 reason,
             })?;
         }
-        Ok(Networks {
-            model,
-            value: checked,
-        })
+        Ok(Networks { model, value })
     }
 }
 

@@ -19,10 +19,10 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use candle_core::DType;
 use mscv_algo::AlgoConfig;
-use mscv_algo::model::{DynamicsModel, ModelTrainer};
+use mscv_algo::model::ModelTrainer;
 use mscv_algo::policy::PolicySnapshot;
 use mscv_algo::update::ValueSums;
-use mscv_algo::value::{ValueFunction, ValueTrainer};
+use mscv_algo::value::ValueTrainer;
 use mscv_proto::Error as WireError;
 use mscv_proto::v1;
 use mscv_types::{TransitionBatch, WindowBatch};
@@ -424,24 +424,13 @@ impl Trainer {
                 reason: e.to_string(),
             }
         };
-        let model =
-            DynamicsModel::from_snapshot(&networks.model, DTYPE).map_err(invalid("model"))?;
-        let value = match (&networks.value, self.fit.value().is_some()) {
-            (Some(v), true) => {
-                Some(ValueFunction::from_snapshot(v, DTYPE).map_err(invalid("value"))?)
-            }
-            (None, true) => {
-                return Err(WireError::Invalid {
-                    field: "value",
-                    reason: "empty: this model trainer fits a value function".into(),
-                });
-            }
-            (_, false) => None,
-        };
-        // judged against the replayed data already, by the store's check_external in the rpc
-        let model =
-            ModelTrainer::from_model(&self.algo, model, self.seed).map_err(invalid("model"))?;
-        let value = value
+        // decoded, checked and judged against the replayed data by the store's check_external
+        // in the rpc, which also refuses a snapshot without the value function this trainer fits
+        let model = ModelTrainer::from_model(&self.algo, networks.model, self.seed)
+            .map_err(invalid("model"))?;
+        let value = networks
+            .value
+            .filter(|_| self.fit.value().is_some())
             .map(|f| ValueTrainer::from_value(&self.algo, f, self.seed ^ VALUE_SEED))
             .transpose()
             .map_err(invalid("value"))?;
