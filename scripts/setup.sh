@@ -3,7 +3,8 @@
 #   .deps/mujoco/{lib,include}   MuJoCo 3.17.0 shared library and headers, from the PyPI wheel
 #   .deps/assets/                Gymnasium 1.4.0's MuJoCo model files (hopper.xml, walker2d_v5.xml, ...)
 #   .deps/venv/                  Python venv with gymnasium==1.4.0 + mujoco==3.17.0 (parity reference),
-#                                and the Python client (clients/python) with grpcio-tools
+#                                the Python client (clients/python) with grpcio-tools, and
+#                                kubernetes-validate (the Kubernetes manifests' schema check)
 #   .deps/parity/                traces recorded from Gymnasium, replayed bit for bit by `cargo test parity`
 # Idempotent: each step leaves a stamp and is skipped when done, so it works offline afterwards.
 # Usage: scripts/setup.sh [--no-python]   (--no-python skips the venv and the parity traces)
@@ -11,6 +12,8 @@ set -euo pipefail
 
 MUJOCO_VERSION=3.17.0
 GYMNASIUM_VERSION=1.4.0
+# the schemas of Kubernetes 1.37 and earlier (`kubernetes-validate -k VERSION`)
+K8S_VALIDATE_VERSION=1.37.0
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 DEPS="$ROOT/.deps"
 WITH_PYTHON=1
@@ -106,7 +109,20 @@ if [ "$WITH_PYTHON" = 1 ]; then
     mark client-$client_sum-$TOOLS_VERSION
   fi
 
-  # 5. Parity traces. Re-recorded whenever the recorder changes.
+  # 5. The Kubernetes schemas for the manifests' offline check (tests/k8s.rs runs
+  #    `kubernetes-validate --strict` on what `kubectl kustomize` builds; no cluster needed).
+  if ! stamp k8s-validate-$K8S_VALIDATE_VERSION || [ ! -x "$VENV/bin/kubernetes-validate" ]; then
+    say "installing kubernetes-validate==$K8S_VALIDATE_VERSION (the manifests' schema check)"
+    if ! "$VENV/bin/python" -m pip install --quiet "kubernetes-validate==$K8S_VALIDATE_VERSION" \
+        >"$DEPS/pip-k8s.log" 2>&1; then
+      cat "$DEPS/pip-k8s.log" >&2
+      die "could not install kubernetes-validate==$K8S_VALIDATE_VERSION into $VENV from PyPI"
+    fi
+    rm -f "$DEPS"/.stamp-k8s-validate-*
+    mark k8s-validate-$K8S_VALIDATE_VERSION
+  fi
+
+  # 6. Parity traces. Re-recorded whenever the recorder changes.
   RECORDER="$ROOT/scripts/parity/record.py"
   sum=$(sha256sum "$RECORDER" | cut -c1-16)
   if ! stamp parity-$sum || [ ! -d "$DEPS/parity" ]; then

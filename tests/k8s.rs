@@ -483,3 +483,124 @@ fn the_grid_job_is_indexed_over_the_whole_grid_and_shares_one_volume() {
         args[1..].join(" ")
     );
 }
+
+/// `kubectl` and the venv's `kubernetes-validate` (scripts/setup.sh installs it), or `None` (with
+/// a notice) where either is missing; with `MSCV_REQUIRE_DOCKER` set (CI) that is a failure.
+fn schema_tools() -> Option<(PathBuf, PathBuf)> {
+    let validate = deploy().join("../.deps/venv/bin/kubernetes-validate");
+    let kubectl = std::process::Command::new("kubectl")
+        .args(["version", "--client"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    let missing = match (kubectl, validate.is_file()) {
+        (true, true) => return Some((PathBuf::from("kubectl"), validate)),
+        (false, _) => "kubectl is not installed",
+        (true, false) => "kubernetes-validate is missing from .deps/venv (run scripts/setup.sh)",
+    };
+    assert!(
+        std::env::var_os("MSCV_REQUIRE_DOCKER").is_none(),
+        "MSCV_REQUIRE_DOCKER is set but the manifests' schema check cannot run: {missing}"
+    );
+    eprintln!("k8s schemas: skipped: {missing}");
+    None
+}
+
+/// `kubectl kustomize` of a copy of `dir` (with a throwaway `token.env`, which the real one is
+/// git-ignored and the secret generator needs), validated object by object against the official
+/// schemas, unknown fields refused; returns how many objects passed.
+fn kustomize_and_validate(kubectl: &Path, validate: &Path, dir: &Path, extra: &[&str]) -> usize {
+    let work = tempfile::tempdir().unwrap();
+    let copy = work.path().join("k8s");
+    copy_tree(dir, &copy);
+    std::fs::write(copy.join("token.env"), "token=schema-check\n").unwrap();
+    let built = std::process::Command::new(kubectl)
+        .arg("kustomize")
+        .arg(&copy)
+        .output()
+        .expect("kubectl runs");
+    assert!(
+        built.status.success(),
+        "kubectl kustomize {}: {}",
+        dir.display(),
+        String::from_utf8_lossy(&built.stderr)
+    );
+    let out = work.path().join("built.yaml");
+    std::fs::write(&out, &built.stdout).unwrap();
+    let mut files = vec![out.clone()];
+    files.extend(extra.iter().map(|f| dir.join(f)));
+    let mut objects = 0;
+    for f in &files {
+        objects += load(f).iter().filter(|d| !d.is_null()).count();
+    }
+    let checked = std::process::Command::new(validate)
+        .arg("--strict")
+        .args(&files)
+        .output()
+        .expect("kubernetes-validate runs");
+    let report = format!(
+        "{}{}",
+        String::from_utf8_lossy(&checked.stdout),
+        String::from_utf8_lossy(&checked.stderr)
+    );
+    assert!(
+        checked.status.success(),
+        "kubernetes-validate --strict refused objects of {}:\n{report}",
+        dir.display()
+    );
+    let passed = report.matches(" passed for resource ").count();
+    assert_eq!(
+        passed,
+        objects,
+        "every object of {} validated, none skipped:\n{report}",
+        dir.display()
+    );
+    passed
+}
+
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        let target = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_tree(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn the_kubernetes_manifests_build_with_kustomize_and_pass_the_official_schemas() {
+    let Some((kubectl, validate)) = schema_tools() else {
+        return;
+    };
+    // the check itself refuses what it should: an unknown field fails strict validation
+    let bad = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(
+        bad.path(),
+        "apiVersion: v1\nkind: ConfigMap\nmetadata:\n  name: x\nbogus: 1\n",
+    )
+    .unwrap();
+    let refused = std::process::Command::new(&validate)
+        .arg("--strict")
+        .arg(bad.path())
+        .output()
+        .expect("kubernetes-validate runs");
+    assert!(
+        !refused.status.success(),
+        "kubernetes-validate --strict passed an object with an unknown field"
+    );
+
+    let k8s = deploy().join("k8s");
+    let cluster = kustomize_and_validate(&kubectl, &validate, &k8s, &[]);
+    // the grid's report Job is applied on its own, after the grid (not in its kustomization)
+    let grid = kustomize_and_validate(&kubectl, &validate, &k8s.join("grid"), &["report.yaml"]);
+    eprintln!(
+        "k8s schemas: {cluster} objects of deploy/k8s and {grid} of deploy/k8s/grid pass \
+         kubernetes-validate --strict"
+    );
+    assert!(
+        cluster >= 12,
+        "deploy/k8s built {cluster} objects, fewer than it has"
+    );
+}

@@ -1,6 +1,9 @@
 //! Helpers for the workspace tests: the built binaries, run directories, a tiny config, and
 //! waiting on what a run leaves on disk and in `/proc`.
 //!
+//! [`stack`] holds what the swarm tests share: the engine's swarm membership, the stack's
+//! clean-up, its secrets.
+//!
 //! The tests run the binaries cargo built next to the test executable (`target/<profile>/`).
 //! `cargo test --workspace` builds them; with `-p mscv-tests` alone, run `cargo build --bins`
 //! of the same profile first.
@@ -8,6 +11,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+
+pub mod stack;
 
 /// The workspace's one poll-with-a-deadline (the `mscv-test-kit` crate), here for these tests.
 pub use mscv_test_kit::{wait_for, wait_until};
@@ -354,12 +359,63 @@ pub fn runtime() -> tokio::runtime::Runtime {
         .unwrap()
 }
 
+/// Where a test dials a service on this host: 127.0.0.1:port, in plaintext (a bare port
+/// converts to that) or over TLS verified against a CA's certificate, the way a client outside
+/// a TLS cluster dials it. Explicit rather than through `MSCV_TLS_CA`, which would change the
+/// dialing of every other test in the same process.
+#[derive(Debug, Clone)]
+pub struct Dial {
+    pub port: u16,
+    /// The CA's PEM certificate and the server name its certificate carries.
+    pub tls: Option<(Vec<u8>, String)>,
+}
+
+impl Dial {
+    pub fn tls(port: u16, ca_pem: Vec<u8>, server_name: &str) -> Self {
+        Dial {
+            port,
+            tls: Some((ca_pem, server_name.to_string())),
+        }
+    }
+
+    /// A connected channel, or `None` while nothing answers.
+    pub async fn channel(&self) -> Option<tonic::transport::Channel> {
+        let Some((ca, name)) = &self.tls else {
+            return mscv_proto::connect(&format!("127.0.0.1:{}", self.port))
+                .await
+                .ok();
+        };
+        let tls = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(ca))
+            .domain_name(name.clone());
+        tonic::transport::Channel::from_shared(format!("https://127.0.0.1:{}", self.port))
+            .ok()?
+            .tls_config(tls)
+            .ok()?
+            .connect_timeout(Duration::from_secs(5))
+            .timeout(Duration::from_secs(10))
+            .connect()
+            .await
+            .ok()
+    }
+}
+
+impl From<u16> for Dial {
+    fn from(port: u16) -> Self {
+        Dial { port, tls: None }
+    }
+}
+
+impl From<&Dial> for Dial {
+    fn from(d: &Dial) -> Self {
+        d.clone()
+    }
+}
+
 /// A client of the learner's PolicyService on 127.0.0.1:`port`, or `None` while it does not
 /// answer.
-pub async fn learner_client(port: u16) -> Option<mscv_proto::client::PolicyClient> {
-    let ch = mscv_proto::connect(&format!("127.0.0.1:{port}"))
-        .await
-        .ok()?;
+pub async fn learner_client(to: impl Into<Dial>) -> Option<mscv_proto::client::PolicyClient> {
+    let ch = to.into().channel().await?;
     Some(mscv_proto::client::policy_client(
         ch,
         mscv_proto::BearerToken::default(),
@@ -368,9 +424,10 @@ pub async fn learner_client(port: u16) -> Option<mscv_proto::client::PolicyClien
 
 /// The learner's completed iterations (its Status on 127.0.0.1:`port`), or `None` while it
 /// does not answer.
-pub fn learner_iteration(rt: &tokio::runtime::Runtime, port: u16) -> Option<u64> {
+pub fn learner_iteration(rt: &tokio::runtime::Runtime, to: impl Into<Dial>) -> Option<u64> {
+    let to = to.into();
     rt.block_on(async {
-        let mut c = learner_client(port).await?;
+        let mut c = learner_client(to).await?;
         let s = c
             .status(mscv_proto::v1::StatusRequest {})
             .await
@@ -394,43 +451,47 @@ pub struct ActorCount {
     pub echoes: u64,
 }
 
-/// Replay's per-actor counters (`Stats` on 127.0.0.1:`port`); empty while it does not answer.
-pub fn replay_actor_counts(rt: &tokio::runtime::Runtime, port: u16) -> Vec<ActorCount> {
+/// Replay's `Stats` on 127.0.0.1:`port`, or `None` while it does not answer.
+pub fn replay_stats(
+    rt: &tokio::runtime::Runtime,
+    to: impl Into<Dial>,
+) -> Option<mscv_proto::v1::ReplayStats> {
+    let to = to.into();
     rt.block_on(async {
-        let Ok(ch) = mscv_proto::connect(&format!("127.0.0.1:{port}")).await else {
-            return Vec::new();
-        };
+        let ch = to.channel().await?;
         let mut c = mscv_proto::client::replay_client(ch, mscv_proto::BearerToken::default());
-        match c.stats(mscv_proto::v1::ReplayStatsRequest {}).await {
-            Ok(s) => s
-                .into_inner()
-                .actors
-                .into_iter()
-                .map(|a| ActorCount {
-                    id: a.actor_id,
-                    transport: a.transport,
-                    segments: a.segments,
-                    steps: a.steps,
-                    stale: a.stale_segments,
-                    refused: a.refused_segments,
-                    echoes: a.echoed_segments,
-                })
-                .collect(),
-            Err(_) => Vec::new(),
-        }
+        let s = c.stats(mscv_proto::v1::ReplayStatsRequest {}).await.ok()?;
+        Some(s.into_inner())
     })
 }
 
+/// Replay's per-actor counters (`Stats` on 127.0.0.1:`port`); empty while it does not answer.
+pub fn replay_actor_counts(rt: &tokio::runtime::Runtime, to: impl Into<Dial>) -> Vec<ActorCount> {
+    actor_counts(replay_stats(rt, to).as_ref())
+}
+
+/// The per-actor counters of a `Stats` answer (empty for none).
+pub fn actor_counts(stats: Option<&mscv_proto::v1::ReplayStats>) -> Vec<ActorCount> {
+    let Some(s) = stats else {
+        return Vec::new();
+    };
+    s.actors
+        .iter()
+        .map(|a| ActorCount {
+            id: a.actor_id,
+            transport: a.transport.clone(),
+            segments: a.segments,
+            steps: a.steps,
+            stale: a.stale_segments,
+            refused: a.refused_segments,
+            echoes: a.echoed_segments,
+        })
+        .collect()
+}
+
 /// The segments replay counts as lost (sequence gaps), or `None` while it does not answer.
-pub fn replay_lost_segments(rt: &tokio::runtime::Runtime, port: u16) -> Option<u64> {
-    rt.block_on(async {
-        let ch = mscv_proto::connect(&format!("127.0.0.1:{port}"))
-            .await
-            .ok()?;
-        let mut c = mscv_proto::client::replay_client(ch, mscv_proto::BearerToken::default());
-        let s = c.stats(mscv_proto::v1::ReplayStatsRequest {}).await.ok()?;
-        Some(s.into_inner().lost_segments)
-    })
+pub fn replay_lost_segments(rt: &tokio::runtime::Runtime, to: impl Into<Dial>) -> Option<u64> {
+    replay_stats(rt, to).map(|s| s.lost_segments)
 }
 
 /// Segments replay accepted from actor `id` (0 before its first).

@@ -1,5 +1,5 @@
 //! `docker stack deploy` on a real single-node swarm, of `deploy/swarm/stack.yml` (training
-//! runs, the remote actors scale 1 -> 3 and each contributes segments (replay's per-actor
+//! runs with TLS between the services, made by `deploy/swarm/tls-secrets.sh`, the remote actors scale 1 -> 3 and each contributes segments (replay's per-actor
 //! counters), a killed remote-actor task is replaced and training goes on) and of
 //! `deploy/swarm/grid.yml` (a small table1 grid as a replicated job, one task per run, every
 //! run directory on one volume, the table assembled from them); removing a stack leaves no
@@ -7,109 +7,20 @@
 //! active, and left again afterwards; the tests take turns (one swarm at a time in this
 //! process). Needs a Docker engine: where none answers `docker info` the tests say so and pass,
 //! unless `MSCV_REQUIRE_DOCKER` is set (CI sets it); `MSCV_SKIP_DOCKER=1` skips them on purpose.
-//! `cargo test swarm` runs just these.
+//! `cargo test swarm` runs just these, and the multi-node swarm of `tests/swarm_nodes.rs`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
-use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use mscv_tests::stack::*;
 use mscv_tests::*;
-
-fn ok(cmd: &mut Command) -> String {
-    let out = run(cmd);
-    assert!(out.status.success(), "{cmd:?}: {}", text(&out));
-    String::from_utf8_lossy(&out.stdout).trim().to_string()
-}
-
-fn docker(args: &[&str]) -> Command {
-    let mut c = Command::new("docker");
-    c.args(args);
-    c
-}
-
-/// This engine in a swarm for as long as it lives: initialized only if no swarm was active, and
-/// then left again (with the gateway bridge the swarm made, if there was none before). One at a
-/// time in this process, so that two tests never init or leave under each other.
-struct Membership {
-    node: String,
-    we_initialized: bool,
-    had_gwbridge: bool,
-    _turn: MutexGuard<'static, ()>,
-}
-
-fn join_swarm() -> Membership {
-    static TURN: Mutex<()> = Mutex::new(());
-    // a test that failed holding it poisons it; the next one may still run
-    let turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
-    let state = ok(&mut docker(&[
-        "info",
-        "--format",
-        "{{.Swarm.LocalNodeState}}",
-    ]));
-    let had_gwbridge = run(&mut docker(&["network", "inspect", "docker_gwbridge"]))
-        .status
-        .success();
-    let we_initialized = state != "active";
-    if we_initialized {
-        ok(&mut docker(&[
-            "swarm",
-            "init",
-            "--advertise-addr",
-            "127.0.0.1",
-        ]));
-    }
-    let node = ok(&mut docker(&["info", "--format", "{{.Swarm.NodeID}}"]));
-    Membership {
-        node,
-        we_initialized,
-        had_gwbridge,
-        _turn: turn,
-    }
-}
-
-impl Drop for Membership {
-    fn drop(&mut self) {
-        if self.we_initialized {
-            let _ = run(&mut docker(&["swarm", "leave", "--force"]));
-            if !self.had_gwbridge {
-                let _ = run(&mut docker(&["network", "rm", "docker_gwbridge"]));
-            }
-        }
-    }
-}
-
-/// Removes the stack and everything of it: services, then (once their tasks are gone) its
-/// containers, networks and the named volumes; returns what is still there after `timeout`.
-/// A replicated job's finished containers outlive `docker stack rm` (moby/moby#42789), so they
-/// are removed by the stack's label.
-fn remove_stack(stack: &str, volumes: &[&str], timeout: Duration) -> Vec<String> {
-    let _ = run(&mut docker(&["stack", "rm", stack]));
-    let deadline = Instant::now() + timeout;
-    loop {
-        let left = left_behind(stack);
-        if left.is_empty() || Instant::now() > deadline {
-            return left;
-        }
-        if !left.iter().any(|l| l.starts_with("service ")) {
-            let label = format!("label=com.docker.stack.namespace={stack}");
-            let ids = run(&mut docker(&["ps", "-aq", "--filter", &label]));
-            for id in String::from_utf8_lossy(&ids.stdout).split_whitespace() {
-                let _ = run(&mut docker(&["rm", "--force", id]));
-            }
-            for v in volumes {
-                let _ = run(&mut docker(&["volume", "rm", &format!("{stack}_{v}")]));
-            }
-        }
-        std::thread::sleep(Duration::from_millis(500));
-    }
-}
 
 /// Everything the test made, undone in reverse when dropped (also after a failure).
 struct Swarm {
     stack: String,
     image: String,
-    secret: String,
+    secrets: Secrets,
     /// iceoryx2's folder for the containers; removed when this drops, after the stack is gone
     iox: tempfile::TempDir,
     /// The node folder bound as the containers' /dev/shm: one of the test's own, so that the
@@ -122,29 +33,20 @@ struct Swarm {
 impl Drop for Swarm {
     fn drop(&mut self) {
         if std::thread::panicking() {
-            for svc in [
-                "learner",
-                "replay",
-                "remote-actor",
-                "actor",
-                "model-trainer",
-            ] {
-                let out = run(&mut docker(&[
-                    "service",
-                    "logs",
-                    "--tail",
-                    "30",
-                    &format!("{}_{svc}", self.stack),
-                ]));
-                eprintln!(
-                    "---- {svc} ----\n{}{}",
-                    String::from_utf8_lossy(&out.stdout),
-                    String::from_utf8_lossy(&out.stderr)
-                );
-            }
+            dump_service_logs(
+                &self.stack,
+                &[
+                    "learner",
+                    "replay",
+                    "remote-actor",
+                    "actor",
+                    "model-trainer",
+                ],
+                30,
+            );
         }
         remove_stack(&self.stack, &["state"], Duration::from_secs(60));
-        let _ = run(&mut docker(&["secret", "rm", &self.secret]));
+        // the secrets are removed with their guard, after this
         let _ = run(&mut docker(&[
             "node",
             "update",
@@ -159,28 +61,6 @@ impl Drop for Swarm {
     }
 }
 
-/// The stack's services, containers, networks and volumes that still exist.
-fn left_behind(stack: &str) -> Vec<String> {
-    let filter = format!("name={stack}_");
-    let label = format!("label=com.docker.stack.namespace={stack}");
-    let mut left = Vec::new();
-    for (what, list) in [
-        ("service", &["service", "ls", "-q", "--filter", &filter][..]),
-        ("container", &["ps", "-aq", "--filter", &label][..]),
-        ("network", &["network", "ls", "-q", "--filter", &filter][..]),
-        ("volume", &["volume", "ls", "-q", "--filter", &filter][..]),
-    ] {
-        let out = run(&mut docker(list));
-        left.extend(
-            String::from_utf8_lossy(&out.stdout)
-                .lines()
-                .filter(|l| !l.trim().is_empty())
-                .map(|l| format!("{what} {l}")),
-        );
-    }
-    left
-}
-
 #[test]
 fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     if !docker_engine_or_skip() {
@@ -192,7 +72,11 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     let swarm = Swarm {
         stack: format!("mscvswarm{id}"),
         image: format!("mscv-swarm-test:{id}"),
-        secret: format!("mscv_token_{id}"),
+        secrets: Secrets::create(
+            &format!("mscv_token_{id}"),
+            &format!("swarm-test-{id}"),
+            &format!("mscv_tls_{id}"),
+        ),
         iox,
         // on the host's tmpfs, as /dev/shm itself is
         shm: PathBuf::from(format!("/dev/shm/mscv-swarm-{id}")),
@@ -201,14 +85,7 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     for dir in [swarm.iox.path(), swarm.shm.as_path()] {
         std::fs::create_dir_all(dir).unwrap();
         // the containers' user must own iceoryx2's folders
-        // SAFETY: chown(2) on a path of our own
-        let c_path = std::ffi::CString::new(dir.to_str().unwrap()).unwrap();
-        assert_eq!(
-            unsafe { libc::chown(c_path.as_ptr(), 10001, 10001) },
-            0,
-            "chown {}",
-            dir.display()
-        );
+        chown_to_containers(dir);
     }
 
     ok(&mut docker(&[
@@ -218,19 +95,6 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         "mscv.role=main",
         &swarm.membership.node,
     ]));
-    let mut secret = docker(&["secret", "create", &swarm.secret, "-"]);
-    secret.stdin(std::process::Stdio::piped());
-    let mut child = secret.stdout(std::process::Stdio::null()).spawn().unwrap();
-    {
-        use std::io::Write;
-        child
-            .stdin
-            .take()
-            .unwrap()
-            .write_all(format!("swarm-test-{id}").as_bytes())
-            .unwrap();
-    }
-    assert!(child.wait().unwrap().success(), "secret create");
     build_image(&swarm.image);
 
     let host_shm_before = iceoryx2_files("/dev/shm");
@@ -239,7 +103,8 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         docker(&["stack", "deploy", "-c", "stack.yml", &swarm.stack])
             .current_dir(repo_root().join("deploy/swarm"))
             .env("MSCV_IMAGE", &swarm.image)
-            .env("MSCV_SECRET", &swarm.secret)
+            .env("MSCV_SECRET", format!("mscv_token_{id}"))
+            .env("MSCV_TLS_SECRETS", format!("mscv_tls_{id}"))
             .env("MSCV_ALGO", "trpo")
             .env("MSCV_PORT", learner_port.to_string())
             .env("MSCV_REPLAY_PORT", replay_port.to_string())
@@ -247,15 +112,18 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
             .env("MSCV_SHM_DIR", &swarm.shm),
     );
 
+    // the stack serves TLS: the test dials the published ports as a client outside would
+    let learner = Dial::tls(learner_port, swarm.secrets.ca_pem(), "localhost");
+    let replay = Dial::tls(replay_port, swarm.secrets.ca_pem(), "localhost");
     let rt = runtime();
     wait_until("three iterations", Duration::from_secs(300), || {
-        learner_iteration(&rt, learner_port).is_some_and(|i| i >= 3)
+        learner_iteration(&rt, &learner).is_some_and(|i| i >= 3)
     });
     wait_until(
         "the first remote actor's segments",
         Duration::from_secs(120),
         || {
-            let a = replay_actor_counts(&rt, replay_port);
+            let a = replay_actor_counts(&rt, &replay);
             segments_of(&a, 1001) > 0 && segments_of(&a, 1) > 0
         },
     );
@@ -270,11 +138,11 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         "three remote actors contributing",
         Duration::from_secs(180),
         || {
-            let a = replay_actor_counts(&rt, replay_port);
+            let a = replay_actor_counts(&rt, &replay);
             [1001, 1002, 1003].iter().all(|&i| segments_of(&a, i) > 0)
         },
     );
-    let remote: Vec<String> = replay_actor_counts(&rt, replay_port)
+    let remote: Vec<String> = replay_actor_counts(&rt, &replay)
         .into_iter()
         .filter(|a| a.id >= 1000)
         .map(|a| a.transport)
@@ -289,8 +157,8 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
         &format!("name={}_remote-actor.2.", swarm.stack),
     ]));
     assert!(!victim.is_empty(), "no container of slot 2");
-    let before = segments_of(&replay_actor_counts(&rt, replay_port), 1002);
-    let at_kill = learner_iteration(&rt, learner_port).unwrap_or(0);
+    let before = segments_of(&replay_actor_counts(&rt, &replay), 1002);
+    let at_kill = learner_iteration(&rt, &learner).unwrap_or(0);
     ok(&mut docker(&["kill", victim.lines().next().unwrap()]));
     wait_until("a new task in slot 2", Duration::from_secs(120), || {
         let now = ok(&mut docker(&[
@@ -304,10 +172,10 @@ fn swarm_stack_scales_remote_actors_replaces_a_killed_one_and_leaves_nothing() {
     wait_until(
         "the replacement to contribute",
         Duration::from_secs(120),
-        || segments_of(&replay_actor_counts(&rt, replay_port), 1002) > before,
+        || segments_of(&replay_actor_counts(&rt, &replay), 1002) > before,
     );
     wait_until("training to go on", Duration::from_secs(120), || {
-        learner_iteration(&rt, learner_port).is_some_and(|i| i >= at_kill + 2)
+        learner_iteration(&rt, &learner).is_some_and(|i| i >= at_kill + 2)
     });
 
     assert!(
@@ -388,28 +256,6 @@ fn tasks(service: &str) -> Vec<(String, String)> {
             Some((slot, state.to_string()))
         })
         .collect()
-}
-
-/// A folder of the test's own under the system temp dir for the containers to bind, removed when
-/// its guard drops; 0755 (as `create_dir_all` makes them) rather than tempfile's 0700.
-fn container_dir(prefix: &str) -> tempfile::TempDir {
-    use std::os::unix::fs::PermissionsExt;
-    tempfile::Builder::new()
-        .prefix(prefix)
-        .permissions(std::fs::Permissions::from_mode(0o755))
-        .tempdir()
-        .unwrap()
-}
-
-fn chown_to_containers(path: &Path) {
-    let c_path = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
-    // SAFETY: chown(2) on a path of our own
-    assert_eq!(
-        unsafe { libc::chown(c_path.as_ptr(), 10001, 10001) },
-        0,
-        "chown {}",
-        path.display()
-    );
 }
 
 #[test]
