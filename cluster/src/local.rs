@@ -35,7 +35,7 @@ use mscv_types::{Batch, Segment};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio_util::sync::CancellationToken;
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 
 use mscv_learner::checkpoint::{Checkpoints, RunDirMode, restore_rng, rng_state};
 use mscv_learner::config::TrainConfig;
@@ -44,6 +44,10 @@ use mscv_learner::iteration::{FitReport, ModelInputs, RunCore};
 use mscv_learner::report::RunReport;
 
 use crate::error::Error;
+
+/// Mixed into the seed of the held-out windows' draws (an odd constant, so batch versions map
+/// to distinct streams).
+const HOLDOUT_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
 
 type Result<T, E = Error> = std::result::Result<T, E>;
 
@@ -119,7 +123,6 @@ struct Trained {
     ready: bool,
     updates_since_batch: u64,
     losses: BatchLosses,
-    secs: f64,
     /// Checkpoint bytes of the two trainers, to save with the learner's.
     model_ckpt: Vec<u8>,
     value_ckpt: Vec<u8>,
@@ -144,7 +147,6 @@ fn spawn_model_trainer(
         .spawn(move || {
             let a = &cfg.algorithm;
             for req in rx_req {
-                let start = Instant::now();
                 let result = (|| -> Result<Trained> {
                     if let Phase::Restore(value, model) = &req.phase {
                         fit = Fit::new(
@@ -153,6 +155,8 @@ fn spawn_model_trainer(
                             a.value.minibatch,
                             a.model.pretrain_steps as u64,
                             cfg.min_model_updates(),
+                            cfg.model_trainer.value_updates(cfg.batch_steps) as u64,
+                            cfg.model_trainer.until_converged,
                         )?;
                     }
                     let k = a.model.window;
@@ -184,7 +188,22 @@ fn spawn_model_trainer(
                     fit.set_policy(&req.policy)?;
                     if req.phase == Phase::Batch {
                         // the batch is in replay (the caller inserted it first): its count starts
-                        fit.set_batch(req.policy.version);
+                        let v = req.policy.version;
+                        fit.set_batch(v);
+                        if let Some((v, count)) = fit.holdout_wanted() {
+                            // a stream of its own, so that the training draws are the same
+                            // with the budget fixed or following the need
+                            let mut held = ChaCha8Rng::seed_from_u64(
+                                cfg.seed ^ v.wrapping_mul(HOLDOUT_STREAM),
+                            );
+                            let w = replay
+                                .lock()
+                                .map_err(poisoned)?
+                                .sample_windows_since(k, count, v, &mut held);
+                            if let Some(w) = w {
+                                fit.set_holdout(v, w)?;
+                            }
+                        }
                     }
                     // as the model-trainer process does it: updates of one model step and
                     // its share of the value steps, the two on two threads
@@ -225,7 +244,6 @@ fn spawn_model_trainer(
                         ready: fit.ready(),
                         updates_since_batch: fit.updates_since(req.policy.version).unwrap_or(0),
                         losses: fit.batch_losses(),
-                        secs: start.elapsed().as_secs_f64(),
                         model_ckpt: model.checkpoint_bytes()?,
                         value_ckpt: value_trainer.checkpoint_bytes()?,
                     })
@@ -249,6 +267,11 @@ fn train_round(
 ) -> Result<Trained> {
     tx.send(req)
         .map_err(|_| Error::ThreadEnded("model-trainer"))?;
+    round_done(rx, core)
+}
+
+/// The answer to a round already asked for.
+fn round_done(rx: &Receiver<Result<(Trained, ChaCha8Rng)>>, core: &mut RunCore) -> Result<Trained> {
     let (t, rng) = rx
         .recv()
         .map_err(|_| Error::ThreadEnded("model-trainer"))??;
@@ -291,27 +314,24 @@ impl Wiring for InProcess {
     fn batch(&mut self, core: &mut RunCore, policy: &PolicySnapshot) -> Result<Option<BatchIn>> {
         let cfg = &self.cfg;
         let v = policy.version;
-        let mut model_s = 0.0;
         let before_batch = cfg.model_trainer.updates_before_batch;
-        if let Some((tx, rx)) = &self.trainer
+        let mut training = None;
+        if let Some((tx, _)) = &self.trainer
             && before_batch > 0
             && core.state.iteration > 0
         {
             // what the distributed model trainer does while the actors collect batch v: it
-            // trains on with policy v's importance weights on the data already in replay
+            // trains on with policy v's importance weights on the data already in replay, on
+            // its own thread while the actor's collect
             let per = cfg.model_trainer.value_steps_per_model_step() as usize;
-            let t = train_round(
-                tx,
-                rx,
-                core,
-                TrainRequest {
-                    policy: policy.clone(),
-                    model_updates: before_batch,
-                    value_updates: before_batch * per,
-                    phase: Phase::BeforeBatch,
-                },
-            )?;
-            model_s += t.secs;
+            tx.send(TrainRequest {
+                policy: policy.clone(),
+                model_updates: before_batch,
+                value_updates: before_batch * per,
+                phase: Phase::BeforeBatch,
+            })
+            .map_err(|_| Error::ThreadEnded("model-trainer"))?;
+            training = Some(Instant::now());
         }
         self.replay.lock().map_err(poisoned)?.set_latest_version(v);
         self.to_actor
@@ -321,6 +341,18 @@ impl Wiring for InProcess {
             .from_actor
             .recv()
             .map_err(|_| Error::ThreadEnded("actor"))??;
+        // the round ends before batch v goes in, so that what it sampled never depends on
+        // which thread was faster; the time it adds beyond the collection is the fit's
+        let mut model_s = 0.0;
+        if let Some(started) = training {
+            let waited = Instant::now();
+            round_done(&self.trainer()?.1, core)?;
+            model_s = waited.elapsed().as_secs_f64();
+            debug!(
+                overlapped_s = (waited - started).as_secs_f64(),
+                "training before the batch"
+            );
+        }
         let replay_start = Instant::now();
         let batch: Batch = {
             let mut r = self.replay.lock().map_err(poisoned)?;
@@ -555,6 +587,8 @@ fn open(cfg: &TrainConfig, mode: RunDirMode) -> Result<(RunCore, InProcess)> {
             a.value.minibatch,
             a.model.pretrain_steps as u64,
             cfg.min_model_updates(),
+            cfg.model_trainer.value_updates(cfg.batch_steps) as u64,
+            cfg.model_trainer.until_converged,
         )?;
         Ok::<_, Error>(spawn_model_trainer(cfg.clone(), fit, replay.clone(), rng))
     });

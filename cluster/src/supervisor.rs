@@ -204,6 +204,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             // the in-process trainer's ratio of value to model steps per batch
             value_steps_per_model_step: cfg.model_trainer.value_steps_per_model_step(),
             min_model_updates: min_updates,
+            until_converged: cfg.model_trainer.until_converged,
             batch_steps: cfg.batch_steps as u64,
             publish_every: min_updates.max(1),
             // pretraining sees the initial policy's first batch

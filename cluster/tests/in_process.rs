@@ -280,6 +280,39 @@ fn the_wiring_comparison_options_change_what_they_say() {
         "iteration 1 has no policy to train ahead with"
     );
     assert_ne!(m0[1..], m1[1..], "later iterations train ahead");
+    // ahead on a thread of its own, while the actor collects: the same curve every time
+    let (_tb2, again) = tempdir("before-again");
+    let mut b2 = b.clone();
+    b2.run_dir = Some(again.clone());
+    local::run(&b2, RunDirMode::Fresh, &stop, false).unwrap();
+    assert_eq!(
+        curve(&again),
+        curve(&before),
+        "overlapped, yet deterministic"
+    );
+
+    // a budget that follows the need: at most the fixed budget (50 here), at least the floor,
+    // fewer wherever the model stopped improving on the batch's held-out windows
+    let (_tn, need) = tempdir("need");
+    let mut n = c.clone();
+    n.run_dir = Some(need.clone());
+    n.model_trainer.model_updates_per_1k_steps = 83.4;
+    n.model_trainer.until_converged = Some(mscv_replay::Convergence {
+        min_updates: 6,
+        check_every: 2,
+        patience: 2,
+        tolerance: 0.5,
+        holdout_windows: 32,
+    });
+    local::run(&n, RunDirMode::Fresh, &stop, false).unwrap();
+    let used: Vec<u64> = column(&need, "model/updates_since_batch")
+        .iter()
+        .map(|u| u.parse::<f64>().unwrap() as u64)
+        .collect();
+    assert!(
+        used.iter().all(|u| (6..=50).contains(u)) && used.iter().any(|&u| u < 50),
+        "updates per batch {used:?}: within [6, 50], under the cap somewhere"
+    );
 }
 
 fn column(dir: &Path, name: &str) -> Vec<String> {

@@ -94,6 +94,12 @@ pub struct ModelTrainerConfig {
     /// actors collect; 0 (the default) trains between insertion and update only, as
     /// Algorithm 1 does.
     pub updates_before_batch: usize,
+    /// The budget follows the need: a batch gets at most `model_updates_per_1k_steps` updates,
+    /// fewer once the model stops improving on held-out windows of that batch
+    /// ([`mscv_replay::Convergence`]: `[model_trainer.until_converged]`, e.g. `min_updates = 20`,
+    /// `check_every = 10`, `patience = 2`, `tolerance = 0.01`, `holdout_windows = 512`).
+    /// Absent: the fixed budget. The value steps go with the model's updates, so they follow too.
+    pub until_converged: Option<mscv_replay::Convergence>,
     /// Names this section had before the budget followed the data: refused by `validate`
     /// with the name that replaced each.
     #[serde(default, skip_serializing)]
@@ -112,6 +118,7 @@ impl Default for ModelTrainerConfig {
             replay_capacity_batches: 40,
             max_staleness: 10,
             updates_before_batch: 0,
+            until_converged: None,
             model_updates_per_batch: None,
             value_updates_per_batch: None,
             replay_capacity: None,
@@ -174,6 +181,10 @@ impl ModelTrainerConfig {
                     format!("was replaced by model_trainer.{new}"),
                 ));
             }
+        }
+        if let Some(c) = &self.until_converged {
+            c.validate()
+                .map_err(|(field, why)| invalid(&format!("model_trainer.{field}"), why))?;
         }
         for (name, v) in [
             (

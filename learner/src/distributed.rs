@@ -123,6 +123,7 @@ struct AcceptedModel {
     policy_version_trained_against: u64,
     updates_since_batch: u64,
     batch_steps_in_replay: u64,
+    converged: bool,
     model: ModelSnapshot,
     value: ValueSnapshot,
     fit: FitReport,
@@ -154,6 +155,7 @@ fn accept_model(m: &v1::ModelSnapshot, dims: (usize, usize)) -> Result<AcceptedM
         policy_version_trained_against: m.policy_version_trained_against,
         updates_since_batch: m.updates_since_batch,
         batch_steps_in_replay: m.batch_steps_in_replay,
+        converged: m.converged,
         model,
         value,
         fit: FitReport {
@@ -338,6 +340,9 @@ async fn model_for(
     state: &PolicyState,
 ) -> Result<Option<Arc<AcceptedModel>>, Error> {
     let min_updates = cfg.min_model_updates();
+    // a budget that follows the need: the trainer's word that the model stopped improving on
+    // the batch, past this learner's own floor
+    let floor = cfg.model_trainer.until_converged.map(|c| c.min_updates);
     let stall = cfg.cluster.stall_timeout_secs;
     let start = Instant::now();
     loop {
@@ -349,7 +354,8 @@ async fn model_for(
         if let Some(m) = &newest
             && m.policy_version_trained_against == v
             && m.batch_steps_in_replay >= batch
-            && m.updates_since_batch >= min_updates
+            && (m.updates_since_batch >= min_updates
+                || floor.is_some_and(|f| m.converged && m.updates_since_batch >= f))
             && refused.is_none_or(|r| m.version > r)
         {
             return Ok(Some(m.clone()));

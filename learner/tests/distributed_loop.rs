@@ -159,6 +159,7 @@ fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelS
         value_loss: Some(snapshot_loss(version, 1)),
         batch_steps_in_replay: STEPS as u64,
         value_ess_fraction: Some(0.5),
+        converged: false,
     }
 }
 
@@ -355,11 +356,18 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     wait_for_waiting(&c, "counted from 0 of its steps in replay").await;
     assert_eq!(c.status().await.policy_version, 0);
 
-    c.models.send_replace(Some(model_snapshot(4, 0, 10)));
+    // the trainer's word that its model stopped improving, to a learner with a fixed budget:
+    // not enough
+    let mut converged = model_snapshot(4, 0, 5);
+    converged.converged = true;
+    c.models.send_replace(Some(converged));
+    wait_for_waiting(&c, "newest is version 4 for policy 0 after 5 updates").await;
+
+    c.models.send_replace(Some(model_snapshot(5, 0, 10)));
     wait_for_version(&c, 1).await;
     let s = c.status().await;
     assert_eq!((s.iteration, s.env_steps), (1, STEPS as u64));
-    c.models.send_replace(Some(model_snapshot(5, 1, 12)));
+    c.models.send_replace(Some(model_snapshot(6, 1, 12)));
     let report = tokio::time::timeout(Duration::from_secs(60), run)
         .await
         .unwrap()
@@ -381,7 +389,7 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     ] {
         assert!(header.iter().any(|h| h == col), "{col} in {header:?}");
     }
-    // the losses of the snapshots each update used: versions 4 and 5
+    // the losses of the snapshots each update used: versions 5 and 6
     let (header, values) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
     let column = |name: &str| {
         let i = header.iter().position(|h| h == name).unwrap();
@@ -389,11 +397,11 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     };
     assert_eq!(
         column("losses/model"),
-        vec![snapshot_loss(4, 0), snapshot_loss(5, 0)]
+        vec![snapshot_loss(5, 0), snapshot_loss(6, 0)]
     );
     assert_eq!(
         column("losses/value"),
-        vec![snapshot_loss(4, 1), snapshot_loss(5, 1)]
+        vec![snapshot_loss(5, 1), snapshot_loss(6, 1)]
     );
     assert_eq!(latest(&dir), "iter-000002");
     assert!(
@@ -401,6 +409,53 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
             .exists()
     );
     assert!(dir.join("summary.json").exists() && dir.join("learning_curve.png").exists());
+    for s in c.stops.drain(..) {
+        let _ = s.send(());
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_whose_budget_follows_the_need_takes_a_converged_snapshot_past_its_floor() {
+    let (_tmp, dir) = run_dir("need");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 1);
+    cfg.model_trainer.until_converged = Some(mscv_replay::Convergence {
+        min_updates: 4,
+        ..Default::default()
+    });
+    let mut c = Cluster::start(&mut cfg).await;
+    let listener = c.listener.take().unwrap();
+    let run = tokio::spawn(distributed::run(
+        cfg.clone(),
+        Launch::default(),
+        listener,
+        std::future::pending(),
+    ));
+    // under the floor, converged or not; past it but not converged: still the fixed 10
+    let mut under = model_snapshot(1, 0, 3);
+    under.converged = true;
+    c.models.send_replace(Some(under));
+    wait_for_waiting(&c, "newest is version 1 for policy 0 after 3 updates").await;
+    c.models.send_replace(Some(model_snapshot(2, 0, 6)));
+    wait_for_waiting(&c, "newest is version 2 for policy 0 after 6 updates").await;
+    assert_eq!(c.status().await.policy_version, 0);
+    let mut open = model_snapshot(3, 0, 6);
+    open.converged = true;
+    c.models.send_replace(Some(open));
+    let report = tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(report.iterations, 1);
+    let (header, values) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
+    let age = header
+        .iter()
+        .position(|h| h == "model/updates_since_batch")
+        .unwrap();
+    assert_eq!(
+        values[0][age], 6.0,
+        "the converged snapshot was the one used"
+    );
     for s in c.stops.drain(..) {
         let _ = s.send(());
     }

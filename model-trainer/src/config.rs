@@ -58,6 +58,11 @@ pub struct Config {
     /// `cluster.min_model_updates` (by default its `model_updates_per_1k_steps` for one batch),
     /// which `learner --actors N` passes on.
     pub min_model_updates: u64,
+    /// The budget follows the need: the gate opens before `min_model_updates` once the model
+    /// stops improving on held-out windows of the batch (`[until_converged]`, the learner's
+    /// `[model_trainer.until_converged]`; see `mscv_replay::Convergence`). Absent: a fixed
+    /// budget.
+    pub until_converged: Option<mscv_replay::Convergence>,
     /// Steps of one learner batch (the learner's `batch_steps`, read from `--learner-config`
     /// when given). Batch v is in replay once replay holds this many steps of policy v; the gate
     /// counts batch v's updates from then, on data sampled after it (Algorithm 1's order).
@@ -107,6 +112,7 @@ impl Default for Config {
             train_value: true,
             value_steps_per_model_step: 20,
             min_model_updates: 100,
+            until_converged: None,
             batch_steps: 5000,
             publish_every: 100,
             // one on-policy batch of the paper (section 6): pretraining sees a full batch of
@@ -237,6 +243,10 @@ impl Config {
                     format!("was renamed: use {new} (the learner's name for the same number)"),
                 ));
             }
+        }
+        if let Some(c) = &self.until_converged {
+            c.validate()
+                .map_err(|(field, why)| Error::config(field, why))?;
         }
         mscv_proto::server::check_exposure(
             self.listen.ip(),

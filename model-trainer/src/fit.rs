@@ -9,7 +9,7 @@ use mscv_algo::model::ModelTrainer;
 use mscv_algo::policy::{PolicyDensity, PolicySnapshot};
 use mscv_algo::update::{UpdateOutcome, ValueSums, ValueWork};
 use mscv_algo::value::ValueTrainer;
-use mscv_replay::{UpdateGate, UpdateGateConfig};
+use mscv_replay::{Convergence, UpdateGate, UpdateGateConfig};
 use mscv_types::{TransitionBatch, WindowBatch};
 
 use crate::error::Error;
@@ -22,6 +22,9 @@ pub struct Fit {
     model: ModelTrainer,
     value: Option<ValueTrainer>,
     value_minibatch: usize,
+    /// Value steps a batch gets, whatever the model's budget: once the model stopped improving
+    /// on the batch, updates go on with the value steps alone until these are done.
+    value_steps_per_batch: u64,
     pretrain_steps: u64,
     gate: UpdateGate,
     policy: Option<(u64, PolicyDensity)>,
@@ -29,6 +32,16 @@ pub struct Fit {
     batch: Option<u64>,
     /// What the updates counted toward that batch measured.
     since_batch: BatchLosses,
+    /// With a budget that follows the need: windows of the newest batch the gate's checks
+    /// measure the model on, and the first and the latest loss there.
+    holdout: Option<Holdout>,
+}
+
+struct Holdout {
+    version: u64,
+    windows: WindowBatch,
+    first: f64,
+    last: f64,
 }
 
 /// Means over the updates counted toward the newest batch (those since it was in replay):
@@ -61,29 +74,37 @@ impl BatchLosses {
 
 impl Fit {
     /// `min_model_updates`: updates after a batch is in replay before a snapshot may be used
-    /// for it. A resumed model trainer's updates count as done: pretraining is not repeated.
+    /// for it; with `until_converged`, at most that many model steps (the model stops once it
+    /// stops improving on the batch's held-out windows, see [`Fit::holdout_wanted`]), while
+    /// the value function still gets its `value_steps_per_batch`. A resumed model trainer's
+    /// updates count as done: pretraining is not repeated.
     pub fn new(
         model: ModelTrainer,
         value: Option<ValueTrainer>,
         value_minibatch: usize,
         pretrain_steps: u64,
         min_model_updates: u64,
+        value_steps_per_batch: u64,
+        until_converged: Option<Convergence>,
     ) -> Result<Self, Error> {
         let mut gate = UpdateGate::new(UpdateGateConfig {
             min_model_updates,
             min_pretrain_updates: pretrain_steps,
+            until_converged,
         })
-        .map_err(|e| Error::config("min_model_updates", e.to_string()))?;
+        .map_err(|e| Error::config("until_converged", e.to_string()))?;
         gate.record_updates(model.updates);
         Ok(Fit {
             model,
             value,
             value_minibatch: value_minibatch.max(1),
+            value_steps_per_batch,
             pretrain_steps,
             gate,
             policy: None,
             batch: None,
             since_batch: BatchLosses::default(),
+            holdout: None,
         })
     }
 
@@ -103,7 +124,12 @@ impl Fit {
             *have = new;
         }
         if let Some(b) = self.batch {
+            let holdout = self.holdout.take();
             self.set_batch(b);
+            // the new networks measure themselves on the same windows
+            if let Some(h) = holdout.filter(|h| h.version == b) {
+                let _ = self.set_holdout(b, h.windows);
+            }
         }
     }
 
@@ -171,7 +197,46 @@ impl Fit {
         self.since_batch = BatchLosses::default();
         self.batch = Some(version);
         self.gate.record_batch(version);
+        self.holdout = None;
         true
+    }
+
+    /// How many windows of the newest batch the budget's checks want, while they are still
+    /// missing (`None`: a fixed budget, or they are in).
+    pub fn holdout_wanted(&self) -> Option<(u64, usize)> {
+        let c = self.gate.config().until_converged?;
+        let v = self.batch?;
+        (self.holdout.is_none() && self.pretrained()).then_some((v, c.holdout_windows))
+    }
+
+    /// Windows drawn from batch `version`'s own steps for the budget's checks; the model's
+    /// loss on them now is the baseline the checks compare against. Ignored for any other
+    /// batch than the newest.
+    pub fn set_holdout(&mut self, version: u64, windows: WindowBatch) -> Result<(), Error> {
+        if self.batch != Some(version) || self.gate.config().until_converged.is_none() {
+            return Ok(());
+        }
+        let loss = self.model.loss(&windows)?.loss;
+        self.gate.record_holdout_loss(version, loss);
+        self.holdout = Some(Holdout {
+            version,
+            windows,
+            first: loss,
+            last: loss,
+        });
+        Ok(())
+    }
+
+    /// The model's loss on the newest batch's held-out windows when they were drawn and at
+    /// the latest check (`None`: a fixed budget, or none yet).
+    pub fn holdout_losses(&self) -> Option<(f64, f64)> {
+        self.holdout.as_ref().map(|h| (h.first, h.last))
+    }
+
+    /// Whether the model stopped improving on the newest batch before its fixed budget was
+    /// spent: its steps for the batch are over.
+    pub fn converged(&self) -> bool {
+        self.batch.is_some_and(|v| self.gate.converged(v))
     }
 
     /// The losses of the updates counted toward the newest batch.
@@ -188,9 +253,16 @@ impl Fit {
         self.gate.updates_since(version)
     }
 
-    /// Pretrained, and enough updates since the newest batch was in replay.
+    /// Pretrained, and enough updates since the newest batch was in replay: the model's
+    /// budget (or its need), and the value function's steps where the model stopped early.
     pub fn ready(&self) -> bool {
-        self.batch.is_some_and(|v| self.gate.snapshot_ready(v))
+        let Some(v) = self.batch else {
+            return false;
+        };
+        self.gate.snapshot_ready(v)
+            && (!self.gate.converged(v)
+                || self.value.is_none()
+                || self.since_batch.value.steps >= self.value_steps_per_batch)
     }
 
     /// One update: the model step on `windows` (none: the value steps alone) and the value
@@ -204,6 +276,8 @@ impl Fit {
         transitions: Option<&TransitionBatch>,
         counts: bool,
     ) -> Result<UpdateOutcome, Error> {
+        // the model's need for this batch is met: the value steps go on alone
+        let windows = windows.filter(|_| !(counts && self.converged()));
         let value = match (&mut self.value, transitions, &self.policy) {
             (Some(trainer), Some(t), Some((_, policy))) => Some(ValueWork {
                 trainer,
@@ -224,6 +298,12 @@ impl Fit {
                 self.since_batch.model_steps += 1;
             }
             self.since_batch.value.merge(&out.value);
+            if let Some(h) = &mut self.holdout
+                && self.gate.check_due(h.version)
+            {
+                h.last = self.model.loss(&h.windows)?.loss;
+                self.gate.record_holdout_loss(h.version, h.last);
+            }
         }
         Ok(out)
     }

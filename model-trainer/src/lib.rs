@@ -130,6 +130,7 @@ pub async fn run(
         stop.clone(),
     ));
 
+    let (holdouts_tx, holdouts_rx) = mpsc::channel(1);
     let (windows_tx, windows_rx) = mpsc::channel(config.prefetch);
     let (transitions_tx, transitions_rx) = mpsc::channel(config.prefetch);
     {
@@ -153,6 +154,17 @@ pub async fn run(
                 batches_tx,
                 s.clone(),
             ));
+            if let Some(need) = &c.until_converged {
+                fetchers.spawn(sources::holdouts(
+                    client.clone(),
+                    (need.holdout_windows as u32, model.window as u32),
+                    Seeds::new(c.seed, 3),
+                    expected.clone(),
+                    batches.clone(),
+                    holdouts_tx,
+                    s.clone(),
+                ));
+            }
             fetchers.spawn(sources::prefetch(
                 client.clone(),
                 Kind::Windows {
@@ -194,6 +206,7 @@ pub async fn run(
         policies: policy_rx,
         batches: batches_rx,
         rollbacks: rollbacks_rx,
+        holdouts: holdouts_rx,
         stop: stop.clone(),
     };
     let (done_tx, done_rx) = oneshot::channel();

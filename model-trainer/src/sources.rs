@@ -403,6 +403,70 @@ pub(crate) async fn prefetch(
     Ok(())
 }
 
+/// For a budget that follows the need: once per batch that arrives in replay, `count` windows
+/// of `k` steps drawn from that batch's own steps (`min_policy_version`), the windows the
+/// gate's checks measure the model on. Ends when stopped or when the receiver is gone.
+pub(crate) async fn holdouts(
+    mut client: ReplayClient,
+    (count, k): (u32, u32),
+    mut seeds: Seeds,
+    expected: Expected,
+    mut batches: watch::Receiver<Option<BatchIn>>,
+    out: mpsc::Sender<(u64, WindowBatch)>,
+    stop: CancellationToken,
+) -> Result<(), Error> {
+    let mut backoff = Backoff::new(RETRY);
+    let mut done: Option<u64> = None;
+    while !stop.is_cancelled() {
+        let Some(v) = *batches.borrow_and_update() else {
+            tokio::select! {
+                changed = batches.changed() => if changed.is_err() { break },
+                () = stop.cancelled() => break,
+            }
+            continue;
+        };
+        if done.is_some_and(|d| d >= v.version) {
+            tokio::select! {
+                changed = batches.changed() => if changed.is_err() { break },
+                () = stop.cancelled() => break,
+            }
+            continue;
+        }
+        let req = SampleWindowsRequest {
+            count,
+            k,
+            seed: Some(seeds.next()),
+            min_policy_version: Some(v.version),
+        };
+        let r = tokio::select! {
+            r = client.sample_windows(req) => r,
+            () = stop.cancelled() => break,
+        };
+        match r.map(|r| WindowBatch::try_from(r.into_inner())) {
+            Ok(Ok(w)) => {
+                expected.dims("replay data", w.obs_dim, w.act_dim)?;
+                backoff.reset();
+                done = Some(v.version);
+                tokio::select! {
+                    sent = out.send((v.version, w)) => if sent.is_err() { break },
+                    () = stop.cancelled() => break,
+                }
+                continue;
+            }
+            Ok(Err(e)) => warn!(error = %e, "replay sent malformed held-out windows, asking again"),
+            Err(status) => {
+                if backoff.attempt() == 0 {
+                    info!(version = v.version, reason = %status_chain(&status), "held-out windows not sampled yet, backing off");
+                }
+            }
+        }
+        if !backoff.wait(&stop).await {
+            break;
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

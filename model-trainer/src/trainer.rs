@@ -55,6 +55,9 @@ pub(crate) struct Inputs {
     pub batches: watch::Receiver<Option<BatchIn>>,
     /// Networks to train on from, sent by `RollBack`.
     pub rollbacks: mpsc::Receiver<RollBack>,
+    /// With a budget that follows the need: each batch's held-out windows
+    /// ([`crate::sources::holdouts`]).
+    pub holdouts: mpsc::Receiver<(u64, WindowBatch)>,
     pub stop: CancellationToken,
 }
 
@@ -240,6 +243,8 @@ impl Trainer {
             config.algorithm.value.minibatch,
             config.algorithm.model.pretrain_steps as u64,
             config.min_model_updates,
+            config.min_model_updates * config.value_steps_per_model_step as u64,
+            config.until_converged,
         )?;
         Ok(Trainer {
             obs_dim,
@@ -312,6 +317,9 @@ impl Trainer {
                 if let Some(b) = b {
                     self.set_batch(b)?;
                 }
+            }
+            while let Ok((v, windows)) = inputs.holdouts.try_recv() {
+                self.fit.set_holdout(v, windows)?;
             }
             let waiting = Instant::now();
             let Some(Sampled::Windows(windows, windows_after)) =
@@ -594,6 +602,7 @@ impl Trainer {
             value_loss: losses.value_loss(),
             value_ess_fraction: losses.value_ess_fraction(),
             batch_steps_in_replay,
+            converged: ready && self.fit.batch() == Some(policy_version) && self.fit.converged(),
         });
         self.published_at = Some(self.fit.updates());
         metrics::counter!("mscv_model_trainer_snapshots_published_total", "reason" => reason)

@@ -269,6 +269,78 @@ async fn the_gate_counts_from_the_new_batch_in_replay_not_from_the_new_policy() 
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_budget_that_follows_the_need_opens_the_gate_once_the_model_stops_improving() {
+    let learner = TestLearner::new();
+    let p0 = policy(0, 2);
+    learner.publish(wire_policy(&p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    replay.insert(0, rollouts(&p0, 2000, 11, 0));
+    let (l, r) = (
+        serve_learner(learner.clone()).await,
+        serve_replay(replay.clone()).await,
+    );
+    let mut config = tiny_config(&l.addr, &r.addr);
+    // a cap the model's steps never reach in this test (the value's 3 x 200 steps are done
+    // alone once the model stopped improving): only the held-out checks can open the gate
+    config.min_model_updates = 200;
+    // a loose tolerance, so that the checks go stale within a few of them
+    let need = mscv_replay::Convergence {
+        min_updates: 15,
+        check_every: 5,
+        patience: 2,
+        tolerance: 0.5,
+        holdout_windows: 64,
+    };
+    config.until_converged = Some(need);
+    let trainer = start_trainer(config).await;
+    let mut client = trainer.client(None).await;
+    let opened_for = |v: u64| {
+        move |got: &[ModelSnapshot]| {
+            got.iter()
+                .any(|s| s.policy_version_trained_against == v && s.converged)
+        }
+    };
+    let got = watch_until(&mut client, Duration::from_secs(60), opened_for(0)).await;
+    let open = got.iter().find(|s| s.converged).unwrap();
+    assert!(
+        (need.min_updates..200).contains(&open.updates_since_batch),
+        "opened after {} updates, the floor is {}",
+        open.updates_since_batch,
+        need.min_updates
+    );
+    assert!(
+        got.iter()
+            .filter(|s| s.updates_since_batch < need.min_updates)
+            .all(|s| !s.converged),
+        "never under the floor"
+    );
+
+    // the next batch starts over: held-out windows of its own, a gate closed until they stop
+    // improving too
+    let p1 = policy(1, 2);
+    learner.publish(wire_policy(&p1, "Hopper-v5"));
+    replay.insert(1, rollouts(&p1, 500, 12, 1));
+    let got = watch_until(&mut client, Duration::from_secs(60), opened_for(1)).await;
+    let v1: Vec<&ModelSnapshot> = got
+        .iter()
+        .filter(|s| s.policy_version_trained_against == 1)
+        .collect();
+    let open = v1.iter().find(|s| s.converged).unwrap();
+    assert!(open.batch_steps_in_replay >= 500, "{open:?}");
+    assert!(open.updates_since_batch >= need.min_updates, "{open:?}");
+    assert!(
+        v1.iter()
+            .take_while(|s| !s.converged)
+            .all(|s| s.updates_since_batch < open.updates_since_batch),
+        "the gate opens once per batch, at the first stale run of checks"
+    );
+    trainer
+        .shut_down_within(Duration::from_secs(10))
+        .await
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn follows_the_learner_across_a_learner_restart() {
     let p0 = policy(0, 8);
     let first = TestLearner::new();
@@ -325,6 +397,7 @@ fn valid_snapshot(version: u64) -> ModelSnapshot {
         value_loss: None,
         batch_steps_in_replay: 0,
         value_ess_fraction: None,
+        converged: false,
     }
 }
 

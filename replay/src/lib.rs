@@ -29,5 +29,5 @@ mod stats;
 
 pub use config::{DataBounds, ReplayConfig};
 pub use error::ReplayError;
-pub use rate_limiter::{RateLimiter, RateLimiterConfig, UpdateGate, UpdateGateConfig};
+pub use rate_limiter::{Convergence, RateLimiter, RateLimiterConfig, UpdateGate, UpdateGateConfig};
 pub use replay::{Reject, RejectReason, Replay, ReplayStats, VersionStats};

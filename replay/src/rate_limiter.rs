@@ -193,7 +193,7 @@ impl RateLimiter {
 }
 
 /// What the learner waits for before using a model snapshot.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct UpdateGateConfig {
     /// Model-trainer updates required after a batch's data arrived before the learner may use a
@@ -204,6 +204,75 @@ pub struct UpdateGateConfig {
     /// data (ALGORITHM.md, "Model training", Algorithm 1).
     #[serde(default)]
     pub min_pretrain_updates: u64,
+    /// Opens the gate before `min_model_updates` once the model has stopped improving on
+    /// held-out windows of the batch: the budget follows the need, `min_model_updates` is its
+    /// cap. `None`: a fixed budget.
+    #[serde(default)]
+    pub until_converged: Option<Convergence>,
+}
+
+/// When a model has trained enough for a batch: its multi-step loss on windows of that batch
+/// (drawn once, when the batch arrives) has not improved by more than `tolerance` (relative) in
+/// `patience` checks in a row, one every `check_every` updates, and at least `min_updates`
+/// updates are done. The windows come from the batch's own steps, which the updates have
+/// mostly not sampled yet (replay holds tens of batches), so the loss on them measures how the
+/// model does on the data the learner is about to imagine from, not how well it remembers.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Convergence {
+    pub min_updates: u64,
+    pub check_every: u64,
+    pub patience: u32,
+    pub tolerance: f64,
+    /// Windows drawn from the batch for the checks.
+    pub holdout_windows: usize,
+}
+
+impl Default for Convergence {
+    fn default() -> Self {
+        Convergence {
+            min_updates: 20,
+            check_every: 10,
+            patience: 2,
+            tolerance: 0.01,
+            holdout_windows: 512,
+        }
+    }
+}
+
+impl Convergence {
+    /// Every field in range, or the first that is not, with why.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        if self.check_every == 0 {
+            return Err(("until_converged.check_every", "must be positive".into()));
+        }
+        if self.patience == 0 {
+            return Err(("until_converged.patience", "must be positive".into()));
+        }
+        if !(self.tolerance.is_finite() && (0.0..1.0).contains(&self.tolerance)) {
+            return Err((
+                "until_converged.tolerance",
+                format!(
+                    "must be in [0, 1) (a relative improvement), not {}",
+                    self.tolerance
+                ),
+            ));
+        }
+        if self.holdout_windows == 0 {
+            return Err(("until_converged.holdout_windows", "must be positive".into()));
+        }
+        Ok(())
+    }
+}
+
+/// The held-out checks of the newest batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Checks {
+    version: u64,
+    best: f64,
+    /// Checks in a row without an improvement beyond the tolerance.
+    stale: u32,
+    checked_at: u64,
 }
 
 /// Batches whose arrival the gate remembers; older ones are forgotten and never ready.
@@ -213,21 +282,31 @@ const GATE_HISTORY: usize = 64;
 /// batch at hand arrived. The trainer calls [`UpdateGate::record_update`] per gradient step; the
 /// side that sees batches arrive calls [`UpdateGate::record_batch`]; the learner asks
 /// [`UpdateGate::snapshot_ready`].
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct UpdateGate {
     config: UpdateGateConfig,
     updates: u64,
     /// (version, updates done when its batch arrived), oldest first.
     arrivals: VecDeque<(u64, u64)>,
+    /// With `until_converged`: the newest batch's checks, once its first held-out loss is in;
+    /// and the batches the gate opened for early.
+    checks: Option<Checks>,
+    converged: VecDeque<u64>,
 }
 
 impl UpdateGate {
     /// Every config is valid; the `Result` keeps construction uniform with the other objects.
     pub fn new(config: UpdateGateConfig) -> Result<Self, ReplayError> {
+        if let Some(c) = &config.until_converged {
+            c.validate()
+                .map_err(|(field, why)| ReplayError::config(field, why))?;
+        }
         Ok(UpdateGate {
             config,
             updates: 0,
             arrivals: VecDeque::new(),
+            checks: None,
+            converged: VecDeque::new(),
         })
     }
 
@@ -242,6 +321,70 @@ impl UpdateGate {
             self.arrivals.pop_front();
         }
         self.arrivals.push_back((version, self.updates));
+        if self.checks.is_some_and(|c| c.version != version) {
+            self.checks = None;
+        }
+        self.converged.retain(|&v| v != version);
+    }
+
+    /// Whether a held-out loss for batch `version` is due now: its first (the baseline), or
+    /// `check_every` updates after the last, while the gate is still closed for it.
+    pub fn check_due(&self, version: u64) -> bool {
+        let Some(c) = &self.config.until_converged else {
+            return false;
+        };
+        if self.snapshot_ready(version) || self.arrivals.back().is_none_or(|a| a.0 != version) {
+            return false;
+        }
+        match &self.checks {
+            Some(k) if k.version == version => self.updates >= k.checked_at + c.check_every,
+            _ => true,
+        }
+    }
+
+    /// The model's loss on batch `version`'s held-out windows, now. The first is the baseline;
+    /// after it, a loss that is not `tolerance` below the best so far is a stale check, and
+    /// `patience` of them in a row (past `min_updates`) open the gate for the batch.
+    pub fn record_holdout_loss(&mut self, version: u64, loss: f64) {
+        let Some(c) = self.config.until_converged else {
+            return;
+        };
+        if self.arrivals.back().is_none_or(|a| a.0 != version) {
+            return;
+        }
+        let updates = self.updates;
+        let since = self.updates_since(version).unwrap_or(0);
+        let checks = match &mut self.checks {
+            Some(k) if k.version == version => k,
+            _ => {
+                self.checks = Some(Checks {
+                    version,
+                    best: loss,
+                    stale: 0,
+                    checked_at: updates,
+                });
+                return;
+            }
+        };
+        checks.checked_at = updates;
+        // a non-finite loss is no improvement
+        if loss < checks.best * (1.0 - c.tolerance) {
+            checks.best = loss;
+            checks.stale = 0;
+        } else {
+            checks.stale += 1;
+        }
+        if checks.stale >= c.patience && since >= c.min_updates {
+            if self.converged.len() == GATE_HISTORY {
+                self.converged.pop_front();
+            }
+            self.converged.push_back(version);
+        }
+    }
+
+    /// Whether the gate opened early for batch `version` (the model stopped improving on it).
+    pub fn converged(&self, version: u64) -> bool {
+        self.converged.contains(&version)
     }
 
     /// The model trainer finished `n` updates.
@@ -281,7 +424,11 @@ impl UpdateGate {
 
     /// Whether the current snapshot has had enough updates for the batch of `version`.
     pub fn snapshot_ready(&self, version: u64) -> bool {
-        self.updates_missing(version) == Some(0)
+        match self.updates_missing(version) {
+            Some(0) => true,
+            Some(_) => self.converged(version) && self.config.min_pretrain_updates <= self.updates,
+            None => false,
+        }
     }
 }
 
@@ -416,6 +563,7 @@ mod tests {
         let mut gate = UpdateGate::new(UpdateGateConfig {
             min_model_updates: 3,
             min_pretrain_updates: 0,
+            until_converged: None,
         })
         .unwrap();
         assert!(!gate.snapshot_ready(0));
@@ -438,6 +586,7 @@ mod tests {
         let mut gate = UpdateGate::new(UpdateGateConfig {
             min_model_updates: 1,
             min_pretrain_updates: 5,
+            until_converged: None,
         })
         .unwrap();
         gate.record_batch(0);
@@ -452,6 +601,7 @@ mod tests {
         let mut gate = UpdateGate::new(UpdateGateConfig {
             min_model_updates: 0,
             min_pretrain_updates: 0,
+            until_converged: None,
         })
         .unwrap();
         gate.record_batch(7);
@@ -463,6 +613,7 @@ mod tests {
         let mut gate = UpdateGate::new(UpdateGateConfig {
             min_model_updates: 1,
             min_pretrain_updates: 0,
+            until_converged: None,
         })
         .unwrap();
         for v in 0..(GATE_HISTORY as u64 + 1) {
@@ -470,5 +621,145 @@ mod tests {
         }
         assert_eq!(gate.updates_since(0), None);
         assert_eq!(gate.updates_since(1), Some(0));
+    }
+
+    fn converging(min_model_updates: u64) -> UpdateGate {
+        UpdateGate::new(UpdateGateConfig {
+            min_model_updates,
+            min_pretrain_updates: 0,
+            until_converged: Some(Convergence {
+                min_updates: 4,
+                check_every: 2,
+                patience: 2,
+                tolerance: 0.1,
+                holdout_windows: 8,
+            }),
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn opens_early_once_the_held_out_loss_stops_improving() {
+        let mut gate = converging(100);
+        gate.record_batch(3);
+        assert!(gate.check_due(3), "the baseline is due at once");
+        gate.record_holdout_loss(3, 1.0);
+        assert!(!gate.check_due(3));
+        for loss in [0.8, 0.6] {
+            gate.record_updates(2);
+            assert!(gate.check_due(3));
+            gate.record_holdout_loss(3, loss);
+        }
+        // two checks within 10% of the best: stale twice
+        for loss in [0.58, 0.59] {
+            assert!(!gate.snapshot_ready(3));
+            gate.record_updates(2);
+            gate.record_holdout_loss(3, loss);
+        }
+        assert_eq!(gate.updates_since(3), Some(8));
+        assert!(gate.snapshot_ready(3) && gate.converged(3));
+        assert!(!gate.check_due(3), "no checks once open");
+        // a new batch starts over
+        gate.record_batch(4);
+        assert!(!gate.snapshot_ready(4) && gate.check_due(4));
+        assert!(gate.snapshot_ready(3), "an open batch stays open");
+    }
+
+    #[test]
+    fn an_early_gate_waits_for_its_floor_and_for_pretraining() {
+        let mut gate = converging(100);
+        gate.record_batch(0);
+        gate.record_holdout_loss(0, 1.0);
+        for _ in 0..2 {
+            gate.record_updates(1);
+            gate.record_holdout_loss(0, 1.0);
+        }
+        assert!(
+            !gate.snapshot_ready(0),
+            "stale, but 2 updates are under the floor of 4"
+        );
+        gate.record_updates(2);
+        gate.record_holdout_loss(0, f64::NAN);
+        assert!(gate.snapshot_ready(0), "a NaN is no improvement");
+
+        let mut gate = UpdateGate::new(UpdateGateConfig {
+            min_pretrain_updates: 50,
+            ..converging(100).config()
+        })
+        .unwrap();
+        gate.record_batch(0);
+        gate.record_holdout_loss(0, 1.0);
+        for _ in 0..3 {
+            gate.record_updates(2);
+            gate.record_holdout_loss(0, 1.0);
+        }
+        assert!(
+            gate.converged(0) && !gate.snapshot_ready(0),
+            "pretraining first"
+        );
+    }
+
+    #[test]
+    fn the_fixed_budget_caps_an_early_gate_and_a_bad_rule_is_refused() {
+        let mut gate = converging(5);
+        gate.record_batch(0);
+        gate.record_holdout_loss(0, 1.0);
+        for loss in [0.5, 0.25] {
+            gate.record_updates(2);
+            gate.record_holdout_loss(0, loss);
+        }
+        assert!(!gate.snapshot_ready(0), "still improving");
+        gate.record_update();
+        assert!(
+            gate.snapshot_ready(0) && !gate.converged(0),
+            "the cap opens it"
+        );
+
+        for (c, field) in [
+            (
+                Convergence {
+                    check_every: 0,
+                    ..Convergence::default()
+                },
+                "check_every",
+            ),
+            (
+                Convergence {
+                    patience: 0,
+                    ..Convergence::default()
+                },
+                "patience",
+            ),
+            (
+                Convergence {
+                    tolerance: 1.0,
+                    ..Convergence::default()
+                },
+                "tolerance",
+            ),
+            (
+                Convergence {
+                    tolerance: f64::NAN,
+                    ..Convergence::default()
+                },
+                "tolerance",
+            ),
+            (
+                Convergence {
+                    holdout_windows: 0,
+                    ..Convergence::default()
+                },
+                "holdout_windows",
+            ),
+        ] {
+            let e = UpdateGate::new(UpdateGateConfig {
+                min_model_updates: 1,
+                min_pretrain_updates: 0,
+                until_converged: Some(c),
+            })
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
     }
 }

@@ -166,9 +166,10 @@ impl ReplayService for TestReplay {
     ) -> Result<Response<v1::WindowBatch>, Status> {
         self.window_calls.fetch_add(1, Ordering::Relaxed);
         let q = request.into_inner();
-        let w = self.replay.lock().unwrap().sample_windows(
+        let w = self.replay.lock().unwrap().sample_windows_since(
             q.k as usize,
             q.count as usize,
+            q.min_policy_version.unwrap_or(0),
             &mut rng(q.seed),
         );
         match w {
