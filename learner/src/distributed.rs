@@ -12,8 +12,9 @@
 //!    `policy_version_trained_against == v`, `batch_steps_in_replay >= batch_steps` and
 //!    `updates_since_batch >= min_model_updates`, i.e. the model trainer has done n model and
 //!    value updates, on data sampled after batch v was in replay (Algorithm 1's "for n
-//!    iterations" after adding the batch); a snapshot that has not seen batch v is not used
-//!    for it. TRPO needs no model trainer: it fits its value function on the batch, on-policy,
+//!    iterations" after adding the batch), or, with `model_trainer.until_converged`, one that
+//!    says `converged` past that config's floor; a snapshot that has not seen batch v is not
+//!    used for it. TRPO needs no model trainer: it fits its value function on the batch, on-policy,
 //!    after the update, exactly as the in-process trainer;
 //! 4. the update; the whole loop runs on a blocking thread, never on the async runtime, and
 //!    blocks on the runtime for its waits;

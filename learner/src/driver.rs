@@ -8,8 +8,10 @@
 //! 1. [`Wiring::batch`]: the on-policy batch of `batch_steps` steps of policy v;
 //! 2. MSCV only, [`Wiring::model`]: the model trainer's networks once they pass the update
 //!    gate for batch v (at least `min_model_updates()` updates counted since the batch was in
-//!    replay, each on data sampled after it was). Both wirings *wait* for the gate; neither
-//!    uses a snapshot that has not passed it. TRPO fits its value function on the batch,
+//!    replay, each on data sampled after it was; with `model_trainer.until_converged`, fewer
+//!    model steps once the model stopped improving on held-out windows of the batch, past a
+//!    floor, the value steps all done). Both wirings *wait* for the gate; neither uses a
+//!    snapshot that has not passed it. TRPO fits its value function on the batch,
 //!    on-policy, after the update;
 //! 3. the update ([`RunCore::update`]);
 //! 4. [`Wiring::publish`]: policy v + 1 leaves the learner;
