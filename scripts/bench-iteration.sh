@@ -5,14 +5,16 @@
 # threshold against sb3-contrib's TRPO run one after the other on the same machine.
 #
 # Usage: scripts/bench-iteration.sh [--env ID] [--iterations N] [--repeats N] [--seeds 0,1,2]
-#            [--to-threshold] [--sb3-python PATH] [--bin-dir DIR] [--out FILE]
+#            [--to-threshold] [--sb3-python PATH] [--mscv-config FILE] [--bin-dir DIR] [--out FILE]
 # --repeats runs TRPO and MSCV N times in turn and reports, per phase, the fastest run's
 # median: on a shared or virtualized machine the speed of the host drifts by up to 2x
 # between minutes, which one pair of runs would measure as a difference between the algorithms.
 # --to-threshold trains every seed of both algorithms until the batch return reaches the
 # threshold (Hopper-v5: 2000), and sb3-contrib's TRPO (../shared/anchors/sb3/run_trpo.py,
 # with the python of its venv, --sb3-python) on the same seeds; it takes ~30 minutes on Hopper.
-# Build first: cargo build --release. Run it with nothing else on the machine.
+# --mscv-config gives MSCV's runs a config file (e.g. another model-trainer budget); TRPO's
+# runs keep the defaults. Build first: cargo build --release. Run it with nothing else on the
+# machine.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -23,6 +25,7 @@ REPEATS=1
 SEEDS=0
 TO_THRESHOLD=0
 SB3_PY=""
+MSCV_CONFIG=""
 SB3_SCRIPT="$ROOT/../shared/anchors/sb3/run_trpo.py"
 BIN_DIR="${CARGO_TARGET_DIR:-$ROOT/target}/release"
 OUT="$ROOT/docs/bench-iteration.md"
@@ -35,6 +38,7 @@ while [[ $# -gt 0 ]]; do
         --seeds) SEEDS="$2"; shift 2 ;;
         --to-threshold) TO_THRESHOLD=1; shift ;;
         --sb3-python) SB3_PY="$2"; shift 2 ;;
+        --mscv-config) MSCV_CONFIG="$(realpath "$2")"; shift 2 ;;
         --bin-dir) BIN_DIR="$2"; shift 2 ;;
         --out) OUT="$2"; shift 2 ;;
         -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
@@ -54,6 +58,7 @@ LOAD_BEFORE="$(cut -d' ' -f1 /proc/loadavg)"
 run_ours() { # algo seed dir extra-args...
     local algo="$1" seed="$2" dir="$3"; shift 3
     local start end
+    if [[ "$algo" == mscv && -n "$MSCV_CONFIG" ]]; then set -- --config "$MSCV_CONFIG" "$@"; fi
     start=$(date +%s.%N)
     RUST_BACKTRACE=0 "$BIN_DIR/learner" --in-process --env "$ENV_ID" --algo "$algo" --seed "$seed" \
         --eval-every 0 --checkpoint-every 0 --no-progress --run-dir "$dir" "$@" >"$dir.log" 2>&1 \
@@ -97,9 +102,10 @@ if [[ "$TO_THRESHOLD" == 1 ]]; then
 fi
 LOAD_AFTER="$(cut -d' ' -f1 /proc/loadavg)"
 
-python3 - "$WORK" "$ENV_ID" "$SEEDS" "$TO_THRESHOLD" "$OUT" "$ARGS" "$LOAD_BEFORE" "$LOAD_AFTER" "$(nproc)" <<'PY'
+python3 - "$WORK" "$ENV_ID" "$SEEDS" "$TO_THRESHOLD" "$OUT" "$ARGS" "$LOAD_BEFORE" "$LOAD_AFTER" "$(nproc)" "$MSCV_CONFIG" <<'PY'
 import csv, glob, json, os, statistics, sys
-work, env, seeds, to_threshold, out, args, load0, load1, cores = sys.argv[1:10]
+work, env, seeds, to_threshold, out, args, load0, load1, cores, mscv_config = sys.argv[1:11]
+mscv_config = f" (MSCV with `--config {os.path.basename(mscv_config)}`)" if mscv_config else ""
 seeds = [int(s) for s in seeds.split(",")]
 
 def rows(d):
@@ -127,7 +133,7 @@ def fastest(algo):
 md = [f"# One iteration, phase by phase, and wall-clock to the threshold\n",
       f"`scripts/bench-iteration.sh {args}`\n",
       f"`learner --in-process` on {env}, paper settings (batch 5000), the default config of each "
-      f"algorithm. Medians over iterations 2-{len(t)} of seed {seeds[0]}, seconds, of the "
+      f"algorithm{mscv_config}. Medians over iterations 2-{len(t)} of seed {seeds[0]}, seconds, of the "
       f"fastest of {repeats} runs of each (TRPO and MSCV in turn); the first iteration is left "
       f"out because MSCV pretrains its model in it. {cores} cores; load average {load0} before "
       f"the runs, {load1} after.\n",
@@ -150,9 +156,9 @@ if to_threshold == "1":
               "`run_trpo.py`), one after the other. Seconds of wall-clock from the command to its "
               "exit at the first iteration whose batch return reaches the threshold (each stops "
               "there), and that iteration.\n")
-    md.append("| seed | TRPO s (iters) | MSCV s (iters) | sb3 TRPO s (iters) | sb3 / TRPO | sb3 / MSCV |")
-    md.append("|---|---:|---:|---:|---:|---:|")
-    ratios = {"trpo": [], "mscv": []}
+    md.append("| seed | TRPO s (iters) | MSCV s (iters) | sb3 TRPO s (iters) | MSCV / TRPO | sb3 / TRPO | sb3 / MSCV |")
+    md.append("|---|---:|---:|---:|---:|---:|---:|")
+    ratios = {"trpo": [], "mscv": [], "ours": []}
     for s in seeds:
         cells, secs = [], {}
         for algo in ("trpo", "mscv"):
@@ -169,8 +175,10 @@ if to_threshold == "1":
         cells.append(f"{sb_secs:.0f} ({sb_it})")
         for algo in ("trpo", "mscv"):
             ratios[algo].append(sb_secs / secs[algo])
-        md.append(f"| {s} | " + " | ".join(cells) + f" | {sb_secs / secs['trpo']:.1f}x | {sb_secs / secs['mscv']:.1f}x |")
+        ratios["ours"].append(secs["mscv"] / secs["trpo"])
+        md.append(f"| {s} | " + " | ".join(cells) + f" | {secs['mscv'] / secs['trpo']:.2f} | {sb_secs / secs['trpo']:.1f}x | {sb_secs / secs['mscv']:.1f}x |")
     md.append("")
+    md.append(f"Median MSCV / TRPO wall-clock to the threshold: **{statistics.median(ratios['ours']):.2f}** (goal <= 1.5).")
     md.append(f"Median sb3 / ours: TRPO **{statistics.median(ratios['trpo']):.1f}x** (goal >= 10), "
               f"MSCV **{statistics.median(ratios['mscv']):.1f}x** (goal >= 5).")
 text = "\n".join(md) + "\n"
