@@ -40,10 +40,10 @@ data:
     learner = "learner:50051"
     replay = "replay:50052"
     # as `learner --actors N` sets it: Algorithm 1's n model updates per collected batch
-    min_model_updates = 100
-    # value steps per model update: the in-process 2000 value steps per batch of 100 model steps
-    value_steps_per_model_step = 20
-    publish_every = 100
+    min_model_updates = 50
+    # value steps per model update: the in-process 2000 value steps per batch of 50 model steps
+    value_steps_per_model_step = 40
+    publish_every = 50
     min_replay_steps = 5000
     checkpoint_dir = "/var/lib/mscv/model-trainer"
   actor.toml: |

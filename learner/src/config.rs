@@ -72,8 +72,11 @@ impl Default for CollectConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ModelTrainerConfig {
     /// Model gradient steps per 1000 collected environment steps (the paper's n per batch,
-    /// which it gives no number for, over the batch in thousands): 20 is 100 per 5000-step
-    /// batch, 500 per Walker2d's 25,000. Rounded to whole updates per batch.
+    /// which it gives no number for, over the batch in thousands): 10 is 50 per 5000-step
+    /// batch, 250 per Walker2d's 25,000. Rounded to whole updates per batch. 50 is what the
+    /// model needs on Hopper: its loss on held-out windows of the batch stops improving after a
+    /// median of 50 steps (`until_converged`), and 50 instead of 100 took as many iterations
+    /// to Hopper's and Reacher's thresholds (seeds 0-2, results/budget), in ~30% less fit time.
     pub model_updates_per_1k_steps: f64,
     /// Off-policy value gradient steps per 1000 collected environment steps (neither the paper
     /// nor ALGORITHM.md gives a number). TD(0) against a Polyak 0.995 target moves information
@@ -113,7 +116,7 @@ pub struct ModelTrainerConfig {
 impl Default for ModelTrainerConfig {
     fn default() -> Self {
         ModelTrainerConfig {
-            model_updates_per_1k_steps: 20.0,
+            model_updates_per_1k_steps: 10.0,
             value_updates_per_1k_steps: 400.0,
             replay_capacity_batches: 40,
             max_staleness: 10,
@@ -612,7 +615,7 @@ mod tests {
         let text = toml::to_string(&c).unwrap();
         assert!(!text.contains("s3cret"), "{text}");
         assert!(!serde_json::to_string(&c).unwrap().contains("s3cret"));
-        assert_eq!(c.min_model_updates(), 100);
+        assert_eq!(c.min_model_updates(), 50);
 
         for (bad, field) in [
             ("[cluster]\ntoken = \"a b\"", "cluster.token"),
@@ -631,17 +634,17 @@ mod tests {
     fn the_model_and_value_budget_follows_the_data_and_the_old_names_say_what_replaced_them() {
         let mut c = TrainConfig::default();
         let m = &c.model_trainer;
-        // Hopper's 5000-step batch as before; Walker2d's 25,000 five times as much
-        assert_eq!((m.model_updates(5000), m.value_updates(5000)), (100, 2000));
+        // Hopper's 5000-step batch; Walker2d's 25,000 five times as much
+        assert_eq!((m.model_updates(5000), m.value_updates(5000)), (50, 2000));
         assert_eq!(
             (m.model_updates(25_000), m.value_updates(25_000)),
-            (500, 10_000)
+            (250, 10_000)
         );
         assert_eq!(m.replay_capacity_steps(5000), 200_000);
         assert_eq!(m.replay_capacity_steps(25_000), 1_000_000);
-        assert_eq!(m.value_steps_per_model_step(), 20);
+        assert_eq!(m.value_steps_per_model_step(), 40);
         c.batch_steps = 25_000;
-        assert_eq!(c.min_model_updates(), 500);
+        assert_eq!(c.min_model_updates(), 250);
         // a small batch still trains
         assert_eq!((m.model_updates(8), m.value_updates(8)), (1, 3));
 

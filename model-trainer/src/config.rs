@@ -49,7 +49,7 @@ pub struct Config {
     /// Value steps per model update, each on its own minibatch of `algorithm.value.minibatch`
     /// transitions (one sampling call brings all of them). TD(0) against a Polyak target needs
     /// far more steps than the model: `learner --actors N` sets this to the learner's
-    /// `[model_trainer] value_updates_per_1k_steps / model_updates_per_1k_steps` (400 / 20), the
+    /// `[model_trainer] value_updates_per_1k_steps / model_updates_per_1k_steps` (400 / 10), the
     /// split its in-process trainer uses, so that both wirings fit V equally hard
     /// (results/issue3 shows what too few steps cost).
     pub value_steps_per_model_step: u32,
@@ -110,11 +110,11 @@ impl Default for Config {
             act_dim: None,
             seed: 0,
             train_value: true,
-            value_steps_per_model_step: 20,
-            min_model_updates: 100,
+            value_steps_per_model_step: 40,
+            min_model_updates: 50,
             until_converged: None,
             batch_steps: 5000,
-            publish_every: 100,
+            publish_every: 50,
             // one on-policy batch of the paper (section 6): pretraining sees a full batch of
             // the initial policy
             min_replay_steps: 5000,
