@@ -2,7 +2,6 @@
 //! freshly initialised policy) and the real replay service, over real iceoryx2 shared memory,
 //! real gRPC on 127.0.0.1 and real MuJoCo. Every test uses its own run name and resource prefix.
 
-use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
@@ -12,19 +11,15 @@ use mscv_actor::{ActorConfig, ActorError, Transport};
 use mscv_algo::config::PolicyConfig;
 use mscv_algo::policy::GaussianPolicy;
 use mscv_proto::client::{self, BearerToken, ReplayClient};
-use mscv_proto::server::{self, Services};
-use mscv_proto::v1::policy_service_server::PolicyService;
 use mscv_proto::v1::{self, PolicySnapshot};
 use mscv_replay_service::ServiceConfig;
-use mscv_test_kit::wait_for_async;
+use mscv_test_kit::learner::RunningLearner;
+use mscv_test_kit::replay::{stats, wait_until_stats};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::net::TcpListener;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::WatchStream;
-use tokio_stream::{Stream, StreamExt};
-use tonic::{Request, Response, Status};
 
 const TOKEN: &str = "actor-test-token";
 
@@ -32,12 +27,7 @@ static COUNTER: AtomicUsize = AtomicUsize::new(0);
 
 /// Log lines of the code under test, shown for failing tests (`RUST_LOG` filters, default info).
 fn logs() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_test_writer()
-        .try_init();
+    mscv_test_kit::logs::init_logs("info");
 }
 
 /// A snapshot of a freshly initialised Hopper policy (`obs`/`act` may lie, for refusal tests).
@@ -56,92 +46,6 @@ fn snapshot(version: u64, obs: usize, act: usize) -> PolicySnapshot {
         }
         .into(),
         created_unix_ms: 0,
-    }
-}
-
-/// Enough of a learner: streams the newest snapshot to every watcher.
-struct Learner {
-    current: watch::Sender<PolicySnapshot>,
-}
-
-type SnapshotStream = Pin<Box<dyn Stream<Item = Result<PolicySnapshot, Status>> + Send>>;
-
-#[tonic::async_trait]
-impl PolicyService for Learner {
-    type WatchPolicyStream = SnapshotStream;
-
-    async fn watch_policy(
-        &self,
-        request: Request<v1::WatchPolicyRequest>,
-    ) -> Result<Response<SnapshotStream>, Status> {
-        let have = request.into_inner().have_version;
-        let stream = WatchStream::new(self.current.subscribe())
-            .filter(move |s| have.is_none_or(|h| s.version > h))
-            .map(Ok);
-        Ok(Response::new(Box::pin(stream)))
-    }
-
-    async fn get_policy(
-        &self,
-        _: Request<v1::GetPolicyRequest>,
-    ) -> Result<Response<PolicySnapshot>, Status> {
-        Ok(Response::new(self.current.borrow().clone()))
-    }
-
-    async fn publish_policy(
-        &self,
-        _: Request<v1::PublishPolicyRequest>,
-    ) -> Result<Response<v1::PublishPolicyResponse>, Status> {
-        Err(Status::unimplemented("publish_policy"))
-    }
-
-    async fn act(&self, _: Request<v1::ActRequest>) -> Result<Response<v1::ActResponse>, Status> {
-        Err(Status::unimplemented("act"))
-    }
-
-    async fn status(
-        &self,
-        _: Request<v1::StatusRequest>,
-    ) -> Result<Response<v1::LearnerStatus>, Status> {
-        Err(Status::unimplemented("status"))
-    }
-}
-
-struct RunningLearner {
-    current: watch::Sender<PolicySnapshot>,
-    stop: oneshot::Sender<()>,
-    task: JoinHandle<Result<(), mscv_proto::Error>>,
-}
-
-impl RunningLearner {
-    /// Serves version 0 on `listener`.
-    fn start(listener: TcpListener) -> RunningLearner {
-        let (current, _) = watch::channel(snapshot(0, 11, 3));
-        let (stop, stopped) = oneshot::channel::<()>();
-        let svc = Learner {
-            current: current.clone(),
-        };
-        let task = tokio::spawn(server::serve(
-            Services::new().add_service(server::policy_service(svc)),
-            listener,
-            async {
-                let _ = stopped.await;
-            },
-        ));
-        RunningLearner {
-            current,
-            stop,
-            task,
-        }
-    }
-
-    fn publish(&self, s: PolicySnapshot) {
-        self.current.send_replace(s);
-    }
-
-    async fn stop(self) {
-        let _ = self.stop.send(());
-        let _ = tokio::time::timeout(Duration::from_secs(6), self.task).await;
     }
 }
 
@@ -244,11 +148,38 @@ fn spawn_actor(config: ActorConfig) -> (oneshot::Sender<()>, JoinHandle<Result<(
     (stop, task)
 }
 
-async fn stats(c: &mut ReplayClient) -> v1::ReplayStats {
-    c.stats(v1::ReplayStatsRequest {})
+/// The learner (serving version 0) and the replay service of a run no other test uses, and the
+/// config of its actor.
+async fn start_run(tag: &str) -> (RunningLearner, RunningReplay, ActorConfig) {
+    logs();
+    let (listener, learner_addr) = bind().await;
+    let learner = RunningLearner::start(listener, snapshot(0, 11, 3));
+    let (replay_config, actor) = configs(tag, &learner_addr);
+    let replay = RunningReplay::start(replay_config).await;
+    (learner, replay, actor)
+}
+
+/// What the actor's task returned, once it ended by itself within `secs` (else fails with
+/// `what`).
+async fn ended(
+    task: JoinHandle<Result<(), ActorError>>,
+    secs: u64,
+    what: &str,
+) -> Result<(), ActorError> {
+    tokio::time::timeout(Duration::from_secs(secs), task)
         .await
+        .expect(what)
         .unwrap()
-        .into_inner()
+}
+
+/// Shuts the actor down and checks that it stops cleanly within 10 s.
+async fn shut_down(
+    stop: oneshot::Sender<()>,
+    task: JoinHandle<Result<(), ActorError>>,
+    what: &str,
+) {
+    let _ = stop.send(());
+    ended(task, 10, what).await.unwrap();
 }
 
 fn steps_of(s: &v1::ReplayStats, version: u64) -> u64 {
@@ -265,11 +196,7 @@ async fn wait_until(
     what: &str,
     done: impl Fn(&v1::ReplayStats) -> bool,
 ) -> v1::ReplayStats {
-    wait_for_async(what, Duration::from_secs(15), async || {
-        let s = stats(c).await;
-        if done(&s) { Ok(s) } else { Err(s) }
-    })
-    .await
+    wait_until_stats(c, what, Duration::from_secs(15), done).await
 }
 
 /// No refusal, no gap, no duplicate: every segment the actor closed arrived, in order.
@@ -294,17 +221,11 @@ async fn whole_batch(c: &mut ReplayClient, version: u64, steps: u64) -> mscv_typ
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn delivers_gapless_valid_segments_of_the_policy_version_to_replay() {
-    logs();
-    let (listener, learner_addr) = bind().await;
-    let learner = RunningLearner::start(listener);
-    let (replay_config, mut actor) = configs("gapless", &learner_addr);
-    let replay = RunningReplay::start(replay_config).await;
+    let (learner, replay, mut actor) = start_run("gapless").await;
     actor.max_steps = 400;
     let (_stop, task) = spawn_actor(actor);
-    tokio::time::timeout(Duration::from_secs(15), task)
+    ended(task, 15, "the actor stops after max_steps")
         .await
-        .expect("the actor stops after max_steps")
-        .unwrap()
         .unwrap();
 
     let mut c = replay.client().await;
@@ -330,11 +251,7 @@ async fn delivers_gapless_valid_segments_of_the_policy_version_to_replay() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
-    logs();
-    let (listener, learner_addr) = bind().await;
-    let learner = RunningLearner::start(listener);
-    let (replay_config, mut actor) = configs("switch", &learner_addr);
-    let replay = RunningReplay::start(replay_config).await;
+    let (learner, replay, mut actor) = start_run("switch").await;
     actor.segment_len = 32;
     let (stop, task) = spawn_actor(actor);
     let mut c = replay.client().await;
@@ -350,12 +267,7 @@ async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
     let v0 = steps_of(&stats(&mut c).await, 0);
     wait_until(&mut c, "300 more steps", |s| steps_of(s, 1) >= at + 600).await;
 
-    let _ = stop.send(());
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .expect("the actor stops at shutdown")
-        .unwrap()
-        .unwrap();
+    shut_down(stop, task, "the actor stops at shutdown").await;
     let s = stats(&mut c).await;
     assert_gapless(&s);
     assert_eq!(steps_of(&s, 0), v0, "no version 0 steps after the switch");
@@ -369,11 +281,7 @@ async fn publishing_a_new_version_mid_run_makes_later_segments_carry_it() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_actor_steps_a_version_up_to_its_cap_delivers_it_all_and_waits_for_the_next() {
-    logs();
-    let (listener, learner_addr) = bind().await;
-    let learner = RunningLearner::start(listener);
-    let (replay_config, mut actor) = configs("cap", &learner_addr);
-    let replay = RunningReplay::start(replay_config).await;
+    let (learner, replay, mut actor) = start_run("cap").await;
     actor.max_steps_per_version = 300;
     let (stop, task) = spawn_actor(actor);
     let mut c = replay.client().await;
@@ -384,12 +292,12 @@ async fn an_actor_steps_a_version_up_to_its_cap_delivers_it_all_and_waits_for_th
     tokio::time::sleep(Duration::from_millis(300)).await;
     learner.publish(snapshot(1, 11, 3));
     wait_until(&mut c, "version 1's 300 steps", |s| steps_of(s, 1) >= 300).await;
-    let _ = stop.send(());
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .expect("the actor stops at shutdown, also while waiting")
-        .unwrap()
-        .unwrap();
+    shut_down(
+        stop,
+        task,
+        "the actor stops at shutdown, also while waiting",
+    )
+    .await;
     let s = stats(&mut c).await;
     assert_gapless(&s);
     assert_eq!(steps_of(&s, 0), 300, "no version 0 step past the cap");
@@ -400,11 +308,7 @@ async fn an_actor_steps_a_version_up_to_its_cap_delivers_it_all_and_waits_for_th
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_snapshot_that_does_not_fit_the_environment_is_refused_and_the_old_policy_acts_on() {
-    logs();
-    let (listener, learner_addr) = bind().await;
-    let learner = RunningLearner::start(listener);
-    let (replay_config, mut actor) = configs("refuse", &learner_addr);
-    let replay = RunningReplay::start(replay_config).await;
+    let (learner, replay, mut actor) = start_run("refuse").await;
     actor.segment_len = 32;
     let (stop, task) = spawn_actor(actor);
     let mut c = replay.client().await;
@@ -422,12 +326,7 @@ async fn a_snapshot_that_does_not_fit_the_environment_is_refused_and_the_old_pol
 
     learner.publish(snapshot(2, 11, 3));
     wait_until(&mut c, "version 2 steps", |s| steps_of(s, 2) >= 100).await;
-    let _ = stop.send(());
-    tokio::time::timeout(Duration::from_secs(10), task)
-        .await
-        .expect("the actor stops at shutdown")
-        .unwrap()
-        .unwrap();
+    shut_down(stop, task, "the actor stops at shutdown").await;
     let s = stats(&mut c).await;
     assert_gapless(&s);
     assert_eq!(steps_of(&s, 1), 0);
@@ -456,11 +355,12 @@ async fn an_actor_started_before_the_learner_waits_and_then_connects() {
     let mut c = replay.client().await;
     assert_eq!(stats(&mut c).await.steps, 0);
 
-    let learner = RunningLearner::start(TcpListener::bind(&learner_addr).await.unwrap());
-    tokio::time::timeout(Duration::from_secs(10), task)
+    let learner = RunningLearner::start(
+        TcpListener::bind(&learner_addr).await.unwrap(),
+        snapshot(0, 11, 3),
+    );
+    ended(task, 10, "the actor connects and finishes")
         .await
-        .expect("the actor connects and finishes")
-        .unwrap()
         .unwrap();
     let s = wait_until(&mut c, "100 steps", |s| s.steps >= 100).await;
     assert_eq!(s.steps, 100);
@@ -473,7 +373,7 @@ async fn an_actor_started_before_the_learner_waits_and_then_connects() {
 async fn over_grpc_with_a_token_every_segment_arrives() {
     logs();
     let (listener, learner_addr) = bind().await;
-    let learner = RunningLearner::start(listener);
+    let learner = RunningLearner::start(listener, snapshot(0, 11, 3));
     let (mut replay_config, mut actor) = configs("grpc", &learner_addr);
     replay_config.token = Some(TOKEN.into());
     let replay = RunningReplay::start(replay_config).await;
@@ -485,10 +385,8 @@ async fn over_grpc_with_a_token_every_segment_arrives() {
     actor.insert_buffer = 4;
     actor.max_steps = 600;
     let (_stop, task) = spawn_actor(actor.clone());
-    tokio::time::timeout(Duration::from_secs(15), task)
+    ended(task, 15, "the actor stops after max_steps")
         .await
-        .expect("the actor stops after max_steps")
-        .unwrap()
         .unwrap();
     let mut c = replay.client().await;
     let s = stats(&mut c).await;
@@ -499,10 +397,7 @@ async fn over_grpc_with_a_token_every_segment_arrives() {
     actor.token = Some("wrong".into());
     actor.actor_id = 4;
     let (_stop, task) = spawn_actor(actor);
-    let r = tokio::time::timeout(Duration::from_secs(15), task)
-        .await
-        .expect("the actor gives up")
-        .unwrap();
+    let r = ended(task, 15, "the actor gives up").await;
     assert!(matches!(r, Err(ActorError::Unauthenticated(_))), "{r:?}");
     replay.stop().await;
     learner.stop().await;

@@ -48,6 +48,20 @@ pub enum AlgoError {
 
 pub type Result<T, E = AlgoError> = std::result::Result<T, E>;
 
+/// [`AlgoError::BadShape`] for the first `(what, got, expected)` whose sizes differ.
+pub(crate) fn check_shapes(shapes: &[(&'static str, usize, usize)]) -> Result<()> {
+    for &(what, got, expected) in shapes {
+        if got != expected {
+            return Err(AlgoError::BadShape {
+                what,
+                got,
+                expected,
+            });
+        }
+    }
+    Ok(())
+}
+
 /// Refuses a value that is not finite.
 pub(crate) fn ensure_finite(what: &'static str, x: f64) -> Result<f64> {
     if x.is_finite() {

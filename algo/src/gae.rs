@@ -41,15 +41,7 @@ pub fn check_batch(b: &Batch, obs_dim: usize, act_dim: usize) -> Result<()> {
             boundaries * obs_dim,
         ),
     ];
-    for (what, got, expected) in shapes {
-        if got != expected {
-            return Err(AlgoError::BadShape {
-                what,
-                got,
-                expected,
-            });
-        }
-    }
+    crate::error::check_shapes(&shapes)?;
     if !b.ends[len - 1].boundary {
         return Err(AlgoError::BadShape {
             what: "batch ends (last step must be a boundary)",

@@ -269,65 +269,56 @@ pub(crate) mod fused {
         })
     }
 
-    struct BiasAct(Activation);
-
-    impl CustomOp2 for BiasAct {
-        fn name(&self) -> &'static str {
-            "bias-act"
-        }
-        fn cpu_fwd(
-            &self,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-        ) -> candle_core::Result<(CpuStorage, Shape)> {
-            let out = match (s1, s2) {
-                (CpuStorage::F32(z), CpuStorage::F32(b)) => {
-                    CpuStorage::F32(bias_act_kernel(slices(z, l1)?, slices(b, l2)?, self.0))
-                }
-                (CpuStorage::F64(z), CpuStorage::F64(b)) => {
-                    CpuStorage::F64(bias_act_kernel(slices(z, l1)?, slices(b, l2)?, self.0))
-                }
-                _ => {
-                    return Err(candle_core::Error::Msg(
-                        "bias-act: f32 or f64, same dtype".into(),
-                    ));
-                }
-            };
-            Ok((out, l1.shape().clone()))
-        }
+    /// The forward pass of an op of two inputs of one float dtype, by its kernel for that dtype;
+    /// the output has the first input's shape.
+    fn pair_fwd(
+        name: &str,
+        (s1, l1): (&CpuStorage, &Layout),
+        (s2, l2): (&CpuStorage, &Layout),
+        act: Activation,
+        f32_kernel: fn(&[f32], &[f32], Activation) -> Vec<f32>,
+        f64_kernel: fn(&[f64], &[f64], Activation) -> Vec<f64>,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(y)) => {
+                CpuStorage::F32(f32_kernel(slices(x, l1)?, slices(y, l2)?, act))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(y)) => {
+                CpuStorage::F64(f64_kernel(slices(x, l1)?, slices(y, l2)?, act))
+            }
+            _ => {
+                return Err(candle_core::Error::Msg(format!(
+                    "{name}: f32 or f64, same dtype"
+                )));
+            }
+        };
+        Ok((out, l1.shape().clone()))
     }
 
-    struct ActGrad(Activation);
+    /// A fused op: `$kernel` over two inputs of one float dtype, with the activation it holds.
+    macro_rules! pair_op {
+        ($op:ident, $name:literal, $kernel:ident) => {
+            struct $op(Activation);
 
-    impl CustomOp2 for ActGrad {
-        fn name(&self) -> &'static str {
-            "act-grad"
-        }
-        fn cpu_fwd(
-            &self,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-        ) -> candle_core::Result<(CpuStorage, Shape)> {
-            let out = match (s1, s2) {
-                (CpuStorage::F32(g), CpuStorage::F32(h)) => {
-                    CpuStorage::F32(act_grad_kernel(slices(g, l1)?, slices(h, l2)?, self.0))
+            impl CustomOp2 for $op {
+                fn name(&self) -> &'static str {
+                    $name
                 }
-                (CpuStorage::F64(g), CpuStorage::F64(h)) => {
-                    CpuStorage::F64(act_grad_kernel(slices(g, l1)?, slices(h, l2)?, self.0))
+                fn cpu_fwd(
+                    &self,
+                    s1: &CpuStorage,
+                    l1: &Layout,
+                    s2: &CpuStorage,
+                    l2: &Layout,
+                ) -> candle_core::Result<(CpuStorage, Shape)> {
+                    pair_fwd($name, (s1, l1), (s2, l2), self.0, $kernel, $kernel)
                 }
-                _ => {
-                    return Err(candle_core::Error::Msg(
-                        "act-grad: f32 or f64, same dtype".into(),
-                    ));
-                }
-            };
-            Ok((out, l1.shape().clone()))
-        }
+            }
+        };
     }
+
+    pair_op!(BiasAct, "bias-act", bias_act_kernel);
+    pair_op!(ActGrad, "act-grad", act_grad_kernel);
 
     /// `act(z + b)` for `z` `[N, out]` and `b` `[out]`; for square, returns `z + b` (the value
     /// the backward pass needs; square it for the output).

@@ -720,14 +720,5 @@ fn check_transitions(b: &TransitionBatch, obs_dim: usize, policy: &PolicyDensity
         ("transition logp", b.logp.len(), c),
         ("transition terminated", b.terminated.len(), c),
     ];
-    for (what, got, expected) in shapes {
-        if got != expected {
-            return Err(AlgoError::BadShape {
-                what,
-                got,
-                expected,
-            });
-        }
-    }
-    Ok(())
+    crate::error::check_shapes(&shapes)
 }

@@ -86,18 +86,37 @@ fn setup(k: usize) -> Setup {
 }
 
 fn estimate(s: &Setup) -> mscv::GradientEstimate {
+    estimate_with(s, ControlVariate::Model(&s.model), true)
+        .unwrap()
+        .0
+}
+
+/// The estimator on the setup's batch with the control variate `cv`, drawing from a fixed seed.
+fn estimate_with(
+    s: &Setup,
+    cv: ControlVariate<'_>,
+    split: bool,
+) -> mscv_algo::Result<(mscv::GradientEstimate, mscv::Objective)> {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    mscv::estimate(
-        &s.cfg,
-        &s.policy,
-        &s.batch,
-        ControlVariate::Model(&s.model),
-        &s.value,
-        &mut rng,
-        true,
-    )
-    .unwrap()
-    .0
+    mscv::estimate(&s.cfg, &s.policy, &s.batch, cv, &s.value, &mut rng, split)
+}
+
+/// The estimator's A-bar at every step of the batch is `qbar(t)` - V(s_t), to 1e-6.
+fn assert_a_bar(
+    est: &mscv::GradientEstimate,
+    s: &Setup,
+    value: &PlainValue,
+    what: &str,
+    qbar: impl Fn(usize) -> f64,
+) {
+    for t in 0..s.batch.len() {
+        let abar = qbar(t) - value.v(&row(&s.batch.obs, t, 3));
+        assert!(
+            (est.a_bar[t] - abar).abs() < 1e-6,
+            "{what}, t = {t}: {} vs {abar}",
+            est.a_bar[t]
+        );
+    }
 }
 
 /// Max relative error between `g` and the finite-difference gradient of the objective's
@@ -162,15 +181,9 @@ fn g2_matches_finite_differences_with_the_policy_perturbed_at_step_t_only() {
         }
 
         // the embedding's values: A-bar = Q-bar - V(s_t), per step
-        for t in 0..nb {
-            let q = qbar_reference(&s.batch, t, k, gamma, &old, &old, &model, &value);
-            let abar = q - value.v(&row(&s.batch.obs, t, 3));
-            assert!(
-                (est.a_bar[t] - abar).abs() < 1e-6,
-                "t = {t}: {} vs {abar}",
-                est.a_bar[t]
-            );
-        }
+        assert_a_bar(&est, &s, &value, &format!("k = {k}"), |t| {
+            qbar_reference(&s.batch, t, k, gamma, &old, &old, &model, &value)
+        });
     }
 }
 
@@ -270,15 +283,9 @@ fn g2_matches_finite_differences_for_every_episode_end() {
         println!("{end:?}: G2 vs finite differences: max rel err {err:.2e}");
         assert!(err < 1e-6, "{end:?}: G2 off by {err}");
         let old = PlainPolicy::new(&s.policy, &theta);
-        for t in 0..nb {
-            let q = qbar1_reference(&s.batch, t, gamma, end, &b, &old, &model, &value);
-            let abar = q - value.v(&row(&s.batch.obs, t, 3));
-            assert!(
-                (est.a_bar[t] - abar).abs() < 1e-6,
-                "{end:?}, t = {t}: {} vs {abar}",
-                est.a_bar[t]
-            );
-        }
+        assert_a_bar(&est, &s, &value, &format!("{end:?}"), |t| {
+            qbar1_reference(&s.batch, t, gamma, end, &b, &old, &model, &value)
+        });
     }
 }
 
@@ -291,17 +298,7 @@ fn the_surrogate_gradient_at_theta_old_is_g_for_every_episode_end() {
         let mut s = setup(3);
         s.cfg.mscv.episode_end = end;
         s.cfg.mscv.continuation.bounds = bounds();
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let (est, obj) = mscv::estimate(
-            &s.cfg,
-            &s.policy,
-            &s.batch,
-            ControlVariate::Model(&s.model),
-            &s.value,
-            &mut rng,
-            true,
-        )
-        .unwrap();
+        let (est, obj) = estimate_with(&s, ControlVariate::Model(&s.model), true).unwrap();
         let err = surrogate_gradient_error(&mut s, &obj, &est.g);
         println!("{end:?}, k = 3: grad L(theta_old) vs g: max rel err {err:.2e}");
         assert!(err < 1e-5, "{end:?}: grad L differs from g by {err}");
@@ -322,14 +319,12 @@ fn the_surrogate_gradient_at_theta_old_is_g() {
         if !eta_on {
             s.cfg.mscv.fixed_k = None;
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
         let cv = if eta_on {
             ControlVariate::Model(&s.model)
         } else {
             ControlVariate::None
         };
-        let (est, obj) =
-            mscv::estimate(&s.cfg, &s.policy, &s.batch, cv, &s.value, &mut rng, false).unwrap();
+        let (est, obj) = estimate_with(&s, cv, false).unwrap();
         let err = surrogate_gradient_error(&mut s, &obj, &est.g);
         println!(
             "k = {k}, eta = {}: grad L(theta_old) vs g: max rel err {err:.2e}",
@@ -347,17 +342,7 @@ fn without_the_control_variate_the_estimate_is_trpos_with_the_same_value_functio
     let mut s = setup(2);
     s.cfg.mscv.fixed_k = None;
     s.cfg.mscv.control_variate = false;
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let (plain, _) = mscv::estimate(
-        &s.cfg,
-        &s.policy,
-        &s.batch,
-        ControlVariate::None,
-        &s.value,
-        &mut rng,
-        false,
-    )
-    .unwrap();
+    let (plain, _) = estimate_with(&s, ControlVariate::None, false).unwrap();
     let ablated = estimate(&s);
     assert_eq!(ablated.selection.eta, 0.0);
     // the covariance test still ran, for the logs
@@ -403,17 +388,7 @@ fn the_exact_model_path_gives_the_learned_paths_gradient_when_the_simulator_is_t
         let learned = estimate(&s);
         let sim: mscv_algo::exact::SharedExactModel =
             std::sync::Arc::new(Simulated(PlainModel::new(&s.model)));
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let (est, obj) = mscv::estimate(
-            &s.cfg,
-            &s.policy,
-            &s.batch,
-            ControlVariate::Exact(&s.model, &sim),
-            &s.value,
-            &mut rng,
-            true,
-        )
-        .unwrap();
+        let (est, obj) = estimate_with(&s, ControlVariate::Exact(&s.model, &sim), true).unwrap();
         let a_err = est
             .a_bar
             .iter()
@@ -448,17 +423,8 @@ fn an_exact_model_of_the_wrong_size_is_refused() {
     }
     let s = setup(2);
     let wrong: mscv_algo::exact::SharedExactModel = std::sync::Arc::new(Wrong);
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let e = mscv::estimate(
-        &s.cfg,
-        &s.policy,
-        &s.batch,
-        ControlVariate::Exact(&s.model, &wrong),
-        &s.value,
-        &mut rng,
-        false,
-    )
-    .unwrap_err()
-    .to_string();
+    let e = estimate_with(&s, ControlVariate::Exact(&s.model, &wrong), false)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("exact model"), "{e}");
 }

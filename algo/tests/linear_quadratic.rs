@@ -141,39 +141,84 @@ fn true_gradient(lq: &Lq) -> Vec<f64> {
         .collect()
 }
 
+/// The estimator at one policy and value function, for the gradients of many batches (its
+/// objective is not needed here).
+struct Estimator<'a> {
+    cfg: &'a AlgoConfig,
+    policy: &'a GaussianPolicy,
+    value: &'a ValueFunction,
+}
+
+impl<'a> Estimator<'a> {
+    fn new(cfg: &'a AlgoConfig, policy: &'a GaussianPolicy, value: &'a ValueFunction) -> Self {
+        Estimator { cfg, policy, value }
+    }
+
+    fn gradient(
+        &self,
+        batch: &Batch,
+        cv: ControlVariate<'_>,
+        rng: &mut ChaCha8Rng,
+        split: bool,
+    ) -> mscv::GradientEstimate {
+        mscv::estimate(self.cfg, self.policy, batch, cv, self.value, rng, split)
+            .unwrap()
+            .0
+    }
+}
+
+/// A start state drawn from the problem's initial distribution.
+fn initial_state(lq: &Lq, rng: &mut ChaCha8Rng) -> [f64; N] {
+    std::array::from_fn(|i| lq.m0[i] + lq.s0_std * rng.sample::<f64, _>(StandardNormal))
+}
+
+/// One step from `s` under the policy `th` (whose [`policy_parts`] are `parts`): pushes its
+/// observation, noise, action, log-probability and reward (`alive` minus the quadratic cost)
+/// onto `batch`, and returns the next state. The action's noise is drawn before the dynamics'.
+fn step(
+    lq: &Lq,
+    th: &[f64],
+    parts: &([[f64; N]; M], [f64; M], [f64; M]),
+    s: &[f64; N],
+    alive: f64,
+    batch: &mut Batch,
+    rng: &mut ChaCha8Rng,
+) -> [f64; N] {
+    let (k, b, sd) = parts;
+    let eps: [f64; M] = std::array::from_fn(|_| rng.sample(StandardNormal));
+    let a: [f64; M] = std::array::from_fn(|j| {
+        b[j] + (0..N).map(|i| k[j][i] * s[i]).sum::<f64>() + sd[j] * eps[j]
+    });
+    let rew = alive
+        - (0..N).map(|i| lq.p[i] * s[i] * s[i]).sum::<f64>()
+        - (0..M).map(|j| lq.q[j] * a[j] * a[j]).sum::<f64>();
+    let logp: f64 = (0..M)
+        .map(|j| -0.5 * eps[j] * eps[j] - th[6 + j] - 0.5 * (2.0 * std::f64::consts::PI).ln())
+        .sum();
+    batch.obs.extend(s.iter().map(|&x| x as f32));
+    batch.noise.extend(eps.iter().map(|&x| x as f32));
+    batch.actions.extend(a.iter().map(|&x| x as f32));
+    batch.logp.push(logp as f32);
+    batch.rewards.push(rew as f32);
+    std::array::from_fn(|i| {
+        (0..N).map(|i2| lq.a[i][i2] * s[i2]).sum::<f64>()
+            + (0..M).map(|j| lq.b[i][j] * a[j]).sum::<f64>()
+            + lq.w_std * rng.sample::<f64, _>(StandardNormal)
+    })
+}
+
 /// `episodes` episodes of H steps, all terminated at H.
 fn simulate(lq: &Lq, episodes: usize, rng: &mut ChaCha8Rng) -> Batch {
     simulate_with(lq, &theta0(), episodes, rng)
 }
 
 fn simulate_with(lq: &Lq, th: &[f64], episodes: usize, rng: &mut ChaCha8Rng) -> Batch {
-    let (k, b, sd) = policy_parts(th);
+    let parts = policy_parts(th);
     let mut batch = Batch::new(0, N, M);
     for _ in 0..episodes {
-        let mut s: [f64; N] =
-            std::array::from_fn(|i| lq.m0[i] + lq.s0_std * rng.sample::<f64, _>(StandardNormal));
+        let mut s = initial_state(lq, rng);
         for t in 0..H {
-            let eps: [f64; M] = std::array::from_fn(|_| rng.sample(StandardNormal));
-            let a: [f64; M] = std::array::from_fn(|j| {
-                b[j] + (0..N).map(|i| k[j][i] * s[i]).sum::<f64>() + sd[j] * eps[j]
-            });
-            let rew = -(0..N).map(|i| lq.p[i] * s[i] * s[i]).sum::<f64>()
-                - (0..M).map(|j| lq.q[j] * a[j] * a[j]).sum::<f64>();
-            let logp: f64 = (0..M)
-                .map(|j| {
-                    -0.5 * eps[j] * eps[j] - th[6 + j] - 0.5 * (2.0 * std::f64::consts::PI).ln()
-                })
-                .sum();
-            batch.obs.extend(s.iter().map(|&x| x as f32));
-            batch.noise.extend(eps.iter().map(|&x| x as f32));
-            batch.actions.extend(a.iter().map(|&x| x as f32));
-            batch.logp.push(logp as f32);
-            batch.rewards.push(rew as f32);
-            s = std::array::from_fn(|i| {
-                (0..N).map(|i2| lq.a[i][i2] * s[i2]).sum::<f64>()
-                    + (0..M).map(|j| lq.b[i][j] * a[j]).sum::<f64>()
-                    + lq.w_std * rng.sample::<f64, _>(StandardNormal)
-            });
+            s = step(lq, th, &parts, &s, 0.0, &mut batch, rng);
             let last = t + 1 == H;
             batch.ends.push(StepEnd {
                 boundary: last,
@@ -211,7 +256,7 @@ fn simulate_ending(
     rng: &mut ChaCha8Rng,
 ) -> (Batch, usize) {
     let th = theta0();
-    let (k, b, sd) = policy_parts(&th);
+    let parts = policy_parts(&th);
     let mut batch = Batch::new(0, N, M);
     let mut falls = 0;
     while batch.len() < steps {
@@ -219,31 +264,9 @@ fn simulate_ending(
             Ending::Fall { max_len, .. } => max_len,
             Ending::Truncate { max_len } => rng.random_range(1..=max_len),
         };
-        let mut s: [f64; N] =
-            std::array::from_fn(|i| lq.m0[i] + lq.s0_std * rng.sample::<f64, _>(StandardNormal));
+        let mut s = initial_state(lq, rng);
         for t in 0..max_len {
-            let eps: [f64; M] = std::array::from_fn(|_| rng.sample(StandardNormal));
-            let a: [f64; M] = std::array::from_fn(|j| {
-                b[j] + (0..N).map(|i| k[j][i] * s[i]).sum::<f64>() + sd[j] * eps[j]
-            });
-            let rew = alive
-                - (0..N).map(|i| lq.p[i] * s[i] * s[i]).sum::<f64>()
-                - (0..M).map(|j| lq.q[j] * a[j] * a[j]).sum::<f64>();
-            let logp: f64 = (0..M)
-                .map(|j| {
-                    -0.5 * eps[j] * eps[j] - th[6 + j] - 0.5 * (2.0 * std::f64::consts::PI).ln()
-                })
-                .sum();
-            batch.obs.extend(s.iter().map(|&x| x as f32));
-            batch.noise.extend(eps.iter().map(|&x| x as f32));
-            batch.actions.extend(a.iter().map(|&x| x as f32));
-            batch.logp.push(logp as f32);
-            batch.rewards.push(rew as f32);
-            s = std::array::from_fn(|i| {
-                (0..N).map(|i2| lq.a[i][i2] * s[i2]).sum::<f64>()
-                    + (0..M).map(|j| lq.b[i][j] * a[j]).sum::<f64>()
-                    + lq.w_std * rng.sample::<f64, _>(StandardNormal)
-            });
+            s = step(lq, &th, &parts, &s, alive, &mut batch, rng);
             let fell = matches!(ending, Ending::Fall { bound, .. } if s[0].abs() > bound);
             let last = fell || t + 1 == max_len || batch.len() == steps;
             falls += fell as usize;
@@ -433,31 +456,14 @@ fn g1_plus_g2_is_unbiased_even_with_a_deliberately_wrong_model() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     for (name, cfg, model, _) in cases {
         let (policy, value) = setup(&cfg);
+        let estimator = Estimator::new(&cfg, &policy, &value);
         let (mut g, mut g2, mut lr) = (Moments::new(8), Moments::new(8), Moments::new(8));
         for _ in 0..batches {
             let batch = simulate(&lq, episodes, &mut rng);
-            let (e, _) = mscv::estimate(
-                &cfg,
-                &policy,
-                &batch,
-                ControlVariate::Model(model),
-                &value,
-                &mut rng,
-                true,
-            )
-            .unwrap();
+            let e = estimator.gradient(&batch, ControlVariate::Model(model), &mut rng, true);
             g.push(&e.g);
             g2.push(e.g2.as_ref().unwrap());
-            let (e, _) = mscv::estimate(
-                &cfg,
-                &policy,
-                &batch,
-                ControlVariate::None,
-                &value,
-                &mut rng,
-                false,
-            )
-            .unwrap();
+            let e = estimator.gradient(&batch, ControlVariate::None, &mut rng, false);
             lr.push(&e.g);
         }
         let (z, z2, zlr) = (g.z(&truth), g2.z(&truth), lr.z(&truth));
@@ -503,17 +509,9 @@ fn with_an_exact_model_the_lambda_matched_control_variate_is_the_first_k_td_resi
         // there (the realized reading) is unbiased here, and only it reproduces the trajectory
         cfg.mscv.episode_end = EpisodeEnd::Realized;
         let (policy, value) = setup(&cfg);
+        let estimator = Estimator::new(&cfg, &policy, &value);
         let batch = simulate(&lq, 6, &mut rng);
-        let (e, _) = mscv::estimate(
-            &cfg,
-            &policy,
-            &batch,
-            ControlVariate::Model(&exact),
-            &value,
-            &mut rng,
-            false,
-        )
-        .unwrap();
+        let e = estimator.gradient(&batch, ControlVariate::Model(&exact), &mut rng, false);
         let sv = value.step_values(&batch).unwrap();
         let left = batch.steps_left();
         let gl = cfg.gamma * cfg.gae_lambda;
@@ -548,30 +546,13 @@ fn with_an_exact_model_the_variance_is_far_below_the_likelihood_ratio_estimators
         // a fixed horizon (a function of t alone) ends every episode: see above
         cfg.mscv.episode_end = EpisodeEnd::Realized;
         let (policy, value) = setup(&cfg);
+        let estimator = Estimator::new(&cfg, &policy, &value);
         let (mut g, mut lr) = (Moments::new(8), Moments::new(8));
         for _ in 0..batches {
             let batch = simulate(&lq, episodes, &mut rng);
-            let (e, _) = mscv::estimate(
-                &cfg,
-                &policy,
-                &batch,
-                ControlVariate::Model(&exact),
-                &value,
-                &mut rng,
-                false,
-            )
-            .unwrap();
+            let e = estimator.gradient(&batch, ControlVariate::Model(&exact), &mut rng, false);
             g.push(&e.g);
-            let (e, _) = mscv::estimate(
-                &cfg,
-                &policy,
-                &batch,
-                ControlVariate::None,
-                &value,
-                &mut rng,
-                false,
-            )
-            .unwrap();
+            let e = estimator.gradient(&batch, ControlVariate::None, &mut rng, false);
             lr.push(&e.g);
         }
         let (v, vlr) = (g.var(), lr.var());
@@ -640,16 +621,13 @@ fn the_model_error_along_real_trajectories_is_zero_for_the_exact_model_only() {
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let batch = simulate(&lq, 8, &mut rng);
     let errors = |cfg: &AlgoConfig, model| {
-        let (e, _) = mscv::estimate(
-            cfg,
-            &policy,
+        let estimator = Estimator::new(cfg, &policy, &value);
+        let e = estimator.gradient(
             &batch,
             ControlVariate::Model(model),
-            &value,
             &mut rng.clone(),
             false,
-        )
-        .unwrap();
+        );
         e.model_error
     };
     let (good, bad) = (errors(&cfg, &exact), errors(&cfg, &wrong));

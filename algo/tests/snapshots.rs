@@ -33,18 +33,25 @@ fn cfg() -> AlgoConfig {
     c
 }
 
-#[test]
-fn a_policy_snapshot_round_trip_restores_identical_outputs() {
-    let c = cfg();
+/// A learner after one MSCV update on a synthetic batch, the model and value trainers it used,
+/// and that batch.
+fn updated_once(c: &AlgoConfig) -> (Learner, ModelTrainer, ValueTrainer, mscv_types::Batch) {
     let (models, values) = (
-        ModelTrainer::new(&c, OBS, ACT, DType::F32, 1).unwrap(),
-        ValueTrainer::new(&c, OBS, DType::F32, 2).unwrap(),
+        ModelTrainer::new(c, OBS, ACT, DType::F32, 1).unwrap(),
+        ValueTrainer::new(c, OBS, DType::F32, 2).unwrap(),
     );
     let mut learner = Learner::new(c.clone(), OBS, ACT, 0).unwrap();
     let batch = synthetic_batch(learner.policy(), 0, 300, 1).unwrap();
     learner
         .update(&batch, models.model(), values.value(), Algo::Mscv)
         .unwrap();
+    (learner, models, values, batch)
+}
+
+#[test]
+fn a_policy_snapshot_round_trip_restores_identical_outputs() {
+    let c = cfg();
+    let (learner, _, _, batch) = updated_once(&c);
     let snap = learner.snapshot().unwrap();
     assert_eq!(snap.version, 1);
     let bytes = snap.to_bytes();
@@ -83,14 +90,7 @@ fn a_policy_snapshot_round_trip_restores_identical_outputs() {
 #[test]
 fn a_learner_checkpoint_resumes_to_the_same_next_update() {
     let c = cfg();
-    let (models, values) = (
-        ModelTrainer::new(&c, OBS, ACT, DType::F32, 1).unwrap(),
-        ValueTrainer::new(&c, OBS, DType::F32, 2).unwrap(),
-    );
-    let mut a = Learner::new(c.clone(), OBS, ACT, 0).unwrap();
-    let batch = synthetic_batch(a.policy(), 0, 300, 1).unwrap();
-    a.update(&batch, models.model(), values.value(), Algo::Mscv)
-        .unwrap();
+    let (mut a, models, values, _) = updated_once(&c);
     let (_dir, path) = tmp("learner.safetensors");
     a.save(&path).unwrap();
     let mut b = Learner::load(c.clone(), &path, DType::F32).unwrap();

@@ -169,3 +169,29 @@ pub fn segment_bytes() -> usize {
     std::mem::size_of::<mscv_replay::shm::WireHeader>()
         + Segment::payload_len_for(STEPS, OBS, ACT) * std::mem::size_of::<f32>()
 }
+
+/// The opening of a benchmark's report: its begin marker, the note that the benchmark writes
+/// what follows, and the command, machine and CPU lines.
+pub fn report_head(begin: &str, command: &str, machine: &str, cpu: &str) -> String {
+    format!(
+        "{begin}\nWritten by the benchmark itself; edit outside the markers.\n\n\
+         - command: `{command}`\n\
+         - machine: {machine}\n\
+         - {cpu}\n"
+    )
+}
+
+/// Puts `report` between `begin` and `end` in the document `out` (made from `template` where
+/// there is none yet) and says where it went.
+pub fn write_report(
+    out: &str,
+    begin: &str,
+    end: &str,
+    report: &str,
+    template: &str,
+) -> Result<(), mscv_metrics::MetricsError> {
+    mscv_metrics::replace_marked_block(std::path::Path::new(out), begin, end, report, template)?;
+    let shown = std::fs::canonicalize(out).map_or(out.to_string(), |p| p.display().to_string());
+    println!("wrote {shown}");
+    Ok(())
+}

@@ -9,6 +9,7 @@ use candle_core::DType;
 use mscv_algo::{AlgoConfig, GaussianPolicy, ModelTrainer, PolicySnapshot, ValueTrainer};
 use mscv_learner::checkpoint::RunDirMode;
 use mscv_learner::distributed::{self, Launch};
+use mscv_learner::report::RunReport;
 use mscv_learner::{AlgoKind, TrainConfig};
 use mscv_proto::client::{self, BearerToken};
 use mscv_proto::server::{self, Services};
@@ -16,6 +17,7 @@ use mscv_proto::v1::{
     self, model_service_server::ModelService, replay_service_server::ReplayService,
 };
 use tokio::sync::{oneshot, watch};
+use tokio::task::JoinHandle;
 use tokio_stream::wrappers::WatchStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
@@ -143,14 +145,12 @@ impl ModelService for FakeModels {
 }
 
 fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelSnapshot {
-    let a = AlgoConfig::default();
-    let model = ModelTrainer::new(&a, OBS, ACT, DType::F32, 3).unwrap();
-    let value = ValueTrainer::new(&a, OBS, DType::F32, 4).unwrap();
+    let value = ValueTrainer::new(&AlgoConfig::default(), OBS, DType::F32, 4).unwrap();
     v1::ModelSnapshot {
         version,
         policy_version_trained_against: policy_version,
         updates_since_batch: updates,
-        model: model.model().snapshot(version).unwrap().to_bytes().into(),
+        model: model_weights(version).to_bytes().into(),
         value: value.value().snapshot(version).unwrap().to_bytes().into(),
         obs_dim: OBS as u32,
         act_dim: ACT as u32,
@@ -240,11 +240,50 @@ impl Cluster {
         }
     }
 
+    /// Runs the distributed learner on the cluster's listener, until it ends by itself.
+    fn spawn_run(
+        &mut self,
+        cfg: &TrainConfig,
+    ) -> JoinHandle<Result<RunReport, mscv_learner::Error>> {
+        let listener = self.listener.take().unwrap();
+        tokio::spawn(distributed::run(
+            cfg.clone(),
+            Launch::default(),
+            listener,
+            std::future::pending(),
+        ))
+    }
+
+    /// Stops the stand-ins.
+    fn stop(&mut self) {
+        for s in self.stops.drain(..) {
+            let _ = s.send(());
+        }
+    }
+
     async fn status(&self) -> v1::LearnerStatus {
         status_of(&self.learner)
             .await
             .expect("the learner answers Status")
     }
+}
+
+/// What a run returned, once it ended by itself within 60 s.
+async fn finished(run: JoinHandle<Result<RunReport, mscv_learner::Error>>) -> RunReport {
+    tokio::time::timeout(Duration::from_secs(60), run)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap()
+}
+
+/// The weights of a fresh model (seed 3), as its snapshot of `version`.
+fn model_weights(version: u64) -> mscv_algo::ModelSnapshot {
+    ModelTrainer::new(&AlgoConfig::default(), OBS, ACT, DType::F32, 3)
+        .unwrap()
+        .model()
+        .snapshot(version)
+        .unwrap()
 }
 
 /// The learner's Status at `addr`; `None` while it does not answer.
@@ -308,6 +347,13 @@ fn latest(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("checkpoints/LATEST")).unwrap()
 }
 
+/// The `health/collapsed` column of the run's csv, one value per iteration.
+fn collapsed_flags(dir: &Path) -> Vec<f64> {
+    let (header, rows) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
+    let col = header.iter().position(|h| h == "health/collapsed").unwrap();
+    rows.iter().map(|r| r[col]).collect()
+}
+
 /// Waits until the learner's Status says it waits for something that contains `what`.
 async fn wait_for_waiting(c: &Cluster, what: &str) -> v1::LearnerStatus {
     until_status(&c.learner, what, |s| s.waiting_for.contains(what)).await
@@ -322,13 +368,7 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     let (_tmp, dir) = run_dir("mscv");
     let mut cfg = config(&dir, AlgoKind::Mscv, 2);
     let mut c = Cluster::start(&mut cfg).await;
-    let listener = c.listener.take().unwrap();
-    let run = tokio::spawn(distributed::run(
-        cfg.clone(),
-        Launch::default(),
-        listener,
-        std::future::pending(),
-    ));
+    let run = c.spawn_run(&cfg);
 
     // a snapshot for the right policy with too few updates, and one for another policy: not used
     // (the learner's Status says which snapshot it weighed and why it waits on)
@@ -368,11 +408,7 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
     let s = c.status().await;
     assert_eq!((s.iteration, s.env_steps), (1, STEPS as u64));
     c.models.send_replace(Some(model_snapshot(6, 1, 12)));
-    let report = tokio::time::timeout(Duration::from_secs(60), run)
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
+    let report = finished(run).await;
     assert_eq!((report.iterations, report.env_steps), (2, 2 * STEPS as u64));
     let asked = c.replay.asked.lock().unwrap().clone();
     assert!(
@@ -409,9 +445,7 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
             .exists()
     );
     assert!(dir.join("summary.json").exists() && dir.join("learning_curve.png").exists());
-    for s in c.stops.drain(..) {
-        let _ = s.send(());
-    }
+    c.stop();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -423,13 +457,7 @@ async fn a_learner_whose_budget_follows_the_need_takes_a_converged_snapshot_past
         ..Default::default()
     });
     let mut c = Cluster::start(&mut cfg).await;
-    let listener = c.listener.take().unwrap();
-    let run = tokio::spawn(distributed::run(
-        cfg.clone(),
-        Launch::default(),
-        listener,
-        std::future::pending(),
-    ));
+    let run = c.spawn_run(&cfg);
     // under the floor, converged or not; past it but not converged: still the fixed 10
     let mut under = model_snapshot(1, 0, 3);
     under.converged = true;
@@ -441,11 +469,7 @@ async fn a_learner_whose_budget_follows_the_need_takes_a_converged_snapshot_past
     let mut open = model_snapshot(3, 0, 6);
     open.converged = true;
     c.models.send_replace(Some(open));
-    let report = tokio::time::timeout(Duration::from_secs(60), run)
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
+    let report = finished(run).await;
     assert_eq!(report.iterations, 1);
     let (header, values) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
     let age = header
@@ -456,9 +480,7 @@ async fn a_learner_whose_budget_follows_the_need_takes_a_converged_snapshot_past
         values[0][age], 6.0,
         "the converged snapshot was the one used"
     );
-    for s in c.stops.drain(..) {
-        let _ = s.send(());
-    }
+    c.stop();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -519,9 +541,7 @@ async fn trpo_needs_no_model_trainer_and_resume_continues_from_the_checkpoint() 
     assert_eq!(csv_rows(&dir).1, 3);
     assert_eq!(latest(&dir), "iter-000003");
     let _ = tx.send(());
-    for s in c.stops.drain(..) {
-        let _ = s.send(());
-    }
+    c.stop();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -556,20 +576,9 @@ async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
     let (_tmp, dir) = run_dir("poison");
     let mut cfg = config(&dir, AlgoKind::Mscv, 1);
     let mut c = Cluster::start(&mut cfg).await;
-    let listener = c.listener.take().unwrap();
-    let run = tokio::spawn(distributed::run(
-        cfg.clone(),
-        Launch::default(),
-        listener,
-        std::future::pending(),
-    ));
+    let run = c.spawn_run(&cfg);
     // checksummed and fresh for batch 0, but NaN inside: used, it would end the run
-    let a = AlgoConfig::default();
-    let mut m = ModelTrainer::new(&a, OBS, ACT, DType::F32, 3)
-        .unwrap()
-        .model()
-        .snapshot(1)
-        .unwrap();
+    let mut m = model_weights(1);
     m.delta.weights[0][0] = f32::NAN;
     let mut bad = model_snapshot(1, 0, 100);
     bad.model = m.to_bytes().into();
@@ -584,11 +593,7 @@ async fn a_poisoned_model_snapshot_is_skipped_and_the_run_goes_on() {
     );
     assert_eq!(s.policy_version, 0, "nor use it");
     c.models.send_replace(Some(model_snapshot(2, 0, 100)));
-    let report = tokio::time::timeout(Duration::from_secs(60), run)
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
+    let report = finished(run).await;
     assert_eq!(report.iterations, 1);
 }
 
@@ -597,20 +602,9 @@ async fn a_finite_but_absurd_model_is_refused_against_the_batch_and_a_newer_one_
     let (_tmp, dir) = run_dir("absurd");
     let mut cfg = config(&dir, AlgoKind::Mscv, 1);
     let mut c = Cluster::start(&mut cfg).await;
-    let listener = c.listener.take().unwrap();
-    let run = tokio::spawn(distributed::run(
-        cfg.clone(),
-        Launch::default(),
-        listener,
-        std::future::pending(),
-    ));
+    let run = c.spawn_run(&cfg);
     // every number finite, so it passes validation by effect; its imagined rewards are ~1e38
-    let a = AlgoConfig::default();
-    let mut m = ModelTrainer::new(&a, OBS, ACT, DType::F32, 3)
-        .unwrap()
-        .model()
-        .snapshot(1)
-        .unwrap();
+    let mut m = model_weights(1);
     m.reward.biases.last_mut().unwrap()[0] = 1e38;
     let mut absurd = model_snapshot(1, 0, 100);
     absurd.model = m.to_bytes().into();
@@ -619,11 +613,7 @@ async fn a_finite_but_absurd_model_is_refused_against_the_batch_and_a_newer_one_
     assert_eq!(s.models_refused, 1, "{s:?}");
     assert_eq!(s.policy_version, 0, "the absurd model is not used");
     c.models.send_replace(Some(model_snapshot(2, 0, 100)));
-    let report = tokio::time::timeout(Duration::from_secs(60), run)
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
+    let report = finished(run).await;
     assert_eq!(report.iterations, 1);
 }
 
@@ -632,14 +622,8 @@ async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
     let (_tmp, dir) = run_dir("collapse");
     let mut cfg = config(&dir, AlgoKind::Mscv, 2);
     let mut c = Cluster::start(&mut cfg).await;
-    let listener = c.listener.take().unwrap();
     let learner = c.learner.clone();
-    let run = tokio::spawn(distributed::run(
-        cfg.clone(),
-        Launch::default(),
-        listener,
-        std::future::pending(),
-    ));
+    let run = c.spawn_run(&cfg);
     c.models.send_replace(Some(collapsed_snapshot(1, 0)));
     let s = until_status(&learner, "the collapse reported", |s| !s.health.is_empty()).await;
     assert!(s.health.contains("value function collapsed"), "{s:?}");
@@ -647,16 +631,9 @@ async fn a_collapsed_value_function_is_reported_in_status_and_the_metrics() {
     assert!(c.rollbacks.lock().unwrap().is_empty());
     // a healthy snapshot for the next batch clears it
     c.models.send_replace(Some(model_snapshot(2, 1, 100)));
-    let report = tokio::time::timeout(Duration::from_secs(60), run)
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
+    let report = finished(run).await;
     assert_eq!(report.iterations, 2);
-    let (header, rows) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
-    let col = header.iter().position(|h| h == "health/collapsed").unwrap();
-    let flags: Vec<f64> = rows.iter().map(|r| r[col]).collect();
-    assert_eq!(flags, [1.0, 0.0]);
+    assert_eq!(collapsed_flags(&dir), [1.0, 0.0]);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -664,14 +641,8 @@ async fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_snapshot() 
     let (_tmp, dir) = run_dir("rollback");
     let mut cfg = config(&dir, AlgoKind::Mscv, 3);
     let mut c = Cluster::start(&mut cfg).await;
-    let listener = c.listener.take().unwrap();
     let learner = c.learner.clone();
-    let run = tokio::spawn(distributed::run(
-        cfg.clone(),
-        Launch::default(),
-        listener,
-        std::future::pending(),
-    ));
+    let run = c.spawn_run(&cfg);
     let healthy = model_snapshot(1, 0, 100);
     c.models.send_replace(Some(healthy.clone()));
     wait_for_version(&c, 1).await;
@@ -701,16 +672,9 @@ async fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_snapshot() 
     assert_eq!(s.policy_version, 2, "{s:?}");
     c.models
         .send_replace(Some(model_snapshot(ROLLED_BACK_AS, 2, 100)));
-    let report = tokio::time::timeout(Duration::from_secs(60), run)
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
+    let report = finished(run).await;
     assert_eq!(report.iterations, 3);
-    let (header, rows) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
-    let col = header.iter().position(|h| h == "health/collapsed").unwrap();
-    let flags: Vec<f64> = rows.iter().map(|r| r[col]).collect();
-    assert_eq!(flags, [0.0, 1.0, 0.0]);
+    assert_eq!(collapsed_flags(&dir), [0.0, 1.0, 0.0]);
     assert_eq!(
         c.rollbacks.lock().unwrap().len(),
         1,

@@ -52,14 +52,8 @@ fn training_threads() -> std::collections::HashSet<u32> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapshots() {
-    let learner = TestLearner::new();
     let p0 = policy(0, 1);
-    learner.publish(wire_policy(&p0, "Hopper-v5"));
-    let replay = TestReplay::new();
-    let (l, r) = (
-        serve_learner(learner.clone()).await,
-        serve_replay(replay.clone()).await,
-    );
+    let (_learner, replay, l, r) = serve_stand_ins(&p0).await;
     let trainer = start_trainer(tiny_config(&l.addr, &r.addr)).await;
     let mut client = trainer.client(None).await;
 
@@ -183,24 +177,15 @@ async fn waits_for_replay_then_trains_and_publishes_increasing_decodable_snapsho
     assert_eq!(err.code(), Code::NotFound);
 
     let took = Instant::now();
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
     eprintln!("shutdown took {:?}", took.elapsed());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_gate_counts_from_the_new_batch_in_replay_not_from_the_new_policy() {
-    let learner = TestLearner::new();
     let p0 = policy(0, 2);
-    learner.publish(wire_policy(&p0, "Hopper-v5"));
-    let replay = TestReplay::new();
+    let (learner, replay, l, r) = serve_stand_ins(&p0).await;
     replay.insert(0, rollouts(&p0, 2000, 11, 0));
-    let (l, r) = (
-        serve_learner(learner.clone()).await,
-        serve_replay(replay.clone()).await,
-    );
     let mut config = tiny_config(&l.addr, &r.addr);
     config.min_model_updates = 60;
     config.publish_every = 50;
@@ -262,23 +247,14 @@ async fn the_gate_counts_from_the_new_batch_in_replay_not_from_the_new_policy() 
     // data prefetched before it, do not count
     let last0 = waiting.last().unwrap();
     assert!(model_updates(opened) - model_updates(last0) >= min);
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_budget_that_follows_the_need_opens_the_gate_once_the_model_stops_improving() {
-    let learner = TestLearner::new();
     let p0 = policy(0, 2);
-    learner.publish(wire_policy(&p0, "Hopper-v5"));
-    let replay = TestReplay::new();
+    let (learner, replay, l, r) = serve_stand_ins(&p0).await;
     replay.insert(0, rollouts(&p0, 2000, 11, 0));
-    let (l, r) = (
-        serve_learner(learner.clone()).await,
-        serve_replay(replay.clone()).await,
-    );
     let mut config = tiny_config(&l.addr, &r.addr);
     // a cap the model's steps never reach in this test (the value's 3 x 200 steps are done
     // alone once the model stopped improving): only the held-out checks can open the gate
@@ -334,10 +310,7 @@ async fn a_budget_that_follows_the_need_opens_the_gate_once_the_model_stops_impr
             .all(|s| s.updates_since_batch < open.updates_since_batch),
         "the gate opens once per batch, at the first stale run of checks"
     );
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -375,10 +348,7 @@ async fn follows_the_learner_across_a_learner_restart() {
     })
     .await;
     assert!(got.iter().any(|s| s.policy_version_trained_against == 1));
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
 }
 
 fn valid_snapshot(version: u64) -> ModelSnapshot {
@@ -523,22 +493,13 @@ async fn publish_model_needs_the_token_and_reading_does_not() {
     assert_eq!(err.code(), Code::AlreadyExists);
     let err = authed.publish_model(publish(3)).await.unwrap_err();
     assert_eq!(err.code(), Code::FailedPrecondition);
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rollback_trains_on_from_the_given_networks_and_needs_the_token() {
-    let learner = TestLearner::new();
     let p0 = policy(0, 1);
-    learner.publish(wire_policy(&p0, "Hopper-v5"));
-    let replay = TestReplay::new();
-    let (l, r) = (
-        serve_learner(learner.clone()).await,
-        serve_replay(replay.clone()).await,
-    );
+    let (_learner, replay, l, r) = serve_stand_ins(&p0).await;
     let mut config = tiny_config(&l.addr, &r.addr);
     config.token = Some("s3cret".into());
     let trainer = start_trainer(config).await;
@@ -678,10 +639,7 @@ async fn a_rollback_trains_on_from_the_given_networks_and_needs_the_token() {
         sent_m.delta,
         "trained on from the restored networks"
     );
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -708,15 +666,9 @@ async fn a_policy_of_other_dimensions_stops_it_with_an_error() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn restarting_resumes_from_its_checkpoint() {
-    let learner = TestLearner::new();
     let p0 = policy(0, 4);
-    learner.publish(wire_policy(&p0, "Hopper-v5"));
-    let replay = TestReplay::new();
+    let (_learner, replay, l, r) = serve_stand_ins(&p0).await;
     replay.insert(0, rollouts(&p0, 2000, 21, 0));
-    let (l, r) = (
-        serve_learner(learner.clone()).await,
-        serve_replay(replay.clone()).await,
-    );
     let tmp = temp_dir("resume");
     let dir = tmp.path().to_path_buf();
     let mut config = tiny_config(&l.addr, &r.addr);
@@ -732,10 +684,7 @@ async fn restarting_resumes_from_its_checkpoint() {
         got.last().is_some_and(|s| model_updates(s) >= 300)
     })
     .await;
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
     for f in [
         "model-trainer.safetensors",
         "value-trainer.safetensors",
@@ -810,10 +759,7 @@ async fn restarting_resumes_from_its_checkpoint() {
     assert!(run3[0].version > last2.version);
     assert!(model_updates(&run3[0]) >= 200, "still pretrained");
     assert!(model_updates(&run3[0]) >= model_updates(&run2[0]));
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
 }
 
 /// Updates per second with the paper's network sizes (model 2x200, value 64x64, minibatches of
@@ -822,15 +768,9 @@ async fn restarting_resumes_from_its_checkpoint() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore]
 async fn throughput_with_the_papers_networks() {
-    let learner = TestLearner::new();
     let p0 = policy(0, 6);
-    learner.publish(wire_policy(&p0, "Hopper-v5"));
-    let replay = TestReplay::new();
+    let (_learner, replay, l, r) = serve_stand_ins(&p0).await;
     replay.insert(0, rollouts(&p0, 10_000, 31, 0));
-    let (l, r) = (
-        serve_learner(learner.clone()).await,
-        serve_replay(replay.clone()).await,
-    );
     for train_value in [true, false] {
         let mut config = tiny_config(&l.addr, &r.addr);
         config.algorithm = mscv_algo::AlgoConfig::default();
@@ -852,9 +792,6 @@ async fn throughput_with_the_papers_networks() {
         let secs = (b.created_unix_ms - a.created_unix_ms) as f64 / 1000.0;
         let ups = (model_updates(&b) - model_updates(&a)) as f64 / secs;
         eprintln!("train_value {train_value}: {ups:.1} updates/s over {secs:.1} s");
-        trainer
-            .shut_down_within(Duration::from_secs(10))
-            .await
-            .unwrap();
+        trainer.shut_down().await;
     }
 }

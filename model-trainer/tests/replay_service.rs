@@ -98,10 +98,7 @@ async fn trains_from_the_replay_service_and_follows_new_policies() {
         assert!(pair[1].version > pair[0].version);
     }
 
-    trainer
-        .shut_down_within(Duration::from_secs(10))
-        .await
-        .unwrap();
+    trainer.shut_down().await;
     let _ = stop_replay.send(());
     tokio::time::timeout(Duration::from_secs(10), replay)
         .await

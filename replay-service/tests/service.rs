@@ -1,23 +1,20 @@
 //! The replay service in-process on 127.0.0.1:0, fed over real iceoryx2 shared memory and real
 //! gRPC. Every test uses its own run name and resource prefix.
 
-use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use mscv_proto::client::{self, BearerToken, ReplayClient};
-use mscv_proto::server::{self, Services};
-use mscv_proto::v1::policy_service_server::PolicyService;
+use mscv_proto::server;
 use mscv_proto::v1::{self, PolicySnapshot};
 use mscv_replay::shm::{ChannelConfig, SegmentPublisher};
 use mscv_replay_service::ServiceConfig;
-use mscv_test_kit::wait_for_async;
+use mscv_test_kit::learner::RunningLearner;
+use mscv_test_kit::replay::stats;
 use mscv_types::{Segment, SegmentHeader, flags};
-use tokio::sync::{oneshot, watch};
+use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::WatchStream;
-use tokio_stream::{Stream, StreamExt};
-use tonic::{Code, Request, Response, Status};
+use tonic::{Code, Request, Status};
 
 const OBS: usize = 11;
 const ACT: usize = 3;
@@ -27,12 +24,7 @@ static COUNTER: AtomicUsize = AtomicUsize::new(0);
 
 /// Log lines of the code under test, shown for failing tests (`RUST_LOG` filters, default info).
 fn logs() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_test_writer()
-        .try_init();
+    mscv_test_kit::logs::init_logs("info");
 }
 
 /// A config of its own: run name and iceoryx2 prefix no other test (or test process) uses; no
@@ -136,25 +128,13 @@ fn segment(env: u32, seq: u64, len: usize, version: u64) -> Segment {
     }
 }
 
-async fn stats(c: &mut ReplayClient) -> v1::ReplayStats {
-    c.stats(v1::ReplayStatsRequest {})
-        .await
-        .unwrap()
-        .into_inner()
-}
-
-/// Polls Stats until `cond` holds, failing after 10 s with `what` and the last stats (the test
-/// kit's wait).
+/// Polls Stats until `cond` holds, failing after 10 s with `what` and the last stats.
 async fn wait_until_stats(
     c: &mut ReplayClient,
     what: &str,
     cond: impl Fn(&v1::ReplayStats) -> bool,
 ) -> v1::ReplayStats {
-    wait_for_async(what, Duration::from_secs(10), async || {
-        let s = stats(c).await;
-        if cond(&s) { Ok(s) } else { Err(s) }
-    })
-    .await
+    mscv_test_kit::replay::wait_until_stats(c, what, Duration::from_secs(10), cond).await
 }
 
 async fn wait_for_steps(c: &mut ReplayClient, steps: u64) -> v1::ReplayStats {
@@ -560,7 +540,7 @@ async fn sampling_is_unavailable_until_replay_holds_the_minimum() {
 #[tokio::test]
 async fn sampling_since_a_policy_version_leaves_older_steps_out() {
     logs();
-    let learner = RunningLearner::start(2).await;
+    let learner = start_learner(2).await;
     let config = ServiceConfig {
         learner_addr: learner.addr.clone(),
         ..test_config("since")
@@ -616,67 +596,6 @@ async fn sampling_since_a_policy_version_leaves_older_steps_out() {
     learner.stop().await;
 }
 
-/// Enough of a learner for replay: streams the newest snapshot version.
-struct Learner {
-    current: watch::Sender<PolicySnapshot>,
-}
-
-type SnapshotStream = Pin<Box<dyn Stream<Item = Result<PolicySnapshot, Status>> + Send>>;
-
-#[tonic::async_trait]
-impl PolicyService for Learner {
-    type WatchPolicyStream = SnapshotStream;
-
-    async fn watch_policy(
-        &self,
-        request: Request<v1::WatchPolicyRequest>,
-    ) -> Result<Response<SnapshotStream>, Status> {
-        let have = request.into_inner().have_version;
-        let stream = WatchStream::new(self.current.subscribe())
-            .filter(move |s| have.is_none_or(|h| s.version > h))
-            .map(Ok);
-        Ok(Response::new(Box::pin(stream)))
-    }
-
-    async fn get_policy(
-        &self,
-        _: Request<v1::GetPolicyRequest>,
-    ) -> Result<Response<PolicySnapshot>, Status> {
-        Ok(Response::new(self.current.borrow().clone()))
-    }
-
-    async fn publish_policy(
-        &self,
-        request: Request<v1::PublishPolicyRequest>,
-    ) -> Result<Response<v1::PublishPolicyResponse>, Status> {
-        let s = request
-            .into_inner()
-            .snapshot
-            .ok_or_else(|| Status::invalid_argument("no snapshot"))?;
-        let version = s.version;
-        self.current.send_replace(s);
-        Ok(Response::new(v1::PublishPolicyResponse { version }))
-    }
-
-    async fn act(&self, _: Request<v1::ActRequest>) -> Result<Response<v1::ActResponse>, Status> {
-        Err(Status::unimplemented("act"))
-    }
-
-    async fn status(
-        &self,
-        _: Request<v1::StatusRequest>,
-    ) -> Result<Response<v1::LearnerStatus>, Status> {
-        Err(Status::unimplemented("status"))
-    }
-}
-
-struct RunningLearner {
-    addr: String,
-    current: watch::Sender<PolicySnapshot>,
-    stop: oneshot::Sender<()>,
-    task: JoinHandle<Result<(), mscv_proto::Error>>,
-}
-
 fn snapshot(version: u64) -> PolicySnapshot {
     PolicySnapshot {
         version,
@@ -688,40 +607,15 @@ fn snapshot(version: u64) -> PolicySnapshot {
     }
 }
 
-impl RunningLearner {
-    async fn start(version: u64) -> RunningLearner {
-        let (current, _) = watch::channel(snapshot(version));
-        let listener = server::bind(None, 0).await.unwrap();
-        let addr = listener.local_addr().unwrap().to_string();
-        let (stop, stopped) = oneshot::channel::<()>();
-        let svc = Learner {
-            current: current.clone(),
-        };
-        let task = tokio::spawn(server::serve(
-            Services::new().add_service(server::policy_service(svc)),
-            listener,
-            async {
-                let _ = stopped.await;
-            },
-        ));
-        RunningLearner {
-            addr,
-            current,
-            stop,
-            task,
-        }
-    }
-
-    async fn stop(self) {
-        let _ = self.stop.send(());
-        let _ = tokio::time::timeout(Duration::from_secs(6), self.task).await;
-    }
+/// A stand-in learner on a free port, serving `version`.
+async fn start_learner(version: u64) -> RunningLearner {
+    RunningLearner::start(server::bind(None, 0).await.unwrap(), snapshot(version))
 }
 
 #[tokio::test]
 async fn a_batch_of_a_version_the_learner_left_behind_is_failed_precondition() {
     logs();
-    let learner = RunningLearner::start(20).await;
+    let learner = start_learner(20).await;
     let config = ServiceConfig {
         learner_addr: learner.addr.clone(),
         max_staleness: 10,
@@ -756,7 +650,7 @@ async fn a_batch_of_a_version_the_learner_left_behind_is_failed_precondition() {
 #[tokio::test]
 async fn shm_segments_of_a_version_not_announced_yet_wait_for_it_and_other_streams_go_on() {
     logs();
-    let learner = RunningLearner::start(0).await;
+    let learner = start_learner(0).await;
     let config = ServiceConfig {
         learner_addr: learner.addr.clone(),
         future_hold_ms: 10_000,
@@ -778,7 +672,7 @@ async fn shm_segments_of_a_version_not_announced_yet_wait_for_it_and_other_strea
     publisher.send(&segment(1, 0, 20, 0)).unwrap();
     let s = wait_until_stats(&mut c, "two held segments", |s| s.held_segments == 2).await;
     assert_eq!(s.steps, 20, "version 1 waits, version 0 goes in");
-    learner.current.send_replace(snapshot(1));
+    learner.publish(snapshot(1));
     let s = wait_for_steps(&mut c, 40).await;
     assert_eq!((s.rejected_segments, s.lost_segments), (0, 0));
     let b = c

@@ -11,11 +11,22 @@
 //! Domain-specific waits (a stat of replay, a learner's iteration) are thin wrappers over these
 //! in the tests that need them.
 //!
+//! With the `grpc` feature, `learner::RunningLearner` is a stand-in learner on the wire and
+//! `replay` reads a replay service's Stats; with `logs`, `logs::init_logs` shows the code under
+//! test's log lines in the test's output.
+//!
 //! `f` is checked first, then at growing intervals (10 ms doubling to 100 ms), so a condition
 //! that already holds costs no sleep, and a slow one is not polled in a busy loop.
 
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
+
+#[cfg(feature = "grpc")]
+pub mod learner;
+#[cfg(feature = "logs")]
+pub mod logs;
+#[cfg(feature = "grpc")]
+pub mod replay;
 
 /// The first pause between checks.
 const FIRST_PAUSE: Duration = Duration::from_millis(10);

@@ -364,15 +364,7 @@ fn check_windows(w: &WindowBatch, model: &DynamicsModel) -> Result<()> {
         ("window actions", w.actions.len(), c * w.k * w.act_dim),
         ("window rewards", w.rewards.len(), c * w.k),
     ];
-    for (what, got, expected) in shapes {
-        if got != expected {
-            return Err(AlgoError::BadShape {
-                what,
-                got,
-                expected,
-            });
-        }
-    }
+    crate::error::check_shapes(&shapes)?;
     crate::error::ensure_all_finite("window obs", &w.obs)?;
     crate::error::ensure_all_finite("window actions", &w.actions)?;
     crate::error::ensure_all_finite("window rewards", &w.rewards)

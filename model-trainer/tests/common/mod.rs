@@ -140,6 +140,19 @@ impl TestReplay {
     }
 }
 
+impl TestReplay {
+    /// A sample as the answer; none yet is Unavailable, and counted.
+    fn answer<T, W: From<T>>(&self, sample: Option<T>, none: &str) -> Result<Response<W>, Status> {
+        match sample {
+            Some(s) => Ok(Response::new(s.into())),
+            None => {
+                self.unavailable.fetch_add(1, Ordering::Relaxed);
+                Err(Status::unavailable(none))
+            }
+        }
+    }
+}
+
 fn rng(seed: Option<u64>) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed.unwrap_or(0))
 }
@@ -172,13 +185,7 @@ impl ReplayService for TestReplay {
             q.min_policy_version.unwrap_or(0),
             &mut rng(q.seed),
         );
-        match w {
-            Some(w) => Ok(Response::new(w.into())),
-            None => {
-                self.unavailable.fetch_add(1, Ordering::Relaxed);
-                Err(Status::unavailable("no window yet"))
-            }
-        }
+        self.answer(w, "no window yet")
     }
 
     async fn sample_transitions(
@@ -191,13 +198,7 @@ impl ReplayService for TestReplay {
             .lock()
             .unwrap()
             .sample_transitions(q.count as usize, &mut rng(q.seed));
-        match t {
-            Some(t) => Ok(Response::new(t.into())),
-            None => {
-                self.unavailable.fetch_add(1, Ordering::Relaxed);
-                Err(Status::unavailable("no transition yet"))
-            }
-        }
+        self.answer(t, "no transition yet")
     }
 
     async fn stats(
@@ -347,6 +348,19 @@ async fn serve_on(services: Services, port: u16) -> Served {
     Served { addr, _stop: stop }
 }
 
+/// A learner that serves `p0` as a Hopper policy and an empty replay, each on a server of its
+/// own (the servers stop when their [`Served`] drop).
+pub async fn serve_stand_ins(p0: &PolicySnapshot) -> (TestLearner, TestReplay, Served, Served) {
+    let learner = TestLearner::new();
+    learner.publish(wire_policy(p0, "Hopper-v5"));
+    let replay = TestReplay::new();
+    let (l, r) = (
+        serve_learner(learner.clone()).await,
+        serve_replay(replay.clone()).await,
+    );
+    (learner, replay, l, r)
+}
+
 /// An address nothing listens on.
 pub async fn dead_addr() -> String {
     let l = server::bind(None, 0).await.unwrap();
@@ -364,12 +378,7 @@ pub struct Trainer {
 
 /// Logs go to the test's captured output (shown when it fails); `RUST_LOG` filters them.
 pub fn init_logs() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| "info,h2=warn,tower=warn".into());
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_test_writer()
-        .try_init();
+    mscv_test_kit::logs::init_logs("info,h2=warn,tower=warn");
 }
 
 pub async fn start_trainer(config: Config) -> Trainer {
@@ -400,6 +409,13 @@ impl Trainer {
             .await
             .expect("run did not return after shutdown")
             .unwrap()
+    }
+
+    /// Shuts it down and checks that `run` returns cleanly within 10 s.
+    pub async fn shut_down(self) {
+        self.shut_down_within(Duration::from_secs(10))
+            .await
+            .unwrap();
     }
 }
 

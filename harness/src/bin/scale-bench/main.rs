@@ -21,12 +21,12 @@ mod procs;
 mod report;
 mod roles;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use clap::{Parser, ValueEnum};
 use iceoryx2::prelude::{LogLevel, set_log_level};
 use mscv_actor::ActorConfig;
-use mscv_harness::segment_bench::{cpu_during, cpu_jiffies, machine, remove_prefix_counter};
+use mscv_harness::segment_bench::{self, cpu_during, cpu_jiffies, machine, remove_prefix_counter};
 
 use actors::actor_run;
 use load::{load_grpc_main, load_shm_main};
@@ -336,15 +336,12 @@ fn main() -> Result<(), Error> {
     }
     let cpu = cpu_during(before);
     println!("{cpu}");
-    mscv_metrics::replace_marked_block(
-        Path::new(&args.out),
+    segment_bench::write_report(
+        &args.out,
         BEGIN,
         END,
         &report(&args, &machine, &cpu, idle, &points, &skipped, &actor_runs),
         TEMPLATE,
     )?;
-    let out =
-        std::fs::canonicalize(&args.out).map_or(args.out.clone(), |p| p.display().to_string());
-    println!("wrote {out}");
     Ok(())
 }

@@ -6,7 +6,7 @@
 
 use std::fmt::Write as _;
 
-use mscv_harness::segment_bench::{ACT, OBS, STEPS, segment_bytes};
+use mscv_harness::segment_bench::{self, ACT, OBS, STEPS, segment_bytes};
 
 use crate::actors::ActorRun;
 use crate::points::Point;
@@ -96,15 +96,10 @@ pub(crate) fn report(
     skipped: &[String],
     actors: &[ActorRun],
 ) -> String {
-    let mut s = String::new();
-    let _ = writeln!(s, "{BEGIN}");
+    let mut s = segment_bench::report_head(BEGIN, &command(a), machine, cpu);
     let _ = writeln!(
         s,
-        "Written by the benchmark itself; edit outside the markers.\n\n\
-         - command: `{}`\n\
-         - machine: {machine}\n\
-         - {cpu}\n\
-         - load: N synthetic actors, each {} segments/s of {STEPS}-step Hopper segments (obs {OBS}, \
+        "- load: N synthetic actors, each {} segments/s of {STEPS}-step Hopper segments (obs {OBS}, \
          act {ACT}: {} bytes, {:.0} KB/s per actor), distinct actor ids, consecutive sequence \
          numbers; {} s of load, then {} s measured per point\n\
          - each point: a fresh replay service in its own process (`mscv_replay_service::run` on \
@@ -119,7 +114,6 @@ pub(crate) fn report(
          per `send` (copy into shared memory, waiting for room when replay lags)\n\
          - replay with nothing to take in used {idle:.3} cores (its ingest thread polls the \
          channel); \"above idle\" subtracts that\n",
-        command(a),
         a.rate,
         segment_bytes(),
         a.rate * segment_bytes() as f64 / 1e3,

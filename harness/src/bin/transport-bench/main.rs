@@ -28,7 +28,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use clap::{Parser, ValueEnum};
 use iceoryx2::prelude::{LogLevel, set_log_level};
 use mscv_harness::segment_bench::{
-    cpu_during, cpu_jiffies, hopper_pool, machine, remove_prefix_counter,
+    self, cpu_during, cpu_jiffies, hopper_pool, machine, remove_prefix_counter,
 };
 use mscv_proto::client::Compression;
 use mscv_replay::shm::ChannelConfig;
@@ -232,15 +232,12 @@ fn main() -> Result<(), Error> {
         grpc_latency,
         compression,
     };
-    mscv_metrics::replace_marked_block(
-        std::path::Path::new(&args.out),
+    segment_bench::write_report(
+        &args.out,
         BEGIN,
         END,
         &report(&args, &machine, &cpu, &results),
         TEMPLATE,
     )?;
-    let out =
-        std::fs::canonicalize(&args.out).map_or(args.out.clone(), |p| p.display().to_string());
-    println!("wrote {out}");
     Ok(())
 }

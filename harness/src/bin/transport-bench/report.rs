@@ -6,7 +6,7 @@
 
 use std::fmt::Write as _;
 
-use mscv_harness::segment_bench::{ACT, OBS, STEPS, segment_bytes};
+use mscv_harness::segment_bench::{self, ACT, OBS, STEPS, segment_bytes};
 use mscv_proto::client::Compression;
 use mscv_types::Segment;
 
@@ -38,15 +38,10 @@ fn command(args: &Args) -> String {
 }
 
 pub(crate) fn report(args: &Args, machine: &str, cpu: &str, r: &Results) -> String {
-    let mut s = String::new();
-    let _ = writeln!(s, "{BEGIN}");
+    let mut s = segment_bench::report_head(BEGIN, &command(args), machine, cpu);
     let _ = writeln!(
         s,
-        "Written by the benchmark itself; edit outside the markers.\n\n\
-         - command: `{}`\n\
-         - machine: {machine}\n\
-         - {cpu}\n\
-         - segment: {STEPS} steps, obs {OBS}, act {ACT}: {} bytes (72-byte header + {} `f32`); \
+        "- segment: {STEPS} steps, obs {OBS}, act {ACT}: {} bytes (72-byte header + {} `f32`); \
          MB/s counts these bytes on both transports\n\
          - every phase runs between two processes: the actor side is this binary started again; \
          the replay side is a bare iceoryx2 subscriber in this process, or the real replay \
@@ -54,7 +49,6 @@ pub(crate) fn report(args: &Args, machine: &str, cpu: &str, r: &Results) -> Stri
          127.0.0.1) in this process\n\
          - the load average and CPU use show how busy the machine was: on a loaded machine the \
          tails measure the scheduler more than the transport\n",
-        command(args),
         segment_bytes(),
         Segment::payload_len_for(STEPS, OBS, ACT),
     );
