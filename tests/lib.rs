@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+pub mod nodes;
 pub mod stack;
 
 /// The workspace's one poll-with-a-deadline (the `mscv-test-kit` crate), here for these tests.
