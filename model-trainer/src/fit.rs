@@ -33,15 +33,8 @@ pub struct Fit {
     /// What the updates counted toward that batch measured.
     since_batch: BatchLosses,
     /// With a budget that follows the need: windows of the newest batch the gate's checks
-    /// measure the model on, and the first and the latest loss there.
-    holdout: Option<Holdout>,
-}
-
-struct Holdout {
-    version: u64,
-    windows: WindowBatch,
-    first: f64,
-    last: f64,
+    /// measure the model on.
+    holdout: Option<WindowBatch>,
 }
 
 /// Means over the updates counted toward the newest batch (those since it was in replay):
@@ -127,8 +120,8 @@ impl Fit {
             let holdout = self.holdout.take();
             self.set_batch(b);
             // the new networks measure themselves on the same windows
-            if let Some(h) = holdout.filter(|h| h.version == b) {
-                let _ = self.set_holdout(b, h.windows);
+            if let Some(windows) = holdout {
+                let _ = self.set_holdout(b, windows);
             }
         }
     }
@@ -218,19 +211,8 @@ impl Fit {
         }
         let loss = self.model.loss(&windows)?.loss;
         self.gate.record_holdout_loss(version, loss);
-        self.holdout = Some(Holdout {
-            version,
-            windows,
-            first: loss,
-            last: loss,
-        });
+        self.holdout = Some(windows);
         Ok(())
-    }
-
-    /// The model's loss on the newest batch's held-out windows when they were drawn and at
-    /// the latest check (`None`: a fixed budget, or none yet).
-    pub fn holdout_losses(&self) -> Option<(f64, f64)> {
-        self.holdout.as_ref().map(|h| (h.first, h.last))
     }
 
     /// Whether the model stopped improving on the newest batch before its fixed budget was
@@ -298,11 +280,12 @@ impl Fit {
                 self.since_batch.model_steps += 1;
             }
             self.since_batch.value.merge(&out.value);
-            if let Some(h) = &mut self.holdout
-                && self.gate.check_due(h.version)
+            // the held-out windows are the newest batch's (set_batch drops them)
+            if let (Some(v), Some(windows)) = (self.batch, &self.holdout)
+                && self.gate.check_due(v)
             {
-                h.last = self.model.loss(&h.windows)?.loss;
-                self.gate.record_holdout_loss(h.version, h.last);
+                let loss = self.model.loss(windows)?.loss;
+                self.gate.record_holdout_loss(v, loss);
             }
         }
         Ok(out)

@@ -265,10 +265,19 @@ impl Convergence {
     }
 }
 
+/// A batch the gate has seen arrive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Arrival {
+    version: u64,
+    /// Updates done when it arrived.
+    at: u64,
+    /// With `until_converged`: the gate opened for it early (the model stopped improving).
+    converged: bool,
+}
+
 /// The held-out checks of the newest batch.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Checks {
-    version: u64,
     best: f64,
     /// Checks in a row without an improvement beyond the tolerance.
     stale: u32,
@@ -286,12 +295,10 @@ const GATE_HISTORY: usize = 64;
 pub struct UpdateGate {
     config: UpdateGateConfig,
     updates: u64,
-    /// (version, updates done when its batch arrived), oldest first.
-    arrivals: VecDeque<(u64, u64)>,
-    /// With `until_converged`: the newest batch's checks, once its first held-out loss is in;
-    /// and the batches the gate opened for early.
+    /// Oldest first.
+    arrivals: VecDeque<Arrival>,
+    /// With `until_converged`: the newest batch's checks, once its first held-out loss is in.
     checks: Option<Checks>,
-    converged: VecDeque<u64>,
 }
 
 impl UpdateGate {
@@ -306,7 +313,6 @@ impl UpdateGate {
             updates: 0,
             arrivals: VecDeque::new(),
             checks: None,
-            converged: VecDeque::new(),
         })
     }
 
@@ -316,15 +322,21 @@ impl UpdateGate {
 
     /// The on-policy batch of `version` is in replay, so updates from now on train on it.
     pub fn record_batch(&mut self, version: u64) {
-        self.arrivals.retain(|&(v, _)| v != version);
+        self.arrivals.retain(|a| a.version != version);
         if self.arrivals.len() == GATE_HISTORY {
             self.arrivals.pop_front();
         }
-        self.arrivals.push_back((version, self.updates));
-        if self.checks.is_some_and(|c| c.version != version) {
-            self.checks = None;
-        }
-        self.converged.retain(|&v| v != version);
+        self.arrivals.push_back(Arrival {
+            version,
+            at: self.updates,
+            converged: false,
+        });
+        self.checks = None;
+    }
+
+    /// Whether `version` is the newest batch, the one held-out checks are for.
+    fn newest(&self, version: u64) -> bool {
+        self.arrivals.back().is_some_and(|a| a.version == version)
     }
 
     /// Whether a held-out loss for batch `version` is due now: its first (the baseline), or
@@ -333,13 +345,11 @@ impl UpdateGate {
         let Some(c) = &self.config.until_converged else {
             return false;
         };
-        if self.snapshot_ready(version) || self.arrivals.back().is_none_or(|a| a.0 != version) {
+        if !self.newest(version) || self.snapshot_ready(version) {
             return false;
         }
-        match &self.checks {
-            Some(k) if k.version == version => self.updates >= k.checked_at + c.check_every,
-            _ => true,
-        }
+        self.checks
+            .is_none_or(|k| self.updates >= k.checked_at + c.check_every)
     }
 
     /// The model's loss on batch `version`'s held-out windows, now. The first is the baseline;
@@ -349,22 +359,18 @@ impl UpdateGate {
         let Some(c) = self.config.until_converged else {
             return;
         };
-        if self.arrivals.back().is_none_or(|a| a.0 != version) {
+        if !self.newest(version) {
             return;
         }
         let updates = self.updates;
         let since = self.updates_since(version).unwrap_or(0);
-        let checks = match &mut self.checks {
-            Some(k) if k.version == version => k,
-            _ => {
-                self.checks = Some(Checks {
-                    version,
-                    best: loss,
-                    stale: 0,
-                    checked_at: updates,
-                });
-                return;
-            }
+        let Some(checks) = &mut self.checks else {
+            self.checks = Some(Checks {
+                best: loss,
+                stale: 0,
+                checked_at: updates,
+            });
+            return;
         };
         checks.checked_at = updates;
         // a non-finite loss is no improvement
@@ -374,17 +380,19 @@ impl UpdateGate {
         } else {
             checks.stale += 1;
         }
-        if checks.stale >= c.patience && since >= c.min_updates {
-            if self.converged.len() == GATE_HISTORY {
-                self.converged.pop_front();
-            }
-            self.converged.push_back(version);
+        if checks.stale >= c.patience
+            && since >= c.min_updates
+            && let Some(newest) = self.arrivals.back_mut()
+        {
+            newest.converged = true;
         }
     }
 
     /// Whether the gate opened early for batch `version` (the model stopped improving on it).
     pub fn converged(&self, version: u64) -> bool {
-        self.converged.contains(&version)
+        self.arrivals
+            .iter()
+            .any(|a| a.version == version && a.converged)
     }
 
     /// The model trainer finished `n` updates.
@@ -406,8 +414,8 @@ impl UpdateGate {
     pub fn updates_since(&self, version: u64) -> Option<u64> {
         self.arrivals
             .iter()
-            .find(|&&(v, _)| v == version)
-            .map(|&(_, at)| self.updates - at)
+            .find(|a| a.version == version)
+            .map(|a| self.updates - a.at)
     }
 
     /// Updates still needed before a snapshot may be used for batch `version`; `None` if the
