@@ -418,20 +418,15 @@ pub(crate) async fn holdouts(
     let mut backoff = Backoff::new(RETRY);
     let mut done: Option<u64> = None;
     while !stop.is_cancelled() {
-        let Some(v) = *batches.borrow_and_update() else {
+        // a batch whose windows have not been sent yet, or wait for the next one
+        let newest = *batches.borrow_and_update();
+        let Some(v) = newest.filter(|b| done.is_none_or(|d| d < b.version)) else {
             tokio::select! {
                 changed = batches.changed() => if changed.is_err() { break },
                 () = stop.cancelled() => break,
             }
             continue;
         };
-        if done.is_some_and(|d| d >= v.version) {
-            tokio::select! {
-                changed = batches.changed() => if changed.is_err() { break },
-                () = stop.cancelled() => break,
-            }
-            continue;
-        }
         let req = SampleWindowsRequest {
             count,
             k,
