@@ -423,19 +423,25 @@ pub async fn learner_client(to: impl Into<Dial>) -> Option<mscv_proto::client::P
     ))
 }
 
-/// The learner's completed iterations (its Status on 127.0.0.1:`port`), or `None` while it
-/// does not answer.
-pub fn learner_iteration(rt: &tokio::runtime::Runtime, to: impl Into<Dial>) -> Option<u64> {
+/// The learner's Status on 127.0.0.1:`port`, or `None` while it does not answer.
+pub fn learner_status(
+    rt: &tokio::runtime::Runtime,
+    to: impl Into<Dial>,
+) -> Option<mscv_proto::v1::LearnerStatus> {
     let to = to.into();
     rt.block_on(async {
         let mut c = learner_client(to).await?;
-        let s = c
-            .status(mscv_proto::v1::StatusRequest {})
+        c.status(mscv_proto::v1::StatusRequest {})
             .await
-            .ok()?
-            .into_inner();
-        Some(s.iteration)
+            .ok()
+            .map(|s| s.into_inner())
     })
+}
+
+/// The learner's completed iterations (its Status on 127.0.0.1:`port`), or `None` while it
+/// does not answer.
+pub fn learner_iteration(rt: &tokio::runtime::Runtime, to: impl Into<Dial>) -> Option<u64> {
+    learner_status(rt, to).map(|s| s.iteration)
 }
 
 /// What replay did with one actor's segments (its `Stats`).

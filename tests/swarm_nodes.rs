@@ -644,18 +644,23 @@ fn swarm_of_three_nodes_survives_node_loss_partition_rolling_update_and_learner_
         &format!("{}_state", cluster.stack),
     ]));
     let run_dir = PathBuf::from(volume).join("learner");
-    wait_until("a checkpoint", Duration::from_secs(180), || {
-        latest_checkpoint(&run_dir).is_some()
-    });
     let container = ok(&mut docker(&[
         "ps",
         "-q",
         "--filter",
         &format!("name={}_learner.", cluster.stack),
     ]));
+    // between two checkpoints (every 5 iterations), so that it has published versions its
+    // checkpoint does not hold, which the actors still follow
+    wait_until(
+        "the learner 2 iterations past a checkpoint",
+        Duration::from_secs(180),
+        || latest_checkpoint(&run_dir).is_some_and(|c| iteration() >= c + 2),
+    );
+    let at_kill = learner_status(&rt, &learner).expect("the learner answers");
     let checkpoint = latest_checkpoint(&run_dir).unwrap();
-    let iteration_at_kill = iteration();
     ok(&mut docker(&["kill", &container]));
+    let iteration_at_kill = at_kill.iteration;
     let killed_at = Instant::now();
     let mut resumed_at = 0;
     wait_until(
@@ -687,10 +692,26 @@ fn swarm_of_three_nodes_survives_node_loss_partition_rolling_update_and_learner_
         "the restarted learner is at iteration {resumed_at}, behind its checkpoint {checkpoint} \
          (iteration {iteration_at_kill} when killed): it did not resume"
     );
+    // the restarted learner's policy goes out under a version past every one the killed one
+    // published, or the actors, which skip versions they have seen, keep acting with a policy
+    // it no longer has and it waits for a batch of its version forever
     wait_until(
         "the restarted learner training on",
-        Duration::from_secs(180),
+        Duration::from_secs(120),
         || iteration() >= resumed_at + 2,
+    );
+    let after = learner_status(&rt, &learner).expect("the learner answers");
+    // versions and iterations went together until the kill; the ones published past the
+    // checkpoint are skipped, not reused
+    let lost = at_kill.policy_version.saturating_sub(checkpoint);
+    assert!(
+        after.policy_version >= after.iteration + if lost > 0 { lost + 1 } else { 0 },
+        "the restarted learner publishes version {} at iteration {}: it reused versions {}-{} \
+         that the killed one published past its checkpoint {checkpoint}",
+        after.policy_version,
+        after.iteration,
+        checkpoint + 1,
+        at_kill.policy_version
     );
     let steps = metric_steps(&run_dir);
     let expected: Vec<u64> = (1..=steps.len() as u64).collect();
@@ -699,10 +720,13 @@ fn swarm_of_three_nodes_survives_node_loss_partition_rolling_update_and_learner_
         "metrics.csv holds each iteration once, in order, across the restart"
     );
     eprintln!(
-        "swarm nodes: learner killed at iteration {iteration_at_kill} (checkpoint {checkpoint}), \
-         answering again after {:.1} s at iteration {resumed_at}; metrics.csv holds iterations \
-         1-{}",
+        "swarm nodes: learner killed at iteration {iteration_at_kill} (checkpoint {checkpoint}, \
+         version {}, {lost} versions past the checkpoint), answering again after {:.1} s at iteration {resumed_at}, training on at \
+         version {} (iteration {}); metrics.csv holds iterations 1-{}",
+        at_kill.policy_version,
         restarted.as_secs_f64(),
+        after.policy_version,
+        after.iteration,
         steps.len()
     );
 

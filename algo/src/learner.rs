@@ -269,6 +269,14 @@ impl Learner {
         self.version
     }
 
+    /// Names the current policy `version` from now on, when that is newer than its own (an
+    /// older one is ignored: versions only grow). A resumed learner whose predecessor published
+    /// versions past its last checkpoint must not reuse their numbers for other weights: its
+    /// followers skip every version they have seen.
+    pub fn renumber(&mut self, version: u64) {
+        self.version = self.version.max(version);
+    }
+
     /// The current policy as actors receive it.
     pub fn snapshot(&self) -> Result<PolicySnapshot> {
         self.policy.snapshot(self.version)

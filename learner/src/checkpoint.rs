@@ -8,8 +8,15 @@
 //! A run directory holds one run: a fresh start into a directory that holds one is refused
 //! ([`RunDirMode::Fresh`]), unless the caller asks to move it aside ([`RunDirMode::Restart`]).
 //!
+//! The distributed learner publishes every iteration but checkpoints every
+//! `checkpoint_every`: before each publication it records the version in `PUBLISHED`
+//! ([`Checkpoints::record_published`]), so that a learner resumed from an older checkpoint
+//! names its policy past every version its predecessor let out (followers skip versions they
+//! have seen, and those numbers named weights that are lost).
+//!
 //! ```text
 //! <run>/checkpoints/LATEST            "iter-000040"
+//! <run>/checkpoints/PUBLISHED         "43"
 //! <run>/checkpoints/iter-000040/      learner.safetensors, value.safetensors, model.safetensors,
 //!                                     state.json
 //! ```
@@ -180,7 +187,9 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
 /// Where the run stood: everything besides the networks that resuming needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunState {
-    /// Policy updates done; the policy in the checkpoint has this version.
+    /// Policy updates done. The policy in the checkpoint has this version, or a newer one after
+    /// a resume that skipped versions its predecessor had published
+    /// ([`Checkpoints::record_published`]).
     pub iteration: u64,
     pub env_steps: u64,
     pub episodes: u64,
@@ -387,6 +396,33 @@ impl Checkpoints {
         }
     }
 
+    /// Records, durably, that policy `version` is about to leave this learner; called before
+    /// each publication, so that the record is never behind what followers saw.
+    pub fn record_published(&self, version: u64) -> Result<(), CheckpointError> {
+        let path = self.dir.join("PUBLISHED");
+        mscv_types::durable::write_atomic(&path, version.to_string().as_bytes()).map_err(io(&path))
+    }
+
+    /// The newest version [`Checkpoints::record_published`] recorded, if any.
+    pub fn published(&self) -> Result<Option<u64>, CheckpointError> {
+        let path = self.dir.join("PUBLISHED");
+        match std::fs::read_to_string(&path) {
+            Ok(s) => s
+                .trim()
+                .parse()
+                .map(Some)
+                .map_err(|e| CheckpointError::Corrupt {
+                    path: path.clone(),
+                    message: format!(
+                        "{e} in {s:?}: it should hold the newest published policy version (remove \
+                         it only if no actor or model trainer still follows this run)"
+                    ),
+                }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(io(&path)(e)),
+        }
+    }
+
     /// Reads one file of a checkpoint directory.
     pub fn read(dir: &Path, file: &str) -> Result<Vec<u8>, CheckpointError> {
         let p = dir.join(file);
@@ -430,6 +466,22 @@ mod tests {
             rngs: vec![],
             config_toml: String::new(),
         }
+    }
+
+    #[test]
+    fn the_published_mark_keeps_the_newest_version_and_a_garbled_one_is_an_error() {
+        let tmp = tempfile::tempdir().unwrap();
+        let c = Checkpoints::new(&tmp.path().join("run"));
+        assert_eq!(c.published().unwrap(), None);
+        c.record_published(7).unwrap();
+        c.record_published(8).unwrap();
+        assert_eq!(c.published().unwrap(), Some(8));
+        // not a checkpoint: resumes and pruning do not see it
+        c.save(&state(1), &[("a.bin", vec![1; 4])]).unwrap();
+        assert_eq!(c.list().len(), 1);
+        std::fs::write(c.dir().join("PUBLISHED"), "eight").unwrap();
+        let e = c.published().unwrap_err().to_string();
+        assert!(e.contains("PUBLISHED") && e.contains("eight"), "{e}");
     }
 
     #[test]

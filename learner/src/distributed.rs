@@ -21,9 +21,13 @@
 //! 5. policy v + 1 is published; then evaluation, the metrics row, the checkpoint (module
 //!    `iteration` again) and the progress bar.
 //!
-//! On `--resume` the learner continues from the checkpoint's iteration and version. Versions
-//! only grow, so processes that saw a newer version from the killed learner (an actor still
-//! acting with it) must be restarted too; `learner --actors N` restarts the whole cluster.
+//! On `--resume` the learner continues from the checkpoint's iteration. Versions only grow and
+//! followers skip the ones they have seen, so each version is recorded in the run directory
+//! before it is published, and a learner killed between checkpoints (it published versions the
+//! checkpoint does not hold) comes back with the checkpoint's policy under the version after
+//! the newest it had published ([`RunCore::skip_published_versions`]): actors and the model
+//! trainer that outlived it switch to that policy without a restart, and replay's segments of
+//! the lost versions are never taken for a batch.
 
 use std::future::Future;
 use std::sync::Arc;
@@ -555,11 +559,12 @@ impl Wiring for Remote {
 
     fn publish(
         &mut self,
-        _: &RunCore,
+        core: &RunCore,
         snapshot: &PolicySnapshot,
         batch: &Batch,
     ) -> Result<(), Error> {
         self.state.set_waiting("");
+        core.record_published(snapshot.version)?;
         match self.state.publish(snapshot) {
             Ok(_) => {}
             // someone published over PublishPolicy meanwhile: this learner's versions
@@ -580,7 +585,9 @@ impl Wiring for Remote {
         // Status agrees with the version it reports
         self.env_steps += batch.len() as u64;
         self.state.set_progress(Progress {
-            iteration: snapshot.version,
+            // the iteration this publication ends (recorded right after); the version may be
+            // ahead of it after a resume that skipped versions
+            iteration: core.state.iteration + 1,
             env_steps: self.env_steps,
             recent_return: batch.mean_episode_return(),
             recent_episodes: batch.episode_returns.len() as u32,
@@ -602,7 +609,11 @@ pub async fn run(
     let mut core = {
         let cfg = cfg.clone();
         blocking("opening the run", move || {
-            RunCore::open(cfg, launch.mode, |_| Ok(())).map(|(core, _)| core)
+            let (mut core, _) = RunCore::open(cfg, launch.mode, |_| Ok(()))?;
+            core.skip_published_versions()?;
+            // the policy served from the start leaves the learner too
+            core.record_published(core.learner.version())?;
+            Ok::<_, Error>(core)
         })
         .await??
     };

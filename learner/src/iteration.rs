@@ -17,7 +17,7 @@ use mscv_metrics::MetricsLog;
 use mscv_types::Batch;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tracing::{debug, info};
+use tracing::{debug, info, warn};
 
 use crate::checkpoint::{Checkpoints, RunDirMode, RunState, prepare_run_dir};
 use crate::config::TrainConfig;
@@ -275,6 +275,39 @@ impl RunCore {
     /// ([`mscv_algo::probe::judge_against_batch`]). Why not, otherwise.
     pub fn judge(&self, m: &ModelInputs, batch: &Batch) -> Result<(), Refusal> {
         mscv_algo::probe::judge_against_batch(&m.model, &m.value, batch, self.cfg.algorithm.gamma)
+    }
+
+    /// For a learner whose policies leave the process: when an earlier learner on this run
+    /// directory published versions past the checkpoint this one resumed from (it was killed
+    /// between checkpoints), the policy is renamed to the version after the newest of them.
+    /// Those numbers named weights that are lost, and followers skip every version they have
+    /// seen, so reusing them would leave actors acting with a policy the learner no longer has
+    /// and the learner waiting for a batch nobody collects. The iterations count on from the
+    /// checkpoint; only the version skips.
+    pub fn skip_published_versions(&mut self) -> Result<(), Error> {
+        let have = self.learner.version();
+        match self.checkpoints.published()? {
+            Some(p) if p > have => {
+                warn!(
+                    iteration = self.state.iteration,
+                    checkpoint_version = have,
+                    published = p,
+                    version = p + 1,
+                    "versions {} to {p} were published after the checkpoint resumed from and are \
+                     lost with the learner that published them: its policy goes out as version {}",
+                    have + 1,
+                    p + 1
+                );
+                self.learner.renumber(p + 1);
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// Records that `version` is about to be published ([`Checkpoints::record_published`]).
+    pub fn record_published(&self, version: u64) -> Result<(), Error> {
+        Ok(self.checkpoints.record_published(version)?)
     }
 
     pub fn done(&self) -> bool {

@@ -512,35 +512,119 @@ async fn trpo_needs_no_model_trainer_and_resume_continues_from_the_checkpoint() 
 
     // a second run resumes at iteration and version 2 and appends to the csv
     cfg.iterations = 3;
-    let listener = mscv_proto::bind(None, 0).await.unwrap();
-    c.replay.learner = listener.local_addr().unwrap().to_string();
-    let replay = c.replay.clone();
-    let l = mscv_proto::bind(None, 0).await.unwrap();
-    cfg.cluster.replay_addr = Some(l.local_addr().unwrap().to_string());
-    let (tx, rx) = oneshot::channel::<()>();
-    tokio::spawn(server::serve(
-        Services::new().add_service(server::replay_service(replay.clone())),
-        l,
-        async {
-            let _ = rx.await;
-        },
-    ));
-    let launch = Launch {
-        mode: RunDirMode::Resume,
-        ..Launch::default()
-    };
-    let report = tokio::time::timeout(
-        Duration::from_secs(60),
-        distributed::run(cfg, launch, listener, std::future::pending()),
-    )
-    .await
-    .unwrap()
-    .unwrap();
+    let resumed = Resumed::start(&mut c, &mut cfg).await;
+    let report = finished(resumed.run).await;
     assert_eq!(report.iterations, 3);
-    assert!(replay.asked.lock().unwrap().contains(&2));
+    assert!(c.replay.asked.lock().unwrap().contains(&2));
     assert_eq!(csv_rows(&dir).1, 3);
     assert_eq!(latest(&dir), "iter-000003");
-    let _ = tx.send(());
+    let _ = resumed.replay_stop.send(());
+    c.stop();
+}
+
+/// A `--resume` run on the run directory of an earlier one, with a fresh listener and the
+/// cluster's replay stand-in served again (on a new address) for it.
+struct Resumed {
+    learner: String,
+    run: JoinHandle<Result<RunReport, mscv_learner::Error>>,
+    replay_stop: oneshot::Sender<()>,
+}
+
+impl Resumed {
+    async fn start(c: &mut Cluster, cfg: &mut TrainConfig) -> Resumed {
+        let listener = mscv_proto::bind(None, 0).await.unwrap();
+        let learner = listener.local_addr().unwrap().to_string();
+        c.replay.learner = learner.clone();
+        c.replay.asked.lock().unwrap().clear();
+        let l = mscv_proto::bind(None, 0).await.unwrap();
+        cfg.cluster.replay_addr = Some(l.local_addr().unwrap().to_string());
+        let (replay_stop, rx) = oneshot::channel::<()>();
+        tokio::spawn(server::serve(
+            Services::new().add_service(server::replay_service(c.replay.clone())),
+            l,
+            async {
+                let _ = rx.await;
+            },
+        ));
+        let launch = Launch {
+            mode: RunDirMode::Resume,
+            ..Launch::default()
+        };
+        let run = tokio::spawn(distributed::run(
+            cfg.clone(),
+            launch,
+            listener,
+            std::future::pending(),
+        ));
+        Resumed {
+            learner,
+            run,
+            replay_stop,
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_killed_between_checkpoints_resumes_past_every_version_it_published() {
+    let (_tmp, dir) = run_dir("between");
+    let mut cfg = config(&dir, AlgoKind::Trpo, 3);
+    cfg.checkpoint_every = 2;
+    cfg.cluster.model_addr = Some("127.0.0.1:1".into());
+    let mut c = Cluster::start(&mut cfg).await;
+    let run = c.spawn_run(&cfg);
+    assert_eq!(finished(run).await.iterations, 3);
+    // killed after publishing version 3, before its checkpoint: the final one never written
+    std::fs::remove_dir_all(dir.join("checkpoints/iter-000003")).unwrap();
+    assert_eq!(
+        std::fs::read_to_string(dir.join("checkpoints/PUBLISHED")).unwrap(),
+        "3"
+    );
+    let saved = std::fs::read(dir.join("checkpoints/iter-000002/learner.safetensors")).unwrap();
+    let saved = mscv_algo::Learner::from_checkpoint(AlgoConfig::default(), &saved, DType::F32)
+        .unwrap()
+        .snapshot()
+        .unwrap();
+    assert_eq!(saved.version, 2);
+
+    cfg.iterations = 4;
+    let resumed = Resumed::start(&mut c, &mut cfg).await;
+    // an actor that outlived the killed learner follows with version 3, and switches to the
+    // checkpoint's policy, renamed 4
+    let mut follower = mscv_test_kit::wait_for_async(
+        "the resumed learner's policy stream",
+        Duration::from_secs(30),
+        async || client::open_policies(&resumed.learner, BearerToken::default(), Some(3)).await,
+    )
+    .await;
+    let first = tokio::time::timeout(Duration::from_secs(30), follower.message())
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(first.version, 4);
+    let got = PolicySnapshot::from_bytes(&first.weights).unwrap();
+    // (not assert_eq: the weights' Debug is thousands of numbers)
+    assert!(
+        PolicySnapshot { version: 2, ..got } == saved,
+        "version 4 does not carry the weights of the checkpoint resumed from"
+    );
+    let report = finished(resumed.run).await;
+    assert_eq!(report.iterations, 4);
+    let asked = c.replay.asked.lock().unwrap().clone();
+    assert!(
+        asked.contains(&4) && asked.contains(&5) && !asked.iter().any(|&v| v <= 3),
+        "the batches asked for after the resume: {asked:?}"
+    );
+    // the iterations count on from the checkpoint, each once
+    let (header, rows) = mscv_metrics::read_csv(&dir.join("metrics.csv")).unwrap();
+    let col = header.iter().position(|h| h == "step").unwrap();
+    let iterations: Vec<f64> = rows.iter().map(|r| r[col]).collect();
+    assert_eq!(iterations, vec![1.0, 2.0, 3.0, 4.0]);
+    assert_eq!(
+        std::fs::read_to_string(dir.join("checkpoints/PUBLISHED")).unwrap(),
+        "6"
+    );
+    let _ = resumed.replay_stop.send(());
     c.stop();
 }
 
