@@ -134,8 +134,15 @@ impl Keepalive {
     }
 }
 
-/// How long one connection attempt may take ([`connect_lazy`] takes its own).
-pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+/// How long one connection attempt of [`connect`] may take, name lookup included
+/// ([`connect_lazy`] takes its own, for TCP only).
+///
+/// The name lookup counts because it can be the slow part: on a swarm worker whose link was
+/// cut, Docker's embedded DNS answers nothing for the service names until the node has synced
+/// with the others again, and each lookup meanwhile waits out the resolver's 10 s timeout; a
+/// SYN to a service whose only task is restarting is not answered either. An attempt that gives
+/// up after 5 s is retried (with the caller's backoff) twice as often.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Connects to `addr`, given as `host:port` (plain HTTP/2) or as a full `http://` URI, with
 /// the keepalive of [`Keepalive::from_env`].
@@ -145,7 +152,14 @@ pub async fn connect(addr: &str) -> Result<Channel, Error> {
 
 /// As [`connect`], with the given keepalive (`None`: no pings).
 pub async fn connect_with(addr: &str, keepalive: Option<Keepalive>) -> Result<Channel, Error> {
-    Ok(endpoint(addr, keepalive)?.connect().await?)
+    let endpoint = endpoint(addr, keepalive)?;
+    match tokio::time::timeout(CONNECT_TIMEOUT, endpoint.connect()).await {
+        Ok(c) => Ok(c?),
+        Err(_) => Err(Error::ConnectTimeout {
+            addr: addr.to_string(),
+            after: CONNECT_TIMEOUT,
+        }),
+    }
 }
 
 /// A channel that connects on first use and reconnects after a failure (so that a process may

@@ -6,6 +6,7 @@
 //! condition with the same code.
 
 use std::net::SocketAddr;
+use std::time::Duration;
 
 use mscv_types::DataError;
 use tonic::{Code, Status};
@@ -61,6 +62,9 @@ pub enum Error {
     InheritedListener { fd: i32, reason: String },
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    /// A connection attempt, name lookup included, did not finish in time.
+    #[error("connecting to {addr} took over {after:?} (name lookup, TCP, TLS and HTTP/2 included)")]
+    ConnectTimeout { addr: String, after: Duration },
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
     /// The server is shutting down.
@@ -80,7 +84,10 @@ impl Error {
                 Code::InvalidArgument
             }
             // UNAVAILABLE is the code gRPC clients treat as "retry": the data may arrive.
-            Error::NotReady(_) | Error::ShuttingDown | Error::Transport(_) => Code::Unavailable,
+            Error::NotReady(_)
+            | Error::ShuttingDown
+            | Error::Transport(_)
+            | Error::ConnectTimeout { .. } => Code::Unavailable,
             Error::Stale { .. } | Error::Precondition(_) => Code::FailedPrecondition,
             Error::UnknownVersion { .. } => Code::NotFound,
             Error::VersionExists { .. } => Code::AlreadyExists,

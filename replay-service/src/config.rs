@@ -46,7 +46,11 @@ pub struct ServiceConfig {
     pub rate_limiter: RateLimiterConfig,
     /// How long a segment of a version the learner has not announced yet waits for the
     /// announcement before it is refused. Actors and replay learn of a version through separate
-    /// streams, so an actor may act with it a moment before replay hears of it.
+    /// streams, so an actor may act with it before replay hears of it: a moment in steady
+    /// state, but after a learner restart each side reconnects on its own backoff (at most 5 s
+    /// between attempts, and an attempt may take 5 s), and a learner resumed between
+    /// checkpoints publishes a new version at once. The default, 15 s, covers that with room; with 2 s a
+    /// swarm's local actor had 17 segments refused when it reconnected first.
     pub future_hold_ms: u64,
     /// Seconds between two stats lines in the log.
     pub stats_interval_secs: u64,
@@ -70,7 +74,7 @@ impl Default for ServiceConfig {
             token: None,
             learner_addr: "127.0.0.1:50051".into(),
             rate_limiter: RateLimiterConfig::MinSize { min_size: 1000 },
-            future_hold_ms: 2000,
+            future_hold_ms: 15_000,
             stats_interval_secs: 10,
             reconnect: BackoffConfig::default(),
             allow_open: false,
@@ -183,6 +187,8 @@ pub struct ServiceArgs {
     /// limiter; a ratio limiter is set in the file).
     #[arg(long)]
     pub sample_min_size: Option<u64>,
+    /// How long a segment of a version not announced yet waits before it is refused, ms
+    /// (default 15000).
     #[arg(long)]
     pub future_hold_ms: Option<u64>,
     #[arg(long)]
