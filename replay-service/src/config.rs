@@ -49,8 +49,8 @@ pub struct ServiceConfig {
     /// streams, so an actor may act with it before replay hears of it: a moment in steady
     /// state, but after a learner restart each side reconnects on its own backoff (at most 5 s
     /// between attempts, and an attempt may take 5 s), and a learner resumed between
-    /// checkpoints publishes a new version at once. The default, 15 s, covers that with room; with 2 s a
-    /// swarm's local actor had 17 segments refused when it reconnected first.
+    /// checkpoints publishes a new version at once. The default, 15 s, covers that with room;
+    /// with 2 s a swarm's local actor had 17 segments refused when it reconnected first.
     pub future_hold_ms: u64,
     /// Seconds between two stats lines in the log.
     pub stats_interval_secs: u64,
