@@ -138,10 +138,10 @@ impl Keepalive {
 /// ([`connect_lazy`] takes its own, for TCP only).
 ///
 /// The name lookup counts because it can be the slow part: on a swarm worker whose link was
-/// cut, Docker's embedded DNS answers nothing for the service names until the node has synced
-/// with the others again, and each lookup meanwhile waits out the resolver's 10 s timeout; a
-/// SYN to a service whose only task is restarting is not answered either. An attempt that gives
-/// up after 5 s is retried (with the caller's backoff) twice as often.
+/// cut, the lookups of the service names failed for about 20 s after the link was back, each
+/// after the resolver's 10 s timeout; a SYN to a service whose only task is restarting is not
+/// answered either. An attempt that gives up after 5 s is retried (with the caller's backoff)
+/// twice as often.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Connects to `addr`, given as `host:port` (plain HTTP/2) or as a full `http://` URI, with
