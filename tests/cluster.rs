@@ -41,7 +41,21 @@ fn the_whole_pipeline_trains_and_stops_its_children() {
     for (child, name) in children {
         assert!(!alive(child), "{name} ({child}) outlived the learner");
     }
-    // the token reaches the children through their environment, never through a file
+    // the user's token never lands in a file: the children hold credentials of their own,
+    // made in cluster/secrets/ (replay and the model trainer only the learner's digest)
+    let secrets = dir.join("cluster/secrets");
+    for name in [
+        "learner.sha256",
+        "trainer.token",
+        "actor-0.token",
+        "actors.tokens",
+    ] {
+        assert!(secrets.join(name).exists(), "{name}");
+    }
+    assert!(
+        !secrets.join("learner.token").exists(),
+        "the user gave the learner's token"
+    );
     for file in files_under(dir) {
         let bytes = std::fs::read(&file).unwrap();
         let found = bytes.windows(token.len()).any(|w| w == token.as_bytes());
@@ -444,9 +458,12 @@ fn a_segment_of_absurd_rewards_inserted_into_a_training_cluster_is_refused_and_n
         let ch = mscv_proto::connect(&format!("127.0.0.1:{replay_port}"))
             .await
             .unwrap();
+        // a remote actor's credential (actor ids from 2 on): the learner's token may not insert
+        let remote = std::fs::read_to_string(dir.join("cluster/secrets/remote-actors.token"))
+            .expect("the remote actors' token");
         let mut c = mscv_proto::client::replay_client(
             ch,
-            mscv_proto::BearerToken::new(Some(token)).unwrap(),
+            mscv_proto::BearerToken::new(Some(remote.trim())).unwrap(),
         );
         // an 8-step Hopper segment of the current policy whose rewards are 1e30: what one broken
         // or hostile actor sends

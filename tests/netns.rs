@@ -182,7 +182,14 @@ fn make_hosts(n: usize) -> Result<Hosts, String> {
 
 /// An actor in namespace `ns`, sending to replay and following the learner at `host` over
 /// gRPC; its stderr in `log`.
-fn start_remote_actor(ns: &str, host: &str, ports: (u16, u16), actor_id: u32, log: &Path) -> Child {
+fn start_remote_actor(
+    ns: &str,
+    host: &str,
+    ports: (u16, u16),
+    actor_id: u32,
+    token_file: &Path,
+    log: &Path,
+) -> Child {
     let (learner_port, replay_port) = ports;
     let stderr = std::fs::File::create(log).expect("actor log");
     Command::new("ip")
@@ -195,7 +202,9 @@ fn start_remote_actor(ns: &str, host: &str, ports: (u16, u16), actor_id: u32, lo
         .args(["--learner-addr", &format!("{host}:{learner_port}")])
         .args(["--replay-addr", &format!("{host}:{replay_port}")])
         .args(["--log-interval-secs", "5"])
-        .env("MSCV_TOKEN", TOKEN)
+        .arg("--token-file")
+        .arg(token_file)
+        .env_remove("MSCV_TOKEN")
         .env("NO_COLOR", "1")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -297,6 +306,8 @@ fn remote_actors_in_namespaces_survive_a_cut_link_and_replay_loses_nothing() {
             &h.host_addr,
             (learner_port, replay_port),
             ids[i],
+            // made by the learner for actor ids from 1 on (its own local actor is 0)
+            &dir.join("cluster/secrets/remote-actors.token"),
             &logs[i],
         ));
     }

@@ -48,8 +48,12 @@ pub struct ActorConfig {
     pub shm_prefix: Option<String>,
     /// The replay service (grpc).
     pub replay_addr: String,
-    /// Bearer token for `Insert` (and sent to the learner too). `MSCV_TOKEN` on the command line.
+    /// This actor's token inline (`Insert`; replay's actor tokens file says which actor ids it
+    /// may insert under). `MSCV_TOKEN` on the command line; prefer `access.token_file`.
     pub token: Option<String>,
+    /// Credential files (`[access]`): `token_file`, this actor's own token; `read_token_file`,
+    /// presented on the learner's WatchPolicy when the learner closes its reads.
+    pub access: mscv_proto::server::AccessConfig,
     /// Stop after this many environment steps, all environments together (rounded up to a
     /// multiple of `num_envs`); 0 runs until shutdown.
     pub max_steps: u64,
@@ -92,6 +96,7 @@ impl Default for ActorConfig {
             shm_prefix: None,
             replay_addr: "127.0.0.1:50052".into(),
             token: None,
+            access: Default::default(),
             max_steps: 0,
             max_steps_per_version: 0,
             insert_buffer: 256,
@@ -113,6 +118,11 @@ impl ActorConfig {
 
     pub fn drain_timeout(&self) -> Duration {
         Duration::from_millis(self.drain_timeout_ms)
+    }
+
+    /// The credentials the config names, read and checked.
+    pub fn credentials(&self) -> Result<mscv_proto::server::Credentials, ActorError> {
+        Ok(self.access.load(self.token.as_deref())?)
     }
 
     /// A copy fit for the log: the token replaced.
@@ -147,7 +157,17 @@ impl ActorConfig {
             Transport::Shm => self.channel_config().validate()?,
             Transport::Grpc => check_addr("replay_addr", &self.replay_addr)?,
         }
-        mscv_proto::BearerToken::new(self.token.as_deref())?;
+        let a = &self.access;
+        if a.learner_token_file.is_some()
+            || a.trainer_token_file.is_some()
+            || a.actor_tokens_file.is_some()
+        {
+            return Err(ActorError::config(
+                "access",
+                "an actor serves no rpc: only token_file and read_token_file apply",
+            ));
+        }
+        self.credentials()?;
         self.reconnect
             .validate()
             .map_err(|why| ActorError::config("reconnect", why))?;
@@ -195,9 +215,15 @@ pub struct ActorArgs {
     pub shm_prefix: Option<String>,
     #[arg(long)]
     pub replay_addr: Option<String>,
-    /// Bearer token for Insert.
+    /// This actor's token inline (`ps` shows it: prefer --token-file).
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// A file holding this actor's token (Insert).
+    #[arg(long, env = "MSCV_TOKEN_FILE", value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// A file holding the read token, for a learner that closes its reads.
+    #[arg(long, env = "MSCV_READ_TOKEN_FILE", value_name = "FILE")]
+    pub read_token_file: Option<PathBuf>,
     /// Environment steps before exiting; 0 runs until SIGINT/SIGTERM.
     #[arg(long)]
     pub max_steps: Option<u64>,
@@ -241,6 +267,12 @@ impl ActorArgs {
             shm_prefix => shm_prefix,
             token => token,
         );
+        if let Some(f) = &self.token_file {
+            c.access.token_file = Some(f.clone());
+        }
+        if let Some(f) = &self.read_token_file {
+            c.access.read_token_file = Some(f.clone());
+        }
         c.validate().map(|()| c)
     }
 }

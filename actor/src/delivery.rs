@@ -231,7 +231,12 @@ pub(crate) async fn insert_loop(
             }
             Err(status) => status,
         };
-        if status.code() == Code::Unauthenticated {
+        // a token replay does not know, or one that may not insert under this actor's id:
+        // retrying cannot help
+        if matches!(
+            status.code(),
+            Code::Unauthenticated | Code::PermissionDenied
+        ) {
             return Err(ActorError::Unauthenticated(status.message().to_string()));
         }
         client = None;

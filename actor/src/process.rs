@@ -8,7 +8,6 @@ use std::time::{Duration, Instant};
 
 use mscv_algo::policy::PolicyInference;
 use mscv_envs::EnvBuilder;
-use mscv_proto::client::BearerToken;
 use mscv_types::Segment;
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
@@ -43,7 +42,8 @@ pub async fn run(
 ) -> Result<(), ActorError> {
     config.validate()?;
     info!(config = ?config.redacted(), "actor starting");
-    let token = BearerToken::new(config.token.as_deref())?;
+    let credentials = config.credentials()?;
+    let token = credentials.bearer();
 
     // the model loads and the stepping pool starts before anything waits, so that a broken
     // install fails at once rather than when the learner comes up
@@ -70,7 +70,7 @@ pub async fn run(
     // aborted on every return path, so that none leaves the watcher running
     let _watcher = tokio_util::task::AbortOnDropHandle::new(tokio::spawn(policy_watch::watch(
         config.learner_addr.clone(),
-        token.clone(),
+        credentials.read_bearer(),
         config.reconnect,
         config.env,
         policy_tx,

@@ -12,6 +12,7 @@
 
 mod error;
 pub mod local;
+pub mod secrets;
 pub mod supervisor;
 
 pub use error::Error;

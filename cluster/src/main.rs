@@ -43,10 +43,22 @@ struct Cli {
     /// `[cluster]` ports.
     #[arg(long, value_name = "HOST[:PORT]", value_parser = parse_listen)]
     listen: Option<(IpAddr, Option<u16>)>,
-    /// Bearer token for the state-changing rpcs of every service (PublishPolicy, Insert,
-    /// PublishModel, RollBack).
+    /// The learner's own token inline (`ps` shows it: prefer --token-file). With --actors,
+    /// absent means a fresh credential per role, kept in the run's cluster/secrets/.
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// A file holding the learner's own token (its credential on replay and the model
+    /// trainer; what PublishPolicy accepts).
+    #[arg(long, env = "MSCV_TOKEN_FILE", value_name = "FILE")]
+    token_file: Option<PathBuf>,
+    /// A file holding a read token: Act, WatchPolicy, GetPolicy and Status answer only callers
+    /// with a credential the server knows (with --actors every child gets it).
+    #[arg(long, env = "MSCV_READ_TOKEN_FILE", value_name = "FILE")]
+    read_token_file: Option<PathBuf>,
+    /// With --actors: a file of `IDS TOKEN` lines, the remote actors' tokens and the actor ids
+    /// each may insert under, handed to replay beside the local actors' own.
+    #[arg(long, env = "MSCV_ACTOR_TOKENS_FILE", value_name = "FILE")]
+    actor_tokens_file: Option<PathBuf>,
     /// Serve those rpcs without a token on a --listen host beyond loopback
     /// (`cluster.allow_open`); without it such a setup is refused.
     #[arg(long)]
@@ -148,6 +160,21 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
         cfg.algorithm.mscv.apply_preset(p);
     }
     cfg.cluster.allow_open |= cli.allow_open;
+    for (flag, key) in [
+        (&cli.token_file, &mut cfg.cluster.access.token_file),
+        (
+            &cli.read_token_file,
+            &mut cfg.cluster.access.read_token_file,
+        ),
+        (
+            &cli.actor_tokens_file,
+            &mut cfg.cluster.access.actor_tokens_file,
+        ),
+    ] {
+        if let Some(v) = flag {
+            *key = Some(v.clone());
+        }
+    }
     if let Some(n) = cli.actors {
         cfg.cluster.actors = usize::try_from(n)?;
     }

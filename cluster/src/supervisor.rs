@@ -41,6 +41,7 @@ use tokio_util::sync::{CancellationToken, DropGuard};
 use tracing::{info, warn};
 
 use crate::error::Error;
+use crate::secrets::{self, Secrets};
 use mscv_learner::config::{AlgoKind, TrainConfig};
 use mscv_learner::distributed::{self, ClusterHealth, Launch};
 use mscv_learner::report::RunReport;
@@ -56,6 +57,16 @@ const MODEL_TRAINER_SEED: u64 = 2;
 const ITERATION_SEED_STEP: u64 = 1_000_003;
 /// Seed step between restarts of an actor.
 const RESTART_SEED_STEP: u64 = 104_729;
+
+/// The environment variables that carry credentials, which no child inherits.
+const CREDENTIAL_ENV: &[&str] = &[
+    "MSCV_TOKEN",
+    "MSCV_TOKEN_FILE",
+    "MSCV_LEARNER_TOKEN_FILE",
+    "MSCV_TRAINER_TOKEN_FILE",
+    "MSCV_ACTOR_TOKENS_FILE",
+    "MSCV_READ_TOKEN_FILE",
+];
 
 /// What a child is; the order of the variants is the stop order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -73,7 +84,6 @@ struct ChildSpec {
     program: PathBuf,
     config: PathBuf,
     log: PathBuf,
-    token: Option<String>,
     /// Actors: the seed of the first start; restarts step away from it.
     seed: Option<u64>,
     /// Scheduling niceness the child starts with (0: the learner's own).
@@ -139,7 +149,13 @@ struct Plan {
     replay: SocketAddr,
 }
 
-fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> Result<Plan, Error> {
+fn plan(
+    cfg: &TrainConfig,
+    secrets: &Secrets,
+    learner_port: u16,
+    resume: bool,
+    iteration: u64,
+) -> Result<Plan, Error> {
     let c = &cfg.cluster;
     let env: EnvId = cfg.env.parse()?;
     let run_dir = cfg.run_dir();
@@ -164,6 +180,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
         capacity_steps: cfg.model_trainer.replay_capacity_steps(cfg.batch_steps),
         max_staleness: cfg.model_trainer.max_staleness,
         token: None,
+        access: secrets.replay_access(),
         learner_addr: learner_addr.clone(),
         rate_limiter: mscv_replay::RateLimiterConfig::MinSize {
             min_size: cfg.batch_steps.min(1000) as u64,
@@ -179,7 +196,6 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
         program: sibling("replay")?,
         config: path,
         log: logs.join("replay.log"),
-        token: c.token.clone(),
         seed: None,
         nice: 0,
         listener: None,
@@ -198,6 +214,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             learner: learner_addr.clone(),
             replay: c.local_addr(c.replay_port),
             token: None,
+            access: secrets.model_trainer_access(),
             env: cfg.env.clone(),
             seed: cfg.seed.wrapping_add(MODEL_TRAINER_SEED),
             train_value: true,
@@ -222,7 +239,6 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             program: sibling("model-trainer")?,
             config: path,
             log: logs.join("model-trainer.log"),
-            token: c.token.clone(),
             seed: None,
             nice: 0,
             listener: None,
@@ -249,6 +265,7 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             run: run_name.clone(),
             replay_addr: c.local_addr(c.replay_port),
             token: None,
+            access: secrets.actor_access(i),
             // a batch per actor and version at most: without it the actors step on with a
             // version whose batch is full for as long as the update (and the model trainer's
             // gate) takes, 10x the batch for MSCV, and take the model trainer's cores
@@ -263,7 +280,6 @@ fn plan(cfg: &TrainConfig, learner_port: u16, resume: bool, iteration: u64) -> R
             program: actor.clone(),
             config: path,
             log: logs.join(format!("{name}.log")),
-            token: c.token.clone(),
             seed: Some(base_seed),
             nice: c.actor_niceness,
             listener: None,
@@ -313,10 +329,11 @@ fn spawn(spec: &ChildSpec, start: u64) -> Result<Child, Error> {
         cmd.arg("--listen-fd")
             .arg(mscv_proto::server::INHERITED_LISTENER_FD.to_string());
     }
-    match &spec.token {
-        Some(t) => cmd.env("MSCV_TOKEN", t),
-        None => cmd.env_remove("MSCV_TOKEN"),
-    };
+    // a child's credentials are the files its config names; what the learner's environment
+    // holds for itself must not override them
+    for var in CREDENTIAL_ENV {
+        cmd.env_remove(var);
+    }
     cmd.env("NO_COLOR", "1")
         .stdin(Stdio::null())
         .stdout(Stdio::from(open_log()?))
@@ -558,6 +575,14 @@ pub async fn run(
     // before anything of a previous run is touched: a fresh start over one is refused here
     mscv_learner::checkpoint::prepare_run_dir(&run_dir, launch.mode)?;
     let resume = launch.mode == mscv_learner::checkpoint::RunDirMode::Resume;
+    let secrets = {
+        let mut c = cfg.clone();
+        let s = tokio::task::spawn_blocking(move || secrets::prepare(&mut c).map(|s| (s, c)))
+            .await
+            .map_err(|e| Error::Internal(e.to_string()))??;
+        cfg = s.1;
+        s.0
+    };
     let iteration = if resume {
         mscv_learner::checkpoint::Checkpoints::new(&run_dir)
             .latest()
@@ -567,7 +592,8 @@ pub async fn run(
     };
     let mut plan = {
         let cfg = cfg.clone();
-        tokio::task::spawn_blocking(move || plan(&cfg, learner_port, resume, iteration))
+        let secrets = secrets.clone();
+        tokio::task::spawn_blocking(move || plan(&cfg, &secrets, learner_port, resume, iteration))
             .await
             .map_err(|e| Error::Internal(e.to_string()))??
     };
@@ -722,7 +748,6 @@ mod tests {
             program: "/bin/false".into(),
             config: dir.join("none.toml"),
             log: dir.join("crasher.log"),
-            token: None,
             seed: Some(1),
             nice: 0,
             listener: None,

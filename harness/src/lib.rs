@@ -13,11 +13,14 @@
 //! - `src/bin/scale-bench/`: N synthetic actors into one replay process over both transports
 //!   (and gRPC with TLS), then real actors over shared memory against gRPC with TLS
 //!   (docs/bench-scale.md).
+//! - [`hostile`]: the attacks of hostile clients on a training cluster, each saying how its
+//!   calls were answered (tests/hostile.rs, `hostile-bench`).
 //! - [`segment_bench`]: the segments and the machine report those two share.
 //! - `src/bin/learner-bench.rs`: the learner's and the model trainer's steps, the hand-written
 //!   kernels against candle's autograd (docs/bench-learner.md, docs/bench-kernels.md).
 
 pub mod env_bench;
+pub mod hostile;
 pub mod poison;
 pub mod segment_bench;
 pub mod table1;

@@ -246,12 +246,18 @@ pub struct ClusterConfig {
     pub replay_addr: Option<String>,
     /// Where the learner reaches the model trainer; default `host:model_port`.
     pub model_addr: Option<String>,
-    /// Bearer token required by the state-changing rpcs of every service (PublishPolicy,
-    /// Insert, PublishModel, RollBack) and sent by every client; absent leaves them open.
-    /// Prefer the `MSCV_TOKEN` environment variable to a file. Never written to disk or logs:
-    /// children get it through their environment.
+    /// The learner's own token inline: its credential on replay (GetBatch) and the model
+    /// trainer (RollBack), and what its PublishPolicy accepts. Prefer `access.token_file`
+    /// (`--token-file`): `ps` shows a flag. Never written to disk or logs. With `actors`,
+    /// absent means a fresh one per run directory (`cluster/secrets/`).
     #[serde(skip_serializing)]
     pub token: Option<String>,
+    /// Credential files (`[cluster.access]`): `token_file`, the learner's own token;
+    /// `read_token_file`, a read token (closes Act, WatchPolicy, GetPolicy, Status to callers
+    /// without a credential the server knows; with `actors` every child gets it); with
+    /// `actors`, `actor_tokens_file`: `IDS TOKEN` lines of remote actors, handed to replay
+    /// beside the local actors' own tokens.
+    pub access: mscv_proto::server::AccessConfig,
     /// Actor processes `learner` starts and supervises; 0 starts none (the learner then only
     /// serves its policy and trains from an already running replay and model trainer).
     pub actors: usize,
@@ -314,6 +320,7 @@ impl Default for ClusterConfig {
             replay_addr: None,
             model_addr: None,
             token: None,
+            access: Default::default(),
             actors: 0,
             run_name: None,
             min_model_updates: None,
@@ -361,10 +368,56 @@ impl ClusterConfig {
             .unwrap_or_else(|| self.local_addr(self.model_port))
     }
 
+    /// The credentials the config names, read and checked.
+    pub fn credentials(&self) -> Result<mscv_proto::server::Credentials, mscv_proto::Error> {
+        self.access.load(self.token.as_deref())
+    }
+
+    /// Who may call the learner's PolicyService: the learner's own credential publishes; the
+    /// reads are open unless a read token is given.
+    pub fn auth(&self) -> Result<mscv_proto::Auth, mscv_proto::Error> {
+        use mscv_proto::server::Role;
+        self.credentials()?
+            .server_auth(Some(Role::Learner), &[Role::Learner])
+    }
+
     fn validate(&self) -> Result<(), ConfigError> {
-        mscv_proto::Auth::new(self.token.clone())
-            .map_err(|e| invalid("cluster.token", e.to_string()))?;
-        mscv_proto::server::check_exposure(self.host, self.token.as_deref(), self.allow_open)
+        for (field, set) in [
+            (
+                "learner_token_file",
+                self.access.learner_token_file.is_some(),
+            ),
+            (
+                "trainer_token_file",
+                self.access.trainer_token_file.is_some(),
+            ),
+        ] {
+            if set {
+                return Err(invalid(
+                    "cluster.access",
+                    format!(
+                        "{field} is a server's list of whom it accepts: the learner's own token \
+                         is token_file"
+                    ),
+                ));
+            }
+        }
+        if self.access.actor_tokens_file.is_some() && self.actors == 0 {
+            return Err(invalid(
+                "cluster.access.actor_tokens_file",
+                "is handed to the replay that `actors` starts: give it to your replay instead",
+            ));
+        }
+        if let Some(t) = &self.token {
+            mscv_proto::BearerToken::new(Some(t))
+                .map_err(|e| invalid("cluster.token", e.to_string()))?;
+        }
+        let auth = self
+            .auth()
+            .map_err(|e| invalid("cluster.access", e.to_string()))?;
+        // with actors the supervisor makes a credential per role when none is given
+        let protected = auth.is_enabled() || self.actors > 0;
+        mscv_proto::server::check_exposure(self.host, protected, self.allow_open)
             .map_err(|why| invalid("cluster.host", why))?;
         if let Some(name) = &self.run_name {
             mscv_replay::shm::ChannelConfig::new(name.clone())

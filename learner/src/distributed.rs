@@ -34,7 +34,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use mscv_algo::{Algo, ModelSnapshot, PolicySnapshot, ValueSnapshot};
-use mscv_proto::client::{self, BearerToken, ModelClient, ReplayClient};
+use mscv_proto::client::{self, ModelClient, ReplayClient};
 use mscv_proto::v1;
 use mscv_runtime::backoff::{Backoff, BackoffConfig, status_chain};
 use mscv_runtime::follow::{self, Follow};
@@ -617,8 +617,9 @@ pub async fn run(
         })
         .await??
     };
-    let token = BearerToken::new(cfg.cluster.token.as_deref())?;
-    let auth = mscv_proto::Auth::new(cfg.cluster.token.clone())?;
+    let credentials = cfg.cluster.credentials()?;
+    let token = credentials.bearer();
+    let auth = cfg.cluster.auth()?;
     let state = PolicyState::new(
         &cfg.env,
         core.algo.name(),

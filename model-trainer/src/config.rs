@@ -29,11 +29,16 @@ pub struct Config {
     pub learner: String,
     /// The replay's `ReplayService`.
     pub replay: String,
-    /// Bearer token. When set, `PublishModel` and `RollBack` require it, and it is sent on every
-    /// call to the learner and replay. Never logged; prefer the `MSCV_TOKEN` environment
-    /// variable to a file.
+    /// This process's own token inline: the model trainer's credential, sent on its calls
+    /// to replay (sampling) and accepted by `PublishModel`. Alone (no role files in
+    /// `[access]`) it is the single token of earlier versions, accepted for every rpc. Never
+    /// logged; prefer `access.token_file` (`--token-file`), since `ps` shows a flag.
     #[serde(skip_serializing)]
     pub token: Option<String>,
+    /// Credential files (`[access]`): `token_file` (the trainer's own token), and what this
+    /// server accepts: `learner_token_file` (RollBack), `trainer_token_file` (PublishModel, its
+    /// own token when absent), `read_token_file` (closes WatchModel and GetModel).
+    pub access: mscv_proto::server::AccessConfig,
     /// Gymnasium id of the task, e.g. "Hopper-v5": gives the dimensions unless `obs_dim` and
     /// `act_dim` are set, and must match the `env_id` of the learner's policies.
     pub env: String,
@@ -105,6 +110,7 @@ impl Default for Config {
             learner: "127.0.0.1:50051".into(),
             replay: "127.0.0.1:50052".into(),
             token: None,
+            access: Default::default(),
             env: "Hopper-v5".into(),
             obs_dim: None,
             act_dim: None,
@@ -248,12 +254,13 @@ impl Config {
             c.validate()
                 .map_err(|(field, why)| Error::config(field, why))?;
         }
-        mscv_proto::server::check_exposure(
-            self.listen.ip(),
-            self.token.as_deref(),
-            self.allow_open,
-        )
-        .map_err(|why| Error::config("listen", why))?;
+        if let Some(t) = &self.token {
+            mscv_proto::BearerToken::new(Some(t))
+                .map_err(|e| Error::config("token", e.to_string()))?;
+        }
+        let auth = self.auth()?;
+        mscv_proto::server::check_exposure(self.listen.ip(), auth.is_enabled(), self.allow_open)
+            .map_err(|why| Error::config("listen", why))?;
         let (n, m) = self.dims()?;
         if n == 0 || m == 0 {
             return Err(Error::config("obs_dim", "dimensions must be positive"));
@@ -262,10 +269,6 @@ impl Config {
             if addr.trim().is_empty() {
                 return Err(Error::config(field, "must be an address"));
             }
-        }
-        if let Some(t) = &self.token {
-            mscv_proto::BearerToken::new(Some(t))
-                .map_err(|e| Error::config("token", e.to_string()))?;
         }
         let positive = [
             ("publish_every", self.publish_every),
@@ -302,6 +305,20 @@ impl Config {
             }
         }
         self.algorithm.validate().map_err(algo_field)
+    }
+
+    /// The credentials the config names, read and checked.
+    pub fn credentials(&self) -> Result<mscv_proto::server::Credentials, Error> {
+        Ok(self.access.load(self.token.as_deref())?)
+    }
+
+    /// Who may call what: the model trainer's own role publishes models; the learner rolls
+    /// it back.
+    pub fn auth(&self) -> Result<mscv_proto::Auth, Error> {
+        use mscv_proto::server::Role;
+        Ok(self
+            .credentials()?
+            .server_auth(Some(Role::Trainer), &[Role::Trainer, Role::Learner])?)
     }
 
     /// The config as logged: everything but the token, which shows only as set or not.
@@ -342,9 +359,11 @@ pub struct Args {
     /// The replay's ReplayService address.
     #[arg(long)]
     pub replay: Option<String>,
-    /// Bearer token for PublishModel and RollBack, and for calls to learner and replay.
+    /// This process's own token inline (`ps` shows it: prefer --token-file).
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    #[command(flatten)]
+    pub access: mscv_proto::server::AccessArgs,
     /// Serve PublishModel and RollBack without a token on an address beyond loopback
     /// (`allow_open`); without it such a config is refused.
     #[arg(long)]
@@ -420,6 +439,7 @@ impl Args {
             act_dim => act_dim,
             checkpoint_dir => checkpoint_dir,
         );
+        self.access.apply(&mut c.access);
         c.allow_open |= self.allow_open;
         c.validate()?;
         Ok(c)

@@ -32,8 +32,7 @@ mod trainer;
 use std::future::Future;
 use std::sync::Arc;
 
-use mscv_proto::BearerToken;
-use mscv_proto::server::{self, Auth, Services};
+use mscv_proto::server::{self, Services};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinSet;
@@ -68,11 +67,15 @@ pub async fn run(
     let (obs_dim, act_dim) = config.dims()?;
     info!(
         config = %config.to_log_string(),
-        token = config.token.is_some(),
+        token = config.token.is_some() || config.access.token_file.is_some(),
         "model trainer starting"
     );
-    let token = BearerToken::new(config.token.as_deref())?;
-    let auth = Auth::new(config.token.clone())?;
+    let credentials = config.credentials()?;
+    // the trainer's own credential on replay's sampling; reads of the learner's policy with
+    // the read token where the learner has one
+    let token = credentials.bearer();
+    let read_token = credentials.read_bearer();
+    let auth = config.auth()?;
     let stop = CancellationToken::new();
     // dropping `run`'s future stops its tasks and the training thread too
     let _stop_on_drop = stop.clone().drop_guard();
@@ -124,7 +127,7 @@ pub async fn run(
     let (batches_tx, batches_rx) = watch::channel(None);
     tasks.spawn(sources::watch_policies(
         config.learner.clone(),
-        token.clone(),
+        read_token,
         expected.clone(),
         policy_tx,
         stop.clone(),

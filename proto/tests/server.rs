@@ -378,7 +378,11 @@ async fn publishing_needs_the_token_and_reading_does_not() {
     let mut anonymous = client::policy_client(channel.clone(), BearerToken::new(None).unwrap());
     let err = anonymous.publish_policy(publish(1)).await.unwrap_err();
     assert_eq!(err.code(), Code::Unauthenticated);
-    assert_eq!(err.message(), "missing or wrong bearer token");
+    assert!(
+        err.message().contains("missing or unknown bearer token"),
+        "{}",
+        err.message()
+    );
 
     let mut wrong = client::policy_client(
         channel.clone(),
@@ -591,13 +595,184 @@ async fn a_malformed_request_is_invalid_argument_and_the_server_keeps_answering(
 }
 
 #[tokio::test]
-async fn an_act_request_over_the_policy_limit_is_refused_before_it_is_buffered() {
+async fn an_act_request_over_the_rpcs_limit_is_refused_before_it_is_buffered() {
     let running = start(Auth::open(), Duration::from_secs(5)).await;
     let mut policy =
         client::policy_client(running.channel().await, BearerToken::new(None).unwrap());
-    let rows = (mscv_proto::POLICY_REQUEST_BYTES / (4 * OBS_DIM)) as u32 + 1;
-    let status = policy.act(act_request(rows)).await.unwrap_err();
-    assert_eq!(status.code(), Code::OutOfRange, "{status:?}");
+    let limit = server::method_bounds("/mscv.v1.PolicyService/Act")
+        .max_request_bytes
+        .unwrap() as usize;
+    // Act's own limit is under the service's, which PublishPolicy's snapshots need
+    assert!(limit < mscv_proto::POLICY_REQUEST_BYTES);
+    for bytes in [limit, mscv_proto::POLICY_REQUEST_BYTES] {
+        let rows = (bytes / (4 * OBS_DIM)) as u32 + 1;
+        let status = policy.act(act_request(rows)).await.unwrap_err();
+        assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+        assert!(
+            status.message().contains("/mscv.v1.PolicyService/Act")
+                && status.message().contains(&limit.to_string()),
+            "{status:?}"
+        );
+    }
     policy.act(act_request(1)).await.unwrap();
     running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+async fn start_with(services: Services) -> Running {
+    let listener = server::bind(None, 0).await.unwrap();
+    let local = listener.local_addr().unwrap();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let services = services.add_service(server::policy_service(TestPolicy::new()));
+    let server = tokio::spawn(server::serve(services, listener, async {
+        let _ = stopped.await;
+    }));
+    Running {
+        addr: local.to_string(),
+        stop: Some(stop),
+        server,
+    }
+}
+
+#[tokio::test]
+async fn publishing_needs_the_learners_credential_and_another_role_is_denied() {
+    use mscv_proto::server::{Credential, Role};
+    let auth = Auth::roles()
+        .grant(Role::Learner, Credential::of_token("learner-t").unwrap())
+        .actor(
+            "0-3".parse().unwrap(),
+            Credential::parse(&Credential::of_token("actor-t").unwrap().digest_text()).unwrap(),
+        );
+    let running = start_with(Services::new().auth(auth)).await;
+    let channel = running.channel().await;
+    let with = |t: &str| client::policy_client(channel.clone(), BearerToken::new(Some(t)).unwrap());
+    let err = with("actor-t")
+        .publish_policy(publish(1))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::PermissionDenied, "{err:?}");
+    assert!(err.message().contains("learner's"), "{}", err.message());
+    let err = with("nobody").publish_policy(publish(1)).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated, "{err:?}");
+    assert_eq!(
+        with("learner-t")
+            .publish_policy(publish(1))
+            .await
+            .unwrap()
+            .into_inner()
+            .version,
+        1
+    );
+    // reads stay open, to anyone
+    client::policy_client(channel.clone(), BearerToken::default())
+        .status(StatusRequest {})
+        .await
+        .unwrap();
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+/// Whether the server closed `stream` (end of file or a reset) within `within`.
+async fn closed_by_server(stream: &mut tokio::net::TcpStream, within: Duration) -> bool {
+    use tokio::io::AsyncReadExt;
+    let mut buf = [0u8; 64];
+    let deadline = Instant::now() + within;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match tokio::time::timeout(left, stream.read(&mut buf)).await {
+            Err(_) => return false,
+            Ok(Ok(0)) | Ok(Err(_)) => return true,
+            // the server's HTTP/2 settings: it spoke, keep reading
+            Ok(Ok(_)) => continue,
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_peer_over_its_share_of_connections_is_closed_and_the_rest_are_served() {
+    let limits = server::ServerLimits {
+        max_connections_per_peer: 2,
+        ..server::ServerLimits::default()
+    };
+    let running = start_with(Services::new().limits(limits)).await;
+    let (a, b) = (running.channel().await, running.channel().await);
+    for ch in [&a, &b] {
+        client::policy_client(ch.clone(), BearerToken::default())
+            .status(StatusRequest {})
+            .await
+            .unwrap();
+    }
+    // a third from the same address is closed as soon as it is accepted
+    let mut third = tokio::net::TcpStream::connect(&running.addr).await.unwrap();
+    assert!(closed_by_server(&mut third, Duration::from_secs(5)).await);
+    // and the two it has go on being served
+    client::policy_client(a.clone(), BearerToken::default())
+        .status(StatusRequest {})
+        .await
+        .unwrap();
+    // once one closes, a new one is welcome
+    drop(b);
+    let addr = running.addr.clone();
+    mscv_test_kit::wait_for_async(
+        "a free connection slot",
+        Duration::from_secs(10),
+        async || {
+            let ch = client::connect(&addr).await.map_err(|e| e.to_string())?;
+            client::policy_client(ch, BearerToken::default())
+                .status(StatusRequest {})
+                .await
+                .map_err(|s| s.to_string())
+        },
+    )
+    .await;
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[tokio::test]
+async fn a_connection_that_says_nothing_is_closed_after_the_first_byte_timeout() {
+    let limits = server::ServerLimits {
+        first_byte_timeout: Duration::from_millis(300),
+        ..server::ServerLimits::default()
+    };
+    let running = start_with(Services::new().limits(limits)).await;
+    let mut silent = tokio::net::TcpStream::connect(&running.addr).await.unwrap();
+    let start = Instant::now();
+    assert!(closed_by_server(&mut silent, Duration::from_secs(10)).await);
+    assert!(
+        start.elapsed() >= Duration::from_millis(250),
+        "{:?}",
+        start.elapsed()
+    );
+    // one that speaks stays: a channel that waits past the timeout between calls
+    let ch = running.channel().await;
+    let mut p = client::policy_client(ch, BearerToken::default());
+    p.status(StatusRequest {}).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    p.status(StatusRequest {}).await.unwrap();
+    running.shut_down_within(Duration::from_secs(10)).await;
+}
+
+#[test]
+fn every_rpc_of_the_schema_is_in_the_access_table() {
+    use prost::Message;
+    let set = prost_types::FileDescriptorSet::decode(mscv_proto::v1::FILE_DESCRIPTOR_SET).unwrap();
+    let mut paths = Vec::new();
+    for file in &set.file {
+        for service in &file.service {
+            for method in &service.method {
+                paths.push(format!(
+                    "/{}.{}/{}",
+                    file.package(),
+                    service.name(),
+                    method.name()
+                ));
+            }
+        }
+    }
+    assert!(paths.len() >= 14, "{paths:?}");
+    for p in &paths {
+        assert!(
+            server::METHODS.iter().any(|(m, _)| m == p),
+            "{p} is served but not in mscv_proto::server::METHODS: it would be refused to all"
+        );
+    }
+    assert_eq!(paths.len(), server::METHODS.len(), "{paths:?}");
 }

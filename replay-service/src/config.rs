@@ -34,8 +34,13 @@ pub struct ServiceConfig {
     /// Segments acted by a policy more than this many versions behind the learner's newest are
     /// refused, and so are batch requests for such a version.
     pub max_staleness: u64,
-    /// Bearer token required by `Insert`; absent leaves it open. `MSCV_TOKEN` on the command line.
+    /// One token for every role (inserting, taking batches, sampling), as in earlier
+    /// versions; prefer the role files of `[access]`. `MSCV_TOKEN` on the command line.
     pub token: Option<String>,
+    /// Who may call what (`[access]`): the actor tokens and the ids each may insert under, the
+    /// learner's credential (GetBatch), the model trainer's (sampling), a read token. Files,
+    /// holding tokens or their `sha256:` digests (mscv_proto::server::AccessConfig).
+    pub access: mscv_proto::server::AccessConfig,
     /// The learner's `PolicyService`, watched for new policy versions. Empty: watch nothing, and
     /// only version 0 is ever announced.
     pub learner_addr: String,
@@ -72,6 +77,7 @@ impl Default for ServiceConfig {
             capacity_steps: ReplayConfig::new(1, 1).capacity_steps,
             max_staleness: ReplayConfig::new(1, 1).max_staleness,
             token: None,
+            access: Default::default(),
             learner_addr: "127.0.0.1:50051".into(),
             rate_limiter: RateLimiterConfig::MinSize { min_size: 1000 },
             future_hold_ms: 15_000,
@@ -110,13 +116,9 @@ impl ServiceConfig {
         self.replay_config().validate()?;
         self.channel_config().validate()?;
         RateLimiter::new(self.rate_limiter)?;
-        mscv_proto::Auth::new(self.token.clone())?;
-        mscv_proto::server::check_exposure(
-            self.listen.ip(),
-            self.token.as_deref(),
-            self.allow_open,
-        )
-        .map_err(|why| ServiceError::config("listen", why))?;
+        let auth = self.auth()?;
+        mscv_proto::server::check_exposure(self.listen.ip(), auth.is_enabled(), self.allow_open)
+            .map_err(|why| ServiceError::config("listen", why))?;
         if !self.learner_addr.is_empty() {
             check_addr("learner_addr", &self.learner_addr)?;
         }
@@ -130,6 +132,20 @@ impl ServiceConfig {
             .validate()
             .map_err(|why| ServiceError::config("reconnect", why))?;
         Ok(())
+    }
+
+    /// The credentials the files name, read and checked.
+    pub fn credentials(&self) -> Result<mscv_proto::server::Credentials, ServiceError> {
+        Ok(self.access.load(self.token.as_deref())?)
+    }
+
+    /// Who may call what: replay serves the actors (Insert), the learner (GetBatch, sampling)
+    /// and the model trainer (sampling).
+    pub fn auth(&self) -> Result<mscv_proto::Auth, ServiceError> {
+        use mscv_proto::server::Role;
+        Ok(self
+            .credentials()?
+            .server_auth(None, &[Role::Actor, Role::Learner, Role::Trainer])?)
     }
 
     /// A copy fit for the log: the token replaced.
@@ -173,9 +189,12 @@ pub struct ServiceArgs {
     pub capacity_steps: Option<usize>,
     #[arg(long)]
     pub max_staleness: Option<u64>,
-    /// Bearer token required by Insert.
+    /// One token for every role (earlier versions' setup; `ps` shows it: prefer the files
+    /// below).
     #[arg(long, env = "MSCV_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    #[command(flatten)]
+    pub access: mscv_proto::server::AccessArgs,
     /// Serve Insert without a token on an address beyond loopback (`allow_open`); without it
     /// such a config is refused.
     #[arg(long)]
@@ -216,6 +235,7 @@ impl ServiceArgs {
             shm_prefix => shm_prefix,
             token => token,
         );
+        self.access.apply(&mut c.access);
         c.allow_open |= self.allow_open;
         if let Some(min_size) = self.sample_min_size {
             c.rate_limiter = RateLimiterConfig::MinSize { min_size };

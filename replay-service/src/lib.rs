@@ -30,8 +30,7 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
-use mscv_proto::client::BearerToken;
-use mscv_proto::server::{self, Auth, Services};
+use mscv_proto::server::{self, Services};
 use mscv_replay::shm::SegmentSubscriber;
 use mscv_replay::{RateLimiter, Replay};
 use tokio::net::TcpListener;
@@ -69,7 +68,8 @@ pub async fn run(
         config.max_staleness,
         config.future_hold(),
     ));
-    let auth = Auth::new(config.token.clone())?;
+    let credentials = config.credentials()?;
+    let auth = config.auth()?;
 
     let channel = config.channel_config();
     let subscriber = {
@@ -94,8 +94,8 @@ pub async fn run(
     };
 
     let watcher = (!config.learner_addr.is_empty()).then(|| {
-        // the token is harmless on WatchPolicy and lets a learner guard it later
-        let token = BearerToken::new(config.token.as_deref()).unwrap_or_default();
+        // a read: the read token when the learner closes its reads
+        let token = credentials.read_bearer();
         tokio::spawn(learner::watch(
             config.learner_addr.clone(),
             token,

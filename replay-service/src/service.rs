@@ -12,7 +12,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::time::Instant;
 use tonic::{Request, Response, Status, Streaming};
-use tracing::debug;
+use tracing::{debug, warn};
 
 use crate::error::ServiceError;
 use crate::state::Shared;
@@ -124,6 +124,7 @@ impl ReplayService for ReplayServer {
         &self,
         request: Request<Streaming<v1::Segment>>,
     ) -> Result<Response<InsertResponse>, Status> {
+        let caller = mscv_proto::server::Caller::of(&request);
         let mut stream = request.into_inner();
         let mut response = InsertResponse::default();
         let mut index = 0u32;
@@ -133,6 +134,24 @@ impl ReplayService for ReplayServer {
                 .header
                 .as_ref()
                 .map_or((0, 0, 0), |h| (h.actor_id, h.env_index, h.seq));
+            // before anything of the segment is looked at: a token names the actors it speaks
+            // for, and another actor's streams are not its to touch (no count, no sequence)
+            if !caller.may_act_as(actor_id) {
+                metrics::counter!("mscv_replay_insert_forbidden_total").increment(1);
+                let allowed = caller
+                    .actor_ids
+                    .map_or_else(|| "none".to_string(), |ids| ids.to_string());
+                warn!(
+                    actor_id,
+                    allowed, "refusing an insert under another actor's id"
+                );
+                return Err(Status::permission_denied(format!(
+                    "segment {index} names actor id {actor_id}, which this token may not insert \
+                     under (its actor ids: {allowed}); {} segments of this call were stored \
+                     before it",
+                    response.accepted
+                )));
+            }
             let rejection = |code: RejectReason, reason: String| Rejection {
                 index,
                 actor_id,

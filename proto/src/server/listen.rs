@@ -30,17 +30,19 @@ pub async fn bind(host: Option<IpAddr>, port: u16) -> Result<TcpListener, Error>
         .map_err(|source| Error::Bind { addr, source })
 }
 
-/// Refuses to serve state-changing rpcs without a token on an address beyond loopback, unless
-/// `allow_open` says that is meant: anyone who can reach the port could otherwise publish
-/// policies, insert segments or publish models. The reason, for the config error.
-pub fn check_exposure(host: IpAddr, token: Option<&str>, allow_open: bool) -> Result<(), String> {
-    if host.is_loopback() || token.is_some_and(|t| !t.is_empty()) || allow_open {
+/// Refuses to serve without access control on an address beyond loopback, unless
+/// `allow_open` says that is meant: anyone who can reach the port could otherwise take
+/// batches, publish policies, insert segments or publish models. `protected` is whether the
+/// server checks credentials ([`super::Auth::is_enabled`]). The reason, for the config error.
+pub fn check_exposure(host: IpAddr, protected: bool, allow_open: bool) -> Result<(), String> {
+    if host.is_loopback() || protected || allow_open {
         return Ok(());
     }
     Err(format!(
-        "listening on {host} (beyond loopback) without a token would let anyone who reaches \
-         it change state: set a token (MSCV_TOKEN or --token), listen on loopback, or set \
-         allow_open = true (--allow-open) to run open on purpose"
+        "listening on {host} (beyond loopback) without credentials would let anyone who \
+         reaches it change state: give credentials (--token-file, and for servers the role \
+         files: --learner-token-file, --trainer-token-file, --actor-tokens-file), listen on \
+         loopback, or set allow_open = true (--allow-open) to run open on purpose"
     ))
 }
 
@@ -128,14 +130,16 @@ mod tests {
         let any: IpAddr = "0.0.0.0".parse().unwrap();
         let lan: IpAddr = "10.1.2.3".parse().unwrap();
         let v6: IpAddr = "::1".parse().unwrap();
-        assert!(check_exposure(DEFAULT_HOST, None, false).is_ok());
-        assert!(check_exposure(v6, None, false).is_ok());
+        assert!(check_exposure(DEFAULT_HOST, false, false).is_ok());
+        assert!(check_exposure(v6, false, false).is_ok());
         for host in [any, lan] {
-            let e = check_exposure(host, None, false).unwrap_err();
-            assert!(e.contains("token") && e.contains("allow_open"), "{e}");
-            assert!(check_exposure(host, Some(""), false).is_err());
-            assert!(check_exposure(host, Some("s3cret"), false).is_ok());
-            assert!(check_exposure(host, None, true).is_ok());
+            let e = check_exposure(host, false, false).unwrap_err();
+            assert!(
+                e.contains("--token-file") && e.contains("allow_open"),
+                "{e}"
+            );
+            assert!(check_exposure(host, true, false).is_ok());
+            assert!(check_exposure(host, false, true).is_ok());
         }
     }
 

@@ -25,19 +25,35 @@
 //! # Layout
 //! - `listen`: where a server listens (loopback by default, an inherited socket under a
 //!   supervisor) and the check that refuses an open server beyond loopback.
-//! - `auth`: the bearer-token check in front of the state-changing rpcs.
+//! - `auth`: access by role: which credential may call which rpc, and the check in front of
+//!   every route.
+//! - `credentials`: where credentials come from (files, environment, config) and what a
+//!   process makes of them.
+//! - `bounds`: what one client can take: connections, streams, deadlines, request sizes.
 //! - `limits`: the generated servers with this crate's message size limits.
 //! - `health`: the gRPC health service, as servers set it and clients ask it.
 //! - `serving`: [`Services`] and [`serve`], with reflection and graceful shutdown.
 
 mod auth;
+mod bounds;
+mod credentials;
 mod health;
 mod limits;
 mod listen;
 mod serving;
 
 pub(crate) use auth::validate_token;
-pub use auth::{Auth, RequireToken, STATE_CHANGING_METHODS};
+pub use auth::{
+    ActorIds, Auth, Caller, Credential, DIGEST_PREFIX, METHODS, Need, Refusal, RequireToken, Role,
+    STATE_CHANGING_METHODS, need,
+};
+pub use bounds::{
+    Bounded, MAX_CONNECTIONS_ENV, MAX_CONNECTIONS_PER_PEER_ENV, MAX_STREAMS_ENV, MethodBounds,
+    ServerLimits, Tracked, accept, method_bounds,
+};
+pub use credentials::{
+    AccessArgs, AccessConfig, Credentials, new_token, parse_actor_tokens, read_secret_file,
+};
 pub use health::{HealthStatus, health_status};
 pub use limits::{model_service, policy_service, replay_service};
 pub use listen::{

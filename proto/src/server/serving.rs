@@ -19,11 +19,11 @@ use tonic::codegen::http;
 use tonic::server::NamedService;
 use tonic::service::RoutesBuilder;
 use tonic::transport::Server;
-use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 use tracing::{info, warn};
 
 use super::auth::{Auth, RequireToken};
+use super::bounds::{self, Bounded, ServerLimits};
 use super::health::set_health;
 use crate::error::Error;
 use crate::v1;
@@ -38,6 +38,7 @@ pub struct Services {
     descriptors: Vec<&'static [u8]>,
     auth: Auth,
     grace: Duration,
+    limits: Option<ServerLimits>,
     ready: Option<Pin<Box<dyn Future<Output = ()> + Send>>>,
 }
 
@@ -69,6 +70,7 @@ impl Services {
             ],
             auth: Auth::open(),
             grace: DEFAULT_GRACE,
+            limits: None,
             ready: None,
         }
     }
@@ -101,6 +103,12 @@ impl Services {
     /// The token check for the state-changing rpcs; applies to every service of the server.
     pub fn auth(mut self, auth: Auth) -> Self {
         self.auth = auth;
+        self
+    }
+
+    /// What one client may take ([`ServerLimits`]); unset: [`ServerLimits::from_env`].
+    pub fn limits(mut self, limits: ServerLimits) -> Self {
+        self.limits = Some(limits);
         self
     }
 
@@ -149,8 +157,13 @@ pub async fn serve(
         descriptors,
         auth,
         grace,
+        limits,
         ready,
     } = services;
+    let limits = match limits {
+        Some(l) => l,
+        None => ServerLimits::from_env()?,
+    };
 
     let (reporter, health) = tonic_health::server::health_reporter();
     // aborted when shutdown begins and when serve returns: never SERVING after shutdown began,
@@ -209,9 +222,10 @@ pub async fn serve(
         auth = auth.is_enabled(),
         "serving"
     );
-    let service = RequireToken::new(routes.routes(), auth);
-    // Small messages (Act, status) must not wait for Nagle's algorithm.
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let service = Bounded::new(RequireToken::new(routes.routes(), auth));
+    // connections counted against the limits; small messages (Act, status) must not wait for
+    // Nagle's algorithm (set on each accepted socket)
+    let incoming = bounds::accept(listener, limits);
 
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
     let signal = async move {
@@ -224,7 +238,15 @@ pub async fn serve(
         set_health(&reporter, &names, ServingStatus::NotServing, true).await;
         let _ = stopping_tx.send(());
     };
-    let mut builder = Server::builder();
+    let mut builder = Server::builder()
+        .max_concurrent_streams(limits.max_streams_per_connection)
+        .concurrency_limit_per_connection(limits.max_calls_per_connection)
+        // beyond the per-connection limit a call is answered RESOURCE_EXHAUSTED, not queued
+        .load_shed(true)
+        .http2_keepalive_interval(Some(limits.keepalive_interval))
+        .http2_keepalive_timeout(Some(limits.keepalive_timeout))
+        .http2_max_header_list_size(limits.max_header_bytes)
+        .tcp_keepalive(Some(Duration::from_secs(60)));
     if let Some(tls) = mscv_runtime::tls::server_config()? {
         builder = builder.tls_config(tls)?;
         info!("serving TLS (MSCV_TLS_CERT)");

@@ -1,0 +1,158 @@
+//! Hostile clients against a training `learner --actors 2`: every attack of
+//! `mscv_harness::hostile` while the cluster trains, each refused with the code it should get,
+//! and training going on through all of them with no honest actor's segment lost and memory
+//! within bounds (docs/FAULTS.md, "Hostile clients"; their cost in iterations per minute:
+//! docs/bench-hostile.md).
+
+use std::net::IpAddr;
+use std::time::Duration;
+
+use mscv_harness::hostile::{self, Cluster, Guarded, Holder};
+use mscv_tests::*;
+use tonic::Code;
+
+/// Another machine on the network, as far as the servers' per-address limits can tell.
+const ELSEWHERE: &str = "127.0.0.2";
+
+fn iteration(rt: &tokio::runtime::Runtime, c: &Cluster) -> u64 {
+    rt.block_on(hostile::status(c)).map_or(0, |s| s.iteration)
+}
+
+/// Fails the test unless the learner completes `more` iterations within `within`: what "training
+/// goes on" means here.
+fn advances(rt: &tokio::runtime::Runtime, c: &Cluster, what: &str, more: u64, within: Duration) {
+    let from = iteration(rt, c);
+    wait_until(
+        &format!("{more} more iterations after {what} (from {from})"),
+        within,
+        || iteration(rt, c) >= from + more,
+    );
+}
+
+#[test]
+fn a_training_cluster_refuses_every_hostile_client_and_trains_on() {
+    let _one = one_cluster_at_a_time();
+    let run = run_dir("hostile");
+    let dir = run.path();
+    let (learner_port, replay_port, model_port) = (unused_port(), unused_port(), unused_port());
+    let config = tiny_config("mscv", 100_000, learner_port)
+        .replace("replay_port = 0", &format!("replay_port = {replay_port}"))
+        .replace("model_port = 0", &format!("model_port = {model_port}"))
+        .replace("checkpoint_every = 1", "checkpoint_every = 50");
+    let learner = start_learner(dir, &config, &["--actors", "2"]);
+    let mut guard = KillOnDrop(Some(learner));
+    let c = Cluster::local(dir, learner_port, replay_port, Some(model_port));
+    let rt = runtime();
+    wait_until("the first iteration", Duration::from_secs(180), || {
+        iteration(&rt, &c) >= 1
+    });
+    let elsewhere: IpAddr = ELSEWHERE.parse().unwrap();
+
+    // 1. every guarded rpc with every credential: strangers, forgers and credentials the server
+    // does not hold UNAUTHENTICATED, other roles it knows PERMISSION_DENIED, the rpc's own roles
+    // past the check (the service then refuses the empty request on its own terms, or answers)
+    let matrix = rt.block_on(hostile::role_matrix(&c));
+    for (rpc, holder, code, message) in &matrix {
+        let want: &[Code] = match holder {
+            Holder::Stranger | Holder::Forger => &[Code::Unauthenticated],
+            h if rpc.for_holders().contains(h) => &[
+                Code::Ok,
+                Code::InvalidArgument,
+                Code::FailedPrecondition,
+                Code::Unavailable,
+            ],
+            h if rpc.known_to_server().contains(h) => &[Code::PermissionDenied],
+            _ => &[Code::Unauthenticated],
+        };
+        assert!(
+            want.contains(code),
+            "{rpc:?} as {}: {code:?} {message:?}, want one of {want:?}",
+            holder.name()
+        );
+    }
+    assert_eq!(
+        matrix.len(),
+        Guarded::ALL.len() * Holder::ALL.len(),
+        "every pair was tried"
+    );
+
+    // 2. a stranger's GetBatch loop starves nobody: every call refused, the learner goes on
+    let flood = std::thread::scope(|s| {
+        let f = s.spawn(|| {
+            rt.block_on(hostile::getbatch_flood(
+                &c,
+                Holder::Stranger,
+                Duration::from_secs(20),
+            ))
+        });
+        advances(&rt, &c, "a GetBatch flood", 2, Duration::from_secs(120));
+        f.join().unwrap()
+    });
+    assert!(flood.only(Code::Unauthenticated), "{flood:?}");
+    let remote = rt.block_on(hostile::getbatch_flood(
+        &c,
+        Holder::RemoteActor,
+        Duration::from_secs(1),
+    ));
+    assert!(remote.only(Code::PermissionDenied), "{remote:?}");
+
+    // 3. a remote actor's token speaks for its own ids only: a segment under local actor 0's
+    // id is refused whole, before it touches actor 0's stream
+    let version = rt.block_on(hostile::status(&c)).unwrap().policy_version;
+    let spoof = rt.block_on(hostile::insert_one(
+        &c,
+        Holder::RemoteActor,
+        hostile::segment(version, 0, u64::MAX, 11, 3),
+    ));
+    let e = spoof.expect_err("a spoofed actor id is refused");
+    assert_eq!(e.code(), Code::PermissionDenied, "{e:?}");
+    assert!(e.message().contains("actor id 0"), "{}", e.message());
+
+    // 4. connections: a flood of silent connections from another address is closed (its share
+    // of connections, then each silent one after the first-byte timeout); the cluster's own
+    // connections are untouched
+    let (held, closed) = rt.block_on(hostile::silent_connections(
+        &c.replay,
+        elsewhere,
+        300,
+        Duration::from_secs(12),
+    ));
+    assert_eq!(
+        held, 0,
+        "silent connections still open after the first-byte timeout"
+    );
+    assert_eq!(closed, 300);
+    advances(&rt, &c, "a connection flood", 1, Duration::from_secs(120));
+
+    // 5. the honest actors lost nothing through all of it
+    let stats = rt
+        .block_on(hostile::replay_stats(&c))
+        .expect("replay answers Stats");
+    assert_eq!(stats.lost_segments, 0, "{stats:?}");
+    for a in stats.actors.iter().filter(|a| a.actor_id < 2) {
+        assert_eq!(a.refused_segments, 0, "actor {}: {a:?}", a.actor_id);
+        assert_eq!(a.echoed_segments, 0, "actor {}: {a:?}", a.actor_id);
+    }
+
+    if let Some(mut l) = guard.0.take() {
+        terminate(l.id());
+        let status = wait_exit(&mut l, dir, Duration::from_secs(60));
+        assert!(
+            status.success(),
+            "{status}: {}",
+            tail(&dir.join("learner.stderr"))
+        );
+    }
+}
+
+/// Stops the learner (and so its children) when the test fails half-way.
+struct KillOnDrop(Option<std::process::Child>);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.0 {
+            terminate(c.id());
+            let _ = c.wait();
+        }
+    }
+}
