@@ -80,8 +80,7 @@ class ModelServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def PublishModel(self, request, context):
-        """Publishes a new model version. State-changing: requires the bearer token when one is
-        configured. The version must be greater than the newest published version: ALREADY_EXISTS
+        """Publishes a new model version. Needs the model trainer's credential. The version must be greater than the newest published version: ALREADY_EXISTS
         when it exists, FAILED_PRECONDITION when it is older. INVALID_ARGUMENT when the model or
         value does not fit the task or does not work: a non-finite number, or a non-finite imagined
         state, reward or value on probe inputs across its normalizers' range, or, once the model
@@ -99,8 +98,7 @@ class ModelServiceServicer:
         last snapshot it judged healthy after its value function or model collapsed on a fresh
         batch), and publishes them as the next version. The optimizers' moments start afresh; the
         update count goes on, and the newest batch's updates_since_batch restarts from 0 (the
-        updates it counted were the replaced networks'). State-changing:
-        requires the bearer token when one is configured. INVALID_ARGUMENT for a snapshot that
+        updates it counted were the replaced networks'). Needs the learner's credential. INVALID_ARGUMENT for a snapshot that
         PublishModel would refuse (and for one without the value function this trainer fits), and
         for networks whose imagined states, rewards or values on the replayed data reach 1000
         times that data's own scale;

@@ -89,8 +89,8 @@ class PolicyServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def PublishPolicy(self, request, context):
-        """Publishes a new policy version. State-changing: requires the bearer token when one is
-        configured. Used by the learner's own process and by an external trainer.
+        """Publishes a new policy version. Needs the learner's credential. Used by the learner's own
+        process and by an external trainer.
 
         The version must be greater than the newest published version. ALREADY_EXISTS when that
         version exists (snapshots are immutable), FAILED_PRECONDITION when it is older than the

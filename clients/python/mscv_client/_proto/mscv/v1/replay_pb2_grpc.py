@@ -66,7 +66,7 @@ class ReplayServiceServicer:
     """Missing associated documentation comment in .proto file."""
 
     def Insert(self, request_iterator, context):
-        """Inserts segments. State-changing: requires the bearer token when one is configured.
+        """Inserts segments. Needs an actor's credential, for the actor ids of its segments.
 
         The client streams segments and closes the stream; replay answers once, after the last one.
         Each segment is validated and accepted or rejected on its own (a rejection does not end the
@@ -88,6 +88,7 @@ class ReplayServiceServicer:
         most one batch, and a cut segment's remaining steps open the next batch of the same version.
         Steps handed out stay available to SampleWindows and SampleTransitions. FAILED_PRECONDITION
         when the version is stale (replay no longer collects it); INVALID_ARGUMENT when steps is 0.
+        Needs the learner's credential: it consumes the steps it returns.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
