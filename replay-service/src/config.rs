@@ -65,6 +65,41 @@ pub struct ServiceConfig {
     pub allow_open: bool,
     /// What data that can be real looks like; beyond it a segment is refused (`out_of_bounds`).
     pub bounds: DataBounds,
+    /// Largest forward jump of a stream's sequence number counted as loss; a larger one is
+    /// refused (`seq_jump`) without changing the stream.
+    pub max_seq_gap: u64,
+    /// Most (actor, environment) streams tracked; beyond it the least recent is forgotten.
+    pub max_streams: usize,
+    /// Most segments of unannounced versions the ingest holds back; beyond it the oldest is
+    /// inserted at once (and refused as `future_version` if its version is still unannounced).
+    pub max_held_segments: usize,
+    /// What one sampling call, and one client, may take (`[sampling]`).
+    pub sampling: SamplingLimits,
+}
+
+/// Bounds on `SampleWindows` and `SampleTransitions`: the answer is drawn and copied under the
+/// table's lock (encoding happens after it is released), so its size bounds how long ingest
+/// and `GetBatch` wait, and the number of calls in flight bounds the memory they hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SamplingLimits {
+    /// Largest answer of one call, bytes of floats (the model trainer's default batches take
+    /// well under 1 MiB). A larger request is refused INVALID_ARGUMENT, naming the limit.
+    pub max_answer_bytes: u64,
+    /// Sampling calls in flight, all clients together; one more is refused RESOURCE_EXHAUSTED.
+    pub max_calls: usize,
+    /// Sampling calls in flight from one client address.
+    pub max_calls_per_client: usize,
+}
+
+impl Default for SamplingLimits {
+    fn default() -> Self {
+        SamplingLimits {
+            max_answer_bytes: 32 << 20,
+            max_calls: 16,
+            max_calls_per_client: 4,
+        }
+    }
 }
 
 impl Default for ServiceConfig {
@@ -85,6 +120,10 @@ impl Default for ServiceConfig {
             reconnect: BackoffConfig::default(),
             allow_open: false,
             bounds: DataBounds::default(),
+            max_seq_gap: ReplayConfig::new(1, 1).max_seq_gap,
+            max_streams: ReplayConfig::new(1, 1).max_streams,
+            max_held_segments: 16_384,
+            sampling: SamplingLimits::default(),
         }
     }
 }
@@ -93,11 +132,12 @@ impl ServiceConfig {
     /// The replay table's config: sizes from the task.
     pub fn replay_config(&self) -> ReplayConfig {
         ReplayConfig {
-            obs_dim: self.env.obs_dim(),
-            act_dim: self.env.act_dim(),
             capacity_steps: self.capacity_steps,
             max_staleness: self.max_staleness,
             bounds: self.bounds,
+            max_seq_gap: self.max_seq_gap,
+            max_streams: self.max_streams,
+            ..ReplayConfig::new(self.env.obs_dim(), self.env.act_dim())
         }
     }
 
@@ -131,6 +171,34 @@ impl ServiceConfig {
         self.reconnect
             .validate()
             .map_err(|why| ServiceError::config("reconnect", why))?;
+        if self.max_held_segments == 0 {
+            return Err(ServiceError::config(
+                "max_held_segments",
+                "must be positive",
+            ));
+        }
+        let s = &self.sampling;
+        for (field, v) in [
+            ("sampling.max_answer_bytes", s.max_answer_bytes),
+            ("sampling.max_calls", s.max_calls as u64),
+            (
+                "sampling.max_calls_per_client",
+                s.max_calls_per_client as u64,
+            ),
+        ] {
+            if v == 0 {
+                return Err(ServiceError::config(field, "must be positive"));
+            }
+        }
+        if s.max_answer_bytes > mscv_proto::MAX_MESSAGE_BYTES as u64 {
+            return Err(ServiceError::config(
+                "sampling.max_answer_bytes",
+                format!(
+                    "at most {} (the largest message a client decodes)",
+                    mscv_proto::MAX_MESSAGE_BYTES
+                ),
+            ));
+        }
         Ok(())
     }
 

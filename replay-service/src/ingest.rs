@@ -3,8 +3,8 @@
 //!
 //! Segments of a policy version the learner has not announced to replay yet are held back, in
 //! arrival order, for up to [`Shared::future_hold`]: the actors and replay hear of a new version
-//! through separate streams, and inserting such a segment early would refuse it for good (replay
-//! advances the stream's sequence number on every intact segment). Later segments of the same
+//! through separate streams, and inserting such a segment early would refuse it, and the rest of
+//! its stream after it would be counted as following a refused one. Later segments of the same
 //! (actor, environment) stream queue behind a held one, so every stream still goes in in order;
 //! other streams go on.
 
@@ -106,12 +106,26 @@ fn insert(
         let latest = table.replay.latest_version();
         // streams with a segment still waiting: their later segments wait behind it
         let mut blocked: Vec<(u32, u32)> = Vec::new();
+        // beyond the bound the oldest go in now, waiting or not: a flood of segments of a
+        // version that never comes must not grow the queue without end
+        let mut over = held.len().saturating_sub(shared.max_held);
+        if over > 0 {
+            metrics::counter!("mscv_replay_held_overflow_total").increment(over as u64);
+            warn!(
+                held = held.len(),
+                max = shared.max_held,
+                "too many segments held for unannounced versions: the oldest go in now"
+            );
+        }
         for _ in 0..held.len() {
             let Some((at, s)) = held.pop_front() else {
                 break;
             };
             let stream = (s.header.actor_id, s.header.env_index);
-            let waits = s.header.policy_version > latest && at.elapsed() < shared.future_hold;
+            let forced = over > 0;
+            over = over.saturating_sub(1);
+            let waits =
+                !forced && s.header.policy_version > latest && at.elapsed() < shared.future_hold;
             if waits || blocked.contains(&stream) {
                 if !blocked.contains(&stream) {
                     blocked.push(stream);

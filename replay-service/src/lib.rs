@@ -21,6 +21,7 @@
 pub use mscv_runtime::backoff;
 pub mod config;
 mod error;
+mod gate;
 mod ingest;
 mod learner;
 mod service;
@@ -67,6 +68,7 @@ pub async fn run(
         table,
         config.max_staleness,
         config.future_hold(),
+        config.max_held_segments,
     ));
     let credentials = config.credentials()?;
     let auth = config.auth()?;
@@ -111,7 +113,10 @@ pub async fn run(
 
     let services = Services::new()
         .auth(auth)
-        .add_service(server::replay_service(ReplayServer::new(shared.clone())));
+        .add_service(server::replay_service(ReplayServer::new(
+            shared.clone(),
+            gate::SamplingGate::new(config.sampling),
+        )));
     let closing = shared.clone();
     let served = server::serve(services, listener, async move {
         shutdown.await;

@@ -4,9 +4,9 @@ use std::pin::pin;
 use std::sync::Arc;
 use std::time::Duration;
 
+use mscv_proto::Error as WireError;
 use mscv_proto::v1::replay_service_server::ReplayService;
 use mscv_proto::v1::{self, InsertResponse, Rejection};
-use mscv_proto::{Error as WireError, MAX_MESSAGE_BYTES};
 use mscv_replay::RejectReason;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -15,17 +15,39 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::{debug, warn};
 
 use crate::error::ServiceError;
+use crate::gate::{Admitted, SamplingGate};
 use crate::state::Shared;
 
 /// The handlers; cheap to clone, all state is in [`Shared`].
 #[derive(Debug, Clone)]
 pub(crate) struct ReplayServer {
     shared: Arc<Shared>,
+    sampling: Arc<SamplingGate>,
 }
 
 impl ReplayServer {
-    pub fn new(shared: Arc<Shared>) -> Self {
-        ReplayServer { shared }
+    pub fn new(shared: Arc<Shared>, sampling: Arc<SamplingGate>) -> Self {
+        ReplayServer { shared, sampling }
+    }
+
+    /// A place among the sampling calls in flight, and the size check of the answer: `values`
+    /// floats (the request's numbers, saturated, so a huge request is refused, not a panic).
+    fn admit_sampling<T>(&self, request: &Request<T>, values: u64) -> Result<Admitted, Status> {
+        let max = self.sampling.limits().max_answer_bytes;
+        let bytes = values.saturating_mul(4);
+        if bytes > max {
+            metrics::counter!("mscv_replay_sampling_refused_total", "reason" => "too_large")
+                .increment(1);
+            return Err(ServiceError::from(WireError::Invalid {
+                field: "count",
+                reason: format!(
+                    "the answer would take {bytes} bytes, more than replay's \
+                     sampling.max_answer_bytes ({max}); ask for fewer in several calls"
+                ),
+            })
+            .into());
+        }
+        self.sampling.admit(request.remote_addr().map(|a| a.ip()))
     }
 
     /// Waits (asleep) until `version` is announced, up to the hold time, for the same reason as
@@ -64,6 +86,7 @@ fn reject_code(r: RejectReason) -> v1::RejectCode {
         RejectReason::OutOfOrder => C::OutOfOrder,
         RejectReason::Undecodable => C::Undecodable,
         RejectReason::OutOfBounds => C::OutOfBounds,
+        RejectReason::SeqJump => C::SeqJump,
     }
 }
 
@@ -107,17 +130,6 @@ fn since(min_version: u64) -> String {
 }
 
 /// Refuses a sample whose answer could not be sent.
-fn check_size(values: u64) -> Result<(), ServiceError> {
-    if values.saturating_mul(4) > MAX_MESSAGE_BYTES as u64 {
-        return Err(WireError::Invalid {
-            field: "count",
-            reason: format!("the answer would exceed {MAX_MESSAGE_BYTES} bytes"),
-        }
-        .into());
-    }
-    Ok(())
-}
-
 #[tonic::async_trait]
 impl ReplayService for ReplayServer {
     async fn insert(
@@ -271,7 +283,7 @@ impl ReplayService for ReplayServer {
         &self,
         request: Request<v1::SampleWindowsRequest>,
     ) -> Result<Response<v1::WindowBatch>, Status> {
-        let r = request.into_inner();
+        let r = request.get_ref();
         let min_version = r.min_policy_version.unwrap_or(0);
         if r.k == 0 || r.count == 0 {
             return Err(ServiceError::from(WireError::Invalid {
@@ -282,8 +294,8 @@ impl ReplayService for ReplayServer {
         }
         let (k, count) = (r.k as usize, r.count as u64);
         let obs_dim = self.shared.table().replay.config().obs_dim as u64;
-        // the request's numbers: saturate, so that a huge request is refused, not a panic
-        check_size(
+        let _place = self.admit_sampling(
+            &request,
             count
                 .saturating_mul(k as u64 + 1)
                 .saturating_mul(obs_dim + 8),
@@ -318,7 +330,7 @@ impl ReplayService for ReplayServer {
         &self,
         request: Request<v1::SampleTransitionsRequest>,
     ) -> Result<Response<v1::TransitionBatch>, Status> {
-        let r = request.into_inner();
+        let r = request.get_ref();
         let min_version = r.min_policy_version.unwrap_or(0);
         if r.count == 0 {
             return Err(ServiceError::from(WireError::Invalid {
@@ -329,7 +341,7 @@ impl ReplayService for ReplayServer {
         }
         let count = r.count as u64;
         let obs_dim = self.shared.table().replay.config().obs_dim as u64;
-        check_size(count.saturating_mul(2 * obs_dim + 16))?;
+        let _place = self.admit_sampling(&request, count.saturating_mul(2 * obs_dim + 16))?;
         let mut rng = seeded(r.seed);
         let transitions = {
             let mut table = self.shared.table();

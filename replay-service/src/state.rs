@@ -143,12 +143,14 @@ pub(crate) struct Shared {
     pub started: Instant,
     pub max_staleness: u64,
     pub future_hold: Duration,
+    /// Most segments the ingest holds back for an unannounced version.
+    pub max_held: usize,
     /// Times a GetBatch call found too few steps and went to wait for more.
     pub batch_waits: std::sync::atomic::AtomicU64,
 }
 
 impl Shared {
-    pub fn new(table: Table, max_staleness: u64, future_hold: Duration) -> Self {
+    pub fn new(table: Table, max_staleness: u64, future_hold: Duration, max_held: usize) -> Self {
         let version = table.replay.latest_version();
         Shared {
             table: Mutex::new(table),
@@ -159,6 +161,7 @@ impl Shared {
             started: Instant::now(),
             max_staleness,
             future_hold,
+            max_held,
             batch_waits: std::sync::atomic::AtomicU64::new(0),
         }
     }

@@ -604,6 +604,7 @@ fn snapshot(version: u64) -> PolicySnapshot {
         act_dim: ACT as u32,
         env_id: "Hopper-v5".into(),
         created_unix_ms: 0,
+        incarnation: 1,
     }
 }
 
@@ -684,4 +685,57 @@ async fn shm_segments_of_a_version_not_announced_yet_wait_for_it_and_other_strea
     drop(publisher);
     service.stop().await;
     learner.stop().await;
+}
+
+#[tokio::test]
+async fn a_forged_sequence_jump_is_refused_and_an_oversized_sample_names_the_limit() {
+    logs();
+    let service = Running::start(test_config("forged")).await;
+    let mut c = service.client(None).await;
+    let r = insert(
+        &mut c,
+        (0..3).map(|seq| segment(0, seq, 40, 0).into()).collect(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.accepted, 3, "{:?}", r.rejections);
+    // one segment numbered 2^64 - 1 under the same stream: refused, and the stream goes on
+    let r = insert(&mut c, vec![segment(0, u64::MAX, 40, 0).into()])
+        .await
+        .unwrap();
+    assert_eq!(r.rejections.len(), 1);
+    assert_eq!(r.rejections[0].code(), v1::RejectCode::SeqJump);
+    assert!(
+        r.rejections[0].reason.contains("max_seq_gap"),
+        "{}",
+        r.rejections[0].reason
+    );
+    let r = insert(
+        &mut c,
+        (3..6).map(|seq| segment(0, seq, 40, 0).into()).collect(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.accepted, 3, "{:?}", r.rejections);
+    let s = stats(&mut c).await;
+    assert_eq!(s.lost_segments, 0, "{s:?}");
+    assert_eq!(s.rejected_by_reason["seq_jump"], 1, "{s:?}");
+    assert_eq!(s.rejected_by_reason["out_of_order"], 0, "{s:?}");
+
+    // 2 million transitions of Hopper would be 200 MB: refused before anything is drawn
+    let e = c
+        .sample_transitions(v1::SampleTransitionsRequest {
+            count: 2_000_000,
+            seed: Some(1),
+            min_policy_version: None,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(
+        e.message().contains("sampling.max_answer_bytes"),
+        "{}",
+        e.message()
+    );
+    service.stop().await;
 }

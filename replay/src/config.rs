@@ -26,6 +26,18 @@ pub struct ReplayConfig {
     /// function learn from.
     #[serde(default)]
     pub bounds: DataBounds,
+    /// Largest forward jump of a stream's sequence number taken as segments lost on the way;
+    /// a larger one is refused (`seq_jump`) and changes nothing. Actors number their segments
+    /// one by one and retry what they send, so a real loss is a handful of segments; a jump
+    /// to near 2^64 is a forged or corrupted header that would otherwise lock the real
+    /// stream out.
+    #[serde(default = "default_max_seq_gap")]
+    pub max_seq_gap: u64,
+    /// Most `(actor_id, env_index)` streams whose last sequence number is kept; a new stream
+    /// beyond it makes room by forgetting the one accepted from least recently (counted in
+    /// `evicted_streams`; a forgotten stream that comes back is taken as first seen).
+    #[serde(default = "default_max_streams")]
+    pub max_streams: usize,
 }
 
 /// Bounds on the values of accepted segments: absolute ones, and one against the running
@@ -100,6 +112,14 @@ fn default_max_staleness() -> u64 {
     10
 }
 
+fn default_max_seq_gap() -> u64 {
+    4096
+}
+
+fn default_max_streams() -> usize {
+    65_536
+}
+
 impl ReplayConfig {
     /// A config for the given dimensions with every other field at its default.
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
@@ -109,6 +129,8 @@ impl ReplayConfig {
             capacity_steps: default_capacity_steps(),
             max_staleness: default_max_staleness(),
             bounds: DataBounds::default(),
+            max_seq_gap: default_max_seq_gap(),
+            max_streams: default_max_streams(),
         }
     }
 
@@ -125,6 +147,9 @@ impl ReplayConfig {
         }
         if self.capacity_steps == 0 {
             return Err(ReplayError::config("capacity_steps", "must be positive"));
+        }
+        if self.max_streams == 0 {
+            return Err(ReplayError::config("max_streams", "must be positive"));
         }
         self.bounds.validate()
     }

@@ -27,10 +27,16 @@
 //!   actors already write. The one thing it cannot tell apart is a redelivered first segment of a
 //!   stream, which the lossless, in-order shared-memory channel never produces;
 //! - the first segment seen of a stream may have any `seq` (replay may have restarted while the
-//!   actor kept going): nothing is counted lost.
+//!   actor kept going): nothing is counted lost;
+//! - a jump forward by more than [`ReplayConfig::max_seq_gap`] segments is refused
+//!   ([`RejectReason::SeqJump`]): one forged or corrupted header must not lock the real stream
+//!   out as "out of order" or count 2^64 segments lost.
 //!
-//! Segments that arrive intact and in order but are refused for their size or policy version
-//! still advance their stream, so that a gap always means loss on the way.
+//! **A refused segment changes no stream state**: only an accepted one moves the stream's last
+//! number. A segment that came in order but is refused for its size, policy version or values is
+//! counted against its stream, so that the gap before the next accepted segment is not taken for
+//! loss on the way. At most [`ReplayConfig::max_streams`] streams are tracked; a new one beyond
+//! that forgets the stream accepted from least recently.
 //!
 //! # Sampling
 //!
@@ -85,6 +91,16 @@ struct WindowIndex {
     index: PrefixIndex,
 }
 
+#[derive(Debug, Clone, Copy)]
+struct StreamState {
+    /// Sequence number of the last accepted segment.
+    last: u64,
+    /// Segments refused since then for what they held (size, version, values) though they
+    /// came in order: not lost on the way.
+    refused_since: u64,
+    accepted_at: u64,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum SeqOutcome {
     First,
@@ -109,8 +125,11 @@ pub struct Replay {
     /// Built on the first draw of each window length, then kept up to date.
     windows: Vec<WindowIndex>,
     versions: BTreeMap<u64, VersionState>,
-    /// Last accepted sequence number per `(actor_id, env_index)`.
-    streams: HashMap<(u32, u32), u64>,
+    /// Per `(actor_id, env_index)`: its last accepted sequence number; at most
+    /// [`ReplayConfig::max_streams`] of them.
+    streams: HashMap<(u32, u32), StreamState>,
+    /// Counts accepted segments; orders the streams by when they were last accepted.
+    stream_clock: u64,
     latest_version: u64,
     rejects: [u64; RejectReason::ALL.len()],
     stats: ReplayStats,
@@ -177,6 +196,7 @@ impl Replay {
             windows: Vec::new(),
             versions: BTreeMap::new(),
             streams: HashMap::new(),
+            stream_clock: 0,
             latest_version: 0,
             rejects: [0; RejectReason::ALL.len()],
             accepted,
@@ -269,43 +289,111 @@ impl Replay {
         let outcome = match self.streams.get(&key) {
             None => SeqOutcome::First,
             Some(_) if h.seq == 0 && h.flags & flags::EPISODE_START != 0 => SeqOutcome::Restart,
-            Some(&last) if h.seq == last => {
+            Some(st) if h.seq == st.last => {
                 return Err(Reject::new(
                     RejectReason::Duplicate,
                     format!("{}: already seen", name(h)),
                 ));
             }
-            Some(&last) if h.seq < last => {
+            Some(st) if h.seq < st.last => {
                 return Err(Reject::new(
                     RejectReason::OutOfOrder,
-                    format!("{}: after seq {last}", name(h)),
+                    format!("{}: after seq {}", name(h), st.last),
                 ));
             }
-            Some(&last) if h.seq - last == 1 => SeqOutcome::Next,
-            Some(&last) => SeqOutcome::Gap(h.seq - last - 1),
+            Some(st) if h.seq - st.last - 1 > self.config.max_seq_gap => {
+                return Err(Reject::new(
+                    RejectReason::SeqJump,
+                    format!(
+                        "{}: {} segments after seq {}, beyond max_seq_gap {} (a restarted actor \
+                         starts again at seq 0 with an episode start)",
+                        name(h),
+                        h.seq - st.last - 1,
+                        st.last,
+                        self.config.max_seq_gap
+                    ),
+                ));
+            }
+            Some(st) if h.seq - st.last == 1 => SeqOutcome::Next,
+            Some(st) => SeqOutcome::Gap(h.seq - st.last - 1),
         };
-        // the segment arrived intact and in order: advance the stream before the size and
-        // version checks, so that a later gap means loss on the way only
-        self.streams.insert(key, h.seq);
+        // nothing of the stream changes unless the segment is accepted; a segment that came in
+        // order and is refused for what it holds is only counted, so that the gap before the
+        // next accepted one is not taken for segments lost on the way
+        if let Err(reject) = self.content_checks(h, segment, &name) {
+            if let (SeqOutcome::Next | SeqOutcome::Gap(_), Some(st)) =
+                (outcome, self.streams.get_mut(&key))
+            {
+                st.refused_since = st.refused_since.saturating_add(1);
+            }
+            return Err(reject);
+        }
+        let refused_since = self.streams.get(&key).map_or(0, |st| st.refused_since);
+        self.stream_accepted(key, h.seq);
         match outcome {
             SeqOutcome::First | SeqOutcome::Next => {}
             SeqOutcome::Gap(missing) => {
-                self.stats.sequence_gaps += 1;
-                self.stats.lost_segments = self.stats.lost_segments.saturating_add(missing);
-                warn!(
-                    actor = h.actor_id,
-                    env = h.env_index,
-                    seq = h.seq,
-                    missing,
-                    "sequence gap"
-                );
+                let lost = missing.saturating_sub(refused_since);
+                if lost > 0 {
+                    self.stats.sequence_gaps += 1;
+                    self.stats.lost_segments = self.stats.lost_segments.saturating_add(lost);
+                    warn!(
+                        actor = h.actor_id,
+                        env = h.env_index,
+                        seq = h.seq,
+                        missing = lost,
+                        "sequence gap"
+                    );
+                }
             }
             SeqOutcome::Restart => {
                 self.stats.restarts += 1;
                 info!(actor = h.actor_id, env = h.env_index, "stream restarted");
             }
         }
+        Ok(())
+    }
 
+    /// Records `seq` as the stream's last accepted number, making room for a new stream by
+    /// forgetting the one accepted from least recently.
+    fn stream_accepted(&mut self, key: (u32, u32), seq: u64) {
+        self.stream_clock += 1;
+        let at = self.stream_clock;
+        if !self.streams.contains_key(&key) && self.streams.len() >= self.config.max_streams {
+            // a scan, but only when a new stream arrives with the table full
+            if let Some(oldest) = self
+                .streams
+                .iter()
+                .min_by_key(|(_, st)| st.accepted_at)
+                .map(|(k, _)| *k)
+            {
+                self.streams.remove(&oldest);
+                self.stats.evicted_streams += 1;
+                debug!(
+                    actor = oldest.0,
+                    env = oldest.1,
+                    "forgetting the least recent stream"
+                );
+            }
+        }
+        self.streams.insert(
+            key,
+            StreamState {
+                last: seq,
+                refused_since: 0,
+                accepted_at: at,
+            },
+        );
+    }
+
+    /// What the segment holds: its size against the capacity, its policy version against the
+    /// latest announced one, its values against the bounds.
+    fn content_checks(
+        &self,
+        h: &SegmentHeader,
+        segment: &Segment,
+        name: &dyn Fn(&SegmentHeader) -> String,
+    ) -> Result<(), Reject> {
         if h.len as usize > self.config.capacity_steps {
             return Err(Reject::new(
                 RejectReason::TooLong,

@@ -36,10 +36,13 @@ pub enum RejectReason {
     /// A reward, observation or action beyond [`crate::DataBounds`]: finite, but not data a
     /// task and a policy can make.
     OutOfBounds,
+    /// A sequence number that jumps past the stream's last one by more than
+    /// [`crate::ReplayConfig::max_seq_gap`] segments: no actor loses that many on the way.
+    SeqJump,
 }
 
 impl RejectReason {
-    pub const ALL: [RejectReason; 9] = [
+    pub const ALL: [RejectReason; 10] = [
         RejectReason::Malformed,
         RejectReason::DimMismatch,
         RejectReason::TooLong,
@@ -49,6 +52,7 @@ impl RejectReason {
         RejectReason::OutOfOrder,
         RejectReason::Undecodable,
         RejectReason::OutOfBounds,
+        RejectReason::SeqJump,
     ];
 
     /// Short snake-case name, for metric labels.
@@ -63,6 +67,7 @@ impl RejectReason {
             RejectReason::OutOfOrder => "out_of_order",
             RejectReason::Undecodable => "undecodable",
             RejectReason::OutOfBounds => "out_of_bounds",
+            RejectReason::SeqJump => "seq_jump",
         }
     }
 }
@@ -119,8 +124,11 @@ pub struct ReplayStats {
     pub lost_segments: u64,
     /// Streams that started over at sequence 0 (restarted actors).
     pub restarts: u64,
-    /// `(actor_id, env_index)` streams seen.
+    /// `(actor_id, env_index)` streams tracked now (at most
+    /// [`crate::ReplayConfig::max_streams`]).
     pub streams: usize,
+    /// Streams forgotten to make room for new ones, least recently accepted first.
+    pub evicted_streams: u64,
     pub evicted_segments: u64,
     pub evicted_steps: u64,
     /// Evicted steps that no on-policy batch had used: capacity too small for the batch size,

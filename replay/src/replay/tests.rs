@@ -252,14 +252,71 @@ fn treats_seq_zero_with_episode_start_as_a_restart() {
 }
 
 #[test]
-fn refused_versions_still_advance_the_sequence() {
+fn refused_segments_in_order_are_not_counted_as_loss_and_move_nothing() {
     let mut r = replay(100);
     r.set_latest_version(9);
     r.insert(seg(0, 0, 9, 2, flags::EPISODE_START, 0)).unwrap();
     assert!(r.insert(seg(0, 1, 1, 2, 0, 0)).is_err());
     assert!(r.insert(seg(0, 2, 10, 2, 0, 0)).is_err());
+    // the refused one, sent again once its version is announced, is still taken
+    r.set_latest_version(10);
+    r.insert(seg(0, 2, 10, 2, 0, 0)).unwrap();
     r.insert(seg(0, 3, 9, 2, 0, 0)).unwrap();
-    assert_eq!(r.stats().sequence_gaps, 0);
+    let s = r.stats();
+    assert_eq!((s.sequence_gaps, s.lost_segments, s.segments), (0, 0, 3));
+}
+
+#[test]
+fn a_forged_jump_of_the_sequence_is_refused_and_the_real_stream_goes_on() {
+    let mut r = replay(1000);
+    r.insert(seg(0, 0, 0, 2, flags::EPISODE_START, 0)).unwrap();
+    r.insert(seg(0, 1, 0, 2, 0, 0)).unwrap();
+    let e = r.insert(seg(0, u64::MAX, 0, 2, 0, 0)).unwrap_err();
+    assert_eq!(e.reason, RejectReason::SeqJump);
+    assert!(e.detail.contains("max_seq_gap 4096"), "{}", e.detail);
+    // a forged segment refused for its content does not move the stream either
+    let mut bad = seg(0, 2, 0, 2, 0, 0);
+    bad.rewards[0] = 1e9;
+    assert_eq!(reason(r.insert(bad)), RejectReason::OutOfBounds);
+    for seq in 2..50 {
+        r.insert(seg(0, seq, 0, 2, 0, 0)).unwrap();
+    }
+    // the largest gap that is still loss: 4096 segments
+    r.insert(seg(0, 49 + 4097, 0, 2, 0, 0)).unwrap();
+    let s = r.stats();
+    assert_eq!(s.rejected(RejectReason::SeqJump), 1);
+    assert_eq!(s.rejected(RejectReason::OutOfOrder), 0);
+    assert_eq!((s.sequence_gaps, s.lost_segments), (1, 4096));
+}
+
+#[test]
+fn streams_are_bounded_by_forgetting_the_least_recent() {
+    let mut config = ReplayConfig::new(N, M);
+    config.max_streams = 3;
+    let mut r = Replay::new(config).unwrap();
+    for actor in 0..3 {
+        r.insert(seg(actor, 0, 0, 2, flags::EPISODE_START, 0))
+            .unwrap();
+    }
+    r.insert(seg(0, 1, 0, 2, 0, 0)).unwrap();
+    // a fourth forgets actor 1, the least recently accepted
+    r.insert(seg(3, 0, 0, 2, flags::EPISODE_START, 0)).unwrap();
+    let s = r.stats();
+    assert_eq!((s.streams, s.evicted_streams), (3, 1));
+    // actor 1 comes back as first seen: any seq, nothing lost
+    r.insert(seg(1, 7, 0, 2, 0, 0)).unwrap();
+    // and actor 0 was kept: its next seq follows on
+    r.insert(seg(0, 2, 0, 2, 0, 0)).unwrap();
+    let s = r.stats();
+    assert_eq!(
+        (s.evicted_streams, s.lost_segments, s.sequence_gaps),
+        (2, 0, 0)
+    );
+    // refused segments never create a stream
+    let mut bad = seg(9, 0, 0, 2, flags::EPISODE_START, 0);
+    bad.header.obs_dim = 5;
+    assert!(r.insert(bad).is_err());
+    assert_eq!(r.stats().streams, 3);
 }
 
 #[test]
