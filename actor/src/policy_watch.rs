@@ -93,6 +93,7 @@ mod tests {
             act_dim: act as u32,
             env_id: "Hopper-v5".into(),
             created_unix_ms: 0,
+            incarnation: 0,
         }
     }
 

@@ -46,6 +46,7 @@ fn snapshot(version: u64, obs: usize, act: usize) -> PolicySnapshot {
         }
         .into(),
         created_unix_ms: 0,
+        incarnation: 0,
     }
 }
 

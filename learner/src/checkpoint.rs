@@ -423,6 +423,38 @@ impl Checkpoints {
         }
     }
 
+    /// This run's incarnation: a random number drawn when the run began, in `INCARNATION` beside
+    /// `PUBLISHED` (written at once, so that a resume between checkpoints keeps it). Every policy
+    /// this learner publishes carries it: a learner that lost its run directory numbers from 0
+    /// again under a new one, and its followers take those versions instead of skipping them as
+    /// seen.
+    pub fn incarnation(&self) -> Result<u64, CheckpointError> {
+        let path = self.dir.join("INCARNATION");
+        match std::fs::read_to_string(&path) {
+            Ok(s) => s
+                .trim()
+                .parse::<u64>()
+                .ok()
+                .filter(|&i| i != 0)
+                .ok_or_else(|| CheckpointError::Corrupt {
+                    path: path.clone(),
+                    message: format!(
+                        "{s:?}: it should hold this run's incarnation, a non-zero number (removing \
+                         it makes followers see a new publisher)"
+                    ),
+                }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                // 0 means "not known" on the wire
+                let drawn = rand::random::<u64>().max(1);
+                std::fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
+                mscv_types::durable::write_atomic(&path, drawn.to_string().as_bytes())
+                    .map_err(io(&path))?;
+                Ok(drawn)
+            }
+            Err(e) => Err(io(&path)(e)),
+        }
+    }
+
     /// Reads one file of a checkpoint directory.
     pub fn read(dir: &Path, file: &str) -> Result<Vec<u8>, CheckpointError> {
         let p = dir.join(file);
@@ -482,6 +514,27 @@ mod tests {
         std::fs::write(c.dir().join("PUBLISHED"), "eight").unwrap();
         let e = c.published().unwrap_err().to_string();
         assert!(e.contains("PUBLISHED") && e.contains("eight"), "{e}");
+    }
+
+    #[test]
+    fn the_incarnation_is_drawn_once_and_kept() {
+        let tmp = tempfile::tempdir().unwrap();
+        let c = Checkpoints::new(&tmp.path().join("run"));
+        let first = c.incarnation().unwrap();
+        assert_ne!(first, 0);
+        assert_eq!(
+            Checkpoints::new(&tmp.path().join("run"))
+                .incarnation()
+                .unwrap(),
+            first
+        );
+        // another run directory is another publisher
+        let other = Checkpoints::new(&tmp.path().join("other"))
+            .incarnation()
+            .unwrap();
+        assert_ne!(other, first);
+        std::fs::write(c.dir().join("INCARNATION"), "0").unwrap();
+        assert!(c.incarnation().is_err());
     }
 
     #[test]

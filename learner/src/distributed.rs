@@ -125,6 +125,8 @@ struct AcceptedModel {
     /// As received: sent back by `RollBack` when this snapshot was the last healthy one.
     raw: v1::ModelSnapshot,
     version: u64,
+    /// The model trainer's incarnation: its versions compare only within one.
+    incarnation: u64,
     policy_version_trained_against: u64,
     updates_since_batch: u64,
     batch_steps_in_replay: u64,
@@ -157,6 +159,7 @@ fn accept_model(m: &v1::ModelSnapshot, dims: (usize, usize)) -> Result<AcceptedM
     Ok(AcceptedModel {
         raw: m.clone(),
         version: m.version,
+        incarnation: m.incarnation,
         policy_version_trained_against: m.policy_version_trained_against,
         updates_since_batch: m.updates_since_batch,
         batch_steps_in_replay: m.batch_steps_in_replay,
@@ -335,12 +338,35 @@ async fn watch_models(
     let Ok(()) = followed;
 }
 
+/// The newest model version refused (against a batch, or replaced by a rollback), of one
+/// model-trainer incarnation: a trainer that lost its checkpoints numbers from 1 again, and
+/// its versions are new whatever their number.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Refused {
+    incarnation: u64,
+    version: u64,
+}
+
+impl Refused {
+    fn of(m: &AcceptedModel) -> Self {
+        Refused {
+            incarnation: m.incarnation,
+            version: m.version,
+        }
+    }
+
+    /// Whether `m` is this version or an older one of the same incarnation.
+    fn covers(&self, m: &AcceptedModel) -> bool {
+        m.incarnation == self.incarnation && m.version <= self.version
+    }
+}
+
 /// Waits for a model snapshot trained for batch `v`; `None` when stopped.
 async fn model_for(
     models: &mut NewestModel,
     cfg: &TrainConfig,
     v: u64,
-    refused: Option<u64>,
+    refused: Option<Refused>,
     stop: &CancellationToken,
     state: &PolicyState,
 ) -> Result<Option<Arc<AcceptedModel>>, Error> {
@@ -361,13 +387,13 @@ async fn model_for(
             && m.batch_steps_in_replay >= batch
             && (m.updates_since_batch >= min_updates
                 || floor.is_some_and(|f| m.converged && m.updates_since_batch >= f))
-            && refused.is_none_or(|r| m.version > r)
+            && refused.is_none_or(|r| !r.covers(m))
         {
             return Ok(Some(m.clone()));
         }
         let seen = match &newest {
             None => "no snapshot yet (pretraining, or not reachable)".to_string(),
-            Some(m) if refused.is_some_and(|r| m.version <= r) => format!(
+            Some(m) if refused.is_some_and(|r| r.covers(m)) => format!(
                 "newest is version {}, refused against the batch or replaced by a rollback; waiting for a newer one",
                 m.version
             ),
@@ -419,10 +445,10 @@ struct Remote {
     state: Arc<PolicyState>,
     stop: CancellationToken,
     env_steps: u64,
-    /// The version of the snapshot last handed to the loop, and the newest one it refused:
-    /// only a newer snapshot than that is used.
-    handed: Option<u64>,
-    refused: Option<u64>,
+    /// The snapshot last handed to the loop, and the newest one it refused: only a newer
+    /// snapshot than that is used.
+    handed: Option<Refused>,
+    refused: Option<Refused>,
     /// The model trainer's `RollBack`, for MSCV.
     trainer: Option<ModelClient>,
     /// The snapshot handed to the loop for the current iteration, and the one of the last
@@ -451,7 +477,17 @@ impl Remote {
         match answer {
             Ok(r) => {
                 let version = r.into_inner().version;
-                self.refused = self.refused.max(Some(version.saturating_sub(1)));
+                // the rollback's own publication is the first one used
+                let below = Refused {
+                    incarnation: good.incarnation,
+                    version: version.saturating_sub(1),
+                };
+                self.refused = match self.refused {
+                    Some(r) if r.incarnation == below.incarnation && r.version > below.version => {
+                        Some(r)
+                    }
+                    _ => Some(below),
+                };
                 Ok(Some((good.version, version)))
             }
             Err(status) => Err(status_chain(&status)),
@@ -498,7 +534,7 @@ impl Wiring for Remote {
         ))?;
         self.state.set_waiting("");
         let Some(m) = m else { return Ok(None) };
-        self.handed = Some(m.version);
+        self.handed = Some(Refused::of(&m));
         self.used = Some(m.clone());
         debug!(
             version = v,
@@ -549,7 +585,7 @@ impl Wiring for Remote {
     fn refuse_model(&mut self, why: String) -> Result<(), Error> {
         self.state.count_refused_model();
         warn!(
-            version = self.handed,
+            version = self.handed.map(|h| h.version),
             reason = %why,
             "model snapshot refused against the batch; waiting for a newer one"
         );
@@ -617,6 +653,7 @@ pub async fn run(
         })
         .await??
     };
+    let incarnation = core.incarnation()?;
     let credentials = cfg.cluster.credentials()?;
     let token = credentials.bearer();
     let auth = cfg.cluster.auth()?;
@@ -626,6 +663,7 @@ pub async fn run(
         &core.learner.snapshot()?,
         cfg.cluster.retain_versions,
     )?;
+    state.set_incarnation(incarnation);
     state.set_progress(Progress {
         iteration: core.state.iteration,
         env_steps: core.state.env_steps,

@@ -129,5 +129,6 @@ fn first_state(
     })?;
     let state = PolicyState::new(&m.env_id, "follower", &snapshot, retain)?;
     state.set_follows(upstream);
+    state.set_incarnation(m.incarnation);
     Ok(state)
 }

@@ -305,6 +305,12 @@ impl RunCore {
         Ok(())
     }
 
+    /// The run's incarnation, drawn at its first start and kept by resumes
+    /// ([`Checkpoints::incarnation`]).
+    pub fn incarnation(&self) -> Result<u64, Error> {
+        Ok(self.checkpoints.incarnation()?)
+    }
+
     /// Records that `version` is about to be published ([`Checkpoints::record_published`]).
     pub fn record_published(&self, version: u64) -> Result<(), Error> {
         Ok(self.checkpoints.record_published(version)?)

@@ -75,6 +75,15 @@ pub struct Progress {
     pub recent_episodes: u32,
 }
 
+/// How the run's checkpoints fare: failures since the last good one, why the newest failed,
+/// and when the last good one was written.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CheckpointHealth {
+    pub failures: u64,
+    pub error: String,
+    pub last_written: Option<Instant>,
+}
+
 /// The service's state: the newest snapshot and the retained ones, the progress, the clock.
 #[derive(Debug)]
 pub struct PolicyState {
@@ -96,10 +105,15 @@ pub struct PolicyState {
     waiting: Mutex<String>,
     /// What collapsed on the newest fresh batch; empty while healthy.
     health: Mutex<String>,
+    /// How the run's checkpoints fare, for Status.
+    checkpoints: Mutex<CheckpointHealth>,
     models_refused: std::sync::atomic::AtomicU64,
     /// A serve-only replica's upstream (`policy-server`): it takes its versions from there
     /// alone and refuses PublishPolicy.
     follows: Mutex<Option<String>>,
+    /// The publisher's incarnation, stamped on snapshots that leave without one: the learner's
+    /// own run's ([`Self::set_incarnation`]); a replica keeps its upstream's on each message.
+    incarnation: std::sync::atomic::AtomicU64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -165,9 +179,31 @@ impl PolicyState {
             training: std::sync::atomic::AtomicBool::new(false),
             waiting: Mutex::new(String::new()),
             health: Mutex::new(String::new()),
+            checkpoints: Mutex::new(CheckpointHealth::default()),
             models_refused: std::sync::atomic::AtomicU64::new(0),
             follows: Mutex::new(None),
+            incarnation: std::sync::atomic::AtomicU64::new(0),
         }))
+    }
+
+    /// The incarnation of the learner's run ([`crate::checkpoint::Checkpoints::incarnation`]):
+    /// every snapshot this state publishes says it comes from there.
+    pub fn set_incarnation(&self, incarnation: u64) {
+        self.incarnation
+            .store(incarnation, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// A snapshot as it leaves: with this publisher's incarnation unless it carries its own.
+    fn outgoing(&self, p: &Published) -> v1::PolicySnapshot {
+        let mut m = p.message().clone();
+        if m.incarnation == 0 {
+            m.incarnation = self.incarnation();
+        }
+        m
     }
 
     fn message(env_id: &str, s: &PolicySnapshot) -> v1::PolicySnapshot {
@@ -178,6 +214,7 @@ impl PolicyState {
             act_dim: s.act_dim() as u32,
             env_id: env_id.to_string(),
             created_unix_ms: now_unix_ms(),
+            incarnation: 0,
         }
     }
 
@@ -233,7 +270,10 @@ impl PolicyState {
     }
 
     /// Publishes a snapshot that arrived over `PublishPolicy`, after checking it fits.
-    fn publish_message(&self, m: v1::PolicySnapshot) -> Result<u64, Error> {
+    fn publish_message(&self, mut m: v1::PolicySnapshot) -> Result<u64, Error> {
+        // an external publisher continues this learner's numbering: the incarnation it names
+        // cannot open a new one (and with it lower versions) here
+        m.incarnation = 0;
         if let Some(upstream) = lock(&self.follows).as_ref() {
             return Err(mscv_proto::Error::Precondition(format!(
                 "this policy server follows {upstream} and serves its versions only; \
@@ -278,7 +318,36 @@ impl PolicyState {
     fn install(&self, p: Published) -> Result<u64, Error> {
         let v = p.version();
         let mut retained = lock(&self.retained);
-        let newest = self.current.borrow().version();
+        let (newest, had) = {
+            let current = self.current.borrow();
+            let had = match current.message().incarnation {
+                0 => self.incarnation(),
+                i => i,
+            };
+            (current.version(), had)
+        };
+        let from = p.message().incarnation;
+        if from != 0 && had != 0 && from != had {
+            // the upstream restarted without its run directory and counts from 0 again: its
+            // versions name other weights than the retained ones of the same numbers
+            mscv_proto::check_next_version("policy", 0, v)?;
+            metrics::counter!("mscv_policy_incarnations_total").increment(1);
+            tracing::warn!(
+                version = v,
+                had_version = newest,
+                incarnation = from,
+                had_incarnation = had,
+                "a new incarnation of the upstream learner: serving its versions from {v} on"
+            );
+            retained.clear();
+            let p = Arc::new(p);
+            retained.push_back(p.clone());
+            self.incarnation
+                .store(from, std::sync::atomic::Ordering::SeqCst);
+            self.current.send_replace(p);
+            return Ok(v);
+        }
+        mscv_proto::check_next_version("policy", newest, v)?;
         if v == newest || retained.iter().any(|r| r.version() == v) {
             return Err(mscv_proto::Error::VersionExists {
                 what: "policy",
@@ -318,6 +387,11 @@ impl PolicyState {
         *lock(&self.health) = what.into();
     }
 
+    /// How the run's checkpoints fare, as Status reports it.
+    pub fn set_checkpoints(&self, c: CheckpointHealth) {
+        *lock(&self.checkpoints) = c;
+    }
+
     /// A model snapshot failed validation and was skipped.
     pub fn count_refused_model(&self) {
         self.models_refused
@@ -331,6 +405,7 @@ impl PolicyState {
 
     fn status(&self) -> v1::LearnerStatus {
         let p = lock(&self.progress).clone();
+        let checkpoints = lock(&self.checkpoints).clone();
         v1::LearnerStatus {
             iteration: p.iteration,
             policy_version: self.version(),
@@ -342,6 +417,11 @@ impl PolicyState {
             env_steps: p.env_steps,
             waiting_for: lock(&self.waiting).clone(),
             health: lock(&self.health).clone(),
+            checkpoint_failures: checkpoints.failures,
+            checkpoint_error: checkpoints.error,
+            checkpoint_age_ms: checkpoints
+                .last_written
+                .map(|t| t.elapsed().as_millis() as u64),
             models_refused: self
                 .models_refused
                 .load(std::sync::atomic::Ordering::Relaxed),
@@ -443,7 +523,11 @@ impl PolicyService for PolicyServer {
         if closing.is_cancelled() {
             return Err(Error::from(mscv_proto::Error::ShuttingDown).into());
         }
-        let mut last = request.into_inner().have_version;
+        // a watcher that holds a version this server never reached followed an earlier
+        // incarnation (a learner that lost its run directory): it gets the current snapshot,
+        // whose incarnation says so
+        let newest = self.state.version();
+        let mut last = request.into_inner().have_version.filter(|&h| h <= newest);
         debug!(have_version = ?last, "policy watcher joined");
         // the current snapshot first, then the newest after each change; the `None` that comes
         // once closing is cancelled ends the stream
@@ -451,6 +535,7 @@ impl PolicyService for PolicyServer {
         let closed = tokio_stream::once(())
             .then(move |()| closing.clone().cancelled_owned())
             .map(|()| None);
+        let state = self.state.clone();
         let stream = snapshots
             .merge(closed)
             .take_while(|p| p.is_some())
@@ -460,7 +545,7 @@ impl PolicyService for PolicyServer {
                     return None;
                 }
                 last = Some(p.version());
-                Some(Ok(p.message().clone()))
+                Some(Ok(state.outgoing(&p)))
             });
         Ok(Response::new(Box::pin(stream)))
     }
@@ -470,7 +555,7 @@ impl PolicyService for PolicyServer {
         request: Request<v1::GetPolicyRequest>,
     ) -> Result<Response<v1::PolicySnapshot>, Status> {
         let p = self.state.get(request.into_inner().version)?;
-        Ok(Response::new(p.message().clone()))
+        Ok(Response::new(self.state.outgoing(&p)))
     }
 
     async fn publish_policy(

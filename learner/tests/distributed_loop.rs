@@ -160,6 +160,7 @@ fn model_snapshot(version: u64, policy_version: u64, updates: u64) -> v1::ModelS
         batch_steps_in_replay: STEPS as u64,
         value_ess_fraction: Some(0.5),
         converged: false,
+        incarnation: 0,
     }
 }
 
@@ -445,6 +446,35 @@ async fn mscv_waits_for_a_model_trained_for_the_batch_then_publishes_the_next_ve
             .exists()
     );
     assert!(dir.join("summary.json").exists() && dir.join("learning_curve.png").exists());
+    c.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_trainer_that_lost_its_checkpoints_is_followed_from_version_1_again() {
+    let (_tmp, dir) = run_dir("reincarnated");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 2);
+    let mut c = Cluster::start(&mut cfg).await;
+    let run = c.spawn_run(&cfg);
+    let mut old = model_snapshot(40, 0, 10);
+    old.incarnation = 11;
+    c.models.send_replace(Some(old));
+    wait_for_version(&c, 1).await;
+    // the same trainer's older version, for the new policy: skipped as old
+    let mut stale = model_snapshot(39, 1, 12);
+    stale.incarnation = 11;
+    c.models.send_replace(Some(stale));
+    wait_for_waiting(&c, "newest is version 40 for policy 0").await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let s = c.status().await;
+    assert_eq!(s.policy_version, 1, "{s:?}");
+    assert!(s.waiting_for.contains("newest is version 40"), "{s:?}");
+    // the trainer came back without its checkpoints: version 1 of another incarnation, which the
+    // learner follows instead of waiting for a version past 40 that never comes
+    let mut fresh = model_snapshot(1, 1, 12);
+    fresh.incarnation = 12;
+    c.models.send_replace(Some(fresh));
+    let report = finished(run).await;
+    assert_eq!(report.iterations, 2);
     c.stop();
 }
 

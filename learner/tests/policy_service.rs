@@ -34,8 +34,13 @@ struct Server {
 
 impl Server {
     async fn start(token: Option<&str>) -> Server {
+        Self::start_on(token, 0).await
+    }
+
+    /// On `port` of 127.0.0.1 (0: any free one).
+    async fn start_on(token: Option<&str>, port: u16) -> Server {
         let state = PolicyState::new(ENV, "mscv", &snapshot(0, 1), 4).unwrap();
-        let listener = mscv_proto::bind(None, 0).await.unwrap();
+        let listener = mscv_proto::bind(None, port).await.unwrap();
         let addr = listener.local_addr().unwrap();
         let auth = mscv_proto::Auth::new(token.map(String::from)).unwrap();
         let (stop, stopped) = oneshot::channel::<()>();
@@ -310,6 +315,7 @@ fn publish(s: &PolicySnapshot, env: &str) -> v1::PublishPolicyRequest {
             act_dim: ACT as u32,
             env_id: env.into(),
             created_unix_ms: 0,
+            incarnation: 0,
         }),
     }
 }
@@ -357,6 +363,15 @@ async fn publish_policy_needs_the_token_and_a_newer_version_that_fits() {
         code(trainer.publish_policy(publish(&snapshot(2, 5), ENV)).await),
         Code::FailedPrecondition
     );
+    // a version whose successor wraps, or one no learner counts to from 3: refused, named
+    for v in [u64::MAX, 4 + (1 << 32)] {
+        let status = trainer
+            .publish_policy(publish(&snapshot(v, 5), ENV))
+            .await
+            .unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{v}: {status:?}");
+        assert!(status.message().contains(&v.to_string()), "{v}: {status:?}");
+    }
     let s4 = snapshot(4, 5);
     assert_eq!(
         code(trainer.publish_policy(publish(&s4, "Walker2d-v5")).await),
@@ -603,4 +618,84 @@ async fn a_policy_server_replica_follows_its_upstream_answers_alike_and_refuses_
         .unwrap()
         .unwrap();
     server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replica_follows_an_upstream_that_restarted_without_its_run_from_version_0_again() {
+    let first = Server::start(None).await;
+    first.state.set_incarnation(1);
+    for v in 1..=3 {
+        first.state.publish(&snapshot(v, 7)).unwrap();
+    }
+    let (addr, stop, task) = replica(first.addr).await;
+    let channel = client::connect_lazy(&addr.to_string(), Duration::from_secs(5)).unwrap();
+    let mut rc = client::policy_client(channel, BearerToken::default());
+    wait_until_async(
+        "version 3 to reach the replica",
+        Duration::from_secs(20),
+        async || {
+            rc.get_policy(v1::GetPolicyRequest { version: None })
+                .await
+                .is_ok_and(|p| p.get_ref().version == 3)
+        },
+    )
+    .await;
+    let held = rc
+        .get_policy(v1::GetPolicyRequest { version: None })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(held.incarnation, 1);
+
+    // the learner comes back on the same address without its run directory: version 0 and 1
+    // again, of another incarnation
+    let port = first.addr.port();
+    first.stop().await;
+    wait_until_async(
+        "the first upstream's port to be free",
+        Duration::from_secs(10),
+        async || std::net::TcpListener::bind(("127.0.0.1", port)).is_ok(),
+    )
+    .await;
+    let second = Server::start_on(None, port).await;
+    second.state.set_incarnation(2);
+    second.state.publish(&snapshot(1, 9)).unwrap();
+    let got = mscv_test_kit::wait_for_async(
+        "the new incarnation to reach the replica",
+        Duration::from_secs(20),
+        async || match rc.get_policy(v1::GetPolicyRequest { version: None }).await {
+            Ok(p) if p.get_ref().incarnation == 2 => Ok(p.into_inner()),
+            other => Err(other.map(|p| (p.get_ref().version, p.get_ref().incarnation))),
+        },
+    )
+    .await;
+    assert_eq!(got.version, 1);
+    assert_eq!(
+        PolicySnapshot::from_bytes(&got.weights).unwrap(),
+        snapshot(1, 9)
+    );
+    // the old incarnation's versions are gone: 3 named other weights
+    let gone = rc
+        .get_policy(v1::GetPolicyRequest { version: Some(3) })
+        .await
+        .unwrap_err();
+    assert_eq!(gone.code(), Code::NotFound);
+    // a watcher that held version 3 of the old incarnation gets the current one at once
+    let mut watcher = rc
+        .watch_policy(v1::WatchPolicyRequest {
+            have_version: Some(3),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let first_seen = next(&mut watcher).await.unwrap();
+    assert_eq!((first_seen.version, first_seen.incarnation), (1, 2));
+
+    stop.send(()).unwrap();
+    tokio::time::timeout(Duration::from_secs(10), task)
+        .await
+        .expect("the replica stops")
+        .unwrap()
+        .unwrap();
+    second.stop().await;
 }

@@ -34,6 +34,12 @@ const STATE_FILE: &str = "state.json";
 pub struct State {
     /// The newest snapshot version this trainer published.
     pub snapshot_version: u64,
+    /// Drawn at random by the first start and kept by every resume: the learner follows a
+    /// trainer of another incarnation even when it counts from 1 again (lost checkpoints), and
+    /// skips this one's old versions. 0: a state written before incarnations (a new one is
+    /// drawn).
+    #[serde(default)]
+    pub incarnation: u64,
 }
 
 /// What a checkpoint directory held at start.

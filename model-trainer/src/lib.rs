@@ -94,6 +94,7 @@ pub async fn run(
             config.retain_snapshots,
             built.published_version,
         )
+        .of_incarnation(built.incarnation)
         .requiring_value(config.train_value)
         .judging_with(config.algorithm.gamma),
     );

@@ -63,6 +63,8 @@ pub struct SnapshotStore {
     value_required: bool,
     inner: Mutex<Inner>,
     newest: watch::Sender<Option<ModelSnapshot>>,
+    /// Stamped on every snapshot published here ([`crate::checkpoint::State::incarnation`]).
+    incarnation: u64,
     /// The steps of the trainer's newest update and the discount: snapshots from outside are
     /// judged against them (none before the first update).
     data: Mutex<Option<Arc<TransitionBatch>>>,
@@ -91,9 +93,20 @@ impl SnapshotStore {
                 newest_version: floor,
             }),
             newest: watch::channel(None).0,
+            incarnation: 0,
             data: Mutex::new(None),
             gamma: AlgoConfig::default().gamma,
         }
+    }
+
+    /// Every snapshot published here says it comes from `incarnation`.
+    pub fn of_incarnation(mut self, incarnation: u64) -> Self {
+        self.incarnation = incarnation;
+        self
+    }
+
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
     }
 
     /// Snapshots from outside are judged with this discount (the values' horizon).
@@ -119,7 +132,9 @@ impl SnapshotStore {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn push(&self, inner: &mut Inner, snapshot: ModelSnapshot) {
+    fn push(&self, inner: &mut Inner, mut snapshot: ModelSnapshot) {
+        // one numbering, whoever published: followers tell restarts apart by it
+        snapshot.incarnation = self.incarnation;
         inner.newest_version = snapshot.version;
         if inner.retained.len() == self.retain {
             inner.retained.pop_front();
@@ -138,10 +153,13 @@ impl SnapshotStore {
         v
     }
 
-    /// Publishes a snapshot under its own version, which must be newer than every published one.
+    /// Publishes a snapshot under its own version, which must be newer than every published one
+    /// and plausible after it ([`mscv_proto::check_next_version`]): a version whose successor
+    /// wraps would leave every later publication of this trainer looking old to its followers.
     pub fn publish(&self, snapshot: ModelSnapshot) -> Result<u64, WireError> {
         let mut inner = self.lock();
         let (v, newest) = (snapshot.version, inner.newest_version);
+        mscv_proto::check_next_version("model", newest, v)?;
         if v <= newest {
             if v == newest || inner.retained.iter().any(|s| s.version == v) {
                 return Err(WireError::VersionExists {
@@ -340,7 +358,10 @@ impl ModelService for ModelServer {
         &self,
         request: Request<WatchModelRequest>,
     ) -> Result<Response<SnapshotStream>, Status> {
-        let have = request.into_inner().have_version;
+        // a watcher that holds a version this trainer never reached followed an earlier
+        // incarnation (checkpoints lost): it gets the current snapshot, whose incarnation says so
+        let newest = self.store.newest_version();
+        let have = request.into_inner().have_version.filter(|&h| h <= newest);
         debug!(?have, "watcher connected");
         let (tx, rx) = mpsc::channel(1);
         tokio::spawn(forward(self.store.subscribe(), have, tx, self.stop.clone()));
@@ -469,5 +490,28 @@ mod tests {
         ));
         assert_eq!(store.publish(snap(10)).unwrap(), 10);
         assert_eq!(store.publish_next(snap(0)), 11);
+    }
+
+    #[test]
+    fn a_version_whose_successor_wraps_or_that_jumps_past_2_32_is_refused() {
+        let store = SnapshotStore::new(2, 1, 2, 0).of_incarnation(77);
+        store.publish_next(snap(0));
+        for v in [u64::MAX, 2 + (1 << 32)] {
+            match store.publish(snap(v)) {
+                Err(
+                    e @ WireError::Invalid {
+                        field: "version", ..
+                    },
+                ) => {
+                    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+                    assert!(e.to_string().contains(&v.to_string()), "{e}");
+                }
+                other => panic!("version {v}: {other:?}"),
+            }
+        }
+        // the trainer's own count goes on, and every snapshot names its incarnation
+        assert_eq!(store.publish(snap(1 + (1 << 32))).unwrap(), 1 + (1 << 32));
+        assert_eq!(store.publish_next(snap(0)), 2 + (1 << 32));
+        assert_eq!(store.get(None).unwrap().incarnation, 77);
     }
 }

@@ -117,6 +117,8 @@ pub(crate) struct Built {
     pub checkpoints: Option<CheckpointDir>,
     /// The newest snapshot version an earlier run published.
     pub published_version: u64,
+    /// The checkpoint state's, or drawn now for a trainer without one.
+    pub incarnation: u64,
 }
 
 /// Builds the trainers, resuming from the checkpoint directory when it holds a checkpoint.
@@ -176,11 +178,24 @@ pub(crate) fn build(config: &Config) -> Result<Built, Error> {
     } else {
         None
     };
+    let incarnation = match resumed.state.incarnation {
+        0 => {
+            // never 0: that means "not known" on the wire
+            let drawn = rand::random::<u64>().max(1);
+            info!(
+                incarnation = drawn,
+                "a new incarnation: followers take its versions even below an earlier trainer's"
+            );
+            drawn
+        }
+        kept => kept,
+    };
     Ok(Built {
         model,
         value,
         checkpoints,
         published_version: resumed.state.snapshot_version,
+        incarnation,
     })
 }
 
@@ -603,6 +618,8 @@ impl Trainer {
             value_ess_fraction: losses.value_ess_fraction(),
             batch_steps_in_replay,
             converged: ready && self.fit.batch() == Some(policy_version) && self.fit.converged(),
+            // the store's
+            incarnation: 0,
         });
         self.published_at = Some(self.fit.updates());
         metrics::counter!("mscv_model_trainer_snapshots_published_total", "reason" => reason)
@@ -619,6 +636,7 @@ impl Trainer {
         if let Some(dir) = &self.checkpoints
             && let Err(e) = dir.save_state(State {
                 snapshot_version: version,
+                incarnation: self.store.incarnation(),
             })
         {
             error!(error = %e, "cannot record the published version");
@@ -636,6 +654,7 @@ impl Trainer {
         }
         let state = State {
             snapshot_version: self.store.newest_version(),
+            incarnation: self.store.incarnation(),
         };
         dir.save(self.fit.model(), self.fit.value(), state)?;
         self.checkpointed_at = self.fit.updates();

@@ -368,6 +368,7 @@ fn valid_snapshot(version: u64) -> ModelSnapshot {
         batch_steps_in_replay: 0,
         value_ess_fraction: None,
         converged: false,
+        incarnation: 0,
     }
 }
 
@@ -493,6 +494,31 @@ async fn publish_model_needs_the_token_and_reading_does_not() {
     assert_eq!(err.code(), Code::AlreadyExists);
     let err = authed.publish_model(publish(3)).await.unwrap_err();
     assert_eq!(err.code(), Code::FailedPrecondition);
+    // a version whose successor wraps would make every later one look old to the learner; one
+    // far past the newest is no trainer's count: both refused, naming the version
+    for v in [u64::MAX, 8 + (1 << 32)] {
+        let err = authed.publish_model(publish(v)).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{v}: {err:?}");
+        assert!(err.message().contains(&v.to_string()), "{v}: {err:?}");
+    }
+    // and nothing changed: the next version is still taken, under the trainer's incarnation
+    assert_eq!(
+        authed
+            .publish_model(publish(8))
+            .await
+            .unwrap()
+            .into_inner()
+            .version,
+        8
+    );
+    let newest = open
+        .get_model(GetModelRequest { version: None })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(newest.version, 8);
+    assert_ne!(newest.incarnation, 0);
+    assert_eq!(newest.incarnation, first.incarnation);
     trainer.shut_down().await;
 }
 
@@ -719,6 +745,10 @@ async fn restarting_resumes_from_its_checkpoint() {
     let started = Instant::now();
     let run2 = watch_until(&mut client, Duration::from_secs(30), |got| got.len() >= 3).await;
     let first2 = &run2[0];
+    // the same trainer resumed: its incarnation is kept, so the learner compares its versions
+    assert_ne!(last1.incarnation, 0);
+    assert_eq!(state["incarnation"].as_u64(), Some(last1.incarnation));
+    assert!(run2.iter().all(|s| s.incarnation == last1.incarnation));
     assert!(
         first2.version > last1.version,
         "{} after {}",

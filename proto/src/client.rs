@@ -295,11 +295,17 @@ impl Versioned for v1::PolicySnapshot {
     fn version(&self) -> u64 {
         self.version
     }
+    fn incarnation(&self) -> u64 {
+        self.incarnation
+    }
 }
 
 impl Versioned for v1::ModelSnapshot {
     fn version(&self) -> u64 {
         self.version
+    }
+    fn incarnation(&self) -> u64 {
+        self.incarnation
     }
 }
 

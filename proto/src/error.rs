@@ -76,6 +76,19 @@ pub enum Error {
     Precondition(String),
 }
 
+/// Refuses a version that cannot follow `newest` from the same publisher
+/// ([`mscv_runtime::follow::implausible_version`]): the last u64, whose successor wraps, or one
+/// more than 2^32 past the newest. INVALID_ARGUMENT naming the version.
+pub fn check_next_version(what: &'static str, newest: u64, version: u64) -> Result<(), Error> {
+    match mscv_runtime::follow::implausible_version(Some(newest), version) {
+        None => Ok(()),
+        Some(why) => Err(Error::Invalid {
+            field: "version",
+            reason: format!("{what} {why}; refused"),
+        }),
+    }
+}
+
 impl Error {
     /// The gRPC code that [`to_status`] answers this error with.
     pub fn code(&self) -> Code {

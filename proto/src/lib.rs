@@ -28,7 +28,7 @@ pub mod error;
 pub mod server;
 
 pub use client::{BearerToken, Keepalive, connect, connect_with};
-pub use error::{Error, to_status};
+pub use error::{Error, check_next_version, to_status};
 pub use prost::bytes::Bytes;
 pub use server::{Auth, Services, bind, listen, serve};
 

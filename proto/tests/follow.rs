@@ -30,6 +30,7 @@ fn snapshot(version: u64) -> PolicySnapshot {
         act_dim: 2,
         env_id: "Hopper-v5".into(),
         created_unix_ms: 1,
+        incarnation: 0,
     }
 }
 

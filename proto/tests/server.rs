@@ -48,6 +48,7 @@ fn snapshot(version: u64) -> PolicySnapshot {
         act_dim: ACT_DIM as u32,
         env_id: "Hopper-v5".into(),
         created_unix_ms: 1,
+        incarnation: 0,
     }
 }
 

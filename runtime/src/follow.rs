@@ -22,6 +22,35 @@ use crate::backoff::{Backoff, BackoffConfig, status_chain};
 /// A streamed message that names its version (`mscv-proto` implements it for its snapshots).
 pub trait Versioned {
     fn version(&self) -> u64;
+    /// The publisher's incarnation: a random number it keeps across its own restarts, so that
+    /// a publisher that lost its state (and counts from the start again) can be told from an
+    /// old message. 0: not known.
+    fn incarnation(&self) -> u64 {
+        0
+    }
+}
+
+/// How far past the newest version the next one may be. A publisher counts one a publication
+/// (an iteration, a model update); 2^32 of them at one a millisecond take 50 days, so a larger
+/// step is a forged or corrupt number, and taking it would make every honest version after it
+/// look old.
+pub const MAX_VERSION_STEP: u64 = 1 << 32;
+
+/// Why version `v` cannot come after `newest` (none yet: `None`) from the same publisher, if it
+/// cannot: the last version, whose successor wraps, or an implausible jump.
+pub fn implausible_version(newest: Option<u64>, v: u64) -> Option<String> {
+    if v == u64::MAX {
+        return Some(format!(
+            "version {v} is the largest a u64 holds: the next one would wrap to 0"
+        ));
+    }
+    let newest = newest?;
+    (v > newest.saturating_add(MAX_VERSION_STEP)).then(|| {
+        format!(
+            "version {v} is more than 2^32 past the newest, {newest}: no publisher counts that \
+             far at once"
+        )
+    })
 }
 
 /// How a follower names itself in logs and retries.
@@ -95,6 +124,7 @@ where
 {
     let mut backoff = Backoff::new(how.backoff);
     let mut have: Option<u64> = None;
+    let mut incarnation: u64 = 0;
     let mut logged: Option<Instant> = None;
     loop {
         let opened = tokio::select! {
@@ -120,12 +150,40 @@ where
                     match next {
                         Ok(Some(m)) => {
                             backoff.reset();
-                            let version = m.version();
-                            if have.is_some_and(|h| version <= h) {
+                            let (version, from) = (m.version(), m.incarnation());
+                            // a publisher that lost its state counts from the start again under
+                            // a new incarnation: waiting for it to pass the old count would
+                            // wait forever
+                            let restarted = from != 0 && incarnation != 0 && from != incarnation;
+                            if !restarted && have.is_some_and(|h| version <= h) {
                                 continue;
+                            }
+                            let newest = if restarted { None } else { have };
+                            if let Some(why) = implausible_version(newest, version) {
+                                metrics::counter!("mscv_follow_versions_refused_total", "what" => how.what)
+                                    .increment(1);
+                                warn!(what = how.what, peer = %how.peer, version, reason = %why, "version refused; keeping the current one");
+                                continue;
+                            }
+                            if restarted {
+                                metrics::counter!("mscv_follow_incarnations_total", "what" => how.what)
+                                    .increment(1);
+                                warn!(
+                                    what = how.what,
+                                    peer = %how.peer,
+                                    version,
+                                    had_version = ?have,
+                                    incarnation = from,
+                                    had_incarnation = incarnation,
+                                    "the publisher restarted without its state (a new incarnation): \
+                                     following it from its version on"
+                                );
                             }
                             // a refused version is not asked for again on reconnect
                             have = Some(version);
+                            if from != 0 {
+                                incarnation = from;
+                            }
                             on_message(m).await?;
                         }
                         Ok(None) => break "stream ended".to_string(),

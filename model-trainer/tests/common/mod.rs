@@ -91,6 +91,7 @@ pub fn wire_policy(p: &PolicySnapshot, env: &str) -> v1::PolicySnapshot {
         act_dim: p.act_dim() as u32,
         env_id: env.into(),
         created_unix_ms: 1,
+        incarnation: 0,
     }
 }
 

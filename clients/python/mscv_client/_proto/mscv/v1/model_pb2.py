@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13mscv/v1/model.proto\x12\x07mscv.v1\"\xf8\x02\n\rModelSnapshot\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12&\n\x1epolicy_version_trained_against\x18\x02 \x01(\x04\x12\x1b\n\x13updates_since_batch\x18\x03 \x01(\x04\x12\r\n\x05model\x18\x04 \x01(\x0c\x12\r\n\x05value\x18\x05 \x01(\x0c\x12\x0f\n\x07obs_dim\x18\x06 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x07 \x01(\r\x12\x17\n\x0f\x63reated_unix_ms\x18\x08 \x01(\x04\x12\x17\n\nmodel_loss\x18\t \x01(\x01H\x00\x88\x01\x01\x12\x17\n\nvalue_loss\x18\n \x01(\x01H\x01\x88\x01\x01\x12\x1d\n\x15\x62\x61tch_steps_in_replay\x18\x0b \x01(\x04\x12\x1f\n\x12value_ess_fraction\x18\x0c \x01(\x01H\x02\x88\x01\x01\x12\x11\n\tconverged\x18\r \x01(\x08\x42\r\n\x0b_model_lossB\r\n\x0b_value_lossB\x15\n\x13_value_ess_fraction\"?\n\x11WatchModelRequest\x12\x19\n\x0chave_version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\x0f\n\r_have_version\"3\n\x0fGetModelRequest\x12\x14\n\x07version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\n\n\x08_version\"?\n\x13PublishModelRequest\x12(\n\x08snapshot\x18\x01 \x01(\x0b\x32\x16.mscv.v1.ModelSnapshot\"\'\n\x14PublishModelResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\"K\n\x0fRollBackRequest\x12(\n\x08snapshot\x18\x01 \x01(\x0b\x32\x16.mscv.v1.ModelSnapshot\x12\x0e\n\x06reason\x18\x02 \x01(\t\"#\n\x10RollBackResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\x32\x9e\x02\n\x0cModelService\x12\x42\n\nWatchModel\x12\x1a.mscv.v1.WatchModelRequest\x1a\x16.mscv.v1.ModelSnapshot0\x01\x12<\n\x08GetModel\x12\x18.mscv.v1.GetModelRequest\x1a\x16.mscv.v1.ModelSnapshot\x12K\n\x0cPublishModel\x12\x1c.mscv.v1.PublishModelRequest\x1a\x1d.mscv.v1.PublishModelResponse\x12?\n\x08RollBack\x12\x18.mscv.v1.RollBackRequest\x1a\x19.mscv.v1.RollBackResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13mscv/v1/model.proto\x12\x07mscv.v1\"\x8d\x03\n\rModelSnapshot\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12&\n\x1epolicy_version_trained_against\x18\x02 \x01(\x04\x12\x1b\n\x13updates_since_batch\x18\x03 \x01(\x04\x12\r\n\x05model\x18\x04 \x01(\x0c\x12\r\n\x05value\x18\x05 \x01(\x0c\x12\x0f\n\x07obs_dim\x18\x06 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x07 \x01(\r\x12\x17\n\x0f\x63reated_unix_ms\x18\x08 \x01(\x04\x12\x17\n\nmodel_loss\x18\t \x01(\x01H\x00\x88\x01\x01\x12\x17\n\nvalue_loss\x18\n \x01(\x01H\x01\x88\x01\x01\x12\x1d\n\x15\x62\x61tch_steps_in_replay\x18\x0b \x01(\x04\x12\x1f\n\x12value_ess_fraction\x18\x0c \x01(\x01H\x02\x88\x01\x01\x12\x11\n\tconverged\x18\r \x01(\x08\x12\x13\n\x0bincarnation\x18\x0e \x01(\x04\x42\r\n\x0b_model_lossB\r\n\x0b_value_lossB\x15\n\x13_value_ess_fraction\"?\n\x11WatchModelRequest\x12\x19\n\x0chave_version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\x0f\n\r_have_version\"3\n\x0fGetModelRequest\x12\x14\n\x07version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\n\n\x08_version\"?\n\x13PublishModelRequest\x12(\n\x08snapshot\x18\x01 \x01(\x0b\x32\x16.mscv.v1.ModelSnapshot\"\'\n\x14PublishModelResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\"K\n\x0fRollBackRequest\x12(\n\x08snapshot\x18\x01 \x01(\x0b\x32\x16.mscv.v1.ModelSnapshot\x12\x0e\n\x06reason\x18\x02 \x01(\t\"#\n\x10RollBackResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\x32\x9e\x02\n\x0cModelService\x12\x42\n\nWatchModel\x12\x1a.mscv.v1.WatchModelRequest\x1a\x16.mscv.v1.ModelSnapshot0\x01\x12<\n\x08GetModel\x12\x18.mscv.v1.GetModelRequest\x1a\x16.mscv.v1.ModelSnapshot\x12K\n\x0cPublishModel\x12\x1c.mscv.v1.PublishModelRequest\x1a\x1d.mscv.v1.PublishModelResponse\x12?\n\x08RollBack\x12\x18.mscv.v1.RollBackRequest\x1a\x19.mscv.v1.RollBackResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -32,19 +32,19 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'mscv.v1.model_pb2', _global
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_MODELSNAPSHOT']._serialized_start=33
-  _globals['_MODELSNAPSHOT']._serialized_end=409
-  _globals['_WATCHMODELREQUEST']._serialized_start=411
-  _globals['_WATCHMODELREQUEST']._serialized_end=474
-  _globals['_GETMODELREQUEST']._serialized_start=476
-  _globals['_GETMODELREQUEST']._serialized_end=527
-  _globals['_PUBLISHMODELREQUEST']._serialized_start=529
-  _globals['_PUBLISHMODELREQUEST']._serialized_end=592
-  _globals['_PUBLISHMODELRESPONSE']._serialized_start=594
-  _globals['_PUBLISHMODELRESPONSE']._serialized_end=633
-  _globals['_ROLLBACKREQUEST']._serialized_start=635
-  _globals['_ROLLBACKREQUEST']._serialized_end=710
-  _globals['_ROLLBACKRESPONSE']._serialized_start=712
-  _globals['_ROLLBACKRESPONSE']._serialized_end=747
-  _globals['_MODELSERVICE']._serialized_start=750
-  _globals['_MODELSERVICE']._serialized_end=1036
+  _globals['_MODELSNAPSHOT']._serialized_end=430
+  _globals['_WATCHMODELREQUEST']._serialized_start=432
+  _globals['_WATCHMODELREQUEST']._serialized_end=495
+  _globals['_GETMODELREQUEST']._serialized_start=497
+  _globals['_GETMODELREQUEST']._serialized_end=548
+  _globals['_PUBLISHMODELREQUEST']._serialized_start=550
+  _globals['_PUBLISHMODELREQUEST']._serialized_end=613
+  _globals['_PUBLISHMODELRESPONSE']._serialized_start=615
+  _globals['_PUBLISHMODELRESPONSE']._serialized_end=654
+  _globals['_ROLLBACKREQUEST']._serialized_start=656
+  _globals['_ROLLBACKREQUEST']._serialized_end=731
+  _globals['_ROLLBACKRESPONSE']._serialized_start=733
+  _globals['_ROLLBACKRESPONSE']._serialized_end=768
+  _globals['_MODELSERVICE']._serialized_start=771
+  _globals['_MODELSERVICE']._serialized_end=1057
 # @@protoc_insertion_point(module_scope)

@@ -81,7 +81,8 @@ class ModelServiceServicer:
 
     def PublishModel(self, request, context):
         """Publishes a new model version. Needs the model trainer's credential. The version must be greater than the newest published version: ALREADY_EXISTS
-        when it exists, FAILED_PRECONDITION when it is older. INVALID_ARGUMENT when the model or
+        when it exists, FAILED_PRECONDITION when it is older. INVALID_ARGUMENT when the version is
+        2^64-1 (the next one would wrap) or more than 2^32 past the newest. INVALID_ARGUMENT when the model or
         value does not fit the task or does not work: a non-finite number, or a non-finite imagined
         state, reward or value on probe inputs across its normalizers' range, or, once the model
         trainer has trained on data, imagined states, rewards or values on that data's steps that

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14mscv/v1/policy.proto\x12\x07mscv.v1\"}\n\x0ePolicySnapshot\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12\x0f\n\x07weights\x18\x02 \x01(\x0c\x12\x0f\n\x07obs_dim\x18\x03 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x04 \x01(\r\x12\x0e\n\x06\x65nv_id\x18\x05 \x01(\t\x12\x17\n\x0f\x63reated_unix_ms\x18\x06 \x01(\x04\"@\n\x12WatchPolicyRequest\x12\x19\n\x0chave_version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\x0f\n\r_have_version\"4\n\x10GetPolicyRequest\x12\x14\n\x07version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\n\n\x08_version\"A\n\x14PublishPolicyRequest\x12)\n\x08snapshot\x18\x01 \x01(\x0b\x32\x17.mscv.v1.PolicySnapshot\"(\n\x15PublishPolicyResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\"\x86\x01\n\nActRequest\x12\x0f\n\x03obs\x18\x01 \x03(\x02\x42\x02\x10\x01\x12\x12\n\nbatch_size\x18\x02 \x01(\r\x12\x15\n\rdeterministic\x18\x03 \x01(\x08\x12\x14\n\x07version\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x05 \x01(\x04H\x01\x88\x01\x01\x42\n\n\x08_versionB\x07\n\x05_seed\"i\n\x0b\x41\x63tResponse\x12\x13\n\x07\x61\x63tions\x18\x01 \x03(\x02\x42\x02\x10\x01\x12\x0f\n\x07\x61\x63t_dim\x18\x02 \x01(\r\x12\x0f\n\x07version\x18\x03 \x01(\x04\x12\x11\n\x05noise\x18\x04 \x03(\x02\x42\x02\x10\x01\x12\x10\n\x04logp\x18\x05 \x03(\x02\x42\x02\x10\x01\"\x0f\n\rStatusRequest\"\x82\x02\n\rLearnerStatus\x12\x11\n\titeration\x18\x01 \x01(\x04\x12\x16\n\x0epolicy_version\x18\x02 \x01(\x04\x12\x0e\n\x06\x65nv_id\x18\x03 \x01(\t\x12\x0c\n\x04\x61lgo\x18\x04 \x01(\t\x12\x11\n\tuptime_ms\x18\x05 \x01(\x04\x12\x1a\n\rrecent_return\x18\x06 \x01(\x01H\x00\x88\x01\x01\x12\x17\n\x0frecent_episodes\x18\x07 \x01(\r\x12\x11\n\tenv_steps\x18\x08 \x01(\x04\x12\x13\n\x0bwaiting_for\x18\t \x01(\t\x12\x16\n\x0emodels_refused\x18\n \x01(\x04\x12\x0e\n\x06health\x18\x0b \x01(\tB\x10\n\x0e_recent_return2\xd3\x02\n\rPolicyService\x12\x45\n\x0bWatchPolicy\x12\x1b.mscv.v1.WatchPolicyRequest\x1a\x17.mscv.v1.PolicySnapshot0\x01\x12?\n\tGetPolicy\x12\x19.mscv.v1.GetPolicyRequest\x1a\x17.mscv.v1.PolicySnapshot\x12N\n\rPublishPolicy\x12\x1d.mscv.v1.PublishPolicyRequest\x1a\x1e.mscv.v1.PublishPolicyResponse\x12\x30\n\x03\x41\x63t\x12\x13.mscv.v1.ActRequest\x1a\x14.mscv.v1.ActResponse\x12\x38\n\x06Status\x12\x16.mscv.v1.StatusRequest\x1a\x16.mscv.v1.LearnerStatusb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14mscv/v1/policy.proto\x12\x07mscv.v1\"\x92\x01\n\x0ePolicySnapshot\x12\x0f\n\x07version\x18\x01 \x01(\x04\x12\x0f\n\x07weights\x18\x02 \x01(\x0c\x12\x0f\n\x07obs_dim\x18\x03 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x04 \x01(\r\x12\x0e\n\x06\x65nv_id\x18\x05 \x01(\t\x12\x17\n\x0f\x63reated_unix_ms\x18\x06 \x01(\x04\x12\x13\n\x0bincarnation\x18\x07 \x01(\x04\"@\n\x12WatchPolicyRequest\x12\x19\n\x0chave_version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\x0f\n\r_have_version\"4\n\x10GetPolicyRequest\x12\x14\n\x07version\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\n\n\x08_version\"A\n\x14PublishPolicyRequest\x12)\n\x08snapshot\x18\x01 \x01(\x0b\x32\x17.mscv.v1.PolicySnapshot\"(\n\x15PublishPolicyResponse\x12\x0f\n\x07version\x18\x01 \x01(\x04\"\x86\x01\n\nActRequest\x12\x0f\n\x03obs\x18\x01 \x03(\x02\x42\x02\x10\x01\x12\x12\n\nbatch_size\x18\x02 \x01(\r\x12\x15\n\rdeterministic\x18\x03 \x01(\x08\x12\x14\n\x07version\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x05 \x01(\x04H\x01\x88\x01\x01\x42\n\n\x08_versionB\x07\n\x05_seed\"i\n\x0b\x41\x63tResponse\x12\x13\n\x07\x61\x63tions\x18\x01 \x03(\x02\x42\x02\x10\x01\x12\x0f\n\x07\x61\x63t_dim\x18\x02 \x01(\r\x12\x0f\n\x07version\x18\x03 \x01(\x04\x12\x11\n\x05noise\x18\x04 \x03(\x02\x42\x02\x10\x01\x12\x10\n\x04logp\x18\x05 \x03(\x02\x42\x02\x10\x01\"\x0f\n\rStatusRequest\"\xef\x02\n\rLearnerStatus\x12\x11\n\titeration\x18\x01 \x01(\x04\x12\x16\n\x0epolicy_version\x18\x02 \x01(\x04\x12\x0e\n\x06\x65nv_id\x18\x03 \x01(\t\x12\x0c\n\x04\x61lgo\x18\x04 \x01(\t\x12\x11\n\tuptime_ms\x18\x05 \x01(\x04\x12\x1a\n\rrecent_return\x18\x06 \x01(\x01H\x00\x88\x01\x01\x12\x17\n\x0frecent_episodes\x18\x07 \x01(\r\x12\x11\n\tenv_steps\x18\x08 \x01(\x04\x12\x13\n\x0bwaiting_for\x18\t \x01(\t\x12\x16\n\x0emodels_refused\x18\n \x01(\x04\x12\x0e\n\x06health\x18\x0b \x01(\t\x12\x1b\n\x13\x63heckpoint_failures\x18\x0c \x01(\x04\x12\x18\n\x10\x63heckpoint_error\x18\r \x01(\t\x12\x1e\n\x11\x63heckpoint_age_ms\x18\x0e \x01(\x04H\x01\x88\x01\x01\x42\x10\n\x0e_recent_returnB\x14\n\x12_checkpoint_age_ms2\xd3\x02\n\rPolicyService\x12\x45\n\x0bWatchPolicy\x12\x1b.mscv.v1.WatchPolicyRequest\x1a\x17.mscv.v1.PolicySnapshot0\x01\x12?\n\tGetPolicy\x12\x19.mscv.v1.GetPolicyRequest\x1a\x17.mscv.v1.PolicySnapshot\x12N\n\rPublishPolicy\x12\x1d.mscv.v1.PublishPolicyRequest\x1a\x1e.mscv.v1.PublishPolicyResponse\x12\x30\n\x03\x41\x63t\x12\x13.mscv.v1.ActRequest\x1a\x14.mscv.v1.ActResponse\x12\x38\n\x06Status\x12\x16.mscv.v1.StatusRequest\x1a\x16.mscv.v1.LearnerStatusb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -39,24 +39,24 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_ACTRESPONSE'].fields_by_name['noise']._serialized_options = b'\020\001'
   _globals['_ACTRESPONSE'].fields_by_name['logp']._loaded_options = None
   _globals['_ACTRESPONSE'].fields_by_name['logp']._serialized_options = b'\020\001'
-  _globals['_POLICYSNAPSHOT']._serialized_start=33
-  _globals['_POLICYSNAPSHOT']._serialized_end=158
-  _globals['_WATCHPOLICYREQUEST']._serialized_start=160
-  _globals['_WATCHPOLICYREQUEST']._serialized_end=224
-  _globals['_GETPOLICYREQUEST']._serialized_start=226
-  _globals['_GETPOLICYREQUEST']._serialized_end=278
-  _globals['_PUBLISHPOLICYREQUEST']._serialized_start=280
-  _globals['_PUBLISHPOLICYREQUEST']._serialized_end=345
-  _globals['_PUBLISHPOLICYRESPONSE']._serialized_start=347
-  _globals['_PUBLISHPOLICYRESPONSE']._serialized_end=387
-  _globals['_ACTREQUEST']._serialized_start=390
-  _globals['_ACTREQUEST']._serialized_end=524
-  _globals['_ACTRESPONSE']._serialized_start=526
-  _globals['_ACTRESPONSE']._serialized_end=631
-  _globals['_STATUSREQUEST']._serialized_start=633
-  _globals['_STATUSREQUEST']._serialized_end=648
-  _globals['_LEARNERSTATUS']._serialized_start=651
-  _globals['_LEARNERSTATUS']._serialized_end=909
-  _globals['_POLICYSERVICE']._serialized_start=912
-  _globals['_POLICYSERVICE']._serialized_end=1251
+  _globals['_POLICYSNAPSHOT']._serialized_start=34
+  _globals['_POLICYSNAPSHOT']._serialized_end=180
+  _globals['_WATCHPOLICYREQUEST']._serialized_start=182
+  _globals['_WATCHPOLICYREQUEST']._serialized_end=246
+  _globals['_GETPOLICYREQUEST']._serialized_start=248
+  _globals['_GETPOLICYREQUEST']._serialized_end=300
+  _globals['_PUBLISHPOLICYREQUEST']._serialized_start=302
+  _globals['_PUBLISHPOLICYREQUEST']._serialized_end=367
+  _globals['_PUBLISHPOLICYRESPONSE']._serialized_start=369
+  _globals['_PUBLISHPOLICYRESPONSE']._serialized_end=409
+  _globals['_ACTREQUEST']._serialized_start=412
+  _globals['_ACTREQUEST']._serialized_end=546
+  _globals['_ACTRESPONSE']._serialized_start=548
+  _globals['_ACTRESPONSE']._serialized_end=653
+  _globals['_STATUSREQUEST']._serialized_start=655
+  _globals['_STATUSREQUEST']._serialized_end=670
+  _globals['_LEARNERSTATUS']._serialized_start=673
+  _globals['_LEARNERSTATUS']._serialized_end=1040
+  _globals['_POLICYSERVICE']._serialized_start=1043
+  _globals['_POLICYSERVICE']._serialized_end=1382
 # @@protoc_insertion_point(module_scope)

@@ -94,7 +94,8 @@ class PolicyServiceServicer:
 
         The version must be greater than the newest published version. ALREADY_EXISTS when that
         version exists (snapshots are immutable), FAILED_PRECONDITION when it is older than the
-        newest, INVALID_ARGUMENT when the weights do not fit obs_dim/act_dim or env_id is wrong, or
+        newest, INVALID_ARGUMENT when the version is 2^64-1 (the next one would wrap) or more than
+        2^32 past the newest, when the weights do not fit obs_dim/act_dim or env_id is wrong, or
         when the policy does not work: a non-finite number, a log_std outside [-20, 2], or a
         non-finite action or log-density on probe observations across its normalizer's range (the
         message says which). FAILED_PRECONDITION while the learner trains: it publishes its own
