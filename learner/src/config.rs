@@ -275,6 +275,13 @@ pub struct ClusterConfig {
     pub stall_timeout_secs: u64,
     /// Policy versions kept for `GetPolicy` and for `Act` calls pinned to a version.
     pub retain_versions: usize,
+    /// `Act` calls the learner computes at once, on threads of their own (training's are never
+    /// lent); 0: one per core. Serve Act load on `policy-server` replicas: the learner's Act is
+    /// for a few clients.
+    pub act_concurrency: usize,
+    /// `Act` calls that may wait for a turn, each within its deadline; one more is refused
+    /// with RESOURCE_EXHAUSTED. 0: four per concurrent call.
+    pub act_queue: usize,
     /// First delay before restarting a crashed child, in milliseconds; doubles per consecutive
     /// crash up to 10 s.
     pub restart_backoff_ms: u64,
@@ -327,6 +334,8 @@ impl Default for ClusterConfig {
             batch_poll_ms: 2000,
             stall_timeout_secs: 0,
             retain_versions: 8,
+            act_concurrency: 0,
+            act_queue: 0,
             restart_backoff_ms: 500,
             stable_after_secs: 30,
             max_fast_crashes: 5,

@@ -664,6 +664,10 @@ pub async fn run(
         cfg.cluster.retain_versions,
     )?;
     state.set_incarnation(incarnation);
+    state.set_act_limits(service::ActLimits::new(
+        cfg.cluster.act_concurrency,
+        cfg.cluster.act_queue,
+    ));
     state.set_progress(Progress {
         iteration: core.state.iteration,
         env_steps: core.state.env_steps,

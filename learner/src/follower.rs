@@ -18,7 +18,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
 use crate::error::Error;
-use crate::service::{self, PolicyState};
+use crate::service::{self, ActLimits, PolicyState};
 
 /// What a replica follows and keeps.
 #[derive(Debug, Clone)]
@@ -28,6 +28,8 @@ pub struct Replica {
     /// Versions kept for `GetPolicy` and pinned `Act` calls.
     pub retain_versions: usize,
     pub backoff: BackoffConfig,
+    /// How its `Act` sheds load.
+    pub act: ActLimits,
 }
 
 /// Follows `replica.upstream` and, from its first version on, serves on `listener` until
@@ -58,7 +60,13 @@ pub async fn run(
                     let first = first.clone();
                     let upstream = upstream.clone();
                     async move {
-                        take(&state, m, &upstream, replica.retain_versions, &first);
+                        take(
+                            &state,
+                            m,
+                            &upstream,
+                            (replica.retain_versions, replica.act),
+                            &first,
+                        );
                         Ok::<(), Error>(())
                     }
                 },
@@ -93,13 +101,14 @@ fn take(
     state: &OnceCell<Arc<PolicyState>>,
     m: v1::PolicySnapshot,
     upstream: &str,
-    retain: usize,
+    (retain, act): (usize, ActLimits),
     first: &CancellationToken,
 ) {
     let version = m.version;
     let result = match state.get() {
         Some(s) => s.publish_followed(m).map(|_| ()),
         None => first_state(&m, upstream, retain).map(|s| {
+            s.set_act_limits(act);
             let _ = state.set(s);
             first.cancel();
         }),

@@ -11,8 +11,9 @@
 use std::collections::VecDeque;
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mscv_algo::probe::accept_policy;
 use mscv_algo::{PolicyInference, PolicySnapshot};
@@ -23,7 +24,7 @@ use mscv_types::DataError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, watch};
 use tokio_stream::wrappers::WatchStream;
 use tokio_stream::{Stream, StreamExt};
 use tokio_util::sync::CancellationToken;
@@ -35,13 +36,138 @@ use crate::error::Error;
 /// Most observations one `Act` call may carry; larger batches are INVALID_ARGUMENT (split them).
 pub const MAX_ACT_BATCH: usize = 16_384;
 
-/// `Act` runs on the async runtime when `rows * policy parameters` is at most this, and on a
-/// blocking thread above it. The forward pass measured 0.29 ns per parameter per row (a Hopper
+/// `Act` runs on the async runtime when `rows * policy parameters` is at most this, and on
+/// Act's own threads above it ([`ActLimits`]). The forward pass measured 0.29 ns per parameter per row (a Hopper
 /// 64x64 policy, 5123 parameters: 1.5 us per row, on a busy 2-core machine), so inline calls
 /// stay under ~300 us, within the ~500 us an async task may block, while small batches skip the
 /// blocking pool's hand-off. `cargo test -p mscv-learner --test policy_service -- --nocapture
 /// act_cost` prints the measurement.
 pub const INLINE_ACT_WORK: usize = 1_000_000;
+
+/// How `Act` sheds load. At most `concurrency` calls compute at once (the large ones on a
+/// pool of that many threads of its own, never training's threads nor the runtime's blocking
+/// pool); up to `queue` more wait, each no longer than its deadline allows; a call beyond that
+/// is refused at once with RESOURCE_EXHAUSTED. A learner's Act is for a few clients (evaluation,
+/// a dashboard): load beyond it belongs on `policy-server` replicas, which scale out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ActLimits {
+    pub concurrency: usize,
+    pub queue: usize,
+}
+
+impl ActLimits {
+    /// `concurrency` 0: one per core; `queue` 0: four per concurrent call.
+    pub fn new(concurrency: usize, queue: usize) -> Self {
+        let concurrency = match concurrency {
+            0 => std::thread::available_parallelism().map_or(2, |n| n.get()),
+            n => n,
+        };
+        let queue = match queue {
+            0 => 4 * concurrency,
+            n => n,
+        };
+        ActLimits { concurrency, queue }
+    }
+}
+
+impl Default for ActLimits {
+    fn default() -> Self {
+        ActLimits::new(0, 0)
+    }
+}
+
+/// How long an `Act` call without a deadline may wait for its turn (the server's bounds give
+/// every call one; this is for a state served without them).
+const ACT_QUEUE_WAIT: Duration = Duration::from_secs(10);
+
+/// The concurrency limit, the queue and the threads of `Act` ([`ActLimits`]).
+#[derive(Debug)]
+struct ActGate {
+    limits: ActLimits,
+    permits: Arc<Semaphore>,
+    waiting: Arc<AtomicUsize>,
+    pool: rayon::ThreadPool,
+}
+
+/// A waiting call's place in the queue, given up however the wait ends.
+struct Queued(Arc<AtomicUsize>);
+
+impl Drop for Queued {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+impl ActGate {
+    fn new(limits: ActLimits) -> Result<Self, Error> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(limits.concurrency)
+            .thread_name(|i| format!("act-{i}"))
+            .build()
+            .map_err(|e| Error::Internal(format!("Act's thread pool: {e}")))?;
+        Ok(ActGate {
+            limits,
+            permits: Arc::new(Semaphore::new(limits.concurrency)),
+            waiting: Arc::new(AtomicUsize::new(0)),
+            pool,
+        })
+    }
+
+    /// A turn to compute: at once, after a wait in the queue within `deadline`, or refused.
+    async fn admit(&self, deadline: Option<Duration>) -> Result<OwnedSemaphorePermit, Status> {
+        if let Ok(permit) = self.permits.clone().try_acquire_owned() {
+            return Ok(permit);
+        }
+        let ActLimits { concurrency, queue } = self.limits;
+        let ahead = self.waiting.fetch_add(1, Ordering::SeqCst);
+        let _place = Queued(self.waiting.clone());
+        if ahead >= queue {
+            metrics::counter!("mscv_policy_act_shed_total", "reason" => "queue_full").increment(1);
+            return Err(Status::resource_exhausted(format!(
+                "Act refused: {concurrency} calls compute and {queue} wait, as many as this server                  queues (act_concurrency {concurrency}, act_queue {queue}); send the load to                  policy-server replicas of this learner, or try again later"
+            )));
+        }
+        // answer a little before the deadline, so that the caller reads why instead of the
+        // transport's bare timeout
+        let wait = deadline.map_or(ACT_QUEUE_WAIT, |d| {
+            d.saturating_sub((d / 10).min(Duration::from_millis(100)))
+        });
+        let started = Instant::now();
+        match tokio::time::timeout(wait, self.permits.clone().acquire_owned()).await {
+            Ok(Ok(permit)) => {
+                metrics::histogram!("mscv_policy_act_queued_seconds")
+                    .record(started.elapsed().as_secs_f64());
+                Ok(permit)
+            }
+            Ok(Err(_)) => Err(Error::from(mscv_proto::Error::ShuttingDown).into()),
+            Err(_) => {
+                metrics::counter!("mscv_policy_act_shed_total", "reason" => "deadline")
+                    .increment(1);
+                Err(Status::deadline_exceeded(format!(
+                    "Act waited {} ms for one of this server's {concurrency} compute slots, all                      busy, {ahead} calls ahead of it, and its deadline ran out; send the load to                      policy-server replicas of this learner",
+                    started.elapsed().as_millis()
+                )))
+            }
+        }
+    }
+}
+
+/// A call's deadline from its `grpc-timeout` header (`<digits><unit>`, unit one of H M S m u
+/// n), if it gave one.
+fn call_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<Duration> {
+    let v = metadata.get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
 
 /// One published policy version: the message every reader shares, and the decoded policy
 /// that `Act` clones (the clone holds its own scratch buffers).
@@ -111,6 +237,9 @@ pub struct PolicyState {
     /// A serve-only replica's upstream (`policy-server`): it takes its versions from there
     /// alone and refuses PublishPolicy.
     follows: Mutex<Option<String>>,
+    /// `Act`'s limits, and its gate, made at the first call with the limits set by then.
+    act_limits: Mutex<ActLimits>,
+    act: OnceLock<ActGate>,
     /// The publisher's incarnation, stamped on snapshots that leave without one: the learner's
     /// own run's ([`Self::set_incarnation`]); a replica keeps its upstream's on each message.
     incarnation: std::sync::atomic::AtomicU64,
@@ -183,7 +312,29 @@ impl PolicyState {
             models_refused: std::sync::atomic::AtomicU64::new(0),
             follows: Mutex::new(None),
             incarnation: std::sync::atomic::AtomicU64::new(0),
+            act_limits: Mutex::new(ActLimits::default()),
+            act: OnceLock::new(),
         }))
+    }
+
+    /// How `Act` sheds load ([`ActLimits`]); set before serving (the first call fixes them).
+    pub fn set_act_limits(&self, limits: ActLimits) {
+        if self.act.get().is_some_and(|g| g.limits != limits) {
+            tracing::warn!(
+                ?limits,
+                "Act's limits are fixed once it has answered; the new ones are not used"
+            );
+        }
+        *lock(&self.act_limits) = limits;
+    }
+
+    fn act_gate(&self) -> Result<&ActGate, Error> {
+        if let Some(g) = self.act.get() {
+            return Ok(g);
+        }
+        let gate = ActGate::new(*lock(&self.act_limits))?;
+        // two first calls at once: one gate wins, the other's pool is dropped unused
+        Ok(self.act.get_or_init(|| gate))
     }
 
     /// The incarnation of the learner's run ([`crate::checkpoint::Checkpoints::incarnation`]):
@@ -603,15 +754,26 @@ impl PolicyServer {
         &self,
         request: Request<v1::ActRequest>,
     ) -> Result<Response<v1::ActResponse>, Status> {
+        let deadline = call_deadline(request.metadata());
         let r = request.into_inner();
         let p = self.state.get(r.version)?;
         let rows = check_act(&r, self.state.obs_dim).map_err(Error::from)?;
+        let gate = self.state.act_gate()?;
+        let permit = gate.admit(deadline).await?;
         let response = if rows.saturating_mul(p.params) <= INLINE_ACT_WORK {
-            act_with(&p, &r, rows)
+            let response = act_with(&p, &r, rows);
+            drop(permit);
+            response
         } else {
-            tokio::task::spawn_blocking(move || act_with(&p, &r, rows))
-                .await
-                .map_err(|e| Error::Internal(e.to_string()))?
+            // the turn ends when the work does, whether or not the caller still waits for it
+            let (tx, rx) = tokio::sync::oneshot::channel();
+            gate.pool.spawn(move || {
+                let response = act_with(&p, &r, rows);
+                drop(permit);
+                let _ = tx.send(response);
+            });
+            rx.await
+                .map_err(|_| Error::Internal("an Act computation panicked".into()))?
         };
         Ok(Response::new(response))
     }

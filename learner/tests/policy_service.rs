@@ -542,6 +542,7 @@ async fn replica(
             initial_ms: 20,
             max_ms: 200,
         },
+        act: service::ActLimits::default(),
     };
     let task = tokio::spawn(mscv_learner::follower::run(replica, listener, async move {
         let _ = stopped.await;
@@ -698,4 +699,91 @@ async fn a_replica_follows_an_upstream_that_restarted_without_its_run_from_versi
         .unwrap()
         .unwrap();
     second.stop().await;
+}
+
+/// The names of this process's threads.
+fn thread_names() -> Vec<String> {
+    std::fs::read_dir("/proc/self/task")
+        .map(|rd| {
+            rd.filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("comm")).ok())
+                .map(|n| n.trim().to_string())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_act_flood_is_shed_and_a_queued_call_ends_within_its_deadline() {
+    let server = Server::start(None).await;
+    server.state.set_act_limits(service::ActLimits::new(1, 2));
+    let c = server.client(None).await;
+    // each call is the largest batch: tens of milliseconds of work on Act's own threads
+    let big = act(
+        observations(MAX_ACT_BATCH),
+        MAX_ACT_BATCH as u32,
+        false,
+        Some(1),
+    );
+    let calls: Vec<_> = (0..30)
+        .map(|_| {
+            let (mut c, r) = (c.clone(), big.clone());
+            tokio::spawn(async move { c.act(r).await })
+        })
+        .collect();
+    let (mut ok, mut shed) = (0, 0);
+    for call in calls {
+        match call.await.unwrap() {
+            Ok(_) => ok += 1,
+            Err(s) => {
+                assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                assert!(s.message().contains("policy-server"), "{s:?}");
+                shed += 1;
+            }
+        }
+    }
+    assert!(ok >= 1 && shed >= 1, "{ok} answered, {shed} shed");
+    // the work ran on Act's threads, not the runtime's blocking pool
+    assert!(
+        thread_names().iter().any(|n| n.starts_with("act-")),
+        "{:?}",
+        thread_names()
+    );
+    server.stop().await;
+
+    // a long queue: a call behind it that cannot get its turn in time hears why before its
+    // deadline, instead of hanging
+    let server = Server::start(None).await;
+    server.state.set_act_limits(service::ActLimits::new(1, 100));
+    let mut clients = vec![server.client(None).await, server.client(None).await];
+    let ahead: Vec<_> = (0..60)
+        .map(|i| {
+            let (mut c, r) = (clients[i % 2].clone(), big.clone());
+            tokio::spawn(async move { c.act(r).await })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    // small, on a connection of its own: its deadline is spent in the queue, not in transfer
+    let mut late = tonic::Request::new(act(observations(1), 1, true, None));
+    late.set_timeout(Duration::from_millis(500));
+    let started = Instant::now();
+    let status = server.client(None).await.act(late).await.unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(
+        status.message().contains("waited") && status.message().contains("policy-server"),
+        "{status:?}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "{:?}",
+        started.elapsed()
+    );
+    for call in ahead {
+        call.await.unwrap().unwrap();
+    }
+    // and the server goes on answering
+    clients[1]
+        .act(act(observations(1), 1, true, None))
+        .await
+        .unwrap();
+    server.stop().await;
 }

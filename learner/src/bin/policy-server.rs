@@ -26,6 +26,13 @@ struct Args {
     /// Versions kept for GetPolicy and for Act calls pinned to a version.
     #[arg(long, default_value_t = 4)]
     retain_versions: usize,
+    /// Act calls computed at once, on threads of their own; 0: one per core.
+    #[arg(long, default_value_t = 0)]
+    act_concurrency: usize,
+    /// Act calls that may wait for a turn (each within its deadline); one more is refused with
+    /// RESOURCE_EXHAUSTED. 0: four per concurrent call.
+    #[arg(long, default_value_t = 0)]
+    act_queue: usize,
     #[command(flatten)]
     log: mscv_runtime::logging::LogArgs,
     #[command(flatten)]
@@ -48,6 +55,7 @@ async fn main() -> anyhow::Result<()> {
         upstream: args.upstream,
         retain_versions: args.retain_versions,
         backoff: BackoffConfig::default(),
+        act: mscv_learner::service::ActLimits::new(args.act_concurrency, args.act_queue),
     };
     follower::run(replica, listener, shutdown).await?;
     Ok(())
