@@ -108,6 +108,97 @@ fn a_training_cluster_refuses_every_hostile_client_and_trains_on() {
     assert_eq!(e.code(), Code::PermissionDenied, "{e:?}");
     assert!(e.message().contains("actor id 0"), "{}", e.message());
 
+    // 3b. actor 0's own token cannot lock its stream out with a forged sequence number either:
+    // a jump to 2^64 - 1 is refused and the real segments go on being taken
+    let forged = rt
+        .block_on(hostile::insert_one(
+            &c,
+            Holder::LocalActor,
+            hostile::segment(version, 0, u64::MAX, 11, 3),
+        ))
+        .expect("the call is answered");
+    assert_eq!(forged.accepted, 0, "{forged:?}");
+    assert_eq!(
+        forged.rejections.first().map(|r| r.code()),
+        Some(mscv_proto::v1::RejectCode::SeqJump),
+        "{forged:?}"
+    );
+    advances(
+        &rt,
+        &c,
+        "a forged sequence number",
+        1,
+        Duration::from_secs(120),
+    );
+
+    // 3c. sampling: an answer beyond the cap is refused before anything is drawn, and a flood
+    // of large calls from one address gets its share of places, the rest RESOURCE_EXHAUSTED,
+    // while the model trainer (another address as far as replay can tell) and training go on
+    let huge = rt.block_on(async {
+        let ch = hostile::channel(&c.replay, None).await.unwrap();
+        mscv_proto::client::replay_client(ch, c.bearer(Holder::Trainer))
+            .sample_windows(mscv_proto::v1::SampleWindowsRequest {
+                count: 4_000_000,
+                k: 4,
+                seed: Some(1),
+                min_policy_version: None,
+            })
+            .await
+    });
+    let e = huge.expect_err("a 1.5 GB answer is refused");
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("max_answer_bytes"), "{}", e.message());
+    // 12 calls for 14 MB answers each from one address that never reads them: 4 are taken
+    // (replay's sampling.max_calls_per_client) and hold their answers, 8 are refused at once
+    let request = prost::Message::encode_to_vec(&mscv_proto::v1::SampleWindowsRequest {
+        count: 50_000,
+        k: 4,
+        seed: Some(2),
+        min_policy_version: None,
+    });
+    let learner_pid = guard.0.as_ref().map_or(0, |l| l.id());
+    let replay_pid = children_of(learner_pid)
+        .into_iter()
+        .find(|(_, comm)| comm == "replay")
+        .map(|(pid, _)| pid);
+    let rss_before = replay_pid.and_then(hostile::resident_bytes);
+    let (sampling, rss_during) = std::thread::scope(|s| {
+        let f = s.spawn(|| {
+            rt.block_on(hostile::slow_readers(
+                &c,
+                &c.replay,
+                Holder::Trainer,
+                Some(elsewhere),
+                "/mscv.v1.ReplayService/SampleWindows",
+                request,
+                12,
+                Duration::from_secs(25),
+            ))
+        });
+        advances(
+            &rt,
+            &c,
+            "unread sampling answers",
+            2,
+            Duration::from_secs(120),
+        );
+        let rss = replay_pid.and_then(hostile::resident_bytes);
+        (f.join().unwrap(), rss)
+    });
+    assert_eq!(sampling.count(Code::Ok), 4, "{sampling:?}");
+    assert_eq!(sampling.count(Code::ResourceExhausted), 8, "{sampling:?}");
+    assert!(
+        sampling.messages["ResourceExhausted"].contains("sampling.max_calls_per_client"),
+        "{sampling:?}"
+    );
+    if let (Some(before), Some(during)) = (rss_before, rss_during) {
+        // four answers of 14 MB held, and their encoding: well within 2x of the idle process
+        assert!(
+            during < before * 2 + (64 << 20),
+            "replay's resident memory {before} -> {during} bytes"
+        );
+    }
+
     // 4. connections: a flood of silent connections from another address is closed (its share
     // of connections, then each silent one after the first-byte timeout); the cluster's own
     // connections are untouched
@@ -130,9 +221,13 @@ fn a_training_cluster_refuses_every_hostile_client_and_trains_on() {
         .expect("replay answers Stats");
     assert_eq!(stats.lost_segments, 0, "{stats:?}");
     for a in stats.actors.iter().filter(|a| a.actor_id < 2) {
-        assert_eq!(a.refused_segments, 0, "actor {}: {a:?}", a.actor_id);
+        // actor 0's one refusal is the forged segment of 3b
+        let forged = u64::from(a.actor_id == 0);
+        assert_eq!(a.refused_segments, forged, "actor {}: {a:?}", a.actor_id);
         assert_eq!(a.echoed_segments, 0, "actor {}: {a:?}", a.actor_id);
     }
+    assert_eq!(stats.rejected_by_reason["seq_jump"], 1, "{stats:?}");
+    assert_eq!(stats.rejected_by_reason["out_of_order"], 0, "{stats:?}");
 
     if let Some(mut l) = guard.0.take() {
         terminate(l.id());

@@ -447,11 +447,12 @@ pub async fn watch_flood(
     answers
 }
 
-/// `concurrency` clients sampling `count` windows of length `k` as `holder`, in a loop for
-/// `duration`.
+/// `concurrency` clients from `from` sampling `count` windows of length `k` as `holder`, in a
+/// loop for `duration`.
 pub async fn sampling_flood(
     c: &Cluster,
     holder: Holder,
+    from: Option<IpAddr>,
     concurrency: usize,
     count: u32,
     k: u32,
@@ -462,7 +463,7 @@ pub async fn sampling_flood(
         let (addr, bearer) = (c.replay.clone(), c.bearer(holder));
         tasks.spawn(async move {
             let mut answers = Answers::default();
-            let Ok(ch) = channel(&addr, None).await else {
+            let Ok(ch) = channel(&addr, from).await else {
                 return answers;
             };
             let mut r = client::replay_client(ch, bearer);
@@ -485,6 +486,108 @@ pub async fn sampling_flood(
         });
     }
     merge(tasks).await
+}
+
+/// Opens `n` calls of `path` with `request` (a protobuf message) on one HTTP/2 connection from
+/// `from`, as `holder`, and never reads an answer: the server keeps what it has not sent (flow
+/// control lets 64 KiB through) as long as the streams stay open. Returns how the calls were
+/// answered by the time their headers came: `Ok` for the ones the server took (their status
+/// would come in the trailers, never read), the trailers-only refusals by their code. The
+/// streams stay open for `hold`.
+pub async fn slow_readers(
+    c: &Cluster,
+    addr: &str,
+    holder: Holder,
+    from: Option<IpAddr>,
+    path: &str,
+    request: Vec<u8>,
+    n: usize,
+    hold: Duration,
+) -> Answers {
+    let mut answers = Answers::default();
+    let target: SocketAddr = addr.parse().expect("host:port");
+    let socket = tokio::net::TcpSocket::new_v4().expect("a socket");
+    if let Some(ip) = from {
+        socket
+            .bind(SocketAddr::new(ip, 0))
+            .expect("bind the source address");
+    }
+    let tcp = match socket.connect(target).await {
+        Ok(t) => t,
+        Err(e) => {
+            answers.add(Err(tonic::Status::unavailable(e.to_string())));
+            return answers;
+        }
+    };
+    let (mut client, connection) = match h2::client::handshake(tcp).await {
+        Ok(x) => x,
+        Err(e) => {
+            answers.add(Err(tonic::Status::unavailable(e.to_string())));
+            return answers;
+        }
+    };
+    let driver = tokio::spawn(async move {
+        let _ = connection.await;
+    });
+    let mut framed = Vec::with_capacity(request.len() + 5);
+    framed.push(0u8);
+    framed.extend_from_slice(&(request.len() as u32).to_be_bytes());
+    framed.extend_from_slice(&request);
+    let framed = bytes::Bytes::from(framed);
+    let token = c.token(holder);
+    let mut open = Vec::new();
+    for _ in 0..n {
+        let mut req = http::Request::post(format!("http://{addr}{path}"))
+            .header("content-type", "application/grpc")
+            .header("te", "trailers");
+        if let Some(t) = &token {
+            req = req.header("authorization", format!("Bearer {t}"));
+        }
+        let req = req.body(()).expect("a request");
+        let sent = async {
+            client = client.clone().ready().await?;
+            let (response, mut body) = client.send_request(req, false)?;
+            body.send_data(framed.clone(), true)?;
+            Ok::<_, h2::Error>(response)
+        };
+        let response = match sent.await {
+            Ok(r) => r,
+            Err(e) => {
+                answers.add(Err(tonic::Status::unavailable(e.to_string())));
+                continue;
+            }
+        };
+        match tokio::time::timeout(Duration::from_secs(30), response).await {
+            Ok(Ok(r)) => {
+                let code = r
+                    .headers()
+                    .get("grpc-status")
+                    .and_then(|v| v.to_str().ok())
+                    .and_then(|v| v.parse::<i32>().ok());
+                match code {
+                    None | Some(0) => answers.add(Ok(())),
+                    Some(code) => {
+                        let message = r
+                            .headers()
+                            .get("grpc-message")
+                            .and_then(|v| v.to_str().ok())
+                            .unwrap_or("")
+                            .to_string();
+                        answers.add(Err(tonic::Status::new(Code::from(code), message)));
+                    }
+                }
+                // the body is kept, never read: its unread data keeps the window shut
+                open.push(r);
+            }
+            Ok(Err(e)) => answers.add(Err(tonic::Status::unavailable(e.to_string()))),
+            Err(_) => answers.add(Err(tonic::Status::deadline_exceeded("no headers in 30 s"))),
+        }
+    }
+    tokio::time::sleep(hold).await;
+    drop(open);
+    drop(client);
+    driver.abort();
+    answers
 }
 
 /// `concurrency` clients calling Act with `rows` observations of `obs_dim` in a loop for

@@ -78,8 +78,9 @@ pub struct ServiceConfig {
 }
 
 /// Bounds on `SampleWindows` and `SampleTransitions`: the answer is drawn and copied under the
-/// table's lock (encoding happens after it is released), so its size bounds how long ingest
-/// and `GetBatch` wait, and the number of calls in flight bounds the memory they hold.
+/// table's lock (encoded and sent after it is released), so its size bounds how long ingest
+/// and `GetBatch` wait; a call holds its answer until the client has read it, so the calls in
+/// flight (counted until then) bound the memory they pin: at most `max_calls` answers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SamplingLimits {
@@ -96,7 +97,7 @@ impl Default for SamplingLimits {
     fn default() -> Self {
         SamplingLimits {
             max_answer_bytes: 32 << 20,
-            max_calls: 16,
+            max_calls: 8,
             max_calls_per_client: 4,
         }
     }

@@ -21,7 +21,6 @@
 pub use mscv_runtime::backoff;
 pub mod config;
 mod error;
-mod gate;
 mod ingest;
 mod learner;
 mod service;
@@ -111,11 +110,25 @@ pub async fn run(
     ));
     let exported = tokio::spawn(export_stats(shared.clone()));
 
+    // a sampling answer is held until the client has read it: bound the calls until then
+    let sampling = server::InFlight::new(
+        "sampling",
+        ("sampling.max_calls", "sampling.max_calls_per_client"),
+        config.sampling.max_calls,
+        config.sampling.max_calls_per_client,
+    );
     let services = Services::new()
         .auth(auth)
+        .limit_in_flight(
+            &[
+                "/mscv.v1.ReplayService/SampleWindows",
+                "/mscv.v1.ReplayService/SampleTransitions",
+            ],
+            sampling,
+        )
         .add_service(server::replay_service(ReplayServer::new(
             shared.clone(),
-            gate::SamplingGate::new(config.sampling),
+            config.sampling.max_answer_bytes,
         )));
     let closing = shared.clone();
     let served = server::serve(services, listener, async move {

@@ -15,25 +15,28 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::{debug, warn};
 
 use crate::error::ServiceError;
-use crate::gate::{Admitted, SamplingGate};
 use crate::state::Shared;
 
 /// The handlers; cheap to clone, all state is in [`Shared`].
 #[derive(Debug, Clone)]
 pub(crate) struct ReplayServer {
     shared: Arc<Shared>,
-    sampling: Arc<SamplingGate>,
+    max_answer_bytes: u64,
 }
 
 impl ReplayServer {
-    pub fn new(shared: Arc<Shared>, sampling: Arc<SamplingGate>) -> Self {
-        ReplayServer { shared, sampling }
+    pub fn new(shared: Arc<Shared>, max_answer_bytes: u64) -> Self {
+        ReplayServer {
+            shared,
+            max_answer_bytes,
+        }
     }
 
-    /// A place among the sampling calls in flight, and the size check of the answer: `values`
-    /// floats (the request's numbers, saturated, so a huge request is refused, not a panic).
-    fn admit_sampling<T>(&self, request: &Request<T>, values: u64) -> Result<Admitted, Status> {
-        let max = self.sampling.limits().max_answer_bytes;
+    /// The size check of a sampling answer of `values` floats (the request's numbers,
+    /// saturated, so that a huge request is refused, not a panic). The calls in flight are
+    /// bounded before the handler (`lib.rs`, [`mscv_proto::server::InFlight`]).
+    fn check_answer_size(&self, values: u64) -> Result<(), Status> {
+        let max = self.max_answer_bytes;
         let bytes = values.saturating_mul(4);
         if bytes > max {
             metrics::counter!("mscv_replay_sampling_refused_total", "reason" => "too_large")
@@ -47,7 +50,7 @@ impl ReplayServer {
             })
             .into());
         }
-        self.sampling.admit(request.remote_addr().map(|a| a.ip()))
+        Ok(())
     }
 
     /// Waits (asleep) until `version` is announced, up to the hold time, for the same reason as
@@ -294,8 +297,7 @@ impl ReplayService for ReplayServer {
         }
         let (k, count) = (r.k as usize, r.count as u64);
         let obs_dim = self.shared.table().replay.config().obs_dim as u64;
-        let _place = self.admit_sampling(
-            &request,
+        self.check_answer_size(
             count
                 .saturating_mul(k as u64 + 1)
                 .saturating_mul(obs_dim + 8),
@@ -341,7 +343,7 @@ impl ReplayService for ReplayServer {
         }
         let count = r.count as u64;
         let obs_dim = self.shared.table().replay.config().obs_dim as u64;
-        let _place = self.admit_sampling(&request, count.saturating_mul(2 * obs_dim + 16))?;
+        self.check_answer_size(count.saturating_mul(2 * obs_dim + 16))?;
         let mut rng = seeded(r.seed);
         let transitions = {
             let mut table = self.shared.table();

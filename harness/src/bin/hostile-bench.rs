@@ -230,7 +230,8 @@ fn measure(args: &Args, scenario: &str) -> Result<Measured> {
                     }
                     "watch" => hostile::watch_flood(&c, Some(elsewhere), 8, 2000, window).await,
                     "sampling" => {
-                        hostile::sampling_flood(&c, Holder::Stranger, 8, 1_000_000, 8, window).await
+                        hostile::sampling_flood(&c, Holder::Trainer, None, 8, 50_000, 8, window)
+                            .await
                     }
                     "act" => hostile::act_flood(&c, 32, 4096, 11, window).await,
                     "spoof" => {

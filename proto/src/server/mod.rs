@@ -38,6 +38,7 @@ mod auth;
 mod bounds;
 mod credentials;
 mod health;
+mod in_flight;
 mod limits;
 mod listen;
 mod serving;
@@ -55,6 +56,7 @@ pub use credentials::{
     AccessArgs, AccessConfig, Credentials, new_token, parse_actor_tokens, read_secret_file,
 };
 pub use health::{HealthStatus, health_status};
+pub use in_flight::{InFlight, Limited, Place};
 pub use limits::{model_service, policy_service, replay_service};
 pub use listen::{
     DEFAULT_HOST, INHERITED_LISTENER_FD, bind, check_exposure, inherited_listener, listen,

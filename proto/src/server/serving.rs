@@ -9,6 +9,7 @@ use std::convert::Infallible;
 use std::fmt;
 use std::future::Future;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
@@ -25,6 +26,7 @@ use tracing::{info, warn};
 use super::auth::{Auth, RequireToken};
 use super::bounds::{self, Bounded, ServerLimits};
 use super::health::set_health;
+use super::in_flight::{InFlight, Limited};
 use crate::error::Error;
 use crate::v1;
 
@@ -39,6 +41,7 @@ pub struct Services {
     auth: Auth,
     grace: Duration,
     limits: Option<ServerLimits>,
+    in_flight: Vec<(String, Arc<InFlight>)>,
     ready: Option<Pin<Box<dyn Future<Output = ()> + Send>>>,
 }
 
@@ -71,6 +74,7 @@ impl Services {
             auth: Auth::open(),
             grace: DEFAULT_GRACE,
             limits: None,
+            in_flight: Vec::new(),
             ready: None,
         }
     }
@@ -109,6 +113,16 @@ impl Services {
     /// What one client may take ([`ServerLimits`]); unset: [`ServerLimits::from_env`].
     pub fn limits(mut self, limits: ServerLimits) -> Self {
         self.limits = Some(limits);
+        self
+    }
+
+    /// Bounds the calls in flight of the rpcs at `paths` (full paths,
+    /// `/mscv.v1.ReplayService/SampleWindows`) by `bound`, from admission (after the token
+    /// check) until the answer has been sent: beyond it a call is answered RESOURCE_EXHAUSTED.
+    pub fn limit_in_flight(mut self, paths: &[&str], bound: Arc<InFlight>) -> Self {
+        for p in paths {
+            self.in_flight.push(((*p).to_string(), bound.clone()));
+        }
         self
     }
 
@@ -158,6 +172,7 @@ pub async fn serve(
         auth,
         grace,
         limits,
+        in_flight,
         ready,
     } = services;
     let limits = match limits {
@@ -222,7 +237,10 @@ pub async fn serve(
         auth = auth.is_enabled(),
         "serving"
     );
-    let service = Bounded::new(RequireToken::new(routes.routes(), auth));
+    let service = Bounded::new(RequireToken::new(
+        Limited::new(routes.routes(), in_flight),
+        auth,
+    ));
     // connections counted against the limits; small messages (Act, status) must not wait for
     // Nagle's algorithm (set on each accepted socket)
     let incoming = bounds::accept(listener, limits);
