@@ -199,6 +199,38 @@ fn a_training_cluster_refuses_every_hostile_client_and_trains_on() {
         );
     }
 
+    // 3d. the model trainer's own credential cannot push the model version to 2^64 - 1 (after
+    // which the trainer's next version would wrap to 0 and the learner skip every later model)
+    let wrap = rt.block_on(hostile::republish_model(&c, Holder::Trainer, u64::MAX));
+    let e = wrap.expect_err("version 2^64-1 is refused");
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(
+        e.message().contains("18446744073709551615"),
+        "{}",
+        e.message()
+    );
+    advances(&rt, &c, "a version of 2^64-1", 2, Duration::from_secs(120));
+
+    // 3e. an Act flood (32 clients, 4096 rows each) is shed beyond Act's own limit and queue,
+    // on Act's own threads: training's threads are not Act's, and training goes on
+    let acts = std::thread::scope(|s| {
+        let f = s.spawn(|| {
+            rt.block_on(hostile::act_flood(
+                &c,
+                32,
+                4096,
+                11,
+                Duration::from_secs(20),
+            ))
+        });
+        advances(&rt, &c, "an Act flood", 1, Duration::from_secs(120));
+        f.join().unwrap()
+    });
+    assert!(acts.count(Code::Ok) > 0, "{acts:?}");
+    for code in [Code::Unknown, Code::Internal, Code::Unavailable] {
+        assert_eq!(acts.count(code), 0, "{acts:?}");
+    }
+
     // 4. connections: a flood of silent connections from another address is closed (its share
     // of connections, then each silent one after the first-byte timeout); the cluster's own
     // connections are untouched

@@ -284,6 +284,32 @@ pub async fn call_guarded(c: &Cluster, rpc: Guarded, holder: Holder) -> Result<(
     }
 }
 
+/// The model trainer's own newest model published again as `holder`, numbered `version`
+/// (2^64 - 1: the next version would wrap to 0): how it was answered.
+pub async fn republish_model(
+    c: &Cluster,
+    holder: Holder,
+    version: u64,
+) -> Result<(), tonic::Status> {
+    let Some(addr) = c.model.clone() else {
+        return Err(tonic::Status::unimplemented("no model trainer"));
+    };
+    let ch = channel(&addr, None)
+        .await
+        .map_err(|e| tonic::Status::unavailable(e.to_string()))?;
+    let mut m = client::model_client(ch, c.bearer(holder));
+    let mut snapshot = m
+        .get_model(v1::GetModelRequest { version: None })
+        .await?
+        .into_inner();
+    snapshot.version = version;
+    m.publish_model(v1::PublishModelRequest {
+        snapshot: Some(snapshot),
+    })
+    .await
+    .map(|_| ())
+}
+
 /// Every guarded rpc with every credential: the code each got.
 pub async fn role_matrix(c: &Cluster) -> Vec<(Guarded, Holder, Code, String)> {
     let mut out = Vec::new();
