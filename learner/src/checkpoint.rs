@@ -243,15 +243,32 @@ impl Checkpoints {
         }
     }
 
-    /// Writes a complete checkpoint for `state.iteration` and points `LATEST` at it.
+    /// Writes a complete checkpoint for `state.iteration` and points `LATEST` at it. A write
+    /// that fails (a full disk) leaves the checkpoints as they were, and removes what it had
+    /// written, so that it holds no space a retry needs.
     pub fn save(
         &self,
         state: &RunState,
         files: &[(&str, Vec<u8>)],
     ) -> Result<PathBuf, CheckpointError> {
-        std::fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
         let name = format!("iter-{:06}", state.iteration);
         let tmp = self.dir.join(format!(".{name}.tmp{}", std::process::id()));
+        let saved = self.save_via(&tmp, &name, state, files);
+        if saved.is_err() {
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        saved
+    }
+
+    fn save_via(
+        &self,
+        tmp: &Path,
+        name: &str,
+        state: &RunState,
+        files: &[(&str, Vec<u8>)],
+    ) -> Result<PathBuf, CheckpointError> {
+        std::fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
+        let tmp = tmp.to_path_buf();
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
         let json = serde_json::to_vec_pretty(state).map_err(|e| CheckpointError::Corrupt {
@@ -269,7 +286,7 @@ impl Checkpoints {
             f.sync_all().map_err(io(&p))?;
         }
         fsync_dir(&tmp)?;
-        let dest = self.dir.join(&name);
+        let dest = self.dir.join(name);
         if dest.exists() {
             std::fs::remove_dir_all(&dest).map_err(io(&dest))?;
         }

@@ -546,6 +546,7 @@ impl Wiring for Remote {
     }
 
     fn health(&mut self, core: &mut RunCore, collapse: Option<&str>) -> Result<(), Error> {
+        self.state.set_checkpoints(core.checkpoint_health());
         let Some(why) = collapse else {
             if let Some(used) = self.used.take() {
                 self.good = Some(used);
@@ -600,7 +601,18 @@ impl Wiring for Remote {
         batch: &Batch,
     ) -> Result<(), Error> {
         self.state.set_waiting("");
-        core.record_published(snapshot.version)?;
+        if let Err(e) = core.record_published(snapshot.version) {
+            // publishing anyway keeps the run going; the record is behind only until a later
+            // one is written, and matters only to a resume in between
+            metrics::counter!("mscv_run_dir_write_failures_total", "file" => "published")
+                .increment(1);
+            warn!(
+                version = snapshot.version,
+                error = %e,
+                "cannot record the published version (a resume before the next record would \
+                 reuse it); publishing anyway"
+            );
+        }
         match self.state.publish(snapshot) {
             Ok(_) => {}
             // someone published over PublishPolicy meanwhile: this learner's versions

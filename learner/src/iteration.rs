@@ -24,6 +24,7 @@ use crate::config::TrainConfig;
 use crate::error::Error;
 use crate::eval::evaluate;
 use crate::report::{IterationRow, RunReport};
+use crate::service::CheckpointHealth;
 
 /// Everything of the run that blocks: networks, files, evaluation.
 pub struct RunCore {
@@ -44,7 +45,15 @@ pub struct RunCore {
     saved: Option<u64>,
     /// Files the wiring adds to every checkpoint (the in-process model trainer's networks).
     pub extra_files: Vec<(&'static str, Vec<u8>)>,
+    /// How the checkpoints fare: a failed one is tried again with backoff, never ending the run.
+    checkpoint_health: CheckpointHealth,
+    /// The iteration at which a failed checkpoint is tried again, and the gap after that one.
+    checkpoint_retry: Option<(u64, u64)>,
 }
+
+/// After a checkpoint fails (a full disk, say), it is tried again the next iteration, then 2, 4,
+/// ... iterations later, at most this many apart, until one is written.
+pub const CHECKPOINT_RETRY_MAX_GAP: u64 = 16;
 
 /// The model trainer's networks as the update reads them, and what their training measured.
 pub struct ModelInputs {
@@ -265,6 +274,8 @@ impl RunCore {
             report,
             saved: None,
             extra_files: Vec::new(),
+            checkpoint_health: CheckpointHealth::default(),
+            checkpoint_retry: None,
             cfg,
         };
         Ok((core, resumed))
@@ -404,7 +415,12 @@ impl RunCore {
             if collapse.is_some() { 1.0 } else { 0.0 },
         ));
         let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
-        self.metrics.log(iteration, &refs)?;
+        // a record the disk cannot take is lost, not the run: the policy and Status go on
+        if let Err(e) = self.metrics.log(iteration, &refs) {
+            metrics::counter!("mscv_run_dir_write_failures_total", "file" => "metrics")
+                .increment(1);
+            warn!(iteration, error = %e, "cannot write this iteration's metrics; training goes on");
+        }
         export_gauges(iteration, state.env_steps, &refs);
         self.report
             .record(iteration, mean_return, eval, state.env_steps);
@@ -413,8 +429,16 @@ impl RunCore {
             self.report.eval_iterations_to_threshold.is_some(),
         );
         let every = self.cfg.checkpoint_every;
-        if self.done() || reached || (every > 0 && (iteration as usize).is_multiple_of(every)) {
-            self.save()?;
+        let retry = self.checkpoint_retry.is_some_and(|(at, _)| iteration >= at);
+        if self.done()
+            || reached
+            || retry
+            || (every > 0 && (iteration as usize).is_multiple_of(every))
+        {
+            self.try_save();
+        }
+        if let Some(t) = self.checkpoint_health.last_written {
+            metrics::gauge!("mscv_checkpoint_age_seconds").set(t.elapsed().as_secs_f64());
         }
         Ok(Recorded {
             iteration,
@@ -422,6 +446,57 @@ impl RunCore {
             reached,
             collapse,
         })
+    }
+
+    /// How the checkpoints fare, for Status.
+    pub fn checkpoint_health(&self) -> CheckpointHealth {
+        self.checkpoint_health.clone()
+    }
+
+    /// A checkpoint, or, when it cannot be written, a warning and a retry later: the last good
+    /// checkpoint stays as it was ([`Checkpoints::save`] renames a complete one into place), and
+    /// training and serving go on.
+    fn try_save(&mut self) {
+        let iteration = self.state.iteration;
+        match self.save() {
+            Ok(()) => {
+                if self.checkpoint_health.failures > 0 {
+                    info!(
+                        iteration,
+                        failed = self.checkpoint_health.failures,
+                        "checkpoint written again"
+                    );
+                }
+                self.checkpoint_health = CheckpointHealth {
+                    failures: 0,
+                    error: String::new(),
+                    last_written: Some(Instant::now()),
+                };
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0.0, |d| d.as_secs_f64());
+                metrics::gauge!("mscv_checkpoint_last_success_timestamp_seconds").set(now);
+                self.checkpoint_retry = None;
+            }
+            Err(e) => {
+                let gap = self.checkpoint_retry.map_or(1, |(_, gap)| gap);
+                self.checkpoint_retry =
+                    Some((iteration + gap, (gap * 2).min(CHECKPOINT_RETRY_MAX_GAP)));
+                let h = &mut self.checkpoint_health;
+                h.failures += 1;
+                h.error = e.to_string();
+                metrics::counter!("mscv_checkpoint_failures_total").increment(1);
+                warn!(
+                    iteration,
+                    failures = h.failures,
+                    retry_at = iteration + gap,
+                    last_good = ?self.saved,
+                    error = %e,
+                    "checkpoint failed; training and serving go on, the last good checkpoint \
+                     stays, and this one is tried again"
+                );
+            }
+        }
     }
 
     fn save(&mut self) -> Result<(), Error> {
@@ -439,6 +514,7 @@ impl RunCore {
     /// The final checkpoint (unless this iteration's is written) and the report files.
     pub fn finish(&mut self) -> Result<RunReport, Error> {
         if self.saved != Some(self.state.iteration) && self.state.iteration > 0 {
+            // the run ends here: a checkpoint that cannot be written now is this run's error
             self.save()?;
         }
         self.report.finish(&self.metrics)?;

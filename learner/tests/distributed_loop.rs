@@ -795,3 +795,98 @@ async fn a_collapse_rolls_the_model_trainer_back_to_the_last_healthy_snapshot() 
         "one collapse, one rollback"
     );
 }
+
+/// A tmpfs of `size` mounted at `dir` for the life of the guard (root only).
+struct SmallDisk {
+    dir: PathBuf,
+}
+
+impl SmallDisk {
+    /// `None`, with the reason printed, where mounting is not allowed; the test then passes
+    /// without running, unless `MSCV_REQUIRE_NETNS` says this machine must run it (CI, as root).
+    fn mount(dir: &Path, size: &str) -> Option<SmallDisk> {
+        std::fs::create_dir_all(dir).unwrap();
+        let out = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .output();
+        match out {
+            Ok(o) if o.status.success() => Some(SmallDisk {
+                dir: dir.to_path_buf(),
+            }),
+            other => {
+                let why = match other {
+                    Ok(o) => String::from_utf8_lossy(&o.stderr).trim().to_string(),
+                    Err(e) => e.to_string(),
+                };
+                assert!(
+                    std::env::var_os("MSCV_REQUIRE_NETNS").is_none(),
+                    "MSCV_REQUIRE_NETNS is set, and a tmpfs cannot be mounted: {why}"
+                );
+                eprintln!("skipped: a full disk needs a tmpfs, and mounting one failed: {why}");
+                None
+            }
+        }
+    }
+
+    /// Writes a file until the disk is full; its path.
+    fn fill(&self) -> PathBuf {
+        use std::io::Write;
+        let path = self.dir.join("filler");
+        let mut f = std::fs::File::create(&path).unwrap();
+        let block = vec![7u8; 64 << 10];
+        while f.write_all(&block).and_then(|()| f.sync_data()).is_ok() {}
+        path
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(&self.dir)
+            .status();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_fails_checkpoints_without_ending_the_run_and_they_resume_once_space_returns() {
+    let (tmp, _) = run_dir("unused");
+    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), "16M") else {
+        return;
+    };
+    let dir = disk.dir.join("run");
+    let mut cfg = config(&dir, AlgoKind::Trpo, 40);
+    cfg.cluster.model_addr = Some("127.0.0.1:1".into());
+    let mut c = Cluster::start(&mut cfg).await;
+    let run = c.spawn_run(&cfg);
+    let before = until_status(&c.learner, "two iterations", |s| s.iteration >= 2).await;
+    assert_eq!(before.checkpoint_failures, 0, "{before:?}");
+    assert!(before.checkpoint_age_ms.is_some(), "{before:?}");
+
+    let filler = disk.fill();
+    let good = latest(&dir);
+    // training and serving go on; Status says the checkpoints fail, and why
+    let full = until_status(&c.learner, "failed checkpoints", |s| {
+        s.checkpoint_failures >= 2 && s.iteration >= before.iteration + 4
+    })
+    .await;
+    assert!(full.checkpoint_error.contains("No space left"), "{full:?}");
+    // the last good checkpoint is untouched and still loads
+    assert_eq!(latest(&dir), good);
+    let state = std::fs::read(dir.join("checkpoints").join(&good).join("state.json")).unwrap();
+    assert!(serde_json::from_slice::<serde_json::Value>(&state).is_ok());
+
+    // space returns: the next retry writes a checkpoint, and the run ends as configured
+    std::fs::remove_file(filler).unwrap();
+    let back = until_status(&c.learner, "a checkpoint written again", |s| {
+        s.checkpoint_failures == 0 && s.iteration > full.iteration
+    })
+    .await;
+    assert!(back.checkpoint_error.is_empty(), "{back:?}");
+    assert_ne!(latest(&dir), good);
+    let report = finished(run).await;
+    assert_eq!(report.iterations, 40);
+    assert_eq!(latest(&dir), "iter-000040");
+    c.stop();
+}

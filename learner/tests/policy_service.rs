@@ -754,7 +754,7 @@ async fn an_act_flood_is_shed_and_a_queued_call_ends_within_its_deadline() {
     // deadline, instead of hanging
     let server = Server::start(None).await;
     server.state.set_act_limits(service::ActLimits::new(1, 100));
-    let mut clients = vec![server.client(None).await, server.client(None).await];
+    let mut clients = [server.client(None).await, server.client(None).await];
     let ahead: Vec<_> = (0..60)
         .map(|i| {
             let (mut c, r) = (clients[i % 2].clone(), big.clone());

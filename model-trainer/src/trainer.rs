@@ -107,8 +107,15 @@ pub(crate) struct Trainer {
     /// The policy version a gate-open snapshot was published for.
     ready_published_for: Option<u64>,
     checkpointed_at: u64,
+    /// After a failed checkpoint (a full disk, say): when the next may be tried, and the wait
+    /// after that one.
+    checkpoint_retry: Option<(Instant, Duration)>,
     interval: Interval,
 }
+
+/// A failed checkpoint is tried again after 1 s, then after twice the wait each time it fails
+/// again, at most this long apart; training goes on meanwhile.
+const CHECKPOINT_RETRY_MAX: Duration = Duration::from_secs(300);
 
 /// The trainers as configured, or as the checkpoint directory left them.
 pub(crate) struct Built {
@@ -279,6 +286,7 @@ impl Trainer {
             checkpoints: built.checkpoints,
             published_at: None,
             ready_published_for: None,
+            checkpoint_retry: None,
             interval: Interval::new(),
         })
     }
@@ -427,9 +435,7 @@ impl Trainer {
         if let Some(b) = *inputs.batches.borrow_and_update() {
             self.set_batch(b)?;
         }
-        if let Err(e) = self.checkpoint("pretrained") {
-            error!(error = %e, "checkpoint failed");
-        }
+        self.try_checkpoint("pretrained");
         self.maybe_publish()?;
         Ok(true)
     }
@@ -473,9 +479,7 @@ impl Trainer {
             reason,
             "networks rolled back by request"
         );
-        if let Err(e) = self.checkpoint("rollback") {
-            error!(error = %e, "checkpoint failed");
-        }
+        self.try_checkpoint("rollback");
         Ok(version)
     }
 
@@ -540,11 +544,14 @@ impl Trainer {
     fn after_update(&mut self) -> Result<(), Error> {
         let updates = self.fit.updates();
         self.maybe_publish()?;
-        if self.checkpoint_every > 0 && updates >= self.checkpointed_at + self.checkpoint_every {
-            // a failed periodic checkpoint does not stop training; the final one reports
-            if let Err(e) = self.checkpoint("periodic") {
-                error!(error = %e, "checkpoint failed");
-            }
+        let retry_due = self
+            .checkpoint_retry
+            .is_none_or(|(at, _)| Instant::now() >= at);
+        if self.checkpoint_every > 0
+            && updates >= self.checkpointed_at + self.checkpoint_every
+            && retry_due
+        {
+            self.try_checkpoint("periodic");
         }
         if self.interval.start.elapsed() >= self.log_every {
             self.log_progress();
@@ -575,9 +582,7 @@ impl Trainer {
         if reason == "gate" {
             // once per batch, after the learner has its snapshot: a killed trainer loses at
             // most one batch's training, its value function included
-            if let Err(e) = self.checkpoint("batch") {
-                error!(error = %e, "checkpoint failed");
-            }
+            self.try_checkpoint("batch");
         }
         Ok(())
     }
@@ -639,9 +644,41 @@ impl Trainer {
                 incarnation: self.store.incarnation(),
             })
         {
-            error!(error = %e, "cannot record the published version");
+            // the next checkpoint writes the state too; a trainer restarted before that would
+            // reuse this version, which its learner then skips as seen
+            metrics::counter!("mscv_model_trainer_checkpoint_failures_total", "what" => "state")
+                .increment(1);
+            warn!(version, error = %e, "cannot record the published version; training goes on");
         }
         Ok(())
+    }
+
+    /// A checkpoint that does not stop training when it cannot be written: logged, counted, and
+    /// tried again with backoff (the periodic one waits for it); the files on disk stay the
+    /// previous checkpoint's, each replaced only by a complete one.
+    fn try_checkpoint(&mut self, reason: &'static str) {
+        match self.checkpoint(reason) {
+            Ok(()) => {
+                if self.checkpoint_retry.take().is_some() {
+                    info!(reason, "checkpoint written again");
+                }
+            }
+            Err(e) => {
+                let wait = self
+                    .checkpoint_retry
+                    .map_or(Duration::from_secs(1), |(_, w)| w);
+                self.checkpoint_retry =
+                    Some((Instant::now() + wait, (wait * 2).min(CHECKPOINT_RETRY_MAX)));
+                metrics::counter!("mscv_model_trainer_checkpoint_failures_total", "what" => "checkpoint")
+                    .increment(1);
+                warn!(
+                    reason,
+                    error = %e,
+                    retry_in_s = wait.as_secs(),
+                    "checkpoint failed; training goes on and it is tried again"
+                );
+            }
+        }
     }
 
     fn checkpoint(&mut self, reason: &'static str) -> Result<(), Error> {
