@@ -166,11 +166,13 @@ fn a_training_cluster_refuses_every_hostile_client_and_trains_on() {
         let f = s.spawn(|| {
             rt.block_on(hostile::slow_readers(
                 &c,
-                &c.replay,
+                hostile::RawCall {
+                    addr: &c.replay,
+                    path: "/mscv.v1.ReplayService/SampleWindows",
+                    request,
+                },
                 Holder::Trainer,
                 Some(elsewhere),
-                "/mscv.v1.ReplayService/SampleWindows",
-                request,
                 12,
                 Duration::from_secs(25),
             ))

@@ -514,6 +514,15 @@ pub async fn sampling_flood(
     merge(tasks).await
 }
 
+/// One rpc as raw HTTP/2 sends it: the server, the rpc's full path
+/// (`/mscv.v1.ReplayService/SampleWindows`) and the encoded request message.
+#[derive(Debug, Clone)]
+pub struct RawCall<'a> {
+    pub addr: &'a str,
+    pub path: &'a str,
+    pub request: Vec<u8>,
+}
+
 /// Opens `n` calls of `path` with `request` (a protobuf message) on one HTTP/2 connection from
 /// `from`, as `holder`, and never reads an answer: the server keeps what it has not sent (flow
 /// control lets 64 KiB through) as long as the streams stay open. Returns how the calls were
@@ -522,14 +531,17 @@ pub async fn sampling_flood(
 /// streams stay open for `hold`.
 pub async fn slow_readers(
     c: &Cluster,
-    addr: &str,
+    call: RawCall<'_>,
     holder: Holder,
     from: Option<IpAddr>,
-    path: &str,
-    request: Vec<u8>,
     n: usize,
     hold: Duration,
 ) -> Answers {
+    let RawCall {
+        addr,
+        path,
+        request,
+    } = call;
     let mut answers = Answers::default();
     let target: SocketAddr = addr.parse().expect("host:port");
     let socket = tokio::net::TcpSocket::new_v4().expect("a socket");
