@@ -43,6 +43,7 @@ pub struct Services {
     limits: Option<ServerLimits>,
     in_flight: Vec<(String, Arc<InFlight>)>,
     ready: Option<Pin<Box<dyn Future<Output = ()> + Send>>>,
+    serving: Option<tokio::sync::watch::Receiver<bool>>,
 }
 
 impl Default for Services {
@@ -76,6 +77,7 @@ impl Services {
             limits: None,
             in_flight: Vec::new(),
             ready: None,
+            serving: None,
         }
     }
 
@@ -84,6 +86,15 @@ impl Services {
     /// orchestrator's readiness probe does not route to it early.
     pub fn ready_after(mut self, ready: impl Future<Output = ()> + Send + 'static) -> Self {
         self.ready = Some(Box::pin(ready));
+        self
+    }
+
+    /// Health reports the services SERVING while `serving` holds true and NOT_SERVING while
+    /// it holds false (after `ready_after`'s future, when there is one): for a server that
+    /// can stop doing its job while it still answers (a learner whose training stalled), so
+    /// that a liveness probe restarts it.
+    pub fn health_follows(mut self, serving: tokio::sync::watch::Receiver<bool>) -> Self {
+        self.serving = Some(serving);
         self
     }
 
@@ -174,6 +185,7 @@ pub async fn serve(
         limits,
         in_flight,
         ready,
+        serving,
     } = services;
     let limits = match limits {
         Some(l) => l,
@@ -183,19 +195,38 @@ pub async fn serve(
     let (reporter, health) = tonic_health::server::health_reporter();
     // aborted when shutdown begins and when serve returns: never SERVING after shutdown began,
     // nor a task left waiting after serve returns
-    let ready_task: Option<AbortOnDropHandle<()>> = match ready {
+    let ready_task: Option<AbortOnDropHandle<()>> = match (ready, serving) {
         // tonic-health reports the whole server ("") SERVING from the start
-        None => {
+        (None, None) => {
             set_health(&reporter, &names, ServingStatus::Serving, false).await;
             None
         }
-        Some(ready) => {
+        (ready, serving) => {
             set_health(&reporter, &names, ServingStatus::NotServing, true).await;
             let (reporter, names) = (reporter.clone(), names.clone());
             Some(AbortOnDropHandle::new(tokio::spawn(async move {
-                ready.await;
-                info!("ready: health reports SERVING");
-                set_health(&reporter, &names, ServingStatus::Serving, true).await;
+                if let Some(ready) = ready {
+                    ready.await;
+                    info!("ready");
+                }
+                let Some(mut serving) = serving else {
+                    info!("health reports SERVING");
+                    set_health(&reporter, &names, ServingStatus::Serving, true).await;
+                    return;
+                };
+                loop {
+                    let up = *serving.borrow_and_update();
+                    let status = if up {
+                        ServingStatus::Serving
+                    } else {
+                        ServingStatus::NotServing
+                    };
+                    info!(serving = up, "health reports {status:?}");
+                    set_health(&reporter, &names, status, true).await;
+                    if serving.changed().await.is_err() {
+                        return;
+                    }
+                }
             })))
         }
     };
