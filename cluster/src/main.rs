@@ -124,6 +124,11 @@ struct Cli {
     /// where. Read-only and unauthenticated: bind it where only your scraper reaches.
     #[arg(long, value_name = "HOST:PORT")]
     metrics_listen: Option<SocketAddr>,
+    /// Health turns NOT_SERVING when training has finished no iteration for this many seconds
+    /// (`cluster.progress_timeout_secs`, default 600; 0: never), so that a liveness probe
+    /// restarts a stalled learner.
+    #[arg(long, value_name = "SECS")]
+    progress_timeout_secs: Option<u64>,
 }
 
 impl Cli {
@@ -155,6 +160,7 @@ fn resolve(cli: &Cli) -> Result<TrainConfig> {
         threads => collect.threads,
         token => cluster.token,
         metrics_listen => cluster.metrics_listen,
+        progress_timeout_secs => cluster.progress_timeout_secs,
     );
     if let Some(p) = cli.preset {
         cfg.algorithm.mscv.apply_preset(p);

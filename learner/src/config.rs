@@ -282,6 +282,11 @@ pub struct ClusterConfig {
     /// `Act` calls that may wait for a turn, each within its deadline; one more is refused
     /// with RESOURCE_EXHAUSTED. 0: four per concurrent call.
     pub act_queue: usize,
+    /// Health turns NOT_SERVING when a training learner has finished no iteration for this
+    /// long, in seconds (a liveness probe then restarts it), and SERVING again once one is done;
+    /// 0: never. The first iteration counts from the start, model-trainer pretraining
+    /// included, so keep it well above an iteration's longest wait.
+    pub progress_timeout_secs: u64,
     /// First delay before restarting a crashed child, in milliseconds; doubles per consecutive
     /// crash up to 10 s.
     pub restart_backoff_ms: u64,
@@ -336,6 +341,7 @@ impl Default for ClusterConfig {
             retain_versions: 8,
             act_concurrency: 0,
             act_queue: 0,
+            progress_timeout_secs: 600,
             restart_backoff_ms: 500,
             stable_after_secs: 30,
             max_fast_crashes: 5,

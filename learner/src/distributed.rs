@@ -702,6 +702,13 @@ pub async fn run(
     );
 
     let stop = CancellationToken::new();
+    let _progress = (cfg.cluster.progress_timeout_secs > 0).then(|| {
+        AbortOnDropHandle::new(tokio::spawn(service::watch_progress(
+            state.clone(),
+            Duration::from_secs(cfg.cluster.progress_timeout_secs),
+            stop.child_token(),
+        )))
+    });
     let _signal = {
         let stop = stop.clone();
         AbortOnDropHandle::new(tokio::spawn(async move {

@@ -237,6 +237,10 @@ pub struct PolicyState {
     /// A serve-only replica's upstream (`policy-server`): it takes its versions from there
     /// alone and refuses PublishPolicy.
     follows: Mutex<Option<String>>,
+    /// When the training loop last finished an iteration (or training began), and what health
+    /// says: NOT_SERVING once that is longer ago than a configured time ([`watch_progress`]).
+    last_progress: Mutex<Instant>,
+    serving: watch::Sender<bool>,
     /// `Act`'s limits, and its gate, made at the first call with the limits set by then.
     act_limits: Mutex<ActLimits>,
     act: OnceLock<ActGate>,
@@ -312,6 +316,8 @@ impl PolicyState {
             models_refused: std::sync::atomic::AtomicU64::new(0),
             follows: Mutex::new(None),
             incarnation: std::sync::atomic::AtomicU64::new(0),
+            last_progress: Mutex::new(Instant::now()),
+            serving: watch::channel(true).0,
             act_limits: Mutex::new(ActLimits::default()),
             act: OnceLock::new(),
         }))
@@ -404,6 +410,10 @@ impl PolicyState {
 
     /// Marks whether this learner is training (and so refuses external publications).
     pub fn set_training(&self, training: bool) {
+        if training {
+            // the wait for the first iteration counts from here
+            *lock(&self.last_progress) = Instant::now();
+        }
         self.training
             .store(training, std::sync::atomic::Ordering::SeqCst);
     }
@@ -526,6 +536,12 @@ impl PolicyState {
 
     pub fn set_progress(&self, p: Progress) {
         *lock(&self.progress) = p;
+        *lock(&self.last_progress) = Instant::now();
+    }
+
+    /// Whether health reports SERVING, as it changes.
+    pub fn serving(&self) -> watch::Receiver<bool> {
+        self.serving.subscribe()
     }
 
     /// What the training loop waits for now ("" while it computes), as Status reports it.
@@ -779,6 +795,38 @@ impl PolicyServer {
     }
 }
 
+/// Turns health NOT_SERVING while `state` trains and has finished no iteration for `timeout`
+/// (a stalled learner still answers every call, so only health can tell an orchestrator to
+/// restart it), and SERVING again once one is done or training ends; until `stop`.
+pub async fn watch_progress(state: Arc<PolicyState>, timeout: Duration, stop: CancellationToken) {
+    let every = (timeout / 10).clamp(Duration::from_millis(100), Duration::from_secs(5));
+    loop {
+        let training = state.training.load(std::sync::atomic::Ordering::SeqCst);
+        let idle = lock(&state.last_progress).elapsed();
+        let stalled = training && idle >= timeout;
+        let was = *state.serving.borrow();
+        if stalled == was {
+            state.serving.send_replace(!stalled);
+            metrics::gauge!("mscv_learner_stalled").set(if stalled { 1.0 } else { 0.0 });
+            if stalled {
+                tracing::warn!(
+                    idle_s = idle.as_secs(),
+                    timeout_s = timeout.as_secs(),
+                    waiting_for = %lock(&state.waiting),
+                    "no iteration finished for longer than cluster.progress_timeout_secs: health \
+                     reports NOT_SERVING"
+                );
+            } else {
+                info!("training progresses again: health reports SERVING");
+            }
+        }
+        tokio::select! {
+            () = tokio::time::sleep(every) => {}
+            () = stop.cancelled() => return,
+        }
+    }
+}
+
 /// Serves the `PolicyService` of `state` (with health and reflection, `auth` in front of
 /// `PublishPolicy`) on `listener` until `shutdown` resolves; then ends the watch streams and
 /// returns once open calls have finished (or the grace period passed).
@@ -791,6 +839,7 @@ pub async fn serve(
     let closing = state.clone();
     let services = Services::new()
         .auth(auth)
+        .health_follows(state.serving())
         .add_service(server::policy_service(PolicyServer::new(state)));
     server::serve(services, listener, async move {
         shutdown.await;

@@ -890,3 +890,36 @@ async fn a_full_disk_fails_checkpoints_without_ending_the_run_and_they_resume_on
     assert_eq!(latest(&dir), "iter-000040");
     c.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_turns_not_serving_while_no_iteration_finishes_and_serving_once_one_does() {
+    use mscv_proto::server::{HealthStatus, health_status};
+    let (_tmp, dir) = run_dir("stalled");
+    let mut cfg = config(&dir, AlgoKind::Mscv, 2);
+    cfg.cluster.progress_timeout_secs = 2;
+    let mut c = Cluster::start(&mut cfg).await;
+    let run = c.spawn_run(&cfg);
+    // no model snapshot comes: the learner answers every call, and waits
+    wait_for_waiting(&c, "no snapshot yet").await;
+    let health = async |want: HealthStatus| {
+        mscv_test_kit::wait_for_async(
+            &format!("health {want:?}"),
+            Duration::from_secs(20),
+            async || match health_status(&c.learner, "").await {
+                Ok(s) if s == want => Ok(()),
+                other => Err(other.map_err(|e| e.to_string())),
+            },
+        )
+        .await
+    };
+    health(HealthStatus::NotServing).await;
+    assert_eq!(c.status().await.iteration, 0);
+    // the snapshot arrives, the iteration finishes: serving again
+    c.models.send_replace(Some(model_snapshot(1, 0, 10)));
+    wait_for_version(&c, 1).await;
+    health(HealthStatus::Serving).await;
+    c.models.send_replace(Some(model_snapshot(2, 1, 10)));
+    let report = finished(run).await;
+    assert_eq!(report.iterations, 2);
+    c.stop();
+}
