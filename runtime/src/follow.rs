@@ -216,3 +216,20 @@ where
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_version_that_wraps_next_or_jumps_past_2_32_is_implausible() {
+        assert!(implausible_version(None, u64::MAX).is_some());
+        assert!(implausible_version(Some(3), u64::MAX).is_some());
+        assert!(implausible_version(None, 1 << 40).is_none());
+        assert!(implausible_version(Some(3), 3 + MAX_VERSION_STEP).is_none());
+        let why = implausible_version(Some(3), 4 + MAX_VERSION_STEP).unwrap();
+        assert!(why.contains(&(4 + MAX_VERSION_STEP).to_string()), "{why}");
+        // near the top, the step saturates rather than overflows
+        assert!(implausible_version(Some(u64::MAX - 2), u64::MAX - 1).is_none());
+    }
+}
