@@ -132,7 +132,8 @@ fn the_kubernetes_manifests_are_complete_consistent_and_match_compose() {
                     data.keys().map(|k| s(k, "key").to_string()).collect(),
                 );
             }
-            "Namespace" => {}
+            // who may reach whom: tests/k8s_security.rs
+            "Namespace" | "NetworkPolicy" => {}
             other => panic!("{file}: a {other} the check does not know"),
         }
     }
@@ -168,6 +169,14 @@ fn the_kubernetes_manifests_are_complete_consistent_and_match_compose() {
         for v in volumes.values() {
             if let Some(cm) = v["configMap"]["name"].as_str() {
                 assert!(config_maps.contains_key(cm), "{}: ConfigMap {cm}", w.name);
+            }
+            let projected = v["projected"]["sources"].as_vec().into_iter().flatten();
+            for secret in v["secret"]["secretName"]
+                .as_str()
+                .into_iter()
+                .chain(projected.filter_map(|p| p["secret"]["name"].as_str()))
+            {
+                assert!(secrets.contains(secret), "{}: Secret {secret}", w.name);
             }
         }
         for c in list(&w.pod["containers"], "containers") {
@@ -505,14 +514,25 @@ fn schema_tools() -> Option<(PathBuf, PathBuf)> {
     None
 }
 
-/// `kubectl kustomize` of a copy of `dir` (with a throwaway `token.env`, which the real one is
-/// git-ignored and the secret generator needs), validated object by object against the official
-/// schemas, unknown fields refused; returns how many objects passed.
+/// `kubectl kustomize` of a copy of `dir` (with throwaway credentials from
+/// `scripts/make-credentials.sh` where it generates Secrets: the real ones are git-ignored),
+/// validated object by object against the official schemas, unknown fields refused; returns how
+/// many objects passed.
 fn kustomize_and_validate(kubectl: &Path, validate: &Path, dir: &Path, extra: &[&str]) -> usize {
     let work = tempfile::tempdir().unwrap();
     let copy = work.path().join("k8s");
     copy_tree(dir, &copy);
-    std::fs::write(copy.join("token.env"), "token=schema-check\n").unwrap();
+    if !load(&dir.join("kustomization.yaml"))[0]["secretGenerator"].is_badvalue() {
+        let made = std::process::Command::new(deploy().join("../scripts/make-credentials.sh"))
+            .arg(copy.join("secrets"))
+            .output()
+            .expect("scripts/make-credentials.sh runs");
+        assert!(
+            made.status.success(),
+            "make-credentials.sh: {}",
+            String::from_utf8_lossy(&made.stderr)
+        );
+    }
     let built = std::process::Command::new(kubectl)
         .arg("kustomize")
         .arg(&copy)

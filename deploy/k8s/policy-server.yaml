@@ -29,9 +29,15 @@ spec:
       labels:
         app.kubernetes.io/name: policy-server
     spec:
+      automountServiceAccountToken: false
       securityContext:
+        runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      # no credentials: it follows the learner's open WatchPolicy, refuses PublishPolicy, and
+      # writes nothing
       containers:
         - name: policy-server
           image: mscv:latest
@@ -48,8 +54,31 @@ spec:
               containerPort: 50061
             - name: metrics
               containerPort: 9100
-          # nothing listens until the first policy arrives from the learner
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: [ALL]
+          resources:
+            requests:
+              cpu: 500m
+              memory: 256Mi
+            limits:
+              cpu: "2"
+              memory: 1Gi
+          # nothing answers until the first policy arrives from the learner: the startup probe
+          # gives that 10 minutes before liveness counts (a restart only follows again)
+          startupProbe:
+            grpc:
+              port: 50061
+            periodSeconds: 5
+            failureThreshold: 120
           readinessProbe:
             grpc:
               port: 50061
             periodSeconds: 5
+          livenessProbe:
+            grpc:
+              port: 50061
+            periodSeconds: 10
+            failureThreshold: 3
