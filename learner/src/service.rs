@@ -124,7 +124,9 @@ impl ActGate {
         if ahead >= queue {
             metrics::counter!("mscv_policy_act_shed_total", "reason" => "queue_full").increment(1);
             return Err(Status::resource_exhausted(format!(
-                "Act refused: {concurrency} calls compute and {queue} wait, as many as this server                  queues (act_concurrency {concurrency}, act_queue {queue}); send the load to                  policy-server replicas of this learner, or try again later"
+                "Act refused: {concurrency} calls compute and {queue} wait, as many as this server \
+                 queues (act_concurrency {concurrency}, act_queue {queue}); send the load to \
+                 policy-server replicas of this learner, or try again later"
             )));
         }
         // answer a little before the deadline, so that the caller reads why instead of the
@@ -144,7 +146,9 @@ impl ActGate {
                 metrics::counter!("mscv_policy_act_shed_total", "reason" => "deadline")
                     .increment(1);
                 Err(Status::deadline_exceeded(format!(
-                    "Act waited {} ms for one of this server's {concurrency} compute slots, all                      busy, {ahead} calls ahead of it, and its deadline ran out; send the load to                      policy-server replicas of this learner",
+                    "Act waited {} ms for one of this server's {concurrency} compute slots, all \
+                     busy, {ahead} calls ahead of it, and its deadline ran out; send the load to \
+                     policy-server replicas of this learner",
                     started.elapsed().as_millis()
                 )))
             }
