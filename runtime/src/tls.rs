@@ -9,9 +9,13 @@
 //!   name to verify when it differs from the host dialed (e.g. a certificate for `replay`
 //!   reached at `10.0.0.5`).
 //!
-//! TLS encrypts and authenticates the server; the bearer token (`--token`, `MSCV_TOKEN`) still
-//! authorizes the state-changing rpcs. `scripts/make-test-ca.sh` makes a throwaway CA and a
-//! server certificate for tests and trials.
+//! - `MSCV_TLS_CLIENT_CA` (mutual TLS, optional): every server also asks each client for a
+//!   certificate and refuses the handshake unless one signed by this CA is shown; clients show
+//!   theirs with `MSCV_TLS_CLIENT_CERT` and `MSCV_TLS_CLIENT_KEY` (both or neither).
+//!
+//! TLS encrypts and authenticates the server (with mutual TLS, the client's host too); the
+//! caller's bearer token still decides what it may call (its role). `scripts/make-test-ca.sh`
+//! makes a throwaway CA, a server and a client certificate for tests and trials.
 
 use std::path::PathBuf;
 
@@ -30,14 +34,30 @@ fn read(name: &'static str, path: &str) -> Result<Vec<u8>, Error> {
     })
 }
 
-/// The servers' TLS identity from `MSCV_TLS_CERT` and `MSCV_TLS_KEY`; `None` when neither is set.
+/// The servers' TLS identity from `MSCV_TLS_CERT` and `MSCV_TLS_KEY`, and with
+/// `MSCV_TLS_CLIENT_CA` the CA every client's certificate must be signed by; `None` when
+/// neither certificate nor key is set.
 pub fn server_config() -> Result<Option<ServerTlsConfig>, Error> {
+    let client_ca = var("MSCV_TLS_CLIENT_CA");
     match (var("MSCV_TLS_CERT"), var("MSCV_TLS_KEY")) {
+        (None, None) if client_ca.is_some() => Err(Error::BadSetting {
+            name: "MSCV_TLS_CLIENT_CA",
+            reason: "asks clients for certificates over TLS, but without MSCV_TLS_CERT and \
+                     MSCV_TLS_KEY the servers serve no TLS: set both"
+                .into(),
+        }),
         (None, None) => Ok(None),
         (Some(cert), Some(key)) => {
             let identity =
                 Identity::from_pem(read("MSCV_TLS_CERT", &cert)?, read("MSCV_TLS_KEY", &key)?);
-            Ok(Some(ServerTlsConfig::new().identity(identity)))
+            let mut config = ServerTlsConfig::new().identity(identity);
+            if let Some(ca) = client_ca {
+                // required, not optional: a client without a certificate fails the handshake
+                config = config
+                    .client_ca_root(Certificate::from_pem(read("MSCV_TLS_CLIENT_CA", &ca)?))
+                    .client_auth_optional(false);
+            }
+            Ok(Some(config))
         }
         _ => Err(Error::BadSetting {
             name: "MSCV_TLS_CERT",
@@ -53,11 +73,31 @@ pub fn client_config(host: &str) -> Result<Option<ClientTlsConfig>, Error> {
         return Ok(None);
     };
     let domain = var("MSCV_TLS_DOMAIN").unwrap_or_else(|| host.to_string());
-    Ok(Some(
-        ClientTlsConfig::new()
-            .ca_certificate(Certificate::from_pem(read("MSCV_TLS_CA", &ca)?))
-            .domain_name(domain),
-    ))
+    let mut config = ClientTlsConfig::new()
+        .ca_certificate(Certificate::from_pem(read("MSCV_TLS_CA", &ca)?))
+        .domain_name(domain);
+    if let Some(identity) = client_identity()? {
+        config = config.identity(identity);
+    }
+    Ok(Some(config))
+}
+
+/// The clients' own certificate for mutual TLS, from `MSCV_TLS_CLIENT_CERT` and
+/// `MSCV_TLS_CLIENT_KEY`; `None` when neither is set.
+fn client_identity() -> Result<Option<Identity>, Error> {
+    match (var("MSCV_TLS_CLIENT_CERT"), var("MSCV_TLS_CLIENT_KEY")) {
+        (None, None) => Ok(None),
+        (Some(cert), Some(key)) => Ok(Some(Identity::from_pem(
+            read("MSCV_TLS_CLIENT_CERT", &cert)?,
+            read("MSCV_TLS_CLIENT_KEY", &key)?,
+        ))),
+        _ => Err(Error::BadSetting {
+            name: "MSCV_TLS_CLIENT_CERT",
+            reason: "MSCV_TLS_CLIENT_CERT and MSCV_TLS_CLIENT_KEY go together: set both or \
+                     neither"
+                .into(),
+        }),
+    }
 }
 
 /// For processes that talk only to one another with the same environment (`learner --actors`
@@ -82,6 +122,16 @@ pub fn check_same_on_both_ends() -> Result<(), Error> {
                      or unset MSCV_TLS_CA"
                 .into(),
         }),
+        _ if var("MSCV_TLS_CLIENT_CA").is_some() && var("MSCV_TLS_CLIENT_CERT").is_none() => {
+            Err(Error::BadSetting {
+                name: "MSCV_TLS_CLIENT_CERT",
+                reason: "MSCV_TLS_CLIENT_CA makes this cluster's servers ask every client for a \
+                         certificate, but its own processes would show none: set \
+                         MSCV_TLS_CLIENT_CERT and MSCV_TLS_CLIENT_KEY to a certificate signed \
+                         by that CA"
+                    .into(),
+            })
+        }
         _ => Ok(()),
     }
 }

@@ -28,7 +28,7 @@ struct Args {
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "getbatch,connections,watch,sampling,act,spoof"
+        default_value = "getbatch,connections,watch,sampling,unread,act,spoof,version"
     )]
     scenarios: Vec<String>,
     /// The algorithm the cluster trains (mscv has every service to attack).
@@ -229,9 +229,63 @@ fn measure(args: &Args, scenario: &str) -> Result<Measured> {
                         a
                     }
                     "watch" => hostile::watch_flood(&c, Some(elsewhere), 8, 2000, window).await,
+                    // from another address: from the trainer's own, the flood would share (and
+                    // fill) the places replay keeps per address, starving the real trainer
                     "sampling" => {
-                        hostile::sampling_flood(&c, Holder::Trainer, None, 8, 50_000, 8, window)
-                            .await
+                        hostile::sampling_flood(
+                            &c,
+                            Holder::Trainer,
+                            Some(elsewhere),
+                            8,
+                            50_000,
+                            8,
+                            window,
+                        )
+                        .await
+                    }
+                    // calls for 14 MB answers that are never read, renewed every 10 s
+                    "unread" => {
+                        let request =
+                            prost::Message::encode_to_vec(&mscv_proto::v1::SampleWindowsRequest {
+                                count: 50_000,
+                                k: 4,
+                                seed: Some(2),
+                                min_policy_version: None,
+                            });
+                        let mut a = Answers::default();
+                        let end = Instant::now() + window;
+                        while Instant::now() < end {
+                            let got = hostile::slow_readers(
+                                &c,
+                                hostile::RawCall {
+                                    addr: &c.replay,
+                                    path: "/mscv.v1.ReplayService/SampleWindows",
+                                    request: request.clone(),
+                                },
+                                Holder::Trainer,
+                                Some(elsewhere),
+                                12,
+                                Duration::from_secs(10),
+                            )
+                            .await;
+                            for (k, v) in got.by_code {
+                                *a.by_code.entry(k).or_insert(0) += v;
+                            }
+                            for (k, v) in got.messages {
+                                a.messages.entry(k).or_insert(v);
+                            }
+                        }
+                        a
+                    }
+                    // the model trainer's own model republished as 2^64-1, over and over
+                    "version" => {
+                        let mut a = Answers::default();
+                        let end = Instant::now() + window;
+                        while Instant::now() < end {
+                            a.add(hostile::republish_model(&c, Holder::Trainer, u64::MAX).await);
+                            tokio::time::sleep(Duration::from_millis(100)).await;
+                        }
+                        a
                     }
                     "act" => hostile::act_flood(&c, 32, 4096, 11, window).await,
                     "spoof" => {
