@@ -16,7 +16,7 @@ use std::task::{Context, Poll};
 use tonic::body::Body;
 use tonic::codegen::Service;
 use tonic::codegen::http;
-use tonic::transport::server::TcpConnectInfo;
+use tonic::transport::server::{TcpConnectInfo, TlsConnectInfo};
 
 /// A bound on calls in flight for a group of rpcs (say "sampling"), shared by those rpcs.
 #[derive(Debug)]
@@ -160,9 +160,14 @@ where
         else {
             return Box::pin(self.inner.call(req));
         };
-        let client = req
-            .extensions()
+        // over TLS the connection's address sits inside the TLS info
+        let ext = req.extensions();
+        let client = ext
             .get::<TcpConnectInfo>()
+            .or_else(|| {
+                ext.get::<TlsConnectInfo<TcpConnectInfo>>()
+                    .map(|t| t.get_ref())
+            })
             .and_then(|i| i.remote_addr())
             .map(|a| a.ip());
         match bound.admit(client) {
