@@ -33,7 +33,8 @@
 //!   out as "out of order" or count 2^64 segments lost.
 //!
 //! **A refused segment changes no stream state**: only an accepted one moves the stream's last
-//! number. A segment that came in order but is refused for its size, policy version or values is
+//! number. The one exception is a restart (`seq` 0 with an episode start) refused for what it
+//! holds: the stream's old numbering is forgotten, and its next segment is taken as first seen. A segment that came in order but is refused for its size, policy version or values is
 //! counted against its stream, so that the gap before the next accepted segment is not taken for
 //! loss on the way. At most [`ReplayConfig::max_streams`] streams are tracked; a new one beyond
 //! that forgets the stream accepted from least recently.
@@ -321,10 +322,20 @@ impl Replay {
         // order and is refused for what it holds is only counted, so that the gap before the
         // next accepted one is not taken for segments lost on the way
         if let Err(reject) = self.content_checks(h, segment, &name) {
-            if let (SeqOutcome::Next | SeqOutcome::Gap(_), Some(st)) =
-                (outcome, self.streams.get_mut(&key))
-            {
-                st.refused_since = st.refused_since.saturating_add(1);
+            match outcome {
+                SeqOutcome::Next | SeqOutcome::Gap(_) => {
+                    if let Some(st) = self.streams.get_mut(&key) {
+                        st.refused_since = st.refused_since.saturating_add(1);
+                    }
+                }
+                // the actor said it started over: its old numbering is gone whether or not
+                // this first segment is taken, or the rest of the new run would be refused as
+                // out of order behind the old count
+                SeqOutcome::Restart => {
+                    self.streams.remove(&key);
+                    self.stats.restarts += 1;
+                }
+                SeqOutcome::First => {}
             }
             return Err(reject);
         }

@@ -267,6 +267,28 @@ fn refused_segments_in_order_are_not_counted_as_loss_and_move_nothing() {
 }
 
 #[test]
+fn a_restart_refused_for_its_version_still_forgets_the_old_numbering() {
+    let mut r = replay(100);
+    r.set_latest_version(3);
+    for seq in 0..5 {
+        let fl = if seq == 0 { flags::EPISODE_START } else { 0 };
+        r.insert(seg(0, seq, 3, 2, fl, 0)).unwrap();
+    }
+    // restarted with a version replay has not heard of yet
+    assert_eq!(
+        reason(r.insert(seg(0, 0, 4, 2, flags::EPISODE_START, 1))),
+        RejectReason::FutureVersion
+    );
+    r.set_latest_version(4);
+    // its next segments are not out of order behind seq 4, nor is anything counted lost
+    r.insert(seg(0, 1, 4, 2, 0, 1)).unwrap();
+    r.insert(seg(0, 2, 4, 2, 0, 1)).unwrap();
+    let s = r.stats();
+    assert_eq!(s.rejected(RejectReason::OutOfOrder), 0);
+    assert_eq!((s.restarts, s.lost_segments, s.segments), (1, 0, 7));
+}
+
+#[test]
 fn a_forged_jump_of_the_sequence_is_refused_and_the_real_stream_goes_on() {
     let mut r = replay(1000);
     r.insert(seg(0, 0, 0, 2, flags::EPISODE_START, 0)).unwrap();
