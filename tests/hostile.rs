@@ -88,13 +88,14 @@ fn a_training_cluster_refuses_every_hostile_client_and_trains_on() {
         advances(&rt, &c, "a GetBatch flood", 2, Duration::from_secs(120));
         f.join().unwrap()
     });
-    assert!(flood.only(Code::Unauthenticated), "{flood:?}");
+    // every call refused, or lost with a connection the server closed on the flooder
+    assert!(flood.only_or_closed(Code::Unauthenticated), "{flood:?}");
     let remote = rt.block_on(hostile::getbatch_flood(
         &c,
         Holder::RemoteActor,
         Duration::from_secs(1),
     ));
-    assert!(remote.only(Code::PermissionDenied), "{remote:?}");
+    assert!(remote.only_or_closed(Code::PermissionDenied), "{remote:?}");
 
     // 3. a remote actor's token speaks for its own ids only: a segment under local actor 0's
     // id is refused whole, before it touches actor 0's stream

@@ -139,6 +139,32 @@ impl Answers {
     pub fn only(&self, code: Code) -> bool {
         self.total() > 0 && self.count(code) == self.total()
     }
+
+    /// Calls that ended because the server closed the connection under them (a server may
+    /// close an abusive connection: h2 sends GOAWAY after too many streams it had to reset).
+    pub fn closed(&self) -> u64 {
+        self.by_code.get(CLOSED).copied().unwrap_or(0)
+    }
+
+    /// Every call answered `code`, or lost to a connection the server closed, and at least one
+    /// answered `code`.
+    pub fn only_or_closed(&self, code: Code) -> bool {
+        self.count(code) > 0 && self.count(code) + self.closed() == self.total()
+    }
+
+    fn add_closed(&mut self, message: String) {
+        *self.by_code.entry(CLOSED.to_string()).or_insert(0) += 1;
+        self.messages.entry(CLOSED.to_string()).or_insert(message);
+    }
+}
+
+/// The name under which [`Answers`] counts calls lost to a closed connection.
+const CLOSED: &str = "ConnectionClosed";
+
+/// Whether a call failed because its connection went away, not with an answer of the server.
+fn connection_lost(s: &tonic::Status) -> bool {
+    matches!(s.code(), Code::Unknown | Code::Unavailable)
+        && (s.message().contains("transport error") || s.message().contains("connection"))
 }
 
 /// A channel to `addr`, from the local address `from` when given (a second loopback address
@@ -337,8 +363,15 @@ pub async fn getbatch_flood(c: &Cluster, holder: Holder, duration: Duration) -> 
     };
     let mut r = client::replay_client(ch, c.bearer(holder));
     let end = Instant::now() + duration;
+    let mut version = status(c).await.map_or(0, |s| s.policy_version);
+    let mut calls = 0u64;
     while Instant::now() < end {
-        let version = status(c).await.map_or(0, |s| s.policy_version);
+        // the current version now and then: asking the learner every call would be a
+        // connection flood of its own
+        calls += 1;
+        if calls.is_multiple_of(100) {
+            version = status(c).await.map_or(version, |s| s.policy_version);
+        }
         let res = r
             .get_batch(v1::GetBatchRequest {
                 policy_version: version,
@@ -347,7 +380,17 @@ pub async fn getbatch_flood(c: &Cluster, holder: Holder, duration: Duration) -> 
             })
             .await
             .map(|_| ());
-        answers.add(res);
+        match res {
+            // the attacker dials again, as a real one would
+            Err(s) if connection_lost(&s) => {
+                answers.add_closed(s.message().to_string());
+                match channel(&c.replay, None).await {
+                    Ok(ch) => r = client::replay_client(ch, c.bearer(holder)),
+                    Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+                }
+            }
+            other => answers.add(other),
+        }
     }
     answers
 }
