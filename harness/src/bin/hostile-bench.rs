@@ -384,9 +384,12 @@ fn report(args: &Args, rows: &[Measured]) -> String {
     s.push_str(
         "\nScenarios: `getbatch` a stranger's GetBatch loop of the current version; `connections` \
          400 silent TCP connections to replay from another address, again every 2 s; `watch` \
-         2000 WatchPolicy streams on 8 connections; `sampling` 8 clients asking for a million \
-         windows each, in a loop, without the model trainer's credential; `act` 32 clients \
-         calling Act with 4096 observations each, in a loop; `spoof` a remote actor's token \
+         2000 WatchPolicy streams on 8 connections; `sampling` 8 clients with the model \
+         trainer's credential, from another address, asking for 50,000 windows of 8 steps each \
+         (over replay's 32 MiB answer cap), in a loop; `unread` 12 calls for 14 MB answers from \
+         one address that never reads them, renewed every 10 s; `act` 32 clients calling Act \
+         with 4096 observations each, in a loop; `version` the model trainer's own model \
+         republished as version 2^64-1, 10 times a second; `spoof` a remote actor's token \
          inserting under the local actors' ids with sequence numbers near 2^64.\n",
     );
     s
