@@ -156,23 +156,6 @@ impl ActGate {
     }
 }
 
-/// A call's deadline from its `grpc-timeout` header (`<digits><unit>`, unit one of H M S m u
-/// n), if it gave one.
-fn call_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<Duration> {
-    let v = metadata.get("grpc-timeout")?.to_str().ok()?;
-    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
-    let n: u64 = digits.parse().ok()?;
-    Some(match unit {
-        "H" => Duration::from_secs(n.saturating_mul(3600)),
-        "M" => Duration::from_secs(n.saturating_mul(60)),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    })
-}
-
 /// One published policy version: the message every reader shares, and the decoded policy
 /// that `Act` clones (the clone holds its own scratch buffers).
 #[derive(Debug)]
@@ -774,7 +757,7 @@ impl PolicyServer {
         &self,
         request: Request<v1::ActRequest>,
     ) -> Result<Response<v1::ActResponse>, Status> {
-        let deadline = call_deadline(request.metadata());
+        let deadline = mscv_proto::server::call_timeout(request.metadata());
         let r = request.into_inner();
         let p = self.state.get(r.version)?;
         let rows = check_act(&r, self.state.obs_dim).map_err(Error::from)?;

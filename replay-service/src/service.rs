@@ -95,18 +95,7 @@ fn reject_code(r: RejectReason) -> v1::RejectCode {
 
 /// The deadline a client set with `grpc-timeout` (`<digits><unit>`, gRPC over HTTP/2 spec).
 fn grpc_timeout<T>(request: &Request<T>) -> Option<Duration> {
-    let v = request.metadata().get("grpc-timeout")?.to_str().ok()?;
-    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
-    let n: u64 = digits.parse().ok()?;
-    Some(match unit {
-        "H" => Duration::from_secs(n.saturating_mul(3600)),
-        "M" => Duration::from_secs(n.saturating_mul(60)),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    })
+    mscv_proto::server::call_timeout(request.metadata())
 }
 
 /// How much earlier than the client's deadline we answer: tonic cancels the call at the deadline

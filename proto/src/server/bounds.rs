@@ -355,6 +355,13 @@ fn bounded_timeout(headers: &mut http::HeaderMap, bounds: &MethodBounds) {
     }
 }
 
+/// The deadline a call gave in its `grpc-timeout` header, if it gave one. Behind [`Bounded`]
+/// every call has one (its own, cut to the rpc's longest, or the rpc's default), so handlers
+/// that wait (GetBatch's long poll, Act's queue) read their time from here.
+pub fn call_timeout(metadata: &tonic::metadata::MetadataMap) -> Option<Duration> {
+    parse_grpc_timeout(metadata.get("grpc-timeout")?.to_str().ok()?)
+}
+
 /// A grpc-timeout value (`<digits><unit>`, unit one of H M S m u n).
 fn parse_grpc_timeout(v: &str) -> Option<Duration> {
     let (digits, unit) = v.split_at(v.len().checked_sub(1)?);

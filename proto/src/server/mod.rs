@@ -50,7 +50,7 @@ pub use auth::{
 };
 pub use bounds::{
     Bounded, MAX_CONNECTIONS_ENV, MAX_CONNECTIONS_PER_PEER_ENV, MAX_STREAMS_ENV, MethodBounds,
-    ServerLimits, Tracked, accept, method_bounds,
+    ServerLimits, Tracked, accept, call_timeout, method_bounds,
 };
 pub use credentials::{
     AccessArgs, AccessConfig, Credentials, new_token, parse_actor_tokens, read_secret_file,
