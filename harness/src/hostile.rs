@@ -163,8 +163,10 @@ const CLOSED: &str = "ConnectionClosed";
 
 /// Whether a call failed because its connection went away, not with an answer of the server.
 fn connection_lost(s: &tonic::Status) -> bool {
-    matches!(s.code(), Code::Unknown | Code::Unavailable)
-        && (s.message().contains("transport error") || s.message().contains("connection"))
+    // a GOAWAY with ENHANCE_YOUR_CALM reaches the client as RESOURCE_EXHAUSTED "h2 protocol error"
+    (matches!(s.code(), Code::Unknown | Code::Unavailable)
+        && (s.message().contains("transport error") || s.message().contains("connection")))
+        || s.message().contains("h2 protocol error")
 }
 
 /// A channel to `addr`, from the local address `from` when given (a second loopback address
